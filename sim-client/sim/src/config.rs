@@ -1,0 +1,487 @@
+//! Typed, documented configuration of one scenario (world, boats, sensors,
+//! engagement rules, reward weights, opponents) and the named presets of the
+//! paper's experiments: 2v2, 4v3 (the benchmark), 6v5, 4v4 (unseen scale) and
+//! 4v3 with increased sensor noise. Every number that shapes the benchmark's
+//! difficulty lives here; `BENCHMARKS.md`/the crate docs say how they were tuned.
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::LayoutConfig;
+use crate::opponents::OpponentConfig;
+
+/// A configuration that cannot run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// A field is out of its allowed range.
+    #[error("invalid scenario config: {field} {reason}")]
+    Invalid {
+        /// The offending field, dotted path.
+        field: &'static str,
+        /// What is wrong with it.
+        reason: &'static str,
+    },
+    /// No preset by that name.
+    #[error("unknown scenario preset {0:?} (known: 2v2, 4v3, 6v5, 4v4, 4v3-noise)")]
+    UnknownPreset(String),
+}
+
+/// Kinematic limits of one kind of boat (escort or attacker USV).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BoatConfig {
+    /// Top speed through the water, m/s.
+    pub max_speed_mps: f32,
+    /// Acceleration at full thrust (+1), m/s^2.
+    pub accel_mps2: f32,
+    /// Deceleration at full astern (-1), m/s^2; speed never goes below zero.
+    pub brake_mps2: f32,
+    /// Turn rate at full rudder, deg/s, reached at or above `full_turn_speed_mps`.
+    pub max_turn_rate_dps: f32,
+    /// Below this speed the turn rate scales down linearly (no steerage at rest), m/s.
+    pub full_turn_speed_mps: f32,
+    /// Hull radius used for contacts, m.
+    pub radius_m: f32,
+}
+
+/// The high-value unit and its route.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HvuConfig {
+    /// Cruise speed along the path, m/s.
+    pub speed_mps: f32,
+    /// Hull radius used for contacts, m.
+    pub radius_m: f32,
+    /// Acceleration back to cruise speed after a contact stopped it, m/s^2.
+    pub accel_mps2: f32,
+    /// Time limit as a multiple of the nominal path time (length / speed).
+    pub time_limit_factor: f32,
+}
+
+/// Ocean disturbance: a per-episode current plus per-boat noise.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OceanConfig {
+    /// The current's speed is drawn uniformly in `[0, max_current_mps]`, direction uniform.
+    pub max_current_mps: f32,
+    /// Standard deviation of the per-tick velocity noise on every boat, m/s.
+    pub noise_mps: f32,
+}
+
+/// Radar: long range, 360 degrees, coarse, untyped, detection probability below 1.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RadarConfig {
+    /// Instrumented range, m.
+    pub range_m: f32,
+    /// Probability that a contact in range and line of sight is detected in one scan.
+    pub detection_probability: f32,
+    /// Position noise (per axis, 1 sigma) at zero range, m.
+    pub position_sigma_m: f32,
+    /// Extra position noise per metre of range (1 sigma), m/m.
+    pub position_sigma_per_m: f32,
+    /// Velocity noise (per axis, 1 sigma), m/s.
+    pub velocity_sigma_mps: f32,
+    /// Consecutive missed scans after which a track (and its id) is dropped.
+    pub coast_scans: u32,
+}
+
+/// Optical (EO/IR): short range, limited field of view, line of sight, precise and typed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OpticalConfig {
+    /// Range, m.
+    pub range_m: f32,
+    /// Full field of view centred on own heading, deg.
+    pub fov_deg: f32,
+    /// Position noise (per axis, 1 sigma), m.
+    pub position_sigma_m: f32,
+    /// Heading noise (1 sigma), deg.
+    pub heading_sigma_deg: f32,
+    /// Speed noise (1 sigma), m/s.
+    pub speed_sigma_mps: f32,
+}
+
+/// Both sensors plus the noise multiplier of the "increased sensor noise" condition.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// Radar parameters.
+    pub radar: RadarConfig,
+    /// Optical parameters.
+    pub optical: OpticalConfig,
+    /// Multiplies every noise sigma (1 = nominal; Table 5's condition uses 3).
+    pub noise_multiplier: f32,
+}
+
+/// Weapons and interception.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EngagementConfig {
+    /// An attacker within this distance of the HVU damages it, m.
+    pub weapon_range_m: f32,
+    /// Damage per attacker in range, points per second.
+    pub damage_per_s: f32,
+    /// The HVU is lost when cumulative damage reaches this, points.
+    pub damage_threshold: f32,
+    /// An escort within this distance of an attacker works on neutralizing it, m.
+    pub intercept_radius_m: f32,
+    /// Seconds of continuous single-escort interception to neutralize an attacker.
+    pub single_neutralize_s: f32,
+    /// Seconds to neutralize with a double team (two escorts from complementary angles).
+    pub double_neutralize_s: f32,
+    /// Two escorts form a double team when their bearings from the attacker differ by more than this, deg.
+    pub double_team_angle_deg: f32,
+    /// Neutralization progress lost per second while no escort is in range (fraction of 1).
+    pub progress_decay_per_s: f32,
+}
+
+/// Reward weights: `R = alpha R_task + beta R_safe + gamma R_energy` (shared by the team).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardConfig {
+    /// Weight of the task term (damage taken, attackers neutralized, outcome).
+    pub alpha: f32,
+    /// Weight of the safety term (friendly collisions, obstacle contacts).
+    pub beta: f32,
+    /// Weight of the energy term (mean squared thrust and rudder).
+    pub gamma: f32,
+    /// Task reward at success (and minus this at failure).
+    pub terminal: f32,
+    /// Task reward per attacker neutralized (divided by the number of attackers).
+    pub neutralize_bonus: f32,
+    /// Safety penalty per obstacle contact onset, relative to a friendly collision (1).
+    pub obstacle_contact_penalty: f32,
+}
+
+/// Where the attackers appear, relative to the HVU's start.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SpawnConfig {
+    /// Minimum spawn distance from the HVU, m.
+    pub attacker_min_range_m: f32,
+    /// Maximum spawn distance from the HVU, m.
+    pub attacker_max_range_m: f32,
+    /// Attackers spawn within +- this of a random main bearing, deg.
+    pub attacker_sector_deg: f32,
+    /// Radius of the escorts' formation around the HVU at start, m.
+    pub escort_formation_m: f32,
+}
+
+/// Everything needed to build an [`crate::Env`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioConfig {
+    /// Human-readable scenario name (e.g. `4v3`).
+    pub name: String,
+    /// Swarm id written into every `SwarmTick`.
+    pub swarm_id: String,
+    /// Number of escorts (N).
+    pub num_escorts: usize,
+    /// Number of attackers (M).
+    pub num_attackers: usize,
+    /// Side of the square sea, m.
+    pub sea_size_m: f32,
+    /// Control tick, s (5 Hz).
+    pub dt_s: f32,
+    /// Physics substeps per control tick.
+    pub substeps: u32,
+    /// Obstacles and HVU route.
+    pub layout: LayoutConfig,
+    /// Who drives the attackers.
+    pub opponent: OpponentConfig,
+    /// Escort kinematics.
+    pub escort: BoatConfig,
+    /// Attacker kinematics.
+    pub attacker: BoatConfig,
+    /// HVU.
+    pub hvu: HvuConfig,
+    /// Ocean disturbance.
+    pub ocean: OceanConfig,
+    /// Sensors.
+    pub sensors: SensorConfig,
+    /// Weapons and interception.
+    pub engagement: EngagementConfig,
+    /// Reward weights.
+    pub reward: RewardConfig,
+    /// Spawn geometry.
+    pub spawn: SpawnConfig,
+}
+
+impl Default for ScenarioConfig {
+    fn default() -> Self {
+        Self::benchmark_4v3()
+    }
+}
+
+/// The scenario presets of the paper's experiments.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Preset {
+    /// 2 escorts vs 2 attackers.
+    V2v2,
+    /// 4 escorts vs 3 attackers: the benchmark.
+    V4v3,
+    /// 6 escorts vs 5 attackers.
+    V6v5,
+    /// 4 escorts vs 4 attackers: the unseen scale of Table 5.
+    V4v4,
+    /// 4v3 with every sensor sigma tripled: Table 5's increased sensor noise.
+    V4v3Noise,
+}
+
+impl Preset {
+    /// All presets, in the order above.
+    pub const ALL: [Preset; 5] = [
+        Preset::V2v2,
+        Preset::V4v3,
+        Preset::V6v5,
+        Preset::V4v4,
+        Preset::V4v3Noise,
+    ];
+
+    /// The short name (`2v2`, `4v3`, `6v5`, `4v4`, `4v3-noise`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::V2v2 => "2v2",
+            Preset::V4v3 => "4v3",
+            Preset::V6v5 => "6v5",
+            Preset::V4v4 => "4v4",
+            Preset::V4v3Noise => "4v3-noise",
+        }
+    }
+
+    /// Parses a short name.
+    pub fn from_name(name: &str) -> Result<Preset, ConfigError> {
+        Preset::ALL
+            .into_iter()
+            .find(|p| p.name() == name)
+            .ok_or_else(|| ConfigError::UnknownPreset(name.to_string()))
+    }
+
+    /// The scenario of this preset.
+    pub fn config(self) -> ScenarioConfig {
+        let mut c = ScenarioConfig::benchmark_4v3();
+        let (n, m) = match self {
+            Preset::V2v2 => (2, 2),
+            Preset::V4v3 | Preset::V4v3Noise => (4, 3),
+            Preset::V6v5 => (6, 5),
+            Preset::V4v4 => (4, 4),
+        };
+        c.num_escorts = n;
+        c.num_attackers = m;
+        if self == Preset::V4v3Noise {
+            c.sensors.noise_multiplier = 3.0;
+        }
+        c.name = self.name().to_string();
+        c
+    }
+}
+
+impl ScenarioConfig {
+    /// The 4v3 benchmark (see the crate docs for how its numbers were calibrated).
+    pub fn benchmark_4v3() -> Self {
+        ScenarioConfig {
+            name: "4v3".to_string(),
+            swarm_id: "sim-swarm".to_string(),
+            num_escorts: 4,
+            num_attackers: 3,
+            sea_size_m: 10_000.0,
+            dt_s: 0.2,
+            substeps: 1,
+            layout: LayoutConfig::default(),
+            opponent: OpponentConfig::default(),
+            escort: BoatConfig {
+                max_speed_mps: 18.0,
+                accel_mps2: 1.5,
+                brake_mps2: 3.0,
+                max_turn_rate_dps: 15.0,
+                full_turn_speed_mps: 3.0,
+                radius_m: 6.0,
+            },
+            attacker: BoatConfig {
+                max_speed_mps: 15.0,
+                accel_mps2: 1.5,
+                brake_mps2: 3.0,
+                max_turn_rate_dps: 18.0,
+                full_turn_speed_mps: 3.0,
+                radius_m: 5.0,
+            },
+            hvu: HvuConfig {
+                speed_mps: 6.0,
+                radius_m: 25.0,
+                accel_mps2: 0.3,
+                time_limit_factor: 1.25,
+            },
+            ocean: OceanConfig {
+                max_current_mps: 0.6,
+                noise_mps: 0.15,
+            },
+            sensors: SensorConfig {
+                radar: RadarConfig {
+                    range_m: 3_500.0,
+                    detection_probability: 0.85,
+                    position_sigma_m: 15.0,
+                    position_sigma_per_m: 0.01,
+                    velocity_sigma_mps: 1.5,
+                    coast_scans: 10,
+                },
+                optical: OpticalConfig {
+                    range_m: 800.0,
+                    fov_deg: 120.0,
+                    position_sigma_m: 2.0,
+                    heading_sigma_deg: 2.0,
+                    speed_sigma_mps: 0.3,
+                },
+                noise_multiplier: 1.0,
+            },
+            engagement: EngagementConfig {
+                weapon_range_m: 400.0,
+                damage_per_s: 1.0,
+                damage_threshold: 100.0,
+                intercept_radius_m: 120.0,
+                single_neutralize_s: 15.0,
+                double_neutralize_s: 4.0,
+                double_team_angle_deg: 90.0,
+                progress_decay_per_s: 0.05,
+            },
+            reward: RewardConfig {
+                alpha: 1.0,
+                beta: 0.5,
+                gamma: 0.001,
+                terminal: 1.0,
+                neutralize_bonus: 0.5,
+                obstacle_contact_penalty: 0.1,
+            },
+            spawn: SpawnConfig {
+                attacker_min_range_m: 2_500.0,
+                attacker_max_range_m: 3_500.0,
+                attacker_sector_deg: 70.0,
+                escort_formation_m: 350.0,
+            },
+        }
+    }
+
+    /// Checks every field once; [`crate::Env::new`] calls this.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        fn pos(field: &'static str, v: f32) -> Result<(), ConfigError> {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(ConfigError::Invalid {
+                    field,
+                    reason: "must be finite and > 0",
+                })
+            }
+        }
+        fn nonneg(field: &'static str, v: f32) -> Result<(), ConfigError> {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(ConfigError::Invalid {
+                    field,
+                    reason: "must be finite and >= 0",
+                })
+            }
+        }
+        if self.num_escorts == 0 || self.num_escorts > 32 {
+            return Err(ConfigError::Invalid {
+                field: "num_escorts",
+                reason: "must be in 1..=32",
+            });
+        }
+        if self.num_attackers == 0 || self.num_attackers > 32 {
+            return Err(ConfigError::Invalid {
+                field: "num_attackers",
+                reason: "must be in 1..=32",
+            });
+        }
+        if self.substeps == 0 || self.substeps > 16 {
+            return Err(ConfigError::Invalid {
+                field: "substeps",
+                reason: "must be in 1..=16",
+            });
+        }
+        pos("sea_size_m", self.sea_size_m)?;
+        pos("dt_s", self.dt_s)?;
+        for (name, b) in [("escort", &self.escort), ("attacker", &self.attacker)] {
+            let _ = name;
+            pos("boat.max_speed_mps", b.max_speed_mps)?;
+            pos("boat.accel_mps2", b.accel_mps2)?;
+            pos("boat.brake_mps2", b.brake_mps2)?;
+            pos("boat.max_turn_rate_dps", b.max_turn_rate_dps)?;
+            pos("boat.full_turn_speed_mps", b.full_turn_speed_mps)?;
+            pos("boat.radius_m", b.radius_m)?;
+        }
+        pos("hvu.speed_mps", self.hvu.speed_mps)?;
+        pos("hvu.radius_m", self.hvu.radius_m)?;
+        pos("hvu.accel_mps2", self.hvu.accel_mps2)?;
+        if !(self.hvu.time_limit_factor >= 1.0) {
+            return Err(ConfigError::Invalid {
+                field: "hvu.time_limit_factor",
+                reason: "must be >= 1",
+            });
+        }
+        nonneg("ocean.max_current_mps", self.ocean.max_current_mps)?;
+        nonneg("ocean.noise_mps", self.ocean.noise_mps)?;
+        let r = &self.sensors.radar;
+        pos("sensors.radar.range_m", r.range_m)?;
+        if !(r.detection_probability > 0.0 && r.detection_probability <= 1.0) {
+            return Err(ConfigError::Invalid {
+                field: "sensors.radar.detection_probability",
+                reason: "must be in (0, 1]",
+            });
+        }
+        nonneg("sensors.radar.position_sigma_m", r.position_sigma_m)?;
+        nonneg("sensors.radar.position_sigma_per_m", r.position_sigma_per_m)?;
+        nonneg("sensors.radar.velocity_sigma_mps", r.velocity_sigma_mps)?;
+        let o = &self.sensors.optical;
+        pos("sensors.optical.range_m", o.range_m)?;
+        if !(o.fov_deg > 0.0 && o.fov_deg <= 360.0) {
+            return Err(ConfigError::Invalid {
+                field: "sensors.optical.fov_deg",
+                reason: "must be in (0, 360]",
+            });
+        }
+        nonneg("sensors.optical.position_sigma_m", o.position_sigma_m)?;
+        nonneg("sensors.optical.heading_sigma_deg", o.heading_sigma_deg)?;
+        nonneg("sensors.optical.speed_sigma_mps", o.speed_sigma_mps)?;
+        nonneg("sensors.noise_multiplier", self.sensors.noise_multiplier)?;
+        let e = &self.engagement;
+        pos("engagement.weapon_range_m", e.weapon_range_m)?;
+        nonneg("engagement.damage_per_s", e.damage_per_s)?;
+        pos("engagement.damage_threshold", e.damage_threshold)?;
+        pos("engagement.intercept_radius_m", e.intercept_radius_m)?;
+        pos("engagement.single_neutralize_s", e.single_neutralize_s)?;
+        pos("engagement.double_neutralize_s", e.double_neutralize_s)?;
+        nonneg("engagement.double_team_angle_deg", e.double_team_angle_deg)?;
+        nonneg("engagement.progress_decay_per_s", e.progress_decay_per_s)?;
+        let s = &self.spawn;
+        pos("spawn.attacker_min_range_m", s.attacker_min_range_m)?;
+        if s.attacker_max_range_m < s.attacker_min_range_m {
+            return Err(ConfigError::Invalid {
+                field: "spawn.attacker_max_range_m",
+                reason: "must be >= attacker_min_range_m",
+            });
+        }
+        pos("spawn.escort_formation_m", s.escort_formation_m)?;
+        for (field, v) in [
+            ("reward.alpha", self.reward.alpha),
+            ("reward.beta", self.reward.beta),
+            ("reward.gamma", self.reward.gamma),
+            ("reward.terminal", self.reward.terminal),
+            ("reward.neutralize_bonus", self.reward.neutralize_bonus),
+            (
+                "reward.obstacle_contact_penalty",
+                self.reward.obstacle_contact_penalty,
+            ),
+        ] {
+            if !v.is_finite() {
+                return Err(ConfigError::Invalid {
+                    field,
+                    reason: "must be finite",
+                });
+            }
+        }
+        self.layout.validate()?;
+        Ok(())
+    }
+}

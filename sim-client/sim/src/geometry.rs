@@ -1,0 +1,587 @@
+//! The static sea: obstacles as parry2d shapes (islands as convex polygons,
+//! rocks as balls), the HVU's waypoint path, the named benchmark layouts and the
+//! seeded procedural ones, and the two geometric queries the step needs: line of
+//! sight (a ray cast against every obstacle) and push-out (a boat never ends a
+//! step inside an obstacle).
+//!
+//! Math type: the simulator's own code uses glam's `Vec2` (re-exported by
+//! parry2d 0.31, which is built on glam), so no conversion happens at the parry
+//! boundary; `domain::Vec2` is produced only when observations are written.
+
+use parry2d::math::Vector as V2;
+use parry2d::query::{PointQuery, Ray, RayCast};
+use parry2d::shape::{Ball, ConvexPolygon};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::ConfigError;
+
+/// Distance a pushed-out boat is left clear of the obstacle surface, m.
+const PUSH_OUT_SLACK_M: f32 = 0.05;
+
+/// Which obstacles and HVU path an episode uses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum LayoutConfig {
+    /// One of the fixed benchmark layouts (same map every episode).
+    Named(NamedLayout),
+    /// A new map every episode, drawn from the episode seed.
+    Procedural(ProceduralLayout),
+}
+
+impl Default for LayoutConfig {
+    fn default() -> Self {
+        LayoutConfig::Procedural(ProceduralLayout::default())
+    }
+}
+
+impl LayoutConfig {
+    pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        match self {
+            LayoutConfig::Named(_) => Ok(()),
+            LayoutConfig::Procedural(p) => p.validate(),
+        }
+    }
+}
+
+/// The fixed benchmark layouts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum NamedLayout {
+    /// No obstacles: a straight 1.5 km run east through the middle of the sea.
+    OpenSea,
+    /// Islands and rocks scattered on both sides of a dog-leg route.
+    Archipelago,
+    /// Two large islands forming a 1.4 km wide channel the HVU passes through.
+    Strait,
+}
+
+/// Parameters of the seeded procedural layouts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProceduralLayout {
+    /// Number of islands (convex polygons).
+    pub islands: u32,
+    /// Island radius range, m.
+    pub island_radius_m: (f32, f32),
+    /// Number of rocks (balls).
+    pub rocks: u32,
+    /// Rock radius range, m.
+    pub rock_radius_m: (f32, f32),
+    /// Obstacles are placed within this distance of the path's midpoint, m.
+    pub scatter_radius_m: f32,
+    /// Minimum clearance between the HVU path and any obstacle, m.
+    pub path_clearance_m: f32,
+    /// Minimum gap between two obstacles, m (wider than any boat).
+    pub obstacle_gap_m: f32,
+    /// Total HVU path length, m.
+    pub path_length_m: f32,
+    /// Number of straight legs of the path.
+    pub path_legs: u32,
+    /// Largest turn between two legs, deg.
+    pub max_leg_turn_deg: f32,
+}
+
+impl Default for ProceduralLayout {
+    fn default() -> Self {
+        ProceduralLayout {
+            islands: 6,
+            island_radius_m: (150.0, 450.0),
+            rocks: 10,
+            rock_radius_m: (10.0, 40.0),
+            scatter_radius_m: 3_500.0,
+            path_clearance_m: 450.0,
+            obstacle_gap_m: 60.0,
+            path_length_m: 1_500.0,
+            path_legs: 3,
+            max_leg_turn_deg: 35.0,
+        }
+    }
+}
+
+impl ProceduralLayout {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |field, reason| Err(ConfigError::Invalid { field, reason });
+        if !(self.island_radius_m.0 > 0.0 && self.island_radius_m.1 >= self.island_radius_m.0) {
+            return bad("layout.island_radius_m", "must be 0 < min <= max");
+        }
+        if !(self.rock_radius_m.0 > 0.0 && self.rock_radius_m.1 >= self.rock_radius_m.0) {
+            return bad("layout.rock_radius_m", "must be 0 < min <= max");
+        }
+        if !(self.path_length_m > 0.0) || self.path_legs == 0 {
+            return bad("layout.path_length_m", "path must have length and legs");
+        }
+        if !(self.scatter_radius_m > 0.0 && self.path_clearance_m >= 0.0) {
+            return bad("layout.scatter_radius_m", "must be > 0");
+        }
+        if !(self.obstacle_gap_m >= 0.0) {
+            return bad("layout.obstacle_gap_m", "must be >= 0");
+        }
+        Ok(())
+    }
+}
+
+/// What an obstacle is (for plotting and recording; physics treats both alike).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ObstacleKind {
+    /// A large convex island.
+    Island,
+    /// A small round rock.
+    Rock,
+}
+
+/// The parry2d shape of an obstacle, in world coordinates.
+#[derive(Debug, Clone)]
+pub enum ObstacleShape {
+    /// A convex polygon whose vertices are world coordinates (identity pose).
+    Polygon(ConvexPolygon),
+    /// A ball centred on the obstacle's `center`.
+    Ball(Ball),
+}
+
+/// One static obstacle: its shape plus a bounding circle for cheap rejection.
+#[derive(Debug, Clone)]
+pub struct Obstacle {
+    /// Island or rock.
+    pub kind: ObstacleKind,
+    /// The exact shape.
+    pub shape: ObstacleShape,
+    /// Centre of the bounding circle (the ball's centre for rocks), m.
+    pub center: V2,
+    /// Radius of the bounding circle, m.
+    pub bound_radius: f32,
+}
+
+impl Obstacle {
+    /// A rock (ball) of `radius` at `center`.
+    pub fn rock(center: V2, radius: f32) -> Obstacle {
+        Obstacle {
+            kind: ObstacleKind::Rock,
+            shape: ObstacleShape::Ball(Ball::new(radius)),
+            center,
+            bound_radius: radius,
+        }
+    }
+
+    /// An island: the convex hull of `points` (world coordinates); `None` if degenerate.
+    pub fn island(points: &[V2]) -> Option<Obstacle> {
+        let poly = ConvexPolygon::from_convex_hull(points)?;
+        let n = poly.points().len() as f32;
+        let center = poly.points().iter().fold(V2::ZERO, |a, p| a + *p) / n;
+        let bound_radius = poly
+            .points()
+            .iter()
+            .map(|p| p.distance(center))
+            .fold(0.0, f32::max);
+        Some(Obstacle {
+            kind: ObstacleKind::Island,
+            shape: ObstacleShape::Polygon(poly),
+            center,
+            bound_radius,
+        })
+    }
+
+    /// The island's vertices (counter-clockwise) or, for a rock, `None`.
+    pub fn polygon(&self) -> Option<&[V2]> {
+        match &self.shape {
+            ObstacleShape::Polygon(p) => Some(p.points()),
+            ObstacleShape::Ball(_) => None,
+        }
+    }
+
+    /// Signed distance from `p` to the surface (negative inside), m.
+    pub fn signed_distance(&self, p: V2) -> f32 {
+        match &self.shape {
+            ObstacleShape::Ball(b) => p.distance(self.center) - b.radius,
+            ObstacleShape::Polygon(poly) => {
+                let proj = poly.project_local_point(p, false);
+                let d = p.distance(proj.point);
+                if proj.is_inside {
+                    -d
+                } else {
+                    d
+                }
+            }
+        }
+    }
+
+    /// Whether the segment `a -> b` crosses the obstacle (ray cast, solid).
+    fn blocks(&self, a: V2, b: V2) -> bool {
+        let d = b - a;
+        match &self.shape {
+            ObstacleShape::Ball(ball) => {
+                let ray = Ray::new(a - self.center, d);
+                ball.cast_local_ray(&ray, 1.0, true).is_some()
+            }
+            ObstacleShape::Polygon(poly) => {
+                let ray = Ray::new(a, d);
+                poly.cast_local_ray(&ray, 1.0, true).is_some()
+            }
+        }
+    }
+
+    /// Pushes a disc of `radius` at `p` out of the obstacle; returns the outward
+    /// normal when it was in contact.
+    fn push_out(&self, p: &mut V2, radius: f32) -> Option<V2> {
+        match &self.shape {
+            ObstacleShape::Ball(b) => {
+                let d = *p - self.center;
+                let dist = d.length();
+                let min = b.radius + radius;
+                if dist >= min {
+                    return None;
+                }
+                let n = if dist > 1e-6 { d / dist } else { V2::X };
+                *p = self.center + n * (min + PUSH_OUT_SLACK_M);
+                Some(n)
+            }
+            ObstacleShape::Polygon(poly) => {
+                let proj = poly.project_local_point(*p, false);
+                let d = *p - proj.point;
+                let dist = d.length();
+                if !proj.is_inside && dist >= radius {
+                    return None;
+                }
+                let n = if dist > 1e-6 {
+                    if proj.is_inside {
+                        -d / dist
+                    } else {
+                        d / dist
+                    }
+                } else {
+                    (*p - self.center).normalize_or(V2::X)
+                };
+                *p = proj.point + n * (radius + PUSH_OUT_SLACK_M);
+                Some(n)
+            }
+        }
+    }
+}
+
+/// Distance from `p` to the segment `a -> b`.
+pub fn point_segment_distance(p: V2, a: V2, b: V2) -> f32 {
+    let ab = b - a;
+    let len2 = ab.length_squared();
+    let t = if len2 > 0.0 {
+        ((p - a).dot(ab) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    p.distance(a + ab * t)
+}
+
+/// The static world of one episode: obstacles and the HVU's route.
+#[derive(Debug, Clone)]
+pub struct Map {
+    /// Side of the square sea, m (the sea is `[0, size]^2`).
+    pub sea_size: f32,
+    /// Static obstacles.
+    pub obstacles: Vec<Obstacle>,
+    /// HVU waypoints, start first.
+    pub path: Vec<V2>,
+    /// Cumulative arc length at each waypoint, m (`cum[0] = 0`).
+    cum: Vec<f32>,
+}
+
+impl Map {
+    /// A map from parts; the path needs at least two distinct waypoints.
+    pub fn new(sea_size: f32, obstacles: Vec<Obstacle>, path: Vec<V2>) -> Map {
+        assert!(path.len() >= 2, "an HVU path needs two waypoints");
+        let mut cum = Vec::with_capacity(path.len());
+        let mut s = 0.0;
+        cum.push(0.0);
+        for w in path.windows(2) {
+            s += w[0].distance(w[1]);
+            cum.push(s);
+        }
+        Map {
+            sea_size,
+            obstacles,
+            path,
+            cum,
+        }
+    }
+
+    /// Builds the map of an episode for `layout` (procedural layouts draw from `rng`).
+    pub fn generate(layout: &LayoutConfig, sea_size: f32, rng: &mut impl Rng) -> Map {
+        match layout {
+            LayoutConfig::Named(n) => named(*n, sea_size),
+            LayoutConfig::Procedural(p) => procedural(p, sea_size, rng),
+        }
+    }
+
+    /// Total path length, m.
+    pub fn path_length(&self) -> f32 {
+        *self.cum.last().expect("path has waypoints")
+    }
+
+    /// Position and heading at arc length `s` along the path (clamped to its ends).
+    pub fn path_point(&self, s: f32) -> (V2, f32) {
+        let s = s.clamp(0.0, self.path_length());
+        let mut i = 0;
+        while i + 2 < self.path.len() && self.cum[i + 1] < s {
+            i += 1;
+        }
+        let (a, b) = (self.path[i], self.path[i + 1]);
+        let seg = self.cum[i + 1] - self.cum[i];
+        let t = if seg > 0.0 {
+            (s - self.cum[i]) / seg
+        } else {
+            0.0
+        };
+        let d = b - a;
+        (a + d * t, d.y.atan2(d.x))
+    }
+
+    /// Smallest distance from `p` to the path polyline, m.
+    pub fn distance_to_path(&self, p: V2) -> f32 {
+        self.path
+            .windows(2)
+            .map(|w| point_segment_distance(p, w[0], w[1]))
+            .fold(f32::INFINITY, f32::min)
+    }
+
+    /// Whether an obstacle blocks the line of sight from `a` to `b`.
+    pub fn line_blocked(&self, a: V2, b: V2) -> bool {
+        self.obstacles.iter().any(|o| {
+            point_segment_distance(o.center, a, b) <= o.bound_radius && o.blocks(a, b)
+        })
+    }
+
+    /// Pushes a disc of `radius` at `p` out of every obstacle it overlaps; returns
+    /// the last contact normal, if any. Obstacles are at least `obstacle_gap_m`
+    /// apart, so one pass resolves every contact; a second pass guards the corner case.
+    pub fn push_out(&self, p: &mut V2, radius: f32) -> Option<V2> {
+        let mut hit = None;
+        for _ in 0..2 {
+            let mut any = false;
+            for o in &self.obstacles {
+                if p.distance_squared(o.center) >= (o.bound_radius + radius).powi(2) {
+                    continue;
+                }
+                if let Some(n) = o.push_out(p, radius) {
+                    hit = Some(n);
+                    any = true;
+                }
+            }
+            if !any {
+                break;
+            }
+        }
+        hit
+    }
+
+    /// Smallest signed distance from a disc of `radius` at `p` to any obstacle
+    /// (negative: overlapping), m; `INFINITY` without obstacles.
+    pub fn clearance(&self, p: V2, radius: f32) -> f32 {
+        self.obstacles
+            .iter()
+            .map(|o| o.signed_distance(p) - radius)
+            .fold(f32::INFINITY, f32::min)
+    }
+}
+
+fn v(x: f32, y: f32) -> V2 {
+    V2::new(x, y)
+}
+
+/// A regular-ish polygon of `n` vertices around `c` (radius `r`, rotated by `rot`).
+fn blob(c: V2, r: f32, n: usize, rot: f32, squash: f32) -> Vec<V2> {
+    (0..n)
+        .map(|i| {
+            let a = rot + i as f32 * std::f32::consts::TAU / n as f32;
+            c + v(a.cos() * r, a.sin() * r * squash)
+        })
+        .collect()
+}
+
+fn named(layout: NamedLayout, sea: f32) -> Map {
+    let c = sea / 2.0;
+    match layout {
+        NamedLayout::OpenSea => Map::new(sea, Vec::new(), vec![v(c - 750.0, c), v(c + 750.0, c)]),
+        NamedLayout::Archipelago => {
+            let path = vec![v(c - 800.0, c - 300.0), v(c, c + 100.0), v(c + 600.0, c + 100.0)];
+            let islands = [
+                (v(c - 700.0, c + 700.0), 300.0, 7, 0.3, 0.8),
+                (v(c + 200.0, c - 700.0), 400.0, 8, 0.1, 0.7),
+                (v(c + 1_400.0, c + 900.0), 350.0, 6, 0.5, 1.0),
+                (v(c - 1_900.0, c - 1_200.0), 450.0, 9, 0.2, 0.6),
+                (v(c + 1_800.0, c - 1_300.0), 300.0, 7, 0.9, 0.9),
+                (v(c - 400.0, c + 1_900.0), 500.0, 8, 0.0, 0.5),
+            ];
+            let mut obstacles: Vec<Obstacle> = islands
+                .iter()
+                .map(|&(ctr, r, n, rot, sq)| {
+                    Obstacle::island(&blob(ctr, r, n, rot, sq)).expect("named island is convex")
+                })
+                .collect();
+            for (x, y, r) in [
+                (-1_300.0, 300.0, 25.0),
+                (900.0, 700.0, 30.0),
+                (-200.0, -600.0, 20.0),
+                (1_300.0, -300.0, 35.0),
+                (-1_000.0, -900.0, 15.0),
+                (400.0, 1_000.0, 25.0),
+            ] {
+                obstacles.push(Obstacle::rock(v(c + x, c + y), r));
+            }
+            Map::new(sea, obstacles, path)
+        }
+        NamedLayout::Strait => {
+            let path = vec![v(c - 750.0, c), v(c + 750.0, c)];
+            let north = [
+                v(c - 1_600.0, c + 700.0),
+                v(c + 1_600.0, c + 700.0),
+                v(c + 1_200.0, c + 1_600.0),
+                v(c - 1_100.0, c + 1_500.0),
+            ];
+            let south = [
+                v(c - 1_500.0, c - 700.0),
+                v(c - 900.0, c - 1_700.0),
+                v(c + 1_000.0, c - 1_500.0),
+                v(c + 1_700.0, c - 700.0),
+            ];
+            let obstacles = vec![
+                Obstacle::island(&north).expect("north island"),
+                Obstacle::island(&south).expect("south island"),
+                Obstacle::rock(v(c - 2_200.0, c + 300.0), 30.0),
+                Obstacle::rock(v(c + 2_300.0, c - 250.0), 40.0),
+            ];
+            Map::new(sea, obstacles, path)
+        }
+    }
+}
+
+fn procedural(p: &ProceduralLayout, sea: f32, rng: &mut impl Rng) -> Map {
+    // Path: start near the centre, legs with bounded turns, kept inside the middle of the sea.
+    let c = sea / 2.0;
+    let legs = p.path_legs.max(1) as usize;
+    let leg = p.path_length_m / legs as f32;
+    let mut heading: f32 = rng.random_range(0.0..std::f32::consts::TAU);
+    let mut path = Vec::with_capacity(legs + 1);
+    // Centre the path on the sea centre: start half a length behind it.
+    let start = v(c, c) - V2::from_angle(heading) * (p.path_length_m / 2.0);
+    path.push(start);
+    let max_turn = p.max_leg_turn_deg.to_radians();
+    for i in 0..legs {
+        if i > 0 {
+            heading += rng.random_range(-max_turn..=max_turn);
+        }
+        let last = *path.last().expect("path started");
+        path.push(last + V2::from_angle(heading) * leg);
+    }
+    let mid = path[path.len() / 2];
+    let mut map = Map::new(sea, Vec::new(), path);
+    let margin = 200.0;
+    let place = |map: &mut Map, rng: &mut dyn rand::RngCore, island: bool| {
+        for _ in 0..50 {
+            let ang = rng.random_range(0.0..std::f32::consts::TAU);
+            let dist = p.scatter_radius_m * rng.random_range(0.0f32..1.0).sqrt();
+            let ctr = mid + V2::from_angle(ang) * dist;
+            let (lo, hi) = if island {
+                p.island_radius_m
+            } else {
+                p.rock_radius_m
+            };
+            let r = if hi > lo { rng.random_range(lo..hi) } else { lo };
+            if ctr.x - r < margin
+                || ctr.y - r < margin
+                || ctr.x + r > sea - margin
+                || ctr.y + r > sea - margin
+            {
+                continue;
+            }
+            if map.distance_to_path(ctr) - r < p.path_clearance_m {
+                continue;
+            }
+            if map
+                .obstacles
+                .iter()
+                .any(|o| o.center.distance(ctr) < o.bound_radius + r + p.obstacle_gap_m)
+            {
+                continue;
+            }
+            let o = if island {
+                let n = rng.random_range(6..=11);
+                let rot = rng.random_range(0.0..std::f32::consts::TAU);
+                let pts: Vec<V2> = (0..n)
+                    .map(|i| {
+                        let a = rot + i as f32 * std::f32::consts::TAU / n as f32;
+                        let rr = r * rng.random_range(0.6f32..1.0);
+                        ctr + V2::from_angle(a) * rr
+                    })
+                    .collect();
+                match Obstacle::island(&pts) {
+                    Some(o) => o,
+                    None => continue,
+                }
+            } else {
+                Obstacle::rock(ctr, r)
+            };
+            map.obstacles.push(o);
+            return;
+        }
+    };
+    for _ in 0..p.islands {
+        place(&mut map, rng, true);
+    }
+    for _ in 0..p.rocks {
+        place(&mut map, rng, false);
+    }
+    map
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn ray_through_island_is_blocked_and_around_it_is_not() {
+        let island = Obstacle::island(&blob(v(0.0, 0.0), 100.0, 8, 0.0, 1.0)).unwrap();
+        let map = Map::new(10_000.0, vec![island], vec![v(0.0, 500.0), v(100.0, 500.0)]);
+        assert!(map.line_blocked(v(-300.0, 0.0), v(300.0, 0.0)));
+        assert!(!map.line_blocked(v(-300.0, 150.0), v(300.0, 150.0)));
+        // A segment that stops short of the island is clear.
+        assert!(!map.line_blocked(v(-300.0, 0.0), v(-150.0, 0.0)));
+    }
+
+    #[test]
+    fn push_out_leaves_a_disc_clear_of_polygon_and_ball() {
+        let island = Obstacle::island(&blob(v(0.0, 0.0), 100.0, 6, 0.2, 0.7)).unwrap();
+        let rock = Obstacle::rock(v(500.0, 0.0), 30.0);
+        let map = Map::new(10_000.0, vec![island, rock], vec![v(0.0, 900.0), v(10.0, 900.0)]);
+        for (x, y) in [(0.0, 0.0), (50.0, 10.0), (-95.0, 0.0), (500.0, 0.0), (520.0, 5.0)] {
+            let mut p = v(x, y);
+            assert!(map.push_out(&mut p, 6.0).is_some());
+            assert!(map.clearance(p, 6.0) >= 0.0, "{p:?} still inside");
+        }
+        let mut far = v(300.0, 300.0);
+        assert!(map.push_out(&mut far, 6.0).is_none());
+        assert_eq!(far, v(300.0, 300.0));
+    }
+
+    #[test]
+    fn procedural_layouts_keep_the_path_clear() {
+        let layout = ProceduralLayout::default();
+        for seed in 0..50 {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+            let map = procedural(&layout, 10_000.0, &mut rng);
+            assert!((map.path_length() - layout.path_length_m).abs() < 1.0);
+            assert!(!map.obstacles.is_empty());
+            for k in 0..=100 {
+                let (p, _) = map.path_point(map.path_length() * k as f32 / 100.0);
+                assert!(map.clearance(p, 0.0) >= layout.path_clearance_m - 1.0);
+            }
+        }
+    }
+
+    #[test]
+    fn named_layouts_keep_the_path_clear() {
+        for n in [NamedLayout::OpenSea, NamedLayout::Archipelago, NamedLayout::Strait] {
+            let map = named(n, 10_000.0);
+            for k in 0..=100 {
+                let (p, _) = map.path_point(map.path_length() * k as f32 / 100.0);
+                assert!(map.clearance(p, 0.0) > 300.0, "{n:?} path too close at {p:?}");
+            }
+        }
+    }
+}

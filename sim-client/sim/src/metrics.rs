@@ -1,0 +1,254 @@
+//! The paper's evaluation metrics (4.3) over many episodes, each with a 95%
+//! interval: Wilson score intervals for rates, normal/Student-t intervals for
+//! means. [`EpisodeSummary`] is one episode's tally; [`MetricsSummary`] the
+//! serializable table row; [`evaluate`] runs a controller for E episodes.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ConfigError, ScenarioConfig};
+use crate::controllers::EscortController;
+use crate::env::{mix, Env, Outcome, RewardComponents};
+
+/// One episode's outcome and counts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    /// The episode seed.
+    pub seed: u64,
+    /// How it ended (`None` if it was cut short).
+    pub outcome: Option<Outcome>,
+    /// Control ticks stepped.
+    pub steps: u64,
+    /// Final cumulative HVU damage, points.
+    pub damage: f32,
+    /// Friendly-friendly collision events.
+    pub friendly_collisions: u32,
+    /// Escort-obstacle contact events.
+    pub obstacle_contacts: u32,
+    /// Attackers in the scenario.
+    pub attackers: u32,
+    /// Attackers neutralized.
+    pub neutralized: u32,
+    /// Attackers neutralized while double-teamed.
+    pub double_team_kills: u32,
+    /// Double-team engagements begun.
+    pub double_team_onsets: u32,
+    /// Tactic switches of an adaptive opponent.
+    pub tactic_switches: u32,
+    /// Sum of each reward term over the episode (unweighted).
+    pub return_components: RewardComponents,
+    /// Sum of the weighted reward over the episode.
+    pub episode_return: f32,
+}
+
+/// A point estimate with its 95% interval.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Interval {
+    /// Point estimate.
+    pub value: f64,
+    /// Lower bound of the 95% interval.
+    pub lo: f64,
+    /// Upper bound of the 95% interval.
+    pub hi: f64,
+    /// Number of observations (episodes, or attackers/kills for pooled rates).
+    pub n: u64,
+}
+
+impl std::fmt::Display for Interval {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:.3} [{:.3}, {:.3}]", self.value, self.lo, self.hi)
+    }
+}
+
+const Z95: f64 = 1.959_963_984_540_054;
+
+/// Wilson score 95% interval for `k` successes in `n` trials.
+pub fn wilson(k: u64, n: u64) -> Interval {
+    if n == 0 {
+        return Interval {
+            value: 0.0,
+            lo: 0.0,
+            hi: 1.0,
+            n,
+        };
+    }
+    let nf = n as f64;
+    let p = k as f64 / nf;
+    let z2 = Z95 * Z95;
+    let denom = 1.0 + z2 / nf;
+    let centre = (p + z2 / (2.0 * nf)) / denom;
+    let half = Z95 * (p * (1.0 - p) / nf + z2 / (4.0 * nf * nf)).sqrt() / denom;
+    Interval {
+        value: p,
+        lo: (centre - half).max(0.0),
+        hi: (centre + half).min(1.0),
+        n,
+    }
+}
+
+/// Two-sided 97.5% Student-t quantile for `df` degrees of freedom (normal beyond 30).
+fn t975(df: u64) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => f64::INFINITY,
+        1..=30 => T[df as usize - 1],
+        _ => Z95,
+    }
+}
+
+/// Mean with a 95% t interval.
+pub fn mean_interval(xs: impl IntoIterator<Item = f64>) -> Interval {
+    let xs: Vec<f64> = xs.into_iter().collect();
+    let n = xs.len() as u64;
+    if n == 0 {
+        return Interval {
+            value: 0.0,
+            lo: 0.0,
+            hi: 0.0,
+            n,
+        };
+    }
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    if n == 1 {
+        return Interval {
+            value: mean,
+            lo: mean,
+            hi: mean,
+            n,
+        };
+    }
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    let half = t975(n - 1) * (var / n as f64).sqrt();
+    Interval {
+        value: mean,
+        lo: mean - half,
+        hi: mean + half,
+        n,
+    }
+}
+
+/// The paper's Table 2 columns (plus a few more), each with a 95% interval.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetricsSummary {
+    /// Episodes.
+    pub episodes: u64,
+    /// Share of episodes won (Wilson).
+    pub win_rate: Interval,
+    /// Mean final HVU damage, points (t).
+    pub avg_hvu_damage: Interval,
+    /// Friendly collision events per 100 steps, mean over episodes (t).
+    pub friendly_collisions_per_100_steps: Interval,
+    /// Share of all attackers neutralized (Wilson over attackers).
+    pub opponent_destruction_rate: Interval,
+    /// Share of neutralizations made by a double team (Wilson over neutralizations).
+    pub double_team_rate: Interval,
+    /// Double-team engagements begun per episode (t).
+    pub double_team_events_per_episode: Interval,
+    /// Escort-obstacle contacts per episode (t).
+    pub obstacle_contacts_per_episode: Interval,
+    /// Episode length, ticks (t).
+    pub steps_per_episode: Interval,
+    /// Weighted episode return (t).
+    pub episode_return: Interval,
+    /// Episodes ended by the HVU's destruction.
+    pub hvu_destroyed: u64,
+    /// Episodes ended by the time limit.
+    pub timeouts: u64,
+}
+
+impl MetricsSummary {
+    /// Aggregates episode summaries.
+    pub fn from_episodes(eps: &[EpisodeSummary]) -> MetricsSummary {
+        let n = eps.len() as u64;
+        let wins = eps
+            .iter()
+            .filter(|e| e.outcome == Some(Outcome::Success))
+            .count() as u64;
+        let attackers: u64 = eps.iter().map(|e| e.attackers as u64).sum();
+        let killed: u64 = eps.iter().map(|e| e.neutralized as u64).sum();
+        let dt_kills: u64 = eps.iter().map(|e| e.double_team_kills as u64).sum();
+        MetricsSummary {
+            episodes: n,
+            win_rate: wilson(wins, n),
+            avg_hvu_damage: mean_interval(eps.iter().map(|e| e.damage as f64)),
+            friendly_collisions_per_100_steps: mean_interval(
+                eps.iter()
+                    .map(|e| 100.0 * e.friendly_collisions as f64 / e.steps.max(1) as f64),
+            ),
+            opponent_destruction_rate: wilson(killed, attackers),
+            double_team_rate: wilson(dt_kills, killed),
+            double_team_events_per_episode: mean_interval(
+                eps.iter().map(|e| e.double_team_onsets as f64),
+            ),
+            obstacle_contacts_per_episode: mean_interval(
+                eps.iter().map(|e| e.obstacle_contacts as f64),
+            ),
+            steps_per_episode: mean_interval(eps.iter().map(|e| e.steps as f64)),
+            episode_return: mean_interval(eps.iter().map(|e| e.episode_return as f64)),
+            hvu_destroyed: eps
+                .iter()
+                .filter(|e| e.outcome == Some(Outcome::HvuDestroyed))
+                .count() as u64,
+            timeouts: eps
+                .iter()
+                .filter(|e| e.outcome == Some(Outcome::Timeout))
+                .count() as u64,
+        }
+    }
+}
+
+/// Runs `env`'s current episode to its end under `ctrl` and summarizes it.
+pub fn run_episode(env: &mut Env, ctrl: &mut dyn EscortController) -> EpisodeSummary {
+    let mut actions = Vec::with_capacity(env.config().num_escorts);
+    while env.outcome().is_none() {
+        ctrl.act_into(env.observation(), &mut actions);
+        env.step(&actions);
+    }
+    env.summary()
+}
+
+/// Runs `episodes` episodes of `cfg` (seeds derived from `base_seed`) with the
+/// controller `make` builds for each episode's seed, and aggregates them.
+pub fn evaluate(
+    cfg: &ScenarioConfig,
+    episodes: u64,
+    base_seed: u64,
+    mut make: impl FnMut(u64) -> Box<dyn EscortController + Send>,
+) -> Result<(MetricsSummary, Vec<EpisodeSummary>), ConfigError> {
+    let mut env = Env::new(cfg.clone(), mix(base_seed, 0))?;
+    let mut eps = Vec::with_capacity(episodes as usize);
+    for k in 0..episodes {
+        let seed = mix(base_seed, k + 1);
+        env.reset(seed);
+        let mut ctrl = make(seed);
+        eps.push(run_episode(&mut env, ctrl.as_mut()));
+    }
+    Ok((MetricsSummary::from_episodes(&eps), eps))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_matches_a_known_value() {
+        // 8 of 10: Wilson 95% is about [0.490, 0.943].
+        let w = wilson(8, 10);
+        assert!((w.lo - 0.490).abs() < 2e-3, "{w:?}");
+        assert!((w.hi - 0.943).abs() < 2e-3, "{w:?}");
+        let z = wilson(0, 1000);
+        assert_eq!(z.lo, 0.0);
+        assert!(z.hi > 0.0 && z.hi < 0.005);
+    }
+
+    #[test]
+    fn mean_interval_uses_t_for_small_samples() {
+        let m = mean_interval([1.0, 2.0, 3.0]);
+        assert!((m.value - 2.0).abs() < 1e-12);
+        // sd = 1, se = 1/sqrt(3), t(2) = 4.303.
+        assert!((m.hi - (2.0 + 4.303 / 3f64.sqrt())).abs() < 1e-3);
+    }
+}

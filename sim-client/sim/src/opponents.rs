@@ -1,0 +1,561 @@
+//! The attackers' side: the observation an attacker policy sees
+//! ([`AttackerObservation`]), the trait every attacker controller implements
+//! ([`AttackerPolicy`], the hook for the trainer's learned opponents), the five
+//! rule tactics ([`Tactic`]) and the adaptive opponent that switches tactic
+//! within an episode when the current one stalls.
+//!
+//! Rule tactics see ground truth (positions of every boat) and the chart: they
+//! model a capable, well-informed adversary, and the simulator's fairness
+//! question is about the escorts' information, not the attackers'.
+
+use std::f32::consts::{PI, TAU};
+
+use domain::{Action, HvuState};
+use parry2d::math::Vector as V2;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::config::BoatConfig;
+use crate::geometry::Map;
+
+/// Who drives the attackers in a scenario.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum OpponentConfig {
+    /// One rule tactic for every episode.
+    Rule(Tactic),
+    /// A rule tactic drawn uniformly for each episode (from the episode seed).
+    RandomRule,
+    /// Starts with a random tactic and switches when it stalls.
+    Adaptive(AdaptiveConfig),
+}
+
+impl Default for OpponentConfig {
+    fn default() -> Self {
+        OpponentConfig::RandomRule
+    }
+}
+
+/// When the adaptive opponent gives up on its current tactic.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdaptiveConfig {
+    /// Never switch sooner than this after the last switch, s.
+    pub min_dwell_s: f32,
+    /// Switch when no damage was dealt for this long (and at least `min_dwell_s` passed), s.
+    pub stall_s: f32,
+    /// Switch this long after losing an attacker if no damage was dealt since, s.
+    pub loss_reaction_s: f32,
+}
+
+impl Default for AdaptiveConfig {
+    fn default() -> Self {
+        AdaptiveConfig {
+            min_dwell_s: 20.0,
+            stall_s: 50.0,
+            loss_reaction_s: 10.0,
+        }
+    }
+}
+
+/// The five rule tactics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Tactic {
+    /// Every attacker runs straight at the HVU (lead pursuit) and holds at stand-off range.
+    StraightCharge,
+    /// Attackers first rally into a tight pack, then charge together line abreast.
+    Pack,
+    /// Attackers hold a ring about 1.6 km around the HVU, spread over its threatened
+    /// side, then dash in together from different bearings.
+    CirclePatrol,
+    /// One decoy charges the HVU's bow and dodges escorts; the others swing wide
+    /// to its quarters and strike once the escorts are drawn to the decoy.
+    DecoyFlank,
+    /// Our own: a charge that dodges. Each attacker jinks (sinusoidal heading
+    /// offset) once escorts are within 800 m and steers away from any escort
+    /// closer than 350 m while still closing on the HVU, so a single pursuer
+    /// struggles to stay within intercept radius and a double team pays off.
+    EvasiveCharge,
+}
+
+impl Tactic {
+    /// All tactics.
+    pub const ALL: [Tactic; 5] = [
+        Tactic::StraightCharge,
+        Tactic::Pack,
+        Tactic::CirclePatrol,
+        Tactic::DecoyFlank,
+        Tactic::EvasiveCharge,
+    ];
+
+    /// Short name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Tactic::StraightCharge => "straight-charge",
+            Tactic::Pack => "pack",
+            Tactic::CirclePatrol => "circle-patrol",
+            Tactic::DecoyFlank => "decoy-flank",
+            Tactic::EvasiveCharge => "evasive-charge",
+        }
+    }
+}
+
+/// One attacker's own state, as its controller sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct AttackerSelf {
+    /// Still in the fight (not neutralized).
+    pub alive: bool,
+    /// Position, m.
+    pub position: domain::Vec2,
+    /// Heading, rad.
+    pub heading: f32,
+    /// Speed through the water, m/s.
+    pub speed: f32,
+    /// Neutralization progress the escorts have built up on it, 0..1.
+    pub neutralization: f32,
+}
+
+/// A boat seen by the attackers (ground truth).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct BoatTruth {
+    /// Position, m.
+    pub position: domain::Vec2,
+    /// Velocity over ground, m/s.
+    pub velocity: domain::Vec2,
+    /// Heading, rad.
+    pub heading: f32,
+}
+
+/// What an attacker controller observes each tick.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct AttackerObservation {
+    /// Tick number within the episode.
+    pub tick: u64,
+    /// Mission time, s.
+    pub sim_time: f64,
+    /// Control period, s.
+    pub dt_s: f32,
+    /// Every attacker, alive or not, in a fixed order.
+    pub attackers: Vec<AttackerSelf>,
+    /// Every escort (ground truth).
+    pub escorts: Vec<BoatTruth>,
+    /// The HVU, with its cumulative damage.
+    pub hvu: HvuState,
+    /// Attackers damage the HVU within this range, m.
+    pub weapon_range_m: f32,
+    /// Escorts neutralize attackers within this radius, m.
+    pub intercept_radius_m: f32,
+    /// Attacker kinematic limits.
+    pub boat: BoatConfig,
+}
+
+/// Drives every attacker of one environment; implemented by the rule tactics,
+/// the adaptive opponent and (in the trainer) learned opponents.
+pub trait AttackerPolicy: Send {
+    /// Starts a new episode with `num_attackers` attackers on `map`.
+    fn reset(&mut self, map: &Map, num_attackers: usize, seed: u64);
+    /// Writes one action per attacker into `out` (`out.len() == obs.attackers.len()`;
+    /// actions of neutralized attackers are ignored).
+    fn act(&mut self, obs: &AttackerObservation, map: &Map, out: &mut [Action]);
+    /// The rule tactic currently in use, if the policy is rule-based.
+    fn current_tactic(&self) -> Option<Tactic> {
+        None
+    }
+    /// Number of tactic switches this episode (adaptive opponents).
+    fn switches(&self) -> u32 {
+        0
+    }
+}
+
+fn to_v(p: domain::Vec2) -> V2 {
+    V2::new(p.x, p.y)
+}
+
+/// Steers toward `heading` at `speed` within the boat's limits.
+pub(crate) fn steer(cur_heading: f32, cur_speed: f32, heading: f32, speed: f32, boat: &BoatConfig, dt: f32) -> Action {
+    let err = domain::wrap_angle(heading - cur_heading);
+    let max_turn = boat.max_turn_rate_dps.to_radians() * dt;
+    let rudder = (err / (2.0 * max_turn)).clamp(-1.0, 1.0);
+    // Feed-forward against hull drag (full thrust holds top speed) plus a
+    // proportional term that closes the speed error in about one tick.
+    let target = speed.clamp(0.0, boat.max_speed_mps);
+    let dv = target - cur_speed;
+    let hold = target / boat.max_speed_mps;
+    let thrust = if dv >= 0.0 {
+        hold + dv / (boat.accel_mps2 * dt)
+    } else {
+        hold + dv / (boat.brake_mps2 * dt)
+    };
+    Action {
+        thrust: thrust.clamp(-1.0, 1.0),
+        rudder,
+    }
+}
+
+/// Deflects a desired heading around obstacles on the chart (tangent to the
+/// obstacle's inflated bounding circle).
+pub(crate) fn avoid(map: &Map, pos: V2, heading: f32, lookahead: f32, margin: f32) -> f32 {
+    let mut h = heading;
+    for _ in 0..2 {
+        let d = V2::from_angle(h);
+        let mut best: Option<(f32, V2, f32)> = None;
+        for o in &map.obstacles {
+            let rel = o.center - pos;
+            let r = o.bound_radius + margin;
+            let t = rel.dot(d);
+            if t < -r || t > lookahead + r {
+                continue;
+            }
+            let perp = rel.perp_dot(d).abs();
+            if perp >= r {
+                continue;
+            }
+            if best.is_none_or(|(bt, _, _)| t < bt) {
+                best = Some((t, rel, r));
+            }
+        }
+        let Some((_, rel, r)) = best else { break };
+        let dist = rel.length().max(1e-3);
+        let to_c = rel.y.atan2(rel.x);
+        let side = if rel.perp_dot(d) > 0.0 { -1.0 } else { 1.0 };
+        let off = if dist > r { (r / dist).asin() } else { PI / 2.0 };
+        h = to_c + side * (off + 0.05);
+    }
+    h
+}
+
+/// The rule tactics (one per episode or swapped in by [`AdaptiveOpponent`]).
+#[derive(Debug, Clone)]
+pub struct RuleOpponent {
+    tactic: Tactic,
+    rng: StdRng,
+    /// Mission time at which the tactic (re)started, s (set on the first `act`).
+    started: Option<f64>,
+    /// Circle patrol: dwell before the dash; decoy-flank: latest strike time, s.
+    wait_s: f32,
+    /// Pack: the pack has rallied; circle/flank: the dash has begun.
+    committed: bool,
+    /// Per attacker phase offsets (jinking, ring slots).
+    phase: Vec<f32>,
+    /// Bearing (from the HVU) the ring or flanks are centred on, rad.
+    axis: f32,
+}
+
+impl RuleOpponent {
+    /// A rule opponent running `tactic`.
+    pub fn new(tactic: Tactic) -> RuleOpponent {
+        RuleOpponent {
+            tactic,
+            rng: StdRng::seed_from_u64(0),
+            started: None,
+            wait_s: 0.0,
+            committed: false,
+            phase: Vec::new(),
+            axis: 0.0,
+        }
+    }
+
+    fn restart(&mut self, tactic: Tactic) {
+        self.tactic = tactic;
+        self.started = None;
+        self.committed = false;
+    }
+
+    fn begin(&mut self, obs: &AttackerObservation) {
+        self.started = Some(obs.sim_time);
+        self.committed = false;
+        let hvu = to_v(obs.hvu.position);
+        let alive: Vec<V2> = obs
+            .attackers
+            .iter()
+            .filter(|a| a.alive)
+            .map(|a| to_v(a.position))
+            .collect();
+        let centroid = if alive.is_empty() {
+            hvu + V2::X
+        } else {
+            alive.iter().fold(V2::ZERO, |s, p| s + *p) / alive.len() as f32
+        };
+        let rel = centroid - hvu;
+        self.axis = rel.y.atan2(rel.x);
+        self.phase = (0..obs.attackers.len())
+            .map(|_| self.rng.random_range(0.0..TAU))
+            .collect();
+        self.wait_s = match self.tactic {
+            Tactic::CirclePatrol => self.rng.random_range(50.0..90.0),
+            Tactic::DecoyFlank => self.rng.random_range(80.0..110.0),
+            _ => 0.0,
+        };
+    }
+
+    fn elapsed(&self, obs: &AttackerObservation) -> f32 {
+        (obs.sim_time - self.started.unwrap_or(obs.sim_time)) as f32
+    }
+}
+
+/// Heading and speed of a plain attack run on the HVU: lead pursuit from afar,
+/// then a slow orbit at stand-off range inside weapon range.
+fn attack_run(obs: &AttackerObservation, p: V2) -> (f32, f32) {
+    let hvu = to_v(obs.hvu.position);
+    let hv = V2::from_angle(obs.hvu.heading) * obs.hvu.speed;
+    let rel = p - hvu;
+    let d = rel.length();
+    let vmax = obs.boat.max_speed_mps;
+    let standoff = 0.6 * obs.weapon_range_m;
+    if d > 1.3 * obs.weapon_range_m {
+        let t = (d / vmax).min(60.0);
+        let aim = hvu + hv * t - p;
+        (aim.y.atan2(aim.x), vmax)
+    } else {
+        let ang = rel.y.atan2(rel.x) + 0.35;
+        let aim = hvu + V2::from_angle(ang) * standoff + hv * 5.0 - p;
+        let speed = (obs.hvu.speed + (d - standoff).max(0.0) * 0.1).clamp(4.0, vmax);
+        (aim.y.atan2(aim.x), speed)
+    }
+}
+
+/// Adds dodging away from escorts closer than `radius` to a desired heading.
+fn dodge(obs: &AttackerObservation, p: V2, heading: f32, radius: f32, weight: f32) -> f32 {
+    let mut dir = V2::from_angle(heading);
+    for e in &obs.escorts {
+        let away = p - to_v(e.position);
+        let d = away.length();
+        if d < radius && d > 1e-3 {
+            dir += away / d * (weight * (1.0 - d / radius));
+        }
+    }
+    dir.y.atan2(dir.x)
+}
+
+impl AttackerPolicy for RuleOpponent {
+    fn reset(&mut self, _map: &Map, num_attackers: usize, seed: u64) {
+        self.rng = StdRng::seed_from_u64(seed);
+        self.started = None;
+        self.committed = false;
+        self.phase = vec![0.0; num_attackers];
+    }
+
+    fn act(&mut self, obs: &AttackerObservation, map: &Map, out: &mut [Action]) {
+        if self.started.is_none() {
+            self.begin(obs);
+        }
+        let t = self.elapsed(obs);
+        let hvu = to_v(obs.hvu.position);
+        let n_alive = obs.attackers.iter().filter(|a| a.alive).count().max(1);
+        let centroid = obs
+            .attackers
+            .iter()
+            .filter(|a| a.alive)
+            .fold(V2::ZERO, |s, a| s + to_v(a.position))
+            / n_alive as f32;
+        let vmax = obs.boat.max_speed_mps;
+        let dt = obs.dt_s;
+
+        // Tactic-level phase changes.
+        match self.tactic {
+            Tactic::Pack if !self.committed => {
+                let spread = obs
+                    .attackers
+                    .iter()
+                    .filter(|a| a.alive)
+                    .map(|a| to_v(a.position).distance(centroid))
+                    .fold(0.0, f32::max);
+                if spread < 150.0 || t > 60.0 {
+                    self.committed = true;
+                }
+            }
+            Tactic::CirclePatrol if !self.committed => {
+                if t > self.wait_s {
+                    self.committed = true;
+                }
+            }
+            Tactic::DecoyFlank if !self.committed => {
+                let decoy = obs.attackers.iter().position(|a| a.alive);
+                let decoy_close = decoy.is_some_and(|i| {
+                    to_v(obs.attackers[i].position).distance(hvu) < 900.0
+                });
+                let decoy_lost = !obs.attackers.first().is_some_and(|a| a.alive);
+                if (decoy_close && t > 45.0) || decoy_lost || t > self.wait_s {
+                    self.committed = true;
+                }
+            }
+            _ => {}
+        }
+
+        let mut slot = 0usize;
+        for (i, a) in obs.attackers.iter().enumerate() {
+            if !a.alive {
+                out[i] = Action::default();
+                continue;
+            }
+            let p = to_v(a.position);
+            let (mut heading, mut speed) = attack_run(obs, p);
+            match self.tactic {
+                Tactic::StraightCharge => {}
+                Tactic::Pack => {
+                    let to_hvu = hvu - centroid;
+                    let axis = to_hvu.normalize_or(V2::X);
+                    let lateral = (slot as f32 - (n_alive as f32 - 1.0) / 2.0) * 60.0;
+                    if !self.committed {
+                        let aim = centroid + axis.perp() * lateral - p;
+                        heading = aim.y.atan2(aim.x);
+                        speed = (aim.length() * 0.1).clamp(3.0, vmax);
+                    } else if p.distance(hvu) > 1.5 * obs.weapon_range_m {
+                        let ahead = (p - centroid).dot(axis);
+                        let aim = hvu + axis.perp() * lateral - p;
+                        heading = aim.y.atan2(aim.x);
+                        speed = (0.9 * vmax - ahead * 0.1).clamp(3.0, vmax);
+                    }
+                }
+                Tactic::CirclePatrol if !self.committed => {
+                    let n = n_alive as f32;
+                    let spread = PI * 0.9;
+                    let rel_slot = if n > 1.0 {
+                        -spread / 2.0 + spread * slot as f32 / (n - 1.0)
+                    } else {
+                        0.0
+                    };
+                    let ang = self.axis + rel_slot + 0.004 * t;
+                    let ring = 1_600.0;
+                    let target = hvu + V2::from_angle(ang) * ring - p;
+                    heading = target.y.atan2(target.x);
+                    speed = (target.length() * 0.05 + 4.0).clamp(4.0, vmax);
+                }
+                Tactic::CirclePatrol => {}
+                Tactic::DecoyFlank => {
+                    let is_decoy = slot == 0;
+                    if is_decoy {
+                        // Heads for the HVU's bow, dodges escorts hard.
+                        if p.distance(hvu) > 700.0 {
+                            let bow = hvu + V2::from_angle(obs.hvu.heading) * 600.0 - p;
+                            heading = bow.y.atan2(bow.x);
+                        }
+                        heading = dodge(obs, p, heading, 400.0, 2.0);
+                    } else if !self.committed {
+                        let side = if slot % 2 == 1 { 1.0 } else { -1.0 };
+                        let ang = obs.hvu.heading + side * (2.0 + 0.15 * (slot / 2) as f32);
+                        let wp = hvu + V2::from_angle(ang) * 1_400.0 - p;
+                        heading = wp.y.atan2(wp.x);
+                        speed = (wp.length() * 0.05 + 5.0).clamp(5.0, vmax);
+                    }
+                }
+                Tactic::EvasiveCharge => {
+                    let near = obs
+                        .escorts
+                        .iter()
+                        .map(|e| to_v(e.position).distance(p))
+                        .fold(f32::INFINITY, f32::min);
+                    if near < 800.0 {
+                        heading += 0.4 * (0.6 * obs.sim_time as f32 + self.phase[i]).sin();
+                    }
+                    let w = if p.distance(hvu) < obs.weapon_range_m { 0.8 } else { 1.6 };
+                    heading = dodge(obs, p, heading, 350.0, w);
+                }
+            }
+            heading = avoid(map, p, heading, 400.0, 40.0);
+            out[i] = steer(a.heading, a.speed, heading, speed, &obs.boat, dt);
+            slot += 1;
+        }
+    }
+
+    fn current_tactic(&self) -> Option<Tactic> {
+        Some(self.tactic)
+    }
+}
+
+/// An opponent that switches rule tactic within an episode when the current one
+/// stalls (no damage dealt for a while) or right after losing an attacker.
+#[derive(Debug, Clone)]
+pub struct AdaptiveOpponent {
+    cfg: AdaptiveConfig,
+    inner: RuleOpponent,
+    rng: StdRng,
+    last_switch: f64,
+    last_damage_time: f64,
+    last_damage: f32,
+    alive_at_switch: usize,
+    loss_time: Option<f64>,
+    switches: u32,
+}
+
+impl AdaptiveOpponent {
+    /// An adaptive opponent with the given switching rules.
+    pub fn new(cfg: AdaptiveConfig) -> AdaptiveOpponent {
+        AdaptiveOpponent {
+            cfg,
+            inner: RuleOpponent::new(Tactic::StraightCharge),
+            rng: StdRng::seed_from_u64(0),
+            last_switch: 0.0,
+            last_damage_time: 0.0,
+            last_damage: 0.0,
+            alive_at_switch: 0,
+            loss_time: None,
+            switches: 0,
+        }
+    }
+}
+
+impl AttackerPolicy for AdaptiveOpponent {
+    fn reset(&mut self, map: &Map, num_attackers: usize, seed: u64) {
+        self.rng = StdRng::seed_from_u64(seed ^ 0xada9_71fe);
+        let first = Tactic::ALL[self.rng.random_range(0..Tactic::ALL.len())];
+        self.inner = RuleOpponent::new(first);
+        self.inner.reset(map, num_attackers, seed);
+        self.last_switch = 0.0;
+        self.last_damage_time = 0.0;
+        self.last_damage = 0.0;
+        self.alive_at_switch = num_attackers;
+        self.loss_time = None;
+        self.switches = 0;
+    }
+
+    fn act(&mut self, obs: &AttackerObservation, map: &Map, out: &mut [Action]) {
+        let now = obs.sim_time;
+        if obs.hvu.damage > self.last_damage {
+            self.last_damage = obs.hvu.damage;
+            self.last_damage_time = now;
+        }
+        let alive = obs.attackers.iter().filter(|a| a.alive).count();
+        if alive < self.alive_at_switch && self.loss_time.is_none() {
+            self.loss_time = Some(now);
+        }
+        let since_switch = (now - self.last_switch) as f32;
+        let since_damage = (now - self.last_damage_time.max(self.last_switch)) as f32;
+        let loss_stall = self.loss_time.is_some_and(|lt| {
+            (now - lt) as f32 > self.cfg.loss_reaction_s && self.last_damage_time < lt
+        });
+        if alive > 0
+            && since_switch > self.cfg.min_dwell_s
+            && (since_damage > self.cfg.stall_s || loss_stall)
+        {
+            let cur = self.inner.tactic;
+            let k = self.rng.random_range(0..Tactic::ALL.len() - 1);
+            let next = Tactic::ALL.into_iter().filter(|t| *t != cur).nth(k).unwrap_or(cur);
+            self.inner.restart(next);
+            self.last_switch = now;
+            self.alive_at_switch = alive;
+            self.loss_time = None;
+            self.switches += 1;
+        }
+        self.inner.act(obs, map, out);
+    }
+
+    fn current_tactic(&self) -> Option<Tactic> {
+        Some(self.inner.tactic)
+    }
+
+    fn switches(&self) -> u32 {
+        self.switches
+    }
+}
+
+/// Builds the opponent of a config for one episode (`RandomRule` draws from `rng`).
+pub(crate) fn build_opponent(cfg: &OpponentConfig, rng: &mut impl Rng) -> Box<dyn AttackerPolicy> {
+    match cfg {
+        OpponentConfig::Rule(t) => Box::new(RuleOpponent::new(*t)),
+        OpponentConfig::RandomRule => {
+            Box::new(RuleOpponent::new(Tactic::ALL[rng.random_range(0..Tactic::ALL.len())]))
+        }
+        OpponentConfig::Adaptive(a) => Box::new(AdaptiveOpponent::new(*a)),
+    }
+}
