@@ -42,7 +42,8 @@ impl Default for OpponentConfig {
 pub struct AdaptiveConfig {
     /// Never switch sooner than this after the last switch, s.
     pub min_dwell_s: f32,
-    /// Switch when no damage was dealt for this long (and at least `min_dwell_s` passed), s.
+    /// Switch when for this long no damage was dealt and no attacker got 200 m
+    /// closer to the HVU (and at least `min_dwell_s` passed), s.
     pub stall_s: f32,
     /// Switch this long after losing an attacker if no damage was dealt since, s.
     pub loss_reaction_s: f32,
@@ -194,7 +195,7 @@ pub(crate) fn steer(cur_heading: f32, cur_speed: f32, heading: f32, speed: f32, 
 
 /// Deflects a desired heading around obstacles on the chart (tangent to the
 /// obstacle's inflated bounding circle).
-pub(crate) fn avoid(map: &Map, pos: V2, heading: f32, lookahead: f32, margin: f32) -> f32 {
+pub(crate) fn avoid(map: &Map, pos: V2, cur: f32, heading: f32, lookahead: f32, margin: f32) -> f32 {
     let mut h = heading;
     for _ in 0..2 {
         let d = V2::from_angle(h);
@@ -217,9 +218,14 @@ pub(crate) fn avoid(map: &Map, pos: V2, heading: f32, lookahead: f32, margin: f3
         let Some((_, rel, r)) = best else { break };
         let dist = rel.length().max(1e-3);
         let to_c = rel.y.atan2(rel.x);
-        let side = if rel.perp_dot(d) > 0.0 { -1.0 } else { 1.0 };
-        let off = if dist > r { (r / dist).asin() } else { PI / 2.0 };
-        h = to_c + side * (off + 0.05);
+        let off = if dist > r { (r / dist).asin() } else { PI / 2.0 } + 0.05;
+        // Of the two tangents, take the one nearer the current heading (no dithering).
+        let (left, right) = (to_c + off, to_c - off);
+        h = if domain::wrap_angle(left - cur).abs() <= domain::wrap_angle(right - cur).abs() {
+            left
+        } else {
+            right
+        };
     }
     h
 }
@@ -360,7 +366,7 @@ impl AttackerPolicy for RuleOpponent {
                     .filter(|a| a.alive)
                     .map(|a| to_v(a.position).distance(centroid))
                     .fold(0.0, f32::max);
-                if spread < 150.0 || t > 60.0 {
+                if spread < 150.0 || t > 40.0 {
                     self.committed = true;
                 }
             }
@@ -396,15 +402,18 @@ impl AttackerPolicy for RuleOpponent {
                     let to_hvu = hvu - centroid;
                     let axis = to_hvu.normalize_or(V2::X);
                     let lateral = (slot as f32 - (n_alive as f32 - 1.0) / 2.0) * 60.0;
+                    let ahead = (p - centroid).dot(axis);
                     if !self.committed {
-                        let aim = centroid + axis.perp() * lateral - p;
+                        // A moving rally point ahead of the pack's centroid.
+                        let aim = centroid + axis.perp() * lateral + axis * 300.0 - p;
                         heading = aim.y.atan2(aim.x);
-                        speed = (aim.length() * 0.1).clamp(3.0, vmax);
+                        speed = (0.75 * vmax - ahead * 0.05).clamp(0.4 * vmax, vmax);
                     } else if p.distance(hvu) > 1.5 * obs.weapon_range_m {
-                        let ahead = (p - centroid).dot(axis);
-                        let aim = hvu + axis.perp() * lateral - p;
+                        let lead = V2::from_angle(obs.hvu.heading)
+                            * (obs.hvu.speed * (p.distance(hvu) / vmax).min(60.0));
+                        let aim = hvu + lead + axis.perp() * lateral - p;
                         heading = aim.y.atan2(aim.x);
-                        speed = (0.9 * vmax - ahead * 0.1).clamp(3.0, vmax);
+                        speed = (0.95 * vmax - ahead * 0.05).clamp(0.6 * vmax, vmax);
                     }
                 }
                 Tactic::CirclePatrol if !self.committed => {
@@ -452,7 +461,7 @@ impl AttackerPolicy for RuleOpponent {
                     heading = dodge(obs, p, heading, 350.0, w);
                 }
             }
-            heading = avoid(map, p, heading, 400.0, 40.0);
+            heading = avoid(map, p, a.heading, heading, 400.0, 40.0);
             out[i] = steer(a.heading, a.speed, heading, speed, &obs.boat, dt);
             slot += 1;
         }
@@ -473,6 +482,9 @@ pub struct AdaptiveOpponent {
     last_switch: f64,
     last_damage_time: f64,
     last_damage: f32,
+    /// Closest approach of any attacker to the HVU at the last progress mark, m.
+    ref_dist: f32,
+    ref_time: f64,
     alive_at_switch: usize,
     loss_time: Option<f64>,
     switches: u32,
@@ -488,6 +500,8 @@ impl AdaptiveOpponent {
             last_switch: 0.0,
             last_damage_time: 0.0,
             last_damage: 0.0,
+            ref_dist: f32::INFINITY,
+            ref_time: 0.0,
             alive_at_switch: 0,
             loss_time: None,
             switches: 0,
@@ -504,6 +518,8 @@ impl AttackerPolicy for AdaptiveOpponent {
         self.last_switch = 0.0;
         self.last_damage_time = 0.0;
         self.last_damage = 0.0;
+        self.ref_dist = f32::INFINITY;
+        self.ref_time = 0.0;
         self.alive_at_switch = num_attackers;
         self.loss_time = None;
         self.switches = 0;
@@ -515,12 +531,25 @@ impl AttackerPolicy for AdaptiveOpponent {
             self.last_damage = obs.hvu.damage;
             self.last_damage_time = now;
         }
+        let hvu = to_v(obs.hvu.position);
+        let closest = obs
+            .attackers
+            .iter()
+            .filter(|a| a.alive)
+            .map(|a| to_v(a.position).distance(hvu))
+            .fold(f32::INFINITY, f32::min);
+        // Closing in counts as progress, so a long approach is not a stall.
+        if closest < self.ref_dist - 200.0 {
+            self.ref_dist = closest;
+            self.ref_time = now;
+        }
         let alive = obs.attackers.iter().filter(|a| a.alive).count();
         if alive < self.alive_at_switch && self.loss_time.is_none() {
             self.loss_time = Some(now);
         }
         let since_switch = (now - self.last_switch) as f32;
-        let since_damage = (now - self.last_damage_time.max(self.last_switch)) as f32;
+        let since_damage =
+            (now - self.last_damage_time.max(self.last_switch).max(self.ref_time)) as f32;
         let loss_stall = self.loss_time.is_some_and(|lt| {
             (now - lt) as f32 > self.cfg.loss_reaction_s && self.last_damage_time < lt
         });
@@ -535,6 +564,8 @@ impl AttackerPolicy for AdaptiveOpponent {
             self.last_switch = now;
             self.alive_at_switch = alive;
             self.loss_time = None;
+            self.ref_dist = closest;
+            self.ref_time = now;
             self.switches += 1;
         }
         self.inner.act(obs, map, out);
