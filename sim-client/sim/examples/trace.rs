@@ -1,7 +1,8 @@
 //! Prints one episode as text every N ticks: HVU damage, each attacker's
-//! distance to the HVU and neutralization progress, each escort's distance.
+//! distance to the HVU and neutralization progress, each escort's distance to
+//! the HVU, to the nearest live attacker, and its speed.
 //!
-//! `cargo run --release -p sim --example trace -- [SEED] [TACTIC] [CONTROLLER] [EVERY]`
+//! `cargo run --release -p sim --example trace -- [SEED] [TACTIC] [CONTROLLER] [EVERY] [ATTACKERS]`
 
 use sim::opponents::{OpponentConfig, Tactic};
 use sim::{Baseline, Env, Preset};
@@ -20,6 +21,9 @@ fn main() {
     let every: u64 = args.get(3).and_then(|a| a.parse().ok()).unwrap_or(50);
     let mut cfg = Preset::V4v3.config();
     cfg.opponent = OpponentConfig::Rule(tactic);
+    if let Some(m) = args.get(4).and_then(|a| a.parse().ok()) {
+        cfg.num_attackers = m;
+    }
     let mut env = Env::new(cfg.clone(), seed).expect("config");
     let mut ctrl = baseline.build(&cfg, seed);
     let mut actions = Vec::new();
@@ -41,7 +45,15 @@ fn main() {
             let esc: Vec<String> = w
                 .escorts
                 .iter()
-                .map(|e| format!("{:4.0}", e.position.distance(h)))
+                .map(|e| {
+                    let near = w
+                        .attackers
+                        .iter()
+                        .filter(|a| a.alive)
+                        .map(|a| a.boat.position.distance(e.position))
+                        .fold(f32::INFINITY, f32::min);
+                    format!("{:4.0}/{:4.0}/{:4.1}", e.position.distance(h), near, e.speed)
+                })
                 .collect();
             println!(
                 "t={:5} dmg={:5.1} att=[{}] esc=[{}] tracks={}",

@@ -142,6 +142,12 @@ impl Default for ScriptedConfig {
 /// from the side opposite the first (the double team). Pursuers steer by lead
 /// pursuit and match the target's velocity once within the intercept radius;
 /// the rest hold screen stations between the HVU and the threat axis.
+///
+/// Pursuit is rendezvous guidance: the desired velocity is the target's
+/// velocity plus a proportional pull toward a point beside it (primary on one
+/// side, second on the other, so a double team closes from opposite bearings).
+/// From afar the pull dominates and the escort cuts the corner with a lead; up
+/// close it turns and runs alongside instead of overshooting.
 #[derive(Debug, Clone)]
 pub struct ScriptedEscort {
     cfg: ScriptedConfig,
@@ -182,26 +188,6 @@ fn angle(d: V2) -> f32 {
     d.y.atan2(d.x)
 }
 
-/// Time to intercept a target at `p` moving with `vel` from `me` at `speed`
-/// (smallest positive root), or `None` if it cannot be caught.
-fn intercept_time(me: V2, speed: f32, p: V2, vel: V2) -> Option<f32> {
-    let r = p - me;
-    let a = vel.length_squared() - speed * speed;
-    let b = 2.0 * r.dot(vel);
-    let c = r.length_squared();
-    if a.abs() < 1e-6 {
-        return (b < 0.0).then(|| -c / b);
-    }
-    let disc = b * b - 4.0 * a * c;
-    if disc < 0.0 {
-        return None;
-    }
-    let s = disc.sqrt();
-    let (t1, t2) = ((-b - s) / (2.0 * a), (-b + s) / (2.0 * a));
-    let t = if t1 > 0.0 && (t1 < t2 || t2 <= 0.0) { t1 } else { t2 };
-    (t > 0.0).then_some(t)
-}
-
 impl EscortController for ScriptedEscort {
     fn act_into(&mut self, obs: &SwarmTick, out: &mut Vec<Action>) {
         let n = obs.escorts.len();
@@ -226,7 +212,6 @@ impl EscortController for ScriptedEscort {
 
         // Assignment: a primary per threat, then second escorts while any are free.
         let mut role: Vec<Option<(usize, bool)>> = vec![None; n];
-        let mut primary: Vec<Option<usize>> = vec![None; self.threats.len()];
         let passes = if n > self.threats.len() { 2 } else { 1 };
         for pass in 0..passes {
             for (ti, &(id, p, _, _)) in self.threats.iter().enumerate() {
@@ -240,9 +225,6 @@ impl EscortController for ScriptedEscort {
                     .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
                 if let Some((e, _)) = best {
                     role[e] = Some((ti, pass == 1));
-                    if pass == 0 {
-                        primary[ti] = Some(e);
-                    }
                 }
             }
         }
@@ -267,31 +249,30 @@ impl EscortController for ScriptedEscort {
                     let (id, p, tv, _) = self.threats[ti];
                     self.prev[e] = id;
                     let d = pos.distance(p);
-                    let mut aim = match intercept_time(pos, vmax, p, tv) {
-                        Some(t) if t < 120.0 => p + tv * t,
-                        _ => p + tv * (d / vmax).min(30.0),
+                    // Rendezvous guidance: desired velocity = target velocity plus a
+                    // pull toward a point beside the target, so a pursuer that meets
+                    // an attacker head-on turns and runs alongside it instead of
+                    // flashing past. Primary and second take opposite sides (180
+                    // degrees apart: a double team).
+                    let along = if tv.length() > 1.0 {
+                        tv.normalize()
+                    } else {
+                        (hvu - p).normalize_or(V2::X)
                     };
+                    let side = if second { -1.0 } else { 1.0 };
+                    let beside = along.perp() * (side * 0.4 * self.intercept_radius);
+                    // Cut the corner from afar; no lead once close (the velocity term leads).
+                    let lead = tv * ((d - 600.0) / vmax).clamp(0.0, 30.0);
+                    let mut aim = p + beside + lead;
                     if aim.distance(hvu) > self.cfg.leash_m {
                         aim = hvu + (aim - hvu).normalize_or(V2::X) * self.cfg.leash_m;
                     }
-                    let close = 0.5 * self.intercept_radius;
-                    if second && d < 600.0 {
-                        // Close from the side opposite the primary pursuer.
-                        let from = primary[ti]
-                            .map(|pe| v(obs.escorts[pe].nav.position) - p)
-                            .filter(|r| r.length() > 1.0)
-                            .unwrap_or(pos - p);
-                        let opposite = p + tv * 2.0 - from.normalize_or(V2::X) * close;
-                        aim = opposite;
-                    } else if d < self.intercept_radius {
-                        aim = p + tv * 2.0;
+                    let gain = 0.1;
+                    let mut want = tv + (aim - pos) * gain;
+                    if want.length() > vmax {
+                        want = want.normalize() * vmax;
                     }
-                    let speed = if d < self.intercept_radius {
-                        (tv.length() + (d - close) * 0.2).clamp(0.0, vmax)
-                    } else {
-                        vmax
-                    };
-                    (aim - pos, speed)
+                    (want, want.length())
                 }
                 None => {
                     self.prev[e] = 0;
@@ -326,20 +307,5 @@ impl EscortController for ScriptedEscort {
             dir = dir.normalize_or(V2::from_angle(me.heading)) + push;
             out.push(steer(me.heading, me.speed, angle(dir), speed, &self.boat, self.dt));
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn intercept_time_solves_the_pursuit_triangle() {
-        // Target 1000 m east moving north at 10 m/s, pursuer at 20 m/s.
-        let t = intercept_time(V2::ZERO, 20.0, V2::new(1000.0, 0.0), V2::new(0.0, 10.0)).unwrap();
-        let meet = V2::new(1000.0, 10.0 * t);
-        assert!((meet.length() - 20.0 * t).abs() < 1e-2);
-        // A faster target running away cannot be caught.
-        assert!(intercept_time(V2::ZERO, 5.0, V2::new(100.0, 0.0), V2::new(10.0, 0.0)).is_none());
     }
 }

@@ -246,6 +246,19 @@ impl Env {
         &self.world
     }
 
+    /// Ground truth, mutably: for setting up test situations and scripted
+    /// scenarios. Call [`Env::refresh_observation`] afterwards so the observations
+    /// match the edited world; the step keeps every invariant from then on.
+    pub fn world_mut(&mut self) -> &mut World {
+        &mut self.world
+    }
+
+    /// Rebuilds both observations from the current world (after [`Env::world_mut`]).
+    pub fn refresh_observation(&mut self) {
+        self.fill_attacker_obs();
+        self.sensors.observe(&self.cfg, &self.world, &mut self.obs);
+    }
+
     /// The escorts' observation after the last reset or step.
     pub fn observation(&self) -> &SwarmTick {
         &self.obs

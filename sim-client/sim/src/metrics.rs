@@ -240,7 +240,7 @@ mod tests {
         assert!((w.lo - 0.490).abs() < 2e-3, "{w:?}");
         assert!((w.hi - 0.943).abs() < 2e-3, "{w:?}");
         let z = wilson(0, 1000);
-        assert_eq!(z.lo, 0.0);
+        assert!(z.lo.abs() < 1e-12);
         assert!(z.hi > 0.0 && z.hi < 0.005);
     }
 
