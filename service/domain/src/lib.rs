@@ -1,0 +1,276 @@
+//! The observation and action domain types of Picket: the one definition of what
+//! a swarm sees in one control tick and what it is told to do.
+//!
+//! The simulator (`sim`) produces these types, the policy service decodes gRPC
+//! requests into them, and the model crate (`policy`) encodes them into tensors,
+//! so the same observation reaches the policy from the simulator and from a
+//! fleet. This crate depends on nothing but `serde`: it must never pull in
+//! candle, tokio, tonic or protobuf (see `ARCHITECTURE.md`).
+//!
+//! Conventions, everywhere in Picket:
+//! - positions are metres in a local east-north world frame (`x` east, `y` north);
+//! - headings are radians, counter-clockwise from east (`atan2(vy, vx)`);
+//! - speeds are metres per second, times are seconds;
+//! - damage is cumulative HVU damage in points (0 = intact; the scenario sets
+//!   the threshold at which the HVU is lost).
+
+use serde::{Deserialize, Serialize};
+
+/// A point or vector in the world frame, metres (or metres per second).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Vec2 {
+    /// East component.
+    pub x: f32,
+    /// North component.
+    pub y: f32,
+}
+
+impl Vec2 {
+    /// The vector `(x, y)`.
+    pub const fn new(x: f32, y: f32) -> Self {
+        Self { x, y }
+    }
+    /// Euclidean length.
+    pub fn norm(self) -> f32 {
+        self.x.hypot(self.y)
+    }
+    /// `self - other`.
+    pub fn sub(self, other: Vec2) -> Vec2 {
+        Vec2::new(self.x - other.x, self.y - other.y)
+    }
+    /// `self + other`.
+    pub fn add(self, other: Vec2) -> Vec2 {
+        Vec2::new(self.x + other.x, self.y + other.y)
+    }
+    /// `self * k`.
+    pub fn scale(self, k: f32) -> Vec2 {
+        Vec2::new(self.x * k, self.y * k)
+    }
+    /// Both components are finite.
+    pub fn is_finite(self) -> bool {
+        self.x.is_finite() && self.y.is_finite()
+    }
+    /// The velocity of a boat moving at `speed` along `heading`.
+    pub fn from_heading(heading: f32, speed: f32) -> Vec2 {
+        Vec2::new(heading.cos() * speed, heading.sin() * speed)
+    }
+}
+
+/// Own-ship navigation of one escort (GNSS/INS solution).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Navigation {
+    /// Position, world frame, m.
+    pub position: Vec2,
+    /// Heading, rad.
+    pub heading: f32,
+    /// Speed over ground, m/s.
+    pub speed: f32,
+}
+
+impl Navigation {
+    /// Velocity vector, m/s.
+    pub fn velocity(&self) -> Vec2 {
+        Vec2::from_heading(self.heading, self.speed)
+    }
+}
+
+/// One radar track: coarse position and velocity, no type (radar cannot classify).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct RadarTrack {
+    /// Track number, unique within one escort's radar picture.
+    pub track_id: u32,
+    /// Estimated position, world frame, m.
+    pub position: Vec2,
+    /// Estimated velocity, world frame, m/s.
+    pub velocity: Vec2,
+}
+
+/// What an optical sensor classified a contact as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum ContactKind {
+    /// Not classified.
+    #[default]
+    Unknown,
+    /// A hostile attacking boat.
+    Attacker,
+    /// A friendly escort.
+    Escort,
+    /// The high-value unit.
+    Hvu,
+}
+
+impl ContactKind {
+    /// All kinds, in encoding order.
+    pub const ALL: [ContactKind; 4] = [
+        ContactKind::Unknown,
+        ContactKind::Attacker,
+        ContactKind::Escort,
+        ContactKind::Hvu,
+    ];
+}
+
+/// One optical detection: precise position, heading and type, line of sight only.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct OpticalDetection {
+    /// Position, world frame, m.
+    pub position: Vec2,
+    /// Heading of the contact, rad.
+    pub heading: f32,
+    /// Speed of the contact, m/s.
+    pub speed: f32,
+    /// Classification.
+    pub kind: ContactKind,
+}
+
+/// The shared state of another escort of the same swarm (datalink).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct FriendlyState {
+    /// The other escort's id.
+    pub escort_id: u32,
+    /// Its position, m.
+    pub position: Vec2,
+    /// Its velocity, m/s.
+    pub velocity: Vec2,
+}
+
+/// Everything one escort observes in one tick.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct EscortObservation {
+    /// The escort's id, unique within the swarm and fixed for an episode.
+    pub escort_id: u32,
+    /// Own navigation.
+    pub nav: Navigation,
+    /// Radar tracks (long range, 360 degrees, coarse, no type).
+    pub radar_tracks: Vec<RadarTrack>,
+    /// Optical detections (short range, limited field of view, precise, typed).
+    pub optical_detections: Vec<OpticalDetection>,
+    /// Other escorts of the swarm, as shared over the datalink.
+    pub friendlies: Vec<FriendlyState>,
+}
+
+/// The high-value unit being escorted.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct HvuState {
+    /// Position, m.
+    pub position: Vec2,
+    /// Heading, rad.
+    pub heading: f32,
+    /// Speed, m/s.
+    pub speed: f32,
+    /// Cumulative damage taken so far, points (never decreases within an episode).
+    pub damage: f32,
+}
+
+impl HvuState {
+    /// Velocity vector, m/s.
+    pub fn velocity(&self) -> Vec2 {
+        Vec2::from_heading(self.heading, self.speed)
+    }
+}
+
+/// Kinematics of one attacker as the swarm's fused picture observes it; the
+/// history of these is the opponent encoder's input.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct AttackerKinematics {
+    /// Fused track id, stable across ticks while the attacker is tracked.
+    pub track_id: u32,
+    /// Position, m.
+    pub position: Vec2,
+    /// Velocity, m/s.
+    pub velocity: Vec2,
+}
+
+/// One swarm's observation for one control tick: the unit of work of `Act`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct SwarmTick {
+    /// The swarm this tick belongs to.
+    pub swarm_id: String,
+    /// The episode (mission) within the swarm; a new id starts a new session.
+    pub episode_id: String,
+    /// Tick number, strictly increasing within an episode.
+    pub tick: u64,
+    /// Mission time, s.
+    pub sim_time: f64,
+    /// One observation per escort, each escort once.
+    pub escorts: Vec<EscortObservation>,
+    /// The HVU's state and cumulative damage.
+    pub hvu: HvuState,
+    /// Observed attacker kinematics (the swarm's fused picture).
+    pub attackers: Vec<AttackerKinematics>,
+}
+
+/// One escort's command: both components in `[-1, 1]`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Action {
+    /// Thrust: -1 full astern/brake, +1 full ahead.
+    pub thrust: f32,
+    /// Rudder: -1 full starboard (clockwise), +1 full port (counter-clockwise).
+    pub rudder: f32,
+}
+
+impl Action {
+    /// The action with both components clamped into `[-1, 1]` (NaN becomes 0).
+    pub fn clamped(self) -> Action {
+        let c = |v: f32| if v.is_nan() { 0.0 } else { v.clamp(-1.0, 1.0) };
+        Action {
+            thrust: c(self.thrust),
+            rudder: c(self.rudder),
+        }
+    }
+}
+
+/// The mode a swarm's actions were produced in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum SwarmMode {
+    /// The learned policy.
+    #[default]
+    Normal,
+    /// The HVU-damage safety monitor (or an operator) forced the defensive posture.
+    DefensiveOverride,
+    /// An operator ordered station keeping.
+    OperatorHold,
+    /// The model could not answer in time or failed; the defensive fallback answered.
+    Fallback,
+}
+
+/// Wraps an angle into `(-pi, pi]`.
+pub fn wrap_angle(a: f32) -> f32 {
+    let two_pi = std::f32::consts::TAU;
+    let mut r = (a + std::f32::consts::PI).rem_euclid(two_pi) - std::f32::consts::PI;
+    if r <= -std::f32::consts::PI {
+        r += two_pi;
+    }
+    r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wrap_angle_stays_in_range() {
+        for i in -100..100 {
+            let a = i as f32 * 0.37;
+            let w = wrap_angle(a);
+            assert!(w > -std::f32::consts::PI - 1e-6 && w <= std::f32::consts::PI + 1e-6);
+            let turns = (a - w) / std::f32::consts::TAU;
+            assert!((turns - turns.round()).abs() < 1e-4, "{a} wrapped to {w}");
+        }
+    }
+
+    #[test]
+    fn clamped_action_is_in_range_and_nan_free() {
+        let a = Action {
+            thrust: 3.0,
+            rudder: f32::NAN,
+        }
+        .clamped();
+        assert_eq!(
+            a,
+            Action {
+                thrust: 1.0,
+                rudder: 0.0
+            }
+        );
+    }
+}

@@ -1,0 +1,240 @@
+//! The typed architecture configuration of the Adv-TransAC model, with the
+//! paper's sizes (Table 1) as one preset and a CPU preset that trains on two
+//! cores as another. A checkpoint carries its configuration.
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// How the temporal transformers (actor and opponent encoder) see their window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TemporalMode {
+    /// The paper's form: every tick recomputes the whole window of the last
+    /// `window` fused embeddings with bidirectional attention and a learned
+    /// additive positional encoding.
+    FullWindow,
+    /// Causal sliding-window attention (each token attends to itself and the
+    /// `window - 1` tokens before it) with ALiBi relative-position biases, so a
+    /// tick computes only the newest token per layer against cached keys and
+    /// values. Equal to the banded full recompute of the same causal model.
+    Streaming,
+}
+
+/// Activation of the transformer feed-forward blocks and MLPs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    /// ReLU: the default; candle's erf GELU costs about 60x more on this CPU.
+    Relu,
+    /// GELU (erf form), as in PyTorch's `nn.GELU()`.
+    Gelu,
+}
+
+/// One temporal transformer encoder (the actor's or the opponent encoder's).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TransformerConfig {
+    /// Encoder layers.
+    pub layers: usize,
+    /// Model width.
+    pub d_model: usize,
+    /// Attention heads; must divide `d_model`.
+    pub heads: usize,
+    /// Feed-forward hidden width.
+    pub d_ff: usize,
+    /// Window length k: ticks of history the transformer attends over.
+    pub window: usize,
+    /// Dropout probability (training only).
+    pub dropout: f32,
+}
+
+impl TransformerConfig {
+    /// Width of one attention head.
+    pub fn head_dim(&self) -> usize {
+        self.d_model / self.heads
+    }
+
+    /// Raw ticks whose observations influence the newest output: the window
+    /// for [`TemporalMode::FullWindow`], `layers * (window - 1) + 1` for
+    /// [`TemporalMode::Streaming`] (each layer reaches `window - 1` ticks further back).
+    pub fn receptive_field(&self, mode: TemporalMode) -> usize {
+        match mode {
+            TemporalMode::FullWindow => self.window,
+            TemporalMode::Streaming => self.layers * (self.window - 1) + 1,
+        }
+    }
+
+    fn validate(&self, what: &str) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(format!("{what}: {m}")));
+        if self.layers == 0 || self.d_model == 0 || self.heads == 0 || self.d_ff == 0 {
+            return bad("layers, d_model, heads and d_ff must be positive".into());
+        }
+        if self.d_model % self.heads != 0 {
+            return bad(format!(
+                "heads ({}) must divide d_model ({})",
+                self.heads, self.d_model
+            ));
+        }
+        if self.window < 2 {
+            return bad(format!("window must be at least 2, got {}", self.window));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout must be in [0, 1), got {}", self.dropout));
+        }
+        Ok(())
+    }
+}
+
+/// The whole model's architecture.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Preset name this configuration came from (informational).
+    pub name: String,
+    /// Full-window (paper) or streaming temporal attention, for both transformers.
+    pub temporal: TemporalMode,
+    /// Feed-forward activation.
+    pub activation: Activation,
+    /// The actor's temporal transformer; its `d_model` is also the fusion
+    /// embedding size d_e.
+    pub actor: TransformerConfig,
+    /// The opponent encoder's transformer over the adversary history.
+    pub opponent: TransformerConfig,
+    /// Hidden width of the actor's action head (its two last layers, which the
+    /// hypernetwork modulates).
+    pub head_hidden: usize,
+    /// Hidden width of the hypernetwork.
+    pub hyper_hidden: usize,
+    /// Rank of the hypernetwork's weight deltas: `delta_W = A B^T` with
+    /// `A: [out, r]`, `B: [in, r]`, so the hypernetwork stays small at paper
+    /// size (a full delta of the head would need ~17M outputs per swarm).
+    pub hyper_rank: usize,
+    /// The scale of the hypernetwork's additive update, `theta' = theta + scale * delta`
+    /// (paper: 0.1).
+    pub hyper_scale: f32,
+}
+
+impl ModelConfig {
+    /// The paper's sizes (Table 1): actor 3 layers, d_model 256, 4 heads,
+    /// dropout 0.1; opponent encoder 2 layers, 4 heads. Window 16 ticks for
+    /// the actor, 32 for the opponent history.
+    pub fn paper() -> Self {
+        Self {
+            name: "paper".into(),
+            temporal: TemporalMode::Streaming,
+            activation: Activation::Relu,
+            actor: TransformerConfig {
+                layers: 3,
+                d_model: 256,
+                heads: 4,
+                d_ff: 1024,
+                window: 16,
+                dropout: 0.1,
+            },
+            opponent: TransformerConfig {
+                layers: 2,
+                d_model: 128,
+                heads: 4,
+                d_ff: 512,
+                window: 32,
+                dropout: 0.1,
+            },
+            head_hidden: 256,
+            hyper_hidden: 128,
+            hyper_rank: 4,
+            hyper_scale: 0.1,
+        }
+    }
+
+    /// A smaller model that trains on a 2-core CPU.
+    pub fn cpu() -> Self {
+        Self {
+            name: "cpu".into(),
+            temporal: TemporalMode::Streaming,
+            activation: Activation::Relu,
+            actor: TransformerConfig {
+                layers: 2,
+                d_model: 64,
+                heads: 4,
+                d_ff: 128,
+                window: 16,
+                dropout: 0.0,
+            },
+            opponent: TransformerConfig {
+                layers: 1,
+                d_model: 32,
+                heads: 2,
+                d_ff: 64,
+                window: 16,
+                dropout: 0.0,
+            },
+            head_hidden: 64,
+            hyper_hidden: 32,
+            hyper_rank: 2,
+            hyper_scale: 0.1,
+        }
+    }
+
+    /// A preset by name: `paper` or `cpu`.
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "paper" => Ok(Self::paper()),
+            "cpu" => Ok(Self::cpu()),
+            other => Err(Error::Config(format!(
+                "unknown preset {other:?} (expected \"paper\" or \"cpu\")"
+            ))),
+        }
+    }
+
+    /// The same architecture with another temporal mode.
+    pub fn with_temporal(mut self, temporal: TemporalMode) -> Self {
+        self.temporal = temporal;
+        self
+    }
+
+    /// Checks every size once; call before building a model.
+    pub fn validate(&self) -> Result<()> {
+        self.actor.validate("actor")?;
+        self.opponent.validate("opponent")?;
+        if self.head_hidden == 0 || self.hyper_hidden == 0 || self.hyper_rank == 0 {
+            return Err(Error::Config(
+                "head_hidden, hyper_hidden and hyper_rank must be positive".into(),
+            ));
+        }
+        if !self.hyper_scale.is_finite() {
+            return Err(Error::Config("hyper_scale must be finite".into()));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_parse_back() {
+        for cfg in [ModelConfig::paper(), ModelConfig::cpu()] {
+            cfg.validate().unwrap();
+            let json = serde_json::to_string(&cfg).unwrap();
+            let back: ModelConfig = serde_json::from_str(&json).unwrap();
+            assert_eq!(back, cfg);
+        }
+    }
+
+    #[test]
+    fn bad_sizes_are_refused_with_a_reason() {
+        let mut cfg = ModelConfig::cpu();
+        cfg.actor.heads = 3;
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("heads (3) must divide d_model (64)"), "{err}");
+    }
+
+    #[test]
+    fn streaming_receptive_field_spans_all_layers() {
+        let a = ModelConfig::paper().actor;
+        assert_eq!(a.receptive_field(TemporalMode::FullWindow), 16);
+        assert_eq!(a.receptive_field(TemporalMode::Streaming), 46);
+    }
+}

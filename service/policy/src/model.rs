@@ -1,0 +1,330 @@
+//! The Adv-TransAC networks (paper 3.4.1-3.4.2): masked set encoders per
+//! modality, the modality-attention fusion, the shared transformer actor with
+//! its action head, the opponent encoder and the hypernetwork that adds
+//! `scale * delta` to the head's two layers.
+//!
+//! Weights belong to the caller: the service builds [`Policy`] from
+//! memory-mapped safetensors, the trainer from a `VarMap`, both through
+//! [`Policy::new`].
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use candle_core::{Device, Module, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+use crate::config::{ModelConfig, TemporalMode};
+use crate::encoding::{
+    FusionInput, Normalization, SetBatch, ADVERSARY_FEATURES, EGO_FEATURES, FRIENDLY_FEATURES,
+    OPTICAL_FEATURES, RADAR_FEATURES,
+};
+use crate::nn::{softmax, Kernels, Mlp};
+use crate::temporal::TemporalEncoder;
+use crate::Result;
+
+/// Encodes a variable-size set: a per-element MLP, then the masked mean, plus
+/// a learned `empty` embedding for rows whose set is empty (an empty set is
+/// information, not a zero vector).
+#[derive(Debug, Clone)]
+pub struct SetEncoder {
+    element: Mlp,
+    empty: Tensor,
+}
+
+impl SetEncoder {
+    /// Elements of `features` values into `d` wide embeddings.
+    pub fn new(features: usize, d: usize, cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            element: Mlp::new(features, d, d, cfg.activation, vb.pp("element"))?,
+            empty: vb.get_with_hints(
+                d,
+                "empty",
+                candle_nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            )?,
+        })
+    }
+
+    /// `set.features: [N, S, F]`, `set.mask: [N, S]` -> `[N, d]`.
+    pub fn forward(&self, set: &SetBatch) -> Result<Tensor> {
+        let h = self.element.forward(&set.features)?; // [N, S, d]
+        let mask = set.mask.unsqueeze(D::Minus1)?; // [N, S, 1]
+        let sum = h.broadcast_mul(&mask)?.sum(1)?; // [N, d]
+        let count = set.mask.sum_keepdim(1)?; // [N, 1]
+        let mean = sum.broadcast_div(&count.clamp(1.0, f64::MAX)?)?;
+        let is_empty = count.eq(0.0)?.to_dtype(mean.dtype())?; // [N, 1]
+        Ok(mean.broadcast_add(&is_empty.broadcast_mul(&self.empty.unsqueeze(0)?)?)?)
+    }
+}
+
+/// The multi-modal fusion encoder: `e_m = Enc_m(o_m)`,
+/// `alpha = softmax(W [e_1..e_M] + b)`, `z = sum_m alpha_m e_m`.
+#[derive(Debug, Clone)]
+pub struct FusionEncoder {
+    ego: Mlp,
+    radar: SetEncoder,
+    optical: SetEncoder,
+    friendly: SetEncoder,
+    attention: Linear,
+    kernels: Kernels,
+}
+
+/// Modalities fused: ego, radar, optical, friendly.
+pub const MODALITIES: usize = 4;
+
+impl FusionEncoder {
+    /// Builds the encoders; weights `ego`, `radar`, `optical`, `friendly`, `attention`.
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder, kernels: Kernels) -> Result<Self> {
+        let d = cfg.actor.d_model;
+        Ok(Self {
+            ego: Mlp::new(EGO_FEATURES, d, d, cfg.activation, vb.pp("ego"))?,
+            radar: SetEncoder::new(RADAR_FEATURES, d, cfg, vb.pp("radar"))?,
+            optical: SetEncoder::new(OPTICAL_FEATURES, d, cfg, vb.pp("optical"))?,
+            friendly: SetEncoder::new(FRIENDLY_FEATURES, d, cfg, vb.pp("friendly"))?,
+            attention: candle_nn::linear(MODALITIES * d, MODALITIES, vb.pp("attention"))?,
+            kernels,
+        })
+    }
+
+    /// Fused embeddings `[N, d]` and modality weights `[N, MODALITIES]`.
+    pub fn forward(&self, input: &FusionInput) -> Result<(Tensor, Tensor)> {
+        let e = Tensor::stack(
+            &[
+                self.ego.forward(&input.ego)?,
+                self.radar.forward(&input.radar)?,
+                self.optical.forward(&input.optical)?,
+                self.friendly.forward(&input.friendly)?,
+            ],
+            1,
+        )?; // [N, M, d]
+        let (n, m, d) = e.dims3()?;
+        let alpha = softmax(
+            &self.attention.forward(&e.reshape((n, m * d))?)?,
+            self.kernels,
+        )?; // [N, M]
+        let z = e.broadcast_mul(&alpha.unsqueeze(D::Minus1)?)?.sum(1)?; // [N, d]
+        Ok((z, alpha))
+    }
+}
+
+/// Low-rank additive deltas for one linear layer, per row:
+/// `delta_W = A B^T` (`A: [N, out, r]`, `B: [N, in, r]`), `delta_b: [N, out]`.
+#[derive(Debug, Clone)]
+pub struct LayerDelta {
+    a: Tensor,
+    b: Tensor,
+    bias: Tensor,
+}
+
+impl LayerDelta {
+    /// Keeps the rows at `index` (e.g. one row per escort from per-swarm deltas).
+    pub fn select(&self, index: &Tensor) -> Result<Self> {
+        Ok(Self {
+            a: self.a.index_select(index, 0)?,
+            b: self.b.index_select(index, 0)?,
+            bias: self.bias.index_select(index, 0)?,
+        })
+    }
+
+    /// `x [N, in]` through the delta alone: `(x B) A^T + delta_b` -> `[N, out]`.
+    fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        let xb = x.unsqueeze(1)?.matmul(&self.b)?; // [N, 1, r]
+        let y = xb.matmul(&self.a.t()?)?.squeeze(1)?; // [N, out]
+        Ok((y + &self.bias)?)
+    }
+}
+
+/// The hypernetwork (meta-policy regulator): `delta_theta = HyperNet(z_adv)`
+/// for the action head's two layers.
+#[derive(Debug, Clone)]
+pub struct HyperNet {
+    mlp: Mlp,
+    shapes: [(usize, usize); 2],
+    rank: usize,
+}
+
+impl HyperNet {
+    fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let shapes = [
+            (cfg.actor.d_model, cfg.head_hidden),
+            (cfg.head_hidden, ACTION_OUTPUTS),
+        ];
+        let r = cfg.hyper_rank;
+        let outputs: usize = shapes.iter().map(|(i, o)| r * (i + o) + o).sum();
+        Ok(Self {
+            mlp: Mlp::new(
+                cfg.opponent.d_model,
+                cfg.hyper_hidden,
+                outputs,
+                cfg.activation,
+                vb.pp("mlp"),
+            )?,
+            shapes,
+            rank: r,
+        })
+    }
+
+    /// `z_adv: [S, d_opp]` -> deltas of head layers 1 and 2, per row of `z_adv`.
+    pub fn forward(&self, z_adv: &Tensor) -> Result<[LayerDelta; 2]> {
+        let out = self.mlp.forward(z_adv)?; // [S, outputs]
+        let s = out.dim(0)?;
+        let r = self.rank;
+        let mut at = 0;
+        let mut take = |len: usize| -> Result<Tensor> {
+            let t = out.narrow(1, at, len)?.contiguous()?;
+            at += len;
+            Ok(t)
+        };
+        let mut layer = |(i, o): (usize, usize)| -> Result<LayerDelta> {
+            Ok(LayerDelta {
+                a: take(o * r)?.reshape((s, o, r))?,
+                b: take(i * r)?.reshape((s, i, r))?,
+                bias: take(o)?,
+            })
+        };
+        Ok([layer(self.shapes[0])?, layer(self.shapes[1])?])
+    }
+}
+
+/// Outputs of the action head: mean thrust, mean rudder, and their log deviations.
+pub const ACTION_OUTPUTS: usize = 4;
+
+/// The actor's MLP head: `fc2(act(fc1(h)))`, each layer with its hypernetwork delta.
+#[derive(Debug, Clone)]
+pub struct ActionHead {
+    fc1: Linear,
+    fc2: Linear,
+    scale: f64,
+    cfg: ModelConfig,
+}
+
+impl ActionHead {
+    fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: candle_nn::linear(cfg.actor.d_model, cfg.head_hidden, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(cfg.head_hidden, ACTION_OUTPUTS, vb.pp("fc2"))?,
+            scale: f64::from(cfg.hyper_scale),
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// `h: [N, d]` with per-row deltas -> `[N, ACTION_OUTPUTS]`.
+    pub fn forward(&self, h: &Tensor, delta: &[LayerDelta; 2]) -> Result<Tensor> {
+        let y1 = (self.fc1.forward(h)? + (delta[0].apply(h)? * self.scale)?)?;
+        let y1 = crate::nn::activate(&y1, self.cfg.activation)?;
+        Ok((self.fc2.forward(&y1)? + (delta[1].apply(&y1)? * self.scale)?)?)
+    }
+}
+
+static NEXT_INSTANCE: AtomicU64 = AtomicU64::new(1);
+
+/// The whole Adv-TransAC policy: everything the service needs for `Act` and
+/// the trainer needs for the actor side of learning.
+#[derive(Debug, Clone)]
+pub struct Policy {
+    cfg: ModelConfig,
+    /// Fusion encoder (weights `fusion.*`).
+    pub fusion: FusionEncoder,
+    /// The actor's temporal transformer (weights `actor.*`).
+    pub actor: TemporalEncoder,
+    /// The action head (weights `head.*`).
+    pub head: ActionHead,
+    /// Adversary token set encoder (weights `opponent_tokens.*`).
+    pub adversary_tokens: SetEncoder,
+    /// The opponent encoder's transformer (weights `opponent.*`).
+    pub opponent: TemporalEncoder,
+    /// The hypernetwork (weights `hyper.*`).
+    pub hyper: HyperNet,
+    normalization: Normalization,
+    device: Device,
+    instance: u64,
+}
+
+impl Policy {
+    /// Builds the policy for inference (fused kernels).
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        Self::with_kernels(cfg, vb, Kernels::Fused)
+    }
+
+    /// Builds the policy with the given kernels; training needs [`Kernels::Composed`].
+    pub fn with_kernels(cfg: &ModelConfig, vb: VarBuilder, kernels: Kernels) -> Result<Self> {
+        cfg.validate()?;
+        let device = vb.device().clone();
+        Ok(Self {
+            fusion: FusionEncoder::new(cfg, vb.pp("fusion"), kernels)?,
+            actor: TemporalEncoder::new(
+                &cfg.actor,
+                cfg.temporal,
+                cfg.activation,
+                vb.pp("actor"),
+                kernels,
+            )?,
+            head: ActionHead::new(cfg, vb.pp("head"))?,
+            adversary_tokens: SetEncoder::new(
+                ADVERSARY_FEATURES,
+                cfg.opponent.d_model,
+                cfg,
+                vb.pp("opponent_tokens"),
+            )?,
+            opponent: TemporalEncoder::new(
+                &cfg.opponent,
+                cfg.temporal,
+                cfg.activation,
+                vb.pp("opponent"),
+                kernels,
+            )?,
+            hyper: HyperNet::new(cfg, vb.pp("hyper"))?,
+            cfg: cfg.clone(),
+            normalization: Normalization::default(),
+            device,
+            instance: NEXT_INSTANCE.fetch_add(1, Ordering::Relaxed),
+        })
+    }
+
+    /// The same weights standardizing observations with `normalization`.
+    pub fn with_normalization(mut self, normalization: Normalization) -> Result<Self> {
+        normalization.validate()?;
+        self.normalization = normalization;
+        Ok(self)
+    }
+
+    /// The observation normalization statistics.
+    pub fn normalization(&self) -> &Normalization {
+        &self.normalization
+    }
+
+    /// The architecture.
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// The device the weights live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// A process-unique id of this set of weights: caches built by one
+    /// instance are never used by another.
+    pub fn instance(&self) -> u64 {
+        self.instance
+    }
+
+    /// The temporal mode of both transformers.
+    pub fn temporal(&self) -> TemporalMode {
+        self.cfg.temporal
+    }
+
+    /// Raw ticks a swarm must keep to rebuild its caches exactly: the
+    /// receptive field of the actor's newest output, and of the opponent
+    /// encoder's mean over its window.
+    pub fn history_needed(&self) -> usize {
+        let actor = self.cfg.actor.receptive_field(self.cfg.temporal);
+        let o = &self.cfg.opponent;
+        let opponent = match self.cfg.temporal {
+            TemporalMode::FullWindow => o.window,
+            TemporalMode::Streaming => o.receptive_field(self.cfg.temporal) + o.window - 1,
+        };
+        actor.max(opponent)
+    }
+}

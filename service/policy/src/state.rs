@@ -1,0 +1,569 @@
+//! Per-swarm model state and the batched act step: the part of a policy
+//! service session that belongs to the model.
+//!
+//! A [`SwarmState`] keeps the raw (version-independent) features of the last
+//! [`Policy::history_needed`] ticks and a cache that belongs to exactly one
+//! [`Policy`] instance: for streaming, every layer's keys and values of the
+//! last `window - 1` tokens; for full window, the fused embeddings of the
+//! window. A tick whose cache is current computes only the newest token
+//! ("warm"); a tick whose cache is missing or from other weights rebuilds it
+//! from the raw history with the current weights in one banded forward
+//! ("cold"), so no forward ever mixes two versions and the result equals the
+//! warm path's.
+
+use std::collections::VecDeque;
+
+use candle_core::{Tensor, D};
+use domain::{Action, AttackerKinematics, SwarmTick};
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+use crate::config::TemporalMode;
+use crate::encoding::{encode_tick, FusionInput, SetBatch, TickFeatures};
+use crate::model::{Policy, ACTION_OUTPUTS};
+use crate::nn::{KeyValues, Pass};
+use crate::temporal::TemporalEncoder;
+use crate::{Error, Result};
+
+/// How actions are drawn from the policy's distribution.
+pub enum ActionMode<'a> {
+    /// `tanh(mean)`: the same observation history gives the same action.
+    Deterministic,
+    /// `tanh(mean + std * eps)`, `eps` from the given generator.
+    Sampled(&'a mut dyn rand::RngCore),
+}
+
+/// A fixed-capacity queue of `d`-wide vectors, oldest first.
+#[derive(Debug, Clone, Default)]
+struct Ring {
+    cap: usize,
+    items: VecDeque<Vec<f32>>,
+}
+
+impl Ring {
+    fn new(cap: usize) -> Self {
+        Self {
+            cap,
+            items: VecDeque::with_capacity(cap + 1),
+        }
+    }
+    fn push(&mut self, v: Vec<f32>) {
+        if self.cap == 0 {
+            return;
+        }
+        if self.items.len() == self.cap {
+            self.items.pop_front();
+        }
+        self.items.push_back(v);
+    }
+}
+
+/// One row's (escort's, or the swarm's adversary stream's) temporal cache.
+#[derive(Debug, Clone)]
+enum RowCache {
+    /// Inputs of the last `window` ticks (layer-0 embeddings).
+    Full { inputs: Ring },
+    /// Keys and values per layer of the last `window - 1` tokens, and the
+    /// last `window` outputs (for the opponent encoder's mean).
+    Streaming {
+        keys: Vec<Ring>,
+        values: Vec<Ring>,
+        outputs: Ring,
+    },
+}
+
+#[derive(Debug, Clone)]
+struct Cache {
+    instance: u64,
+    /// Raw ticks folded into this cache.
+    consumed: u64,
+    escorts: Vec<RowCache>,
+    adversary: RowCache,
+}
+
+/// The model-side state of one swarm episode.
+#[derive(Debug, Clone)]
+pub struct SwarmState {
+    raw: VecDeque<TickFeatures>,
+    capacity: usize,
+    pushed: u64,
+    previous_attackers: Vec<AttackerKinematics>,
+    escorts: usize,
+    actor_window: usize,
+    cache: Option<Cache>,
+}
+
+impl SwarmState {
+    /// Empty state for a swarm of `escorts` escorts served by `policy`'s
+    /// architecture (a later version with another architecture is refused
+    /// by the service's reload validation, not here).
+    pub fn new(policy: &Policy, escorts: usize) -> Self {
+        let capacity = policy.history_needed();
+        Self {
+            raw: VecDeque::with_capacity(capacity + 1),
+            capacity,
+            pushed: 0,
+            previous_attackers: Vec::new(),
+            escorts,
+            actor_window: policy.config().actor.window,
+            cache: None,
+        }
+    }
+
+    /// Appends one tick's observation (already validated by the caller: same
+    /// escort count as at creation).
+    pub fn observe(&mut self, tick: &SwarmTick) -> Result<()> {
+        if tick.escorts.len() != self.escorts {
+            return Err(Error::Shape(format!(
+                "tick has {} escorts, the swarm state was made for {}",
+                tick.escorts.len(),
+                self.escorts
+            )));
+        }
+        let features = encode_tick(tick, &self.previous_attackers);
+        self.previous_attackers.clone_from(&tick.attackers);
+        if self.raw.len() == self.capacity {
+            self.raw.pop_front();
+        }
+        self.raw.push_back(features);
+        self.pushed += 1;
+        Ok(())
+    }
+
+    /// Ticks of context the actor's window holds now (1 ..= window).
+    pub fn window_fill(&self) -> usize {
+        (self.pushed as usize).min(self.actor_window)
+    }
+
+    /// Ticks observed in this episode.
+    pub fn ticks(&self) -> u64 {
+        self.pushed
+    }
+
+    /// Approximate heap bytes held (raw history and cache), for session accounting.
+    pub fn approx_bytes(&self) -> usize {
+        let raw: usize = self
+            .raw
+            .iter()
+            .map(|t| {
+                t.adversary.len() * 28
+                    + t.escorts
+                        .iter()
+                        .map(|e| {
+                            44 + e.radar.len() * 28 + e.optical.len() * 40 + e.friendly.len() * 20
+                        })
+                        .sum::<usize>()
+            })
+            .sum();
+        let ring = |r: &Ring| r.items.iter().map(|v| v.len() * 4).sum::<usize>();
+        let row = |c: &RowCache| match c {
+            RowCache::Full { inputs } => ring(inputs),
+            RowCache::Streaming {
+                keys,
+                values,
+                outputs,
+            } => keys.iter().chain(values).map(ring).sum::<usize>() + ring(outputs),
+        };
+        let cache = self.cache.as_ref().map_or(0, |c| {
+            c.escorts.iter().map(row).sum::<usize>() + row(&c.adversary)
+        });
+        raw + cache
+    }
+
+    fn is_warm(&self, policy: &Policy) -> bool {
+        self.cache
+            .as_ref()
+            .is_some_and(|c| c.instance == policy.instance() && c.consumed + 1 == self.pushed)
+    }
+}
+
+/// Left-pads each row's ring into `[rows, n, d]` plus validity `[rows, n]`.
+fn pad_rings(rings: &[&Ring], d: usize, device: &candle_core::Device) -> Result<(Tensor, Tensor)> {
+    let n = rings.iter().map(|r| r.items.len()).max().unwrap_or(0);
+    let mut data = vec![0f32; rings.len() * n * d];
+    let mut valid = vec![0f32; rings.len() * n];
+    for (i, ring) in rings.iter().enumerate() {
+        let pad = n - ring.items.len();
+        for (j, item) in ring.items.iter().enumerate() {
+            let at = (i * n + pad + j) * d;
+            data[at..at + d].copy_from_slice(item);
+            valid[i * n + pad + j] = 1.0;
+        }
+    }
+    Ok((
+        Tensor::from_vec(data, (rings.len(), n, d), device)?,
+        Tensor::from_vec(valid, (rings.len(), n), device)?,
+    ))
+}
+
+/// `[B, H, T, dh]` -> per row, per time step, a `d`-wide vector.
+fn kv_rows(t: &Tensor) -> Result<Vec<Vec<Vec<f32>>>> {
+    let (b, h, steps, dh) = t.dims4()?;
+    let flat = t
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((b, steps, h * dh))?;
+    Ok(flat.to_vec3::<f32>()?)
+}
+
+/// `[rows, n, d]` keys or values into `[rows, H, n, dh]`.
+fn to_heads(t: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, n, d) = t.dims3()?;
+    Ok(t.reshape((b, n, heads, d / heads))?
+        .transpose(1, 2)?
+        .contiguous()?)
+}
+
+/// The warm step of one temporal encoder for `rows` cache rows and their
+/// newest inputs `x: [rows, d]`. Returns the pooled output per row: the
+/// newest token (`mean == false`) or the mean over the window.
+fn warm_step(
+    enc: &TemporalEncoder,
+    caches: &mut [&mut RowCache],
+    x: &Tensor,
+    mean: bool,
+) -> Result<Tensor> {
+    let d = enc.config().d_model;
+    let device = x.device();
+    match enc.mode() {
+        TemporalMode::FullWindow => {
+            let rows = x.to_vec2::<f32>()?;
+            let mut staged: Vec<Ring> = Vec::with_capacity(caches.len());
+            for (c, row) in caches.iter().zip(rows) {
+                let RowCache::Full { inputs } = &**c else {
+                    return Err(Error::Shape("cache mode differs from the model's".into()));
+                };
+                let mut next = inputs.clone();
+                next.push(row);
+                staged.push(next);
+            }
+            let refs: Vec<&Ring> = staged.iter().collect();
+            let (window, valid) = pad_rings(&refs, d, device)?;
+            let out = enc.forward_window(&window, &valid, Pass::Inference)?;
+            let pooled = pool(&out, &valid, mean)?;
+            for (c, next) in caches.iter_mut().zip(staged) {
+                **c = RowCache::Full { inputs: next };
+            }
+            Ok(pooled)
+        }
+        TemporalMode::Streaming => {
+            let layers = enc.config().layers;
+            let heads = enc.config().heads;
+            let mut past = Vec::with_capacity(layers);
+            let mut past_valid = None;
+            for l in 0..layers {
+                let mut ks = Vec::with_capacity(caches.len());
+                let mut vs = Vec::with_capacity(caches.len());
+                for c in caches.iter() {
+                    let RowCache::Streaming { keys, values, .. } = &**c else {
+                        return Err(Error::Shape("cache mode differs from the model's".into()));
+                    };
+                    ks.push(&keys[l]);
+                    vs.push(&values[l]);
+                }
+                let (k, valid) = pad_rings(&ks, d, device)?;
+                let (v, _) = pad_rings(&vs, d, device)?;
+                if valid.dim(1)? > 0 {
+                    past.push(KeyValues {
+                        k: to_heads(&k, heads)?,
+                        v: to_heads(&v, heads)?,
+                    });
+                    past_valid = Some(valid);
+                }
+            }
+            let (out, news) = enc.step(&x.unsqueeze(1)?, &past, past_valid.as_ref())?;
+            let out = out.squeeze(1)?; // [rows, d]
+            let out_rows = out.to_vec2::<f32>()?;
+            let news: Vec<(Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>)> = news
+                .iter()
+                .map(|kv| Ok((kv_rows(&kv.k)?, kv_rows(&kv.v)?)))
+                .collect::<Result<_>>()?;
+            for (r, c) in caches.iter_mut().enumerate() {
+                let RowCache::Streaming {
+                    keys,
+                    values,
+                    outputs,
+                } = &mut **c
+                else {
+                    unreachable!("checked above");
+                };
+                for (l, (k, v)) in news.iter().enumerate() {
+                    keys[l].push(k[r][0].clone());
+                    values[l].push(v[r][0].clone());
+                }
+                outputs.push(out_rows[r].clone());
+            }
+            if mean {
+                let refs: Vec<&Ring> = caches
+                    .iter()
+                    .map(|c| match &**c {
+                        RowCache::Streaming { outputs, .. } => outputs,
+                        RowCache::Full { inputs } => inputs,
+                    })
+                    .collect();
+                let (outs, valid) = pad_rings(&refs, d, device)?;
+                pool(&outs, &valid, true)
+            } else {
+                Ok(out)
+            }
+        }
+    }
+}
+
+/// `[rows, T, d]` outputs with validity `[rows, T]` -> `[rows, d]`: the last
+/// position, or the mean over valid positions.
+fn pool(out: &Tensor, valid: &Tensor, mean: bool) -> Result<Tensor> {
+    let (_, t, _) = out.dims3()?;
+    if mean {
+        let m = valid.unsqueeze(D::Minus1)?;
+        let sum = out.broadcast_mul(&m)?.sum(1)?;
+        Ok(sum.broadcast_div(&valid.sum_keepdim(1)?.clamp(1.0, f64::MAX)?)?)
+    } else {
+        Ok(out.narrow(1, t - 1, 1)?.squeeze(1)?)
+    }
+}
+
+/// The cold path of one temporal encoder: `x: [rows, T, d]` is the whole raw
+/// history's inputs. Returns the pooled output `[rows, d]` and fresh caches.
+fn cold_rebuild(enc: &TemporalEncoder, x: &Tensor, mean: bool) -> Result<(Tensor, Vec<RowCache>)> {
+    let (rows, t, d) = x.dims3()?;
+    let w = enc.config().window;
+    let device = x.device();
+    match enc.mode() {
+        TemporalMode::FullWindow => {
+            let n = t.min(w);
+            let window = x.narrow(1, t - n, n)?.contiguous()?;
+            let valid = Tensor::ones((rows, n), candle_core::DType::F32, device)?;
+            let out = enc.forward_window(&window, &valid, Pass::Inference)?;
+            let pooled = pool(&out, &valid, mean)?;
+            let caches = window
+                .to_vec3::<f32>()?
+                .into_iter()
+                .map(|row| {
+                    let mut inputs = Ring::new(w);
+                    row.into_iter().for_each(|v| inputs.push(v));
+                    RowCache::Full { inputs }
+                })
+                .collect();
+            Ok((pooled, caches))
+        }
+        TemporalMode::Streaming => {
+            let valid = Tensor::ones((rows, t), candle_core::DType::F32, device)?;
+            let (out, kvs) = enc.forward_banded(x, &valid, Pass::Inference)?;
+            let n = t.min(w);
+            let last = out.narrow(1, t - n, n)?.contiguous()?; // [rows, n, d]
+            let pooled = pool(&last, &valid.narrow(1, t - n, n)?, mean)?;
+            let keep = t.min(w - 1);
+            let layer_rows: Vec<(Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>)> = kvs
+                .iter()
+                .map(|kv| {
+                    Ok((
+                        kv_rows(&kv.k.narrow(2, t - keep, keep)?)?,
+                        kv_rows(&kv.v.narrow(2, t - keep, keep)?)?,
+                    ))
+                })
+                .collect::<Result<_>>()?;
+            let outs = last.to_vec3::<f32>()?;
+            let caches = (0..rows)
+                .map(|r| {
+                    let mut keys: Vec<Ring> = Vec::new();
+                    let mut values: Vec<Ring> = Vec::new();
+                    for (k, v) in &layer_rows {
+                        let mut kr = Ring::new(w - 1);
+                        let mut vr = Ring::new(w - 1);
+                        k[r].iter().for_each(|e| kr.push(e.clone()));
+                        v[r].iter().for_each(|e| vr.push(e.clone()));
+                        keys.push(kr);
+                        values.push(vr);
+                    }
+                    let mut outputs = Ring::new(w);
+                    outs[r].iter().for_each(|e| outputs.push(e.clone()));
+                    debug_assert!(outs[r].iter().all(|e| e.len() == d));
+                    RowCache::Streaming {
+                        keys,
+                        values,
+                        outputs,
+                    }
+                })
+                .collect();
+            Ok((pooled, caches))
+        }
+    }
+}
+
+/// Fused embeddings of the given escort-tick rows, `[rows, d]`.
+fn fuse(policy: &Policy, rows: &[&crate::encoding::EscortFeatures]) -> Result<Tensor> {
+    let input = FusionInput::new(rows, policy.normalization(), policy.device())?;
+    Ok(policy.fusion.forward(&input)?.0)
+}
+
+/// Adversary token embeddings, one per tick, `[ticks, d_opp]`.
+fn adversary_tokens(policy: &Policy, ticks: &[&TickFeatures]) -> Result<Tensor> {
+    let sets: Vec<&[[f32; crate::encoding::ADVERSARY_FEATURES]]> =
+        ticks.iter().map(|t| &t.adversary[..]).collect();
+    let batch = SetBatch::new(&sets, &policy.normalization().adversary, policy.device())?;
+    policy.adversary_tokens.forward(&batch)
+}
+
+impl Policy {
+    /// Acts for a batch of swarms whose newest tick has just been observed:
+    /// one forward for all warm swarms, one per cold swarm. Returns one action
+    /// list per swarm, escorts in observation order. On error every swarm's
+    /// cache is dropped (the next tick rebuilds it) and nothing is half-updated.
+    pub fn act_batch(
+        &self,
+        swarms: &mut [&mut SwarmState],
+        mode: ActionMode<'_>,
+    ) -> Result<Vec<Vec<Action>>> {
+        let result = self.act_batch_inner(swarms, mode);
+        if result.is_err() {
+            for s in swarms.iter_mut() {
+                s.cache = None;
+            }
+        }
+        result
+    }
+
+    fn act_batch_inner(
+        &self,
+        swarms: &mut [&mut SwarmState],
+        mode: ActionMode<'_>,
+    ) -> Result<Vec<Vec<Action>>> {
+        if let Some(s) = swarms.iter().find(|s| s.raw.is_empty()) {
+            return Err(Error::Shape(format!(
+                "a swarm of {} escorts has no observation to act on",
+                s.escorts
+            )));
+        }
+        let warm: Vec<usize> = (0..swarms.len())
+            .filter(|&i| swarms[i].is_warm(self))
+            .collect();
+        // Per swarm: hidden states [escorts, d] and z_adv [1, d_opp].
+        let mut hidden: Vec<Option<(Tensor, Tensor)>> = vec![None; swarms.len()];
+
+        if !warm.is_empty() {
+            let rows: Vec<&crate::encoding::EscortFeatures> = warm
+                .iter()
+                .flat_map(|&i| {
+                    swarms[i]
+                        .raw
+                        .back()
+                        .map(|t| t.escorts.iter())
+                        .into_iter()
+                        .flatten()
+                })
+                .collect();
+            let z = fuse(self, &rows)?; // [R, d]
+            let ticks: Vec<&TickFeatures> =
+                warm.iter().filter_map(|&i| swarms[i].raw.back()).collect();
+            let tokens = adversary_tokens(self, &ticks)?; // [S, d_opp]
+
+            let mut caches: Vec<(Vec<RowCache>, RowCache)> = warm
+                .iter()
+                .map(|&i| {
+                    let c = swarms[i].cache.as_ref().expect("warm swarms have a cache");
+                    (c.escorts.clone(), c.adversary.clone())
+                })
+                .collect();
+            let h = {
+                let mut refs: Vec<&mut RowCache> =
+                    caches.iter_mut().flat_map(|(e, _)| e.iter_mut()).collect();
+                warm_step(&self.actor, &mut refs, &z, false)?
+            };
+            let z_adv = {
+                let mut refs: Vec<&mut RowCache> = caches.iter_mut().map(|(_, a)| a).collect();
+                warm_step(&self.opponent, &mut refs, &tokens, true)?
+            };
+            let mut at = 0;
+            for (k, &i) in warm.iter().enumerate() {
+                let e = swarms[i].escorts;
+                hidden[i] = Some((h.narrow(0, at, e)?, z_adv.narrow(0, k, 1)?));
+                at += e;
+            }
+            for (&i, (escorts, adversary)) in warm.iter().zip(caches) {
+                let cache = swarms[i].cache.as_mut().expect("warm swarms have a cache");
+                cache.escorts = escorts;
+                cache.adversary = adversary;
+                cache.consumed += 1;
+            }
+        }
+
+        for i in 0..swarms.len() {
+            if hidden[i].is_some() {
+                continue;
+            }
+            let s = &mut *swarms[i];
+            let t = s.raw.len();
+            // Escort-major rows: escort e, ticks 0..t.
+            let rows: Vec<&crate::encoding::EscortFeatures> = (0..s.escorts)
+                .flat_map(|e| s.raw.iter().map(move |tick| &tick.escorts[e]))
+                .collect();
+            let z = fuse(self, &rows)?.reshape((s.escorts, t, ()))?;
+            let ticks: Vec<&TickFeatures> = s.raw.iter().collect();
+            let tokens = adversary_tokens(self, &ticks)?.unsqueeze(0)?; // [1, t, d_opp]
+            let (h, escorts) = cold_rebuild(&self.actor, &z, false)?;
+            let (z_adv, mut adversary) = cold_rebuild(&self.opponent, &tokens, true)?;
+            hidden[i] = Some((h, z_adv));
+            s.cache = Some(Cache {
+                instance: self.instance(),
+                consumed: s.pushed,
+                escorts,
+                adversary: adversary.pop().expect("one adversary row"),
+            });
+        }
+
+        let mut hs = Vec::with_capacity(swarms.len());
+        let mut zs = Vec::with_capacity(swarms.len());
+        let mut owner = Vec::new();
+        for (i, hz) in hidden.into_iter().enumerate() {
+            let (h, z) = hz.expect("every swarm computed");
+            owner.extend(std::iter::repeat_n(i as u32, swarms[i].escorts));
+            hs.push(h);
+            zs.push(z);
+        }
+        let h = Tensor::cat(&hs, 0)?; // [R, d]
+        let z_adv = Tensor::cat(&zs, 0)?; // [S, d_opp]
+        let owner = Tensor::from_vec(owner, h.dim(0)?, self.device())?;
+        let deltas = self.hyper.forward(&z_adv)?;
+        let deltas = [deltas[0].select(&owner)?, deltas[1].select(&owner)?];
+        let out = self.head.forward(&h, &deltas)?.to_vec2::<f32>()?; // [R, 4]
+        let actions = sample_actions(&out, mode);
+        let mut at = 0;
+        Ok(swarms
+            .iter()
+            .map(|s| {
+                let a = actions[at..at + s.escorts].to_vec();
+                at += s.escorts;
+                a
+            })
+            .collect())
+    }
+}
+
+/// Turns head outputs `[mean_thrust, mean_rudder, log_std_thrust,
+/// log_std_rudder]` into actions in `[-1, 1]`.
+pub fn sample_actions(out: &[Vec<f32>], mode: ActionMode<'_>) -> Vec<Action> {
+    debug_assert!(out.iter().all(|r| r.len() == ACTION_OUTPUTS));
+    match mode {
+        ActionMode::Deterministic => out
+            .iter()
+            .map(|r| Action {
+                thrust: r[0].tanh(),
+                rudder: r[1].tanh(),
+            })
+            .collect(),
+        ActionMode::Sampled(rng) => out
+            .iter()
+            .map(|r| {
+                let mut draw = |mean: f32, log_std: f32| {
+                    let eps: f32 = rng.sample(StandardNormal);
+                    (mean + log_std.clamp(-5.0, 1.0).exp() * eps).tanh()
+                };
+                Action {
+                    thrust: draw(r[0], r[2]),
+                    rudder: draw(r[1], r[3]),
+                }
+            })
+            .collect(),
+    }
+}
