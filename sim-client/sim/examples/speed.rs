@@ -70,7 +70,10 @@ fn main() {
     println!("# sim speed, 4v3, random escort actions, observations built every step, 1 thread");
     println!("| case | env-steps/s | agent-steps/s (x{n} escorts) |");
     println!("|---|---|---|");
-    println!("| single env ({steps} steps, {episodes} episodes) | {single:.0} | {:.0} |", single * n as f64);
+    println!(
+        "| single env ({steps} steps, {episodes} episodes) | {single:.0} | {:.0} |",
+        single * n as f64
+    );
     println!(
         "| VecEnv x{num_envs} ({vsteps} steps, {finished} episodes) | {vec_rate:.0} | {:.0} |",
         vec_rate * n as f64

@@ -29,7 +29,7 @@ fn main() {
     let mut actions = Vec::new();
     loop {
         let w = env.world();
-        if w.tick % every == 0 || env.outcome().is_some() {
+        if w.tick.is_multiple_of(every) || env.outcome().is_some() {
             let h = w.hvu.boat.position;
             let att: Vec<String> = w
                 .attackers
@@ -52,7 +52,12 @@ fn main() {
                         .filter(|a| a.alive)
                         .map(|a| a.boat.position.distance(e.position))
                         .fold(f32::INFINITY, f32::min);
-                    format!("{:4.0}/{:4.0}/{:4.1}", e.position.distance(h), near, e.speed)
+                    format!(
+                        "{:4.0}/{:4.0}/{:4.1}",
+                        e.position.distance(h),
+                        near,
+                        e.speed
+                    )
                 })
                 .collect();
             println!(

@@ -335,7 +335,7 @@ impl ScenarioConfig {
             },
             engagement: EngagementConfig {
                 weapon_range_m: 600.0,
-                damage_per_s: 2.5,
+                damage_per_s: 3.0,
                 damage_threshold: 100.0,
                 intercept_radius_m: 100.0,
                 single_neutralize_s: 45.0,
@@ -414,7 +414,7 @@ impl ScenarioConfig {
         pos("hvu.speed_mps", self.hvu.speed_mps)?;
         pos("hvu.radius_m", self.hvu.radius_m)?;
         pos("hvu.accel_mps2", self.hvu.accel_mps2)?;
-        if !(self.hvu.time_limit_factor >= 1.0) {
+        if self.hvu.time_limit_factor.is_nan() || self.hvu.time_limit_factor < 1.0 {
             return Err(ConfigError::Invalid {
                 field: "hvu.time_limit_factor",
                 reason: "must be >= 1",

@@ -208,7 +208,8 @@ impl EscortController for ScriptedEscort {
                 self.threats.push((a.track_id, p, v(a.velocity), d));
             }
         }
-        self.threats.sort_by(|x, y| x.3.total_cmp(&y.3).then(x.0.cmp(&y.0)));
+        self.threats
+            .sort_by(|x, y| x.3.total_cmp(&y.3).then(x.0.cmp(&y.0)));
 
         // Assignment: a primary per threat, then second escorts while any are free.
         let mut role: Vec<Option<(usize, bool)>> = vec![None; n];
@@ -219,7 +220,11 @@ impl EscortController for ScriptedEscort {
                     .filter(|&e| role[e].is_none())
                     .map(|e| {
                         let d = v(obs.escorts[e].nav.position).distance(p);
-                        let bias = if self.prev[e] == id { self.cfg.stickiness_m } else { 0.0 };
+                        let bias = if self.prev[e] == id {
+                            self.cfg.stickiness_m
+                        } else {
+                            0.0
+                        };
                         (e, d - bias)
                     })
                     .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
@@ -241,8 +246,8 @@ impl EscortController for ScriptedEscort {
         let k = free.len();
 
         out.clear();
-        for e in 0..n {
-            let me = &obs.escorts[e].nav;
+        for (e, eo) in obs.escorts.iter().enumerate() {
+            let me = &eo.nav;
             let pos = v(me.position);
             let (mut dir, speed) = match role[e] {
                 Some((ti, second)) => {
@@ -283,7 +288,8 @@ impl EscortController for ScriptedEscort {
                     } else {
                         axis
                     };
-                    let station = hvu + V2::from_angle(ang) * self.cfg.formation_radius_m + hvu_vel * 8.0;
+                    let station =
+                        hvu + V2::from_angle(ang) * self.cfg.formation_radius_m + hvu_vel * 8.0;
                     let d = station - pos;
                     let speed = (obs.hvu.speed + d.length() * 0.05).clamp(0.0, vmax);
                     (d, speed)
@@ -291,7 +297,7 @@ impl EscortController for ScriptedEscort {
             };
             // Separation from friendlies and the HVU.
             let mut push = V2::ZERO;
-            for f in &obs.escorts[e].friendlies {
+            for f in &eo.friendlies {
                 let away = pos - v(f.position);
                 let d = away.length();
                 if d < self.cfg.separation_m && d > 1e-3 {
@@ -305,7 +311,14 @@ impl EscortController for ScriptedEscort {
                 push += away / dh * (1.0 - dh / hvu_sep) * 3.0;
             }
             dir = dir.normalize_or(V2::from_angle(me.heading)) + push;
-            out.push(steer(me.heading, me.speed, angle(dir), speed, &self.boat, self.dt));
+            out.push(steer(
+                me.heading,
+                me.speed,
+                angle(dir),
+                speed,
+                &self.boat,
+                self.dt,
+            ));
         }
     }
 }

@@ -18,7 +18,9 @@ use serde::{Deserialize, Serialize};
 use crate::config::{BoatConfig, ConfigError, ScenarioConfig};
 use crate::geometry::Map;
 use crate::metrics::EpisodeSummary;
-use crate::opponents::{build_opponent, AttackerObservation, AttackerPolicy, AttackerSelf, BoatTruth, Tactic};
+use crate::opponents::{
+    build_opponent, AttackerObservation, AttackerPolicy, AttackerSelf, BoatTruth, Tactic,
+};
 use crate::sensors::Sensors;
 
 /// One boat's true kinematic state.
@@ -339,7 +341,8 @@ impl Env {
             let mut pos = p0;
             for _ in 0..50 {
                 let b = main + rng.random_range(-sector..=sector);
-                let d = rng.random_range(cfg.spawn.attacker_min_range_m..=cfg.spawn.attacker_max_range_m);
+                let d = rng
+                    .random_range(cfg.spawn.attacker_min_range_m..=cfg.spawn.attacker_max_range_m);
                 pos = p0 + V2::from_angle(b) * d;
                 pos = pos.clamp(V2::splat(margin), V2::splat(sea - margin));
                 if map.clearance(pos, cfg.attacker.radius_m) > 30.0 {
@@ -373,8 +376,7 @@ impl Env {
         self.obs.swarm_id.clone_from(&cfg.swarm_id);
         self.obs.episode_id = format!("{}-{seed:016x}", cfg.name);
         self.fill_attacker_obs();
-        self.sensors
-            .observe(&self.cfg, &self.world, &mut self.obs);
+        self.sensors.observe(&self.cfg, &self.world, &mut self.obs);
         &self.obs
     }
 
@@ -518,7 +520,11 @@ impl Env {
             for (q, rq) in others {
                 let d = at.boat.position.distance(q);
                 if d < ar + rq {
-                    let nrm = if d > 1e-6 { (at.boat.position - q) / d } else { V2::Y };
+                    let nrm = if d > 1e-6 {
+                        (at.boat.position - q) / d
+                    } else {
+                        V2::Y
+                    };
                     at.boat.position = q + nrm * (ar + rq + 0.01);
                     at.boat.speed *= 0.5;
                 }
@@ -607,7 +613,8 @@ impl Env {
             safe,
             energy: -energy / n as f32,
         };
-        let reward = r.alpha * components.task + r.beta * components.safe + r.gamma * components.energy;
+        let reward =
+            r.alpha * components.task + r.beta * components.safe + r.gamma * components.energy;
 
         let t = &mut self.tally;
         t.friendly_collisions += events.friendly_collisions;
@@ -660,9 +667,7 @@ fn settle(map: &Map, b: &mut BoatState, radius: f32, sea: f32) -> bool {
         // Hitting a shore costs most of the way on.
         b.speed *= 0.5;
     }
-    b.position = b
-        .position
-        .clamp(V2::splat(radius), V2::splat(sea - radius));
+    b.position = b.position.clamp(V2::splat(radius), V2::splat(sea - radius));
     hit
 }
 

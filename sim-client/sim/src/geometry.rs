@@ -106,13 +106,13 @@ impl ProceduralLayout {
         if !(self.rock_radius_m.0 > 0.0 && self.rock_radius_m.1 >= self.rock_radius_m.0) {
             return bad("layout.rock_radius_m", "must be 0 < min <= max");
         }
-        if !(self.path_length_m > 0.0) || self.path_legs == 0 {
+        if self.path_length_m.is_nan() || self.path_length_m <= 0.0 || self.path_legs == 0 {
             return bad("layout.path_length_m", "path must have length and legs");
         }
         if !(self.scatter_radius_m > 0.0 && self.path_clearance_m >= 0.0) {
             return bad("layout.scatter_radius_m", "must be > 0");
         }
-        if !(self.obstacle_gap_m >= 0.0) {
+        if self.obstacle_gap_m.is_nan() || self.obstacle_gap_m < 0.0 {
             return bad("layout.obstacle_gap_m", "must be >= 0");
         }
         Ok(())
@@ -341,9 +341,9 @@ impl Map {
 
     /// Whether an obstacle blocks the line of sight from `a` to `b`.
     pub fn line_blocked(&self, a: V2, b: V2) -> bool {
-        self.obstacles.iter().any(|o| {
-            point_segment_distance(o.center, a, b) <= o.bound_radius && o.blocks(a, b)
-        })
+        self.obstacles
+            .iter()
+            .any(|o| point_segment_distance(o.center, a, b) <= o.bound_radius && o.blocks(a, b))
     }
 
     /// Pushes a disc of `radius` at `p` out of every obstacle it overlaps; returns
@@ -398,7 +398,11 @@ fn named(layout: NamedLayout, sea: f32) -> Map {
     match layout {
         NamedLayout::OpenSea => Map::new(sea, Vec::new(), vec![v(c - 750.0, c), v(c + 750.0, c)]),
         NamedLayout::Archipelago => {
-            let path = vec![v(c - 800.0, c - 300.0), v(c, c + 100.0), v(c + 600.0, c + 100.0)];
+            let path = vec![
+                v(c - 800.0, c - 300.0),
+                v(c, c + 100.0),
+                v(c + 600.0, c + 100.0),
+            ];
             let islands = [
                 (v(c - 700.0, c + 700.0), 300.0, 7, 0.3, 0.8),
                 (v(c + 200.0, c - 700.0), 400.0, 8, 0.1, 0.7),
@@ -481,7 +485,11 @@ fn procedural(p: &ProceduralLayout, sea: f32, rng: &mut impl Rng) -> Map {
             } else {
                 p.rock_radius_m
             };
-            let r = if hi > lo { rng.random_range(lo..hi) } else { lo };
+            let r = if hi > lo {
+                rng.random_range(lo..hi)
+            } else {
+                lo
+            };
             if ctr.x - r < margin
                 || ctr.y - r < margin
                 || ctr.x + r > sea - margin
@@ -548,8 +556,18 @@ mod tests {
     fn push_out_leaves_a_disc_clear_of_polygon_and_ball() {
         let island = Obstacle::island(&blob(v(0.0, 0.0), 100.0, 6, 0.2, 0.7)).unwrap();
         let rock = Obstacle::rock(v(500.0, 0.0), 30.0);
-        let map = Map::new(10_000.0, vec![island, rock], vec![v(0.0, 900.0), v(10.0, 900.0)]);
-        for (x, y) in [(0.0, 0.0), (50.0, 10.0), (-95.0, 0.0), (500.0, 0.0), (520.0, 5.0)] {
+        let map = Map::new(
+            10_000.0,
+            vec![island, rock],
+            vec![v(0.0, 900.0), v(10.0, 900.0)],
+        );
+        for (x, y) in [
+            (0.0, 0.0),
+            (50.0, 10.0),
+            (-95.0, 0.0),
+            (500.0, 0.0),
+            (520.0, 5.0),
+        ] {
             let mut p = v(x, y);
             assert!(map.push_out(&mut p, 6.0).is_some());
             assert!(map.clearance(p, 6.0) >= 0.0, "{p:?} still inside");
@@ -576,11 +594,18 @@ mod tests {
 
     #[test]
     fn named_layouts_keep_the_path_clear() {
-        for n in [NamedLayout::OpenSea, NamedLayout::Archipelago, NamedLayout::Strait] {
+        for n in [
+            NamedLayout::OpenSea,
+            NamedLayout::Archipelago,
+            NamedLayout::Strait,
+        ] {
             let map = named(n, 10_000.0);
             for k in 0..=100 {
                 let (p, _) = map.path_point(map.path_length() * k as f32 / 100.0);
-                assert!(map.clearance(p, 0.0) > 300.0, "{n:?} path too close at {p:?}");
+                assert!(
+                    map.clearance(p, 0.0) > 300.0,
+                    "{n:?} path too close at {p:?}"
+                );
             }
         }
     }

@@ -20,20 +20,15 @@ use crate::config::BoatConfig;
 use crate::geometry::Map;
 
 /// Who drives the attackers in a scenario.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub enum OpponentConfig {
     /// One rule tactic for every episode.
     Rule(Tactic),
     /// A rule tactic drawn uniformly for each episode (from the episode seed).
+    #[default]
     RandomRule,
     /// Starts with a random tactic and switches when it stalls.
     Adaptive(AdaptiveConfig),
-}
-
-impl Default for OpponentConfig {
-    fn default() -> Self {
-        OpponentConfig::RandomRule
-    }
 }
 
 /// When the adaptive opponent gives up on its current tactic.
@@ -173,7 +168,14 @@ fn to_v(p: domain::Vec2) -> V2 {
 }
 
 /// Steers toward `heading` at `speed` within the boat's limits.
-pub(crate) fn steer(cur_heading: f32, cur_speed: f32, heading: f32, speed: f32, boat: &BoatConfig, dt: f32) -> Action {
+pub(crate) fn steer(
+    cur_heading: f32,
+    cur_speed: f32,
+    heading: f32,
+    speed: f32,
+    boat: &BoatConfig,
+    dt: f32,
+) -> Action {
     let err = domain::wrap_angle(heading - cur_heading);
     let max_turn = boat.max_turn_rate_dps.to_radians() * dt;
     let rudder = (err / (2.0 * max_turn)).clamp(-1.0, 1.0);
@@ -195,7 +197,14 @@ pub(crate) fn steer(cur_heading: f32, cur_speed: f32, heading: f32, speed: f32, 
 
 /// Deflects a desired heading around obstacles on the chart (tangent to the
 /// obstacle's inflated bounding circle).
-pub(crate) fn avoid(map: &Map, pos: V2, cur: f32, heading: f32, lookahead: f32, margin: f32) -> f32 {
+pub(crate) fn avoid(
+    map: &Map,
+    pos: V2,
+    cur: f32,
+    heading: f32,
+    lookahead: f32,
+    margin: f32,
+) -> f32 {
     let mut h = heading;
     for _ in 0..2 {
         let d = V2::from_angle(h);
@@ -218,7 +227,11 @@ pub(crate) fn avoid(map: &Map, pos: V2, cur: f32, heading: f32, lookahead: f32, 
         let Some((_, rel, r)) = best else { break };
         let dist = rel.length().max(1e-3);
         let to_c = rel.y.atan2(rel.x);
-        let off = if dist > r { (r / dist).asin() } else { PI / 2.0 } + 0.05;
+        let off = if dist > r {
+            (r / dist).asin()
+        } else {
+            PI / 2.0
+        } + 0.05;
         // Of the two tangents, take the one nearer the current heading (no dithering).
         let (left, right) = (to_c + off, to_c - off);
         h = if domain::wrap_angle(left - cur).abs() <= domain::wrap_angle(right - cur).abs() {
@@ -370,16 +383,13 @@ impl AttackerPolicy for RuleOpponent {
                     self.committed = true;
                 }
             }
-            Tactic::CirclePatrol if !self.committed => {
-                if t > self.wait_s {
-                    self.committed = true;
-                }
+            Tactic::CirclePatrol if !self.committed && t > self.wait_s => {
+                self.committed = true;
             }
             Tactic::DecoyFlank if !self.committed => {
                 let decoy = obs.attackers.iter().position(|a| a.alive);
-                let decoy_close = decoy.is_some_and(|i| {
-                    to_v(obs.attackers[i].position).distance(hvu) < 900.0
-                });
+                let decoy_close =
+                    decoy.is_some_and(|i| to_v(obs.attackers[i].position).distance(hvu) < 900.0);
                 let decoy_lost = !obs.attackers.first().is_some_and(|a| a.alive);
                 if (decoy_close && t > 45.0) || decoy_lost || t > self.wait_s {
                     self.committed = true;
@@ -457,7 +467,11 @@ impl AttackerPolicy for RuleOpponent {
                     if near < 800.0 {
                         heading += 0.4 * (0.6 * obs.sim_time as f32 + self.phase[i]).sin();
                     }
-                    let w = if p.distance(hvu) < obs.weapon_range_m { 0.8 } else { 1.6 };
+                    let w = if p.distance(hvu) < obs.weapon_range_m {
+                        0.8
+                    } else {
+                        1.6
+                    };
                     heading = dodge(obs, p, heading, 350.0, w);
                 }
             }
@@ -548,8 +562,11 @@ impl AttackerPolicy for AdaptiveOpponent {
             self.loss_time = Some(now);
         }
         let since_switch = (now - self.last_switch) as f32;
-        let since_damage =
-            (now - self.last_damage_time.max(self.last_switch).max(self.ref_time)) as f32;
+        let since_damage = (now
+            - self
+                .last_damage_time
+                .max(self.last_switch)
+                .max(self.ref_time)) as f32;
         let loss_stall = self.loss_time.is_some_and(|lt| {
             (now - lt) as f32 > self.cfg.loss_reaction_s && self.last_damage_time < lt
         });
@@ -559,7 +576,11 @@ impl AttackerPolicy for AdaptiveOpponent {
         {
             let cur = self.inner.tactic;
             let k = self.rng.random_range(0..Tactic::ALL.len() - 1);
-            let next = Tactic::ALL.into_iter().filter(|t| *t != cur).nth(k).unwrap_or(cur);
+            let next = Tactic::ALL
+                .into_iter()
+                .filter(|t| *t != cur)
+                .nth(k)
+                .unwrap_or(cur);
             self.inner.restart(next);
             self.last_switch = now;
             self.alive_at_switch = alive;
@@ -584,9 +605,9 @@ impl AttackerPolicy for AdaptiveOpponent {
 pub(crate) fn build_opponent(cfg: &OpponentConfig, rng: &mut impl Rng) -> Box<dyn AttackerPolicy> {
     match cfg {
         OpponentConfig::Rule(t) => Box::new(RuleOpponent::new(*t)),
-        OpponentConfig::RandomRule => {
-            Box::new(RuleOpponent::new(Tactic::ALL[rng.random_range(0..Tactic::ALL.len())]))
-        }
+        OpponentConfig::RandomRule => Box::new(RuleOpponent::new(
+            Tactic::ALL[rng.random_range(0..Tactic::ALL.len())],
+        )),
         OpponentConfig::Adaptive(a) => Box::new(AdaptiveOpponent::new(*a)),
     }
 }

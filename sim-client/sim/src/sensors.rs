@@ -109,13 +109,18 @@ impl Sensors {
                 speed: me.velocity.length(),
             };
             eo.friendlies.clear();
-            eo.friendlies.extend(world.escorts.iter().enumerate().filter(|(k, _)| *k != e).map(
-                |(k, f)| FriendlyState {
-                    escort_id: k as u32,
-                    position: dv(f.position),
-                    velocity: dv(f.velocity),
-                },
-            ));
+            eo.friendlies.extend(
+                world
+                    .escorts
+                    .iter()
+                    .enumerate()
+                    .filter(|(k, _)| *k != e)
+                    .map(|(k, f)| FriendlyState {
+                        escort_id: k as u32,
+                        position: dv(f.position),
+                        velocity: dv(f.velocity),
+                    }),
+            );
 
             // Radar.
             eo.radar_tracks.clear();

@@ -22,7 +22,11 @@ pub struct VecEnv {
 impl VecEnv {
     /// `num_envs` environments; episode `k` (counted across all of them in the
     /// order they start) uses the seed `mix(base_seed, k)`, so a run is reproducible.
-    pub fn new(cfg: &ScenarioConfig, num_envs: usize, base_seed: u64) -> Result<VecEnv, ConfigError> {
+    pub fn new(
+        cfg: &ScenarioConfig,
+        num_envs: usize,
+        base_seed: u64,
+    ) -> Result<VecEnv, ConfigError> {
         let mut envs = Vec::with_capacity(num_envs);
         for k in 0..num_envs as u64 {
             envs.push(Env::new(cfg.clone(), mix(base_seed, k))?);
@@ -72,7 +76,11 @@ impl VecEnv {
     /// results are those of the step that ended them.
     pub fn step(&mut self, actions: &[Action]) -> &[StepResult] {
         let n = self.num_escorts();
-        assert_eq!(actions.len(), self.envs.len() * n, "one action per escort per env");
+        assert_eq!(
+            actions.len(),
+            self.envs.len() * n,
+            "one action per escort per env"
+        );
         self.results.clear();
         for (i, env) in self.envs.iter_mut().enumerate() {
             let r = env.step(&actions[i * n..(i + 1) * n]);

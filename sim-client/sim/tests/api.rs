@@ -61,7 +61,10 @@ impl AttackerPolicy for Anchored {
     fn act(&mut self, obs: &AttackerObservation, _map: &Map, out: &mut [Action]) {
         assert_eq!(out.len(), obs.attackers.len());
         self.calls += 1;
-        out.fill(Action { thrust: -1.0, rudder: 0.0 });
+        out.fill(Action {
+            thrust: -1.0,
+            rudder: 0.0,
+        });
     }
 }
 
@@ -70,7 +73,12 @@ fn a_policy_driven_opponent_is_obeyed() {
     let cfg = Preset::V4v3.config();
     let mut env = Env::new(cfg.clone(), 5).unwrap();
     env.set_attacker_policy(Box::new(Anchored { calls: 0 }));
-    let start: Vec<_> = env.world().attackers.iter().map(|a| a.boat.position).collect();
+    let start: Vec<_> = env
+        .world()
+        .attackers
+        .iter()
+        .map(|a| a.boat.position)
+        .collect();
     let mut ctrl = Baseline::NoEscorts.build(&cfg, 5);
     let s = sim::run_episode(&mut env, ctrl.as_mut());
     // Anchored 2+ km out, nobody reaches weapon range: the HVU gets through.
@@ -78,7 +86,10 @@ fn a_policy_driven_opponent_is_obeyed() {
     assert_eq!(s.damage, 0.0);
     for (a, p0) in env.world().attackers.iter().zip(start) {
         // Only drift (current and noise) moves them.
-        assert!(a.boat.position.distance(p0) < 0.1 * 1_500.0, "attacker moved under its own power");
+        assert!(
+            a.boat.position.distance(p0) < 0.1 * 1_500.0,
+            "attacker moved under its own power"
+        );
     }
     assert!(env.current_tactic().is_none());
 }

@@ -18,7 +18,7 @@ fn rollout(seed: u64, steps: usize) -> (Vec<SwarmTick>, Vec<u32>, sim::EpisodeSu
             break;
         }
         // Alternate controllers in blocks so both code paths are covered.
-        if (k / 50) % 2 == 0 {
+        if (k / 50).is_multiple_of(2) {
             scripted.act_into(env.observation(), &mut actions);
         } else {
             random.fill(&mut actions, cfg.num_escorts);
@@ -36,7 +36,11 @@ fn same_seed_gives_the_same_episode_bit_for_bit() {
         let a = rollout(seed, 400);
         let b = rollout(seed, 400);
         assert_eq!(a.1, b.1, "rewards differ for seed {seed}");
-        assert_eq!(format!("{:?}", a.0), format!("{:?}", b.0), "observations differ for seed {seed}");
+        assert_eq!(
+            format!("{:?}", a.0),
+            format!("{:?}", b.0),
+            "observations differ for seed {seed}"
+        );
         assert_eq!(format!("{:?}", a.2), format!("{:?}", b.2));
     }
 }
@@ -53,18 +57,30 @@ fn reset_reproduces_a_fresh_env() {
     let cfg = common::scenario_for(12);
     let mut fresh = Env::new(cfg.clone(), 99).unwrap();
     let mut reused = Env::new(cfg.clone(), 5).unwrap();
-    let zero = vec![Action { thrust: 0.5, rudder: 0.1 }; cfg.num_escorts];
+    let zero = vec![
+        Action {
+            thrust: 0.5,
+            rudder: 0.1
+        };
+        cfg.num_escorts
+    ];
     for _ in 0..200 {
         reused.step(&zero);
     }
     reused.reset(99);
-    assert_eq!(format!("{:?}", fresh.observation()), format!("{:?}", reused.observation()));
+    assert_eq!(
+        format!("{:?}", fresh.observation()),
+        format!("{:?}", reused.observation())
+    );
     for _ in 0..300 {
         let a = fresh.step(&zero);
         let b = reused.step(&zero);
         assert_eq!(a.reward.to_bits(), b.reward.to_bits());
     }
-    assert_eq!(format!("{:?}", fresh.observation()), format!("{:?}", reused.observation()));
+    assert_eq!(
+        format!("{:?}", fresh.observation()),
+        format!("{:?}", reused.observation())
+    );
 }
 
 #[test]

@@ -11,12 +11,25 @@ fn assert_clear(env: &Env, seed: u64) {
     let size = cfg.sea_size_m;
     for (i, e) in w.escorts.iter().enumerate() {
         let c = w.map.clearance(e.position, cfg.escort.radius_m);
-        assert!(c >= -1e-3, "seed {seed} tick {}: escort {i} inside an obstacle by {c} m", w.tick);
-        assert!(e.position.x >= 0.0 && e.position.y >= 0.0 && e.position.x <= size && e.position.y <= size);
+        assert!(
+            c >= -1e-3,
+            "seed {seed} tick {}: escort {i} inside an obstacle by {c} m",
+            w.tick
+        );
+        assert!(
+            e.position.x >= 0.0
+                && e.position.y >= 0.0
+                && e.position.x <= size
+                && e.position.y <= size
+        );
     }
     for (j, a) in w.attackers.iter().enumerate() {
         let c = w.map.clearance(a.boat.position, cfg.attacker.radius_m);
-        assert!(c >= -1e-3, "seed {seed} tick {}: attacker {j} inside an obstacle by {c} m", w.tick);
+        assert!(
+            c >= -1e-3,
+            "seed {seed} tick {}: attacker {j} inside an obstacle by {c} m",
+            w.tick
+        );
     }
 }
 
@@ -30,7 +43,7 @@ fn no_boat_inside_an_obstacle_after_any_step() {
         let mut actions = Vec::new();
         assert_clear(&env, seed);
         while env.outcome().is_none() {
-            if seed % 2 == 0 {
+            if seed.is_multiple_of(2) {
                 scripted.act_into(env.observation(), &mut actions);
             } else {
                 random.fill(&mut actions, cfg.num_escorts);
@@ -52,7 +65,13 @@ fn boats_driven_into_an_island_are_stopped_at_its_shore() {
         e.speed = cfg.escort.max_speed_mps;
     }
     env.refresh_observation();
-    let full = vec![Action { thrust: 1.0, rudder: 0.0 }; cfg.num_escorts];
+    let full = vec![
+        Action {
+            thrust: 1.0,
+            rudder: 0.0
+        };
+        cfg.num_escorts
+    ];
     let mut contacts = 0;
     for _ in 0..600 {
         let r = env.step(&full);
@@ -64,5 +83,9 @@ fn boats_driven_into_an_island_are_stopped_at_its_shore() {
     }
     assert!(contacts >= 1, "no escort reached the island");
     let north = env.world().map.obstacles[0].center;
-    assert!(env.world().escorts.iter().any(|e| e.position.distance(north) < 1_200.0));
+    assert!(env
+        .world()
+        .escorts
+        .iter()
+        .any(|e| e.position.distance(north) < 1_200.0));
 }

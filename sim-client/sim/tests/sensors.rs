@@ -55,7 +55,11 @@ fn optical_detections_have_a_source_in_range_in_view_and_in_sight() {
                             && bearing.abs() <= half_fov + 1e-4
                             && !w.map.line_blocked(me.position, p)
                     });
-                    assert!(ok, "seed {seed} tick {}: escort {e} saw {det:?} with no valid source", w.tick);
+                    assert!(
+                        ok,
+                        "seed {seed} tick {}: escort {e} saw {det:?} with no valid source",
+                        w.tick
+                    );
                 }
             }
         }
@@ -95,11 +99,20 @@ fn a_rock_hides_an_attacker_from_optical_and_radar() {
     let north = std::f32::consts::FRAC_PI_2;
     for _ in 0..20 {
         place(&mut env, me, north, hidden);
-        assert!(!sees_attacker_near(&env, hidden), "optical saw through the rock");
-        assert!(env.observation().escorts[0].radar_tracks.is_empty(), "radar saw through the rock");
+        assert!(
+            !sees_attacker_near(&env, hidden),
+            "optical saw through the rock"
+        );
+        assert!(
+            env.observation().escorts[0].radar_tracks.is_empty(),
+            "radar saw through the rock"
+        );
     }
     place(&mut env, me, north, visible);
-    assert!(sees_attacker_near(&env, visible), "clear line of sight but no detection");
+    assert!(
+        sees_attacker_near(&env, visible),
+        "clear line of sight but no detection"
+    );
 }
 
 #[test]
@@ -111,13 +124,25 @@ fn optical_sees_nothing_behind_its_field_of_view_but_radar_does() {
     for _ in 0..40 {
         // Heading east; the attacker is 300 m due west.
         place(&mut env, me, 0.0, behind);
-        assert!(!sees_attacker_near(&env, behind), "optical saw behind itself");
+        assert!(
+            !sees_attacker_near(&env, behind),
+            "optical saw behind itself"
+        );
         radar_hits += env.observation().escorts[0].radar_tracks.len();
     }
-    assert!(radar_hits > 20, "radar (360 degrees) missed the attacker: {radar_hits} of 40");
-    assert!(radar_hits < 40, "radar detection probability should be below 1");
+    assert!(
+        radar_hits > 20,
+        "radar (360 degrees) missed the attacker: {radar_hits} of 40"
+    );
+    assert!(
+        radar_hits < 40,
+        "radar detection probability should be below 1"
+    );
     place(&mut env, me, std::f32::consts::PI, behind);
-    assert!(sees_attacker_near(&env, behind), "facing the attacker, optical should see it");
+    assert!(
+        sees_attacker_near(&env, behind),
+        "facing the attacker, optical should see it"
+    );
 }
 
 #[test]
@@ -129,7 +154,11 @@ fn radar_reports_only_attackers_never_friendlies() {
     env.refresh_observation();
     for eo in &env.observation().escorts {
         // Other escorts and the HVU are well within radar range.
-        assert!(eo.radar_tracks.is_empty(), "radar reported a friendly: {:?}", eo.radar_tracks);
+        assert!(
+            eo.radar_tracks.is_empty(),
+            "radar reported a friendly: {:?}",
+            eo.radar_tracks
+        );
         assert_eq!(eo.friendlies.len(), 3, "friendlies come over the datalink");
     }
     assert!(env.observation().attackers.is_empty());
@@ -165,7 +194,9 @@ fn radar_tracks_are_near_attackers_with_stable_ids_and_detection_below_one() {
                     let p = v(t.position);
                     let sigma = radar.position_sigma_m + radar.position_sigma_per_m * radar.range_m;
                     assert!(
-                        w.attackers.iter().any(|a| a.alive && a.boat.position.distance(p) < 6.0 * sigma),
+                        w.attackers
+                            .iter()
+                            .any(|a| a.alive && a.boat.position.distance(p) < 6.0 * sigma),
                         "radar track far from every attacker"
                     );
                     // The same track id one tick later is the same contact (within a tick's travel + noise).
@@ -177,11 +208,21 @@ fn radar_tracks_are_near_attackers_with_stable_ids_and_detection_below_one() {
                         }
                     }
                 }
-                prev[e] = eo.radar_tracks.iter().map(|t| (t.track_id, v(t.position))).collect();
+                prev[e] = eo
+                    .radar_tracks
+                    .iter()
+                    .map(|t| (t.track_id, v(t.position)))
+                    .collect();
             }
         }
     }
     let pd = detected as f32 / possible as f32;
-    assert!((pd - radar.detection_probability).abs() < 0.03, "measured Pd {pd}");
-    assert!(id_keeps > 1000 && id_changes == 0, "track ids jumped: {id_changes} of {id_keeps}");
+    assert!(
+        (pd - radar.detection_probability).abs() < 0.03,
+        "measured Pd {pd}"
+    );
+    assert!(
+        id_keeps > 1000 && id_changes == 0,
+        "track ids jumped: {id_changes} of {id_keeps}"
+    );
 }

@@ -18,7 +18,9 @@ pub fn scenario_for(seed: u64) -> ScenarioConfig {
         _ => OpponentConfig::RandomRule,
     };
     if seed % 3 == 1 {
-        cfg.layout = LayoutConfig::Named([NamedLayout::Archipelago, NamedLayout::Strait][(seed % 2) as usize]);
+        cfg.layout = LayoutConfig::Named(
+            [NamedLayout::Archipelago, NamedLayout::Strait][(seed % 2) as usize],
+        );
     }
     cfg
 }
