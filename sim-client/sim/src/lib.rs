@@ -6,11 +6,19 @@
 //! no protobuf: the service, the trainer and the sim client all drive it
 //! through [`Env`]/[`VecEnv`] and the `domain` types.
 //!
-//! Calibration (4v3 benchmark, see `examples/calibrate.rs` and the crate's
-//! `CALIBRATION.md`): escorts 18 m/s, attackers 15 m/s, HVU 6 m/s on a 1.5 km
-//! route (250 s nominal, 1.25x time limit); weapon range 400 m at 1 point/s
-//! per attacker against a 100-point threshold; intercept radius 120 m, 15 s to
-//! neutralize alone and 4 s with a double team.
+//! Calibration (4v3 benchmark; numbers, method and reasoning in the crate's
+//! `CALIBRATION.md`, table from `examples/calibrate.rs`): escorts 17 m/s,
+//! attackers 16 m/s, HVU 6 m/s on a 1.5 km route (250 s nominal, 1.2x time
+//! limit = 1500 ticks at 5 Hz); weapon range 600 m at 3 points/s per attacker
+//! against a 100-point threshold; intercept radius 100 m, 45 s to neutralize
+//! alone, 8 s with a double team. The scripted escort wins about two thirds
+//! of 4v3 episodes, random and absent escorts almost none.
+//!
+//! Entry points: [`Env`] (one episode at a time), [`VecEnv`] (many, auto-reset),
+//! [`Preset`] / [`ScenarioConfig`] (what to simulate), [`Baseline`] and
+//! [`EscortController`] (who drives the escorts), [`AttackerPolicy`] (who drives
+//! the attackers, for learned opponents), [`evaluate`] / [`MetricsSummary`]
+//! (the paper's metrics with 95% intervals).
 
 pub mod config;
 pub mod controllers;
