@@ -35,10 +35,12 @@ impl Vec2 {
         self.x.hypot(self.y)
     }
     /// `self - other`.
+    #[allow(clippy::should_implement_trait)] // a method reads better than `std::ops` in formulas here
     pub fn sub(self, other: Vec2) -> Vec2 {
         Vec2::new(self.x - other.x, self.y - other.y)
     }
     /// `self + other`.
+    #[allow(clippy::should_implement_trait)]
     pub fn add(self, other: Vec2) -> Vec2 {
         Vec2::new(self.x + other.x, self.y + other.y)
     }

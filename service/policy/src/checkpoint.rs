@@ -312,6 +312,12 @@ pub fn save(dir: &Path, mut manifest: Manifest, weights: &VarMap) -> Result<Mani
     let result = (|| {
         let weights_path = tmp.join(WEIGHTS_FILE);
         weights.save(&weights_path)?;
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&weights_path, std::fs::Permissions::from_mode(0o644))
+                .map_err(io(&weights_path, "cannot set permissions of"))?;
+        }
         let bytes = std::fs::read(&weights_path).map_err(io(&weights_path, "cannot read"))?;
         manifest.weights_sha256 = hex(&Sha256::digest(&bytes));
         manifest.created_unix_s = nanos.as_secs();
