@@ -128,68 +128,67 @@ fn episode() -> Vec<SwarmTick> {
                     ),
                 })
                 .collect();
-            let escorts = (0..ESCORTS as u32)
-                .map(|e| {
-                    let a = e as f32 * 1.57 + 0.02 * tf;
-                    let pos = hvu
-                        .position
-                        .add(Vec2::new(350.0 * a.cos(), 350.0 * a.sin()));
-                    EscortObservation {
-                        escort_id: 20 + e,
-                        nav: Navigation {
-                            position: pos,
-                            heading: a + 1.57 + rng.random_range(-0.3..0.3),
-                            speed: rng.random_range(3.0..12.0),
-                        },
-                        radar_tracks: attackers
-                            .iter()
-                            .filter_map(|k| {
-                                rng.random_bool(0.85).then(|| RadarTrack {
-                                    track_id: k.track_id,
-                                    position: k.position.add(Vec2::new(
-                                        rng.random_range(-30.0..30.0),
-                                        rng.random_range(-30.0..30.0),
-                                    )),
-                                    velocity: k
-                                        .velocity
-                                        .add(Vec2::new(rng.random_range(-1.0..1.0), 0.0)),
-                                })
-                            })
-                            .collect(),
-                        optical_detections: attackers
-                            .iter()
-                            .filter_map(|k| {
-                                rng.random_bool(0.4).then(|| OpticalDetection {
-                                    position: k.position,
-                                    heading: k.velocity.y.atan2(k.velocity.x),
-                                    speed: k.velocity.norm(),
-                                    kind: if rng.random_bool(0.8) {
-                                        ContactKind::Attacker
-                                    } else {
-                                        ContactKind::Unknown
-                                    },
-                                })
-                            })
-                            .collect(),
-                        friendlies: (0..ESCORTS as u32)
-                            .filter(|f| *f != e && rng.random_bool(0.9))
-                            .map(|f| {
-                                let b = f as f32 * 1.57 + 0.02 * tf;
-                                FriendlyState {
-                                    escort_id: 20 + f,
-                                    position: hvu
-                                        .position
-                                        .add(Vec2::new(350.0 * b.cos(), 350.0 * b.sin())),
-                                    velocity: Vec2::new(
-                                        5.0 * (b + 1.57).cos(),
-                                        5.0 * (b + 1.57).sin(),
-                                    ),
-                                }
-                            })
-                            .collect(),
+            let ring = |e: u32| {
+                let a = e as f32 * 1.57 + 0.02 * tf;
+                (
+                    a,
+                    hvu.position
+                        .add(Vec2::new(350.0 * a.cos(), 350.0 * a.sin())),
+                )
+            };
+            let mut escorts = Vec::with_capacity(ESCORTS);
+            for e in 0..ESCORTS as u32 {
+                let (a, position) = ring(e);
+                let nav = Navigation {
+                    position,
+                    heading: a + 1.57 + rng.random_range(-0.3..0.3),
+                    speed: rng.random_range(3.0..12.0),
+                };
+                let mut radar_tracks = Vec::new();
+                let mut optical_detections = Vec::new();
+                for k in &attackers {
+                    if rng.random_bool(0.85) {
+                        let jitter =
+                            Vec2::new(rng.random_range(-30.0..30.0), rng.random_range(-30.0..30.0));
+                        radar_tracks.push(RadarTrack {
+                            track_id: k.track_id,
+                            position: k.position.add(jitter),
+                            velocity: k.velocity.add(Vec2::new(rng.random_range(-1.0..1.0), 0.0)),
+                        });
                     }
-                })
-                .collect();
+                    if rng.random_bool(0.4) {
+                        let kind = if rng.random_bool(0.8) {
+                            ContactKind::Attacker
+                        } else {
+                            ContactKind::Unknown
+                        };
+                        optical_detections.push(OpticalDetection {
+                            position: k.position,
+                            heading: k.velocity.y.atan2(k.velocity.x),
+                            speed: k.velocity.norm(),
+                            kind,
+                        });
+                    }
+                }
+                let mut friendlies = Vec::new();
+                for f in (0..ESCORTS as u32).filter(|f| *f != e) {
+                    if rng.random_bool(0.9) {
+                        let (b, position) = ring(f);
+                        friendlies.push(FriendlyState {
+                            escort_id: 20 + f,
+                            position,
+                            velocity: Vec2::from_heading(b + 1.57, 5.0),
+                        });
+                    }
+                }
+                escorts.push(EscortObservation {
+                    escort_id: 20 + e,
+                    nav,
+                    radar_tracks,
+                    optical_detections,
+                    friendlies,
+                });
+            }
             SwarmTick {
                 swarm_id: "golden".into(),
                 episode_id: "golden-1".into(),
