@@ -40,12 +40,13 @@ fi
 golden="${CARGO_TARGET_DIR:-$repo/target}/release/examples/golden"
 
 echo "== machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ //')"
-echo "== Picket (candle), 1 thread"
+load() { echo "   (load average $(cut -d' ' -f1-3 /proc/loadavg): other work on the 2 cores skews these figures)"; }
+echo "== Picket (candle), 1 thread"; load
 RAYON_NUM_THREADS=1 "$golden" --out-dir "$out/t1" --reps "$reps"
-echo "== Picket (candle), 2 threads"
+echo "== Picket (candle), 2 threads"; load
 RAYON_NUM_THREADS=2 "$golden" --out-dir "$out/t2" --reps "$reps" \
     --checkpoint "$out/t1/checkpoints/full_window" --checkpoint "$out/t1/checkpoints/streaming"
-echo "== PyTorch"
+echo "== PyTorch"; load
 "$venv/bin/python" "$here/actor.py" --reps "$reps" \
     --golden "$out/t1/golden-full_window.json" "$out/t1/golden-streaming.json" \
     --picket-2t "$out/t2/golden-full_window.json"
