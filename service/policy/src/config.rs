@@ -70,7 +70,7 @@ impl TransformerConfig {
         if self.layers == 0 || self.d_model == 0 || self.heads == 0 || self.d_ff == 0 {
             return bad("layers, d_model, heads and d_ff must be positive".into());
         }
-        if self.d_model % self.heads != 0 {
+        if !self.d_model.is_multiple_of(self.heads) {
             return bad(format!(
                 "heads ({}) must divide d_model ({})",
                 self.heads, self.d_model

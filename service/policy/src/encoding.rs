@@ -171,7 +171,7 @@ fn encode_escort(e: &EscortObservation, hvu: &HvuState) -> EscortFeatures {
             let rel = rotate(t.position.sub(own), h);
             let vel = rotate(t.velocity.sub(own_vel), h);
             let from_hvu = rotate(t.position.sub(hvu.position), h);
-            let f = [
+            [
                 rel.x * KM,
                 rel.y * KM,
                 vel.x * SPEED,
@@ -179,8 +179,7 @@ fn encode_escort(e: &EscortObservation, hvu: &HvuState) -> EscortFeatures {
                 rel.norm() * KM,
                 from_hvu.x * KM,
                 from_hvu.y * KM,
-            ];
-            f
+            ]
         })
         .collect();
 
@@ -191,7 +190,7 @@ fn encode_escort(e: &EscortObservation, hvu: &HvuState) -> EscortFeatures {
             let rel = rotate(d.position.sub(own), h);
             let (s, c) = (d.heading - h).sin_cos();
             let kind = |k: ContactKind| f32::from(u8::from(d.kind == k));
-            let f = [
+            [
                 rel.x * KM,
                 rel.y * KM,
                 rel.norm() * KM,
@@ -202,8 +201,7 @@ fn encode_escort(e: &EscortObservation, hvu: &HvuState) -> EscortFeatures {
                 kind(ContactKind::ALL[1]),
                 kind(ContactKind::ALL[2]),
                 kind(ContactKind::ALL[3]),
-            ];
-            f
+            ]
         })
         .collect();
 
@@ -213,14 +211,13 @@ fn encode_escort(e: &EscortObservation, hvu: &HvuState) -> EscortFeatures {
         .map(|f| {
             let rel = rotate(f.position.sub(own), h);
             let vel = rotate(f.velocity.sub(own_vel), h);
-            let x = [
+            [
                 rel.x * KM,
                 rel.y * KM,
                 vel.x * SPEED,
                 vel.y * SPEED,
                 rel.norm() * KM,
-            ];
-            x
+            ]
         })
         .collect();
 
@@ -253,7 +250,7 @@ pub fn encode_tick(tick: &SwarmTick, previous: &[AttackerKinematics]) -> TickFea
                 .find(|p| p.track_id == a.track_id)
                 .map(|p| rotate(a.velocity.sub(p.velocity), hvu.heading))
                 .unwrap_or_default();
-            let f = [
+            [
                 rel.x * KM,
                 rel.y * KM,
                 vel.x * SPEED,
@@ -261,8 +258,7 @@ pub fn encode_tick(tick: &SwarmTick, previous: &[AttackerKinematics]) -> TickFea
                 dv.x,
                 dv.y,
                 rel.norm() * KM,
-            ];
-            f
+            ]
         })
         .collect();
     TickFeatures { escorts, adversary }

@@ -196,8 +196,11 @@ fn pad_rings(rings: &[&Ring], d: usize, device: &candle_core::Device) -> Result<
     ))
 }
 
+/// Per row, per time step, a `d`-wide vector.
+type RowSteps = Vec<Vec<Vec<f32>>>;
+
 /// `[B, H, T, dh]` -> per row, per time step, a `d`-wide vector.
-fn kv_rows(t: &Tensor) -> Result<Vec<Vec<Vec<f32>>>> {
+fn kv_rows(t: &Tensor) -> Result<RowSteps> {
     let (b, h, steps, dh) = t.dims4()?;
     let flat = t
         .transpose(1, 2)?
@@ -274,7 +277,7 @@ fn warm_step(
             let (out, news) = enc.step(&x.unsqueeze(1)?, &past, past_valid.as_ref())?;
             let out = out.squeeze(1)?; // [rows, d]
             let out_rows = out.to_vec2::<f32>()?;
-            let news: Vec<(Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>)> = news
+            let news: Vec<(RowSteps, RowSteps)> = news
                 .iter()
                 .map(|kv| Ok((kv_rows(&kv.k)?, kv_rows(&kv.v)?)))
                 .collect::<Result<_>>()?;
@@ -354,7 +357,7 @@ fn cold_rebuild(enc: &TemporalEncoder, x: &Tensor, mean: bool) -> Result<(Tensor
             let last = out.narrow(1, t - n, n)?.contiguous()?; // [rows, n, d]
             let pooled = pool(&last, &valid.narrow(1, t - n, n)?, mean)?;
             let keep = t.min(w - 1);
-            let layer_rows: Vec<(Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>)> = kvs
+            let layer_rows: Vec<(RowSteps, RowSteps)> = kvs
                 .iter()
                 .map(|kv| {
                     Ok((
