@@ -1,0 +1,375 @@
+//! `sim-client load`: S concurrent swarms, each stepping its own simulated
+//! world and calling `Act` at the control rate (or flat out), against a
+//! running service. End-to-end latency goes into an HdrHistogram; at a fixed
+//! rate it is corrected for coordinated omission (`record_correct` with the
+//! tick interval: a call that stalls past the next tick also accounts for the
+//! ticks it kept from being sent, and the swarm then skips them rather than
+//! bursting to catch up). Reported: p50/p90/p99/p99.9/max, deadline misses,
+//! errors by status code, modes, model versions.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use domain::Action;
+use hdrhistogram::Histogram;
+use serde::Serialize;
+use sim::{Env, Preset};
+
+use crate::client::PolicyClient;
+use crate::convert;
+use crate::setup::{self, Opponent};
+
+/// What a load test runs.
+#[derive(Debug, Clone)]
+pub struct LoadConfig {
+    /// Scenario preset of every swarm's world.
+    pub preset: Preset,
+    /// Opponent of every swarm's world.
+    pub opponent: Opponent,
+    /// Concurrent swarms.
+    pub swarms: usize,
+    /// Ticks per second per swarm; 0: flat out (next call as soon as the last answered).
+    pub rate_hz: f64,
+    /// How long to run.
+    pub duration: Duration,
+    /// Per-call deadline (sent as the gRPC timeout) and the miss threshold.
+    pub deadline: Duration,
+    /// Base seed of the worlds.
+    pub seed: u64,
+}
+
+/// Latency percentiles, milliseconds.
+#[derive(Debug, Clone, Serialize)]
+pub struct Percentiles {
+    /// Samples (for the corrected histogram: including synthesized ones).
+    pub count: u64,
+    /// Median.
+    pub p50_ms: f64,
+    /// 90th.
+    pub p90_ms: f64,
+    /// 99th.
+    pub p99_ms: f64,
+    /// 99.9th.
+    pub p999_ms: f64,
+    /// Maximum.
+    pub max_ms: f64,
+    /// Mean.
+    pub mean_ms: f64,
+}
+
+impl Percentiles {
+    /// From a histogram of microseconds.
+    pub fn of(h: &Histogram<u64>) -> Percentiles {
+        let ms = |us: u64| us as f64 / 1000.0;
+        Percentiles {
+            count: h.len(),
+            p50_ms: ms(h.value_at_quantile(0.5)),
+            p90_ms: ms(h.value_at_quantile(0.9)),
+            p99_ms: ms(h.value_at_quantile(0.99)),
+            p999_ms: ms(h.value_at_quantile(0.999)),
+            max_ms: ms(h.max()),
+            mean_ms: h.mean() / 1000.0,
+        }
+    }
+}
+
+/// The result of a load test (also its JSON form).
+#[derive(Debug, Clone, Serialize)]
+pub struct LoadReport {
+    /// Scenario preset name.
+    pub scenario: String,
+    /// Concurrent swarms.
+    pub swarms: usize,
+    /// Target rate per swarm (0: flat out).
+    pub rate_hz: f64,
+    /// Run time, s.
+    pub duration_s: f64,
+    /// Deadline, ms.
+    pub deadline_ms: f64,
+    /// Calls sent.
+    pub calls: u64,
+    /// Calls answered.
+    pub answered: u64,
+    /// Achieved answered calls per second, all swarms.
+    pub calls_per_s: f64,
+    /// Answered calls slower than the deadline (measured).
+    pub deadline_misses: u64,
+    /// Ticks over the deadline in the corrected histogram (measured plus the
+    /// ticks a stalled call held back); at a fixed rate, the share a fleet would feel.
+    pub deadline_misses_corrected: u64,
+    /// Share of calls that failed or missed the deadline.
+    pub miss_or_error_rate: f64,
+    /// Failed calls per status code.
+    pub errors: BTreeMap<String, u64>,
+    /// Answers per mode.
+    pub modes: BTreeMap<String, u64>,
+    /// Answers per model version.
+    pub model_versions: BTreeMap<String, u64>,
+    /// End-to-end latency, corrected for coordinated omission (equal to `latency_raw` when flat out).
+    pub latency: Percentiles,
+    /// End-to-end latency as measured.
+    pub latency_raw: Percentiles,
+    /// Server-side compute time reported in the answers.
+    pub server_compute: Percentiles,
+    /// Episodes the swarms finished during the run.
+    pub episodes_finished: u64,
+    /// Wall-clock time, s.
+    pub wall_s: f64,
+}
+
+/// The histograms behind a report (for plotting).
+pub struct LoadHistograms {
+    /// Corrected end-to-end latency, µs.
+    pub corrected: Histogram<u64>,
+    /// Measured end-to-end latency, µs.
+    pub raw: Histogram<u64>,
+    /// Server compute, µs.
+    pub server: Histogram<u64>,
+}
+
+fn hist() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 120_000_000, 3).expect("valid histogram bounds")
+}
+
+struct SwarmResult {
+    h: LoadHistograms,
+    calls: u64,
+    answered: u64,
+    misses: u64,
+    errors: BTreeMap<String, u64>,
+    modes: BTreeMap<String, u64>,
+    versions: BTreeMap<String, u64>,
+    episodes: u64,
+}
+
+async fn swarm(
+    i: usize,
+    cfg: LoadConfig,
+    mut client: PolicyClient,
+    run_id: String,
+    start: Instant,
+) -> anyhow::Result<SwarmResult> {
+    let swarm_id = format!("load-{run_id}-{i}");
+    let mut scenario = setup::scenario(cfg.preset, &cfg.opponent);
+    scenario.swarm_id.clone_from(&swarm_id);
+    let mut k = 0u64;
+    let seed_of = |k: u64| setup::episode_seed(cfg.seed, (i as u64) << 32 | k);
+    let mut env = Env::new(scenario, seed_of(k))?;
+    let mut episode_id = format!("load-{i}-{k}");
+    let n = env.config().num_escorts;
+    let end = start + cfg.duration;
+    let interval = (cfg.rate_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / cfg.rate_hz));
+    let interval_us = interval.map(|d| d.as_micros().max(1) as u64);
+    // Spread the swarms' first ticks over one interval.
+    let mut next =
+        start + interval.map_or(Duration::ZERO, |d| d.mul_f64(i as f64 / cfg.swarms as f64));
+    let mut r = SwarmResult {
+        h: LoadHistograms {
+            corrected: hist(),
+            raw: hist(),
+            server: hist(),
+        },
+        calls: 0,
+        answered: 0,
+        misses: 0,
+        errors: BTreeMap::new(),
+        modes: BTreeMap::new(),
+        versions: BTreeMap::new(),
+        episodes: 0,
+    };
+    let cap = r.h.raw.high();
+    loop {
+        if interval.is_some() {
+            tokio::time::sleep_until(next.into()).await;
+        }
+        if Instant::now() >= end {
+            break;
+        }
+        let req = convert::act_request(env.observation(), &swarm_id, &episode_id);
+        let t0 = Instant::now();
+        let answer = client.act(req).await;
+        let lat = t0.elapsed();
+        r.calls += 1;
+        let us = (lat.as_micros() as u64).clamp(1, cap);
+        let actions = match answer {
+            Ok(resp) => {
+                r.answered += 1;
+                r.h.raw.saturating_record(us);
+                match interval_us {
+                    Some(iv) => r.h.corrected.record_correct(us, iv)?,
+                    None => r.h.corrected.saturating_record(us),
+                }
+                r.h.server
+                    .saturating_record(u64::from(resp.server_compute_us).max(1));
+                if lat > cfg.deadline {
+                    r.misses += 1;
+                }
+                *r.modes.entry(convert::mode_label(resp.mode)).or_default() += 1;
+                *r.versions.entry(resp.model_version.clone()).or_default() += 1;
+                convert::actions_from_response(&resp, env.observation()).unwrap_or_else(|e| {
+                    *r.errors.entry(format!("BadResponse: {e}")).or_default() += 1;
+                    vec![Action::default(); n]
+                })
+            }
+            Err(status) => {
+                *r.errors.entry(format!("{:?}", status.code())).or_default() += 1;
+                vec![Action::default(); n]
+            }
+        };
+        if env.step(&actions).done {
+            let _ = client.end_episode(&swarm_id, &episode_id).await;
+            r.episodes += 1;
+            k += 1;
+            env.reset(seed_of(k));
+            episode_id = format!("load-{i}-{k}");
+        }
+        if let Some(iv) = interval {
+            // The next tick slot still ahead: missed slots are skipped (the
+            // corrected histogram has accounted for them).
+            let now = Instant::now();
+            next += iv;
+            while next <= now {
+                next += iv;
+            }
+        }
+    }
+    let _ = client.end_episode(&swarm_id, &episode_id).await;
+    Ok(r)
+}
+
+/// Runs the load test over `clients` (swarm `i` uses `clients[i % len]`).
+pub async fn run(
+    cfg: &LoadConfig,
+    clients: &[PolicyClient],
+) -> anyhow::Result<(LoadReport, LoadHistograms)> {
+    anyhow::ensure!(cfg.swarms > 0, "--swarms must be positive");
+    anyhow::ensure!(!clients.is_empty(), "no client");
+    anyhow::ensure!(
+        cfg.rate_hz >= 0.0 && cfg.rate_hz.is_finite(),
+        "--rate-hz must be >= 0"
+    );
+    let run_id = setup::run_id();
+    let start = Instant::now() + Duration::from_millis(50);
+    let mut tasks = Vec::with_capacity(cfg.swarms);
+    for i in 0..cfg.swarms {
+        tasks.push(tokio::spawn(swarm(
+            i,
+            cfg.clone(),
+            clients[i % clients.len()].clone(),
+            run_id.clone(),
+            start,
+        )));
+    }
+    let mut total = LoadHistograms {
+        corrected: hist(),
+        raw: hist(),
+        server: hist(),
+    };
+    let (mut calls, mut answered, mut misses, mut episodes) = (0, 0, 0, 0);
+    let mut errors = BTreeMap::new();
+    let mut modes = BTreeMap::new();
+    let mut versions = BTreeMap::new();
+    for t in tasks {
+        let r = t.await??;
+        total.corrected.add(&r.h.corrected)?;
+        total.raw.add(&r.h.raw)?;
+        total.server.add(&r.h.server)?;
+        calls += r.calls;
+        answered += r.answered;
+        misses += r.misses;
+        episodes += r.episodes;
+        for (k, v) in r.errors {
+            *errors.entry(k).or_insert(0) += v;
+        }
+        for (k, v) in r.modes {
+            *modes.entry(k).or_insert(0) += v;
+        }
+        for (k, v) in r.versions {
+            *versions.entry(k).or_insert(0) += v;
+        }
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let deadline_us = cfg.deadline.as_micros() as u64;
+    let corrected_misses = total.corrected.len() - total.corrected.count_between(0, deadline_us);
+    let failed: u64 = errors.values().sum();
+    let report = LoadReport {
+        scenario: cfg.preset.name().to_string(),
+        swarms: cfg.swarms,
+        rate_hz: cfg.rate_hz,
+        duration_s: cfg.duration.as_secs_f64(),
+        deadline_ms: cfg.deadline.as_secs_f64() * 1000.0,
+        calls,
+        answered,
+        calls_per_s: answered as f64 / cfg.duration.as_secs_f64().max(1e-9),
+        deadline_misses: misses,
+        deadline_misses_corrected: corrected_misses,
+        miss_or_error_rate: (misses + failed) as f64 / calls.max(1) as f64,
+        errors,
+        modes,
+        model_versions: versions,
+        latency: Percentiles::of(&total.corrected),
+        latency_raw: Percentiles::of(&total.raw),
+        server_compute: Percentiles::of(&total.server),
+        episodes_finished: episodes,
+        wall_s: wall,
+    };
+    Ok((report, total))
+}
+
+/// The report as text.
+pub fn render(r: &LoadReport) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let rate = if r.rate_hz > 0.0 {
+        format!("{} Hz each", r.rate_hz)
+    } else {
+        "flat out".to_string()
+    };
+    let _ = writeln!(
+        s,
+        "# load: {} swarms ({} scenario), {rate}, {:.0} s; deadline {:.0} ms",
+        r.swarms, r.scenario, r.duration_s, r.deadline_ms
+    );
+    let _ = writeln!(
+        s,
+        "calls {} answered {} ({:.0}/s), episodes finished {}",
+        r.calls, r.answered, r.calls_per_s, r.episodes_finished
+    );
+    let _ = writeln!(
+        s,
+        "\n| latency, ms | p50 | p90 | p99 | p99.9 | max | mean | n |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+    for (name, p) in [
+        ("end to end, CO-corrected", &r.latency),
+        ("end to end, measured", &r.latency_raw),
+        ("server compute", &r.server_compute),
+    ] {
+        let _ = writeln!(
+            s,
+            "| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} |",
+            p.p50_ms, p.p90_ms, p.p99_ms, p.p999_ms, p.max_ms, p.mean_ms, p.count
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\ndeadline misses: {} measured, {} corrected; misses + errors: {:.4}% of calls",
+        r.deadline_misses,
+        r.deadline_misses_corrected,
+        100.0 * r.miss_or_error_rate
+    );
+    let fmt = |m: &BTreeMap<String, u64>| {
+        if m.is_empty() {
+            "none".to_string()
+        } else {
+            m.iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        }
+    };
+    let _ = writeln!(s, "errors: {}", fmt(&r.errors));
+    let _ = writeln!(s, "modes: {}", fmt(&r.modes));
+    let _ = writeln!(s, "model versions: {}", fmt(&r.model_versions));
+    s
+}

@@ -1,0 +1,438 @@
+//! `sim-client`: evaluate, load-test, record and plot the escort policy.
+//!
+//! ```text
+//! sim-client eval   [--controller scripted|random|none|policy] [--server URL | --spawn] [--episodes N] [--opponent all] ...
+//! sim-client record --out FILE.mcap [--episodes N] [--server URL | --spawn | --controller scripted] ...
+//! sim-client plot   FILE.mcap --out FILE.png [--episode N]
+//! sim-client load   (--server URL | --spawn) [--swarms S] [--rate-hz 5] [--duration-s 20] [--json F] [--plot F.png]
+//! ```
+//!
+//! `--spawn` starts the real policy service in this process on
+//! `127.0.0.1:0` serving `--checkpoint` (default `checkpoints/default`).
+//! `RUST_LOG` sets log filtering (default `warn`).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use sim::{Baseline, Preset};
+use sim_client::client::{default_checkpoint, PolicyClient, SpawnedService};
+use sim_client::runner::ControllerKind;
+use sim_client::setup::Opponent;
+use sim_client::{eval, load, plot, record, replay};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(
+    name = "sim-client",
+    version,
+    about = "Drives simulated escort missions through the Picket policy service"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Episodes against each opponent; the paper's Table 2 metrics with 95% intervals.
+    Eval(EvalArgs),
+    /// Episodes to an MCAP file (trainer-readable channels plus foxglove.SceneUpdate).
+    Record(RecordArgs),
+    /// A PNG of one recorded episode's trajectories (like the paper's Figure 10).
+    Plot(PlotArgs),
+    /// Many concurrent swarms at the control rate: latency, deadline misses, errors.
+    Load(LoadArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ControllerArg {
+    /// The scripted escort (formation plus intercept).
+    Scripted,
+    /// Uniform random actions.
+    Random,
+    /// Escorts stop where they start.
+    None,
+    /// The learned policy over gRPC (needs --server or --spawn).
+    Policy,
+}
+
+#[derive(Args, Clone)]
+struct ServerArgs {
+    /// The policy service to call, e.g. http://127.0.0.1:50051.
+    #[arg(long, conflicts_with = "spawn")]
+    server: Option<String>,
+    /// Start the real policy service in this process on 127.0.0.1:0.
+    #[arg(long)]
+    spawn: bool,
+    /// Checkpoint the spawned service serves.
+    #[arg(long, default_value_os_t = default_checkpoint())]
+    checkpoint: PathBuf,
+    /// TOML configuration of the spawned service (fields of ServiceConfig).
+    #[arg(long)]
+    service_config: Option<PathBuf>,
+    /// Per-call deadline, ms (sent as the gRPC timeout).
+    #[arg(long, default_value_t = 200)]
+    deadline_ms: u64,
+}
+
+impl ServerArgs {
+    fn wanted(&self) -> bool {
+        self.server.is_some() || self.spawn
+    }
+
+    /// Connects (`connections` HTTP/2 connections), starting the in-process service first if asked.
+    async fn connect(
+        &self,
+        connections: usize,
+    ) -> anyhow::Result<(Vec<PolicyClient>, Option<SpawnedService>)> {
+        let deadline = Duration::from_millis(self.deadline_ms);
+        let (url, spawned) = match (&self.server, self.spawn) {
+            (Some(url), _) => (url.clone(), None),
+            (None, true) => {
+                let mut cfg = match &self.service_config {
+                    Some(p) => service::config::ServiceConfig::from_file(p)?,
+                    None => service::config::ServiceConfig::default(),
+                };
+                cfg.checkpoint.clone_from(&self.checkpoint);
+                let s = SpawnedService::start(cfg)
+                    .await
+                    .context("cannot start the in-process service")?;
+                eprintln!(
+                    "spawned policy service on {} serving {} (version {})",
+                    s.url(),
+                    self.checkpoint.display(),
+                    s.shared.version()
+                );
+                (s.url(), Some(s))
+            }
+            (None, false) => anyhow::bail!("give --server URL or --spawn"),
+        };
+        let mut clients = Vec::with_capacity(connections);
+        for _ in 0..connections.max(1) {
+            clients.push(PolicyClient::connect(&url, deadline).await?);
+        }
+        Ok((clients, spawned))
+    }
+}
+
+#[derive(Args, Clone)]
+struct EpisodeArgs {
+    /// Scenario preset: 2v2, 4v3, 6v5, 4v4, 4v3-noise.
+    #[arg(long, default_value = "4v3")]
+    scenario: String,
+    /// Base seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Who drives the escorts (default: policy when --server/--spawn is given, else scripted).
+    #[arg(long, value_enum)]
+    controller: Option<ControllerArg>,
+    /// Stop each episode after this many ticks (quick runs; counted as not won).
+    #[arg(long)]
+    max_ticks: Option<u64>,
+    /// No progress bar.
+    #[arg(long)]
+    no_progress: bool,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+impl EpisodeArgs {
+    fn preset(&self) -> anyhow::Result<Preset> {
+        Ok(Preset::from_name(&self.scenario)?)
+    }
+
+    fn controller(&self) -> anyhow::Result<ControllerKind> {
+        let c = self.controller.unwrap_or(if self.server.wanted() {
+            ControllerArg::Policy
+        } else {
+            ControllerArg::Scripted
+        });
+        let kind = match c {
+            ControllerArg::Scripted => ControllerKind::Baseline(Baseline::Scripted),
+            ControllerArg::Random => ControllerKind::Baseline(Baseline::Random),
+            ControllerArg::None => ControllerKind::Baseline(Baseline::NoEscorts),
+            ControllerArg::Policy => ControllerKind::Policy,
+        };
+        if kind == ControllerKind::Policy {
+            anyhow::ensure!(
+                self.server.wanted(),
+                "--controller policy needs --server URL or --spawn"
+            );
+        } else {
+            anyhow::ensure!(
+                !self.server.wanted(),
+                "--controller {} runs in-process; drop --server/--spawn",
+                kind.name()
+            );
+        }
+        Ok(kind)
+    }
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Episodes per opponent.
+    #[arg(long, default_value_t = 100)]
+    episodes: u64,
+    /// Opponents: straight-charge, pack, circle-patrol, decoy-flank,
+    /// evasive-charge, adaptive, random-rule or all (comma-separated list allowed).
+    #[arg(long, default_value = "all")]
+    opponent: String,
+    /// Episodes in flight at once, each its own swarm (default: 64 with the policy, 2 in-process).
+    #[arg(long)]
+    concurrency: Option<usize>,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    #[command(flatten)]
+    ep: EpisodeArgs,
+}
+
+#[derive(Args)]
+struct RecordArgs {
+    /// The MCAP file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Episodes to record.
+    #[arg(long, default_value_t = 2)]
+    episodes: u64,
+    /// Opponents, cycled over the episodes (as for eval).
+    #[arg(long, default_value = "straight-charge")]
+    opponent: String,
+    #[command(flatten)]
+    ep: EpisodeArgs,
+}
+
+#[derive(Args)]
+struct PlotArgs {
+    /// The MCAP file (from `sim-client record`).
+    file: PathBuf,
+    /// The PNG to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Which episode of the file (0-based).
+    #[arg(long, default_value_t = 0)]
+    episode: usize,
+    /// Image width in pixels.
+    #[arg(long, default_value_t = 1100)]
+    size: u32,
+}
+
+#[derive(Args)]
+struct LoadArgs {
+    /// Concurrent swarms.
+    #[arg(long, default_value_t = 16)]
+    swarms: usize,
+    /// Ticks per second per swarm; 0 = flat out.
+    #[arg(long, default_value_t = 5.0)]
+    rate_hz: f64,
+    /// Run time, seconds.
+    #[arg(long, default_value_t = 20.0)]
+    duration_s: f64,
+    /// HTTP/2 connections shared by the swarms (default: one per 64 swarms).
+    #[arg(long)]
+    connections: Option<usize>,
+    /// Scenario preset of the swarms' worlds.
+    #[arg(long, default_value = "4v3")]
+    scenario: String,
+    /// Opponent of the swarms' worlds.
+    #[arg(long, default_value = "random-rule")]
+    opponent: String,
+    /// Base seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write the latency percentile plot here (PNG).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+fn write_json(path: &std::path::Path, v: &impl serde::Serialize) -> anyhow::Result<()> {
+    let text = serde_json::to_string_pretty(v)?;
+    std::fs::write(path, text + "\n").with_context(|| format!("cannot write {}", path.display()))
+}
+
+async fn cmd_eval(a: EvalArgs) -> anyhow::Result<()> {
+    let controller = a.ep.controller()?;
+    let (clients, spawned) = if controller == ControllerKind::Policy {
+        let (c, s) = a.ep.server.connect(1).await?;
+        (c, s)
+    } else {
+        (Vec::new(), None)
+    };
+    let cfg = eval::EvalConfig {
+        preset: a.ep.preset()?,
+        opponents: Opponent::parse_list(&a.opponent)?,
+        episodes: a.episodes,
+        seed: a.ep.seed,
+        controller,
+        max_ticks: a.ep.max_ticks,
+        concurrency: a
+            .concurrency
+            .unwrap_or(if controller == ControllerKind::Policy {
+                64
+            } else {
+                std::thread::available_parallelism().map_or(2, |n| n.get())
+            }),
+        progress: !a.ep.no_progress,
+    };
+    let report = eval::run(&cfg, clients.into_iter().next()).await?;
+    print!("{}", eval::render(&report));
+    if let Some(p) = &a.json {
+        write_json(p, &report)?;
+        println!("wrote {}", p.display());
+    }
+    if let Some(s) = spawned {
+        s.shutdown().await?;
+    }
+    Ok(())
+}
+
+async fn cmd_record(a: RecordArgs) -> anyhow::Result<()> {
+    let controller = a.ep.controller()?;
+    let (clients, spawned) = if controller == ControllerKind::Policy {
+        a.ep.server.connect(1).await?
+    } else {
+        (Vec::new(), None)
+    };
+    let cfg = record::RecordConfig {
+        preset: a.ep.preset()?,
+        opponents: Opponent::parse_list(&a.opponent)?,
+        episodes: a.episodes,
+        seed: a.ep.seed,
+        controller,
+        max_ticks: a.ep.max_ticks,
+        progress: !a.ep.no_progress,
+    };
+    let done = record::run(&cfg, &a.out, clients.into_iter().next()).await?;
+    for f in &done {
+        println!(
+            "episode {} ({}): {} ticks, outcome {:?}{}, HVU damage {:.1}, {}/{} neutralized, model versions {:?}",
+            f.info.episode_id,
+            f.info.opponent,
+            f.summary.steps,
+            f.summary.outcome,
+            if f.truncated { " (cut short)" } else { "" },
+            f.summary.damage,
+            f.summary.neutralized,
+            f.summary.attackers,
+            f.model_versions()
+        );
+    }
+    let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "wrote {} ({} episodes, {} bytes)",
+        a.out.display(),
+        done.len(),
+        size
+    );
+    if let Some(s) = spawned {
+        s.shutdown().await?;
+    }
+    Ok(())
+}
+
+fn cmd_plot(a: PlotArgs) -> anyhow::Result<()> {
+    let rec = replay::read_file(&a.file, replay::Decode::WithoutScenes)?;
+    let n = rec.episodes.len();
+    let ep = rec.episodes.get(a.episode).ok_or_else(|| {
+        anyhow::anyhow!(
+            "{} has {n} episodes; no episode {}",
+            a.file.display(),
+            a.episode
+        )
+    })?;
+    plot::trajectories(ep, &a.out, a.size)?;
+    println!(
+        "wrote {} (episode {} of {n}: {}, {} ticks, {} interceptions)",
+        a.out.display(),
+        a.episode,
+        ep.start.episode_id,
+        ep.steps.len(),
+        plot::interceptions(ep).len()
+    );
+    Ok(())
+}
+
+async fn cmd_load(a: LoadArgs) -> anyhow::Result<()> {
+    let opponents = Opponent::parse_list(&a.opponent)?;
+    anyhow::ensure!(opponents.len() == 1, "load takes one --opponent");
+    anyhow::ensure!(a.duration_s > 0.0, "--duration-s must be positive");
+    let connections = a.connections.unwrap_or(a.swarms.div_ceil(64)).max(1);
+    let (clients, spawned) = a.server.connect(connections).await?;
+    let cfg = load::LoadConfig {
+        preset: Preset::from_name(&a.scenario)?,
+        opponent: opponents[0],
+        swarms: a.swarms,
+        rate_hz: a.rate_hz,
+        duration: Duration::from_secs_f64(a.duration_s),
+        deadline: Duration::from_millis(a.server.deadline_ms),
+        seed: a.seed,
+    };
+    let (report, h) = load::run(&cfg, &clients).await?;
+    print!("{}", load::render(&report));
+    if let Some(p) = &a.json {
+        write_json(p, &report)?;
+        println!("wrote {}", p.display());
+    }
+    if let Some(p) = &a.plot {
+        let rate = if a.rate_hz > 0.0 {
+            format!("{} Hz", a.rate_hz)
+        } else {
+            "flat out".to_string()
+        };
+        let title = format!(
+            "Act latency: {} swarms at {rate}, {:.0} s, {} calls",
+            a.swarms, a.duration_s, report.calls
+        );
+        let mut series = vec![plot::LatencySeries {
+            label: "end to end, measured".into(),
+            hist: &h.raw,
+        }];
+        if a.rate_hz > 0.0 {
+            series.insert(
+                0,
+                plot::LatencySeries {
+                    label: "end to end, corrected for coordinated omission".into(),
+                    hist: &h.corrected,
+                },
+            );
+        }
+        series.push(plot::LatencySeries {
+            label: "server compute".into(),
+            hist: &h.server,
+        });
+        plot::latency(&series, report.deadline_ms, &title, p)?;
+        println!("wrote {}", p.display());
+    }
+    drop(clients);
+    if let Some(s) = spawned {
+        s.shutdown().await?;
+    }
+    Ok(())
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .init();
+    match Cli::parse().command {
+        Command::Eval(a) => cmd_eval(a).await,
+        Command::Record(a) => cmd_record(a).await,
+        Command::Plot(a) => cmd_plot(a),
+        Command::Load(a) => cmd_load(a).await,
+    }
+}
