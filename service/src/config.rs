@@ -114,3 +114,23 @@ impl ServiceConfig {
         Duration::from_secs(self.idle_timeout_s)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_example_config_parses_and_validates() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../deploy/service.example.toml");
+        let cfg = ServiceConfig::from_file(&path).unwrap();
+        cfg.validate().unwrap();
+        assert_eq!(cfg.metrics_listen, Some(SocketAddr::from(([127, 0, 0, 1], 9464))));
+    }
+
+    #[test]
+    fn unknown_fields_are_refused() {
+        let err = toml::from_str::<ServiceConfig>("budget = 3").unwrap_err();
+        assert!(err.to_string().contains("unknown field"), "{err}");
+    }
+}

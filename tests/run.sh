@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# The project's test command (the README's and .ci/run's): every Rust test of
+# the workspace, then the independent clients: Python grpcio against the real
+# picket-service binary, and the Python mcap reader against a recorded file.
+# Each Python check makes its own venv under target/py, or skips with a
+# printed reason when python3 is absent.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+cargo test --workspace
+cargo build -p service --bin picket-service -p sim-client --bin sim-client
+bash tests/python/grpc_client/run.sh target/debug/picket-service
+if [ -f tests/python/mcap/run.sh ]; then
+    bash tests/python/mcap/run.sh target/debug/sim-client
+fi
+echo "tests/run.sh: all tests passed"
