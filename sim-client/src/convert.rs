@@ -338,7 +338,7 @@ mod tests {
     #[test]
     fn mismatched_answers_are_refused() {
         let t = tick();
-        let mut resp = local_response(&t, "s", &vec![Action::default(); 4], "x", 0);
+        let mut resp = local_response(&t, "s", &[Action::default(); 4], "x", 0);
         resp.tick += 1;
         assert!(matches!(
             actions_from_response(&resp, &t),

@@ -104,7 +104,7 @@ pub fn interceptions(ep: &Episode) -> Vec<Interception> {
                 out.push(Interception {
                     attacker: j,
                     tick: w[1].tick,
-                    at: km(&b.boat.as_ref().and_then(|x| x.position.clone())),
+                    at: km(&b.boat.as_ref().and_then(|x| x.position)),
                     double_team: a.double_teamed,
                 });
             }
@@ -121,13 +121,13 @@ pub fn trajectories(ep: &Episode, out: &Path, size: u32) -> anyhow::Result<()> {
     );
     let text = font_available();
     let s = &ep.start;
-    let pos = |b: &Option<rec::BoatTruth>| km(&b.as_ref().and_then(|b| b.position.clone()));
+    let pos = |b: &Option<rec::BoatTruth>| km(&b.as_ref().and_then(|b| b.position));
 
     // Extent: everything that moved, plus the route; square, padded.
-    let mut xs: Vec<(f64, f64)> = s.hvu_path.iter().map(|p| km(&Some(p.clone()))).collect();
+    let mut xs: Vec<(f64, f64)> = s.hvu_path.iter().map(|p| km(&Some(*p))).collect();
     for t in &ep.truth {
         xs.push(pos(&t.hvu));
-        xs.extend(t.escorts.iter().map(|b| pos(&Some(b.clone()))));
+        xs.extend(t.escorts.iter().map(|b| pos(&Some(*b))));
         xs.extend(t.attackers.iter().map(|a| pos(&a.boat)));
     }
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
@@ -206,7 +206,7 @@ pub fn trajectories(ep: &Episode, out: &Path, size: u32) -> anyhow::Result<()> {
         let pts: Vec<(f64, f64)> = if o.polygon.is_empty() {
             circle_km(km(&o.center), o.radius_m as f64 / 1000.0, 32)
         } else {
-            o.polygon.iter().map(|p| km(&Some(p.clone()))).collect()
+            o.polygon.iter().map(|p| km(&Some(*p))).collect()
         };
         let series = chart
             .draw_series(std::iter::once(Polygon::new(pts.clone(), land.filled())))
@@ -237,11 +237,11 @@ pub fn trajectories(ep: &Episode, out: &Path, size: u32) -> anyhow::Result<()> {
         .iter()
         .find(|t| t.tick == snap_tick)
         .unwrap_or(&ep.truth[0]);
-    let sensors = s.sensors.clone().unwrap_or_default();
+    let sensors = s.sensors.unwrap_or_default();
     let fov = (sensors.optical_fov_deg as f64).to_radians();
     for (i, b) in snap.escorts.iter().enumerate() {
         let c = escort_colors[i % escort_colors.len()];
-        let p = pos(&Some(b.clone()));
+        let p = pos(&Some(*b));
         let r = sensors.optical_range_m as f64 / 1000.0;
         let mut wedge = vec![p];
         for k in 0..=24 {
@@ -302,7 +302,7 @@ pub fn trajectories(ep: &Episode, out: &Path, size: u32) -> anyhow::Result<()> {
     }
 
     // HVU route and track.
-    let route: Vec<(f64, f64)> = s.hvu_path.iter().map(|p| km(&Some(p.clone()))).collect();
+    let route: Vec<(f64, f64)> = s.hvu_path.iter().map(|p| km(&Some(*p))).collect();
     let series = chart
         .draw_series(DashedLineSeries::new(
             route,
@@ -333,7 +333,7 @@ pub fn trajectories(ep: &Episode, out: &Path, size: u32) -> anyhow::Result<()> {
         let track: Vec<(f64, f64)> = ep
             .truth
             .iter()
-            .filter_map(|t| t.escorts.get(i).map(|b| pos(&Some(b.clone()))))
+            .filter_map(|t| t.escorts.get(i).map(|b| pos(&Some(*b))))
             .collect();
         let series = chart
             .draw_series(LineSeries::new(track.clone(), c.stroke_width(2)))

@@ -41,6 +41,9 @@ pub struct Recording {
     pub schemas: std::collections::BTreeMap<String, (String, String)>,
     /// Messages per topic.
     pub counts: std::collections::BTreeMap<String, u64>,
+    /// The file ends without its summary and footer (the writer stopped
+    /// early, e.g. crashed): everything up to the last complete chunk was read.
+    pub truncated: bool,
 }
 
 /// Which parts of the episodes to decode (scenes are the bulk of a file).
@@ -52,11 +55,23 @@ pub enum Decode {
     WithoutScenes,
 }
 
-/// Decodes the recording in `bytes`.
+/// Decodes the recording in `bytes`. A file cut short (no footer: its
+/// writer died) is read up to its last complete chunk and marked `truncated`.
 pub fn read(bytes: &[u8], what: Decode) -> anyhow::Result<Recording> {
     let mut out = Recording::default();
-    for m in mcap::MessageStream::new(bytes)? {
-        let m = m.context("corrupt MCAP record")?;
+    let complete = bytes.ends_with(mcap::MAGIC);
+    let stream =
+        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) if !complete => {
+                tracing::warn!("recording ends mid-record ({e}): reading what was complete");
+                out.truncated = true;
+                break;
+            }
+            Err(e) => return Err(e).context("corrupt MCAP record"),
+        };
         let topic = m.channel.topic.as_str();
         *out.counts.entry(topic.to_string()).or_default() += 1;
         if !out.schemas.contains_key(topic) {
@@ -116,6 +131,7 @@ pub fn read(bytes: &[u8], what: Decode) -> anyhow::Result<Recording> {
             _ => {}
         }
     }
+    out.truncated |= !complete;
     Ok(out)
 }
 

@@ -183,16 +183,13 @@ impl SceneBuilder {
                     }),
                     bottom_scale: 1.0,
                     top_scale: 1.0,
-                    color: land.clone(),
+                    color: land,
                 });
             } else {
                 let pts = o.polygon.iter().map(|p| p3(p.x, p.y, 0.0)).collect();
-                chart.lines.push(line(
-                    fg::line_primitive::Type::LineLoop,
-                    pts,
-                    3.0,
-                    land.clone(),
-                ));
+                chart
+                    .lines
+                    .push(line(fg::line_primitive::Type::LineLoop, pts, 3.0, land));
             }
         }
         let route = s.hvu_path.iter().map(|p| p3(p.x, p.y, 0.0)).collect();
@@ -216,12 +213,12 @@ impl SceneBuilder {
     /// (separate entities, so the other ticks stay small).
     pub fn tick(&mut self, t: &rec::WorldTruth, stamp: u64) -> fg::SceneUpdate {
         let s = &self.start;
-        let sensors = s.sensors.clone().unwrap_or_default();
+        let sensors = s.sensors.unwrap_or_default();
         let mut entities = Vec::new();
         let mut boats: Vec<(String, f32, f32, Option<fg::Color>)> = Vec::new();
 
         // HVU: hull, the attackers' weapon range around it, a status label.
-        let hvu = t.hvu.clone().unwrap_or_default();
+        let hvu = t.hvu.unwrap_or_default();
         let (hx, hy) = xy(&hvu.position);
         let blue = color(0.15, 0.35, 0.9, 1.0);
         let mut e = entity("hvu".into(), stamp);
@@ -232,9 +229,15 @@ impl SceneBuilder {
                 y: 20.0,
                 z: 6.0,
             }),
-            color: blue.clone(),
+            color: blue,
         });
-        e.cylinders.push(disc(hx, hy, s.weapon_range_m, 0.2, color(0.9, 0.2, 0.2, 0.15)));
+        e.cylinders.push(disc(
+            hx,
+            hy,
+            s.weapon_range_m,
+            0.2,
+            color(0.9, 0.2, 0.2, 0.15),
+        ));
         e.texts.push(text(
             hx,
             hy + 80.0,
@@ -252,21 +255,33 @@ impl SceneBuilder {
         for (i, b) in t.escorts.iter().enumerate() {
             let (x, y) = xy(&b.position);
             let mut e = entity(format!("escort/{i}"), stamp);
-            e.arrows.push(arrow(x, y, b.heading, 60.0, green.clone()));
+            e.arrows.push(arrow(x, y, b.heading, 60.0, green));
             e.lines.push(line(
                 fg::line_primitive::Type::LineLoop,
-                wedge(x, y, b.heading, sensors.optical_range_m, sensors.optical_fov_deg),
+                wedge(
+                    x,
+                    y,
+                    b.heading,
+                    sensors.optical_range_m,
+                    sensors.optical_fov_deg,
+                ),
                 1.0,
                 color(0.1, 0.75, 0.3, 0.5),
             ));
-            e.cylinders.push(disc(x, y, sensors.radar_range_m, 0.1, color(0.1, 0.75, 0.3, 0.04)));
+            e.cylinders.push(disc(
+                x,
+                y,
+                sensors.radar_range_m,
+                0.1,
+                color(0.1, 0.75, 0.3, 0.04),
+            ));
             entities.push(e);
-            boats.push((format!("escort/{i}"), x, y, green.clone()));
+            boats.push((format!("escort/{i}"), x, y, green));
         }
 
         // Attackers: red, orange while double-teamed, grey once neutralized.
         for (j, a) in t.attackers.iter().enumerate() {
-            let b = a.boat.clone().unwrap_or_default();
+            let b = a.boat.unwrap_or_default();
             let (x, y) = xy(&b.position);
             let c = if !a.alive {
                 color(0.5, 0.5, 0.5, 0.8)
@@ -276,18 +291,18 @@ impl SceneBuilder {
                 color(0.9, 0.15, 0.15, 1.0)
             };
             let mut e = entity(format!("attacker/{j}"), stamp);
-            e.arrows.push(arrow(x, y, b.heading, 60.0, c.clone()));
+            e.arrows.push(arrow(x, y, b.heading, 60.0, c));
             let label = if a.alive {
                 format!("A{j} {:.0}%", 100.0 * a.progress)
             } else {
                 format!("A{j} neutralized")
             };
-            e.texts.push(text(x, y + 50.0, label, c.clone()));
+            e.texts.push(text(x, y + 50.0, label, c));
             entities.push(e);
             boats.push((format!("attacker/{j}"), x, y, color(0.9, 0.15, 0.15, 1.0)));
         }
 
-        if t.tick % TRAIL_EVERY == 0 {
+        if t.tick.is_multiple_of(TRAIL_EVERY) {
             for (k, (id, x, y, c)) in boats.into_iter().enumerate() {
                 let Some(tr) = self.trails.get_mut(k) else {
                     break;

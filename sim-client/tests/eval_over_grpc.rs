@@ -1,0 +1,146 @@
+//! `eval` and `record` with the learned policy, end to end through the real
+//! policy service started in-process on `127.0.0.1:0`: every tick is answered
+//! over gRPC with the served model version, the metrics come out, episodes
+//! end their sessions, and a recording carries the served actions.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use sim_client::client::{PolicyClient, SpawnedService};
+use sim_client::eval::{self, EvalConfig};
+use sim_client::runner::ControllerKind;
+use sim_client::setup::Opponent;
+
+fn checkpoint() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/default")
+}
+
+async fn service() -> (SpawnedService, PolicyClient) {
+    let svc = SpawnedService::start_with_checkpoint(&checkpoint())
+        .await
+        .expect("start the policy service");
+    // A generous deadline: this test checks answers, not speed, and debug
+    // builds on a busy 2-core machine are slow.
+    let client = PolicyClient::connect(&svc.url(), Duration::from_secs(30))
+        .await
+        .expect("connect");
+    (svc, client)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn eval_drives_episodes_through_the_service() {
+    let (svc, client) = service().await;
+    let version = svc.shared.version();
+    let cfg = EvalConfig {
+        preset: sim::Preset::V4v3,
+        opponents: Opponent::parse_list("straight-charge,adaptive").unwrap(),
+        episodes: 3,
+        seed: 5,
+        controller: ControllerKind::Policy,
+        max_ticks: Some(40),
+        concurrency: 4,
+        progress: false,
+    };
+    let r = eval::run(&cfg, Some(client)).await.expect("eval over gRPC");
+    let ticks = 2 * 3 * 40;
+    assert_eq!(r.controller, "policy");
+    assert_eq!(r.rows.len(), 2);
+    for row in &r.rows {
+        assert_eq!(row.metrics.episodes, 3);
+        assert_eq!(row.truncated, 3);
+        assert_eq!(row.metrics.steps_per_episode.value, 40.0);
+        // Table 2's columns are there, each with an interval around it.
+        for i in [
+            &row.metrics.win_rate,
+            &row.metrics.avg_hvu_damage,
+            &row.metrics.friendly_collisions_per_100_steps,
+            &row.metrics.opponent_destruction_rate,
+        ] {
+            assert!(i.lo <= i.value + 1e-9 && i.value <= i.hi + 1e-9, "{i:?}");
+        }
+    }
+    assert_eq!(r.pooled.episodes, 6);
+    assert_eq!(r.ticks, ticks);
+    assert!(r.errors.is_empty(), "errors: {:?}", r.errors);
+    // Every answer carried the served model's version.
+    assert_eq!(r.missing_model_version, 0);
+    assert_eq!(r.model_versions.len(), 1, "{:?}", r.model_versions);
+    assert_eq!(r.model_versions.get(&version), Some(&ticks));
+    assert_eq!(r.modes.values().sum::<u64>(), ticks);
+    assert!(r.modes.contains_key("NORMAL") || r.modes.contains_key("FALLBACK"));
+    assert_eq!(r.act_latency.count, ticks);
+    // EndEpisode freed every session.
+    assert_eq!(svc.shared.live_sessions(), 0);
+    let text = eval::render(&r);
+    assert!(text.contains(&version), "{text}");
+    assert!(text.contains("| straight-charge |"), "{text}");
+    let json = serde_json::to_value(&r).unwrap();
+    assert!(json["rows"][0]["metrics"]["win_rate"]["hi"].is_number());
+    svc.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recording_carries_the_served_actions() {
+    let (svc, client) = service().await;
+    let version = svc.shared.version();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("policy.mcap");
+    let cfg = sim_client::record::RecordConfig {
+        preset: sim::Preset::V2v2,
+        opponents: Opponent::parse_list("pack").unwrap(),
+        episodes: 1,
+        seed: 3,
+        controller: ControllerKind::Policy,
+        max_ticks: Some(25),
+        progress: false,
+    };
+    let done = sim_client::record::run(&cfg, &path, Some(client))
+        .await
+        .unwrap();
+    assert_eq!(done[0].tally.errors.len(), 0, "{:?}", done[0].tally.errors);
+    let rec =
+        sim_client::replay::read_file(&path, sim_client::replay::Decode::WithoutScenes).unwrap();
+    let ep = &rec.episodes[0];
+    assert_eq!(ep.start.controller, "policy");
+    assert_eq!(ep.actions.len(), 25);
+    for (obs, act) in ep.observations.iter().zip(&ep.actions) {
+        assert_eq!(act.model_version, version);
+        assert_eq!(act.swarm_id, obs.swarm_id);
+        assert_eq!(act.tick, obs.tick);
+        assert_eq!(act.actions.len(), 2);
+        for a in &act.actions {
+            assert!((-1.0..=1.0).contains(&a.thrust) && (-1.0..=1.0).contains(&a.rudder));
+        }
+    }
+    assert_eq!(ep.end.as_ref().unwrap().model_versions, vec![version]);
+    assert_eq!(svc.shared.live_sessions(), 0);
+    svc.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn load_reports_latency_modes_and_no_errors() {
+    let (svc, client) = service().await;
+    let cfg = sim_client::load::LoadConfig {
+        preset: sim::Preset::V4v3,
+        opponent: Opponent::parse_list("random-rule").unwrap()[0],
+        swarms: 3,
+        rate_hz: 0.0,
+        duration: Duration::from_millis(300),
+        deadline: Duration::from_secs(30),
+        seed: 1,
+    };
+    let (r, h) = sim_client::load::run(&cfg, &[client]).await.unwrap();
+    assert!(r.answered > 0);
+    assert_eq!(r.calls, r.answered, "errors: {:?}", r.errors);
+    assert!(r.errors.is_empty());
+    assert_eq!(h.raw.len(), r.answered);
+    // Flat out there is no expected interval, so nothing is synthesized.
+    assert_eq!(h.corrected.len(), h.raw.len());
+    assert_eq!(r.modes.values().sum::<u64>(), r.answered);
+    assert_eq!(
+        r.model_versions.get(&svc.shared.version()),
+        Some(&r.answered)
+    );
+    assert!(r.latency.p50_ms <= r.latency.p99_ms && r.latency.p99_ms <= r.latency.max_ms);
+    svc.shutdown().await.unwrap();
+}
