@@ -9,6 +9,9 @@
 //! `PICKET_IDLE_TIMEOUT_S`, `PICKET_MAX_SESSIONS`, `PICKET_INFERENCE_THREADS`,
 //! `PICKET_BATCH_WINDOW_US`; `PICKET_CONFIG` for the file), then the TOML
 //! file, then the defaults of `ServiceConfig`. `RUST_LOG` sets log filtering.
+//! `RAYON_NUM_THREADS` sets candle's threads per forward; it defaults to 1
+//! here, because each inference worker runs whole batches and small-batch
+//! forwards are faster on one thread (the other core serves gRPC).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -140,8 +143,19 @@ fn install_metrics(addr: SocketAddr) -> anyhow::Result<()> {
         .context("cannot start the metrics listener")
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<()> {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // Before any thread exists: candle reads this on every matmul.
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?
+        .block_on(run())
+}
+
+async fn run() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
