@@ -3,7 +3,8 @@
 //! streaming and full-window modes. Prints a table of medians and p90s.
 //!
 //! `cargo bench -p tests --bench actor_forward` (set `RAYON_NUM_THREADS` to
-//! choose candle's thread count; the table says what was used).
+//! choose candle's thread count; the table says what was used;
+//! `BENCH_ONLY=paper/streaming` runs one preset/mode, e.g. for `perf record`).
 
 use std::time::Instant;
 
@@ -13,6 +14,10 @@ use domain::SwarmTick;
 use policy::checkpoint::seeded_weights;
 use policy::state::{ActionMode, SwarmState};
 use policy::{ModelConfig, Policy, TemporalMode};
+
+// The allocator the service binary uses.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn policy(cfg: &ModelConfig) -> Policy {
     let vm = seeded_weights(cfg, 1).expect("weights");
@@ -48,7 +53,18 @@ fn main() {
     let reps = 200;
     for preset in ["paper", "cpu"] {
         for mode in [TemporalMode::Streaming, TemporalMode::FullWindow] {
-            let cfg = ModelConfig::preset(preset).expect("preset").with_temporal(mode);
+            let label = match mode {
+                TemporalMode::Streaming => "streaming",
+                TemporalMode::FullWindow => "full-window",
+            };
+            if let Ok(only) = std::env::var("BENCH_ONLY") {
+                if only != format!("{preset}/{label}") {
+                    continue;
+                }
+            }
+            let cfg = ModelConfig::preset(preset)
+                .expect("preset")
+                .with_temporal(mode);
             let p = policy(&cfg);
             for (swarms, escorts) in [(1, 1), (1, 4), (16, 4)] {
                 let eps = episodes(swarms, escorts, warm + reps);
@@ -61,7 +77,8 @@ fn main() {
                     }
                     let start = Instant::now();
                     let mut refs: Vec<&mut SwarmState> = states.iter_mut().collect();
-                    p.act_batch(&mut refs, ActionMode::Deterministic).expect("act");
+                    p.act_batch(&mut refs, ActionMode::Deterministic)
+                        .expect("act");
                     if t >= warm {
                         times.push(start.elapsed().as_secs_f64() * 1e3);
                     }
@@ -69,11 +86,7 @@ fn main() {
                 times.sort_by(f64::total_cmp);
                 let med = percentile(&times, 0.5);
                 println!(
-                    "| {preset} | {} | {} | {swarms} | {med:.3} | {:.3} | {:.0} |",
-                    match mode {
-                        TemporalMode::Streaming => "streaming",
-                        TemporalMode::FullWindow => "full-window",
-                    },
+                    "| {preset} | {label} | {} | {swarms} | {med:.3} | {:.3} | {:.0} |",
                     swarms * escorts,
                     percentile(&times, 0.9),
                     (swarms * escorts) as f64 / (med / 1e3),

@@ -9,15 +9,15 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use candle_core::{Device, Module, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_core::{Device, Tensor, D};
+use candle_nn::VarBuilder;
 
 use crate::config::{ModelConfig, TemporalMode};
 use crate::encoding::{
     FusionInput, Normalization, SetBatch, ADVERSARY_FEATURES, EGO_FEATURES, FRIENDLY_FEATURES,
     OPTICAL_FEATURES, RADAR_FEATURES,
 };
-use crate::nn::{softmax, Kernels, Mlp};
+use crate::nn::{softmax, Kernels, Linear, Mlp};
 use crate::temporal::TemporalEncoder;
 use crate::Result;
 
@@ -32,9 +32,15 @@ pub struct SetEncoder {
 
 impl SetEncoder {
     /// Elements of `features` values into `d` wide embeddings.
-    pub fn new(features: usize, d: usize, cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        features: usize,
+        d: usize,
+        cfg: &ModelConfig,
+        vb: VarBuilder,
+        kernels: Kernels,
+    ) -> Result<Self> {
         Ok(Self {
-            element: Mlp::new(features, d, d, cfg.activation, vb.pp("element"))?,
+            element: Mlp::new(features, d, d, cfg.activation, vb.pp("element"), kernels)?,
             empty: vb.get_with_hints(
                 d,
                 "empty",
@@ -78,11 +84,11 @@ impl FusionEncoder {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder, kernels: Kernels) -> Result<Self> {
         let d = cfg.actor.d_model;
         Ok(Self {
-            ego: Mlp::new(EGO_FEATURES, d, d, cfg.activation, vb.pp("ego"))?,
-            radar: SetEncoder::new(RADAR_FEATURES, d, cfg, vb.pp("radar"))?,
-            optical: SetEncoder::new(OPTICAL_FEATURES, d, cfg, vb.pp("optical"))?,
-            friendly: SetEncoder::new(FRIENDLY_FEATURES, d, cfg, vb.pp("friendly"))?,
-            attention: candle_nn::linear(MODALITIES * d, MODALITIES, vb.pp("attention"))?,
+            ego: Mlp::new(EGO_FEATURES, d, d, cfg.activation, vb.pp("ego"), kernels)?,
+            radar: SetEncoder::new(RADAR_FEATURES, d, cfg, vb.pp("radar"), kernels)?,
+            optical: SetEncoder::new(OPTICAL_FEATURES, d, cfg, vb.pp("optical"), kernels)?,
+            friendly: SetEncoder::new(FRIENDLY_FEATURES, d, cfg, vb.pp("friendly"), kernels)?,
+            attention: Linear::new(MODALITIES * d, MODALITIES, vb.pp("attention"), kernels)?,
             kernels,
         })
     }
@@ -145,7 +151,7 @@ pub struct HyperNet {
 }
 
 impl HyperNet {
-    fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &ModelConfig, vb: VarBuilder, kernels: Kernels) -> Result<Self> {
         let shapes = [
             (cfg.actor.d_model, cfg.head_hidden),
             (cfg.head_hidden, ACTION_OUTPUTS),
@@ -159,6 +165,7 @@ impl HyperNet {
                 outputs,
                 cfg.activation,
                 vb.pp("mlp"),
+                kernels,
             )?,
             shapes,
             rank: r,
@@ -200,10 +207,10 @@ pub struct ActionHead {
 }
 
 impl ActionHead {
-    fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &ModelConfig, vb: VarBuilder, kernels: Kernels) -> Result<Self> {
         Ok(Self {
-            fc1: candle_nn::linear(cfg.actor.d_model, cfg.head_hidden, vb.pp("fc1"))?,
-            fc2: candle_nn::linear(cfg.head_hidden, ACTION_OUTPUTS, vb.pp("fc2"))?,
+            fc1: Linear::new(cfg.actor.d_model, cfg.head_hidden, vb.pp("fc1"), kernels)?,
+            fc2: Linear::new(cfg.head_hidden, ACTION_OUTPUTS, vb.pp("fc2"), kernels)?,
             scale: f64::from(cfg.hyper_scale),
             cfg: cfg.clone(),
         })
@@ -260,12 +267,13 @@ impl Policy {
                 vb.pp("actor"),
                 kernels,
             )?,
-            head: ActionHead::new(cfg, vb.pp("head"))?,
+            head: ActionHead::new(cfg, vb.pp("head"), kernels)?,
             adversary_tokens: SetEncoder::new(
                 ADVERSARY_FEATURES,
                 cfg.opponent.d_model,
                 cfg,
                 vb.pp("opponent_tokens"),
+                kernels,
             )?,
             opponent: TemporalEncoder::new(
                 &cfg.opponent,
@@ -274,7 +282,7 @@ impl Policy {
                 vb.pp("opponent"),
                 kernels,
             )?,
-            hyper: HyperNet::new(cfg, vb.pp("hyper"))?,
+            hyper: HyperNet::new(cfg, vb.pp("hyper"), kernels)?,
             cfg: cfg.clone(),
             normalization: Normalization::default(),
             device,

@@ -7,8 +7,8 @@
 //! of its parameters without any error. [`Kernels::Composed`] builds both from
 //! differentiable primitives; the trainer must use it.
 
-use candle_core::{DType, Module, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_core::{DType, Tensor, D};
+use candle_nn::VarBuilder;
 
 use crate::config::Activation;
 use crate::Result;
@@ -79,6 +79,51 @@ impl LayerNorm {
     }
 }
 
+/// A linear layer `y = x W^T + b` (weights `weight: [out, in]`, `bias: [out]`,
+/// PyTorch's layout). For inference it keeps a contiguous copy of `W^T`:
+/// candle's CPU matmul of a few rows against a transposed view repacks the
+/// weights on every call and is 2-5x slower than against `[in, out]`
+/// memory. Training keeps the view, so gradients reach the variable and
+/// optimizer updates are seen.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    /// `[in, out]`, contiguous (fused) or a view of the variable (composed).
+    weight_t: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    /// `input -> output`, PyTorch's default initialization hints.
+    pub fn new(input: usize, output: usize, vb: VarBuilder, kernels: Kernels) -> Result<Self> {
+        let inner = candle_nn::linear(input, output, vb)?;
+        let weight_t = match kernels {
+            Kernels::Fused => inner.weight().t()?.contiguous()?,
+            Kernels::Composed => inner.weight().t()?,
+        };
+        let bias = inner
+            .bias()
+            .cloned()
+            .ok_or_else(|| crate::Error::Shape("linear layer without bias".into()))?;
+        Ok(Self { weight_t, bias })
+    }
+
+    /// `x: [..., in]` -> `[..., out]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let input = dims.last().copied().unwrap_or(0);
+        let rows: usize = dims[..dims.len().saturating_sub(1)].iter().product();
+        let y = x
+            .reshape((rows, input))?
+            .matmul(&self.weight_t)?
+            .broadcast_add(&self.bias)?;
+        let mut out = dims;
+        if let Some(last) = out.last_mut() {
+            *last = self.bias.dim(0)?;
+        }
+        Ok(y.reshape(out)?)
+    }
+}
+
 /// Applies the configured activation.
 pub fn activate(x: &Tensor, activation: Activation) -> Result<Tensor> {
     Ok(match activation {
@@ -103,10 +148,11 @@ impl Mlp {
         output: usize,
         activation: Activation,
         vb: VarBuilder,
+        kernels: Kernels,
     ) -> Result<Self> {
         Ok(Self {
-            fc1: candle_nn::linear(input, hidden, vb.pp("fc1"))?,
-            fc2: candle_nn::linear(hidden, output, vb.pp("fc2"))?,
+            fc1: Linear::new(input, hidden, vb.pp("fc1"), kernels)?,
+            fc2: Linear::new(hidden, output, vb.pp("fc2"), kernels)?,
             activation,
         })
     }
@@ -141,8 +187,8 @@ impl Attention {
     /// Width `d_model` split into `heads` heads; weights `qkv`, `out`.
     pub fn new(d_model: usize, heads: usize, vb: VarBuilder, kernels: Kernels) -> Result<Self> {
         Ok(Self {
-            qkv: candle_nn::linear(d_model, 3 * d_model, vb.pp("qkv"))?,
-            out: candle_nn::linear(d_model, d_model, vb.pp("out"))?,
+            qkv: Linear::new(d_model, 3 * d_model, vb.pp("qkv"), kernels)?,
+            out: Linear::new(d_model, d_model, vb.pp("out"), kernels)?,
             heads,
             head_dim: d_model / heads,
             kernels,
@@ -218,7 +264,7 @@ impl EncoderLayer {
             ln1: LayerNorm::new(d_model, vb.pp("ln1"), kernels)?,
             attn: Attention::new(d_model, heads, vb.pp("attn"), kernels)?,
             ln2: LayerNorm::new(d_model, vb.pp("ln2"), kernels)?,
-            ff: Mlp::new(d_model, d_ff, d_model, activation, vb.pp("ff"))?,
+            ff: Mlp::new(d_model, d_ff, d_model, activation, vb.pp("ff"), kernels)?,
             dropout,
         })
     }

@@ -461,11 +461,18 @@ impl Policy {
                 warm.iter().filter_map(|&i| swarms[i].raw.back()).collect();
             let tokens = adversary_tokens(self, &ticks)?; // [S, d_opp]
 
+            // Taken, not cloned: on error `act_batch` drops every cache anyway.
             let mut caches: Vec<(Vec<RowCache>, RowCache)> = warm
                 .iter()
                 .map(|&i| {
-                    let c = swarms[i].cache.as_ref().expect("warm swarms have a cache");
-                    (c.escorts.clone(), c.adversary.clone())
+                    let c = swarms[i].cache.as_mut().expect("warm swarms have a cache");
+                    let placeholder = RowCache::Full {
+                        inputs: Ring::new(0),
+                    };
+                    (
+                        std::mem::take(&mut c.escorts),
+                        std::mem::replace(&mut c.adversary, placeholder),
+                    )
                 })
                 .collect();
             let h = {
