@@ -121,11 +121,14 @@ mod tests {
 
     #[test]
     fn the_example_config_parses_and_validates() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../deploy/service.example.toml");
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/service.example.toml");
         let cfg = ServiceConfig::from_file(&path).unwrap();
         cfg.validate().unwrap();
-        assert_eq!(cfg.metrics_listen, Some(SocketAddr::from(([127, 0, 0, 1], 9464))));
+        assert_eq!(
+            cfg.metrics_listen,
+            Some(SocketAddr::from(([127, 0, 0, 1], 9464)))
+        );
     }
 
     #[test]
