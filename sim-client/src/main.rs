@@ -398,13 +398,10 @@ async fn cmd_load(a: LoadArgs) -> anyhow::Result<()> {
             hist: &h.raw,
         }];
         if a.rate_hz > 0.0 {
-            series.insert(
-                0,
-                plot::LatencySeries {
-                    label: "end to end, corrected for coordinated omission".into(),
-                    hist: &h.corrected,
-                },
-            );
+            series.push(plot::LatencySeries {
+                label: "end to end, corrected for coordinated omission".into(),
+                hist: &h.corrected,
+            });
         }
         series.push(plot::LatencySeries {
             label: "server compute".into(),

@@ -524,13 +524,14 @@ pub fn latency(
         mesh.x_desc("percentile")
             .y_desc("latency, ms")
             .label_style((FONT, 14))
-            .x_labels(9)
+            .x_labels(NINES as usize + 1)
             .x_label_formatter(&|v| {
-                let q = 100.0 * (1.0 - 10f64.powf(-*v));
-                if q < 99.0 {
-                    format!("{q:.0}%")
-                } else {
-                    format!("{q:.2}%")
+                // v nines: 0 -> 0%, 1 -> 90%, 2 -> 99%, 3 -> 99.9%, ...
+                let nines = v.round() as usize;
+                match nines {
+                    0 => "0%".to_string(),
+                    1 => "90%".to_string(),
+                    n => format!("99.{}%", "9".repeat(n - 2)).replace(".%", "%"),
                 }
             });
     } else {
@@ -538,8 +539,8 @@ pub fn latency(
     }
     mesh.draw().map_err(err)?;
     let colors = [
+        RGBColor(250, 170, 60),
         RGBColor(30, 80, 220),
-        RGBColor(230, 120, 0),
         RGBColor(0, 150, 70),
         RGBColor(150, 0, 150),
     ];
@@ -556,7 +557,12 @@ pub fn latency(
             })
             .collect();
         let series = chart
-            .draw_series(LineSeries::new(pts, c.stroke_width(2)))
+            // The first series is drawn wider, so that an identical later one
+            // (corrected = measured when nothing stalled) leaves it visible.
+            .draw_series(LineSeries::new(
+                pts,
+                c.stroke_width(if i == 0 { 5 } else { 2 }),
+            ))
             .map_err(err)?;
         if text {
             series.label(s.label.clone()).legend(move |(x, y)| {
