@@ -86,7 +86,7 @@ mod tests {
                 .map(|i| EscortObservation {
                     escort_id: 10 - i,
                     nav: Navigation {
-                        position: Vec2::new(0.0, i as f32 * 50.0),
+                        position: Vec2::new(i as f32 * 50.0, -500.0),
                         heading: 0.0,
                         speed: 5.0,
                     },
@@ -124,7 +124,7 @@ mod tests {
         assert!(a
             .iter()
             .all(|x| x.thrust.abs() <= 1.0 && x.rudder.abs() <= 1.0));
-        // Escorts at x = 0 heading east must turn north (counter-clockwise).
+        // Escorts south of the HVU heading east must turn north (counter-clockwise).
         assert!(a.iter().all(|x| x.rudder > 0.0), "{a:?}");
     }
 }

@@ -17,7 +17,7 @@ use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
 use tokio::sync::oneshot;
 
-use crate::sessions::{lock_session, SessionRef};
+use crate::sessions::SessionRef;
 
 /// A servable model: the weights and their version.
 #[derive(Debug)]
@@ -155,7 +155,7 @@ fn worker(rx: &std::sync::Mutex<Receiver<Job>>, model: &ArcSwap<Loaded>, cfg: Ba
             continue;
         }
         let loaded = model.load_full();
-        let mut guards: Vec<_> = live.iter().map(|j| lock_session(&j.session)).collect();
+        let mut guards: Vec<_> = live.iter().map(|j| j.session.blocking_lock()).collect();
         let mut current = Vec::with_capacity(live.len());
         let mut states: Vec<&mut SwarmState> = Vec::with_capacity(live.len());
         for (j, g) in live.iter().zip(guards.iter_mut()) {

@@ -150,22 +150,32 @@ impl Shared {
         }
         let deadline = start + budget;
         let model = self.model.load_full();
-        let (session, seq, evicted) = self.sessions.observe(&tick, &model.policy)?;
-        if evicted == Some(Eviction::Bound) {
-            metrics::counter!("picket_sessions_evicted_total", "reason" => "bound").increment(1);
-        }
-        metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
-        let window_fill = crate::sessions::lock_session(&session).state.window_fill() as u32;
-
-        let outcome = match self.engine.submit(session, seq, deadline) {
-            Ok(rx) => match tokio::time::timeout_at(deadline.into(), rx).await {
-                Ok(Ok(outcome)) => outcome,
-                Ok(Err(_)) => Outcome::Skipped,
-                Err(_) => Outcome::Skipped,
-            },
-            Err(e) => {
-                tracing::warn!(swarm = %tick.swarm_id, reason = ?e, "inference queue refused the tick");
-                Outcome::Skipped
+        let observed = self
+            .sessions
+            .observe(&tick, &model.policy, deadline)
+            .await?;
+        let (outcome, window_fill) = match observed {
+            None => {
+                tracing::warn!(swarm = %tick.swarm_id, "session busy past the deadline; tick not recorded");
+                (Outcome::Skipped, 0)
+            }
+            Some(o) => {
+                if o.evicted == Some(Eviction::Bound) {
+                    metrics::counter!("picket_sessions_evicted_total", "reason" => "bound")
+                        .increment(1);
+                }
+                metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
+                let outcome = match self.engine.submit(o.session, o.seq, deadline) {
+                    Ok(rx) => match tokio::time::timeout_at(deadline.into(), rx).await {
+                        Ok(Ok(outcome)) => outcome,
+                        Ok(Err(_)) | Err(_) => Outcome::Skipped,
+                    },
+                    Err(e) => {
+                        tracing::warn!(swarm = %tick.swarm_id, reason = ?e, "inference queue refused the tick");
+                        Outcome::Skipped
+                    }
+                };
+                (outcome, o.window_fill as u32)
             }
         };
         let (actions, mode, version) = match outcome {
@@ -190,14 +200,14 @@ impl Shared {
     }
 
     /// Ends an episode.
-    pub fn end_episode(
+    pub async fn end_episode(
         &self,
         req: &pb::EndEpisodeRequest,
     ) -> Result<pb::EndEpisodeResponse, Status> {
         if req.swarm_id.is_empty() {
             return Err(Status::invalid_argument("swarm_id: must not be empty"));
         }
-        let ended = self.sessions.end(&req.swarm_id, &req.episode_id);
+        let ended = self.sessions.end(&req.swarm_id, &req.episode_id).await;
         metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
         Ok(pb::EndEpisodeResponse {
             ended: ended.is_some(),
@@ -285,7 +295,7 @@ impl PolicyService for PolicyApi {
         &self,
         req: Request<pb::EndEpisodeRequest>,
     ) -> Result<Response<pb::EndEpisodeResponse>, Status> {
-        Ok(Response::new(self.shared.end_episode(req.get_ref())?))
+        Ok(Response::new(self.shared.end_episode(req.get_ref()).await?))
     }
 }
 

@@ -20,28 +20,36 @@ use policy::Policy;
 
 use crate::error::ServiceError;
 
-/// One swarm's live episode.
+/// One swarm's live episode: what the inference worker needs.
 #[derive(Debug)]
 pub struct Session {
-    /// The episode.
-    pub episode_id: String,
     /// Escort ids in the order of the first tick.
     pub escort_ids: Vec<u32>,
     /// The last tick accepted.
     pub last_tick: u64,
     /// The model-side state.
     pub state: SwarmState,
-    /// When the last tick arrived.
-    pub last_seen: Instant,
 }
 
-/// A session shared between a call and the inference worker.
-pub type SessionRef = Arc<Mutex<Session>>;
+/// A session shared between a call and the inference worker. An async
+/// mutex: a call waiting for a session the worker is computing on yields
+/// its runtime thread instead of blocking it; the worker takes it with
+/// `blocking_lock`.
+pub type SessionRef = Arc<tokio::sync::Mutex<Session>>;
+
+/// A table entry: the bookkeeping the table itself needs, kept outside the
+/// session's lock so table operations never wait on a forward pass.
+#[derive(Debug)]
+struct Entry {
+    episode_id: String,
+    last_seen: Instant,
+    session: SessionRef,
+}
 
 /// The table of live sessions.
 #[derive(Debug)]
 pub struct Sessions {
-    table: Mutex<HashMap<String, SessionRef>>,
+    table: Mutex<HashMap<String, Entry>>,
     max_sessions: usize,
 }
 
@@ -54,9 +62,22 @@ pub enum Eviction {
     Bound,
 }
 
+/// What `observe` did with a tick.
+#[derive(Debug)]
+pub struct Observed {
+    /// The session.
+    pub session: SessionRef,
+    /// The tick's sequence number within the episode (what the inference
+    /// worker checks it is acting on).
+    pub seq: u64,
+    /// Ticks of context in the actor's window now.
+    pub window_fill: usize,
+    /// Whether opening the session evicted another.
+    pub evicted: Option<Eviction>,
+}
+
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    // A panic while holding a session lock cannot leave it half-updated in a
-    // way later ticks rely on (the model state rebuilds from raw history).
+    // The table holds no invariant a panicking holder could break halfway.
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
@@ -79,90 +100,108 @@ impl Sessions {
         self.len() == 0
     }
 
-    /// Validates `tick` against its episode and records it. Returns the
-    /// session and the tick's sequence number within the episode (what the
-    /// inference worker checks it is acting on), and an eviction if opening
-    /// the session evicted another.
-    pub fn observe(
+    /// The session of `tick`'s episode, opened if new (ending the swarm's
+    /// previous episode, or evicting the longest idle session at the bound).
+    fn entry(&self, tick: &SwarmTick, policy: &Policy) -> (SessionRef, Option<Eviction>) {
+        let now = Instant::now();
+        let mut table = lock(&self.table);
+        if let Some(e) = table.get_mut(&tick.swarm_id) {
+            if e.episode_id == tick.episode_id {
+                e.last_seen = now;
+                return (e.session.clone(), None);
+            }
+        }
+        let mut evicted = None;
+        if !table.contains_key(&tick.swarm_id) && table.len() >= self.max_sessions {
+            let oldest = table
+                .iter()
+                .min_by_key(|(_, e)| e.last_seen)
+                .map(|(k, _)| k.clone());
+            if let Some(k) = oldest {
+                table.remove(&k);
+                evicted = Some(Eviction::Bound);
+            }
+        }
+        let session = Arc::new(tokio::sync::Mutex::new(Session {
+            escort_ids: tick.escorts.iter().map(|e| e.escort_id).collect(),
+            last_tick: 0,
+            state: SwarmState::new(policy, tick.escorts.len()),
+        }));
+        table.insert(
+            tick.swarm_id.clone(),
+            Entry {
+                episode_id: tick.episode_id.clone(),
+                last_seen: now,
+                session: session.clone(),
+            },
+        );
+        (session, evicted)
+    }
+
+    /// Validates `tick` against its episode and records it. Waits for the
+    /// session at most until `deadline` (the worker may be computing on it);
+    /// `Ok(None)` means the deadline passed first and nothing was recorded.
+    pub async fn observe(
         &self,
         tick: &SwarmTick,
         policy: &Policy,
-    ) -> Result<(SessionRef, u64, Option<Eviction>), ServiceError> {
-        let now = Instant::now();
-        let mut evicted = None;
-        let session = {
-            let mut table = lock(&self.table);
-            let current = table
-                .get(&tick.swarm_id)
-                .filter(|s| lock(s).episode_id == tick.episode_id)
-                .cloned();
-            match current {
-                Some(s) => s,
-                None => {
-                    if !table.contains_key(&tick.swarm_id) && table.len() >= self.max_sessions {
-                        let oldest = table
-                            .iter()
-                            .min_by_key(|(_, s)| lock(s).last_seen)
-                            .map(|(k, _)| k.clone());
-                        if let Some(k) = oldest {
-                            table.remove(&k);
-                            evicted = Some(Eviction::Bound);
-                        }
-                    }
-                    let s = Arc::new(Mutex::new(Session {
-                        episode_id: tick.episode_id.clone(),
-                        escort_ids: tick.escorts.iter().map(|e| e.escort_id).collect(),
-                        last_tick: 0,
-                        state: SwarmState::new(policy, tick.escorts.len()),
-                        last_seen: now,
-                    }));
-                    table.insert(tick.swarm_id.clone(), s.clone());
-                    s
-                }
-            }
+        deadline: Instant,
+    ) -> Result<Option<Observed>, ServiceError> {
+        let (session, evicted) = self.entry(tick, policy);
+        let Ok(mut s) = tokio::time::timeout_at(deadline.into(), session.lock()).await else {
+            return Ok(None);
         };
-        let seq = {
-            let mut s = lock(&session);
-            if s.state.ticks() > 0 && tick.tick <= s.last_tick {
-                return Err(ServiceError::invalid(
-                    "tick",
-                    format!(
-                        "{} is not after the episode's last tick {}",
-                        tick.tick, s.last_tick
-                    ),
-                ));
-            }
-            let ids = tick.escorts.iter().map(|e| e.escort_id);
-            if !ids.eq(s.escort_ids.iter().copied()) {
-                return Err(ServiceError::invalid(
-                    "escorts",
-                    format!(
-                        "escort ids {:?} differ from the episode's {:?} (the same ids in the \
-                         same order for a whole episode; start a new episode_id to change them)",
-                        tick.escorts.iter().map(|e| e.escort_id).collect::<Vec<_>>(),
-                        s.escort_ids
-                    ),
-                ));
-            }
-            s.state.observe(tick)?;
-            s.last_tick = tick.tick;
-            s.last_seen = now;
-            s.state.ticks()
-        };
-        Ok((session, seq, evicted))
+        if s.state.ticks() > 0 && tick.tick <= s.last_tick {
+            return Err(ServiceError::invalid(
+                "tick",
+                format!(
+                    "{} is not after the episode's last tick {}",
+                    tick.tick, s.last_tick
+                ),
+            ));
+        }
+        let ids = tick.escorts.iter().map(|e| e.escort_id);
+        if !ids.eq(s.escort_ids.iter().copied()) {
+            return Err(ServiceError::invalid(
+                "escorts",
+                format!(
+                    "escort ids {:?} differ from the episode's {:?} (the same ids in the \
+                     same order for a whole episode; start a new episode_id to change them)",
+                    tick.escorts.iter().map(|e| e.escort_id).collect::<Vec<_>>(),
+                    s.escort_ids
+                ),
+            ));
+        }
+        s.state.observe(tick)?;
+        s.last_tick = tick.tick;
+        let seq = s.state.ticks();
+        let window_fill = s.state.window_fill();
+        drop(s);
+        Ok(Some(Observed {
+            session,
+            seq,
+            window_fill,
+            evicted,
+        }))
     }
 
     /// Ends `episode_id` of `swarm_id`; returns the ticks it served, or
     /// `None` when that episode has no session.
-    pub fn end(&self, swarm_id: &str, episode_id: &str) -> Option<u64> {
-        let mut table = lock(&self.table);
-        let matches = table
-            .get(swarm_id)
-            .is_some_and(|s| lock(s).episode_id == episode_id);
-        if !matches {
-            return None;
+    pub async fn end(&self, swarm_id: &str, episode_id: &str) -> Option<u64> {
+        let removed = {
+            let mut table = lock(&self.table);
+            let matches = table
+                .get(swarm_id)
+                .is_some_and(|e| e.episode_id == episode_id);
+            if !matches {
+                return None;
+            }
+            table.remove(swarm_id)
+        };
+        match removed {
+            Some(e) => Some(e.session.lock().await.state.ticks()),
+            None => None,
         }
-        table.remove(swarm_id).map(|s| lock(&s).state.ticks())
     }
 
     /// Frees every session idle for longer than `timeout`; returns how many.
@@ -170,12 +209,7 @@ impl Sessions {
         let now = Instant::now();
         let mut table = lock(&self.table);
         let before = table.len();
-        table.retain(|_, s| now.duration_since(lock(s).last_seen) < timeout);
+        table.retain(|_, e| now.duration_since(e.last_seen) < timeout);
         before - table.len()
     }
-}
-
-/// Locks a session (poison-tolerant).
-pub fn lock_session(s: &SessionRef) -> std::sync::MutexGuard<'_, Session> {
-    lock(s)
 }
