@@ -160,7 +160,7 @@ impl Mlp {
     /// `x`: `[..., input]` -> `[..., output]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let h = activate(&self.fc1.forward(x)?, self.activation)?;
-        Ok(self.fc2.forward(&h)?)
+        self.fc2.forward(&h)
     }
 }
 
@@ -217,7 +217,7 @@ impl Attention {
         let weights = softmax(&scores, self.kernels)?;
         let ctx = weights.matmul(&kv.v)?; // [B, H, Tq, dh]
         let ctx = ctx.transpose(1, 2)?.reshape((b, tq, h * dh))?;
-        Ok(self.out.forward(&ctx)?)
+        self.out.forward(&ctx)
     }
 }
 
