@@ -3,10 +3,19 @@
 //! a bounded queue and an optional bounded wait for more swarms.
 //!
 //! Each batch takes one snapshot of the current model, so a forward never
-//! mixes two versions; a job whose call has already given up (deadline past)
-//! or whose session has moved on (a newer tick arrived) is skipped, and the
-//! session's cache is rebuilt from raw history on its next tick.
+//! mixes two versions. A job whose session has moved on (a newer tick
+//! arrived) is skipped, and that session's cache is rebuilt from raw history
+//! on its next tick. A job whose call has already given up is still
+//! computed: a warm step now is far cheaper than the cold rebuild its session
+//! would need otherwise, which under overload would spiral.
+//!
+//! Admission: the engine keeps a moving average of the cost per queued swarm;
+//! [`Engine::admits`] refuses a tick whose expected wait exceeds the time its
+//! call has left, so the caller can answer with the fallback at once,
+//! without recording the tick, instead of queueing work that cannot finish
+//! in time.
 
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -51,6 +60,15 @@ struct Job {
 #[derive(Debug, Clone)]
 pub struct Engine {
     tx: SyncSender<Job>,
+    load: Arc<Load>,
+}
+
+/// What the admission check reads: queued jobs and the recent cost of one.
+#[derive(Debug, Default)]
+struct Load {
+    queued: AtomicUsize,
+    /// Exponential moving average of batch time per swarm, ns.
+    cost_ns: AtomicU64,
 }
 
 /// Why a job was not queued.
@@ -80,14 +98,25 @@ impl Engine {
     pub fn start(model: Arc<ArcSwap<Loaded>>, cfg: BatchConfig) -> std::io::Result<Self> {
         let (tx, rx) = mpsc::sync_channel(cfg.max_queued);
         let rx = Arc::new(std::sync::Mutex::new(rx));
+        let load = Arc::new(Load::default());
         for i in 0..cfg.threads {
             let rx = rx.clone();
             let model = model.clone();
+            let load = load.clone();
             std::thread::Builder::new()
                 .name(format!("picket-inference-{i}"))
-                .spawn(move || worker(&rx, &model, cfg))?;
+                .spawn(move || worker(&rx, &model, &load, cfg))?;
         }
-        Ok(Self { tx })
+        Ok(Self { tx, load })
+    }
+
+    /// Whether a tick submitted now is expected to be answered within `left`:
+    /// the queued work at the recent cost per swarm, shared by the workers.
+    pub fn admits(&self, left: Duration, threads: usize) -> bool {
+        let queued = self.load.queued.load(Ordering::Relaxed) as u64 + 1;
+        let cost = self.load.cost_ns.load(Ordering::Relaxed);
+        let wait = Duration::from_nanos(queued.saturating_mul(cost) / threads.max(1) as u64);
+        wait <= left
     }
 
     /// Queues the newest tick (`seq`) of `session`; the answer arrives on the
@@ -106,7 +135,10 @@ impl Engine {
             reply,
         };
         match self.tx.try_send(job) {
-            Ok(()) => Ok(rx),
+            Ok(()) => {
+                self.load.queued.fetch_add(1, Ordering::Relaxed);
+                Ok(rx)
+            }
             Err(TrySendError::Full(_)) => Err(SubmitError::Full),
             Err(TrySendError::Disconnected(_)) => Err(SubmitError::Stopped),
         }
@@ -131,9 +163,15 @@ fn next_batch(rx: &std::sync::Mutex<Receiver<Job>>, cfg: BatchConfig) -> Option<
     Some(jobs)
 }
 
-fn worker(rx: &std::sync::Mutex<Receiver<Job>>, model: &ArcSwap<Loaded>, cfg: BatchConfig) {
+fn worker(
+    rx: &std::sync::Mutex<Receiver<Job>>,
+    model: &ArcSwap<Loaded>,
+    load: &Load,
+    cfg: BatchConfig,
+) {
     while let Some(mut jobs) = next_batch(rx, cfg) {
-        let now = Instant::now();
+        load.queued.fetch_sub(jobs.len(), Ordering::Relaxed);
+        let started = Instant::now();
         // Lock sessions in address order: two workers never deadlock.
         jobs.sort_by_key(|j| Arc::as_ptr(&j.session) as usize);
         jobs.dedup_by(|later, earlier| {
@@ -145,14 +183,10 @@ fn worker(rx: &std::sync::Mutex<Receiver<Job>>, model: &ArcSwap<Loaded>, cfg: Ba
                 false
             }
         });
-        let (live, expired): (Vec<Job>, Vec<Job>) = jobs
-            .into_iter()
-            .partition(|j| j.deadline > now && !j.reply.is_closed());
-        for j in expired {
-            let _ = j.reply.send(Outcome::Skipped);
-        }
-        if live.is_empty() {
-            continue;
+        let live = jobs;
+        let late = live.iter().filter(|j| j.deadline <= started).count();
+        if late > 0 {
+            metrics::counter!("picket_inference_late_total").increment(late as u64);
         }
         let loaded = model.load_full();
         let mut guards: Vec<_> = live.iter().map(|j| j.session.blocking_lock()).collect();
@@ -175,6 +209,15 @@ fn worker(rx: &std::sync::Mutex<Receiver<Job>>, model: &ArcSwap<Loaded>, cfg: Ba
         };
         drop(states);
         drop(guards);
+        let swarms = live.len().max(1) as u64;
+        let per_swarm = started.elapsed().as_nanos() as u64 / swarms;
+        let old = load.cost_ns.load(Ordering::Relaxed);
+        let ewma = if old == 0 {
+            per_swarm
+        } else {
+            (old * 7 + per_swarm) / 8
+        };
+        load.cost_ns.store(ewma, Ordering::Relaxed);
         match result {
             Ok(actions) => {
                 let mut actions = actions.into_iter();

@@ -150,13 +150,18 @@ impl Shared {
         }
         let deadline = start + budget;
         let model = self.model.load_full();
-        let observed = self
-            .sessions
-            .observe(&tick, &model.policy, deadline)
-            .await?;
+        let left = deadline.saturating_duration_since(Instant::now());
+        let observed = if self.engine.admits(left, self.cfg.inference_threads) {
+            self.sessions
+                .observe(&tick, &model.policy, deadline)
+                .await?
+        } else {
+            metrics::counter!("picket_act_shed_total").increment(1);
+            None
+        };
         let (outcome, window_fill) = match observed {
             None => {
-                tracing::warn!(swarm = %tick.swarm_id, "session busy past the deadline; tick not recorded");
+                tracing::debug!(swarm = %tick.swarm_id, "no time left for the model; fallback, tick not recorded");
                 (Outcome::Skipped, 0)
             }
             Some(o) => {
