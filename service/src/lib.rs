@@ -31,6 +31,17 @@ pub mod sessions;
 pub use engine::Loaded;
 pub use server::Shared;
 
+/// Makes candle run each forward on one thread unless `RAYON_NUM_THREADS`
+/// says otherwise: each inference worker runs whole batches, small-batch
+/// forwards are faster on one thread, and the other core serves gRPC. Call
+/// at the top of `main`, before any thread starts (candle reads the variable
+/// on every matmul).
+pub fn default_candle_threads() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+}
+
 /// Loads the checkpoint at `dir` for serving (CPU).
 pub fn load_model(dir: &std::path::Path) -> anyhow::Result<Loaded> {
     use anyhow::Context;

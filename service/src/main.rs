@@ -144,10 +144,7 @@ fn install_metrics(addr: SocketAddr) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        // Before any thread exists: candle reads this on every matmul.
-        std::env::set_var("RAYON_NUM_THREADS", "1");
-    }
+    service::default_candle_threads();
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
