@@ -113,7 +113,7 @@ impl Engine {
     /// Whether a tick submitted now is expected to be answered within `left`:
     /// the queued work at the recent cost per swarm, shared by the workers.
     pub fn admits(&self, left: Duration, threads: usize) -> bool {
-        let queued = self.load.queued.load(Ordering::Relaxed) as u64 + 1;
+        let queued = (self.load.queued.load(Ordering::Relaxed) as u64).saturating_add(1);
         let cost = self.load.cost_ns.load(Ordering::Relaxed);
         let wait = Duration::from_nanos(queued.saturating_mul(cost) / threads.max(1) as u64);
         wait <= left
@@ -134,11 +134,15 @@ impl Engine {
             deadline,
             reply,
         };
-        match self.tx.try_send(job) {
-            Ok(()) => {
-                self.load.queued.fetch_add(1, Ordering::Relaxed);
-                Ok(rx)
-            }
+        // Counted before the send: the worker may take the job (and
+        // subtract it) before `try_send` returns.
+        self.load.queued.fetch_add(1, Ordering::Relaxed);
+        let sent = self.tx.try_send(job);
+        if sent.is_err() {
+            self.load.queued.fetch_sub(1, Ordering::Relaxed);
+        }
+        match sent {
+            Ok(()) => Ok(rx),
             Err(TrySendError::Full(_)) => Err(SubmitError::Full),
             Err(TrySendError::Disconnected(_)) => Err(SubmitError::Stopped),
         }
