@@ -31,15 +31,26 @@ pub mod sessions;
 pub use engine::Loaded;
 pub use server::Shared;
 
-/// Makes candle run each forward on one thread unless `RAYON_NUM_THREADS`
-/// says otherwise: each inference worker runs whole batches, small-batch
-/// forwards are faster on one thread, and the other core serves gRPC. Call
-/// at the top of `main`, before any thread starts (candle reads the variable
-/// on every matmul).
-pub fn default_candle_threads() {
+/// Runs a binary's async `main` the way the service wants its process:
+/// candle on one thread per forward unless `RAYON_NUM_THREADS` says
+/// otherwise (each inference worker runs whole batches, small-batch forwards
+/// are faster on one thread, and the other core serves gRPC; candle reads the
+/// variable on every matmul, so it is set before any thread starts), then a
+/// multi-threaded tokio runtime. `picket-service` and `sim-client` (whose
+/// `--spawn` serves in-process) both start this way.
+pub fn run_main<F>(main: F) -> anyhow::Result<()>
+where
+    F: std::future::Future<Output = anyhow::Result<()>>,
+{
+    use anyhow::Context;
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?
+        .block_on(main)
 }
 
 /// Loads the checkpoint at `dir` for serving (CPU).

@@ -144,12 +144,7 @@ fn install_metrics(addr: SocketAddr) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
-    service::default_candle_threads();
-    tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("cannot start the async runtime")?
-        .block_on(run())
+    service::run_main(run())
 }
 
 async fn run() -> anyhow::Result<()> {

@@ -419,12 +419,7 @@ async fn cmd_load(a: LoadArgs) -> anyhow::Result<()> {
 
 fn main() -> anyhow::Result<()> {
     // `--spawn` serves in this process: the same candle threading as picket-service.
-    service::default_candle_threads();
-    tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("cannot start the async runtime")?
-        .block_on(run())
+    service::run_main(run())
 }
 
 async fn run() -> anyhow::Result<()> {
