@@ -230,24 +230,24 @@ fn warm_step(
     let device = x.device();
     match enc.mode() {
         TemporalMode::FullWindow => {
+            // The caches were taken out of their sessions, and `act_batch`
+            // drops them on error: they are updated in place, no staging copy.
             let rows = x.to_vec2::<f32>()?;
-            let mut staged: Vec<Ring> = Vec::with_capacity(caches.len());
-            for (c, row) in caches.iter().zip(rows) {
-                let RowCache::Full { inputs } = &**c else {
+            let mut refs: Vec<&Ring> = Vec::with_capacity(caches.len());
+            for (c, row) in caches.iter_mut().zip(rows) {
+                let RowCache::Full { inputs } = &mut **c else {
                     return Err(Error::Shape("cache mode differs from the model's".into()));
                 };
-                let mut next = inputs.clone();
-                next.push(row);
-                staged.push(next);
+                inputs.push(row);
             }
-            let refs: Vec<&Ring> = staged.iter().collect();
+            for c in caches.iter() {
+                if let RowCache::Full { inputs } = &**c {
+                    refs.push(inputs);
+                }
+            }
             let (window, valid) = pad_rings(&refs, d, device)?;
             let out = enc.forward_window(&window, &valid, Pass::Inference)?;
-            let pooled = pool(&out, &valid, mean)?;
-            for (c, next) in caches.iter_mut().zip(staged) {
-                **c = RowCache::Full { inputs: next };
-            }
-            Ok(pooled)
+            pool(&out, &valid, mean)
         }
         TemporalMode::Streaming => {
             let layers = enc.config().layers;
