@@ -9,16 +9,18 @@ use tests::{request, sim_ticks, start};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_deadline_too_short_for_the_model_gets_the_fallback() {
+    // A margin as long as the client's deadline leaves the model no time,
+    // while the answer still has the whole deadline to travel back (a
+    // millisecond-scale client deadline would race the reply itself).
     let svc = start(ServiceConfig {
-        deadline_margin_ms: 5,
+        deadline_margin_ms: 2_000,
         ..ServiceConfig::default()
     })
     .await;
     let mut c = svc.client().await;
     let ticks = sim_ticks("late", "e", 2, 5);
-    // 5 ms of client deadline minus the 5 ms margin leaves no time at all.
     let mut req = tonic::Request::new(request(&ticks[0]));
-    req.set_timeout(Duration::from_millis(5));
+    req.set_timeout(Duration::from_millis(2_000));
     let resp = c.act(req).await.unwrap().into_inner();
     assert_eq!(resp.mode, pb::SwarmMode::Fallback as i32);
     assert_eq!(resp.model_version, "cpu-init-s7");
@@ -27,8 +29,8 @@ async fn a_deadline_too_short_for_the_model_gets_the_fallback() {
     for (got, want) in resp.actions.iter().zip(&expected) {
         assert_eq!((got.thrust, got.rudder), (want.thrust, want.rudder));
     }
-    // With time to spare the next tick is answered by the model again; the
-    // session's cache is rebuilt from its raw window.
+    // With time to spare the next tick is answered by the model again, with
+    // both ticks in its window.
     let resp = c.act(request(&ticks[1])).await.unwrap().into_inner();
     assert_eq!(resp.mode, pb::SwarmMode::Normal as i32);
     assert_eq!(resp.window_fill, 2);
