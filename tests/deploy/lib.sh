@@ -1,0 +1,63 @@
+# Shell helpers shared by tests/deploy/run.sh and tests/deploy/python_example.sh
+# (sourced, not run): a venv pinned to a requirement list, and the real
+# picket-service started on a kernel-chosen loopback port.
+
+# ensure_venv VENV "REQ REQ ...": (re)creates VENV unless it was made for
+# exactly these requirements.
+ensure_venv() {
+    local venv="$1" requirements="$2" stamp="$1/.picket-requirements"
+    if [ ! -x "$venv/bin/python" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$requirements" ]; then
+        echo "creating $venv ($requirements)"
+        rm -rf "$venv"
+        mkdir -p "$(dirname "$venv")"
+        python3 -m venv "$venv"
+        # shellcheck disable=SC2086 # the requirement list splits on purpose
+        "$venv/bin/python" -m pip install --quiet --disable-pip-version-check $requirements
+        echo "$requirements" >"$stamp"
+    fi
+}
+
+# start_service LOG BINARY ARGS...: starts `BINARY serve ARGS... --listen
+# 127.0.0.1:0` (the kernel picks the port, so no probe-then-bind race) with no
+# PICKET_* settings inherited, waits for its "serving" line, and sets
+# server_pid and server_port. Returns 1 (log on stderr) if it exits first.
+start_service() {
+    local log="$1" bin="$2"
+    shift 2
+    env -u PICKET_CONFIG -u PICKET_LISTEN -u PICKET_CHECKPOINT -u PICKET_METRICS_LISTEN \
+        -u PICKET_ADMIN_LISTEN -u PICKET_ADMIN_TOKEN_FILE -u PICKET_ADMIN_TOKEN NO_COLOR=1 \
+        "$bin" serve "$@" --listen 127.0.0.1:0 >"$log" 2>&1 &
+    server_pid=$!
+    server_port=""
+    local line=""
+    for _ in $(seq 1 1200); do
+        line="$(grep -m1 'serving picket.policy.v1.PolicyService' "$log" || true)"
+        if [ -n "$line" ] || ! kill -0 "$server_pid" 2>/dev/null; then
+            break
+        fi
+        sleep 0.1
+    done
+    server_port="$(printf '%s' "$line" | sed -n 's/.*addr=127\.0\.0\.1:\([0-9][0-9]*\).*/\1/p')"
+    if [ -z "$server_port" ]; then
+        echo "picket-service did not start serving ($bin serve $* --listen 127.0.0.1:0):" >&2
+        cat "$log" >&2
+        return 1
+    fi
+}
+
+# stop_service: SIGTERM, wait; returns the exit status of the service.
+stop_service() {
+    local rc=0
+    kill -TERM "$server_pid" 2>/dev/null || true
+    wait "$server_pid" || rc=$?
+    server_pid=""
+    return "$rc"
+}
+
+# kill_service: for EXIT traps.
+kill_service() {
+    if [ -n "${server_pid:-}" ] && kill -0 "$server_pid" 2>/dev/null; then
+        kill -KILL "$server_pid" 2>/dev/null || true
+        wait "$server_pid" 2>/dev/null || true
+    fi
+}
