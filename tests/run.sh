@@ -13,4 +13,9 @@ bash tests/python/grpc_client/run.sh target/debug/picket-service
 if [ -f tests/python/mcap/run.sh ]; then
     bash tests/python/mcap/run.sh target/debug/sim-client
 fi
+# deploy/: manifests rendered and validated offline, envoy.yaml, the systemd
+# unit, the Dockerfile and the Foxglove layout checked, each shipped
+# service.toml served by the real binary; then the Python client example.
+bash tests/deploy/run.sh target/debug/picket-service
+bash tests/deploy/python_example.sh target/debug/picket-service
 echo "tests/run.sh: all tests passed"

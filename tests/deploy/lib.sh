@@ -61,3 +61,30 @@ kill_service() {
         wait "$server_pid" 2>/dev/null || true
     fi
 }
+
+# preflight NAME SERVICE: skips the calling script (exit 0, reason printed)
+# without python3; fails it without the venv module or the service binary.
+preflight() {
+    local name="$1" service="$2"
+    if ! command -v python3 >/dev/null 2>&1; then
+        echo "$name: skipped: python3 is not installed, so this Python check cannot run"
+        exit 0
+    fi
+    if ! python3 -c 'import venv, ensurepip' >/dev/null 2>&1; then
+        echo "$name: python3 has no venv/ensurepip module (Debian: apt-get install python3-venv)" >&2
+        exit 1
+    fi
+    if [ ! -x "$service" ]; then
+        echo "$name: $service is not an executable picket-service (cargo build -p service --bin picket-service)" >&2
+        exit 1
+    fi
+}
+
+# setup_work NAME: a scratch directory in $work, removed (and any service
+# started here killed) when the script exits.
+setup_work() {
+    work="$(mktemp -d "${TMPDIR:-/tmp}/picket-$1.XXXXXX")"
+    server_pid=""
+    trap 'kill_service; rm -rf "$work"' EXIT
+    trap 'exit 130' INT TERM
+}

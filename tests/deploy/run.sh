@@ -23,18 +23,9 @@ service="${1:-$repo/target/debug/picket-service}"
 venv="${PICKET_DEPLOY_VENV:-$repo/target/py/deploy-venv}"
 requirements="kubernetes-validate==1.37.0 pyyaml==6.0.3"
 
-if ! command -v python3 >/dev/null 2>&1; then
-    echo "deploy: skipped: python3 is not installed, so the manifest validation cannot run"
-    exit 0
-fi
-if ! python3 -c 'import venv, ensurepip' >/dev/null 2>&1; then
-    echo "deploy: python3 has no venv/ensurepip module (Debian: apt-get install python3-venv)" >&2
-    exit 1
-fi
-if [ ! -x "$service" ]; then
-    echo "deploy: $service is not an executable picket-service (cargo build -p service --bin picket-service)" >&2
-    exit 1
-fi
+# shellcheck source=tests/deploy/lib.sh
+source "$here/lib.sh"
+preflight "deploy" "$service"
 if command -v kubectl >/dev/null 2>&1 && kubectl kustomize --help >/dev/null 2>&1; then
     kustomize=(kubectl kustomize)
     echo "deploy: rendering with kubectl kustomize ($(kubectl version --client 2>/dev/null | grep -i kustomize | tr -d '\n'))"
@@ -46,19 +37,10 @@ else
     exit 1
 fi
 
-# shellcheck source=tests/deploy/lib.sh
-source "$here/lib.sh"
 ensure_venv "$venv" "$requirements"
 py="$venv/bin/python"
 
-work="$(mktemp -d "${TMPDIR:-/tmp}/picket-deploy.XXXXXX")"
-server_pid=""
-cleanup() {
-    kill_service
-    rm -rf "$work"
-}
-trap cleanup EXIT
-trap 'exit 130' INT TERM
+setup_work deploy
 
 # Render. prod takes its admin token from a file the operator supplies (and
 # git ignores): render a copy of deploy/k8s with a throwaway token.
