@@ -22,7 +22,6 @@ Every failed check is collected and printed; the exit status is 1 if any failed.
 
 import argparse
 import copy
-import fnmatch
 import json
 import re
 import sys
@@ -466,17 +465,19 @@ def dockerfile_instructions(text):
 
 
 def dockerignore_keeps(patterns, path):
-    """Docker's rule: the last matching pattern wins; '!' re-includes."""
+    """Docker's rules: a pattern matches a path or any directory above it
+    (`*` does not cross `/`, `**` does); the last matching pattern wins; a
+    leading `!` re-includes."""
+    def matches(pat, p):
+        rx = re.escape(pat).replace(r"\*\*/", "(.*/)?").replace(r"\*\*", ".*").replace(r"\*", "[^/]*").replace(r"\?", "[^/]")
+        parts = p.split("/")
+        return any(re.fullmatch(rx, "/".join(parts[:i])) for i in range(1, len(parts) + 1))
+
     keep = True
-    for p in patterns:
-        neg = p.startswith("!")
-        pat = p[1:] if neg else p
-        pat = pat.rstrip("/")
-        matched = fnmatch.fnmatchcase(path, pat) or fnmatch.fnmatchcase(path, pat.replace("/**", "")) \
-            or (pat.endswith("/**") and path.startswith(pat[:-3] + "/"))
-        if pat == "**":
-            matched = True
-        if matched:
+    for raw in patterns:
+        neg = raw.startswith("!")
+        pat = (raw[1:] if neg else raw).strip("/")
+        if matches(pat, path):
             keep = neg
     return keep
 
