@@ -8,8 +8,9 @@
   native gRPC probes, requests and limits, the securityContext, the headless
   Service, names that refer to objects of the rendering, ports that agree,
   flags and environment variables that `picket-service serve --help` knows.
-- envoy.yaml: parsed; ring hash or maglev, hash policy on x-swarm-id, HTTP/2
-  upstream, STRICT_DNS on the headless Service's name and gRPC port.
+- envoy.yaml: ring hash or maglev, hash policy on x-swarm-id, HTTP/2
+  upstream, STRICT_DNS on the headless Service's name and gRPC port; then
+  parsed as Envoy's v3 Bootstrap message (envoy-data-plane).
 - The systemd unit: parsed; the hardening keys and the restart policy.
 - The Dockerfile: parsed; stages, every COPY source exists in the repository
   and survives Dockerfile.dockerignore, the cargo build names the
@@ -308,18 +309,23 @@ def check_envoy(name, cfg, headless_svc, router_container):
         check(rd["address"]["socket_address"]["port_value"] == ports.get("ready"), f"{name}: readiness port = container port")
         check(router_container["readinessProbe"]["httpGet"]["path"] == "/ready", f"{name}: readiness probe path")
     check(cfg["admin"]["address"]["socket_address"]["address"] == "127.0.0.1", f"{name}: Envoy admin on loopback only")
-    # Every typed_config names a v3 type Envoy knows (spelling checked against this list).
-    known = {
-        "type.googleapis.com/envoy.extensions.filters.network.http_connection_manager.v3.HttpConnectionManager",
-        "type.googleapis.com/envoy.extensions.filters.http.router.v3.Router",
-        "type.googleapis.com/envoy.extensions.filters.http.health_check.v3.HealthCheck",
-        "type.googleapis.com/envoy.extensions.upstreams.http.v3.HttpProtocolOptions",
-    }
+    check_envoy_schema(name, cfg)
+
+
+def check_envoy_schema(name, cfg):
+    """Parse the whole config as Envoy's v3 Bootstrap message with the
+    data-plane API's own message classes (envoy-data-plane, generated from
+    envoyproxy/data-plane-api): an unknown field, a misspelt enum value or
+    an unknown typed_config type fails. Field constraints that Envoy checks
+    at load time (protoc-gen-validate rules) are not checked here."""
+    import importlib
+
+    types = set()
 
     def walk(o):
         if isinstance(o, dict):
             if "@type" in o:
-                check(o["@type"] in known, f"{name}: known @type {o['@type']}")
+                types.add(o["@type"])
             for v in o.values():
                 walk(v)
         elif isinstance(o, list):
@@ -327,6 +333,27 @@ def check_envoy(name, cfg, headless_svc, router_container):
                 walk(v)
 
     walk(cfg)
+    for t in sorted(types):
+        full = t.removeprefix("type.googleapis.com/")
+        module = "envoy_data_plane." + full.rsplit(".", 1)[0]
+        try:
+            importlib.import_module(module)
+            PASSED[0] += 1
+        except ImportError as e:
+            check(False, f"{name}: @type {t} is an Envoy API type ({e})")
+    from envoy_data_plane.envoy.config.bootstrap.v3 import Bootstrap
+    try:
+        b = Bootstrap.from_dict(cfg)
+        PASSED[0] += 1
+    except Exception as e:  # KeyError (unknown field), ValueError (enum), TypeError (Any)
+        check(False, f"{name}: parses as envoy.config.bootstrap.v3.Bootstrap: {type(e).__name__}: {e}")
+        return
+    cl = {c.name: c for c in b.static_resources.clusters}.get("picket_policy")
+    if check(cl is not None, f"{name}: Bootstrap has cluster picket_policy"):
+        check(str(cl.lb_policy).endswith("RING_HASH") or str(cl.lb_policy).endswith("MAGLEV"),
+              f"{name}: Bootstrap cluster lb_policy is ring hash or maglev ({cl.lb_policy})")
+        check(str(cl.type).endswith("STRICT_DNS"), f"{name}: Bootstrap cluster type STRICT_DNS ({cl.type})")
+    print(f"{name}: parsed as envoy.config.bootstrap.v3.Bootstrap (typed configs: {len(types)} types)")
 
 
 def check_load_job(name, docs, repo):

@@ -2,8 +2,9 @@
 # The offline test of deploy/: renders the Kustomize base, both overlays and
 # the load-test Job with the real kustomize (kubectl's built-in, or a
 # `kustomize` binary), validates every object against the Kubernetes schemas
-# in strict mode (kubernetes-validate from PyPI), checks envoy.yaml, the
-# systemd unit, the Dockerfile and the Foxglove layout (check_deploy.py), and
+# in strict mode (kubernetes-validate from PyPI), checks envoy.yaml (and
+# parses it as Envoy's Bootstrap message with envoy-data-plane), the systemd
+# unit, the Dockerfile and the Foxglove layout (check_deploy.py), and
 # starts the real picket-service with each shipped service.toml.
 #
 #   tests/deploy/run.sh [PATH_TO_picket-service]
@@ -21,7 +22,7 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
 service="${1:-$repo/target/debug/picket-service}"
 venv="${PICKET_DEPLOY_VENV:-$repo/target/py/deploy-venv}"
-requirements="kubernetes-validate==1.37.0 pyyaml==6.0.3"
+requirements="kubernetes-validate==1.37.0 pyyaml==6.0.3 envoy-data-plane==2.2.0"
 
 # shellcheck source=tests/deploy/lib.sh
 source "$here/lib.sh"
