@@ -232,6 +232,21 @@ def check_policy_objects(name, docs, help_text, with_secret):
         sel = pdb["spec"]["selector"]["matchLabels"]
         check(all(labels.get(k) == v for k, v in sel.items()), f"{name}: PDB selects the policy pods")
 
+    netpol = kinds.get("NetworkPolicy", {}).get("picket-policy")
+    if check(netpol is not None, f"{name}: NetworkPolicy picket-policy"):
+        labels = dep["spec"]["template"]["metadata"]["labels"]
+        sel = netpol["spec"]["podSelector"]["matchLabels"]
+        check(all(labels.get(k) == v for k, v in sel.items()), f"{name}: NetworkPolicy selects the policy pods")
+        allowed = {}
+        for rule in netpol["spec"]["ingress"]:
+            srcs = [f["podSelector"]["matchLabels"].get("app.kubernetes.io/name") for f in rule.get("from", [])] or ["*"]
+            for p in rule["ports"]:
+                allowed.setdefault(p["port"], set()).update(srcs)
+        named = {p["name"] for p in c["ports"]}
+        check(set(allowed) <= named, f"{name}: NetworkPolicy names container ports ({sorted(allowed)})")
+        check(allowed.get("grpc") == {"picket-router"}, f"{name}: only the routers reach the policy port")
+        check(allowed.get("admin") == {"picket-trainer"}, f"{name}: only the trainer reaches the admin port")
+
     # Envoy: the router Deployment mounts envoy.yaml; its ports match.
     router = kinds.get("Deployment", {}).get("picket-router")
     if check(router is not None, f"{name}: Deployment picket-router"):

@@ -17,6 +17,7 @@ resources:
   - policy-service.yaml
   - policy-hpa.yaml
   - policy-pdb.yaml
+  - policy-networkpolicy.yaml
   - router-deployment.yaml
   - router-service.yaml
   - router-pdb.yaml
