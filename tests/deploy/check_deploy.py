@@ -12,7 +12,7 @@
   upstream, STRICT_DNS on the headless Service's name and gRPC port; then
   parsed as Envoy's v3 Bootstrap message (envoy-data-plane).
 - The systemd unit: parsed; the hardening keys and the restart policy.
-- The Dockerfile: parsed; stages, every COPY source exists in the repository
+- The Dockerfile: parsed by BuildKit's parser; stages, every COPY source exists in the repository
   and survives Dockerfile.dockerignore, the cargo build names the
   workspace's binaries, non-root USER, HEALTHCHECK through grpc.health.v1.
 - The Foxglove layout: panels, topics and message paths that the recorder
@@ -29,6 +29,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import dockerfile
 import kubernetes_validate
 import yaml
 
@@ -486,23 +487,20 @@ def check_systemd(path, help_text):
 # --------------------------------------------------------------- Dockerfile
 
 
-def dockerfile_instructions(text):
-    """(instruction, arguments) pairs, continuation lines joined, comments dropped."""
-    out, buf = [], ""
-    for raw in text.splitlines():
-        line = raw.rstrip()
-        if not buf and (not line.strip() or line.lstrip().startswith("#")):
-            continue
-        if line.lstrip().startswith("#"):
-            continue
-        if line.endswith("\\"):
-            buf += line[:-1] + " "
-            continue
-        buf += line
-        ins, _, rest = buf.strip().partition(" ")
-        out.append((ins.upper(), rest.strip()))
-        buf = ""
-    check(buf == "", "Dockerfile: no dangling continuation")
+def dockerfile_instructions(path):
+    """(instruction, arguments) pairs from BuildKit's own Dockerfile parser
+    (the `dockerfile` package wraps moby/buildkit's Go parser): a syntax
+    error fails here as it would in `docker build`."""
+    out = []
+    for c in dockerfile.parse_file(str(path)):
+        op = c.cmd.upper()
+        if op == "ENV":
+            args = " ".join(f"{k}={v}" for k, v in zip(c.value[::2], c.value[1::2]))
+        elif c.json:
+            args = " ".join(c.flags + ((json.dumps(list(c.value)),) if op in ("CMD", "ENTRYPOINT") else c.value))
+        else:
+            args = " ".join(c.flags + c.value)
+        out.append((op, args))
     return out
 
 
@@ -528,7 +526,7 @@ def check_dockerfile(repo, metadata):
     df = repo / "deploy/Dockerfile"
     text = df.read_text()
     check(text.startswith("# syntax=docker/dockerfile:1"), "Dockerfile: BuildKit syntax line (cache mounts, dockerignore beside it)")
-    ins = dockerfile_instructions(text)
+    ins = dockerfile_instructions(df)
     ignore = [l.strip() for l in (repo / "deploy/Dockerfile.dockerignore").read_text().splitlines()
               if l.strip() and not l.strip().startswith("#")]
     stages, current = [], None

@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # Shell helpers shared by tests/deploy/run.sh and tests/deploy/python_example.sh
 # (sourced, not run): a venv pinned to a requirement list, and the real
 # picket-service started on a kernel-chosen loopback port.

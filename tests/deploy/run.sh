@@ -22,7 +22,7 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
 service="${1:-$repo/target/debug/picket-service}"
 venv="${PICKET_DEPLOY_VENV:-$repo/target/py/deploy-venv}"
-requirements="kubernetes-validate==1.37.0 pyyaml==6.0.3 envoy-data-plane==2.2.0"
+requirements="kubernetes-validate==1.37.0 pyyaml==6.0.3 envoy-data-plane==2.2.0 dockerfile==3.4.0"
 
 # shellcheck source=tests/deploy/lib.sh
 source "$here/lib.sh"
