@@ -1,5 +1,5 @@
 //! Picket's gRPC protocols, generated at build time from the `.proto` files in
-//! this folder (`picket/policy/v1/policy.proto`, ...).
+//! this folder (`picket/policy/v1/policy.proto`, `picket/admin/v1/admin.proto`, ...).
 //!
 //! Protobuf types stop at the edge: each binary has one `convert` module that
 //! turns these messages into the domain types of the `domain` crate.
@@ -10,6 +10,16 @@ pub mod policy {
     #[allow(clippy::all, missing_docs)]
     pub mod v1 {
         tonic::include_proto!("picket.policy.v1");
+    }
+}
+
+/// `picket.admin.v1`: the authenticated `PolicyAdmin` service (weights,
+/// versions, overrides, alerts), served on its own listener.
+pub mod admin {
+    /// Version 1.
+    #[allow(clippy::all, missing_docs)]
+    pub mod v1 {
+        tonic::include_proto!("picket.admin.v1");
     }
 }
 

@@ -8,6 +8,8 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
+use crate::monitor::{AnomalyConfig, MonitorConfig};
+
 /// Everything the policy service can be configured with.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -48,6 +50,44 @@ pub struct ServiceConfig {
     pub inference_threads: usize,
     /// How long shutdown waits for in-flight calls, seconds.
     pub drain_timeout_s: u64,
+    /// TLS certificate chain (PEM) of the policy listener; with `tls_key`,
+    /// the listener speaks TLS only.
+    pub tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM) of the policy listener.
+    pub tls_key: Option<PathBuf>,
+    /// Address of the `PolicyAdmin` listener. It runs only when an admin
+    /// token is configured (`admin_token_file`, or the environment).
+    pub admin_listen: SocketAddr,
+    /// File holding the admin bearer token (surrounding whitespace ignored).
+    pub admin_token_file: Option<PathBuf>,
+    /// TLS certificate chain (PEM) of the admin listener; when neither
+    /// `admin_tls_cert` nor `admin_tls_key` is set, the admin listener
+    /// uses the policy listener's pair, if any.
+    pub admin_tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM) of the admin listener.
+    pub admin_tls_key: Option<PathBuf>,
+    /// Largest admin request message (one `LoadWeights` chunk), bytes.
+    pub admin_max_message_bytes: usize,
+    /// Largest checkpoint a `LoadWeights` upload may stream, bytes (both files).
+    pub max_upload_bytes: u64,
+    /// Where uploads are staged before loading (`None`: the system's temporary directory).
+    pub upload_dir: Option<PathBuf>,
+    /// Versions kept in memory for `Rollback`, the serving one included.
+    pub keep_versions: usize,
+    /// Longest the warm-up forward of a new checkpoint may take, ms.
+    pub warmup_budget_ms: u64,
+    /// Nice value of the thread that loads and validates a checkpoint (0-19).
+    pub reload_nice: i32,
+    /// A directory watched for new checkpoint directories (`None`: no watching).
+    pub watch_dir: Option<PathBuf>,
+    /// How often the watched directory is polled, ms.
+    pub watch_interval_ms: u64,
+    /// Alerts buffered per `WatchAlerts` watcher.
+    pub alert_buffer: usize,
+    /// The HVU-damage safety monitor.
+    pub monitor: MonitorConfig,
+    /// The attacker-behaviour anomaly flag.
+    pub anomaly: AnomalyConfig,
 }
 
 impl Default for ServiceConfig {
@@ -69,6 +109,23 @@ impl Default for ServiceConfig {
             max_in_flight_per_connection: 1024,
             inference_threads: 1,
             drain_timeout_s: 10,
+            tls_cert: None,
+            tls_key: None,
+            admin_listen: SocketAddr::from(([127, 0, 0, 1], 50052)),
+            admin_token_file: None,
+            admin_tls_cert: None,
+            admin_tls_key: None,
+            admin_max_message_bytes: 4 * 1024 * 1024,
+            max_upload_bytes: 1 << 30,
+            upload_dir: None,
+            keep_versions: 5,
+            warmup_budget_ms: 2_000,
+            reload_nice: 10,
+            watch_dir: None,
+            watch_interval_ms: 1_000,
+            alert_buffer: 1024,
+            monitor: MonitorConfig::default(),
+            anomaly: AnomalyConfig::default(),
         }
     }
 }
@@ -101,7 +158,50 @@ impl ServiceConfig {
             self.max_message_bytes >= 1024,
             "max_message_bytes must be at least 1024"
         );
-        Ok(())
+        anyhow::ensure!(
+            self.tls_cert.is_some() == self.tls_key.is_some(),
+            "tls_cert and tls_key go together"
+        );
+        anyhow::ensure!(
+            self.admin_tls_cert.is_some() == self.admin_tls_key.is_some(),
+            "admin_tls_cert and admin_tls_key go together"
+        );
+        anyhow::ensure!(
+            self.admin_max_message_bytes >= 64 * 1024,
+            "admin_max_message_bytes must be at least 65536"
+        );
+        anyhow::ensure!(self.keep_versions > 0, "keep_versions must be positive");
+        anyhow::ensure!(
+            self.warmup_budget_ms > 0,
+            "warmup_budget_ms must be positive"
+        );
+        anyhow::ensure!(
+            (0..=19).contains(&self.reload_nice),
+            "reload_nice must be in 0..=19"
+        );
+        anyhow::ensure!(
+            self.watch_interval_ms > 0,
+            "watch_interval_ms must be positive"
+        );
+        anyhow::ensure!(self.alert_buffer > 0, "alert_buffer must be positive");
+        self.monitor.validate()?;
+        self.anomaly.validate()
+    }
+
+    /// The admin listener's TLS pair: its own, else the policy listener's.
+    pub fn admin_tls(&self) -> Option<(PathBuf, PathBuf)> {
+        match (&self.admin_tls_cert, &self.admin_tls_key) {
+            (Some(c), Some(k)) => Some((c.clone(), k.clone())),
+            _ => self.policy_tls(),
+        }
+    }
+
+    /// The policy listener's TLS pair.
+    pub fn policy_tls(&self) -> Option<(PathBuf, PathBuf)> {
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(c), Some(k)) => Some((c.clone(), k.clone())),
+            _ => None,
+        }
     }
 
     /// The server-side budget.
@@ -129,6 +229,34 @@ mod tests {
             cfg.metrics_listen,
             Some(SocketAddr::from(([127, 0, 0, 1], 9464)))
         );
+        // Every setting it writes out has its default value.
+        let d = ServiceConfig::default();
+        assert_eq!(cfg.admin_listen, d.admin_listen);
+        assert_eq!(cfg.keep_versions, d.keep_versions);
+        assert_eq!(cfg.max_upload_bytes, d.max_upload_bytes);
+        assert_eq!(cfg.admin_max_message_bytes, d.admin_max_message_bytes);
+        assert_eq!(cfg.warmup_budget_ms, d.warmup_budget_ms);
+        assert_eq!(cfg.reload_nice, d.reload_nice);
+        assert_eq!(cfg.watch_interval_ms, d.watch_interval_ms);
+        assert_eq!(cfg.alert_buffer, d.alert_buffer);
+        assert_eq!(cfg.monitor, d.monitor);
+        assert_eq!(cfg.anomaly, d.anomaly);
+        assert_eq!(cfg.admin_tls(), None);
+    }
+
+    #[test]
+    fn the_admin_listener_falls_back_to_the_policy_tls_pair() {
+        let mut cfg = ServiceConfig {
+            tls_cert: Some("p.crt".into()),
+            tls_key: Some("p.key".into()),
+            ..ServiceConfig::default()
+        };
+        cfg.validate().unwrap();
+        assert_eq!(cfg.admin_tls(), Some(("p.crt".into(), "p.key".into())));
+        cfg.admin_tls_cert = Some("a.crt".into());
+        assert!(cfg.validate().is_err(), "half a pair");
+        cfg.admin_tls_key = Some("a.key".into());
+        assert_eq!(cfg.admin_tls(), Some(("a.crt".into(), "a.key".into())));
     }
 
     #[test]

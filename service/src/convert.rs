@@ -15,18 +15,39 @@ use crate::error::ServiceError;
 
 /// Longest accepted swarm or episode id, bytes.
 pub const MAX_ID_BYTES: usize = 128;
+/// Largest accepted magnitude of a position or velocity component, and of a
+/// speed or damage (m, m/s, points): far beyond any real value, small enough
+/// that differences, norms and squared norms of accepted values stay finite
+/// in f32 (two finite positions near `f32::MAX` apart would overflow to
+/// infinity in the encoding's relative positions and distances).
+pub const MAX_MAGNITUDE: f32 = 1.0e7;
+/// Largest accepted magnitude of a heading, rad (unwrapped headings are fine).
+pub const MAX_HEADING: f32 = 1.0e4;
 
 type Result<T> = std::result::Result<T, ServiceError>;
 
 fn finite(field: &str, v: f32) -> Result<f32> {
-    if v.is_finite() {
-        Ok(v)
-    } else {
-        Err(ServiceError::invalid(
+    bounded(field, v, MAX_MAGNITUDE)
+}
+
+fn bounded(field: &str, v: f32, max: f32) -> Result<f32> {
+    if !v.is_finite() {
+        return Err(ServiceError::invalid(
             field,
             format!("must be finite, got {v}"),
-        ))
+        ));
     }
+    if v.abs() > max {
+        return Err(ServiceError::invalid(
+            field,
+            format!("must be within +-{max:e}, got {v:e}"),
+        ));
+    }
+    Ok(v)
+}
+
+fn heading(field: &str, v: f32) -> Result<f32> {
+    bounded(field, v, MAX_HEADING)
 }
 
 fn non_negative(field: &str, v: f32) -> Result<f32> {
@@ -107,7 +128,7 @@ fn escort(i: usize, e: &pb::EscortObservation, cfg: &ServiceConfig) -> Result<Es
         escort_id: e.escort_id,
         nav: Navigation {
             position: vec2(&f("nav.position"), nav.position.as_ref())?,
-            heading: finite(&f("nav.heading"), nav.heading)?,
+            heading: heading(&f("nav.heading"), nav.heading)?,
             speed: non_negative(&f("nav.speed"), nav.speed)?,
         },
         radar_tracks: e
@@ -136,7 +157,7 @@ fn escort(i: usize, e: &pb::EscortObservation, cfg: &ServiceConfig) -> Result<Es
                 let g = |s: &str| f(&format!("optical_detections[{j}].{s}"));
                 Ok(OpticalDetection {
                     position: vec2(&g("position"), d.position.as_ref())?,
-                    heading: finite(&g("heading"), d.heading)?,
+                    heading: heading(&g("heading"), d.heading)?,
                     speed: non_negative(&g("speed"), d.speed)?,
                     kind: kind(&g("kind"), d.kind)?,
                 })
@@ -202,7 +223,7 @@ pub fn tick_from_request(req: &pb::ActRequest, cfg: &ServiceConfig) -> Result<Sw
         .ok_or_else(|| ServiceError::invalid("hvu", "is required"))?;
     let hvu = HvuState {
         position: vec2("hvu.position", hvu.position.as_ref())?,
-        heading: finite("hvu.heading", hvu.heading)?,
+        heading: heading("hvu.heading", hvu.heading)?,
         speed: non_negative("hvu.speed", hvu.speed)?,
         damage: non_negative("hvu.damage", hvu.damage)?,
     };

@@ -1,7 +1,10 @@
 //! The deterministic defensive posture: escorts take stations on a ring
 //! around the HVU, spread across the bearing of the nearest threat, and steer
 //! there within the USV action limits. It answers when the model cannot (the
-//! `FALLBACK` mode); it needs nothing but the tick itself.
+//! `FALLBACK` mode), and the same posture is what the safety monitor and an
+//! operator force (`DEFENSIVE_OVERRIDE`): one controller for all three. It
+//! needs nothing but the tick itself. Station keeping (`OPERATOR_HOLD`)
+//! steers each escort back to an anchor with the same [`steer`].
 
 use domain::{wrap_angle, Action, SwarmTick, Vec2};
 
@@ -75,6 +78,16 @@ pub fn defensive_actions(tick: &SwarmTick) -> Vec<Action> {
     actions
 }
 
+/// Station keeping: each escort steers back to its anchor (its position
+/// when the hold began, in the order of the tick's escorts), stopping on it.
+pub fn hold_actions(tick: &SwarmTick, anchors: &[Vec2]) -> Vec<Action> {
+    tick.escorts
+        .iter()
+        .zip(anchors)
+        .map(|(e, &a)| steer(e.nav.position, e.nav.heading, a, 0.0))
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -126,5 +139,19 @@ mod tests {
             .all(|x| x.thrust.abs() <= 1.0 && x.rudder.abs() <= 1.0));
         // Escorts south of the HVU heading east must turn north (counter-clockwise).
         assert!(a.iter().all(|x| x.rudder > 0.0), "{a:?}");
+    }
+
+    #[test]
+    fn hold_stops_on_the_anchor_and_steers_back_to_it() {
+        let t = tick();
+        let here: Vec<Vec2> = t.escorts.iter().map(|e| e.nav.position).collect();
+        for a in hold_actions(&t, &here) {
+            assert_eq!((a.thrust, a.rudder), (0.0, 0.0));
+        }
+        // Anchors 100 m north: turn north, some thrust, within limits.
+        let north: Vec<Vec2> = here.iter().map(|p| p.add(Vec2::new(0.0, 100.0))).collect();
+        for a in hold_actions(&t, &north) {
+            assert!(a.rudder > 0.0 && a.thrust > 0.0 && a.thrust <= 1.0, "{a:?}");
+        }
     }
 }

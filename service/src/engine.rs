@@ -2,8 +2,11 @@
 //! forward on a dedicated thread (never on the async runtime's threads), with
 //! a bounded queue and an optional bounded wait for more swarms.
 //!
-//! Each batch takes one snapshot of the current model, so a forward never
-//! mixes two versions. A job whose session has moved on (a newer tick
+//! Each job carries the model snapshot its call took when it started, and
+//! the worker runs one forward per snapshot in a batch: a forward never
+//! mixes two versions, and a call in flight during a hot swap finishes on
+//! the weights it started with (the next tick takes the new ones and
+//! rebuilds the swarm's cache from raw history). A job whose session has moved on (a newer tick
 //! arrived) is skipped, and that session's cache is rebuilt from raw history
 //! on its next tick. A job whose call has already given up is still
 //! computed: a warm step now is far cheaper than the cold rebuild its session
@@ -20,7 +23,6 @@ use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use arc_swap::ArcSwap;
 use domain::Action;
 use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
@@ -51,6 +53,7 @@ pub enum Outcome {
 
 struct Job {
     session: SessionRef,
+    model: Arc<Loaded>,
     seq: u64,
     deadline: Instant,
     reply: oneshot::Sender<Outcome>,
@@ -94,18 +97,17 @@ pub struct BatchConfig {
 }
 
 impl Engine {
-    /// Starts the workers serving `model`.
-    pub fn start(model: Arc<ArcSwap<Loaded>>, cfg: BatchConfig) -> std::io::Result<Self> {
+    /// Starts the workers.
+    pub fn start(cfg: BatchConfig) -> std::io::Result<Self> {
         let (tx, rx) = mpsc::sync_channel(cfg.max_queued);
         let rx = Arc::new(std::sync::Mutex::new(rx));
         let load = Arc::new(Load::default());
         for i in 0..cfg.threads {
             let rx = rx.clone();
-            let model = model.clone();
             let load = load.clone();
             std::thread::Builder::new()
                 .name(format!("picket-inference-{i}"))
-                .spawn(move || worker(&rx, &model, &load, cfg))?;
+                .spawn(move || worker(&rx, &load, cfg))?;
         }
         Ok(Self { tx, load })
     }
@@ -119,17 +121,19 @@ impl Engine {
         wait <= left
     }
 
-    /// Queues the newest tick (`seq`) of `session`; the answer arrives on the
-    /// returned receiver.
+    /// Queues the newest tick (`seq`) of `session`, to be computed with
+    /// `model`; the answer arrives on the returned receiver.
     pub fn submit(
         &self,
         session: SessionRef,
+        model: Arc<Loaded>,
         seq: u64,
         deadline: Instant,
     ) -> Result<oneshot::Receiver<Outcome>, SubmitError> {
         let (reply, rx) = oneshot::channel();
         let job = Job {
             session,
+            model,
             seq,
             deadline,
             reply,
@@ -167,12 +171,7 @@ fn next_batch(rx: &std::sync::Mutex<Receiver<Job>>, cfg: BatchConfig) -> Option<
     Some(jobs)
 }
 
-fn worker(
-    rx: &std::sync::Mutex<Receiver<Job>>,
-    model: &ArcSwap<Loaded>,
-    load: &Load,
-    cfg: BatchConfig,
-) {
+fn worker(rx: &std::sync::Mutex<Receiver<Job>>, load: &Load, cfg: BatchConfig) {
     while let Some(mut jobs) = next_batch(rx, cfg) {
         load.queued.fetch_sub(jobs.len(), Ordering::Relaxed);
         let started = Instant::now();
@@ -187,33 +186,24 @@ fn worker(
                 false
             }
         });
-        let live = jobs;
-        let late = live.iter().filter(|j| j.deadline <= started).count();
+        let late = jobs.iter().filter(|j| j.deadline <= started).count();
         if late > 0 {
             metrics::counter!("picket_inference_late_total").increment(late as u64);
         }
-        let loaded = model.load_full();
-        let mut guards: Vec<_> = live.iter().map(|j| j.session.blocking_lock()).collect();
-        let mut current = Vec::with_capacity(live.len());
-        let mut states: Vec<&mut SwarmState> = Vec::with_capacity(live.len());
-        for (j, g) in live.iter().zip(guards.iter_mut()) {
-            let fresh = g.state.ticks() == j.seq;
-            current.push(fresh);
-            if fresh {
-                states.push(&mut g.state);
-            }
+        let swarms = jobs.len().max(1) as u64;
+        // One forward per model snapshot (more than one only around a swap);
+        // the stable sort keeps each group in session-address order.
+        jobs.sort_by_key(|j| Arc::as_ptr(&j.model) as usize);
+        let mut rest = jobs;
+        while !rest.is_empty() {
+            let split = rest
+                .iter()
+                .position(|j| !Arc::ptr_eq(&j.model, &rest[0].model))
+                .unwrap_or(rest.len());
+            let tail = rest.split_off(split);
+            run_group(rest);
+            rest = tail;
         }
-        metrics::histogram!("picket_batch_swarms").record(states.len() as f64);
-        let result = if states.is_empty() {
-            Ok(Vec::new())
-        } else {
-            loaded
-                .policy
-                .act_batch(&mut states, ActionMode::Deterministic)
-        };
-        drop(states);
-        drop(guards);
-        let swarms = live.len().max(1) as u64;
         let per_swarm = started.elapsed().as_nanos() as u64 / swarms;
         let old = load.cost_ns.load(Ordering::Relaxed);
         let ewma = if old == 0 {
@@ -222,26 +212,51 @@ fn worker(
             (old * 7 + per_swarm) / 8
         };
         load.cost_ns.store(ewma, Ordering::Relaxed);
-        match result {
-            Ok(actions) => {
-                let mut actions = actions.into_iter();
-                for (j, fresh) in live.into_iter().zip(current) {
-                    let outcome = if fresh {
-                        match actions.next() {
-                            Some(a) => Outcome::Actions(a, loaded.clone()),
-                            None => Outcome::Failed("batch returned too few answers".into()),
-                        }
-                    } else {
-                        Outcome::Skipped
-                    };
-                    let _ = j.reply.send(outcome);
-                }
+    }
+}
+
+/// One forward over jobs that share a model snapshot, in session-address order.
+fn run_group(live: Vec<Job>) {
+    let loaded = live[0].model.clone();
+    let mut guards: Vec<_> = live.iter().map(|j| j.session.blocking_lock()).collect();
+    let mut current = Vec::with_capacity(live.len());
+    let mut states: Vec<&mut SwarmState> = Vec::with_capacity(live.len());
+    for (j, g) in live.iter().zip(guards.iter_mut()) {
+        let fresh = g.state.ticks() == j.seq;
+        current.push(fresh);
+        if fresh {
+            states.push(&mut g.state);
+        }
+    }
+    metrics::histogram!("picket_batch_swarms").record(states.len() as f64);
+    let result = if states.is_empty() {
+        Ok(Vec::new())
+    } else {
+        loaded
+            .policy
+            .act_batch(&mut states, ActionMode::Deterministic)
+    };
+    drop(states);
+    drop(guards);
+    match result {
+        Ok(actions) => {
+            let mut actions = actions.into_iter();
+            for (j, fresh) in live.into_iter().zip(current) {
+                let outcome = if fresh {
+                    match actions.next() {
+                        Some(a) => Outcome::Actions(a, loaded.clone()),
+                        None => Outcome::Failed("batch returned too few answers".into()),
+                    }
+                } else {
+                    Outcome::Skipped
+                };
+                let _ = j.reply.send(outcome);
             }
-            Err(e) => {
-                tracing::error!(error = %e, "batched forward failed");
-                for j in live {
-                    let _ = j.reply.send(Outcome::Failed(e.to_string()));
-                }
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "batched forward failed");
+            for j in live {
+                let _ = j.reply.send(Outcome::Failed(e.to_string()));
             }
         }
     }

@@ -39,3 +39,46 @@ impl From<ServiceError> for tonic::Status {
         tonic::Status::new(e.code(), e.to_string())
     }
 }
+
+/// Why an admin call (a load, a rollback, an override) was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum AdminError {
+    /// The checkpoint failed validation; the serving version is unchanged.
+    #[error("checkpoint refused: {0}")]
+    Refused(String),
+    /// That version is kept already.
+    #[error("version {0} is already loaded; use Rollback to serve it again")]
+    Exists(String),
+    /// The request is malformed.
+    #[error("{0}")]
+    BadRequest(String),
+    /// An upload is larger than allowed.
+    #[error("upload exceeds the {0} bytes allowed")]
+    TooLarge(u64),
+    /// No such version or swarm.
+    #[error("{0}")]
+    NotFound(String),
+    /// The service could not do it (disk, threads).
+    #[error("{0}")]
+    Internal(String),
+}
+
+impl AdminError {
+    /// The gRPC status code for this error.
+    pub fn code(&self) -> tonic::Code {
+        match self {
+            Self::Refused(_) => tonic::Code::FailedPrecondition,
+            Self::Exists(_) => tonic::Code::AlreadyExists,
+            Self::BadRequest(_) => tonic::Code::InvalidArgument,
+            Self::TooLarge(_) => tonic::Code::ResourceExhausted,
+            Self::NotFound(_) => tonic::Code::NotFound,
+            Self::Internal(_) => tonic::Code::Internal,
+        }
+    }
+}
+
+impl From<AdminError> for tonic::Status {
+    fn from(e: AdminError) -> Self {
+        tonic::Status::new(e.code(), e.to_string())
+    }
+}

@@ -9,6 +9,12 @@
 //! answer within the deadline, [`defense`] answers with the deterministic
 //! defensive posture, marked `FALLBACK`. [`config`] is the typed configuration.
 //!
+//! Around the call path: [`models`] (the serving model, kept versions, hot
+//! reload with validation and warm-up, the checkpoint watcher), [`monitor`]
+//! (the per-swarm HVU-damage safety monitor and anomaly flag), [`operator`]
+//! (operator overrides and the alert hub) and [`admin`] (the authenticated
+//! `PolicyAdmin` API on its own listener).
+//!
 //! Start one in-process (tests and benchmarks do this on `127.0.0.1:0`):
 //!
 //! ```no_run
@@ -20,11 +26,15 @@
 //! # }
 //! ```
 
+pub mod admin;
 pub mod config;
 pub mod convert;
 pub mod defense;
 pub mod engine;
 pub mod error;
+pub mod models;
+pub mod monitor;
+pub mod operator;
 pub mod server;
 pub mod sessions;
 

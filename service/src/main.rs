@@ -1,14 +1,28 @@
 //! `picket-service`: the policy service binary.
 //!
 //! ```text
-//! picket-service serve [--config FILE] [--listen ADDR] [--checkpoint DIR] [--metrics-listen ADDR] ...
+//! picket-service serve [--config FILE] [--listen ADDR] [--checkpoint DIR] [--metrics-listen ADDR]
+//!                      [--admin-listen ADDR] [--admin-token-file PATH] [--tls-cert PEM --tls-key PEM]
+//!                      [--admin-tls-cert PEM --admin-tls-key PEM] [--watch-dir DIR] ...
+//! picket-service admin [--server URL] [--admin-token-file PATH] [--ca-cert PEM]
+//!                      load DIR | upload DIR | list | rollback [VERSION]
+//!                      | override (--swarm ID | --all) defensive|hold|release | swarm ID | alerts
 //! ```
 //!
 //! Precedence: flags, then environment variables (`PICKET_LISTEN`,
 //! `PICKET_CHECKPOINT`, `PICKET_METRICS_LISTEN`, `PICKET_BUDGET_MS`,
 //! `PICKET_IDLE_TIMEOUT_S`, `PICKET_MAX_SESSIONS`, `PICKET_INFERENCE_THREADS`,
-//! `PICKET_BATCH_WINDOW_US`; `PICKET_CONFIG` for the file), then the TOML
-//! file, then the defaults of `ServiceConfig`. `RUST_LOG` sets log filtering.
+//! `PICKET_BATCH_WINDOW_US`, `PICKET_ADMIN_LISTEN`, `PICKET_ADMIN_TOKEN_FILE`,
+//! `PICKET_TLS_CERT`, `PICKET_TLS_KEY`, `PICKET_ADMIN_TLS_CERT`,
+//! `PICKET_ADMIN_TLS_KEY`, `PICKET_WATCH_DIR`; `PICKET_CONFIG` for the
+//! file), then the TOML file, then the defaults of `ServiceConfig`.
+//!
+//! The admin listener (default 127.0.0.1:50052) runs when a token is
+//! configured: `--admin-token-file` / `PICKET_ADMIN_TOKEN_FILE` /
+//! `admin_token_file`, or the token itself in `PICKET_ADMIN_TOKEN`. TLS:
+//! `--tls-cert`/`--tls-key` for the policy listener; the admin listener
+//! uses `--admin-tls-cert`/`--admin-tls-key`, or the policy pair when
+//! those are not given. `RUST_LOG` sets log filtering.
 //! `RAYON_NUM_THREADS` sets candle's threads per forward; it defaults to 1
 //! here, because each inference worker runs whole batches and small-batch
 //! forwards are faster on one thread (the other core serves gRPC).
@@ -18,6 +32,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use service::admin::AdminToken;
 use service::config::ServiceConfig;
 
 #[global_allocator]
@@ -36,8 +51,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Serve `PolicyService` until SIGINT/SIGTERM, then drain in-flight calls.
-    Serve(ServeArgs),
+    /// Serve `PolicyService` (and `PolicyAdmin` when a token is set) until
+    /// SIGINT/SIGTERM, then drain in-flight calls.
+    Serve(Box<ServeArgs>),
+    /// Call the admin API of a running service.
+    Admin(AdminArgs),
 }
 
 #[derive(Parser)]
@@ -69,6 +87,27 @@ struct ServeArgs {
     /// Wait for more swarms to batch, µs.
     #[arg(long, env = "PICKET_BATCH_WINDOW_US")]
     batch_window_us: Option<u64>,
+    /// Listen address of the admin API (default 127.0.0.1:50052).
+    #[arg(long, env = "PICKET_ADMIN_LISTEN")]
+    admin_listen: Option<SocketAddr>,
+    /// File holding the admin bearer token (or set PICKET_ADMIN_TOKEN).
+    #[arg(long, env = "PICKET_ADMIN_TOKEN_FILE")]
+    admin_token_file: Option<PathBuf>,
+    /// TLS certificate chain (PEM) of the policy listener.
+    #[arg(long, env = "PICKET_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM) of the policy listener.
+    #[arg(long, env = "PICKET_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// TLS certificate chain (PEM) of the admin listener (default: the policy pair).
+    #[arg(long, env = "PICKET_ADMIN_TLS_CERT", requires = "admin_tls_key")]
+    admin_tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM) of the admin listener.
+    #[arg(long, env = "PICKET_ADMIN_TLS_KEY", requires = "admin_tls_cert")]
+    admin_tls_key: Option<PathBuf>,
+    /// Directory watched for new checkpoint directories.
+    #[arg(long, env = "PICKET_WATCH_DIR")]
+    watch_dir: Option<PathBuf>,
 }
 
 impl ServeArgs {
@@ -101,9 +140,252 @@ impl ServeArgs {
         if let Some(v) = self.batch_window_us {
             cfg.batch_window_us = v;
         }
+        if let Some(v) = self.admin_listen {
+            cfg.admin_listen = v;
+        }
+        if let Some(v) = &self.admin_token_file {
+            cfg.admin_token_file = Some(v.clone());
+        }
+        if self.tls_cert.is_some() {
+            cfg.tls_cert.clone_from(&self.tls_cert);
+            cfg.tls_key.clone_from(&self.tls_key);
+        }
+        if self.admin_tls_cert.is_some() {
+            cfg.admin_tls_cert.clone_from(&self.admin_tls_cert);
+            cfg.admin_tls_key.clone_from(&self.admin_tls_key);
+        }
+        if let Some(v) = &self.watch_dir {
+            cfg.watch_dir = Some(v.clone());
+        }
         cfg.validate()?;
         Ok(cfg)
     }
+}
+
+/// The admin token: the configured file, else `PICKET_ADMIN_TOKEN`.
+fn admin_token(file: Option<&std::path::Path>) -> anyhow::Result<Option<AdminToken>> {
+    match file {
+        Some(p) => Ok(Some(AdminToken::from_file(p)?)),
+        None => match std::env::var("PICKET_ADMIN_TOKEN") {
+            Ok(t) => Ok(Some(AdminToken::new(&t).context("PICKET_ADMIN_TOKEN")?)),
+            Err(_) => Ok(None),
+        },
+    }
+}
+
+#[derive(Parser)]
+struct AdminArgs {
+    /// The admin API, e.g. http://127.0.0.1:50052 (https:// with TLS).
+    #[arg(
+        long,
+        env = "PICKET_ADMIN_URL",
+        default_value = "http://127.0.0.1:50052"
+    )]
+    server: String,
+    /// File holding the admin bearer token (or set PICKET_ADMIN_TOKEN).
+    #[arg(long, env = "PICKET_ADMIN_TOKEN_FILE")]
+    admin_token_file: Option<PathBuf>,
+    /// CA certificate (PEM) to trust for an https:// server.
+    #[arg(long)]
+    ca_cert: Option<PathBuf>,
+    #[command(subcommand)]
+    call: AdminCall,
+}
+
+#[derive(Subcommand)]
+enum AdminCall {
+    /// LoadWeights from a checkpoint directory on the server's filesystem.
+    Load { dir: PathBuf },
+    /// LoadWeights streaming a local checkpoint directory.
+    Upload {
+        dir: PathBuf,
+        /// Bytes per chunk.
+        #[arg(long, default_value_t = 1 << 20)]
+        chunk_bytes: usize,
+    },
+    /// ListVersions.
+    List,
+    /// Rollback (default: to the version before the serving one).
+    Rollback { version: Option<String> },
+    /// SetOverride.
+    Override {
+        /// One swarm.
+        #[arg(long, conflicts_with = "all", required_unless_present = "all")]
+        swarm: Option<String>,
+        /// Every swarm.
+        #[arg(long)]
+        all: bool,
+        /// defensive, hold or release.
+        action: String,
+        /// Why (for the alert).
+        #[arg(long, default_value = "")]
+        reason: String,
+    },
+    /// GetSwarm.
+    Swarm { swarm_id: String },
+    /// WatchAlerts until interrupted.
+    Alerts,
+}
+
+fn unix_us() -> u128 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros())
+}
+
+async fn admin(a: AdminArgs) -> anyhow::Result<()> {
+    use proto::admin::v1 as pb;
+    use service::admin::{authorized, upload_requests};
+    let token = match &a.admin_token_file {
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?
+        }
+        None => std::env::var("PICKET_ADMIN_TOKEN")
+            .context("give --admin-token-file or set PICKET_ADMIN_TOKEN")?,
+    };
+    let mut endpoint = tonic::transport::Endpoint::from_shared(a.server.clone())
+        .with_context(|| format!("bad url {:?}", a.server))?;
+    if let Some(ca) = &a.ca_cert {
+        let pem = std::fs::read(ca).with_context(|| format!("cannot read {}", ca.display()))?;
+        endpoint = endpoint.tls_config(
+            tonic::transport::ClientTlsConfig::new()
+                .ca_certificate(tonic::transport::Certificate::from_pem(pem)),
+        )?;
+    }
+    let channel = endpoint
+        .connect()
+        .await
+        .with_context(|| format!("cannot connect to {}", a.server))?;
+    let mut c = pb::policy_admin_client::PolicyAdminClient::new(channel)
+        .max_decoding_message_size(16 << 20);
+    let started = unix_us();
+    match a.call {
+        AdminCall::Load { dir } => {
+            let req = pb::LoadWeightsRequest {
+                item: Some(pb::load_weights_request::Item::Path(
+                    dir.display().to_string(),
+                )),
+            };
+            let r = c
+                .load_weights(authorized(tokio_stream::iter(vec![req]), &token)?)
+                .await?
+                .into_inner();
+            println!("{}", load_line(&r, started));
+        }
+        AdminCall::Upload { dir, chunk_bytes } => {
+            let reqs = upload_requests(&dir, chunk_bytes)?;
+            let r = c
+                .load_weights(authorized(tokio_stream::iter(reqs), &token)?)
+                .await?
+                .into_inner();
+            println!("{}", load_line(&r, started));
+        }
+        AdminCall::List => {
+            let r = c
+                .list_versions(authorized(pb::ListVersionsRequest {}, &token)?)
+                .await?
+                .into_inner();
+            for v in r.versions {
+                println!(
+                    "{} {} parent={} step={} sha256={} source={} loaded_unix_ms={} architecture={}",
+                    if v.serving { "*" } else { " " },
+                    v.version,
+                    v.parent,
+                    v.step,
+                    v.weights_sha256,
+                    v.source,
+                    v.loaded_unix_ms,
+                    v.architecture
+                );
+            }
+        }
+        AdminCall::Rollback { version } => {
+            let r = c
+                .rollback(authorized(
+                    pb::RollbackRequest {
+                        version: version.unwrap_or_default(),
+                    },
+                    &token,
+                )?)
+                .await?
+                .into_inner();
+            println!("serving {} (was {})", r.version, r.previous_version);
+        }
+        AdminCall::Override {
+            swarm,
+            all,
+            action,
+            reason,
+        } => {
+            let action = match action.as_str() {
+                "defensive" => pb::OverrideAction::Defensive,
+                "hold" => pb::OverrideAction::Hold,
+                "release" => pb::OverrideAction::Release,
+                other => anyhow::bail!("unknown action {other:?}: defensive, hold or release"),
+            };
+            let target = match swarm {
+                Some(s) => pb::set_override_request::Target::SwarmId(s),
+                None => pb::set_override_request::Target::All(all),
+            };
+            let r = c
+                .set_override(authorized(
+                    pb::SetOverrideRequest {
+                        target: Some(target),
+                        action: action as i32,
+                        reason,
+                    },
+                    &token,
+                )?)
+                .await?
+                .into_inner();
+            println!(
+                "swarm overrides {}, all-swarms override {:?}",
+                r.swarm_overrides,
+                pb::OverrideAction::try_from(r.all).unwrap_or_default()
+            );
+        }
+        AdminCall::Swarm { swarm_id } => {
+            let r = c
+                .get_swarm(authorized(pb::GetSwarmRequest { swarm_id }, &token)?)
+                .await?
+                .into_inner();
+            println!("{r:?}");
+        }
+        AdminCall::Alerts => {
+            let mut s = c
+                .watch_alerts(authorized(pb::WatchAlertsRequest {}, &token)?)
+                .await?
+                .into_inner();
+            while let Some(a) = s.message().await? {
+                println!(
+                    "{} {:?} swarm={} version={} rate={:.3} {}",
+                    a.unix_ms,
+                    pb::AlertKind::try_from(a.kind).unwrap_or_default(),
+                    a.swarm_id,
+                    a.model_version,
+                    a.damage_rate,
+                    a.message
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+/// One line per load, with the call's start and end (µs since the epoch),
+/// for people and for the reload benchmark's script.
+fn load_line(r: &proto::admin::v1::LoadWeightsResponse, started: u128) -> String {
+    format!(
+        "loaded version={} previous={} sha256={} bytes={} load_ms={:.1} warmup_ms={:.1} start_unix_us={} end_unix_us={}",
+        r.version,
+        r.previous_version,
+        r.weights_sha256,
+        r.weights_bytes,
+        r.load_ms,
+        r.warmup_ms,
+        started,
+        unix_us()
+    )
 }
 
 async fn shutdown_signal() {
@@ -154,8 +436,12 @@ async fn run() -> anyhow::Result<()> {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .init();
-    let Command::Serve(args) = Cli::parse().command;
+    let args = match Cli::parse().command {
+        Command::Serve(args) => *args,
+        Command::Admin(a) => return admin(a).await,
+    };
     let cfg = args.config()?;
+    let token = admin_token(cfg.admin_token_file.as_deref())?;
     let model = service::load_model(&cfg.checkpoint)?;
     tracing::info!(version = %model.version, checkpoint = %cfg.checkpoint.display(), "model loaded");
     if let Some(addr) = cfg.metrics_listen {
@@ -165,14 +451,49 @@ async fn run() -> anyhow::Result<()> {
     let listener = tokio::net::TcpListener::bind(cfg.listen)
         .await
         .with_context(|| format!("cannot listen on {}", cfg.listen))?;
-    tracing::info!(addr = %listener.local_addr()?, "serving picket.policy.v1.PolicyService");
+    tracing::info!(addr = %listener.local_addr()?, tls = cfg.policy_tls().is_some(), "serving picket.policy.v1.PolicyService");
+    let admin_listener = match &token {
+        Some(_) => {
+            let l = tokio::net::TcpListener::bind(cfg.admin_listen)
+                .await
+                .with_context(|| format!("cannot listen on {}", cfg.admin_listen))?;
+            let addr = l.local_addr()?;
+            if cfg.admin_tls().is_none() && !addr.ip().is_loopback() {
+                tracing::warn!(%addr, "the admin API listens beyond loopback without TLS: the token travels in clear");
+            }
+            tracing::info!(%addr, tls = cfg.admin_tls().is_some(), "serving picket.admin.v1.PolicyAdmin");
+            Some(l)
+        }
+        None => {
+            tracing::info!("no admin token configured: the admin API is off");
+            None
+        }
+    };
     let drain = std::time::Duration::from_secs(cfg.drain_timeout_s);
     let shared = service::Shared::new(cfg, model)?;
-    let serving = service::server::serve(shared, listener, shutdown_signal());
-    tokio::pin!(serving);
+    // One signal for both listeners.
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    tokio::spawn(async move {
+        shutdown_signal().await;
+        let _ = stop_tx.send(true);
+    });
+    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|v| *v).await;
+    };
+    let serving = service::server::serve(shared.clone(), listener, stopped(stop_rx.clone()));
+    let admin_serving = async {
+        match (admin_listener, token) {
+            (Some(l), Some(t)) => {
+                service::admin::serve(shared.clone(), l, t, stopped(stop_rx.clone())).await
+            }
+            _ => Ok(()),
+        }
+    };
+    let both = async { tokio::try_join!(serving, admin_serving).map(|_| ()) };
+    tokio::pin!(both);
     tokio::select! {
-        r = &mut serving => r,
-        _ = async { shutdown_signal().await; tokio::time::sleep(drain).await } => {
+        r = &mut both => r,
+        _ = async { stopped(stop_rx.clone()).await; tokio::time::sleep(drain).await } => {
             anyhow::bail!("in-flight calls did not drain within {drain:?}")
         }
     }

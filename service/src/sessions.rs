@@ -9,6 +9,11 @@
 //!   are the same ids in the same order as in the first tick;
 //! - a session not ticked for `idle_timeout` is freed by the sweeper;
 //! - at `max_sessions`, opening a session evicts the longest idle one.
+//!
+//! Each entry also holds the episode's [`SwarmGuard`] (safety monitor,
+//! anomaly flag, hold anchors, last answer) behind a small lock of its own,
+//! outside the session's async mutex: every tick reaches the monitor, even
+//! one the model has no time for.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -19,6 +24,7 @@ use policy::state::SwarmState;
 use policy::Policy;
 
 use crate::error::ServiceError;
+use crate::monitor::{AnomalyConfig, MonitorConfig, SwarmGuard};
 
 /// One swarm's live episode: what the inference worker needs.
 #[derive(Debug)]
@@ -37,6 +43,9 @@ pub struct Session {
 /// `blocking_lock`.
 pub type SessionRef = Arc<tokio::sync::Mutex<Session>>;
 
+/// A swarm episode's safety state, shared by its calls (held only briefly).
+pub type GuardRef = Arc<Mutex<SwarmGuard>>;
+
 /// A table entry: the bookkeeping the table itself needs, kept outside the
 /// session's lock so table operations never wait on a forward pass.
 #[derive(Debug)]
@@ -44,6 +53,7 @@ struct Entry {
     episode_id: String,
     last_seen: Instant,
     session: SessionRef,
+    guard: GuardRef,
 }
 
 /// The table of live sessions.
@@ -51,6 +61,8 @@ struct Entry {
 pub struct Sessions {
     table: Mutex<HashMap<String, Entry>>,
     max_sessions: usize,
+    monitor: MonitorConfig,
+    anomaly: AnomalyConfig,
 }
 
 /// Why a session was freed without `EndEpisode`.
@@ -62,18 +74,25 @@ pub enum Eviction {
     Bound,
 }
 
-/// What `observe` did with a tick.
+/// The session a tick belongs to, opened if new.
 #[derive(Debug)]
-pub struct Observed {
+pub struct Opened {
     /// The session.
     pub session: SessionRef,
+    /// Its safety state.
+    pub guard: GuardRef,
+    /// Whether opening the session evicted another.
+    pub evicted: Option<Eviction>,
+}
+
+/// What recording a tick gave.
+#[derive(Debug, Clone, Copy)]
+pub struct Recorded {
     /// The tick's sequence number within the episode (what the inference
     /// worker checks it is acting on).
     pub seq: u64,
     /// Ticks of context in the actor's window now.
     pub window_fill: usize,
-    /// Whether opening the session evicted another.
-    pub evicted: Option<Eviction>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -82,12 +101,22 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 }
 
 impl Sessions {
-    /// An empty table bounded to `max_sessions`.
-    pub fn new(max_sessions: usize) -> Self {
+    /// An empty table bounded to `max_sessions`; new episodes get a guard
+    /// with these monitor and anomaly settings.
+    pub fn new(max_sessions: usize, monitor: MonitorConfig, anomaly: AnomalyConfig) -> Self {
         Self {
             table: Mutex::new(HashMap::new()),
             max_sessions,
+            monitor,
+            anomaly,
         }
+    }
+
+    /// The episode id and safety state of `swarm_id`'s live session.
+    pub fn guard(&self, swarm_id: &str) -> Option<(String, GuardRef)> {
+        lock(&self.table)
+            .get(swarm_id)
+            .map(|e| (e.episode_id.clone(), e.guard.clone()))
     }
 
     /// Live sessions.
@@ -102,13 +131,17 @@ impl Sessions {
 
     /// The session of `tick`'s episode, opened if new (ending the swarm's
     /// previous episode, or evicting the longest idle session at the bound).
-    fn entry(&self, tick: &SwarmTick, policy: &Policy) -> (SessionRef, Option<Eviction>) {
+    pub fn open(&self, tick: &SwarmTick, policy: &Policy) -> Opened {
         let now = Instant::now();
         let mut table = lock(&self.table);
         if let Some(e) = table.get_mut(&tick.swarm_id) {
             if e.episode_id == tick.episode_id {
                 e.last_seen = now;
-                return (e.session.clone(), None);
+                return Opened {
+                    session: e.session.clone(),
+                    guard: e.guard.clone(),
+                    evicted: None,
+                };
             }
         }
         let mut evicted = None;
@@ -127,27 +160,33 @@ impl Sessions {
             last_tick: 0,
             state: SwarmState::new(policy, tick.escorts.len()),
         }));
+        let guard = Arc::new(Mutex::new(SwarmGuard::new(&self.monitor, &self.anomaly)));
         table.insert(
             tick.swarm_id.clone(),
             Entry {
                 episode_id: tick.episode_id.clone(),
                 last_seen: now,
                 session: session.clone(),
+                guard: guard.clone(),
             },
         );
-        (session, evicted)
+        Opened {
+            session,
+            guard,
+            evicted,
+        }
     }
 
-    /// Validates `tick` against its episode and records it. Waits for the
-    /// session at most until `deadline` (the worker may be computing on it);
-    /// `Ok(None)` means the deadline passed first and nothing was recorded.
-    pub async fn observe(
+    /// Validates `tick` against its episode's session and records it. Waits
+    /// for the session at most until `deadline` (the worker may be computing
+    /// on it); `Ok(None)` means the deadline passed first and nothing was
+    /// recorded.
+    pub async fn record(
         &self,
         tick: &SwarmTick,
-        policy: &Policy,
+        session: &SessionRef,
         deadline: Instant,
-    ) -> Result<Option<Observed>, ServiceError> {
-        let (session, evicted) = self.entry(tick, policy);
+    ) -> Result<Option<Recorded>, ServiceError> {
         let Ok(mut s) = tokio::time::timeout_at(deadline.into(), session.lock()).await else {
             return Ok(None);
         };
@@ -176,13 +215,7 @@ impl Sessions {
         s.last_tick = tick.tick;
         let seq = s.state.ticks();
         let window_fill = s.state.window_fill();
-        drop(s);
-        Ok(Some(Observed {
-            session,
-            seq,
-            window_fill,
-            evicted,
-        }))
+        Ok(Some(Recorded { seq, window_fill }))
     }
 
     /// Ends `episode_id` of `swarm_id`; returns the ticks it served, or

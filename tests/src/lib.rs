@@ -11,7 +11,6 @@ use domain::SwarmTick;
 use proto::policy::v1 as pb;
 use proto::policy::v1::policy_service_client::PolicyServiceClient;
 use service::config::ServiceConfig;
-use tokio::sync::oneshot;
 use tonic::transport::Channel;
 
 /// The bundled default checkpoint.
@@ -19,23 +18,34 @@ pub fn default_checkpoint() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/default")
 }
 
+/// The admin token the tests' services accept.
+pub const ADMIN_TOKEN: &str = "test-admin-token-0123456789";
+
 /// A running in-process service.
 pub struct Running {
     /// Where it listens.
     pub addr: SocketAddr,
+    /// Where its admin API listens, if started.
+    pub admin_addr: Option<SocketAddr>,
     /// Its shared state (sessions, model).
     pub shared: Arc<service::Shared>,
-    stop: Option<oneshot::Sender<()>>,
+    stop: tokio::sync::watch::Sender<bool>,
     /// Resolves when the server has drained and stopped.
     pub done: tokio::task::JoinHandle<anyhow::Result<()>>,
 }
 
 impl Running {
-    /// Begins graceful shutdown.
+    /// Begins graceful shutdown (both listeners).
     pub fn shutdown(&mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
+        let _ = self.stop.send(true);
+    }
+
+    /// An admin client (no token attached; see [`admin_request`]).
+    pub async fn admin(&self) -> proto::admin::v1::policy_admin_client::PolicyAdminClient<Channel> {
+        let addr = self.admin_addr.expect("started with the admin API");
+        proto::admin::v1::policy_admin_client::PolicyAdminClient::connect(format!("http://{addr}"))
+            .await
+            .expect("connect to the admin API")
     }
 
     /// A client with the default settings.
@@ -47,7 +57,18 @@ impl Running {
 }
 
 /// Starts the service with `cfg` (its checkpoint defaults to the bundled one).
-pub async fn start(mut cfg: ServiceConfig) -> Running {
+pub async fn start(cfg: ServiceConfig) -> Running {
+    start_with(cfg, None).await
+}
+
+/// Starts the service with its admin API on a second loopback listener,
+/// accepting [`ADMIN_TOKEN`].
+pub async fn start_with_admin(cfg: ServiceConfig) -> Running {
+    let token = service::admin::AdminToken::new(ADMIN_TOKEN).expect("valid token");
+    start_with(cfg, Some(token)).await
+}
+
+async fn start_with(mut cfg: ServiceConfig, token: Option<service::admin::AdminToken>) -> Running {
     if cfg.checkpoint == ServiceConfig::default().checkpoint {
         cfg.checkpoint = default_checkpoint();
     }
@@ -57,20 +78,102 @@ pub async fn start(mut cfg: ServiceConfig) -> Running {
         .await
         .expect("bind loopback");
     let addr = listener.local_addr().expect("local addr");
-    let (stop, stopped) = oneshot::channel::<()>();
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let signal = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|v| *v).await;
+    };
+    let mut admin_addr = None;
+    if let Some(token) = token {
+        let l = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind loopback");
+        admin_addr = Some(l.local_addr().expect("local addr"));
+        tokio::spawn(service::admin::serve(
+            shared.clone(),
+            l,
+            token,
+            signal(stopped.clone()),
+        ));
+    }
     let done = tokio::spawn(service::server::serve(
         shared.clone(),
         listener,
-        async move {
-            let _ = stopped.await;
-        },
+        signal(stopped),
     ));
     Running {
         addr,
+        admin_addr,
         shared,
-        stop: Some(stop),
+        stop,
         done,
     }
+}
+
+/// A request carrying the tests' admin token.
+pub fn admin_request<T>(msg: T) -> tonic::Request<T> {
+    service::admin::authorized(msg, ADMIN_TOKEN).expect("valid header")
+}
+
+/// A directory under the system's temporary directory, removed when dropped.
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    /// A new empty directory named after `name` (unique per process and call).
+    pub fn new(name: &str) -> TempDir {
+        use std::sync::atomic::{AtomicU64, Ordering};
+        static N: AtomicU64 = AtomicU64::new(0);
+        let p = std::env::temp_dir().join(format!(
+            "picket-test-{name}-{}-{}",
+            std::process::id(),
+            N.fetch_add(1, Ordering::Relaxed)
+        ));
+        std::fs::create_dir_all(&p).expect("create temp dir");
+        TempDir(p)
+    }
+
+    /// A path inside it.
+    pub fn join(&self, p: &str) -> PathBuf {
+        self.0.join(p)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// The bundled checkpoint's architecture.
+pub fn default_config() -> policy::ModelConfig {
+    policy::checkpoint::read_manifest(&default_checkpoint())
+        .expect("bundled manifest")
+        .config
+}
+
+/// Writes a seeded checkpoint of the bundled checkpoint's architecture as
+/// `version` at `dir`.
+pub fn write_checkpoint(dir: &std::path::Path, version: &str, seed: u64) {
+    let cfg = default_config();
+    let vm = policy::checkpoint::seeded_weights(&cfg, seed).expect("seeded weights");
+    policy::checkpoint::save(dir, policy::checkpoint::Manifest::new(version, cfg), &vm)
+        .expect("save checkpoint");
+}
+
+/// LoadWeights of the server-side directory `dir`.
+pub async fn load_path(
+    svc: &Running,
+    dir: &std::path::Path,
+) -> Result<proto::admin::v1::LoadWeightsResponse, tonic::Status> {
+    let req = proto::admin::v1::LoadWeightsRequest {
+        item: Some(proto::admin::v1::load_weights_request::Item::Path(
+            dir.display().to_string(),
+        )),
+    };
+    svc.admin()
+        .await
+        .load_weights(admin_request(tokio_stream::iter(vec![req])))
+        .await
+        .map(|r| r.into_inner())
 }
 
 /// A simulated 4v3 benchmark episode's first `n` observations, labelled with

@@ -1,0 +1,500 @@
+//! The `picket.admin.v1.PolicyAdmin` service on its own listener: thin
+//! handlers over [`Shared`] (load, list, rollback, overrides, alerts, swarm
+//! status), every call authenticated by a bearer token compared in
+//! constant time, optional TLS, a message size bound, health, and the same
+//! graceful shutdown as the policy listener. The policy listener never
+//! serves this API.
+//!
+//! `LoadWeights` takes either a server-side checkpoint path or the
+//! checkpoint's two files streamed in chunks; an upload is staged in a
+//! hidden directory (which a watcher of the same directory ignores),
+//! loaded through the same validation as any checkpoint, and removed.
+
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+use anyhow::Context;
+use policy::checkpoint::{MANIFEST_FILE, WEIGHTS_FILE};
+use proto::admin::v1 as pb;
+use proto::admin::v1::policy_admin_server::{PolicyAdmin, PolicyAdminServer};
+use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::convert::mode_to_proto;
+use crate::error::AdminError;
+use crate::operator::{Alert, AlertKind, Order, Target};
+use crate::server::{with_tls, Shared};
+
+/// Shortest accepted admin token, bytes.
+pub const MIN_TOKEN_BYTES: usize = 16;
+/// Most bytes of a streamed `manifest.json`.
+pub const MAX_MANIFEST_BYTES: u64 = 1 << 20;
+
+/// The admin bearer token, kept only as its SHA-256.
+#[derive(Clone)]
+pub struct AdminToken {
+    digest: [u8; 32],
+}
+
+impl std::fmt::Debug for AdminToken {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("AdminToken(..)")
+    }
+}
+
+impl AdminToken {
+    /// A token from its text (surrounding whitespace ignored).
+    pub fn new(token: &str) -> anyhow::Result<Self> {
+        let t = token.trim();
+        anyhow::ensure!(
+            t.len() >= MIN_TOKEN_BYTES,
+            "the admin token must be at least {MIN_TOKEN_BYTES} bytes"
+        );
+        anyhow::ensure!(
+            t.bytes().all(|b| b.is_ascii_graphic()),
+            "the admin token must be printable ASCII without spaces (it travels in a header)"
+        );
+        Ok(Self {
+            digest: Sha256::digest(t.as_bytes()).into(),
+        })
+    }
+
+    /// A token from a file.
+    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read the admin token file {}", path.display()))?;
+        Self::new(&text).with_context(|| format!("admin token file {}", path.display()))
+    }
+
+    /// Whether `presented` is the token. Both sides are hashed first, so the
+    /// comparison takes the same time whatever the presented length, and the
+    /// digests are compared without an early exit.
+    pub fn matches(&self, presented: &[u8]) -> bool {
+        let d: [u8; 32] = Sha256::digest(presented).into();
+        let diff = d
+            .iter()
+            .zip(&self.digest)
+            .fold(0u8, |acc, (a, b)| acc | (a ^ b));
+        std::hint::black_box(diff) == 0
+    }
+}
+
+/// The interceptor that refuses calls without the right bearer token.
+#[derive(Clone, Debug)]
+pub struct Auth(AdminToken);
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(v) = req.metadata().get("authorization") else {
+            metrics::counter!("picket_admin_unauthenticated_total").increment(1);
+            return Err(Status::unauthenticated(
+                "missing authorization: Bearer <token>",
+            ));
+        };
+        let bytes = v.as_bytes();
+        let token = bytes
+            .strip_prefix(b"Bearer ")
+            .or_else(|| bytes.strip_prefix(b"bearer "));
+        match token {
+            Some(t) if self.0.matches(t) => Ok(req),
+            _ => {
+                metrics::counter!("picket_admin_unauthenticated_total").increment(1);
+                Err(Status::unauthenticated("invalid admin token"))
+            }
+        }
+    }
+}
+
+/// The `PolicyAdmin` implementation.
+#[derive(Debug, Clone)]
+pub struct AdminApi {
+    shared: Arc<Shared>,
+}
+
+fn order_to_proto(o: Option<Order>) -> pb::OverrideAction {
+    match o {
+        None => pb::OverrideAction::Unspecified,
+        Some(Order::Defensive) => pb::OverrideAction::Defensive,
+        Some(Order::Hold) => pb::OverrideAction::Hold,
+    }
+}
+
+fn kind_to_proto(k: AlertKind) -> pb::AlertKind {
+    match k {
+        AlertKind::MonitorEngaged => pb::AlertKind::MonitorEngaged,
+        AlertKind::MonitorReleased => pb::AlertKind::MonitorReleased,
+        AlertKind::Anomaly => pb::AlertKind::Anomaly,
+        AlertKind::Override => pb::AlertKind::Override,
+        AlertKind::VersionChanged => pb::AlertKind::VersionChanged,
+        AlertKind::LoadFailed => pb::AlertKind::LoadFailed,
+    }
+}
+
+fn alert_to_proto(a: Alert) -> pb::Alert {
+    pb::Alert {
+        kind: kind_to_proto(a.kind) as i32,
+        swarm_id: a.swarm_id,
+        model_version: a.model_version,
+        damage_rate: a.damage_rate,
+        message: a.message,
+        unix_ms: a.unix_ms,
+        count: 0,
+    }
+}
+
+fn bad(why: impl Into<String>) -> AdminError {
+    AdminError::BadRequest(why.into())
+}
+
+/// A staging directory removed when dropped.
+struct Staging(PathBuf);
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+static UPLOADS: AtomicU64 = AtomicU64::new(0);
+
+impl AdminApi {
+    /// Receives a streamed checkpoint into a staging directory.
+    async fn receive(
+        &self,
+        first: pb::FileChunk,
+        stream: &mut Streaming<pb::LoadWeightsRequest>,
+    ) -> Result<Staging, Status> {
+        let cfg = self.shared.config();
+        let root = cfg
+            .upload_dir
+            .clone()
+            .unwrap_or_else(|| std::env::temp_dir().join("picket-uploads"));
+        tokio::fs::create_dir_all(&root)
+            .await
+            .map_err(|e| AdminError::Internal(format!("cannot create {}: {e}", root.display())))?;
+        let staging = Staging(root.join(format!(
+            ".upload-{}-{}",
+            std::process::id(),
+            UPLOADS.fetch_add(1, Ordering::Relaxed)
+        )));
+        tokio::fs::create_dir(&staging.0).await.map_err(|e| {
+            AdminError::Internal(format!("cannot create {}: {e}", staging.0.display()))
+        })?;
+        let mut files: [(Option<tokio::fs::File>, u64); 2] = [(None, 0), (None, 0)];
+        let mut total = 0u64;
+        let mut next = Some(first);
+        while let Some(chunk) = next.take() {
+            let slot = match chunk.name.as_str() {
+                MANIFEST_FILE => 0,
+                WEIGHTS_FILE => 1,
+                other => {
+                    return Err(bad(format!(
+                        "chunk.name: {other:?} is not {MANIFEST_FILE} or {WEIGHTS_FILE}"
+                    ))
+                    .into())
+                }
+            };
+            let (file, written) = &mut files[slot];
+            if chunk.offset != *written {
+                return Err(bad(format!(
+                    "chunk.offset: {} for {}, but {} bytes of it were received (chunks in order)",
+                    chunk.offset, chunk.name, written
+                ))
+                .into());
+            }
+            total += chunk.data.len() as u64;
+            if total > cfg.max_upload_bytes {
+                return Err(AdminError::TooLarge(cfg.max_upload_bytes).into());
+            }
+            if slot == 0 && *written + chunk.data.len() as u64 > MAX_MANIFEST_BYTES {
+                return Err(AdminError::TooLarge(MAX_MANIFEST_BYTES).into());
+            }
+            if file.is_none() {
+                let path = staging.0.join(&chunk.name);
+                *file = Some(tokio::fs::File::create(&path).await.map_err(|e| {
+                    AdminError::Internal(format!("cannot create {}: {e}", path.display()))
+                })?);
+            }
+            if let Some(f) = file.as_mut() {
+                f.write_all(&chunk.data)
+                    .await
+                    .map_err(|e| AdminError::Internal(format!("cannot write the upload: {e}")))?;
+            }
+            *written += chunk.data.len() as u64;
+            // A transport error (e.g. a message over the size limit) keeps its own status.
+            next = match stream.message().await? {
+                None => None,
+                Some(pb::LoadWeightsRequest {
+                    item: Some(pb::load_weights_request::Item::Chunk(c)),
+                }) => Some(c),
+                Some(_) => return Err(bad("a streamed checkpoint is chunks only").into()),
+            };
+        }
+        for (i, (file, _)) in files.iter_mut().enumerate() {
+            let Some(f) = file.as_mut() else {
+                let name = if i == 0 { MANIFEST_FILE } else { WEIGHTS_FILE };
+                return Err(bad(format!("the upload has no {name}")).into());
+            };
+            f.flush()
+                .await
+                .map_err(|e| AdminError::Internal(format!("cannot write the upload: {e}")))?;
+        }
+        Ok(staging)
+    }
+}
+
+#[tonic::async_trait]
+impl PolicyAdmin for AdminApi {
+    async fn load_weights(
+        &self,
+        req: Request<Streaming<pb::LoadWeightsRequest>>,
+    ) -> Result<Response<pb::LoadWeightsResponse>, Status> {
+        let mut stream = req.into_inner();
+        let first = stream
+            .message()
+            .await?
+            .and_then(|m| m.item)
+            .ok_or_else(|| bad("an empty LoadWeights stream"))?;
+        let report = match first {
+            pb::load_weights_request::Item::Path(p) => {
+                if stream.message().await?.is_some() {
+                    return Err(bad("a LoadWeights path request is exactly one message").into());
+                }
+                if p.is_empty() {
+                    return Err(bad("path: must not be empty").into());
+                }
+                self.shared.load_dir(Path::new(&p), p.clone()).await?
+            }
+            pb::load_weights_request::Item::Chunk(c) => {
+                let staging = self.receive(c, &mut stream).await?;
+                let r = self.shared.load_dir(&staging.0, "upload".into()).await?;
+                drop(staging);
+                r
+            }
+        };
+        Ok(Response::new(pb::LoadWeightsResponse {
+            version: report.meta.version,
+            previous_version: report.previous,
+            weights_sha256: report.meta.weights_sha256,
+            weights_bytes: report.meta.weights_bytes,
+            load_ms: report.load_ms,
+            warmup_ms: report.warmup_ms,
+        }))
+    }
+
+    async fn list_versions(
+        &self,
+        _req: Request<pb::ListVersionsRequest>,
+    ) -> Result<Response<pb::ListVersionsResponse>, Status> {
+        let versions = self
+            .shared
+            .models()
+            .list()
+            .into_iter()
+            .map(|(m, serving)| pb::VersionInfo {
+                version: m.version,
+                parent: m.parent.unwrap_or_default(),
+                step: m.step,
+                weights_sha256: m.weights_sha256,
+                source: m.source,
+                loaded_unix_ms: m.loaded_unix_ms,
+                serving,
+                architecture: m.architecture,
+            })
+            .collect();
+        Ok(Response::new(pb::ListVersionsResponse { versions }))
+    }
+
+    async fn rollback(
+        &self,
+        req: Request<pb::RollbackRequest>,
+    ) -> Result<Response<pb::RollbackResponse>, Status> {
+        let v = req.into_inner().version;
+        let (version, previous_version) = self
+            .shared
+            .rollback((!v.is_empty()).then_some(v.as_str()))
+            .await?;
+        Ok(Response::new(pb::RollbackResponse {
+            version,
+            previous_version,
+        }))
+    }
+
+    async fn set_override(
+        &self,
+        req: Request<pb::SetOverrideRequest>,
+    ) -> Result<Response<pb::SetOverrideResponse>, Status> {
+        let r = req.into_inner();
+        let target = match r.target {
+            Some(pb::set_override_request::Target::SwarmId(s)) => {
+                if s.is_empty() || s.len() > crate::convert::MAX_ID_BYTES {
+                    return Err(Status::invalid_argument("swarm_id: must be 1 to 128 bytes"));
+                }
+                Target::Swarm(s)
+            }
+            Some(pb::set_override_request::Target::All(true)) => Target::All,
+            _ => {
+                return Err(Status::invalid_argument(
+                    "target: give swarm_id or all = true",
+                ))
+            }
+        };
+        let order = match pb::OverrideAction::try_from(r.action) {
+            Ok(pb::OverrideAction::Defensive) => Some(Order::Defensive),
+            Ok(pb::OverrideAction::Hold) => Some(Order::Hold),
+            Ok(pb::OverrideAction::Release) => None,
+            _ => {
+                return Err(Status::invalid_argument(
+                    "action: DEFENSIVE, HOLD or RELEASE",
+                ))
+            }
+        };
+        let (n, all) = self.shared.set_override(&target, order, &r.reason);
+        Ok(Response::new(pb::SetOverrideResponse {
+            swarm_overrides: n as u32,
+            all: order_to_proto(all) as i32,
+        }))
+    }
+
+    type WatchAlertsStream = Pin<Box<dyn Stream<Item = Result<pb::Alert, Status>> + Send>>;
+
+    async fn watch_alerts(
+        &self,
+        _req: Request<pb::WatchAlertsRequest>,
+    ) -> Result<Response<Self::WatchAlertsStream>, Status> {
+        use tokio::sync::broadcast::error::RecvError;
+        let mut rx = self.shared.alerts().subscribe();
+        let (tx, out) = tokio::sync::mpsc::channel(64);
+        tokio::spawn(async move {
+            loop {
+                let item = match rx.recv().await {
+                    Ok(a) => alert_to_proto(a),
+                    Err(RecvError::Lagged(n)) => pb::Alert {
+                        kind: pb::AlertKind::Lagged as i32,
+                        message: format!("this watcher missed {n} alerts"),
+                        unix_ms: crate::operator::unix_ms(),
+                        count: n,
+                        ..Default::default()
+                    },
+                    Err(RecvError::Closed) => break,
+                };
+                if tx.send(Ok(item)).await.is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(out))))
+    }
+
+    async fn get_swarm(
+        &self,
+        req: Request<pb::GetSwarmRequest>,
+    ) -> Result<Response<pb::SwarmStatus>, Status> {
+        let swarm_id = req.into_inner().swarm_id;
+        let Some((episode_id, guard)) = self.shared.sessions().guard(&swarm_id) else {
+            return Err(AdminError::NotFound(format!("swarm {swarm_id:?} has no session")).into());
+        };
+        let g = guard.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        let rate = g.rate();
+        Ok(Response::new(pb::SwarmStatus {
+            operator_override: order_to_proto(self.shared.override_for(&swarm_id)) as i32,
+            swarm_id,
+            episode_id,
+            mode: g.last_mode.map_or(0, |m| mode_to_proto(m) as i32),
+            damage_rate: rate.unwrap_or(0.0),
+            damage_rate_known: rate.is_some(),
+            monitor_engaged: g.engaged(),
+            anomalous: g.anomalous(),
+            model_version: g.last_version.clone(),
+            window_fill: g.window_fill,
+            last_tick: g.last_tick,
+            hvu_damage: f64::from(g.hvu_damage),
+        }))
+    }
+}
+
+/// Serves `PolicyAdmin` (and health) on `listener` until `shutdown`
+/// resolves, then drains.
+pub async fn serve(
+    shared: Arc<Shared>,
+    listener: TcpListener,
+    token: AdminToken,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let cfg = shared.config().clone();
+    let (health, health_service) = tonic_health::server::health_reporter();
+    type Server =
+        PolicyAdminServer<tonic::service::interceptor::InterceptedService<AdminApi, Auth>>;
+    health.set_serving::<Server>().await;
+    let api = PolicyAdminServer::new(AdminApi { shared })
+        .max_decoding_message_size(cfg.admin_max_message_bytes);
+    let api = tonic::service::interceptor::InterceptedService::new(api, Auth(token));
+    let signal = async move {
+        shutdown.await;
+        health.set_not_serving::<Server>().await;
+    };
+    with_tls(tonic::transport::Server::builder(), cfg.admin_tls())?
+        .add_service(health_service)
+        .add_service(api)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal)
+        .await
+        .context("admin gRPC server failed")
+}
+
+/// The requests that stream the checkpoint at `dir` in chunks of at most
+/// `chunk` bytes (what a client of `LoadWeights` sends; used by
+/// `picket-service admin upload` and the tests).
+pub fn upload_requests(dir: &Path, chunk: usize) -> anyhow::Result<Vec<pb::LoadWeightsRequest>> {
+    let mut out = Vec::new();
+    for name in [MANIFEST_FILE, WEIGHTS_FILE] {
+        let path = dir.join(name);
+        let bytes =
+            std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let mut offset = 0usize;
+        for piece in bytes.chunks(chunk.max(1)) {
+            out.push(pb::LoadWeightsRequest {
+                item: Some(pb::load_weights_request::Item::Chunk(pb::FileChunk {
+                    name: name.to_string(),
+                    offset: offset as u64,
+                    data: piece.to_vec(),
+                })),
+            });
+            offset += piece.len();
+        }
+    }
+    Ok(out)
+}
+
+/// A request carrying `authorization: Bearer <token>`.
+pub fn authorized<T>(msg: T, token: &str) -> anyhow::Result<Request<T>> {
+    let mut r = Request::new(msg);
+    r.metadata_mut().insert(
+        "authorization",
+        format!("Bearer {}", token.trim())
+            .parse()
+            .context("the token is not a valid header value")?,
+    );
+    Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tokens_match_only_themselves() {
+        let t = AdminToken::new("  correct-horse-battery-staple\n").unwrap();
+        assert!(t.matches(b"correct-horse-battery-staple"));
+        assert!(!t.matches(b"correct-horse-battery-stapl"));
+        assert!(!t.matches(b""));
+        assert!(AdminToken::new("short").is_err());
+        assert!(AdminToken::new("has a space in the middle").is_err());
+    }
+}

@@ -1,0 +1,526 @@
+//! The model registry and hot reload: the serving model (an `ArcSwap` every
+//! call takes one snapshot of), the last `keep_versions` versions for
+//! rollback, and the load path: read and check the checkpoint
+//! (`policy::checkpoint::load`: manifest schema, sha256 over the mapped
+//! bytes, dtype, finiteness, exact tensor names and shapes), check it is
+//! compatible with the live sessions, run a warm-up forward within a time
+//! budget, and only then swap. A refused checkpoint changes nothing.
+//!
+//! Loads are serialized and run on a thread of their own at a lower CPU
+//! priority (`reload_nice`), so hashing and the warm-up compete as little
+//! as possible with the inference workers. The swap is one pointer store;
+//! calls already in flight hold the snapshot they started with and finish
+//! on it (see `engine`), and a swarm's attention cache, bound to one
+//! `Policy` instance, is rebuilt from its raw window on its next tick.
+//!
+//! [`watch`] polls a directory for new checkpoints, as an alternative to
+//! `LoadWeights`: it ignores hidden entries (where `checkpoint::save`
+//! writes before its atomic rename) and loads a directory only once its
+//! files have been the same size and modification time for two polls.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
+
+use arc_swap::ArcSwap;
+use domain::{
+    AttackerKinematics, EscortObservation, FriendlyState, HvuState, Navigation, OpticalDetection,
+    RadarTrack, SwarmTick, Vec2,
+};
+use policy::checkpoint::{MANIFEST_FILE, WEIGHTS_FILE};
+use policy::state::{ActionMode, SwarmState};
+use policy::Policy;
+
+use crate::engine::Loaded;
+use crate::error::AdminError;
+use crate::operator::unix_ms;
+
+/// What is known about a kept version.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VersionMeta {
+    /// The checkpoint version.
+    pub version: String,
+    /// Its parent version.
+    pub parent: Option<String>,
+    /// Training steps behind it.
+    pub step: u64,
+    /// sha256 of its weights.
+    pub weights_sha256: String,
+    /// Bytes of its weights file.
+    pub weights_bytes: u64,
+    /// Where it came from.
+    pub source: String,
+    /// When it was loaded, ms since the Unix epoch.
+    pub loaded_unix_ms: u64,
+    /// Its architecture preset name.
+    pub architecture: String,
+}
+
+/// What a successful load did.
+#[derive(Debug, Clone)]
+pub struct LoadReport {
+    /// The new version's metadata.
+    pub meta: VersionMeta,
+    /// The version that served before.
+    pub previous: String,
+    /// Reading and checking, ms.
+    pub load_ms: f64,
+    /// Warm-up forward, ms.
+    pub warmup_ms: f64,
+}
+
+struct Kept {
+    loaded: Arc<Loaded>,
+    meta: VersionMeta,
+}
+
+/// Load settings.
+#[derive(Debug, Clone, Copy)]
+pub struct ReloadConfig {
+    /// Versions kept in memory, the serving one included (>= 1).
+    pub keep: usize,
+    /// Longest a warm-up forward may take.
+    pub warmup_budget: Duration,
+    /// Nice value of the loading thread (0: as the service).
+    pub nice: i32,
+}
+
+/// The serving model and the versions kept for rollback.
+pub struct Models {
+    current: Arc<ArcSwap<Loaded>>,
+    /// Newest first.
+    kept: Mutex<Vec<Kept>>,
+    loading: tokio::sync::Mutex<()>,
+    cfg: ReloadConfig,
+}
+
+impl std::fmt::Debug for Models {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Models")
+            .field("serving", &self.current.load().version)
+            .finish_non_exhaustive()
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Metadata of a checkpoint loaded at start-up or by a reload.
+pub fn meta_of(manifest: &policy::checkpoint::Manifest, dir: &Path, source: String) -> VersionMeta {
+    VersionMeta {
+        version: manifest.version.clone(),
+        parent: manifest.parent.clone(),
+        step: manifest.step,
+        weights_sha256: manifest.weights_sha256.clone(),
+        weights_bytes: std::fs::metadata(dir.join(WEIGHTS_FILE)).map_or(0, |m| m.len()),
+        source,
+        loaded_unix_ms: unix_ms(),
+        architecture: manifest.config.name.clone(),
+    }
+}
+
+impl Models {
+    /// A registry serving `initial`.
+    pub fn new(initial: Loaded, meta: VersionMeta, cfg: ReloadConfig) -> Self {
+        let loaded = Arc::new(initial);
+        Self {
+            current: Arc::new(ArcSwap::new(loaded.clone())),
+            kept: Mutex::new(vec![Kept { loaded, meta }]),
+            loading: tokio::sync::Mutex::new(()),
+            cfg,
+        }
+    }
+
+    /// The serving model: one snapshot, to be used to the end of a call.
+    pub fn current(&self) -> Arc<Loaded> {
+        self.current.load_full()
+    }
+
+    /// The kept versions, newest first, with whether each is serving.
+    pub fn list(&self) -> Vec<(VersionMeta, bool)> {
+        let serving = self.current();
+        lock(&self.kept)
+            .iter()
+            .map(|k| (k.meta.clone(), Arc::ptr_eq(&k.loaded, &serving)))
+            .collect()
+    }
+
+    /// Loads, validates and swaps in the checkpoint at `dir`.
+    pub async fn load_dir(&self, dir: &Path, source: String) -> Result<LoadReport, AdminError> {
+        let _one_at_a_time = self.loading.lock().await;
+        let serving = self.current();
+        let manifest = policy::checkpoint::read_manifest(dir)
+            .map_err(|e| AdminError::Refused(e.to_string()))?;
+        if lock(&self.kept)
+            .iter()
+            .any(|k| k.meta.version == manifest.version)
+        {
+            return Err(AdminError::Exists(manifest.version));
+        }
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let dir_owned = dir.to_path_buf();
+        let cfg = self.cfg;
+        std::thread::Builder::new()
+            .name("picket-reload".into())
+            .spawn(move || {
+                lower_priority(cfg.nice);
+                let _ = tx.send(prepare(&dir_owned, &serving.policy, cfg.warmup_budget));
+            })
+            .map_err(|e| AdminError::Internal(format!("cannot start the load thread: {e}")))?;
+        let prepared = rx
+            .await
+            .map_err(|_| AdminError::Internal("the load thread died".into()))??;
+        let meta = meta_of(&prepared.manifest, dir, source);
+        let loaded = Arc::new(Loaded {
+            version: prepared.manifest.version.clone(),
+            policy: prepared.policy,
+        });
+        let previous = self.install(loaded, meta.clone());
+        Ok(LoadReport {
+            meta,
+            previous,
+            load_ms: prepared.load_ms,
+            warmup_ms: prepared.warmup_ms,
+        })
+    }
+
+    /// Swaps in a validated model, keeps it, drops the oldest kept versions
+    /// beyond the bound; returns the version that served before.
+    fn install(&self, loaded: Arc<Loaded>, meta: VersionMeta) -> String {
+        let mut kept = lock(&self.kept);
+        kept.insert(
+            0,
+            Kept {
+                loaded: loaded.clone(),
+                meta,
+            },
+        );
+        let old = self.current.swap(loaded);
+        while kept.len() > self.cfg.keep.max(1) {
+            kept.pop();
+        }
+        old.version.clone()
+    }
+
+    /// Serves a kept version again (`None`: the next older than the serving
+    /// one); returns (now serving, served before).
+    pub async fn rollback(&self, version: Option<&str>) -> Result<(String, String), AdminError> {
+        let _one_at_a_time = self.loading.lock().await;
+        let kept = lock(&self.kept);
+        let serving = self.current();
+        let at = kept.iter().position(|k| Arc::ptr_eq(&k.loaded, &serving));
+        let target = match version {
+            Some(v) => kept
+                .iter()
+                .find(|k| k.meta.version == v)
+                .ok_or_else(|| AdminError::NotFound(format!("version {v} is not kept")))?,
+            None => at
+                .and_then(|i| kept.get(i + 1))
+                .ok_or_else(|| AdminError::NotFound("no older version is kept".into()))?,
+        };
+        let old = self.current.swap(target.loaded.clone());
+        Ok((target.meta.version.clone(), old.version.clone()))
+    }
+}
+
+/// Lower-case hex SHA-256 of `bytes`: what a manifest's `weights_sha256`
+/// holds (for clients and tests that build or check checkpoints).
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Lowers this thread's CPU priority (Linux: nice applies per thread).
+fn lower_priority(nice: i32) {
+    if nice <= 0 {
+        return;
+    }
+    #[cfg(target_os = "linux")]
+    // SAFETY: `gettid` and `setpriority` take plain integers and touch no
+    // memory of ours; failure only leaves the priority as it was.
+    #[allow(unsafe_code)]
+    unsafe {
+        let tid = libc::gettid();
+        let _ = libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice);
+    }
+}
+
+struct Prepared {
+    manifest: policy::checkpoint::Manifest,
+    policy: Policy,
+    load_ms: f64,
+    warmup_ms: f64,
+}
+
+/// Reads, checks and warms up the checkpoint at `dir` against the serving policy.
+fn prepare(dir: &Path, serving: &Policy, budget: Duration) -> Result<Prepared, AdminError> {
+    let t0 = Instant::now();
+    let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu)
+        .map_err(|e| AdminError::Refused(e.to_string()))?;
+    compatible(&ck.policy, serving).map_err(AdminError::Refused)?;
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t1 = Instant::now();
+    warm_up(&ck.policy).map_err(AdminError::Refused)?;
+    let warm = t1.elapsed();
+    if warm > budget {
+        return Err(AdminError::Refused(format!(
+            "warm-up forward took {:.0} ms, more than the {} ms budget",
+            warm.as_secs_f64() * 1e3,
+            budget.as_millis()
+        )));
+    }
+    Ok(Prepared {
+        manifest: ck.manifest,
+        policy: ck.policy,
+        load_ms,
+        warmup_ms: warm.as_secs_f64() * 1e3,
+    })
+}
+
+/// Whether `new` can take over the live sessions of `serving`: their raw
+/// history is kept for `history_needed` ticks and their window fill is
+/// counted against the actor window, both fixed when a session opens.
+/// (The observation encoding is the one `policy::encoding`, the same for
+/// every version; the tensor shapes were checked against it on load.)
+pub fn compatible(new: &Policy, serving: &Policy) -> Result<(), String> {
+    if new.history_needed() != serving.history_needed() {
+        return Err(format!(
+            "needs {} ticks of history, the live sessions keep {} (a different window or \
+             temporal mode; restart the service to change it)",
+            new.history_needed(),
+            serving.history_needed()
+        ));
+    }
+    if new.config().actor.window != serving.config().actor.window {
+        return Err(format!(
+            "actor window {} differs from the serving {}",
+            new.config().actor.window,
+            serving.config().actor.window
+        ));
+    }
+    Ok(())
+}
+
+/// A fixed 4-escort tick with tracks, detections, friendlies and attackers:
+/// what the warm-up forward runs on.
+pub fn warmup_tick(i: u64) -> SwarmTick {
+    let t = i as f32;
+    let escorts = (0..4u32)
+        .map(|e| {
+            let p = Vec2::new(100.0 * e as f32 + t, -200.0);
+            EscortObservation {
+                escort_id: e,
+                nav: Navigation {
+                    position: p,
+                    heading: 0.3 * e as f32,
+                    speed: 6.0,
+                },
+                radar_tracks: (0..2)
+                    .map(|k| RadarTrack {
+                        track_id: k,
+                        position: Vec2::new(1500.0 - 10.0 * t, 800.0 * k as f32),
+                        velocity: Vec2::new(-8.0, 0.5),
+                    })
+                    .collect(),
+                optical_detections: vec![OpticalDetection {
+                    position: Vec2::new(900.0, 100.0),
+                    heading: 3.0,
+                    speed: 9.0,
+                    kind: domain::ContactKind::Attacker,
+                }],
+                friendlies: (0..4u32)
+                    .filter(|f| *f != e)
+                    .map(|f| FriendlyState {
+                        escort_id: f,
+                        position: Vec2::new(100.0 * f as f32, -200.0),
+                        velocity: Vec2::new(6.0, 0.0),
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
+    SwarmTick {
+        swarm_id: "warm-up".into(),
+        episode_id: "warm-up".into(),
+        tick: i,
+        sim_time: 0.2 * i as f64,
+        escorts,
+        hvu: HvuState {
+            position: Vec2::new(0.0, 0.0),
+            heading: 0.0,
+            speed: 5.0,
+            damage: 0.0,
+        },
+        attackers: (0..3)
+            .map(|k| AttackerKinematics {
+                track_id: k,
+                position: Vec2::new(1500.0 - 10.0 * t, 500.0 * k as f32),
+                velocity: Vec2::new(-8.0, 0.0),
+            })
+            .collect(),
+    }
+}
+
+/// Runs the serving path (a cold rebuild, then warm steps) on the warm-up
+/// tick and checks every action is finite and within the limits.
+pub fn warm_up(policy: &Policy) -> Result<(), String> {
+    let mut state = SwarmState::new(policy, 4);
+    for i in 0..3 {
+        state
+            .observe(&warmup_tick(i))
+            .map_err(|e| format!("warm-up observe failed: {e}"))?;
+        let mut states = vec![&mut state];
+        let actions = policy
+            .act_batch(&mut states, ActionMode::Deterministic)
+            .map_err(|e| format!("warm-up forward failed: {e}"))?;
+        let ok = actions.len() == 1
+            && actions[0].len() == 4
+            && actions[0].iter().all(|a| {
+                a.thrust.is_finite()
+                    && a.rudder.is_finite()
+                    && a.thrust.abs() <= 1.0
+                    && a.rudder.abs() <= 1.0
+            });
+        if !ok {
+            return Err(format!(
+                "warm-up forward gave non-finite or out-of-range actions: {actions:?}"
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// A directory's identity for the watcher: its files' sizes and mtimes.
+type Signature = Vec<(u64, Option<SystemTime>)>;
+
+fn signature(dir: &Path) -> Option<Signature> {
+    let mut sig = Vec::with_capacity(2);
+    for f in [MANIFEST_FILE, WEIGHTS_FILE] {
+        let m = std::fs::metadata(dir.join(f)).ok()?;
+        if !m.is_file() {
+            return None;
+        }
+        sig.push((m.len(), m.modified().ok()));
+    }
+    Some(sig)
+}
+
+/// The watcher's memory between polls.
+#[derive(Debug, Default)]
+pub struct WatchState {
+    /// Signature seen at the last poll, per directory.
+    seen: HashMap<PathBuf, Signature>,
+    /// Signature acted on (loaded, refused or passed over), per directory.
+    done: HashMap<PathBuf, Signature>,
+}
+
+impl WatchState {
+    /// Remembers every checkpoint directory already in `root` as handled
+    /// (the service was started with the one it should serve).
+    pub fn starting_at(root: &Path) -> Self {
+        let mut s = Self::default();
+        for (dir, sig) in candidates(root) {
+            s.seen.insert(dir.clone(), sig.clone());
+            s.done.insert(dir, sig);
+        }
+        s
+    }
+
+    /// One poll: the directories that are complete and stable and not yet
+    /// handled, newest first by weights mtime (the caller loads the first
+    /// and marks all of them handled).
+    pub fn poll(&mut self, root: &Path) -> Vec<PathBuf> {
+        let now = candidates(root);
+        let mut ready = Vec::new();
+        let mut next_seen = HashMap::new();
+        for (dir, sig) in now {
+            let stable = self.seen.get(&dir) == Some(&sig);
+            if stable && self.done.get(&dir) != Some(&sig) {
+                ready.push((sig.last().and_then(|s| s.1), dir.clone()));
+            }
+            next_seen.insert(dir, sig);
+        }
+        self.seen = next_seen;
+        ready.sort_by_key(|r| std::cmp::Reverse(r.0));
+        ready.into_iter().map(|(_, d)| d).collect()
+    }
+
+    /// Marks `dir` handled at its current signature.
+    pub fn handled(&mut self, dir: &Path) {
+        if let Some(sig) = self.seen.get(dir) {
+            self.done.insert(dir.to_path_buf(), sig.clone());
+        }
+    }
+}
+
+/// Visible subdirectories of `root` holding both checkpoint files.
+fn candidates(root: &Path) -> Vec<(PathBuf, Signature)> {
+    let Ok(entries) = std::fs::read_dir(root) else {
+        return Vec::new();
+    };
+    entries
+        .filter_map(|e| e.ok())
+        .filter(|e| !e.file_name().to_string_lossy().starts_with('.'))
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+        .filter_map(|e| {
+            let p = e.path();
+            signature(&p).map(|s| (p, s))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, version: &str, seed: u64) {
+        let cfg = policy::ModelConfig::cpu();
+        let vm = policy::checkpoint::seeded_weights(&cfg, seed).unwrap();
+        policy::checkpoint::save(dir, policy::checkpoint::Manifest::new(version, cfg), &vm)
+            .unwrap();
+    }
+
+    #[test]
+    fn the_watcher_loads_only_stable_visible_complete_directories() {
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path();
+        write(&root.join("v1"), "v1", 1);
+        let mut w = WatchState::starting_at(root);
+        assert!(
+            w.poll(root).is_empty(),
+            "what was there at start is handled"
+        );
+        // A hidden directory (a save in progress) and one missing its weights.
+        write(&root.join(".v2.tmp-1-2"), "v2", 2);
+        std::fs::create_dir(root.join("v3")).unwrap();
+        std::fs::write(root.join("v3").join(MANIFEST_FILE), "{}").unwrap();
+        assert!(w.poll(root).is_empty());
+        assert!(w.poll(root).is_empty());
+        // A complete one is ready on the second poll that sees it unchanged.
+        write(&root.join("v4"), "v4", 4);
+        assert!(w.poll(root).is_empty(), "first sighting");
+        let ready = w.poll(root);
+        assert_eq!(ready, vec![root.join("v4")]);
+        w.handled(&ready[0]);
+        assert!(w.poll(root).is_empty(), "handled once");
+    }
+
+    #[test]
+    fn the_warm_up_runs_on_the_cpu_preset() {
+        let cfg = policy::ModelConfig::cpu();
+        let vm = policy::checkpoint::seeded_weights(&cfg, 3).unwrap();
+        let vb = candle_nn::VarBuilder::from_varmap(
+            &vm,
+            candle_core::DType::F32,
+            &candle_core::Device::Cpu,
+        );
+        let p = Policy::new(&cfg, vb).unwrap();
+        warm_up(&p).unwrap();
+        compatible(&p, &p).unwrap();
+    }
+}
