@@ -601,3 +601,77 @@ pub fn latency(
     root.present().map_err(err)?;
     Ok(())
 }
+
+/// One named line of a [`curves`] chart.
+pub struct Curve {
+    /// Legend label.
+    pub label: String,
+    /// Points `(x, y)`, in x order.
+    pub points: Vec<(f64, f64)>,
+    /// Dashed (a reference level) rather than solid.
+    pub dashed: bool,
+}
+
+/// A line chart of several curves over a shared x axis (learning curves:
+/// win rate against environment steps, like the paper's Figure 9).
+pub fn curves(
+    curves: &[Curve],
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    y_range: std::ops::Range<f64>,
+    out: &Path,
+) -> anyhow::Result<()> {
+    let text = font_available();
+    let root = BitMapBackend::new(out, (1100, 700)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let x_max = curves
+        .iter()
+        .flat_map(|c| c.points.iter().map(|p| p.0))
+        .fold(1.0, f64::max);
+    let mut b = ChartBuilder::on(&root);
+    b.margin(20)
+        .x_label_area_size(if text { 45 } else { 0 })
+        .y_label_area_size(if text { 70 } else { 0 });
+    if text {
+        b.caption(title, (FONT, 20));
+    }
+    let mut chart = b.build_cartesian_2d(0.0..x_max, y_range).map_err(err)?;
+    let mut mesh = chart.configure_mesh();
+    if text {
+        mesh.x_desc(x_desc).y_desc(y_desc).label_style((FONT, 14));
+    } else {
+        mesh.x_labels(0).y_labels(0);
+    }
+    mesh.draw().map_err(err)?;
+    for (i, c) in curves.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        let style = color.stroke_width(if c.dashed { 1 } else { 2 });
+        let series = if c.dashed {
+            chart
+                .draw_series(DashedLineSeries::new(c.points.clone(), 8, 6, style))
+                .map_err(err)?
+        } else {
+            chart
+                .draw_series(LineSeries::new(c.points.clone(), style))
+                .map_err(err)?
+        };
+        if text {
+            series
+                .label(c.label.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], style));
+        }
+    }
+    if text {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .label_font((FONT, 14))
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(160, 160, 160))
+            .draw()
+            .map_err(err)?;
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}

@@ -1,12 +1,18 @@
-//! `trainer`: produces checkpoints for the policy service.
+//! `trainer`: learns the escort policy and writes checkpoints for the policy
+//! service.
 //!
-//! Today it has one command, `trainer init`, which writes a checkpoint of
-//! seeded-initialization weights (a pure function of preset and seed) with a
-//! manifest that records the exact command. The bundled default checkpoint
-//! `checkpoints/default` is made this way; it is untrained. Learning (critic,
-//! replay, curriculum) is issue 4 and not built yet.
+//! - `trainer train --preset cpu --out DIR`: a training run (see
+//!   `trainer::train` for what it writes); `--resume DIR/final` continues one.
+//! - `trainer eval --checkpoint DIR`: the fixed-seed evaluation table of a
+//!   checkpoint against the baselines.
+//! - `trainer ingest DIR`: validates the MCAP episodes in a directory and
+//!   reports what training would take from them.
+//! - `trainer init`: a checkpoint of seeded-initialization (untrained) weights.
 
 use std::path::PathBuf;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -22,6 +28,71 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Train the escort policy (warm start, cloning, actor-critic, curriculum).
+    Train {
+        /// Training preset: `cpu` (trains here) or `paper` (Table 1 sizes).
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// Output directory (created; reused when resuming).
+        #[arg(long)]
+        out: PathBuf,
+        /// Random seed of the run.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Resume from a checkpoint written by a run (its config is used).
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Also learn from the logged MCAP episodes in this directory.
+        #[arg(long)]
+        episodes: Option<PathBuf>,
+        /// Override the number of updates.
+        #[arg(long)]
+        updates: Option<u64>,
+        /// Override the wall-clock limit, seconds.
+        #[arg(long)]
+        time_limit_s: Option<u64>,
+        /// Override the evaluation period, updates.
+        #[arg(long)]
+        eval_every: Option<u64>,
+        /// Override the warm-start episodes.
+        #[arg(long)]
+        warmup_episodes: Option<usize>,
+        /// Override the behaviour-cloning pretraining updates.
+        #[arg(long)]
+        pretrain_updates: Option<u64>,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Evaluate a checkpoint and the baselines on fixed seeds.
+    Eval {
+        /// The checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Episodes per opponent and controller.
+        #[arg(long, default_value_t = 100)]
+        episodes: u64,
+        /// Opponents (`all`, or names as `sim-client eval --opponent` takes them).
+        #[arg(long, default_value = "all")]
+        opponent: String,
+        /// Controllers, comma-separated: `policy`, `scripted`, `random`, `none`.
+        #[arg(long, default_value = "policy,scripted,random")]
+        controllers: String,
+        /// Base seed of the episodes.
+        #[arg(long, default_value_t = 2026)]
+        seed: u64,
+        /// Episodes in flight at once.
+        #[arg(long, default_value_t = 64)]
+        concurrency: usize,
+        /// Write the cells as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Validate the MCAP episodes in a directory and report what training would use.
+    Ingest {
+        /// Directory of `.mcap` files.
+        dir: PathBuf,
+    },
     /// Write a checkpoint of seeded-initialization (untrained) weights.
     Init {
         /// Architecture preset: `cpu` or `paper`.
@@ -43,7 +114,121 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    // candle's thread pool: one thread unless told otherwise. On two shared
+    // cores, two threads made a training update 1.2-4x slower (BENCHMARKS.md).
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     match Cli::parse().command {
+        Command::Train {
+            preset,
+            out,
+            seed,
+            resume,
+            episodes,
+            updates,
+            time_limit_s,
+            eval_every,
+            warmup_episodes,
+            pretrain_updates,
+            quiet,
+        } => {
+            let mut config = trainer::TrainConfig::preset(&preset)?;
+            if let Some(u) = updates {
+                config.schedule.updates = u;
+            }
+            if let Some(t) = time_limit_s {
+                config.schedule.time_limit_s = t;
+            }
+            if let Some(e) = eval_every {
+                config.schedule.eval_every = e.max(1);
+            }
+            if let Some(w) = warmup_episodes {
+                config.data.warmup_episodes = w;
+            }
+            if let Some(p) = pretrain_updates {
+                config.data.pretrain_updates = p;
+            }
+            let last = trainer::train::run(trainer::train::RunOptions {
+                config,
+                out,
+                seed,
+                resume,
+                episodes_dir: episodes,
+                command: std::env::args().collect::<Vec<_>>().join(" "),
+                progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            })?;
+            println!("last checkpoint: {}", last.display());
+            Ok(())
+        }
+        Command::Eval {
+            checkpoint,
+            episodes,
+            opponent,
+            controllers,
+            seed,
+            concurrency,
+            json,
+        } => {
+            let ck = policy::checkpoint::load(&checkpoint, &candle_core::Device::Cpu)
+                .with_context(|| format!("cannot load {}", checkpoint.display()))?;
+            let opponents = sim_client::setup::Opponent::parse_list(&opponent)?;
+            let controllers = controllers
+                .split(',')
+                .map(|c| match c.trim() {
+                    "policy" => Ok(trainer::rollout::Controller::Policy),
+                    other => sim::Baseline::ALL.into_iter().find(|b| b.name() == other)
+                        .map(trainer::rollout::Controller::Baseline)
+                        .ok_or_else(|| anyhow::anyhow!("unknown controller {other:?} (policy, scripted, random, no-escorts)")),
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let total = episodes * opponents.len() as u64 * controllers.len() as u64;
+            let bar = indicatif::ProgressBar::new(total);
+            let t0 = std::time::Instant::now();
+            let cells = trainer::eval::evaluate(
+                &ck.policy,
+                sim::Preset::V4v3,
+                &controllers,
+                &opponents,
+                episodes,
+                seed,
+                concurrency,
+                || bar.inc(1),
+            )?;
+            bar.finish_and_clear();
+            println!(
+                "checkpoint {} (version {}), {episodes} episodes per cell, seed {seed}, {:.0} s\n",
+                checkpoint.display(),
+                ck.manifest.version,
+                t0.elapsed().as_secs_f64()
+            );
+            print!("{}", trainer::eval::render(&cells));
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_vec_pretty(&cells)?)?;
+            }
+            Ok(())
+        }
+        Command::Ingest { dir } => {
+            let report = trainer::ingest::directory(&dir)?;
+            for w in &report.warnings {
+                eprintln!("warning: {w}");
+            }
+            let transitions: usize = report.episodes.iter().map(|e| e.transitions()).sum();
+            println!(
+                "{} files read ({} truncated), {} episodes, {transitions} transitions usable",
+                report.files,
+                report.truncated_files,
+                report.episodes.len()
+            );
+            Ok(())
+        }
         Command::Init {
             preset,
             temporal,

@@ -284,7 +284,26 @@ fn sync_dir(dir: &Path) -> Result<()> {
 
 /// Writes `weights` with `manifest` (its hash and time filled in here) as the
 /// checkpoint directory `dir`, atomically. Fails if `dir` exists.
-pub fn save(dir: &Path, mut manifest: Manifest, weights: &VarMap) -> Result<Manifest> {
+pub fn save(dir: &Path, manifest: Manifest, weights: &VarMap) -> Result<Manifest> {
+    save_with(dir, manifest, weights, &[])
+}
+
+/// [`save`], plus `extras` (file name, bytes) written into the same directory
+/// before it appears: the trainer keeps its resumable state (critics,
+/// optimizer moments, counters) there. Loaders ignore files they do not know.
+pub fn save_with(
+    dir: &Path,
+    mut manifest: Manifest,
+    weights: &VarMap,
+    extras: &[(&str, &[u8])],
+) -> Result<Manifest> {
+    if let Some((name, _)) = extras.iter().find(|(n, _)| {
+        *n == WEIGHTS_FILE || *n == MANIFEST_FILE || n.contains('/') || n.starts_with('.')
+    }) {
+        return Err(Error::Checkpoint(format!(
+            "extra checkpoint file name {name:?} is reserved or not a plain name"
+        )));
+    }
     if dir.exists() {
         return Err(Error::Checkpoint(format!(
             "{} already exists; checkpoints are immutable",
@@ -326,6 +345,13 @@ pub fn save(dir: &Path, mut manifest: Manifest, weights: &VarMap) -> Result<Mani
         File::open(&weights_path)
             .and_then(|f| f.sync_all())
             .map_err(io(&weights_path, "cannot sync"))?;
+        for (name, bytes) in extras {
+            let path = tmp.join(name);
+            let mut f = File::create(&path).map_err(io(&path, "cannot create"))?;
+            f.write_all(bytes)
+                .and_then(|_| f.sync_all())
+                .map_err(io(&path, "cannot write"))?;
+        }
         let manifest_path = tmp.join(MANIFEST_FILE);
         let mut f = File::create(&manifest_path).map_err(io(&manifest_path, "cannot create"))?;
         let json = serde_json::to_vec_pretty(&manifest)

@@ -158,7 +158,7 @@ impl ModelConfig {
                 d_model: 64,
                 heads: 4,
                 d_ff: 128,
-                window: 16,
+                window: 8,
                 dropout: 0.0,
             },
             opponent: TransformerConfig {
@@ -166,7 +166,7 @@ impl ModelConfig {
                 d_model: 32,
                 heads: 2,
                 d_ff: 64,
-                window: 16,
+                window: 8,
                 dropout: 0.0,
             },
             head_hidden: 64,

@@ -27,6 +27,7 @@ pub mod config;
 pub mod encoding;
 pub mod model;
 pub mod nn;
+pub mod sequence;
 pub mod state;
 pub mod temporal;
 

@@ -1,0 +1,344 @@
+//! Every hyperparameter of a training run in one typed configuration: the
+//! paper's values (Table 1, 3.4.2) as the `paper` preset and a `cpu` preset
+//! that trains on a 2-core machine in under two hours. A run's configuration
+//! is written into its output directory and into each checkpoint's trainer
+//! state, so `--resume` continues with exactly the same settings.
+
+use policy::config::{Activation, TransformerConfig};
+use policy::{ModelConfig, TemporalMode};
+use serde::{Deserialize, Serialize};
+
+/// The centralized critic's architecture.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CriticConfig {
+    /// Width of the GAT node embeddings and of the temporal transformer.
+    pub d_model: usize,
+    /// GAT attention heads (concatenated to `d_model`).
+    pub gat_heads: usize,
+    /// GAT layers.
+    pub gat_layers: usize,
+    /// The transformer over the last `window` GAT snapshots.
+    pub temporal: TransformerConfig,
+    /// Hidden width of the Q head (state summary joined with the joint action).
+    pub q_hidden: usize,
+}
+
+/// The learning algorithm (3.4.2, Algorithm 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlgorithmConfig {
+    /// Discount.
+    pub gamma: f64,
+    /// Polyak factor of the target critics.
+    pub tau: f64,
+    /// Entropy regularization weight (lambda).
+    pub entropy: f64,
+    /// Adam learning rate of the actor (fusion encoder, transformer, head).
+    pub lr_actor: f64,
+    /// Adam learning rate of the critics.
+    pub lr_critic: f64,
+    /// Meta-learning rate (beta) of the hypernetwork and the opponent encoder.
+    pub lr_meta: f64,
+    /// Transitions per update (segments x loss ticks per segment).
+    pub batch: usize,
+    /// Loss ticks per sampled segment; the segment also carries the burn-in
+    /// ticks the streaming actor needs for exact context.
+    pub segment: usize,
+    /// Gradient norm clip (0 for none).
+    pub grad_clip: f64,
+    /// Weight of the behaviour-cloning term on demonstration episodes
+    /// (scripted escorts, logged fleets) at the start of RL.
+    pub bc_weight: f64,
+    /// Updates over which `bc_weight` decays linearly to `bc_floor`.
+    pub bc_decay_updates: u64,
+    /// The behaviour-cloning weight after the decay.
+    pub bc_floor: f64,
+    /// Reward scale applied before learning.
+    pub reward_scale: f64,
+}
+
+/// Replay bounds and data collection.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Most transitions kept (paper: 10^6).
+    pub replay_transitions: usize,
+    /// Most bytes the stored features may take.
+    pub replay_bytes: usize,
+    /// Simulator episodes run in parallel for rollouts.
+    pub envs: usize,
+    /// Episodes of the scripted escort collected before learning (warm start).
+    pub warmup_episodes: usize,
+    /// Behaviour-cloning updates on the warm-start data before RL.
+    pub pretrain_updates: u64,
+    /// Environment steps (per env) between updates.
+    pub steps_per_update: usize,
+    /// Fraction of rollout episodes driven by the scripted escort (keeps
+    /// demonstrations flowing while the policy learns).
+    pub demo_fraction: f64,
+}
+
+/// Curriculum and evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScheduleConfig {
+    /// Advance when the win rate over the last `window` training episodes
+    /// of the current stage passes this (the paper's text says 0.75).
+    pub advance_threshold: f64,
+    /// Episodes in the curriculum's evaluation window.
+    pub advance_window: usize,
+    /// Updates between periodic evaluations and checkpoints.
+    pub eval_every: u64,
+    /// Episodes per opponent in a periodic evaluation (fixed seeds).
+    pub eval_episodes: u64,
+    /// Total updates of the run.
+    pub updates: u64,
+    /// Wall-clock limit of the run in seconds (0 for none).
+    pub time_limit_s: u64,
+}
+
+/// A whole training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Preset name this started from.
+    pub name: String,
+    /// The policy's architecture (what the service serves).
+    pub model: ModelConfig,
+    /// The critic's architecture (trainer only).
+    pub critic: CriticConfig,
+    /// The algorithm.
+    pub algorithm: AlgorithmConfig,
+    /// Replay and collection.
+    pub data: DataConfig,
+    /// Curriculum, evaluation and length.
+    pub schedule: ScheduleConfig,
+    /// Simulator preset name (`4v3`, ...).
+    pub scenario: String,
+}
+
+impl TrainConfig {
+    /// The paper's hyperparameters (Table 1): replay 10^6, batch 256, Adam
+    /// 1e-4, gamma 0.99, tau 0.005, lambda 0.01, beta 1e-3, a 6-layer d512
+    /// critic. Far too slow for a CPU; here for GPU machines and reference.
+    pub fn paper() -> Self {
+        Self {
+            name: "paper".into(),
+            model: ModelConfig::paper(),
+            critic: CriticConfig {
+                d_model: 512,
+                gat_heads: 8,
+                gat_layers: 2,
+                temporal: TransformerConfig {
+                    layers: 6,
+                    d_model: 512,
+                    heads: 8,
+                    d_ff: 2048,
+                    window: 16,
+                    dropout: 0.1,
+                },
+                q_hidden: 512,
+            },
+            algorithm: AlgorithmConfig {
+                gamma: 0.99,
+                tau: 0.005,
+                entropy: 0.01,
+                lr_actor: 1e-4,
+                lr_critic: 1e-4,
+                lr_meta: 1e-3,
+                batch: 256,
+                segment: 16,
+                grad_clip: 10.0,
+                bc_weight: 1.0,
+                bc_decay_updates: 50_000,
+                bc_floor: 0.0,
+                reward_scale: 1.0,
+            },
+            data: DataConfig {
+                replay_transitions: 1_000_000,
+                replay_bytes: 16 << 30,
+                envs: 64,
+                warmup_episodes: 256,
+                pretrain_updates: 5_000,
+                steps_per_update: 1,
+                demo_fraction: 0.1,
+            },
+            schedule: ScheduleConfig {
+                advance_threshold: 0.75,
+                advance_window: 100,
+                eval_every: 5_000,
+                eval_episodes: 50,
+                updates: 1_000_000,
+                time_limit_s: 0,
+            },
+            scenario: "4v3".into(),
+        }
+    }
+
+    /// Sized to train on two cores in under two hours: the `cpu` model
+    /// preset, a 1-layer d64 critic over 8 snapshots, batch 256.
+    pub fn cpu() -> Self {
+        Self {
+            name: "cpu".into(),
+            model: ModelConfig::cpu(),
+            critic: CriticConfig {
+                d_model: 64,
+                gat_heads: 4,
+                gat_layers: 1,
+                temporal: TransformerConfig {
+                    layers: 1,
+                    d_model: 64,
+                    heads: 4,
+                    d_ff: 128,
+                    window: 8,
+                    dropout: 0.0,
+                },
+                q_hidden: 128,
+            },
+            algorithm: AlgorithmConfig {
+                gamma: 0.99,
+                tau: 0.005,
+                entropy: 0.01,
+                lr_actor: 1e-3,
+                lr_critic: 3e-4,
+                lr_meta: 1e-3,
+                batch: 256,
+                segment: 32,
+                grad_clip: 10.0,
+                bc_weight: 1.0,
+                bc_decay_updates: 4_000,
+                bc_floor: 0.25,
+                reward_scale: 1.0,
+            },
+            data: DataConfig {
+                replay_transitions: 400_000,
+                replay_bytes: 3 << 30,
+                envs: 8,
+                warmup_episodes: 64,
+                pretrain_updates: 4_000,
+                steps_per_update: 4,
+                demo_fraction: 0.125,
+            },
+            schedule: ScheduleConfig {
+                advance_threshold: 0.75,
+                advance_window: 40,
+                eval_every: 1_000,
+                eval_episodes: 8,
+                updates: 20_000,
+                time_limit_s: 4_200,
+            },
+            scenario: "4v3".into(),
+        }
+    }
+
+    /// A preset by name.
+    pub fn preset(name: &str) -> anyhow::Result<Self> {
+        match name {
+            "paper" => Ok(Self::paper()),
+            "cpu" => Ok(Self::cpu()),
+            other => {
+                anyhow::bail!("unknown training preset {other:?} (expected \"cpu\" or \"paper\")")
+            }
+        }
+    }
+
+    /// Checks what the trainer relies on.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        self.model.validate()?;
+        anyhow::ensure!(
+            self.model.temporal == TemporalMode::Streaming,
+            "training needs the streaming temporal mode (its sequence form trains every tick at once)"
+        );
+        let c = &self.critic;
+        anyhow::ensure!(
+            c.d_model > 0 && c.gat_heads > 0 && c.d_model.is_multiple_of(c.gat_heads),
+            "critic gat_heads ({}) must divide d_model ({})",
+            c.gat_heads,
+            c.d_model
+        );
+        anyhow::ensure!(
+            c.temporal.d_model == c.d_model,
+            "critic temporal d_model must equal the critic d_model"
+        );
+        anyhow::ensure!(
+            c.gat_layers > 0 && c.q_hidden > 0,
+            "critic sizes must be positive"
+        );
+        let a = &self.algorithm;
+        anyhow::ensure!((0.0..1.0).contains(&a.gamma), "gamma must be in [0, 1)");
+        anyhow::ensure!(a.tau > 0.0 && a.tau <= 1.0, "tau must be in (0, 1]");
+        anyhow::ensure!(
+            a.segment > 0 && a.batch >= a.segment,
+            "batch ({}) must be at least one segment ({})",
+            a.batch,
+            a.segment
+        );
+        anyhow::ensure!(
+            a.lr_actor > 0.0 && a.lr_critic > 0.0 && a.lr_meta > 0.0,
+            "learning rates must be positive"
+        );
+        anyhow::ensure!(
+            self.data.envs > 0 && self.data.replay_transitions > 0,
+            "envs and replay size must be positive"
+        );
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.data.demo_fraction),
+            "demo_fraction must be in [0, 1]"
+        );
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.schedule.advance_threshold),
+            "advance_threshold must be in [0, 1]"
+        );
+        sim::Preset::from_name(&self.scenario)
+            .map_err(|e| anyhow::anyhow!("scenario {:?}: {e}", self.scenario))?;
+        Ok(())
+    }
+
+    /// Segments per update.
+    pub fn segments_per_update(&self) -> usize {
+        self.algorithm.batch.div_ceil(self.algorithm.segment)
+    }
+
+    /// Ticks of burn-in before the first loss tick of a segment that starts
+    /// mid-episode: the actor's and opponent encoder's receptive field.
+    pub fn burn_in(&self) -> usize {
+        let m = &self.model;
+        let actor = m.actor.receptive_field(m.temporal);
+        let opp = m.opponent.receptive_field(m.temporal) + m.opponent.window - 1;
+        actor.max(opp) - 1
+    }
+
+    /// The critic's activation (the policy's).
+    pub fn activation(&self) -> Activation {
+        self.model.activation
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_round_trip() {
+        for cfg in [TrainConfig::cpu(), TrainConfig::paper()] {
+            cfg.validate().unwrap();
+            let back: TrainConfig =
+                serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
+            assert_eq!(back, cfg);
+        }
+        let p = TrainConfig::paper();
+        assert_eq!(p.algorithm.batch, 256);
+        assert_eq!(p.data.replay_transitions, 1_000_000);
+        assert_eq!((p.algorithm.gamma, p.algorithm.tau), (0.99, 0.005));
+        assert_eq!((p.algorithm.entropy, p.algorithm.lr_meta), (0.01, 1e-3));
+    }
+
+    #[test]
+    fn a_full_window_model_is_refused() {
+        let mut cfg = TrainConfig::cpu();
+        cfg.model.temporal = TemporalMode::FullWindow;
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("streaming"), "{err}");
+    }
+}

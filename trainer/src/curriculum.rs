@@ -1,0 +1,182 @@
+//! The adversarial curriculum (3.4.2): the escorts first face the rule
+//! tactics, then the adaptive attacker that switches tactics against them.
+//! A stage is passed when the policy's win rate over the last `window`
+//! training episodes of that stage reaches the threshold; every advance is
+//! returned to the caller, which logs it. Later stages keep drawing some
+//! episodes from the earlier ones so that what was learned is not forgotten.
+//!
+//! The paper's middle stage, attackers trained by this trainer with the
+//! roles swapped, is not built: its slot is named here so the order is
+//! explicit, and the curriculum skips it.
+
+use std::collections::VecDeque;
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use sim::opponents::{AdaptiveConfig, OpponentConfig};
+use sim_client::setup::Opponent;
+
+/// A curriculum stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// A rule tactic drawn per episode.
+    Rules,
+    /// The adaptive attacker (with rule tactics mixed in).
+    Adaptive,
+}
+
+impl Stage {
+    /// Stage order.
+    pub const ORDER: [Stage; 2] = [Stage::Rules, Stage::Adaptive];
+
+    /// The stage's name in logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Rules => "rules",
+            Stage::Adaptive => "adaptive",
+        }
+    }
+}
+
+/// One logged advance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Advance {
+    /// Stage left.
+    pub from: Stage,
+    /// Stage entered.
+    pub to: Stage,
+    /// Win rate over the window when it happened.
+    pub win_rate: f64,
+    /// Training episodes of the stage behind that rate.
+    pub episodes: usize,
+}
+
+/// The curriculum's state (saved with the trainer state).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Curriculum {
+    stage: usize,
+    threshold: f64,
+    window: usize,
+    recent: VecDeque<bool>,
+    /// Every advance so far.
+    pub advances: Vec<Advance>,
+}
+
+fn rule() -> Opponent {
+    Opponent {
+        name: "random-rule",
+        config: OpponentConfig::RandomRule,
+    }
+}
+
+fn adaptive() -> Opponent {
+    Opponent {
+        name: "adaptive",
+        config: OpponentConfig::Adaptive(AdaptiveConfig::default()),
+    }
+}
+
+impl Curriculum {
+    /// Starts at the first stage.
+    pub fn new(threshold: f64, window: usize) -> Self {
+        Self {
+            stage: 0,
+            threshold,
+            window: window.max(1),
+            recent: VecDeque::new(),
+            advances: Vec::new(),
+        }
+    }
+
+    /// The current stage.
+    pub fn stage(&self) -> Stage {
+        Stage::ORDER[self.stage]
+    }
+
+    /// The win rate over the current window, if it is full.
+    pub fn window_rate(&self) -> Option<f64> {
+        (self.recent.len() == self.window)
+            .then(|| self.recent.iter().filter(|w| **w).count() as f64 / self.window as f64)
+    }
+
+    /// The opponent of the next training episode.
+    pub fn opponent(&self, rng: &mut impl Rng) -> Opponent {
+        match self.stage() {
+            Stage::Rules => rule(),
+            // Keep a third of the episodes on the earlier stage.
+            Stage::Adaptive if rng.random_bool(1.0 / 3.0) => rule(),
+            Stage::Adaptive => adaptive(),
+        }
+    }
+
+    /// Records a finished policy episode against `opponent`; returns the
+    /// advance it caused, if any. Episodes of an earlier stage's opponent
+    /// (mixed in) do not count toward the current stage.
+    pub fn record(&mut self, opponent: &Opponent, won: bool) -> Option<Advance> {
+        let counts = match self.stage() {
+            Stage::Rules => opponent.name == "random-rule",
+            Stage::Adaptive => opponent.name == "adaptive",
+        };
+        if !counts {
+            return None;
+        }
+        self.recent.push_back(won);
+        if self.recent.len() > self.window {
+            self.recent.pop_front();
+        }
+        let rate = self.window_rate()?;
+        if rate < self.threshold || self.stage + 1 >= Stage::ORDER.len() {
+            return None;
+        }
+        let advance = Advance {
+            from: self.stage(),
+            to: Stage::ORDER[self.stage + 1],
+            win_rate: rate,
+            episodes: self.window,
+        };
+        self.stage += 1;
+        self.recent.clear();
+        self.advances.push(advance.clone());
+        Some(advance)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn advances_only_on_a_full_window_over_the_threshold() {
+        let mut c = Curriculum::new(0.75, 4);
+        let r = rule();
+        // Three wins: the window is not full yet.
+        for _ in 0..3 {
+            assert_eq!(c.record(&r, true), None);
+        }
+        // A loss fills it at 3/4 = 0.75: that passes.
+        let adv = c.record(&r, false).expect("0.75 reaches the threshold");
+        assert_eq!((adv.from, adv.to), (Stage::Rules, Stage::Adaptive));
+        assert_eq!(c.stage(), Stage::Adaptive);
+        // Rule episodes mixed into the adaptive stage do not count toward it.
+        for _ in 0..10 {
+            assert_eq!(c.record(&r, true), None);
+        }
+        assert_eq!(c.window_rate(), None);
+        // The last stage never advances.
+        for _ in 0..10 {
+            assert_eq!(c.record(&adaptive(), true), None);
+        }
+        assert_eq!(c.advances.len(), 1);
+    }
+
+    #[test]
+    fn a_window_below_the_threshold_keeps_the_stage() {
+        let mut c = Curriculum::new(0.75, 4);
+        for won in [true, false, true, false, true, false, true, false] {
+            assert_eq!(c.record(&rule(), won), None);
+        }
+        assert_eq!(c.window_rate(), Some(0.5));
+        assert_eq!(c.stage(), Stage::Rules);
+    }
+}

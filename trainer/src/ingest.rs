@@ -1,0 +1,144 @@
+//! Logged episodes (MCAP files written by `sim-client record` or by a fleet)
+//! into replay episodes. Every observation is validated exactly as the
+//! policy service validates an `ActRequest` (`service::convert`), then
+//! encoded with the one encoding. A file that cannot be read is skipped with
+//! a warning that says why; a truncated file (its writer died) is read up to
+//! its last complete chunk, and an episode cut short is kept without a
+//! terminal flag, so learning bootstraps past its last step.
+
+use std::path::{Path, PathBuf};
+
+use domain::{Action, AttackerKinematics};
+use policy::encoding::encode_tick;
+use sim_client::pb::sim as rec;
+use sim_client::replay::{self, Decode, Episode};
+
+use crate::replay::{Source, StoredEpisode};
+
+/// What ingesting a directory found.
+#[derive(Debug, Default)]
+pub struct IngestReport {
+    /// Files read (fully or up to a truncation).
+    pub files: usize,
+    /// Files that ended without a footer and were read up to their last chunk.
+    pub truncated_files: usize,
+    /// Episodes turned into replay episodes.
+    pub episodes: Vec<StoredEpisode>,
+    /// Problems, one line each: skipped files and episodes with the reason.
+    pub warnings: Vec<String>,
+}
+
+/// One recorded episode as a replay episode. Fails with the reason when
+/// the episode is unusable (no step, an invalid observation, actions that
+/// do not match the escorts).
+pub fn episode(ep: &Episode) -> anyhow::Result<StoredEpisode> {
+    let n = ep.steps.len().min(ep.actions.len());
+    anyhow::ensure!(n > 0, "no complete step");
+    anyhow::ensure!(
+        ep.observations.len() > n,
+        "{} observations for {n} steps (one more is needed: the state after the last step)",
+        ep.observations.len()
+    );
+    let cfg = service::config::ServiceConfig::default();
+    let mut ticks = Vec::with_capacity(n + 1);
+    let mut previous: Vec<AttackerKinematics> = Vec::new();
+    let mut escorts = None;
+    for (t, req) in ep.observations.iter().take(n + 1).enumerate() {
+        let tick = service::convert::tick_from_request(req, &cfg)
+            .map_err(|s| anyhow::anyhow!("observation {t}: {s}"))?;
+        let e = *escorts.get_or_insert(tick.escorts.len());
+        anyhow::ensure!(
+            tick.escorts.len() == e,
+            "observation {t} has {} escorts, the episode {e}",
+            tick.escorts.len()
+        );
+        ticks.push(encode_tick(&tick, &previous));
+        previous = tick.attackers;
+    }
+    let e = escorts.unwrap_or(0);
+    let mut actions = Vec::with_capacity(n * e * 2);
+    for (t, resp) in ep.actions.iter().take(n).enumerate() {
+        anyhow::ensure!(
+            resp.actions.len() == e,
+            "answer {t} has {} actions for {e} escorts",
+            resp.actions.len()
+        );
+        for a in &resp.actions {
+            let a = Action {
+                thrust: a.thrust,
+                rudder: a.rudder,
+            }
+            .clamped();
+            actions.extend([a.thrust, a.rudder]);
+        }
+    }
+    let rewards: Vec<f32> = ep.steps.iter().take(n).map(|s| s.reward).collect();
+    let last = &ep.steps[n - 1];
+    let terminal = last.done && last.outcome != rec::Outcome::Truncated as i32;
+    let source = if ep.start.controller == "policy" {
+        Source::Policy
+    } else {
+        Source::Demonstration
+    };
+    let stored = StoredEpisode {
+        ticks,
+        actions,
+        rewards,
+        terminal,
+        source,
+        escorts: e,
+    };
+    stored.validate()?;
+    Ok(stored)
+}
+
+/// The `.mcap` files directly in `dir`, sorted.
+pub fn mcap_files(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap") && p.is_file())
+        .collect();
+    files.sort();
+    Ok(files)
+}
+
+/// Ingests one file into `report`.
+pub fn file(path: &Path, report: &mut IngestReport) {
+    let recording = match replay::read_file(path, Decode::WithoutScenes) {
+        Ok(r) => r,
+        Err(e) => {
+            report
+                .warnings
+                .push(format!("skipped {}: {e:#}", path.display()));
+            return;
+        }
+    };
+    report.files += 1;
+    if recording.truncated {
+        report.truncated_files += 1;
+        report.warnings.push(format!(
+            "{} is truncated (no footer): read up to its last complete chunk",
+            path.display()
+        ));
+    }
+    for (i, ep) in recording.episodes.iter().enumerate() {
+        match episode(ep) {
+            Ok(s) => report.episodes.push(s),
+            Err(e) => report.warnings.push(format!(
+                "skipped episode {i} ({}) of {}: {e:#}",
+                ep.start.episode_id,
+                path.display()
+            )),
+        }
+    }
+}
+
+/// Ingests every `.mcap` file in `dir`.
+pub fn directory(dir: &Path) -> anyhow::Result<IngestReport> {
+    let mut report = IngestReport::default();
+    for path in mcap_files(dir)? {
+        file(&path, &mut report);
+    }
+    Ok(report)
+}

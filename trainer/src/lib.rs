@@ -1,0 +1,37 @@
+//! The Picket trainer: learns the Adv-TransAC escort policy (paper 3.4.2,
+//! Algorithm 1) from in-process simulator rollouts and logged MCAP episodes,
+//! and writes checkpoints the policy service serves.
+//!
+//! - [`config`]: every hyperparameter, `paper` and `cpu` presets.
+//! - [`critic`]: the centralized critic (GAT over agents per tick, a
+//!   transformer over the snapshots, Q head on the joint action).
+//! - [`learner`]: the update (twin critics with targets, entropy-regularized
+//!   actor, hypernetwork and opponent encoder at their own rate).
+//! - [`adam`]: Adam with a savable state, for `--resume`.
+//! - [`replay`]: the bounded episode store, segments rebuilt by index.
+//! - [`rollout`]: many simulator episodes stepped together, the policy
+//!   acting through the service's own batched code path.
+//! - [`curriculum`]: rule tactics, then the adaptive attacker.
+//! - [`ingest`]: MCAP episodes into replay episodes.
+//! - [`eval`]: fixed-seed evaluation tables with 95% intervals.
+//! - [`train`]: the run (`trainer train`): warm start, pretraining,
+//!   interleaved rollouts and updates, evaluation, checkpoints, curves.
+//!
+//! The policy itself (networks, encoding, checkpoints) is the `policy`
+//! crate's, the same code the service runs: training builds it with
+//! composed kernels (candle's fused ones have no backward pass), acting
+//! with fused ones.
+
+pub mod adam;
+pub mod config;
+pub mod critic;
+pub mod curriculum;
+pub mod eval;
+pub mod ingest;
+pub mod learner;
+pub mod normalize;
+pub mod replay;
+pub mod rollout;
+pub mod train;
+
+pub use config::TrainConfig;

@@ -1,0 +1,252 @@
+//! The replay buffer: whole episodes stored compactly per tick (the
+//! encoding's un-normalized features, the escorts' actions, the team
+//! reward), bounded in transitions and in bytes (the oldest episodes go
+//! first), sampled as segments rebuilt by index that never cross an episode
+//! boundary.
+//!
+//! A segment is the run of ticks `[start, end]` of one episode: its loss
+//! transitions are `lo..end` (each from tick `j` to `j + 1`), and the ticks
+//! before `lo` are burn-in, so that a segment that starts mid-episode still
+//! gives the streaming actor its whole receptive field.
+
+use std::collections::VecDeque;
+
+use policy::encoding::TickFeatures;
+use rand::Rng;
+
+/// Where an episode came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    /// The policy being trained (with exploration).
+    Policy,
+    /// A demonstration: the scripted escort, or a logged fleet episode.
+    Demonstration,
+}
+
+/// One stored episode of `n` transitions.
+#[derive(Debug, Clone)]
+pub struct StoredEpisode {
+    /// Features of ticks `0..=n` (the last is the observation after the final step).
+    pub ticks: Vec<TickFeatures>,
+    /// `n * escorts * 2` actions (thrust, rudder), tick-major.
+    pub actions: Vec<f32>,
+    /// `n` team rewards.
+    pub rewards: Vec<f32>,
+    /// The episode ended by its outcome (no bootstrap after the last step);
+    /// false when it was cut short (a truncated log).
+    pub terminal: bool,
+    /// Who drove the escorts.
+    pub source: Source,
+    /// Escorts in the swarm.
+    pub escorts: usize,
+}
+
+fn tick_bytes(t: &TickFeatures) -> usize {
+    let f = std::mem::size_of::<f32>();
+    t.adversary.len() * policy::encoding::ADVERSARY_FEATURES * f
+        + t.escorts
+            .iter()
+            .map(|e| {
+                (e.ego.len()
+                    + e.radar.len() * policy::encoding::RADAR_FEATURES
+                    + e.optical.len() * policy::encoding::OPTICAL_FEATURES
+                    + e.friendly.len() * policy::encoding::FRIENDLY_FEATURES)
+                    * f
+                    + 4 * std::mem::size_of::<Vec<f32>>()
+            })
+            .sum::<usize>()
+        + std::mem::size_of::<TickFeatures>()
+}
+
+impl StoredEpisode {
+    /// Transitions in the episode.
+    pub fn transitions(&self) -> usize {
+        self.rewards.len()
+    }
+
+    /// Checks the lengths agree.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let n = self.rewards.len();
+        anyhow::ensure!(n > 0, "an episode needs at least one transition");
+        anyhow::ensure!(
+            self.ticks.len() == n + 1,
+            "{} ticks for {n} transitions (expected n + 1)",
+            self.ticks.len()
+        );
+        anyhow::ensure!(
+            self.actions.len() == n * self.escorts * 2,
+            "{} action values for {n} transitions of {} escorts",
+            self.actions.len(),
+            self.escorts
+        );
+        anyhow::ensure!(
+            self.ticks.iter().all(|t| t.escorts.len() == self.escorts),
+            "a tick's escort count differs from the episode's {}",
+            self.escorts
+        );
+        anyhow::ensure!(
+            self.rewards
+                .iter()
+                .chain(&self.actions)
+                .all(|v| v.is_finite()),
+            "non-finite reward or action"
+        );
+        Ok(())
+    }
+
+    /// Approximate bytes held.
+    pub fn bytes(&self) -> usize {
+        self.ticks.iter().map(tick_bytes).sum::<usize>()
+            + (self.actions.len() + self.rewards.len()) * std::mem::size_of::<f32>()
+    }
+}
+
+/// A sampled segment, by index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Segment {
+    /// Index into [`Replay::episode`] at sampling time.
+    pub episode: usize,
+    /// First tick (burn-in starts here).
+    pub start: usize,
+    /// First loss transition.
+    pub lo: usize,
+    /// Last tick (the next state of the last loss transition).
+    pub end: usize,
+}
+
+impl Segment {
+    /// Ticks in the segment.
+    pub fn len(&self) -> usize {
+        self.end - self.start + 1
+    }
+
+    /// Whether it holds no tick (never, for a sampled segment).
+    pub fn is_empty(&self) -> bool {
+        self.end < self.start
+    }
+}
+
+/// The bounded episode store.
+#[derive(Debug, Default)]
+pub struct Replay {
+    episodes: VecDeque<(StoredEpisode, usize)>,
+    /// Cumulative transitions before each episode (for uniform sampling).
+    offsets: Vec<usize>,
+    transitions: usize,
+    bytes: usize,
+    max_transitions: usize,
+    max_bytes: usize,
+    added: u64,
+    evicted: u64,
+}
+
+impl Replay {
+    /// An empty buffer holding at most `max_transitions` transitions and
+    /// `max_bytes` bytes of features.
+    pub fn new(max_transitions: usize, max_bytes: usize) -> Self {
+        Self {
+            max_transitions,
+            max_bytes,
+            ..Self::default()
+        }
+    }
+
+    /// Adds an episode (validated), evicting the oldest ones while either
+    /// bound is exceeded; an episode alone over a bound is refused.
+    pub fn push(&mut self, ep: StoredEpisode) -> anyhow::Result<()> {
+        ep.validate()?;
+        let bytes = ep.bytes();
+        anyhow::ensure!(
+            ep.transitions() <= self.max_transitions && bytes <= self.max_bytes,
+            "an episode of {} transitions and {bytes} bytes exceeds the replay bounds",
+            ep.transitions()
+        );
+        self.transitions += ep.transitions();
+        self.bytes += bytes;
+        self.episodes.push_back((ep, bytes));
+        self.added += 1;
+        while self.transitions > self.max_transitions || self.bytes > self.max_bytes {
+            let (old, b) = self
+                .episodes
+                .pop_front()
+                .expect("over a bound means not empty");
+            self.transitions -= old.transitions();
+            self.bytes -= b;
+            self.evicted += 1;
+        }
+        self.offsets.clear();
+        let mut at = 0;
+        for (e, _) in &self.episodes {
+            self.offsets.push(at);
+            at += e.transitions();
+        }
+        Ok(())
+    }
+
+    /// Transitions held.
+    pub fn transitions(&self) -> usize {
+        self.transitions
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.bytes
+    }
+
+    /// Episodes held.
+    pub fn len(&self) -> usize {
+        self.episodes.len()
+    }
+
+    /// Whether it is empty.
+    pub fn is_empty(&self) -> bool {
+        self.episodes.is_empty()
+    }
+
+    /// Episodes added and evicted since creation.
+    pub fn counts(&self) -> (u64, u64) {
+        (self.added, self.evicted)
+    }
+
+    /// The episode at `i` (oldest first).
+    pub fn episode(&self, i: usize) -> &StoredEpisode {
+        &self.episodes[i].0
+    }
+
+    /// The segment whose last loss transition is transition `j` of episode
+    /// `episode` (or the episode's last, near its end), with `loss` loss
+    /// transitions at most and `burn_in` ticks before them, all inside the
+    /// episode.
+    pub fn segment_at(&self, episode: usize, j: usize, loss: usize, burn_in: usize) -> Segment {
+        let n = self.episode(episode).transitions();
+        let end = (j + 1).clamp(loss.min(n), n);
+        let lo = end.saturating_sub(loss);
+        Segment {
+            episode,
+            start: lo.saturating_sub(burn_in),
+            lo,
+            end,
+        }
+    }
+
+    /// `count` segments, their last loss transition drawn uniformly over all
+    /// transitions held.
+    pub fn sample(
+        &self,
+        rng: &mut impl Rng,
+        count: usize,
+        loss: usize,
+        burn_in: usize,
+    ) -> Vec<Segment> {
+        if self.transitions == 0 {
+            return Vec::new();
+        }
+        (0..count)
+            .map(|_| {
+                let u = rng.random_range(0..self.transitions);
+                let episode = self.offsets.partition_point(|&o| o <= u) - 1;
+                self.segment_at(episode, u - self.offsets[episode], loss, burn_in)
+            })
+            .collect()
+    }
+}

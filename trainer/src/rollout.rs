@@ -1,0 +1,240 @@
+//! In-process episodes of the simulator, many at once: a [`Fleet`] of slots,
+//! each one episode driven by the learned policy or by a baseline. Every
+//! tick, all policy-driven slots act in one batched forward
+//! ([`Policy::act_batch`], the service's own code path), so training
+//! rollouts and evaluation see exactly what the service would answer.
+//!
+//! A slot can record its episode for the replay buffer: the encoding's
+//! features of every tick, the actions taken and the team rewards.
+
+use domain::{Action, AttackerKinematics};
+use policy::encoding::encode_tick;
+use policy::state::{ActionMode, SwarmState};
+use policy::Policy;
+use rand::rngs::StdRng;
+use sim::{Baseline, Env, EpisodeSummary, EscortController, Preset};
+use sim_client::setup::{self, Opponent};
+
+use crate::replay::{Source, StoredEpisode};
+
+/// Who drives a slot's escorts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Controller {
+    /// The policy being trained or evaluated.
+    Policy,
+    /// An in-process baseline (scripted, random, none).
+    Baseline(Baseline),
+}
+
+/// One episode to run.
+#[derive(Debug, Clone)]
+pub struct EpisodeSpec {
+    /// The attackers.
+    pub opponent: Opponent,
+    /// The episode seed.
+    pub seed: u64,
+    /// Who drives the escorts.
+    pub controller: Controller,
+    /// Keep the episode for the replay buffer.
+    pub record: bool,
+}
+
+/// An episode that ended.
+#[derive(Debug)]
+pub struct Finished {
+    /// What was run.
+    pub spec: EpisodeSpec,
+    /// The simulator's summary (outcome, damage, ...).
+    pub summary: EpisodeSummary,
+    /// The recorded episode, if asked for.
+    pub stored: Option<StoredEpisode>,
+}
+
+struct Recorder {
+    ticks: Vec<policy::encoding::TickFeatures>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    previous: Vec<AttackerKinematics>,
+}
+
+impl Recorder {
+    fn observe(&mut self, tick: &domain::SwarmTick) {
+        self.ticks.push(encode_tick(tick, &self.previous));
+        self.previous.clone_from(&tick.attackers);
+    }
+}
+
+struct Slot {
+    spec: EpisodeSpec,
+    env: Env,
+    baseline: Option<Box<dyn EscortController + Send>>,
+    state: Option<SwarmState>,
+    recorder: Option<Recorder>,
+    actions: Vec<Action>,
+}
+
+/// Episodes in flight, stepped together.
+pub struct Fleet {
+    preset: Preset,
+    slots: Vec<Option<Slot>>,
+    env_steps: u64,
+}
+
+impl Fleet {
+    /// `capacity` slots of scenario `preset`.
+    pub fn new(preset: Preset, capacity: usize) -> Self {
+        Self {
+            preset,
+            slots: (0..capacity).map(|_| None).collect(),
+            env_steps: 0,
+        }
+    }
+
+    /// Slots with no episode.
+    pub fn free(&self) -> usize {
+        self.slots.iter().filter(|s| s.is_none()).count()
+    }
+
+    /// Episodes in flight.
+    pub fn running(&self) -> usize {
+        self.slots.len() - self.free()
+    }
+
+    /// Environment steps (one swarm tick each) taken so far.
+    pub fn env_steps(&self) -> u64 {
+        self.env_steps
+    }
+
+    /// Starts `spec` in a free slot.
+    pub fn start(&mut self, spec: EpisodeSpec, policy: &Policy) -> anyhow::Result<()> {
+        let i = self
+            .slots
+            .iter()
+            .position(Option::is_none)
+            .ok_or_else(|| anyhow::anyhow!("no free slot"))?;
+        let cfg = setup::scenario(self.preset, &spec.opponent);
+        let env = Env::new(cfg.clone(), spec.seed)?;
+        let escorts = cfg.num_escorts;
+        let (baseline, state) = match spec.controller {
+            Controller::Policy => (None, Some(SwarmState::new(policy, escorts))),
+            Controller::Baseline(b) => (Some(b.build(&cfg, spec.seed)), None),
+        };
+        let mut recorder = spec.record.then(|| Recorder {
+            ticks: Vec::new(),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            previous: Vec::new(),
+        });
+        if let Some(r) = recorder.as_mut() {
+            r.observe(env.observation());
+        }
+        self.slots[i] = Some(Slot {
+            spec,
+            env,
+            baseline,
+            state,
+            recorder,
+            actions: Vec::with_capacity(escorts),
+        });
+        Ok(())
+    }
+
+    /// Advances every running episode by one tick: policy slots act in one
+    /// batched forward (sampled with `rng`, or deterministic without),
+    /// baselines act on their own. Returns the episodes that ended (their
+    /// slots are free again).
+    pub fn step(
+        &mut self,
+        policy: &Policy,
+        rng: Option<&mut StdRng>,
+    ) -> anyhow::Result<Vec<Finished>> {
+        // The policy's swarms, in slot order.
+        let mut idx = Vec::new();
+        let mut states: Vec<&mut SwarmState> = Vec::new();
+        for (i, slot) in self.slots.iter_mut().enumerate() {
+            if let Some(s) = slot.as_mut() {
+                if let Some(state) = s.state.as_mut() {
+                    state.observe(s.env.observation())?;
+                    idx.push(i);
+                    states.push(state);
+                }
+            }
+        }
+        let answers = if states.is_empty() {
+            Vec::new()
+        } else {
+            let mode = match rng {
+                Some(r) => ActionMode::Sampled(r),
+                None => ActionMode::Deterministic,
+            };
+            policy.act_batch(&mut states, mode)?
+        };
+        for (i, a) in idx.into_iter().zip(answers) {
+            if let Some(s) = self.slots[i].as_mut() {
+                s.actions = a;
+            }
+        }
+
+        let mut finished = Vec::new();
+        for slot in &mut self.slots {
+            let Some(s) = slot.as_mut() else { continue };
+            if let Some(b) = s.baseline.as_mut() {
+                b.act_into(s.env.observation(), &mut s.actions);
+            }
+            let result = s.env.step(&s.actions);
+            self.env_steps += 1;
+            if let Some(r) = s.recorder.as_mut() {
+                r.actions
+                    .extend(s.actions.iter().flat_map(|a| [a.thrust, a.rudder]));
+                r.rewards.push(result.reward);
+                r.observe(s.env.observation());
+            }
+            if result.done {
+                let s = slot.take().expect("checked above");
+                let escorts = s.env.config().num_escorts;
+                let source = match s.spec.controller {
+                    Controller::Policy => Source::Policy,
+                    Controller::Baseline(_) => Source::Demonstration,
+                };
+                finished.push(Finished {
+                    summary: s.env.summary(),
+                    stored: s.recorder.map(|r| StoredEpisode {
+                        ticks: r.ticks,
+                        actions: r.actions,
+                        rewards: r.rewards,
+                        terminal: true,
+                        source,
+                        escorts,
+                    }),
+                    spec: s.spec,
+                });
+            }
+        }
+        Ok(finished)
+    }
+
+    /// Runs `specs` to completion, `self`'s capacity at a time, calling
+    /// `done` with each episode as it ends. Deterministic policy actions.
+    pub fn run_all(
+        &mut self,
+        specs: Vec<EpisodeSpec>,
+        policy: &Policy,
+        mut done: impl FnMut(Finished),
+    ) -> anyhow::Result<()> {
+        let mut queue = specs.into_iter();
+        loop {
+            while self.free() > 0 {
+                match queue.next() {
+                    Some(spec) => self.start(spec, policy)?,
+                    None => break,
+                }
+            }
+            if self.running() == 0 {
+                return Ok(());
+            }
+            for f in self.step(policy, None)? {
+                done(f);
+            }
+        }
+    }
+}

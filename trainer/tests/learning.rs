@@ -1,0 +1,398 @@
+//! The learning step's correctness: every trainable tensor gets a gradient,
+//! the GAT and the Q head agree with finite differences, losses fall on a
+//! fixed batch, Polyak averaging, an exact resume from saved state, and the
+//! training forward equals the service's acting path tick for tick.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use domain::AttackerKinematics;
+use policy::encoding::encode_tick;
+use policy::nn::Pass;
+use policy::state::{ActionMode, SwarmState};
+use sim::{EscortController, Preset, ScriptedEscort};
+use sim_client::setup::{scenario, Opponent};
+use trainer::critic::{Critic, GatLayer};
+use trainer::learner::{Batch, Learner};
+use trainer::replay::{Replay, Source, StoredEpisode};
+use trainer::TrainConfig;
+
+/// `ticks` steps of a scripted 4v3 episode against the pack tactic, recorded
+/// as the trainer records rollouts.
+fn scripted_episode(seed: u64, ticks: usize) -> (StoredEpisode, Vec<domain::SwarmTick>) {
+    let opponent = Opponent::parse_list("pack").unwrap()[0];
+    let cfg = scenario(Preset::V4v3, &opponent);
+    let mut env = sim::Env::new(cfg.clone(), seed).unwrap();
+    let mut ctrl = ScriptedEscort::new(&cfg);
+    let mut previous: Vec<AttackerKinematics> = Vec::new();
+    let mut raw = vec![env.observation().clone()];
+    let mut features = vec![encode_tick(env.observation(), &previous)];
+    previous.clone_from(&env.observation().attackers);
+    let (mut actions, mut rewards) = (Vec::new(), Vec::new());
+    for _ in 0..ticks {
+        let a = ctrl.act(env.observation());
+        actions.extend(a.iter().flat_map(|a| [a.thrust, a.rudder]));
+        let r = env.step(&a);
+        rewards.push(r.reward);
+        raw.push(env.observation().clone());
+        features.push(encode_tick(env.observation(), &previous));
+        previous.clone_from(&env.observation().attackers);
+        if r.done {
+            break;
+        }
+    }
+    let ep = StoredEpisode {
+        ticks: features,
+        actions,
+        rewards,
+        terminal: false,
+        source: Source::Demonstration,
+        escorts: cfg.num_escorts,
+    };
+    (ep, raw)
+}
+
+fn small_config() -> TrainConfig {
+    let mut cfg = TrainConfig::cpu();
+    cfg.algorithm.batch = 32;
+    cfg.algorithm.segment = 8;
+    cfg
+}
+
+fn replay_of(episodes: usize, ticks: usize) -> Replay {
+    let mut replay = Replay::new(1 << 20, 1 << 30);
+    for k in 0..episodes {
+        replay
+            .push(scripted_episode(11 + k as u64, ticks).0)
+            .unwrap();
+    }
+    replay
+}
+
+fn learner(cfg: &TrainConfig, replay: &Replay) -> Learner {
+    let init = policy::checkpoint::seeded_weights(&cfg.model, 3).unwrap();
+    let norm =
+        trainer::normalize::measure((0..replay.len()).flat_map(|i| replay.episode(i).ticks.iter()));
+    Learner::new(cfg, 4, &init, norm, 3).unwrap()
+}
+
+fn fixed_batch<'a>(cfg: &TrainConfig, replay: &'a Replay) -> Batch<'a> {
+    use rand::SeedableRng;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+    let segs = replay.sample(
+        &mut rng,
+        cfg.segments_per_update(),
+        cfg.algorithm.segment,
+        cfg.burn_in(),
+    );
+    Batch::new(replay, &segs, &Device::Cpu).unwrap()
+}
+
+fn vars(vm: &VarMap) -> Vec<(String, Var)> {
+    let data = vm.data().lock().unwrap();
+    let mut v: Vec<_> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+fn norm_of(grads: &candle_core::backprop::GradStore, var: &Var) -> f32 {
+    grads
+        .get(var.as_tensor())
+        .map(|g| {
+            g.sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        })
+        .unwrap_or(0.0)
+}
+
+#[test]
+fn every_trainable_tensor_receives_a_gradient() {
+    let cfg = small_config();
+    // The learned empty-set embeddings only matter where a set is empty: a
+    // 4-escort swarm always sees friendlies, and these episodes always track
+    // attackers, so empty both sets at every tick of one episode.
+    let mut replay = replay_of(1, 60);
+    let (mut lonely, _) = scripted_episode(99, 60);
+    for t in &mut lonely.ticks {
+        t.adversary.clear();
+        t.escorts.iter_mut().for_each(|e| e.friendly.clear());
+    }
+    replay.push(lonely).unwrap();
+    let learner = learner(&cfg, &replay);
+    let segments: Vec<_> = (0..replay.len())
+        .map(|i| replay.segment_at(i, 59, cfg.algorithm.segment, cfg.burn_in()))
+        .collect();
+    let batch = Batch::new(&replay, &segments, &Device::Cpu).unwrap();
+    let losses = learner.losses(&batch, false, 0.5).unwrap();
+    let actor = losses.actor.backward().unwrap();
+    let critic = losses.critic.backward().unwrap();
+
+    let policy_vars = vars(&learner.policy_vars);
+    let dead: Vec<&String> = policy_vars
+        .iter()
+        .filter(|(_, v)| norm_of(&actor, v) == 0.0)
+        .map(|(n, _)| n)
+        .collect();
+    assert!(
+        dead.is_empty(),
+        "policy tensors without a gradient: {dead:?}"
+    );
+    for part in [
+        "fusion.",
+        "actor.",
+        "head.",
+        "opponent.",
+        "opponent_tokens.",
+        "hyper.",
+    ] {
+        assert!(
+            policy_vars.iter().any(|(n, _)| n.starts_with(part)),
+            "no {part} tensors checked"
+        );
+    }
+    let (_, critic_vars) = learner.critics();
+    for (k, vm) in critic_vars.iter().enumerate() {
+        let vs = vars(vm);
+        assert!(vs.len() > 10, "critic {k} has {} tensors", vs.len());
+        let dead: Vec<&String> = vs
+            .iter()
+            .filter(|(_, v)| norm_of(&critic, v) == 0.0)
+            .map(|(n, _)| n)
+            .collect();
+        assert!(
+            dead.is_empty(),
+            "critic {k} tensors without a gradient: {dead:?}"
+        );
+    }
+    println!(
+        "{} policy and {} critic tensors all received gradients",
+        policy_vars.len(),
+        critic_vars.iter().map(|v| vars(v).len()).sum::<usize>()
+    );
+}
+
+/// Central finite differences of `f` with respect to entries of `var`,
+/// against the analytic gradient.
+fn check_gradient(var: &Var, analytic: &Tensor, f: &dyn Fn() -> f64, entries: usize) {
+    let h = 1e-6;
+    let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+    let grad: Vec<f64> = analytic.flatten_all().unwrap().to_vec1().unwrap();
+    let step = (base.len() / entries).max(1);
+    let mut worst: f64 = 0.0;
+    for i in (0..base.len()).step_by(step) {
+        let mut v = base.clone();
+        v[i] += h;
+        var.set(&Tensor::from_vec(v.clone(), var.shape(), &Device::Cpu).unwrap())
+            .unwrap();
+        let up = f();
+        v[i] -= 2.0 * h;
+        var.set(&Tensor::from_vec(v, var.shape(), &Device::Cpu).unwrap())
+            .unwrap();
+        let down = f();
+        let numeric = (up - down) / (2.0 * h);
+        let err = (numeric - grad[i]).abs() / (1.0 + numeric.abs());
+        worst = worst.max(err);
+    }
+    var.set(&Tensor::from_vec(base, var.shape(), &Device::Cpu).unwrap())
+        .unwrap();
+    assert!(
+        worst < 1e-5,
+        "finite differences disagree: worst relative error {worst:e}"
+    );
+}
+
+#[test]
+fn gat_layer_matches_finite_differences() {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let layer = GatLayer::new(8, 2, VarBuilder::from_varmap(&vm, DType::F64, &dev)).unwrap();
+    let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (3, 5, 8), &dev).unwrap()).unwrap();
+    // The last node of graph 1 and the last two of graph 2 are padding.
+    let mask = Tensor::from_vec(
+        vec![1f64, 1., 1., 1., 1., 1., 1., 1., 1., 0., 1., 1., 1., 0., 0.],
+        (3, 5),
+        &dev,
+    )
+    .unwrap();
+    let weights = Tensor::randn(0f64, 1.0, (3, 5, 8), &dev).unwrap();
+    let loss = || -> Tensor {
+        (layer.forward(x.as_tensor(), &mask).unwrap() * &weights)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
+    let grads = loss().backward().unwrap();
+    let f = || loss().to_scalar::<f64>().unwrap();
+    let mut checked = 0;
+    for (name, var) in vars(&vm) {
+        let g = grads
+            .get(var.as_tensor())
+            .expect("every GAT tensor has a gradient");
+        check_gradient(&var, g, &f, 12);
+        checked += 1;
+        println!("GAT {name}: analytic gradient matches finite differences");
+    }
+    assert!(checked >= 4);
+    check_gradient(&x, grads.get(x.as_tensor()).unwrap(), &f, 24);
+}
+
+#[test]
+fn critic_q_head_matches_finite_differences() {
+    let dev = Device::Cpu;
+    let cfg = TrainConfig::cpu();
+    let vm = VarMap::new();
+    let critic = Critic::new(
+        &cfg.critic,
+        cfg.activation(),
+        cfg.model.actor.d_model,
+        4,
+        VarBuilder::from_varmap(&vm, DType::F64, &dev),
+    )
+    .unwrap();
+    let state =
+        Var::from_tensor(&Tensor::randn(0f64, 1.0, (2, 3, cfg.critic.d_model), &dev).unwrap())
+            .unwrap();
+    let actions = Var::from_tensor(&Tensor::randn(0f64, 0.5, (2, 3, 8), &dev).unwrap()).unwrap();
+    let loss = || -> Tensor {
+        critic
+            .q(state.as_tensor(), actions.as_tensor())
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
+    let grads = loss().backward().unwrap();
+    let f = || loss().to_scalar::<f64>().unwrap();
+    let q_vars: Vec<(String, Var)> = vars(&vm)
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("q."))
+        .collect();
+    assert_eq!(q_vars.len(), 4, "fc1 and fc2 weights and biases");
+    for (_, var) in &q_vars {
+        check_gradient(var, grads.get(var.as_tensor()).unwrap(), &f, 16);
+    }
+    for v in [&state, &actions] {
+        check_gradient(v, grads.get(v.as_tensor()).unwrap(), &f, 16);
+    }
+}
+
+#[test]
+fn losses_fall_on_a_fixed_batch() {
+    let mut cfg = small_config();
+    cfg.algorithm.lr_critic = 1e-3;
+    let replay = replay_of(2, 60);
+    let mut learner = learner(&cfg, &replay);
+    let batch = fixed_batch(&cfg, &replay);
+    let first = learner.update(&batch, true, 1.0).unwrap();
+    let mut last = first;
+    for _ in 0..40 {
+        last = learner.update(&batch, true, 1.0).unwrap();
+    }
+    println!(
+        "critic {:.4} -> {:.4}, cloning {:.4} -> {:.4}",
+        first.critic_loss, last.critic_loss, first.bc_loss, last.bc_loss
+    );
+    assert!(
+        last.critic_loss < 0.5 * first.critic_loss,
+        "{first:?} -> {last:?}"
+    );
+    assert!(last.bc_loss < 0.7 * first.bc_loss, "{first:?} -> {last:?}");
+}
+
+#[test]
+fn polyak_moves_targets_by_tau() {
+    let cfg = small_config();
+    let replay = replay_of(1, 40);
+    let mut learner = learner(&cfg, &replay);
+    let batch = fixed_batch(&cfg, &replay);
+    learner.update(&batch, false, 0.5).unwrap();
+    let (_, online) = learner.critics();
+    let snapshot = |vm: &VarMap| -> HashMap<String, Vec<f32>> {
+        vars(vm)
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()))
+            .collect()
+    };
+    let before = snapshot(&learner.target_vars()[0]);
+    let on = snapshot(&online[0]);
+    learner.polyak(0.25).unwrap();
+    let after = snapshot(&learner.target_vars()[0]);
+    let mut moved = 0;
+    for (name, t0) in &before {
+        for ((a, b), o) in after[name].iter().zip(t0).zip(&on[name]) {
+            let want = 0.75 * b + 0.25 * o;
+            assert!((a - want).abs() < 1e-6, "{name}: {a} != {want}");
+            moved += usize::from((a - b).abs() > 0.0);
+        }
+    }
+    assert!(moved > 0, "targets and critics were identical");
+}
+
+#[test]
+fn a_restored_learner_takes_the_same_step() {
+    let cfg = small_config();
+    let replay = replay_of(2, 50);
+    let batch = fixed_batch(&cfg, &replay);
+    let mut a = learner(&cfg, &replay);
+    for _ in 0..3 {
+        a.update(&batch, false, 0.5).unwrap();
+    }
+    // Save policy weights and trainer state as a checkpoint does, restore into a fresh learner.
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("w.safetensors");
+    a.policy_vars.save(&weights).unwrap();
+    let state_path = dir.path().join("s.safetensors");
+    candle_core::safetensors::save(&a.state_tensors(), &state_path).unwrap();
+    let mut b = learner(&cfg, &replay);
+    b.load_policy_weights(&weights).unwrap();
+    let state = candle_core::safetensors::load(&state_path, &Device::Cpu).unwrap();
+    b.restore(&state, a.updates(), a.optimizer_steps()).unwrap();
+
+    let sa = a.update(&batch, false, 0.5).unwrap();
+    let sb = b.update(&batch, false, 0.5).unwrap();
+    assert_eq!(sa.critic_loss, sb.critic_loss);
+    assert_eq!(sa.actor_loss, sb.actor_loss);
+    for ((n, va), (_, vb)) in vars(&a.policy_vars).iter().zip(vars(&b.policy_vars).iter()) {
+        let x: Vec<f32> = va.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let y: Vec<f32> = vb.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(x, y, "{n} differs after the same step");
+    }
+}
+
+#[test]
+fn the_training_forward_equals_the_acting_path_at_every_tick() {
+    let cfg = small_config();
+    let (ep, raw) = scripted_episode(5, 40);
+    let mut replay = Replay::new(1 << 20, 1 << 30);
+    replay.push(ep).unwrap();
+    let learner = learner(&cfg, &replay);
+    let acting = learner.snapshot().unwrap();
+    let training = learner.policy();
+    let mut state = SwarmState::new(&acting, 4);
+    let out = training
+        .forward_sequences(&[&replay.episode(0).ticks[..]], Pass::Inference)
+        .unwrap();
+    let head = out.head.squeeze(0).unwrap().to_vec3::<f32>().unwrap(); // [E][T][4]
+    let mut worst: f32 = 0.0;
+    for (t, tick) in raw.iter().enumerate() {
+        state.observe(tick).unwrap();
+        let acts = acting
+            .act_batch(&mut [&mut state], ActionMode::Deterministic)
+            .unwrap()
+            .remove(0);
+        for (e, a) in acts.iter().enumerate() {
+            let m = &head[e][t];
+            worst = worst
+                .max((m[0].tanh() - a.thrust).abs())
+                .max((m[1].tanh() - a.rudder).abs());
+        }
+    }
+    println!("{} ticks: worst action difference {worst:e}", raw.len());
+    assert!(worst < 1e-4, "worst difference {worst}");
+}
