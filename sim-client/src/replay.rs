@@ -59,6 +59,10 @@ pub enum Decode {
 /// writer died) is read up to its last complete chunk and marked `truncated`.
 pub fn read(bytes: &[u8], what: Decode) -> anyhow::Result<Recording> {
     let mut out = Recording::default();
+    anyhow::ensure!(
+        bytes.starts_with(mcap::MAGIC),
+        "not an MCAP file (it does not start with the MCAP magic)"
+    );
     let complete = bytes.ends_with(mcap::MAGIC);
     let stream =
         mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;

@@ -250,3 +250,94 @@ impl Replay {
             .collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use policy::encoding::EscortFeatures;
+    use rand::SeedableRng;
+
+    /// An episode of `n` transitions whose tick `t` carries `id * 1000 + t`
+    /// in its first ego feature, so a segment shows where it came from.
+    fn episode(id: usize, n: usize) -> StoredEpisode {
+        let tick = |t: usize| TickFeatures {
+            escorts: vec![EscortFeatures {
+                ego: [(id * 1000 + t) as f32; policy::encoding::EGO_FEATURES],
+                radar: vec![],
+                optical: vec![],
+                friendly: vec![],
+            }],
+            adversary: vec![],
+        };
+        StoredEpisode {
+            ticks: (0..=n).map(tick).collect(),
+            actions: vec![0.5; n * 2],
+            rewards: vec![1.0; n],
+            terminal: true,
+            source: Source::Policy,
+            escorts: 1,
+        }
+    }
+
+    #[test]
+    fn segments_stay_inside_their_episode_with_burn_in_clipped_at_the_start() {
+        let mut r = Replay::new(10_000, 1 << 30);
+        for (id, n) in [(1, 5), (2, 40), (3, 12)] {
+            r.push(episode(id, n)).unwrap();
+        }
+        // Near the start: no burn-in before tick 0, at least `loss` transitions when there are.
+        let s = r.segment_at(1, 2, 8, 14);
+        assert_eq!((s.start, s.lo, s.end), (0, 0, 8));
+        // Mid-episode: full burn-in before the loss transitions.
+        let s = r.segment_at(1, 30, 8, 14);
+        assert_eq!((s.start, s.lo, s.end), (9, 23, 31));
+        // A short episode: everything it has, never past its last tick.
+        let s = r.segment_at(0, 4, 8, 14);
+        assert_eq!((s.start, s.lo, s.end), (0, 0, 5));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        for s in r.sample(&mut rng, 2000, 8, 14) {
+            let ep = r.episode(s.episode);
+            assert!(s.start <= s.lo && s.lo < s.end && s.end <= ep.transitions(), "{s:?}");
+            assert!(s.lo - s.start <= 14 && s.end - s.lo <= 8, "{s:?}");
+            let id = ep.ticks[0].escorts[0].ego[0] as usize / 1000;
+            for (k, t) in ep.ticks[s.start..=s.end].iter().enumerate() {
+                // Rebuilt by index: consecutive ticks of one episode.
+                assert_eq!(t.escorts[0].ego[0] as usize, id * 1000 + s.start + k);
+            }
+        }
+    }
+
+    #[test]
+    fn bounds_in_transitions_and_bytes_evict_the_oldest() {
+        let mut r = Replay::new(100, 1 << 30);
+        for id in 0..5 {
+            r.push(episode(id, 30)).unwrap();
+        }
+        assert_eq!(r.transitions(), 90, "the oldest two went");
+        assert_eq!(r.counts(), (5, 2));
+        assert_eq!(r.episode(0).ticks[0].escorts[0].ego[0], 2000.0);
+
+        let one = episode(0, 30).bytes();
+        let mut r = Replay::new(1_000_000, 2 * one + one / 2);
+        for id in 0..4 {
+            r.push(episode(id, 30)).unwrap();
+        }
+        assert_eq!(r.len(), 2);
+        assert!(r.bytes() <= 2 * one + one / 2);
+        // An episode alone over a bound is refused, not stored.
+        let mut small = Replay::new(10, 1 << 30);
+        assert!(small.push(episode(0, 30)).is_err());
+        assert!(small.is_empty());
+    }
+
+    #[test]
+    fn inconsistent_episodes_are_refused() {
+        let mut r = Replay::new(1000, 1 << 30);
+        let mut e = episode(0, 10);
+        e.rewards.pop();
+        assert!(r.push(e).unwrap_err().to_string().contains("ticks for 9 transitions"));
+        let mut e = episode(0, 10);
+        e.actions[3] = f32::NAN;
+        assert!(r.push(e).is_err());
+    }
+}
