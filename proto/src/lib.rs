@@ -1,5 +1,6 @@
 //! Picket's gRPC protocols, generated at build time from the `.proto` files in
-//! this folder (`picket/policy/v1/policy.proto`, `picket/admin/v1/admin.proto`, ...).
+//! this folder (`picket/policy/v1/policy.proto`, `picket/admin/v1/admin.proto`,
+//! `picket/trainer/v1/trainer.proto`).
 //!
 //! Protobuf types stop at the edge: each binary has one `convert` module that
 //! turns these messages into the domain types of the `domain` crate.
@@ -20,6 +21,16 @@ pub mod admin {
     #[allow(clippy::all, missing_docs)]
     pub mod v1 {
         tonic::include_proto!("picket.admin.v1");
+    }
+}
+
+/// `picket.trainer.v1`: the `TrainerService` of `trainer serve` (episode
+/// uploads, status, checkpoints).
+pub mod trainer {
+    /// Version 1.
+    #[allow(clippy::all, missing_docs)]
+    pub mod v1 {
+        tonic::include_proto!("picket.trainer.v1");
     }
 }
 
