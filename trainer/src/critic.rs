@@ -174,10 +174,13 @@ impl Critic {
         for layer in &self.gat {
             nodes = layer.forward(&nodes, &mask)?;
         }
-        let m = mask.unsqueeze(D::Minus1)?;
-        let pooled = nodes
-            .broadcast_mul(&m)?
-            .sum(1)?
+        // Masked mean over the nodes as a batched matmul `[1, n] x [n, d]`:
+        // candle sums over a middle dimension (and the broadcast backward)
+        // with a division per element, the matmul and its backward are gemm.
+        let pooled = mask
+            .unsqueeze(1)?
+            .matmul(&nodes)?
+            .squeeze(1)?
             .broadcast_div(&mask.sum_keepdim(1)?)?; // [B*T, d]
         let snapshots = pooled.reshape((b, t, ()))?;
         let (out, _) = self
