@@ -78,6 +78,11 @@ pub struct ServiceConfig {
     pub warmup_budget_ms: u64,
     /// Nice value of the thread that loads and validates a checkpoint (0-19).
     pub reload_nice: i32,
+    /// After a swap, swarms per second whose attention caches move to the
+    /// new version (each move is one cold rebuild from the raw window; the
+    /// others keep answering on the version their cache belongs to until
+    /// their turn). 0: every swarm moves on its next tick.
+    pub reload_rebuilds_per_s: f64,
     /// A directory watched for new checkpoint directories (`None`: no watching).
     pub watch_dir: Option<PathBuf>,
     /// How often the watched directory is polled, ms.
@@ -121,6 +126,7 @@ impl Default for ServiceConfig {
             keep_versions: 5,
             warmup_budget_ms: 2_000,
             reload_nice: 10,
+            reload_rebuilds_per_s: 5.0,
             watch_dir: None,
             watch_interval_ms: 1_000,
             alert_buffer: 1024,
@@ -180,6 +186,10 @@ impl ServiceConfig {
             "reload_nice must be in 0..=19"
         );
         anyhow::ensure!(
+            self.reload_rebuilds_per_s.is_finite() && self.reload_rebuilds_per_s >= 0.0,
+            "reload_rebuilds_per_s must be >= 0"
+        );
+        anyhow::ensure!(
             self.watch_interval_ms > 0,
             "watch_interval_ms must be positive"
         );
@@ -237,6 +247,7 @@ mod tests {
         assert_eq!(cfg.admin_max_message_bytes, d.admin_max_message_bytes);
         assert_eq!(cfg.warmup_budget_ms, d.warmup_budget_ms);
         assert_eq!(cfg.reload_nice, d.reload_nice);
+        assert_eq!(cfg.reload_rebuilds_per_s, d.reload_rebuilds_per_s);
         assert_eq!(cfg.watch_interval_ms, d.watch_interval_ms);
         assert_eq!(cfg.alert_buffer, d.alert_buffer);
         assert_eq!(cfg.monitor, d.monitor);

@@ -84,6 +84,16 @@ pub struct ReloadConfig {
     pub warmup_budget: Duration,
     /// Nice value of the loading thread (0: as the service).
     pub nice: i32,
+    /// Swarms per second whose caches may move to a new version (each move
+    /// is a cold rebuild); 0: no limit.
+    pub rebuilds_per_s: f64,
+}
+
+/// A token bucket: how many swarms may move to the new version now.
+#[derive(Debug)]
+struct Bucket {
+    tokens: f64,
+    at: Instant,
 }
 
 /// The serving model and the versions kept for rollback.
@@ -93,6 +103,7 @@ pub struct Models {
     kept: Mutex<Vec<Kept>>,
     loading: tokio::sync::Mutex<()>,
     cfg: ReloadConfig,
+    moves: Mutex<Bucket>,
 }
 
 impl std::fmt::Debug for Models {
@@ -130,6 +141,39 @@ impl Models {
             kept: Mutex::new(vec![Kept { loaded, meta }]),
             loading: tokio::sync::Mutex::new(()),
             cfg,
+            moves: Mutex::new(Bucket {
+                tokens: 0.0,
+                at: Instant::now(),
+            }),
+        }
+    }
+
+    /// The model to compute a swarm's tick with: the serving one, unless
+    /// the swarm's cache belongs to another version and the rebuild budget
+    /// is spent, in which case the swarm stays on that version a little
+    /// longer. So after a swap the swarms' cold rebuilds are spread out at
+    /// `rebuilds_per_s` instead of all landing on the next tick; each swarm
+    /// moves once, and never mixes versions in a forward.
+    pub fn for_swarm(&self, current: &Arc<Loaded>, served_by: Option<&Arc<Loaded>>) -> Arc<Loaded> {
+        let Some(prev) = served_by else {
+            return current.clone();
+        };
+        if Arc::ptr_eq(prev, current) || self.cfg.rebuilds_per_s <= 0.0 {
+            return current.clone();
+        }
+        let mut b = lock(&self.moves);
+        let now = Instant::now();
+        let rate = self.cfg.rebuilds_per_s;
+        // A burst of a fifth of a second's worth, at least one.
+        let burst = (rate / 5.0).max(1.0);
+        b.tokens = (b.tokens + now.duration_since(b.at).as_secs_f64() * rate).min(burst);
+        b.at = now;
+        if b.tokens >= 1.0 {
+            b.tokens -= 1.0;
+            metrics::counter!("picket_reload_moves_total").increment(1);
+            current.clone()
+        } else {
+            prev.clone()
         }
     }
 
@@ -508,6 +552,81 @@ mod tests {
         assert_eq!(ready, vec![root.join("v4")]);
         w.handled(&ready[0]);
         assert!(w.poll(root).is_empty(), "handled once");
+    }
+
+    fn loaded(version: &str, seed: u64) -> Loaded {
+        let cfg = policy::ModelConfig::cpu();
+        let vm = policy::checkpoint::seeded_weights(&cfg, seed).unwrap();
+        let vb = candle_nn::VarBuilder::from_varmap(
+            &vm,
+            candle_core::DType::F32,
+            &candle_core::Device::Cpu,
+        );
+        Loaded {
+            version: version.into(),
+            policy: Policy::new(&cfg, vb).unwrap(),
+        }
+    }
+
+    fn meta(version: &str) -> VersionMeta {
+        VersionMeta {
+            version: version.into(),
+            parent: None,
+            step: 0,
+            weights_sha256: String::new(),
+            weights_bytes: 0,
+            source: "test".into(),
+            loaded_unix_ms: 0,
+            architecture: "cpu".into(),
+        }
+    }
+
+    fn models(rebuilds_per_s: f64) -> Models {
+        Models::new(
+            loaded("a", 1),
+            meta("a"),
+            ReloadConfig {
+                keep: 2,
+                warmup_budget: Duration::from_secs(60),
+                nice: 0,
+                rebuilds_per_s,
+            },
+        )
+    }
+
+    #[test]
+    fn swarms_move_to_a_new_version_within_the_rebuild_budget() {
+        let old = Arc::new(loaded("old", 2));
+        // No budget to speak of: a swarm whose cache is on another version
+        // stays there; new swarms and swarms already on the current one
+        // take the current one.
+        let m = models(1e-9);
+        let cur = m.current();
+        assert!(Arc::ptr_eq(&m.for_swarm(&cur, Some(&old)), &old));
+        assert!(Arc::ptr_eq(&m.for_swarm(&cur, None), &cur));
+        assert!(Arc::ptr_eq(&m.for_swarm(&cur, Some(&cur)), &cur));
+        // No limit: everyone moves at once.
+        let m = models(0.0);
+        let cur = m.current();
+        assert!(Arc::ptr_eq(&m.for_swarm(&cur, Some(&old)), &cur));
+    }
+
+    #[test]
+    fn the_kept_versions_are_bounded_and_rollback_serves_an_older_one() {
+        let m = models(0.0);
+        m.install(Arc::new(loaded("b", 3)), meta("b"));
+        m.install(Arc::new(loaded("c", 4)), meta("c"));
+        let names: Vec<_> = m.list().into_iter().map(|(v, s)| (v.version, s)).collect();
+        assert_eq!(
+            names,
+            vec![("c".to_string(), true), ("b".to_string(), false)]
+        );
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .unwrap();
+        let (now, before) = rt.block_on(m.rollback(None)).unwrap();
+        assert_eq!((now.as_str(), before.as_str()), ("b", "c"));
+        assert!(rt.block_on(m.rollback(Some("a"))).is_err(), "a was dropped");
     }
 
     #[test]

@@ -119,6 +119,7 @@ impl Shared {
                 keep: cfg.keep_versions,
                 warmup_budget: Duration::from_millis(cfg.warmup_budget_ms),
                 nice: cfg.reload_nice,
+                rebuilds_per_s: cfg.reload_rebuilds_per_s,
             },
         );
         Ok(Arc::new(Self {
@@ -357,9 +358,10 @@ impl Shared {
                     (Outcome::Skipped, 0)
                 }
                 Some(r) => {
+                    let model = self.models.for_swarm(&model, r.served_by.as_ref());
                     let outcome = match self.engine.submit(
                         opened.session.clone(),
-                        model.clone(),
+                        model,
                         r.seq,
                         deadline,
                     ) {

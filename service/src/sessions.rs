@@ -23,6 +23,7 @@ use domain::SwarmTick;
 use policy::state::SwarmState;
 use policy::Policy;
 
+use crate::engine::Loaded;
 use crate::error::ServiceError;
 use crate::monitor::{AnomalyConfig, MonitorConfig, SwarmGuard};
 
@@ -35,6 +36,9 @@ pub struct Session {
     pub last_tick: u64,
     /// The model-side state.
     pub state: SwarmState,
+    /// The model whose weights the state's cache was last computed with
+    /// (set by the inference worker).
+    pub served_by: Option<Arc<Loaded>>,
 }
 
 /// A session shared between a call and the inference worker. An async
@@ -86,13 +90,15 @@ pub struct Opened {
 }
 
 /// What recording a tick gave.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Recorded {
     /// The tick's sequence number within the episode (what the inference
     /// worker checks it is acting on).
     pub seq: u64,
     /// Ticks of context in the actor's window now.
     pub window_fill: usize,
+    /// The model the session's cache belongs to, if any.
+    pub served_by: Option<Arc<Loaded>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -159,6 +165,7 @@ impl Sessions {
             escort_ids: tick.escorts.iter().map(|e| e.escort_id).collect(),
             last_tick: 0,
             state: SwarmState::new(policy, tick.escorts.len()),
+            served_by: None,
         }));
         let guard = Arc::new(Mutex::new(SwarmGuard::new(&self.monitor, &self.anomaly)));
         table.insert(
@@ -215,7 +222,11 @@ impl Sessions {
         s.last_tick = tick.tick;
         let seq = s.state.ticks();
         let window_fill = s.state.window_fill();
-        Ok(Some(Recorded { seq, window_fill }))
+        Ok(Some(Recorded {
+            seq,
+            window_fill,
+            served_by: s.served_by.clone(),
+        }))
     }
 
     /// Ends `episode_id` of `swarm_id`; returns the ticks it served, or

@@ -6,6 +6,11 @@
 //! ticks it kept from being sent, and the swarm then skips them rather than
 //! bursting to catch up). Reported: p50/p90/p99/p99.9/max, deadline misses,
 //! errors by status code, modes, model versions.
+//!
+//! With the environment variable `SIM_CLIENT_LOAD_SAMPLES=FILE`, every call
+//! is also written to FILE as CSV (`start_unix_us,latency_us,outcome`, the
+//! outcome a mode label or `error:<code>`), so latency can be lined up with
+//! events on the server such as hot reloads (`service/benches/reload/`).
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -131,7 +136,21 @@ fn hist() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 120_000_000, 3).expect("valid histogram bounds")
 }
 
+/// One call, for the samples file.
+struct Sample {
+    start_unix_us: u64,
+    latency_us: u64,
+    outcome: String,
+}
+
+fn unix_us() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
+}
+
 struct SwarmResult {
+    samples: Vec<Sample>,
     h: LoadHistograms,
     calls: u64,
     answered: u64,
@@ -163,7 +182,9 @@ async fn swarm(
     // Spread the swarms' first ticks over one interval.
     let mut next =
         start + interval.map_or(Duration::ZERO, |d| d.mul_f64(i as f64 / cfg.swarms as f64));
+    let keep_samples = std::env::var_os("SIM_CLIENT_LOAD_SAMPLES").is_some();
     let mut r = SwarmResult {
+        samples: Vec::new(),
         h: LoadHistograms {
             corrected: hist(),
             raw: hist(),
@@ -187,9 +208,20 @@ async fn swarm(
         }
         let req = convert::act_request(env.observation(), &swarm_id, &episode_id);
         let t0 = Instant::now();
+        let sent_unix_us = if keep_samples { unix_us() } else { 0 };
         let answer = client.act(req).await;
         let lat = t0.elapsed();
         r.calls += 1;
+        if keep_samples {
+            r.samples.push(Sample {
+                start_unix_us: sent_unix_us,
+                latency_us: lat.as_micros() as u64,
+                outcome: match &answer {
+                    Ok(resp) => convert::mode_label(resp.mode),
+                    Err(status) => format!("error:{:?}", status.code()),
+                },
+            });
+        }
         let us = (lat.as_micros() as u64).clamp(1, cap);
         let actions = match answer {
             Ok(resp) => {
@@ -269,8 +301,11 @@ pub async fn run(
     let mut errors = BTreeMap::new();
     let mut modes = BTreeMap::new();
     let mut versions = BTreeMap::new();
+    let samples_path = std::env::var_os("SIM_CLIENT_LOAD_SAMPLES");
+    let mut samples = Vec::new();
     for t in tasks {
-        let r = t.await??;
+        let mut r = t.await??;
+        samples.append(&mut r.samples);
         total.corrected.add(&r.h.corrected)?;
         total.raw.add(&r.h.raw)?;
         total.server.add(&r.h.server)?;
@@ -289,6 +324,9 @@ pub async fn run(
         }
     }
     let wall = start.elapsed().as_secs_f64();
+    if let Some(path) = samples_path {
+        write_samples(std::path::Path::new(&path), &mut samples)?;
+    }
     let deadline_us = cfg.deadline.as_micros() as u64;
     let corrected_misses = total.corrected.len() - total.corrected.count_between(0, deadline_us);
     let failed: u64 = errors.values().sum();
@@ -314,6 +352,21 @@ pub async fn run(
         wall_s: wall,
     };
     Ok((report, total))
+}
+
+fn write_samples(path: &std::path::Path, samples: &mut [Sample]) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use std::io::Write;
+    samples.sort_by_key(|s| s.start_unix_us);
+    let f =
+        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    let mut w = std::io::BufWriter::new(f);
+    writeln!(w, "start_unix_us,latency_us,outcome")?;
+    for s in samples.iter() {
+        writeln!(w, "{},{},{}", s.start_unix_us, s.latency_us, s.outcome)?;
+    }
+    w.flush()
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// The report as text.
