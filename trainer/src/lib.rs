@@ -15,7 +15,13 @@
 //! - [`ingest`]: MCAP episodes into replay episodes.
 //! - [`eval`]: fixed-seed evaluation tables with 95% intervals.
 //! - [`train`]: the run (`trainer train`): warm start, pretraining,
-//!   interleaved rollouts and updates, evaluation, checkpoints, curves.
+//!   interleaved rollouts and updates, evaluation, checkpoints, curves; its
+//!   steps are reused by `serve`.
+//! - [`serve`]: `trainer serve`, the long-running form: the
+//!   `picket.trainer.v1` API (episode uploads, status, checkpoints), a
+//!   watched episode directory, learning in cycles, restart without loss.
+//! - [`push`]: each checkpoint streamed to the policy service's
+//!   `PolicyAdmin/LoadWeights`.
 //!
 //! The policy itself (networks, encoding, checkpoints) is the `policy`
 //! crate's, the same code the service runs: training builds it with
@@ -30,8 +36,10 @@ pub mod eval;
 pub mod ingest;
 pub mod learner;
 pub mod normalize;
+pub mod push;
 pub mod replay;
 pub mod rollout;
+pub mod serve;
 pub mod train;
 
 pub use config::TrainConfig;

@@ -8,6 +8,14 @@
 //! - `trainer ingest DIR`: validates the MCAP episodes in a directory and
 //!   reports what training would take from them.
 //! - `trainer init`: a checkpoint of seeded-initialization (untrained) weights.
+//! - `trainer serve --out DIR --episodes-dir DIR --listen ADDR`: the
+//!   long-running trainer (see `trainer::serve`): learns in cycles from
+//!   episodes dropped into or uploaded to it, publishes checkpoints.
+//! - `trainer upload --server URL FILE...` and `trainer status --server
+//!   URL`: clients of a running `trainer serve`.
+//!
+//! `train` and `serve` take `--push URL --push-token-file PATH`: each
+//! checkpoint is streamed to that policy service's admin API.
 
 use std::path::PathBuf;
 
@@ -54,15 +62,71 @@ enum Command {
         /// Override the evaluation period, updates.
         #[arg(long)]
         eval_every: Option<u64>,
-        /// Override the warm-start episodes.
-        #[arg(long)]
-        warmup_episodes: Option<usize>,
-        /// Override the behaviour-cloning pretraining updates.
-        #[arg(long)]
-        pretrain_updates: Option<u64>,
+        #[command(flatten)]
+        overrides: Overrides,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        #[command(flatten)]
+        push: PushArgs,
+    },
+    /// The long-running trainer: learns from episodes as they arrive.
+    Serve {
+        /// Training preset of a fresh run: `cpu` or `paper`.
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// Output directory (checkpoints, metrics); a restart resumes from
+        /// its newest checkpoint.
+        #[arg(long)]
+        out: PathBuf,
+        /// The watched episode directory (uploads land here too).
+        #[arg(long)]
+        episodes_dir: PathBuf,
+        /// Listen address of the trainer API.
+        #[arg(long, default_value = trainer::serve::DEFAULT_LISTEN)]
+        listen: std::net::SocketAddr,
+        /// Random seed of the run.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Updates per learning cycle (each cycle ends with a checkpoint).
+        #[arg(long, default_value_t = 500)]
+        updates_per_cycle: u64,
+        /// Stop after this many cycles (default: run until SIGINT/SIGTERM).
+        #[arg(long)]
+        cycles: Option<u64>,
+        /// Experience besides logged episodes: `simulator` (in-process
+        /// rollouts between updates) or `logged-only` (a cycle runs when
+        /// new episodes arrived).
+        #[arg(long, default_value = "simulator")]
+        rollouts: String,
+        /// Episode directory poll period, ms.
+        #[arg(long, default_value_t = 1000)]
+        poll_ms: u64,
+        /// Most bytes of one uploaded file.
+        #[arg(long, default_value_t = trainer::serve::DEFAULT_MAX_UPLOAD_BYTES)]
+        max_upload_bytes: u64,
+        #[command(flatten)]
+        overrides: Overrides,
+        #[command(flatten)]
+        push: PushArgs,
+    },
+    /// Upload MCAP episode files to a running `trainer serve`.
+    Upload {
+        /// The trainer API, e.g. http://127.0.0.1:50061.
+        #[arg(long, default_value = "http://127.0.0.1:50061")]
+        server: String,
+        /// The files.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
+    /// The status of a running `trainer serve`.
+    Status {
+        /// The trainer API, e.g. http://127.0.0.1:50061.
+        #[arg(long, default_value = "http://127.0.0.1:50061")]
+        server: String,
+        /// Also list the published checkpoints.
+        #[arg(long)]
+        checkpoints: bool,
     },
     /// Evaluate a checkpoint and the baselines on fixed seeds.
     Eval {
@@ -113,6 +177,80 @@ enum Command {
     },
 }
 
+/// Settings of a fresh run's configuration that both `train` and `serve`
+/// override (a resumed run keeps its checkpoint's).
+#[derive(clap::Args)]
+struct Overrides {
+    /// Override the warm-start (scripted) episodes.
+    #[arg(long)]
+    warmup_episodes: Option<usize>,
+    /// Override the behaviour-cloning pretraining updates.
+    #[arg(long)]
+    pretrain_updates: Option<u64>,
+    /// Override the episodes per opponent of each evaluation (0: none).
+    #[arg(long)]
+    eval_episodes: Option<u64>,
+}
+
+impl Overrides {
+    fn apply(&self, config: &mut trainer::TrainConfig) {
+        if let Some(w) = self.warmup_episodes {
+            config.data.warmup_episodes = w;
+        }
+        if let Some(p) = self.pretrain_updates {
+            config.data.pretrain_updates = p;
+        }
+        if let Some(e) = self.eval_episodes {
+            config.schedule.eval_episodes = e;
+        }
+    }
+}
+
+/// Where to push checkpoints.
+#[derive(clap::Args)]
+struct PushArgs {
+    /// Push each checkpoint to this policy service's admin API, e.g.
+    /// http://127.0.0.1:50052 (a failed push is logged, never fatal).
+    #[arg(long, requires = "push_token_file")]
+    push: Option<String>,
+    /// File holding the policy service's admin bearer token.
+    #[arg(long, requires = "push")]
+    push_token_file: Option<PathBuf>,
+    /// CA certificate (PEM) to trust for an https:// push URL.
+    #[arg(long, requires = "push")]
+    push_ca_cert: Option<PathBuf>,
+}
+
+impl PushArgs {
+    fn target(self) -> anyhow::Result<Option<trainer::push::PushTarget>> {
+        match (self.push, self.push_token_file) {
+            (Some(url), Some(file)) => Ok(Some(trainer::push::PushTarget::from_file(
+                &url,
+                &file,
+                self.push_ca_cert,
+            )?)),
+            _ => Ok(None),
+        }
+    }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the runtime")
+}
+
+async fn trainer_client(
+    server: &str,
+) -> anyhow::Result<
+    proto::trainer::v1::trainer_service_client::TrainerServiceClient<tonic::transport::Channel>,
+> {
+    proto::trainer::v1::trainer_service_client::TrainerServiceClient::connect(server.to_string())
+        .await
+        .with_context(|| format!("cannot connect to {server}"))
+}
+
 fn main() -> anyhow::Result<()> {
     // candle's thread pool: one thread unless told otherwise. On two shared
     // cores, two threads made a training update 1.2-4x slower (BENCHMARKS.md).
@@ -136,9 +274,9 @@ fn main() -> anyhow::Result<()> {
             updates,
             time_limit_s,
             eval_every,
-            warmup_episodes,
-            pretrain_updates,
+            overrides,
             quiet,
+            push,
         } => {
             let mut config = trainer::TrainConfig::preset(&preset)?;
             if let Some(u) = updates {
@@ -150,12 +288,7 @@ fn main() -> anyhow::Result<()> {
             if let Some(e) = eval_every {
                 config.schedule.eval_every = e.max(1);
             }
-            if let Some(w) = warmup_episodes {
-                config.data.warmup_episodes = w;
-            }
-            if let Some(p) = pretrain_updates {
-                config.data.pretrain_updates = p;
-            }
+            overrides.apply(&mut config);
             let last = trainer::train::run(trainer::train::RunOptions {
                 config,
                 out,
@@ -164,10 +297,95 @@ fn main() -> anyhow::Result<()> {
                 episodes_dir: episodes,
                 command: std::env::args().collect::<Vec<_>>().join(" "),
                 progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+                push: push.target()?,
+                rollouts: trainer::train::Rollouts::Simulator,
             })?;
             println!("last checkpoint: {}", last.display());
             Ok(())
         }
+        Command::Serve {
+            preset,
+            out,
+            episodes_dir,
+            listen,
+            seed,
+            updates_per_cycle,
+            cycles,
+            rollouts,
+            poll_ms,
+            max_upload_bytes,
+            overrides,
+            push,
+        } => {
+            let mut config = trainer::TrainConfig::preset(&preset)?;
+            overrides.apply(&mut config);
+            let rollouts = match rollouts.as_str() {
+                "simulator" => trainer::train::Rollouts::Simulator,
+                "logged-only" => trainer::train::Rollouts::LoggedOnly,
+                other => anyhow::bail!("unknown --rollouts {other:?} (simulator or logged-only)"),
+            };
+            let opts = trainer::serve::ServeOptions {
+                run: trainer::train::RunOptions {
+                    config,
+                    out,
+                    seed,
+                    resume: None,
+                    episodes_dir: None,
+                    command: std::env::args().collect::<Vec<_>>().join(" "),
+                    progress: false,
+                    push: push.target()?,
+                    rollouts,
+                },
+                episodes_dir,
+                updates_per_cycle,
+                cycles,
+                poll: std::time::Duration::from_millis(poll_ms.max(1)),
+                max_upload_bytes,
+            };
+            trainer::serve::run(opts, listen)
+        }
+        Command::Upload { server, files } => runtime()?.block_on(async {
+            let mut c = trainer_client(&server).await?;
+            for f in &files {
+                let reqs = trainer::serve::upload_requests(f, trainer::push::CHUNK_BYTES)?;
+                let r = c
+                    .upload_episodes(tokio_stream::iter(reqs))
+                    .await
+                    .with_context(|| format!("upload of {} refused", f.display()))?
+                    .into_inner();
+                println!("{}: {}", f.display(), trainer::serve::describe_upload(&r));
+            }
+            Ok(())
+        }),
+        Command::Status {
+            server,
+            checkpoints,
+        } => runtime()?.block_on(async {
+            let mut c = trainer_client(&server).await?;
+            let s = c
+                .status(proto::trainer::v1::StatusRequest {})
+                .await?
+                .into_inner();
+            println!("{}", trainer::serve::describe_status(&s));
+            if checkpoints {
+                let l = c
+                    .list_checkpoints(proto::trainer::v1::ListCheckpointsRequest {})
+                    .await?
+                    .into_inner();
+                for ck in l.checkpoints {
+                    println!(
+                        "{} step={} win_rate.overall={} path={}",
+                        ck.version,
+                        ck.step,
+                        ck.eval
+                            .get("win_rate.overall")
+                            .map_or("-".to_string(), |w| format!("{w:.3}")),
+                        ck.path
+                    );
+                }
+            }
+            Ok(())
+        }),
         Command::Eval {
             checkpoint,
             episodes,

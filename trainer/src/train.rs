@@ -14,6 +14,14 @@
 //!   provenance and evaluation metrics, weights) plus `trainer.safetensors`
 //!   and `trainer.json` (critics, optimizer moments, counters) for `--resume`;
 //! - `final` -> the last checkpoint written, `best` -> the best evaluated.
+//!
+//! The run is a [`Run`] of reusable steps ([`Run::start`],
+//! [`Run::pretrain`], [`Run::learn`], [`Run::evaluate_and_checkpoint`],
+//! [`Run::add_logged`]): [`run`] strings them together for `trainer train`,
+//! and `trainer serve` (`crate::serve`) runs them in cycles as episodes
+//! arrive. Each checkpoint is pushed to the policy service when
+//! [`RunOptions::push`] says where (`crate::push`); a failed push is
+//! logged and reported, never fatal.
 
 use std::fs::{File, OpenOptions};
 use std::io::Write;
@@ -34,7 +42,8 @@ use crate::config::TrainConfig;
 use crate::curriculum::Curriculum;
 use crate::eval;
 use crate::learner::{Batch, Learner, UpdateStats};
-use crate::replay::Replay;
+use crate::push::{PushReport, PushTarget, Pusher};
+use crate::replay::{Replay, StoredEpisode};
 use crate::rollout::{Controller, EpisodeSpec, Finished, Fleet};
 
 /// The trainer's own state in a checkpoint (`trainer.json`).
@@ -78,6 +87,29 @@ pub struct RunOptions {
     pub command: String,
     /// Draw a progress bar.
     pub progress: bool,
+    /// Push each checkpoint to this policy service.
+    pub push: Option<PushTarget>,
+    /// Where new experience comes from besides logged episodes.
+    pub rollouts: Rollouts,
+}
+
+/// Whether a run also collects experience by rolling out the simulator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rollouts {
+    /// In-process simulator episodes (the policy with exploration, and a
+    /// fraction of scripted demonstrations) interleaved with the updates.
+    Simulator,
+    /// Only what is in the replay: the warm start and logged episodes.
+    LoggedOnly,
+}
+
+/// What a step of the run should do next, as its observer says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    /// Go on.
+    Continue,
+    /// Stop after the update just done.
+    Stop,
 }
 
 /// Seed base of periodic evaluations (fixed, separate from training seeds).
@@ -103,9 +135,22 @@ fn append(path: &Path, header: Option<&str>) -> anyhow::Result<File> {
     Ok(f)
 }
 
+/// The rollout side of learning, kept across [`Run::learn`] calls.
+struct Collect {
+    policy: policy::Policy,
+    fleet: Fleet,
+    explore: StdRng,
+    steps_since: usize,
+    t0: Instant,
+    steps0: u64,
+    updates0: u64,
+    rl_start: u64,
+}
+
 /// Everything a run carries between steps.
-struct Run {
+pub struct Run {
     opts: RunOptions,
+    progress: ProgressBar,
     cfg: TrainConfig,
     preset: Preset,
     learner: Learner,
@@ -120,12 +165,15 @@ struct Run {
     best: f64,
     curve: Vec<(u64, Vec<(String, f64)>)>,
     started: Instant,
+    collect: Option<Collect>,
+    pusher: Option<Pusher>,
+    last_push: Option<PushReport>,
+    last_checkpoint: Option<(PathBuf, Manifest)>,
+    resumed_from: Option<PathBuf>,
 }
 
 /// Runs training as `opts` says; returns the last checkpoint's directory.
 pub fn run(opts: RunOptions) -> anyhow::Result<PathBuf> {
-    std::fs::create_dir_all(opts.out.join("checkpoints"))
-        .with_context(|| format!("cannot create {}", opts.out.display()))?;
     let progress = if opts.progress {
         ProgressBar::new(0)
     } else {
@@ -137,14 +185,95 @@ pub fn run(opts: RunOptions) -> anyhow::Result<PathBuf> {
         )
         .expect("a valid template"),
     );
-    let mut run = Run::start(opts, &progress)?;
-    run.train(&progress)?;
+    let logged = match &opts.episodes_dir {
+        Some(dir) => {
+            let report = crate::ingest::directory(dir)?;
+            for w in &report.warnings {
+                tracing::warn!("{w}");
+            }
+            tracing::info!(
+                files = report.files,
+                episodes = report.episodes.len(),
+                "ingested logged episodes"
+            );
+            report.episodes
+        }
+        None => Vec::new(),
+    };
+    let mut run = Run::start(opts, logged, progress.clone())?;
+    run.train()?;
     progress.finish_and_clear();
     Ok(run.opts.out.join("final"))
 }
 
+/// The published checkpoints under `out/checkpoints` (visible directories
+/// with a readable manifest; hidden ones are being written), oldest first.
+pub fn checkpoints(out: &Path) -> anyhow::Result<Vec<(PathBuf, Manifest)>> {
+    let dir = out.join("checkpoints");
+    let entries = match std::fs::read_dir(&dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", dir.display())),
+    };
+    let mut found = Vec::new();
+    for entry in entries {
+        let path = entry?.path();
+        let visible = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| !n.starts_with('.'));
+        if !visible || !path.is_dir() {
+            continue;
+        }
+        match checkpoint::read_manifest(&path) {
+            Ok(m) => found.push((path, m)),
+            Err(e) => tracing::warn!("ignoring {}: {e}", path.display()),
+        }
+    }
+    found.sort_by(|a, b| (a.1.step, &a.0).cmp(&(b.1.step, &b.0)));
+    Ok(found)
+}
+
+/// The newest checkpoint under `out/checkpoints` that holds trainer state
+/// (highest step).
+pub fn latest_checkpoint(out: &Path) -> anyhow::Result<Option<PathBuf>> {
+    Ok(checkpoints(out)?
+        .into_iter()
+        .rev()
+        .map(|(p, _)| p)
+        .find(|p| p.join(STATE_JSON).is_file()))
+}
+
+/// Counters of a run, for status reports.
+#[derive(Debug, Clone, Default)]
+pub struct Counters {
+    /// Gradient updates done.
+    pub updates: u64,
+    /// Environment steps of rollouts.
+    pub env_steps: u64,
+    /// Rollout episodes finished.
+    pub episodes: u64,
+    /// Episodes in the replay.
+    pub replay_episodes: usize,
+    /// Transitions in the replay.
+    pub replay_transitions: usize,
+    /// The curriculum stage's name.
+    pub stage: &'static str,
+}
+
 impl Run {
-    fn start(opts: RunOptions, progress: &ProgressBar) -> anyhow::Result<Self> {
+    /// Starts a run: configuration (the resumed checkpoint's, if any),
+    /// the warm start (scripted episodes), then `logged` episodes (those
+    /// with another escort count than the scenario's are left out), the
+    /// learner (normalization measured on that data for a fresh run, the
+    /// checkpoint's on resume) and the metrics files.
+    pub fn start(
+        opts: RunOptions,
+        logged: Vec<StoredEpisode>,
+        progress: ProgressBar,
+    ) -> anyhow::Result<Self> {
+        std::fs::create_dir_all(opts.out.join("checkpoints"))
+            .with_context(|| format!("cannot create {}", opts.out.display()))?;
         let (cfg, resumed) = match &opts.resume {
             Some(dir) => {
                 let s: TrainerState = serde_json::from_slice(
@@ -194,20 +323,8 @@ impl Run {
             }
         })?;
         pushed?;
-        if let Some(dir) = &opts.episodes_dir {
-            let report = crate::ingest::directory(dir)?;
-            for w in &report.warnings {
-                tracing::warn!("{w}");
-            }
-            let n = report.episodes.len();
-            for ep in report.episodes.into_iter().filter(|e| e.escorts == escorts) {
-                replay.push(ep)?;
-            }
-            tracing::info!(
-                files = report.files,
-                episodes = n,
-                "ingested logged episodes"
-            );
+        for ep in logged.into_iter().filter(|e| e.escorts == escorts) {
+            replay.push(ep)?;
         }
 
         let (normalization, init_vars, parent) = match &opts.resume {
@@ -242,7 +359,14 @@ impl Run {
             eval: append(&opts.out.join("eval.jsonl"), None)?,
             curriculum: append(&opts.out.join("curriculum.jsonl"), None)?,
         };
+        let pusher = opts.push.clone().map(Pusher::new);
         Ok(Self {
+            progress,
+            collect: None,
+            pusher,
+            last_push: None,
+            last_checkpoint: None,
+            resumed_from: opts.resume.clone(),
             env_steps: resumed.as_ref().map_or(0, |s| s.env_steps),
             episodes: resumed.as_ref().map_or(0, |s| s.episodes),
             next_seed: resumed.as_ref().map_or(0, |s| s.episodes) + 1_000_000,
@@ -298,98 +422,202 @@ impl Run {
         limit > 0 && self.started.elapsed().as_secs() >= limit
     }
 
-    fn train(&mut self, progress: &ProgressBar) -> anyhow::Result<()> {
+    /// `trainer train`: cloning pretraining (fresh runs), a checkpoint,
+    /// then learning with a checkpoint every `eval_every` updates until the
+    /// run's updates or time are spent, and a last checkpoint.
+    fn train(&mut self) -> anyhow::Result<()> {
         let total = self.cfg.schedule.updates;
-        progress.set_length(total);
-        progress.set_position(self.learner.updates());
+        self.progress.set_length(total);
+        self.progress.set_position(self.learner.updates());
+        let in_time = |r: &Run| {
+            if r.out_of_time() {
+                Flow::Stop
+            } else {
+                Flow::Continue
+            }
+        };
         // Behaviour-cloning pretraining (fresh runs only).
         let pretrain = if self.opts.resume.is_some() {
             0
         } else {
             self.cfg.data.pretrain_updates
         };
-        for _ in 0..pretrain {
+        self.pretrain(pretrain, in_time)?;
+        self.evaluate_and_checkpoint()?;
+        let every = self.cfg.schedule.eval_every;
+        while self.learner.updates() < total && !self.out_of_time() {
+            let next = ((self.learner.updates() / every + 1) * every).min(total);
+            self.learn(next, in_time)?;
+            if self.learner.updates().is_multiple_of(every) {
+                self.evaluate_and_checkpoint()?;
+            }
+        }
+        if let Some(c) = &self.collect {
+            let dt = c.t0.elapsed().as_secs_f64().max(1e-9);
+            tracing::info!(
+                env_steps_per_s = (self.env_steps - c.steps0) as f64 / dt,
+                updates_per_s = (self.learner.updates() - c.updates0) as f64 / dt,
+                "training loop finished"
+            );
+        }
+        self.evaluate_and_checkpoint()?;
+        Ok(())
+    }
+
+    /// Up to `updates` behaviour-cloning updates on the replay (the critic
+    /// learns too), `observer` asked after each whether to go on.
+    pub fn pretrain(
+        &mut self,
+        updates: u64,
+        mut observer: impl FnMut(&Run) -> Flow,
+    ) -> anyhow::Result<()> {
+        for _ in 0..updates {
             let s = self.sample_update(true, 0)?;
-            if self.learner.updates() % 25 == 0 {
+            if self.learner.updates().is_multiple_of(25) {
                 self.log_update(&s)?;
-                progress.set_message(format!(
+                self.progress.set_message(format!(
                     "pretrain (cloning) bc {:.4} critic {:.4}",
                     s.bc_loss, s.critic_loss
                 ));
             }
-            progress.set_position(self.learner.updates());
-            if self.out_of_time() {
+            self.progress.set_position(self.learner.updates());
+            if observer(self) == Flow::Stop {
                 break;
             }
         }
-        self.evaluate_and_checkpoint(progress)?;
+        Ok(())
+    }
 
-        let rl_start = self.learner.updates();
-        let mut policy = self.learner.snapshot()?;
-        let mut fleet = Fleet::new(self.preset, self.cfg.data.envs);
-        let mut explore = StdRng::seed_from_u64(self.opts.seed ^ 0xe4b1);
-        let mut steps_since = 0usize;
-        let t0 = Instant::now();
-        let steps0 = self.env_steps;
-        let updates0 = self.learner.updates();
-        while self.learner.updates() < total && !self.out_of_time() {
-            while fleet.free() > 0 {
-                let demo = self.rng.random_bool(self.cfg.data.demo_fraction);
-                let spec = EpisodeSpec {
-                    opponent: self.curriculum.opponent(&mut self.rng),
-                    seed: episode_seed(self.opts.seed, self.next_seed),
-                    controller: if demo {
-                        Controller::Baseline(Baseline::Scripted)
-                    } else {
-                        Controller::Policy
-                    },
-                    record: true,
-                };
-                self.next_seed += 1;
-                fleet.start(spec, &policy)?;
+    /// Actor-critic learning until `until` updates are done: with
+    /// [`Rollouts::Simulator`], simulator episodes (the policy with
+    /// exploration, snapshotted every 50 updates, and scripted
+    /// demonstrations) step between updates and land in the replay; with
+    /// [`Rollouts::LoggedOnly`], updates only. `observer` is asked after
+    /// each update whether to go on. The rollouts in flight carry over to
+    /// the next call.
+    pub fn learn(
+        &mut self,
+        until: u64,
+        mut observer: impl FnMut(&Run) -> Flow,
+    ) -> anyhow::Result<()> {
+        let mut c = match self.collect.take() {
+            Some(c) => c,
+            None => Collect {
+                policy: self.learner.snapshot()?,
+                fleet: Fleet::new(self.preset, self.cfg.data.envs),
+                explore: StdRng::seed_from_u64(self.opts.seed ^ 0xe4b1),
+                steps_since: 0,
+                t0: Instant::now(),
+                steps0: self.env_steps,
+                updates0: self.learner.updates(),
+                rl_start: self.learner.updates(),
+            },
+        };
+        while self.learner.updates() < until {
+            if self.opts.rollouts == Rollouts::Simulator {
+                while c.fleet.free() > 0 {
+                    let demo = self.rng.random_bool(self.cfg.data.demo_fraction);
+                    let spec = EpisodeSpec {
+                        opponent: self.curriculum.opponent(&mut self.rng),
+                        seed: episode_seed(self.opts.seed, self.next_seed),
+                        controller: if demo {
+                            Controller::Baseline(Baseline::Scripted)
+                        } else {
+                            Controller::Policy
+                        },
+                        record: true,
+                    };
+                    self.next_seed += 1;
+                    c.fleet.start(spec, &c.policy)?;
+                }
+                let finished = c.fleet.step(&c.policy, Some(&mut c.explore))?;
+                self.env_steps += c.fleet.running() as u64 + finished.len() as u64;
+                for f in finished {
+                    self.finish_episode(f)?;
+                }
+                c.steps_since += 1;
+                if c.steps_since < self.cfg.data.steps_per_update {
+                    continue;
+                }
+                c.steps_since = 0;
             }
-            let finished = fleet.step(&policy, Some(&mut explore))?;
-            self.env_steps += fleet.running() as u64 + finished.len() as u64;
-            for f in finished {
-                self.finish_episode(f)?;
-            }
-            steps_since += 1;
-            if steps_since < self.cfg.data.steps_per_update {
-                continue;
-            }
-            steps_since = 0;
-            let rl = self.learner.updates() - rl_start;
+            let rl = self.learner.updates() - c.rl_start;
             let s = self.sample_update(false, rl)?;
-            if self.learner.updates() % 25 == 0 {
+            if self.learner.updates().is_multiple_of(25) {
                 self.log_update(&s)?;
-                let dt = t0.elapsed().as_secs_f64().max(1e-9);
-                progress.set_message(format!(
+                let dt = c.t0.elapsed().as_secs_f64().max(1e-9);
+                self.progress.set_message(format!(
                     "{} | {:.0} env-steps/s {:.2} updates/s | critic {:.4} q {:.3} bc {:.4} | replay {}",
                     self.curriculum.stage().name(),
-                    (self.env_steps - steps0) as f64 / dt,
-                    (self.learner.updates() - updates0) as f64 / dt,
+                    (self.env_steps - c.steps0) as f64 / dt,
+                    (self.learner.updates() - c.updates0) as f64 / dt,
                     s.critic_loss,
                     s.q_policy,
                     s.bc_loss,
                     self.replay.transitions()
                 ));
             }
-            progress.set_position(self.learner.updates());
-            if self.learner.updates() % 50 == 0 {
-                policy = self.learner.snapshot()?;
+            self.progress.set_position(self.learner.updates());
+            if self.opts.rollouts == Rollouts::Simulator
+                && self.learner.updates().is_multiple_of(50)
+            {
+                c.policy = self.learner.snapshot()?;
             }
-            if self.learner.updates() % self.cfg.schedule.eval_every == 0 {
-                self.evaluate_and_checkpoint(progress)?;
+            if observer(self) == Flow::Stop {
+                break;
             }
         }
-        let dt = t0.elapsed().as_secs_f64().max(1e-9);
-        tracing::info!(
-            env_steps_per_s = (self.env_steps - steps0) as f64 / dt,
-            updates_per_s = (self.learner.updates() - updates0) as f64 / dt,
-            "training loop finished"
-        );
-        self.evaluate_and_checkpoint(progress)?;
+        self.collect = Some(c);
         Ok(())
+    }
+
+    /// Adds logged episodes to the replay; those with another escort count
+    /// than the scenario's are left out. Returns how many were added.
+    pub fn add_logged(&mut self, episodes: Vec<StoredEpisode>) -> anyhow::Result<usize> {
+        let escorts = self.learner.escorts();
+        let mut added = 0;
+        for ep in episodes.into_iter().filter(|e| e.escorts == escorts) {
+            self.replay.push(ep)?;
+            added += 1;
+        }
+        Ok(added)
+    }
+
+    /// The run's counters now.
+    pub fn counters(&self) -> Counters {
+        Counters {
+            updates: self.learner.updates(),
+            env_steps: self.env_steps,
+            episodes: self.episodes,
+            replay_episodes: self.replay.len(),
+            replay_transitions: self.replay.transitions(),
+            stage: self.curriculum.stage().name(),
+        }
+    }
+
+    /// The escorts of the run's scenario.
+    pub fn escorts(&self) -> usize {
+        self.learner.escorts()
+    }
+
+    /// The run's configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    /// The last checkpoint this process wrote (its directory and manifest).
+    pub fn last_checkpoint(&self) -> Option<&(PathBuf, Manifest)> {
+        self.last_checkpoint.as_ref()
+    }
+
+    /// The last push to the policy service, if any.
+    pub fn last_push(&self) -> Option<&PushReport> {
+        self.last_push.as_ref()
+    }
+
+    /// The checkpoint the run resumed from.
+    pub fn resumed_from(&self) -> Option<&Path> {
+        self.resumed_from.as_deref()
     }
 
     fn finish_episode(&mut self, f: Finished) -> anyhow::Result<()> {
@@ -430,43 +658,53 @@ impl Run {
         Ok(())
     }
 
-    fn evaluate_and_checkpoint(&mut self, progress: &ProgressBar) -> anyhow::Result<()> {
-        progress.set_message("evaluating");
-        let policy = self.learner.snapshot()?;
-        let opponents = Opponent::all();
-        let cells = eval::evaluate(
-            &policy,
-            self.preset,
-            &[Controller::Policy],
-            &opponents,
-            self.cfg.schedule.eval_episodes,
-            EVAL_SEED,
-            (opponents.len() * self.cfg.schedule.eval_episodes as usize).min(64),
-            || {},
-        )?;
-        let metrics = eval::manifest_metrics(&cells);
-        let overall = metrics.get("win_rate.overall").copied().unwrap_or(0.0);
-        let line = serde_json::json!({
-            "update": self.learner.updates(),
-            "env_steps": self.env_steps,
-            "elapsed_s": self.started.elapsed().as_secs_f64(),
-            "stage": self.curriculum.stage().name(),
-            "metrics": metrics,
-        });
-        writeln!(self.files.eval, "{line}")?;
-        tracing::info!(
-            update = self.learner.updates(),
-            win_rate = overall,
-            "evaluation"
-        );
-        self.curve.push((
-            self.env_steps,
-            cells
-                .iter()
-                .map(|c| (c.opponent.clone(), c.metrics.win_rate.value))
-                .collect(),
-        ));
-        self.plot()?;
+    /// Evaluates the policy on fixed seeds against every opponent
+    /// (`schedule.eval_episodes` each; none when 0, and the manifest then
+    /// carries no metrics), writes the checkpoint atomically, points
+    /// `final` (and `best`, when it is the best evaluated) at it, and
+    /// pushes it to the policy service if the run has a push target.
+    /// Returns the checkpoint's directory.
+    pub fn evaluate_and_checkpoint(&mut self) -> anyhow::Result<PathBuf> {
+        let episodes = self.cfg.schedule.eval_episodes;
+        let mut metrics = std::collections::BTreeMap::new();
+        if episodes > 0 {
+            self.progress.set_message("evaluating");
+            let policy = self.learner.snapshot()?;
+            let opponents = Opponent::all();
+            let cells = eval::evaluate(
+                &policy,
+                self.preset,
+                &[Controller::Policy],
+                &opponents,
+                episodes,
+                EVAL_SEED,
+                (opponents.len() * episodes as usize).min(64),
+                || {},
+            )?;
+            metrics = eval::manifest_metrics(&cells);
+            let line = serde_json::json!({
+                "update": self.learner.updates(),
+                "env_steps": self.env_steps,
+                "elapsed_s": self.started.elapsed().as_secs_f64(),
+                "stage": self.curriculum.stage().name(),
+                "metrics": metrics,
+            });
+            writeln!(self.files.eval, "{line}")?;
+            tracing::info!(
+                update = self.learner.updates(),
+                win_rate = metrics.get("win_rate.overall").copied().unwrap_or(0.0),
+                "evaluation"
+            );
+            self.curve.push((
+                self.env_steps,
+                cells
+                    .iter()
+                    .map(|c| (c.opponent.clone(), c.metrics.win_rate.value))
+                    .collect(),
+            ));
+            self.plot()?;
+        }
+        let overall = metrics.get("win_rate.overall").copied();
         let dir = self.checkpoint(metrics)?;
         let link = |name: &str| -> anyhow::Result<()> {
             let path = self.opts.out.join(name);
@@ -477,11 +715,34 @@ impl Run {
             Ok(())
         };
         link("final")?;
-        if overall > self.best {
+        if let Some(overall) = overall.filter(|o| *o > self.best) {
             self.best = overall;
             link("best")?;
         }
-        Ok(())
+        self.push(&dir);
+        Ok(dir)
+    }
+
+    /// Pushes the checkpoint at `dir` if the run has a push target and that
+    /// version was not pushed successfully already. A failure is logged
+    /// and kept for [`Run::last_push`]; it never stops the run.
+    fn push(&mut self, dir: &Path) {
+        let Some(pusher) = &mut self.pusher else {
+            return;
+        };
+        let Some((_, manifest)) = &self.last_checkpoint else {
+            return;
+        };
+        if self
+            .last_push
+            .as_ref()
+            .is_some_and(|p| p.ok() && p.version == manifest.version)
+        {
+            return;
+        }
+        self.progress.set_message("pushing");
+        let report = pusher.push(dir, &manifest.version);
+        self.last_push = Some(report);
     }
 
     fn checkpoint(
@@ -500,6 +761,7 @@ impl Run {
             .join("checkpoints")
             .join(format!("step-{:07}", self.learner.updates()));
         if dir.exists() {
+            self.last_checkpoint = Some((dir.clone(), checkpoint::read_manifest(&dir)?));
             return Ok(dir);
         }
         let mut manifest = Manifest::new(version.clone(), self.cfg.model.clone());
@@ -525,13 +787,14 @@ impl Run {
         let tensor_bytes = std::fs::read(&tensors_tmp)?;
         std::fs::remove_file(&tensors_tmp)?;
         let json = serde_json::to_vec_pretty(&state)?;
-        checkpoint::save_with(
+        let written = checkpoint::save_with(
             &dir,
             manifest,
             &self.learner.policy_vars,
             &[(STATE_JSON, &json), (STATE_TENSORS, &tensor_bytes)],
         )?;
         self.parent = Some(version);
+        self.last_checkpoint = Some((dir.clone(), written));
         Ok(dir)
     }
 
