@@ -143,6 +143,13 @@ impl Drop for TempDir {
     }
 }
 
+/// The bundled checkpoint's version.
+pub fn default_version() -> String {
+    policy::checkpoint::read_manifest(&default_checkpoint())
+        .expect("bundled manifest")
+        .version
+}
+
 /// The bundled checkpoint's architecture.
 pub fn default_config() -> policy::ModelConfig {
     policy::checkpoint::read_manifest(&default_checkpoint())

@@ -140,7 +140,7 @@ async fn both_listeners_speak_tls_when_configured() {
     let mut c = PolicyServiceClient::new(channel(svc.addr.port()).connect().await.unwrap());
     let t = &sim_ticks("tls", "e", 1, 1)[0];
     let r = c.act(request(t)).await.unwrap().into_inner();
-    assert_eq!(r.model_version, "cpu-init-s7");
+    assert_eq!(r.model_version, tests::default_version());
     // The admin listener uses the same pair (no admin pair configured).
     let mut a = PolicyAdminClient::new(
         channel(svc.admin_addr.unwrap().port())
@@ -190,7 +190,7 @@ async fn admin_messages_and_uploads_are_bounded() {
         .await
         .unwrap_err();
     assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
-    assert_eq!(svc.shared.version(), "cpu-init-s7");
+    assert_eq!(svc.shared.version(), tests::default_version());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -23,7 +23,7 @@ async fn a_deadline_too_short_for_the_model_gets_the_fallback() {
     req.set_timeout(Duration::from_millis(2_000));
     let resp = c.act(req).await.unwrap().into_inner();
     assert_eq!(resp.mode, pb::SwarmMode::Fallback as i32);
-    assert_eq!(resp.model_version, "cpu-init-s7");
+    assert_eq!(resp.model_version, tests::default_version());
     let expected = service::defense::defensive_actions(&ticks[0]);
     assert_eq!(resp.actions.len(), expected.len());
     for (got, want) in resp.actions.iter().zip(&expected) {

@@ -16,7 +16,10 @@ use tests::{
 };
 use tonic::Code;
 
-const SERVING: &str = "cpu-init-s7";
+/// The version the tests' services start with: the bundled checkpoint's.
+fn serving() -> String {
+    tests::default_version()
+}
 
 /// Asks for an action and checks the old version answered it.
 async fn still_serving(svc: &tests::Running, swarm: &str, version: &str) {
@@ -133,12 +136,12 @@ async fn broken_checkpoints_are_refused_while_the_old_version_serves() {
         let err = load_path(&svc, dir).await.expect_err("refused");
         assert_eq!(err.code(), Code::FailedPrecondition, "{dir:?}: {err:?}");
         assert!(err.message().contains(why), "{dir:?}: {}", err.message());
-        still_serving(&svc, &format!("s{i}"), SERVING).await;
+        still_serving(&svc, &format!("s{i}"), &serving()).await;
         let a = alerts.message().await.unwrap().unwrap();
         assert_eq!(a.kind, admin::AlertKind::LoadFailed as i32);
-        assert!(a.message.contains(SERVING), "{}", a.message);
+        assert!(a.message.contains(&serving()), "{}", a.message);
     }
-    assert_eq!(svc.shared.version(), SERVING);
+    assert_eq!(svc.shared.version(), serving());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -158,7 +161,7 @@ async fn a_streamed_checkpoint_swaps_in_and_versions_list_and_roll_back() {
         .into_inner();
     assert_eq!(
         (r.version.as_str(), r.previous_version.as_str()),
-        ("v2", SERVING)
+        ("v2", serving().as_str())
     );
     assert_eq!(
         r.weights_bytes,
@@ -178,7 +181,8 @@ async fn a_streamed_checkpoint_swaps_in_and_versions_list_and_roll_back() {
         .iter()
         .map(|v| (v.version.as_str(), v.serving))
         .collect();
-    assert_eq!(names, vec![("v2", true), (SERVING, false)]);
+    let serving = serving();
+    assert_eq!(names, vec![("v2", true), (serving.as_str(), false)]);
     assert_eq!(list[0].source, "upload");
     let rb = a
         .rollback(admin_request(admin::RollbackRequest::default()))
@@ -187,9 +191,9 @@ async fn a_streamed_checkpoint_swaps_in_and_versions_list_and_roll_back() {
         .into_inner();
     assert_eq!(
         (rb.version.as_str(), rb.previous_version.as_str()),
-        (SERVING, "v2")
+        (serving.as_str(), "v2")
     );
-    still_serving(&svc, "s2", SERVING).await;
+    still_serving(&svc, "s2", &serving).await;
     let missing = a
         .rollback(admin_request(admin::RollbackRequest {
             version: "nope".into(),
@@ -239,7 +243,7 @@ async fn calls_in_flight_during_a_swap_finish_on_the_old_weights() {
     for c in calls {
         let resp = c.await.unwrap();
         assert_eq!(resp.mode, pb::SwarmMode::Normal as i32);
-        assert_eq!(resp.model_version, SERVING, "started before the swap");
+        assert_eq!(resp.model_version, serving(), "started before the swap");
     }
     // The swarms' next ticks run on the new weights, their caches rebuilt
     // from the raw window (both ticks in it).
@@ -278,7 +282,8 @@ async fn every_answer_names_its_version_across_reloads_and_none_fails() {
         load_path(&svc, d).await.unwrap();
     }
     let seen = driver.await.unwrap();
-    let allowed = [SERVING, "r0", "r1", "r2"];
+    let serving = serving();
+    let allowed = [serving.as_str(), "r0", "r1", "r2"];
     assert!(
         seen.iter().all(|v| allowed.contains(&v.as_str())),
         "{seen:?}"

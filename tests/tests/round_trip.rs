@@ -20,8 +20,11 @@ async fn an_episode_of_act_calls_gets_one_valid_action_per_escort() {
         assert_eq!(resp.swarm_id, "alpha");
         assert_eq!(resp.tick, t.tick);
         assert_eq!(resp.mode, pb::SwarmMode::Normal as i32, "tick {i}");
-        assert_eq!(resp.model_version, "cpu-init-s7");
-        assert_eq!(resp.window_fill as usize, (i + 1).min(16));
+        assert_eq!(resp.model_version, tests::default_version());
+        assert_eq!(
+            resp.window_fill as usize,
+            (i + 1).min(tests::default_config().actor.window)
+        );
         let ids: Vec<u32> = resp.actions.iter().map(|a| a.escort_id).collect();
         let want: Vec<u32> = t.escorts.iter().map(|e| e.escort_id).collect();
         assert_eq!(ids, want);

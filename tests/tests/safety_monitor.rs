@@ -47,7 +47,7 @@ async fn a_damage_surge_forces_the_defensive_posture_until_the_rate_falls_back()
             let want: Vec<_> = want.iter().map(|x| (x.thrust, x.rudder)).collect();
             assert_eq!(got, want);
         }
-        assert_eq!(r.model_version, "cpu-init-s7");
+        assert_eq!(r.model_version, tests::default_version());
         modes.push((t.sim_time, r.mode));
         if t.sim_time == 8.0 {
             let s = a

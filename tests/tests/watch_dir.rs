@@ -41,7 +41,7 @@ async fn only_completely_written_checkpoints_are_loaded() {
 
     // Many polls later the old version still serves: none of them loaded.
     tokio::time::sleep(Duration::from_millis(600)).await;
-    assert_eq!(svc.shared.version(), "cpu-init-s7");
+    assert_eq!(svc.shared.version(), tests::default_version());
     let versions: Vec<_> = svc
         .shared
         .models()
@@ -49,7 +49,7 @@ async fn only_completely_written_checkpoints_are_loaded() {
         .into_iter()
         .map(|(m, _)| m.version)
         .collect();
-    assert_eq!(versions, vec!["cpu-init-s7".to_string()]);
+    assert_eq!(versions, vec![tests::default_version()]);
 
     // When the copy completes, the checkpoint is loaded.
     std::fs::write(partial.join(WEIGHTS_FILE), &weights).unwrap();

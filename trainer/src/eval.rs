@@ -31,20 +31,40 @@ pub fn controller_name(c: Controller) -> String {
     }
 }
 
-/// Runs `episodes` episodes per opponent for each controller, `capacity`
-/// episodes at a time (policy episodes act in one batched forward), and
-/// returns one cell per (controller, opponent) plus an `overall` cell per
-/// controller. `on_episode` is called as episodes end (for progress).
+/// What an evaluation runs: `episodes` episodes per opponent for each
+/// controller, `capacity` episodes at a time.
+#[derive(Debug, Clone, Copy)]
+pub struct Plan<'a> {
+    /// The scenario.
+    pub preset: Preset,
+    /// Who drives the escorts.
+    pub controllers: &'a [Controller],
+    /// The attackers.
+    pub opponents: &'a [Opponent],
+    /// Episodes per (controller, opponent) cell.
+    pub episodes: u64,
+    /// Base seed of the episodes.
+    pub seed: u64,
+    /// Episodes in flight at once (policy episodes act in one batched forward).
+    pub capacity: usize,
+}
+
+/// Runs `plan` and returns one cell per (controller, opponent) plus an
+/// `overall` cell per controller. `on_episode` is called as episodes end
+/// (for progress).
 pub fn evaluate(
     policy: &Policy,
-    preset: Preset,
-    controllers: &[Controller],
-    opponents: &[Opponent],
-    episodes: u64,
-    seed: u64,
-    capacity: usize,
+    plan: &Plan<'_>,
     mut on_episode: impl FnMut(),
 ) -> anyhow::Result<Vec<Cell>> {
+    let Plan {
+        preset,
+        controllers,
+        opponents,
+        episodes,
+        seed,
+        capacity,
+    } = *plan;
     let mut cells = Vec::new();
     for &controller in controllers {
         let specs: Vec<EpisodeSpec> = opponents

@@ -410,16 +410,15 @@ fn main() -> anyhow::Result<()> {
             let total = episodes * opponents.len() as u64 * controllers.len() as u64;
             let bar = indicatif::ProgressBar::new(total);
             let t0 = std::time::Instant::now();
-            let cells = trainer::eval::evaluate(
-                &ck.policy,
-                sim::Preset::V4v3,
-                &controllers,
-                &opponents,
+            let plan = trainer::eval::Plan {
+                preset: sim::Preset::V4v3,
+                controllers: &controllers,
+                opponents: &opponents,
                 episodes,
                 seed,
-                concurrency,
-                || bar.inc(1),
-            )?;
+                capacity: concurrency,
+            };
+            let cells = trainer::eval::evaluate(&ck.policy, &plan, || bar.inc(1))?;
             bar.finish_and_clear();
             println!(
                 "checkpoint {} (version {}), {episodes} episodes per cell, seed {seed}, {:.0} s\n",

@@ -297,7 +297,10 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(1);
         for s in r.sample(&mut rng, 2000, 8, 14) {
             let ep = r.episode(s.episode);
-            assert!(s.start <= s.lo && s.lo < s.end && s.end <= ep.transitions(), "{s:?}");
+            assert!(
+                s.start <= s.lo && s.lo < s.end && s.end <= ep.transitions(),
+                "{s:?}"
+            );
             assert!(s.lo - s.start <= 14 && s.end - s.lo <= 8, "{s:?}");
             let id = ep.ticks[0].escorts[0].ego[0] as usize / 1000;
             for (k, t) in ep.ticks[s.start..=s.end].iter().enumerate() {
@@ -335,7 +338,11 @@ mod tests {
         let mut r = Replay::new(1000, 1 << 30);
         let mut e = episode(0, 10);
         e.rewards.pop();
-        assert!(r.push(e).unwrap_err().to_string().contains("ticks for 9 transitions"));
+        assert!(r
+            .push(e)
+            .unwrap_err()
+            .to_string()
+            .contains("ticks for 9 transitions"));
         let mut e = episode(0, 10);
         e.actions[3] = f32::NAN;
         assert!(r.push(e).is_err());

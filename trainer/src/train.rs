@@ -671,16 +671,15 @@ impl Run {
             self.progress.set_message("evaluating");
             let policy = self.learner.snapshot()?;
             let opponents = Opponent::all();
-            let cells = eval::evaluate(
-                &policy,
-                self.preset,
-                &[Controller::Policy],
-                &opponents,
+            let plan = eval::Plan {
+                preset: self.preset,
+                controllers: &[Controller::Policy],
+                opponents: &opponents,
                 episodes,
-                EVAL_SEED,
-                (opponents.len() * episodes as usize).min(64),
-                || {},
-            )?;
+                seed: EVAL_SEED,
+                capacity: (opponents.len() * episodes as usize).min(64),
+            };
+            let cells = eval::evaluate(&policy, &plan, || {})?;
             metrics = eval::manifest_metrics(&cells);
             let line = serde_json::json!({
                 "update": self.learner.updates(),

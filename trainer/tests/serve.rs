@@ -17,36 +17,16 @@ use std::time::{Duration, Instant};
 use proto::trainer::v1 as pb;
 use proto::trainer::v1::trainer_service_client::TrainerServiceClient;
 use sha2::Digest;
-use sim::Baseline;
-use sim_client::record::McapRecorder;
-use sim_client::runner::{run_episode, ControllerKind, Driver};
 use tonic::transport::Channel;
 use trainer::push::PushTarget;
 use trainer::serve::ServeOptions;
 use trainer::train::{Rollouts, RunOptions};
 
+mod common;
+
 /// Records `episodes` scripted 4v3 episodes of at most `ticks` ticks.
 async fn record(path: &Path, episodes: u64, ticks: u64, seed: u64) {
-    let mut rec = McapRecorder::create(path).unwrap();
-    let cfg = sim::Preset::V4v3.config();
-    let mut env = sim::Env::new(cfg.clone(), seed).unwrap();
-    for k in 0..episodes {
-        env.reset(seed + k);
-        let info = sim_client::convert::EpisodeInfo {
-            index: k,
-            seed: seed + k,
-            swarm_id: "serve".into(),
-            episode_id: format!("serve-{seed}-{k}"),
-            opponent: "random-rule".into(),
-            controller: "scripted".into(),
-        };
-        let mut driver =
-            Driver::new(ControllerKind::Baseline(Baseline::Scripted), &cfg, k, None).unwrap();
-        run_episode(&mut env, &mut driver, info, Some(ticks), &mut rec)
-            .await
-            .unwrap();
-    }
-    rec.finish().unwrap();
+    common::record(path, episodes, ticks, seed, "serve").await;
 }
 
 fn tiny_config() -> trainer::TrainConfig {
