@@ -60,7 +60,7 @@ chmod 600 "$WORK/admin.token"
 "$BIN/trainer" init --preset cpu --seed 7 --version loop-initial --out "$WORK/initial"
 "$BIN/picket-service" serve --listen "$POLICY" --checkpoint "$WORK/initial" \
   --admin-listen "$ADMIN" --admin-token-file "$WORK/admin.token" \
-  --metrics-listen 127.0.0.1:$((PORT_BASE + 3)) 2> "$WORK/service.log" &
+  --metrics-listen 127.0.0.1:$((PORT_BASE + 3)) > "$WORK/service.log" 2>&1 &
 pids+=($!)
 retry 60 "$BIN/picket-service" admin --server "http://$ADMIN" --admin-token-file "$WORK/admin.token" list
 "$BIN/picket-service" admin --server "http://$ADMIN" --admin-token-file "$WORK/admin.token" list
