@@ -150,7 +150,7 @@ def main():
     ap.add_argument("--target", default="127.0.0.1:50051", help="host:port of the policy service (or the router)")
     ap.add_argument("--ticks", type=int, default=300, help="tick limit of the episode (300 ticks = 60 s)")
     ap.add_argument("--deadline-ms", type=int, default=200, help="gRPC deadline of each Act")
-    ap.add_argument("--window", type=int, default=16, help="actor window of the served checkpoint (16 for checkpoints/default; see its manifest.json)")
+    ap.add_argument("--window", type=int, default=16, help="upper bound of the served checkpoint's actor window (checkpoints/default has 8; see its manifest.json config.actor.window)")
     a = ap.parse_args()
 
     swarm = "py-example"

@@ -88,7 +88,7 @@ for attempt in 1 2 3; do
 done
 
 status=0
-PYTHONPATH="$gen" "$py" "$here/test_client.py" --target "127.0.0.1:$port" --server-pid "$server_pid" || status=$?
+PICKET_TEST_CHECKPOINT="$checkpoint" PYTHONPATH="$gen" "$py" "$here/test_client.py" --target "127.0.0.1:$port" --server-pid "$server_pid" || status=$?
 if [ "$status" != 0 ]; then
     echo "grpc_client: server log:" >&2
     tail -n 50 "$log" >&2

@@ -7,6 +7,7 @@ temporary directory on PYTHONPATH, starts the server and passes
 --target and --server-pid.
 """
 
+import json
 import argparse
 import math
 import os
@@ -26,7 +27,13 @@ SERVICE_NAME = "picket.policy.v1.PolicyService"
 ESCORTS = 4
 ATTACKERS = 3
 TICKS = 50
-WINDOW = 16  # the actor window of every bundled preset
+# The actor window of the bundled checkpoint the test server serves.
+_CHECKPOINT = os.environ.get(
+    "PICKET_TEST_CHECKPOINT",
+    os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../../checkpoints/default"),
+)
+with open(os.path.join(_CHECKPOINT, "manifest.json")) as _f:
+    WINDOW = json.load(_f)["config"]["actor"]["window"]
 CALL_TIMEOUT_S = 10.0  # generous: CI machines are shared; the server budget is 150 ms
 
 
