@@ -261,7 +261,16 @@ async fn corrupt_empty_and_malformed_uploads_are_refused_and_leave_nothing() {
     assert!(entries(&dir).is_empty(), "{:?}", entries(&dir));
     let s = t.status().await;
     assert_eq!((s.episodes_ingested, s.files_ingested), (0, 0));
-    assert_eq!(s.phase, "waiting for episodes");
+    // The learner thread may still be starting; it must settle on waiting.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut phase = s.phase;
+    while phase != "waiting for episodes" && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        phase = t.status().await.phase;
+    }
+    assert_eq!(phase, "waiting for episodes");
+    let s = t.status().await;
+    assert_eq!((s.episodes_ingested, s.files_ingested), (0, 0));
     t.shutdown().await;
 }
 
