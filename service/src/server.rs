@@ -23,6 +23,7 @@ use proto::policy::v1::policy_service_server::{PolicyService, PolicyServiceServe
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
 use tokio_stream::{Stream, StreamExt};
+use tonic::server::NamedService;
 use tonic::{Request, Response, Status};
 
 use crate::config::ServiceConfig;
@@ -578,10 +579,17 @@ pub async fn serve(
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<PolicyServiceServer<PolicyApi>>().await;
     // Both reflection versions: grpcurl 1.8 and many tools still speak v1alpha.
+    // The descriptor set holds every Picket protocol; this listener advertises
+    // only what it serves (the admin API has its own listener, the trainer
+    // API its own binary).
     let reflection = || {
         tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .with_service_name(<PolicyServiceServer<PolicyApi> as NamedService>::NAME)
+            .with_service_name("grpc.health.v1.Health")
+            .with_service_name("grpc.reflection.v1.ServerReflection")
+            .with_service_name("grpc.reflection.v1alpha.ServerReflection")
     };
     let reflection_v1 = reflection()
         .build_v1()

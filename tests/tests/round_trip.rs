@@ -132,13 +132,18 @@ async fn health_reports_serving_and_reflection_lists_the_service() {
     let Some(MessageResponse::ListServicesResponse(list)) = msg.message_response else {
         panic!("unexpected reflection answer {msg:?}");
     };
-    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
-    assert!(
-        names.contains(&"picket.policy.v1.PolicyService".to_string()),
-        "{names:?}"
-    );
-    assert!(
-        names.contains(&"grpc.health.v1.Health".to_string()),
-        "{names:?}"
+    let mut names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    names.sort();
+    // Exactly what this listener serves: not the admin API (its own
+    // listener) nor the trainer's (its own binary).
+    assert_eq!(
+        names,
+        [
+            "grpc.health.v1.Health",
+            "grpc.reflection.v1.ServerReflection",
+            "grpc.reflection.v1alpha.ServerReflection",
+            "picket.policy.v1.PolicyService"
+        ],
+        "the Act listener advertises what it does not serve"
     );
 }
