@@ -24,6 +24,7 @@ fn main() -> anyhow::Result<()> {
             seed: episode_seed(4242, k),
             controller: Controller::Baseline(Baseline::Scripted),
             record: true,
+            label: false,
         })
         .collect();
     let mut eps = Vec::new();

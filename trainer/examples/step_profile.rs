@@ -45,6 +45,7 @@ fn main() -> anyhow::Result<()> {
             seed: episode_seed(3, k),
             controller: Controller::Baseline(Baseline::Scripted),
             record: true,
+            label: false,
         })
         .collect();
     let mut eps = Vec::new();

@@ -77,6 +77,22 @@ pub struct DataConfig {
     /// Fraction of rollout episodes driven by the scripted escort (keeps
     /// demonstrations flowing while the policy learns).
     pub demo_fraction: f64,
+    /// DAgger rounds after cloning (fresh runs): each runs
+    /// `dagger_episodes` episodes of the current policy, labels every tick
+    /// with the scripted escort's answer, adds them to the replay and
+    /// clones for `dagger_updates` more updates.
+    #[serde(default)]
+    pub dagger_rounds: u32,
+    /// Policy episodes collected per DAgger round.
+    #[serde(default)]
+    pub dagger_episodes: usize,
+    /// Cloning updates per DAgger round.
+    #[serde(default)]
+    pub dagger_updates: u64,
+    /// Label the policy's own rollouts during actor-critic learning too,
+    /// so the cloning term keeps seeing the states the policy reaches.
+    #[serde(default)]
+    pub label_rollouts: bool,
 }
 
 /// Curriculum and evaluation.
@@ -163,6 +179,10 @@ impl TrainConfig {
                 pretrain_updates: 5_000,
                 steps_per_update: 1,
                 demo_fraction: 0.1,
+                dagger_rounds: 0,
+                dagger_episodes: 0,
+                dagger_updates: 0,
+                label_rollouts: false,
             },
             schedule: ScheduleConfig {
                 advance_threshold: 0.75,
@@ -212,13 +232,17 @@ impl TrainConfig {
                 reward_scale: 1.0,
             },
             data: DataConfig {
-                replay_transitions: 400_000,
+                replay_transitions: 1_000_000,
                 replay_bytes: 3 << 30,
                 envs: 8,
-                warmup_episodes: 64,
-                pretrain_updates: 4_000,
+                warmup_episodes: 192,
+                pretrain_updates: 2_000,
                 steps_per_update: 4,
                 demo_fraction: 0.125,
+                dagger_rounds: 6,
+                dagger_episodes: 40,
+                dagger_updates: 500,
+                label_rollouts: true,
             },
             schedule: ScheduleConfig {
                 advance_threshold: 0.75,
@@ -264,6 +288,12 @@ impl TrainConfig {
         anyhow::ensure!(
             c.gat_layers > 0 && c.q_hidden > 0,
             "critic sizes must be positive"
+        );
+        let d = &self.data;
+        anyhow::ensure!(
+            d.dagger_rounds == 0 || d.dagger_episodes > 0,
+            "{} DAgger rounds of 0 episodes each",
+            d.dagger_rounds
         );
         let a = &self.algorithm;
         anyhow::ensure!((0.0..1.0).contains(&a.gamma), "gamma must be in [0, 1)");

@@ -75,6 +75,7 @@ pub fn evaluate(
                     seed: episode_seed(seed, k),
                     controller,
                     record: false,
+                    label: false,
                 })
             })
             .collect();

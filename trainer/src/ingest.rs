@@ -87,6 +87,7 @@ pub fn episode(ep: &Episode) -> anyhow::Result<StoredEpisode> {
         terminal,
         source,
         escorts: e,
+        labels: None,
     };
     stored.validate()?;
     Ok(stored)

@@ -10,7 +10,9 @@
 //! - actor: minimize `lambda log pi(a|s) - min_k Q_k(s, a)` with the
 //!   reparameterized `a ~ pi(s)` (the advantage `Q - V` up to the baseline
 //!   `V`, which does not change the gradient), plus a behaviour-cloning term
-//!   on demonstration episodes that decays over the first updates;
+//!   toward the scripted escort that decays over the first updates, on
+//!   demonstrations and on DAgger-labelled policy episodes (the scripted
+//!   escort's answer to the states the policy itself reached);
 //! - targets follow the critics by Polyak averaging with `tau`.
 //!
 //! The actor's parameters are in two Adam groups: the fusion encoder,
@@ -32,7 +34,7 @@ use rand::{Rng, SeedableRng};
 use crate::adam::Adam;
 use crate::config::TrainConfig;
 use crate::critic::Critic;
-use crate::replay::{Replay, Segment, Source};
+use crate::replay::{Replay, Segment};
 
 /// What one update measured.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
@@ -41,7 +43,7 @@ pub struct UpdateStats {
     pub critic_loss: f64,
     /// The actor's entropy-regularized loss (without the cloning term).
     pub actor_loss: f64,
-    /// Behaviour-cloning loss on demonstration ticks (0 if none sampled).
+    /// Behaviour-cloning loss on labelled ticks (0 if none sampled).
     pub bc_loss: f64,
     /// Mean `min_k Q_k(s, a)` of the policy's actions.
     pub q_policy: f64,
@@ -77,7 +79,7 @@ pub struct Losses {
     pub actor: Tensor,
     /// The entropy-regularized policy loss.
     pub sac: Tensor,
-    /// The behaviour-cloning loss, if the batch has demonstration ticks.
+    /// The behaviour-cloning loss, if the batch has labelled ticks.
     pub bc: Option<Tensor>,
     /// `min_k Q_k(s, a~pi)` per tick.
     pub q_policy: Tensor,
@@ -132,12 +134,16 @@ pub struct Batch<'a> {
     pub not_done: Tensor,
     /// `[B, T]` 1 at loss transitions.
     pub loss_mask: Tensor,
-    /// `[B, T]` 1 at loss transitions of demonstration episodes.
-    pub demo_mask: Tensor,
+    /// `[B, T, 2E]` behaviour-cloning targets (the scripted escort's
+    /// actions: a demonstration's own, or a policy episode's DAgger
+    /// labels), 0 where a transition has none.
+    pub labels: Tensor,
+    /// `[B, T]` 1 at loss transitions that have a cloning target.
+    pub label_mask: Tensor,
     /// Loss transitions.
     pub count: f64,
-    /// Demonstration loss transitions.
-    pub demo_count: f64,
+    /// Loss transitions with a cloning target.
+    pub label_count: f64,
 }
 
 impl<'a> Batch<'a> {
@@ -148,10 +154,11 @@ impl<'a> Batch<'a> {
         let t = segments.iter().map(Segment::len).max().unwrap_or(0);
         let e = replay.episode(segments[0].episode).escorts;
         let mut actions = vec![0f32; b * t * 2 * e];
+        let mut labels = vec![0f32; b * t * 2 * e];
         let mut rewards = vec![0f32; b * t];
         let mut not_done = vec![1f32; b * t];
         let mut loss = vec![0f32; b * t];
-        let mut demo = vec![0f32; b * t];
+        let mut labelled = vec![0f32; b * t];
         let mut ticks = Vec::with_capacity(b);
         for (row, s) in segments.iter().enumerate() {
             let ep = replay.episode(s.episode);
@@ -159,31 +166,34 @@ impl<'a> Batch<'a> {
             let pad = t - s.len();
             ticks.push(&ep.ticks[s.start..=s.end]);
             let n = ep.transitions();
+            let targets = ep.cloning_targets();
             for j in s.lo..s.end {
                 let p = row * t + pad + (j - s.start);
-                actions[p * 2 * e..(p + 1) * 2 * e]
-                    .copy_from_slice(&ep.actions[j * 2 * e..(j + 1) * 2 * e]);
+                let (at, from) = (p * 2 * e..(p + 1) * 2 * e, j * 2 * e..(j + 1) * 2 * e);
+                actions[at.clone()].copy_from_slice(&ep.actions[from.clone()]);
+                if let Some(targets) = targets {
+                    labels[at].copy_from_slice(&targets[from]);
+                    labelled[p] = 1.0;
+                }
                 rewards[p] = ep.rewards[j];
                 if j + 1 == n && ep.terminal {
                     not_done[p] = 0.0;
                 }
                 loss[p] = 1.0;
-                if ep.source == Source::Demonstration {
-                    demo[p] = 1.0;
-                }
             }
         }
         let count = loss.iter().sum::<f32>() as f64;
-        let demo_count = demo.iter().sum::<f32>() as f64;
+        let label_count = labelled.iter().sum::<f32>() as f64;
         Ok(Self {
             ticks,
             actions: Tensor::from_vec(actions, (b, t, 2 * e), device)?,
             rewards: Tensor::from_vec(rewards, (b, t), device)?,
             not_done: Tensor::from_vec(not_done, (b, t), device)?,
             loss_mask: Tensor::from_vec(loss, (b, t), device)?,
-            demo_mask: Tensor::from_vec(demo, (b, t), device)?,
+            labels: Tensor::from_vec(labels, (b, t, 2 * e), device)?,
+            label_mask: Tensor::from_vec(labelled, (b, t), device)?,
             count,
-            demo_count,
+            label_count,
         })
     }
 
@@ -440,14 +450,14 @@ impl Learner {
             &batch.loss_mask,
             batch.count,
         )?;
-        let bc = if batch.demo_count > 0.0 {
+        let bc = if batch.label_count > 0.0 {
             let target = batch
-                .actions
+                .labels
                 .reshape((b, t, e, 2))?
                 .transpose(1, 2)?
                 .contiguous()?; // [B, E, T, 2]
             let err = (mean.tanh()? - target)?.sqr()?.sum(D::Minus1)?.sum(1)?; // [B, T]
-            Some(masked_mean(&err, &batch.demo_mask, batch.demo_count)?)
+            Some(masked_mean(&err, &batch.label_mask, batch.label_count)?)
         } else {
             None
         };

@@ -15,7 +15,7 @@
 //! - [`ingest`]: MCAP episodes into replay episodes.
 //! - [`eval`]: fixed-seed evaluation tables with 95% intervals.
 //! - [`train`]: the run (`trainer train`): warm start, pretraining,
-//!   interleaved rollouts and updates, evaluation, checkpoints, curves; its
+//!   DAgger rounds, interleaved rollouts and updates, evaluation, checkpoints, curves; its
 //!   steps are reused by `serve`.
 //! - [`serve`]: `trainer serve`, the long-running form: the
 //!   `picket.trainer.v1` API (episode uploads, status, checkpoints), a

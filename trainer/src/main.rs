@@ -190,6 +190,18 @@ struct Overrides {
     /// Override the episodes per opponent of each evaluation (0: none).
     #[arg(long)]
     eval_episodes: Option<u64>,
+    /// Override the DAgger rounds after cloning (0: none).
+    #[arg(long)]
+    dagger_rounds: Option<u32>,
+    /// Override the policy episodes collected per DAgger round.
+    #[arg(long)]
+    dagger_episodes: Option<usize>,
+    /// Override the cloning updates per DAgger round.
+    #[arg(long)]
+    dagger_updates: Option<u64>,
+    /// Override whether actor-critic rollouts get DAgger labels too.
+    #[arg(long)]
+    label_rollouts: Option<bool>,
 }
 
 impl Overrides {
@@ -202,6 +214,18 @@ impl Overrides {
         }
         if let Some(e) = self.eval_episodes {
             config.schedule.eval_episodes = e;
+        }
+        if let Some(r) = self.dagger_rounds {
+            config.data.dagger_rounds = r;
+        }
+        if let Some(e) = self.dagger_episodes {
+            config.data.dagger_episodes = e;
+        }
+        if let Some(u) = self.dagger_updates {
+            config.data.dagger_updates = u;
+        }
+        if let Some(l) = self.label_rollouts {
+            config.data.label_rollouts = l;
         }
     }
 }

@@ -1,6 +1,7 @@
 //! The replay buffer: whole episodes stored compactly per tick (the
 //! encoding's un-normalized features, the escorts' actions, the team
-//! reward), bounded in transitions and in bytes (the oldest episodes go
+//! reward, and for relabelled policy episodes the scripted escort's
+//! actions on the same observations), bounded in transitions and in bytes (the oldest episodes go
 //! first), sampled as segments rebuilt by index that never cross an episode
 //! boundary.
 //!
@@ -39,6 +40,10 @@ pub struct StoredEpisode {
     pub source: Source,
     /// Escorts in the swarm.
     pub escorts: usize,
+    /// DAgger labels of a policy episode: what the scripted escort would
+    /// have done at each of its observations, laid out like `actions`.
+    /// Demonstrations need none (their actions are the labels).
+    pub labels: Option<Vec<f32>>,
 }
 
 fn tick_bytes(t: &TickFeatures) -> usize {
@@ -64,6 +69,16 @@ impl StoredEpisode {
         self.rewards.len()
     }
 
+    /// The behaviour-cloning targets of the episode's transitions, laid
+    /// out like `actions`: a demonstration's own actions, or a policy
+    /// episode's DAgger labels; `None` for an unlabelled policy episode.
+    pub fn cloning_targets(&self) -> Option<&[f32]> {
+        match self.source {
+            Source::Demonstration => Some(&self.actions),
+            Source::Policy => self.labels.as_deref(),
+        }
+    }
+
     /// Checks the lengths agree.
     pub fn validate(&self) -> anyhow::Result<()> {
         let n = self.rewards.len();
@@ -84,12 +99,21 @@ impl StoredEpisode {
             "a tick's escort count differs from the episode's {}",
             self.escorts
         );
+        if let Some(labels) = &self.labels {
+            anyhow::ensure!(
+                labels.len() == self.actions.len(),
+                "{} label values for {} action values",
+                labels.len(),
+                self.actions.len()
+            );
+        }
         anyhow::ensure!(
             self.rewards
                 .iter()
                 .chain(&self.actions)
+                .chain(self.labels.iter().flatten())
                 .all(|v| v.is_finite()),
-            "non-finite reward or action"
+            "non-finite reward, action or label"
         );
         Ok(())
     }
@@ -97,7 +121,8 @@ impl StoredEpisode {
     /// Approximate bytes held.
     pub fn bytes(&self) -> usize {
         self.ticks.iter().map(tick_bytes).sum::<usize>()
-            + (self.actions.len() + self.rewards.len()) * std::mem::size_of::<f32>()
+            + (self.actions.len() + self.rewards.len() + self.labels.as_ref().map_or(0, Vec::len))
+                * std::mem::size_of::<f32>()
     }
 }
 
@@ -276,6 +301,7 @@ mod tests {
             terminal: true,
             source: Source::Policy,
             escorts: 1,
+            labels: None,
         }
     }
 

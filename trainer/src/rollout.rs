@@ -5,7 +5,10 @@
 //! rollouts and evaluation see exactly what the service would answer.
 //!
 //! A slot can record its episode for the replay buffer: the encoding's
-//! features of every tick, the actions taken and the team rewards.
+//! features of every tick, the actions taken and the team rewards, and for
+//! a policy episode optionally the scripted escort's answer to each of its
+//! observations (DAgger labels: the expert queried on the states the
+//! learner reaches, which plain cloning never shows it).
 
 use domain::{Action, AttackerKinematics};
 use policy::encoding::encode_tick;
@@ -37,6 +40,9 @@ pub struct EpisodeSpec {
     pub controller: Controller,
     /// Keep the episode for the replay buffer.
     pub record: bool,
+    /// With `record`, and for a policy episode: also record the scripted
+    /// escort's action at every tick as the episode's DAgger labels.
+    pub label: bool,
 }
 
 /// An episode that ended.
@@ -55,6 +61,8 @@ struct Recorder {
     actions: Vec<f32>,
     rewards: Vec<f32>,
     previous: Vec<AttackerKinematics>,
+    /// The scripted escort asked at every tick, and its answers.
+    teacher: Option<(Box<dyn EscortController + Send>, Vec<f32>)>,
 }
 
 impl Recorder {
@@ -119,11 +127,13 @@ impl Fleet {
             Controller::Policy => (None, Some(SwarmState::new(policy, escorts))),
             Controller::Baseline(b) => (Some(b.build(&cfg, spec.seed)), None),
         };
+        let labelled = spec.label && spec.controller == Controller::Policy;
         let mut recorder = spec.record.then(|| Recorder {
             ticks: Vec::new(),
             actions: Vec::new(),
             rewards: Vec::new(),
             previous: Vec::new(),
+            teacher: labelled.then(|| (Baseline::Scripted.build(&cfg, spec.seed), Vec::new())),
         });
         if let Some(r) = recorder.as_mut() {
             r.observe(env.observation());
@@ -181,6 +191,11 @@ impl Fleet {
             if let Some(b) = s.baseline.as_mut() {
                 b.act_into(s.env.observation(), &mut s.actions);
             }
+            if let Some((teacher, labels)) = s.recorder.as_mut().and_then(|r| r.teacher.as_mut()) {
+                let mut answer = Vec::with_capacity(s.actions.len());
+                teacher.act_into(s.env.observation(), &mut answer);
+                labels.extend(answer.iter().flat_map(|a| [a.thrust, a.rudder]));
+            }
             let result = s.env.step(&s.actions);
             self.env_steps += 1;
             if let Some(r) = s.recorder.as_mut() {
@@ -205,6 +220,7 @@ impl Fleet {
                         terminal: true,
                         source,
                         escorts,
+                        labels: r.teacher.map(|(_, labels)| labels),
                     }),
                     spec: s.spec,
                 });

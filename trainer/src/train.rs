@@ -1,6 +1,7 @@
 //! A training run, `trainer train`: warm start from scripted (and optionally
-//! logged) episodes, behaviour-cloning pretraining, then rollouts and
-//! updates interleaved, with periodic evaluation on fixed seeds, metrics
+//! logged) episodes, behaviour-cloning pretraining, DAgger rounds (the
+//! policy's own episodes labelled by the scripted escort, then more
+//! cloning), then rollouts and updates interleaved, with periodic evaluation on fixed seeds, metrics
 //! files, a learning-curve PNG and checkpoints that can be resumed.
 //!
 //! Output directory layout:
@@ -311,6 +312,7 @@ impl Run {
                 seed: episode_seed(seed ^ 0x5eed, k),
                 controller: Controller::Baseline(Baseline::Scripted),
                 record: true,
+                label: false,
             })
             .collect();
         progress.set_message(format!("warm start: {} scripted episodes", warm.len()));
@@ -443,6 +445,15 @@ impl Run {
             self.cfg.data.pretrain_updates
         };
         self.pretrain(pretrain, in_time)?;
+        if self.opts.resume.is_none() {
+            for round in 0..self.cfg.data.dagger_rounds {
+                if self.out_of_time() {
+                    break;
+                }
+                self.dagger_round(round)?;
+                self.pretrain(self.cfg.data.dagger_updates, in_time)?;
+            }
+        }
         self.evaluate_and_checkpoint()?;
         let every = self.cfg.schedule.eval_every;
         while self.learner.updates() < total && !self.out_of_time() {
@@ -488,6 +499,44 @@ impl Run {
         Ok(())
     }
 
+    /// One DAgger round: `data.dagger_episodes` episodes of the current
+    /// policy (deterministic, as it is evaluated and served), each tick
+    /// labelled with the scripted escort's answer, logged and added to the
+    /// replay, so the next cloning updates correct the policy on the states
+    /// it reaches itself rather than only on the scripted escort's.
+    pub fn dagger_round(&mut self, round: u32) -> anyhow::Result<()> {
+        let n = self.cfg.data.dagger_episodes;
+        self.progress
+            .set_message(format!("DAgger round {}: {n} labelled policy episodes", round + 1));
+        let specs: Vec<EpisodeSpec> = (0..n)
+            .map(|_| {
+                let spec = EpisodeSpec {
+                    opponent: self.curriculum.opponent(&mut self.rng),
+                    seed: episode_seed(self.opts.seed, self.next_seed),
+                    controller: Controller::Policy,
+                    record: true,
+                    label: true,
+                };
+                self.next_seed += 1;
+                spec
+            })
+            .collect();
+        let policy = self.learner.snapshot()?;
+        let mut fleet = Fleet::new(self.preset, self.cfg.data.envs.max(8));
+        let mut finished = Vec::with_capacity(n);
+        fleet.run_all(specs, &policy, |f| finished.push(f))?;
+        self.env_steps += fleet.env_steps();
+        let wins = finished
+            .iter()
+            .filter(|f| f.summary.outcome == Some(Outcome::Success))
+            .count();
+        tracing::info!(round = round + 1, episodes = n, wins, "DAgger round collected");
+        for f in finished {
+            self.finish_episode(f)?;
+        }
+        Ok(())
+    }
+
     /// Actor-critic learning until `until` updates are done: with
     /// [`Rollouts::Simulator`], simulator episodes (the policy with
     /// exploration, snapshotted every 50 updates, and scripted
@@ -526,6 +575,7 @@ impl Run {
                             Controller::Policy
                         },
                         record: true,
+                        label: self.cfg.data.label_rollouts,
                     };
                     self.next_seed += 1;
                     c.fleet.start(spec, &c.policy)?;

@@ -1,7 +1,9 @@
 //! The learning step's correctness: every trainable tensor gets a gradient,
 //! the GAT and the Q head agree with finite differences, losses fall on a
 //! fixed batch, Polyak averaging, an exact resume from saved state, and the
-//! training forward equals the service's acting path tick for tick.
+//! training forward equals the service's acting path tick for tick, and
+//! DAgger labels that are the scripted escort's answers on the policy's own
+//! states.
 
 use std::collections::HashMap;
 
@@ -49,6 +51,7 @@ fn scripted_episode(seed: u64, ticks: usize) -> (StoredEpisode, Vec<domain::Swar
         terminal: false,
         source: Source::Demonstration,
         escorts: cfg.num_escorts,
+        labels: None,
     };
     (ep, raw)
 }
@@ -395,4 +398,91 @@ fn the_training_forward_equals_the_acting_path_at_every_tick() {
     }
     println!("{} ticks: worst action difference {worst:e}", raw.len());
     assert!(worst < 1e-4, "worst difference {worst}");
+}
+
+/// DAgger labels are the scripted escort's answers on the states the policy
+/// itself reached: replaying the episode's recorded actions from the same
+/// seed and asking a fresh scripted escort at every tick gives the labels
+/// back exactly. Labelling does not change what is played, and a batch
+/// clones toward a demonstration's own actions and a labelled episode's
+/// labels, never toward an unlabelled policy episode.
+#[test]
+fn dagger_labels_are_the_scripted_answers_on_the_policys_own_states() {
+    use domain::Action;
+    use trainer::rollout::{Controller, EpisodeSpec, Fleet};
+
+    let cfg = small_config();
+    let opponent = Opponent::parse_list("pack").unwrap()[0];
+    let sc = scenario(Preset::V4v3, &opponent);
+    let e = sc.num_escorts;
+    let policy = learner(&cfg, &replay_of(1, 20)).snapshot().unwrap();
+    let spec = |label| EpisodeSpec {
+        opponent,
+        seed: 77,
+        controller: Controller::Policy,
+        record: true,
+        label,
+    };
+    let mut eps = Vec::new();
+    Fleet::new(Preset::V4v3, 2)
+        .run_all(vec![spec(true), spec(false)], &policy, |f| {
+            eps.push(f.stored.unwrap())
+        })
+        .unwrap();
+    let labelled = eps.iter().find(|ep| ep.labels.is_some()).unwrap();
+    let plain = eps.iter().find(|ep| ep.labels.is_none()).unwrap();
+    assert_eq!(labelled.actions, plain.actions, "labelling changed the play");
+    labelled.validate().unwrap();
+
+    let labels = labelled.labels.as_ref().unwrap();
+    let mut env = sim::Env::new(sc.clone(), 77).unwrap();
+    let mut teacher = ScriptedEscort::new(&sc);
+    for j in 0..labelled.transitions() {
+        let want: Vec<f32> = teacher
+            .act(env.observation())
+            .iter()
+            .flat_map(|a| [a.thrust, a.rudder])
+            .collect();
+        assert_eq!(&labels[j * 2 * e..(j + 1) * 2 * e], &want[..], "tick {j}");
+        let played: Vec<Action> = labelled.actions[j * 2 * e..(j + 1) * 2 * e]
+            .chunks(2)
+            .map(|a| Action {
+                thrust: a[0],
+                rudder: a[1],
+            })
+            .collect();
+        env.step(&played);
+    }
+    let differ = labels
+        .iter()
+        .zip(&labelled.actions)
+        .filter(|(l, a)| (*l - *a).abs() > 0.1)
+        .count();
+    assert!(differ > labels.len() / 10, "an untrained policy plays like the scripted escort?");
+
+    // Rows: the labelled episode, the unlabelled one, a demonstration.
+    let mut replay = Replay::new(1 << 20, 1 << 30);
+    let demo = scripted_episode(5, 40).0;
+    for ep in [labelled.clone(), plain.clone(), demo.clone()] {
+        replay.push(ep).unwrap();
+    }
+    let (loss, burn) = (cfg.algorithm.segment, cfg.burn_in());
+    let segs: Vec<_> = (0..3).map(|i| replay.segment_at(i, 30, loss, burn)).collect();
+    let batch = Batch::new(&replay, &segs, &Device::Cpu).unwrap();
+    let mask = batch.label_mask.to_vec2::<f32>().unwrap();
+    let targets = batch.labels.to_vec3::<f32>().unwrap();
+    let t = mask[0].len();
+    let none = vec![0.0; 2 * e];
+    for (row, (s, source)) in segs.iter().zip([&labels[..], &[][..], &demo.actions[..]]).enumerate() {
+        let pad = t - s.len();
+        for j in s.start..s.end {
+            let p = pad + j - s.start;
+            let loss_tick = j >= s.lo;
+            let has = loss_tick && !source.is_empty();
+            assert_eq!(mask[row][p], if has { 1.0 } else { 0.0 }, "row {row} tick {j}");
+            let want = if has { &source[j * 2 * e..(j + 1) * 2 * e] } else { &none[..] };
+            assert_eq!(&targets[row][p][..], want, "row {row} tick {j}");
+        }
+    }
+    assert_eq!(batch.label_count, 2.0 * loss as f64);
 }
