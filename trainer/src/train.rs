@@ -1,8 +1,9 @@
 //! A training run, `trainer train`: warm start from scripted (and optionally
 //! logged) episodes, behaviour-cloning pretraining, DAgger rounds (the
 //! policy's own episodes labelled by the scripted escort, then more
-//! cloning), then rollouts and updates interleaved, with periodic evaluation on fixed seeds, metrics
-//! files, a learning-curve PNG and checkpoints that can be resumed.
+//! cloning), then rollouts and updates interleaved, with periodic evaluation
+//! on fixed seeds, metrics files, a learning-curve PNG and checkpoints that
+//! can be resumed.
 //!
 //! Output directory layout:
 //! - `config.json`: the run's [`TrainConfig`];
