@@ -507,8 +507,10 @@ impl Run {
     /// it reaches itself rather than only on the scripted escort's.
     pub fn dagger_round(&mut self, round: u32) -> anyhow::Result<()> {
         let n = self.cfg.data.dagger_episodes;
-        self.progress
-            .set_message(format!("DAgger round {}: {n} labelled policy episodes", round + 1));
+        self.progress.set_message(format!(
+            "DAgger round {}: {n} labelled policy episodes",
+            round + 1
+        ));
         let specs: Vec<EpisodeSpec> = (0..n)
             .map(|_| {
                 let spec = EpisodeSpec {
@@ -531,7 +533,12 @@ impl Run {
             .iter()
             .filter(|f| f.summary.outcome == Some(Outcome::Success))
             .count();
-        tracing::info!(round = round + 1, episodes = n, wins, "DAgger round collected");
+        tracing::info!(
+            round = round + 1,
+            episodes = n,
+            wins,
+            "DAgger round collected"
+        );
         for f in finished {
             self.finish_episode(f)?;
         }

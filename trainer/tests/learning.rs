@@ -431,7 +431,10 @@ fn dagger_labels_are_the_scripted_answers_on_the_policys_own_states() {
         .unwrap();
     let labelled = eps.iter().find(|ep| ep.labels.is_some()).unwrap();
     let plain = eps.iter().find(|ep| ep.labels.is_none()).unwrap();
-    assert_eq!(labelled.actions, plain.actions, "labelling changed the play");
+    assert_eq!(
+        labelled.actions, plain.actions,
+        "labelling changed the play"
+    );
     labelled.validate().unwrap();
 
     let labels = labelled.labels.as_ref().unwrap();
@@ -458,7 +461,10 @@ fn dagger_labels_are_the_scripted_answers_on_the_policys_own_states() {
         .zip(&labelled.actions)
         .filter(|(l, a)| (*l - *a).abs() > 0.1)
         .count();
-    assert!(differ > labels.len() / 10, "an untrained policy plays like the scripted escort?");
+    assert!(
+        differ > labels.len() / 10,
+        "an untrained policy plays like the scripted escort?"
+    );
 
     // Rows: the labelled episode, the unlabelled one, a demonstration.
     let mut replay = Replay::new(1 << 20, 1 << 30);
@@ -467,20 +473,34 @@ fn dagger_labels_are_the_scripted_answers_on_the_policys_own_states() {
         replay.push(ep).unwrap();
     }
     let (loss, burn) = (cfg.algorithm.segment, cfg.burn_in());
-    let segs: Vec<_> = (0..3).map(|i| replay.segment_at(i, 30, loss, burn)).collect();
+    let segs: Vec<_> = (0..3)
+        .map(|i| replay.segment_at(i, 30, loss, burn))
+        .collect();
     let batch = Batch::new(&replay, &segs, &Device::Cpu).unwrap();
     let mask = batch.label_mask.to_vec2::<f32>().unwrap();
     let targets = batch.labels.to_vec3::<f32>().unwrap();
     let t = mask[0].len();
     let none = vec![0.0; 2 * e];
-    for (row, (s, source)) in segs.iter().zip([&labels[..], &[][..], &demo.actions[..]]).enumerate() {
+    for (row, (s, source)) in segs
+        .iter()
+        .zip([&labels[..], &[][..], &demo.actions[..]])
+        .enumerate()
+    {
         let pad = t - s.len();
         for j in s.start..s.end {
             let p = pad + j - s.start;
             let loss_tick = j >= s.lo;
             let has = loss_tick && !source.is_empty();
-            assert_eq!(mask[row][p], if has { 1.0 } else { 0.0 }, "row {row} tick {j}");
-            let want = if has { &source[j * 2 * e..(j + 1) * 2 * e] } else { &none[..] };
+            assert_eq!(
+                mask[row][p],
+                if has { 1.0 } else { 0.0 },
+                "row {row} tick {j}"
+            );
+            let want = if has {
+                &source[j * 2 * e..(j + 1) * 2 * e]
+            } else {
+                &none[..]
+            };
             assert_eq!(&targets[row][p][..], want, "row {row} tick {j}");
         }
     }
