@@ -35,6 +35,7 @@ fn tiny_config() -> trainer::TrainConfig {
     cfg.algorithm.segment = 8;
     cfg.data.warmup_episodes = 0;
     cfg.data.pretrain_updates = 0;
+    cfg.data.dagger_rounds = 0;
     cfg.schedule.eval_episodes = 0;
     cfg
 }
@@ -443,8 +444,11 @@ fn trainer_train_pushes_its_checkpoints() {
     let mut cfg = tiny_config();
     cfg.data.warmup_episodes = 1;
     cfg.data.pretrain_updates = 1;
+    cfg.data.dagger_rounds = 1;
+    cfg.data.dagger_episodes = 1;
+    cfg.data.dagger_updates = 1;
     cfg.data.envs = 2;
-    cfg.schedule.updates = 2;
+    cfg.schedule.updates = 3;
     let target = PushTarget::from_file(
         &format!("http://{}", svc.admin_addr.unwrap()),
         &token_file(root.path(), tests::ADMIN_TOKEN),
@@ -464,7 +468,15 @@ fn trainer_train_pushes_its_checkpoints() {
     })
     .unwrap();
     let last = policy::checkpoint::read_manifest(&last).unwrap();
-    assert_eq!(last.step, 2);
+    assert_eq!(last.step, 3);
+    // The DAgger round: one labelled policy episode after the cloning update.
+    let episodes = std::fs::read_to_string(root.path().join("out/episodes.csv")).unwrap();
+    assert!(
+        episodes
+            .lines()
+            .any(|l| l.split(',').nth(1) == Some("1") && l.split(',').nth(3) == Some("policy")),
+        "{episodes}"
+    );
     let versions: Vec<(String, bool)> = svc
         .shared
         .models()
@@ -472,13 +484,14 @@ fn trainer_train_pushes_its_checkpoints() {
         .into_iter()
         .map(|(m, serving)| (m.version, serving))
         .collect();
-    // After pretraining (1 update) and at the end (2): both pushed, the last serving.
+    // After cloning and DAgger (2 updates) and at the end (3): both pushed,
+    // the last serving.
     assert!(
         versions.contains(&(last.version.clone(), true)),
         "{versions:?}"
     );
     assert!(
-        versions.iter().any(|(v, _)| v.ends_with("-u0000001")),
+        versions.iter().any(|(v, _)| v.ends_with("-u0000002")),
         "{versions:?}"
     );
     assert_eq!(rt.block_on(served_version(&svc, "train")), last.version);
