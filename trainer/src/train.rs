@@ -439,14 +439,9 @@ impl Run {
                 Flow::Continue
             }
         };
-        // Behaviour-cloning pretraining (fresh runs only).
-        let pretrain = if self.opts.resume.is_some() {
-            0
-        } else {
-            self.cfg.data.pretrain_updates
-        };
-        self.pretrain(pretrain, in_time)?;
+        // Behaviour cloning, then the DAgger rounds (fresh runs only).
         if self.opts.resume.is_none() {
+            self.pretrain(self.cfg.data.pretrain_updates, in_time)?;
             for round in 0..self.cfg.data.dagger_rounds {
                 if self.out_of_time() {
                     break;
