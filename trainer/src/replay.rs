@@ -1,9 +1,9 @@
 //! The replay buffer: whole episodes stored compactly per tick (the
 //! encoding's un-normalized features, the escorts' actions, the team
 //! reward, and for relabelled policy episodes the scripted escort's
-//! actions on the same observations), bounded in transitions and in bytes (the oldest episodes go
-//! first), sampled as segments rebuilt by index that never cross an episode
-//! boundary.
+//! actions on the same observations), bounded in transitions and in bytes
+//! (the oldest episodes go first), sampled as segments rebuilt by index that
+//! never cross an episode boundary.
 //!
 //! A segment is the run of ticks `[start, end]` of one episode: its loss
 //! transitions are `lo..end` (each from tick `j` to `j + 1`), and the ticks
