@@ -26,7 +26,9 @@ fuzz_target!(|data: &[u8]| {
     ) else {
         return;
     };
-    let f = policy::encoding::encode_tick(&cur, &prev.attackers);
+    let mut encoder = policy::encoding::TickEncoder::new(&policy::config::TacticsConfig::default());
+    encoder.encode(&prev);
+    let f = encoder.encode(&cur);
     assert_eq!(f.escorts.len(), cur.escorts.len());
     assert_eq!(f.adversary.len(), cur.attackers.len());
     let finite = |xs: &[f32]| xs.iter().all(|x| x.is_finite());

@@ -347,6 +347,14 @@ pub fn compatible(new: &Policy, serving: &Policy) -> Result<(), String> {
             serving.config().actor.window
         ));
     }
+    if new.config().tactics != serving.config().tactics {
+        return Err(
+            "its tactics (doctrine and platform) differ from the serving version's: the live \
+             sessions' history is encoded with the serving doctrine (restart the service to \
+             change it)"
+                .into(),
+        );
+    }
     Ok(())
 }
 

@@ -330,9 +330,9 @@ impl Anomaly {
         }
         // The one encoding the model uses, so the comparison is with exactly
         // the features the statistics were computed over.
-        let features = policy::encoding::encode_tick(tick, &self.previous);
+        let adversary = policy::encoding::encode_adversary(tick, &self.previous);
         self.previous.clone_from(&tick.attackers);
-        let unusual = features.adversary.iter().any(|row| {
+        let unusual = adversary.iter().any(|row| {
             row.iter()
                 .zip(stats.mean.iter().zip(&stats.std))
                 .any(|(x, (m, s))| ((x - m) / s.max(1e-6)).abs() > self.cfg.sigma)

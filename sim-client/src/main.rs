@@ -50,8 +50,10 @@ enum Command {
 
 #[derive(Clone, Copy, ValueEnum)]
 enum ControllerArg {
-    /// The scripted escort (formation plus intercept).
+    /// The scripted escort (formation plus intercept), default doctrine.
     Scripted,
+    /// The scripted escort with the tuned doctrine.
+    ScriptedTuned,
     /// Uniform random actions.
     Random,
     /// Escorts stop where they start.
@@ -153,6 +155,7 @@ impl EpisodeArgs {
         });
         let kind = match c {
             ControllerArg::Scripted => ControllerKind::Baseline(Baseline::Scripted),
+            ControllerArg::ScriptedTuned => ControllerKind::Baseline(Baseline::ScriptedTuned),
             ControllerArg::Random => ControllerKind::Baseline(Baseline::Random),
             ControllerArg::None => ControllerKind::Baseline(Baseline::NoEscorts),
             ControllerArg::Policy => ControllerKind::Policy,

@@ -196,12 +196,20 @@ impl TrainConfig {
         }
     }
 
-    /// Sized to train on two cores in under two hours: the `cpu` model
-    /// preset, a 1-layer d64 critic over 8 snapshots, batch 256.
+    /// Sized to train on two cores in well under an hour: the `cpu` model
+    /// preset with the tuned doctrine as its tactical picture and teacher,
+    /// 1,000 teacher episodes, cloning by likelihood on 32 short segments per
+    /// batch, then DAgger rounds (the policy's own episodes labelled by the
+    /// teacher). Its `updates` end with the last DAgger round: actor-critic
+    /// learning (a 1-layer d64 critic over 8 snapshots) runs only when a
+    /// run is given more updates (`--updates`) or resumed. Each round's
+    /// clone is evaluated on 300 fixed-seed episodes (50 per opponent).
     pub fn cpu() -> Self {
+        let mut model = ModelConfig::cpu();
+        model.tactics.doctrine = domain::tactics::Doctrine::tuned();
         Self {
             name: "cpu".into(),
-            model: ModelConfig::cpu(),
+            model,
             critic: CriticConfig {
                 d_model: 64,
                 gat_heads: 4,
@@ -224,7 +232,7 @@ impl TrainConfig {
                 lr_critic: 3e-4,
                 lr_meta: 1e-3,
                 batch: 256,
-                segment: 32,
+                segment: 8,
                 grad_clip: 10.0,
                 bc_weight: 1.0,
                 bc_decay_updates: 4_000,
@@ -235,22 +243,22 @@ impl TrainConfig {
                 replay_transitions: 1_000_000,
                 replay_bytes: 3 << 30,
                 envs: 8,
-                warmup_episodes: 192,
-                pretrain_updates: 2_000,
+                warmup_episodes: 1_000,
+                pretrain_updates: 2_500,
                 steps_per_update: 4,
                 demo_fraction: 0.125,
-                dagger_rounds: 6,
-                dagger_episodes: 40,
-                dagger_updates: 500,
+                dagger_rounds: 10,
+                dagger_episodes: 64,
+                dagger_updates: 400,
                 label_rollouts: true,
             },
             schedule: ScheduleConfig {
                 advance_threshold: 0.75,
                 advance_window: 40,
                 eval_every: 1_000,
-                eval_episodes: 8,
-                updates: 20_000,
-                time_limit_s: 4_200,
+                eval_episodes: 50,
+                updates: 6_500,
+                time_limit_s: 3_300,
             },
             scenario: "4v3".into(),
         }

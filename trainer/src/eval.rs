@@ -28,6 +28,7 @@ pub fn controller_name(c: Controller) -> String {
     match c {
         Controller::Policy => "policy".into(),
         Controller::Baseline(b) => b.name().into(),
+        Controller::Teacher => "teacher".into(),
     }
 }
 

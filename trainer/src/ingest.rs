@@ -8,8 +8,9 @@
 
 use std::path::{Path, PathBuf};
 
-use domain::{Action, AttackerKinematics};
-use policy::encoding::encode_tick;
+use domain::Action;
+use policy::config::TacticsConfig;
+use policy::encoding::TickEncoder;
 use sim_client::pb::sim as rec;
 use sim_client::replay::{self, Decode, Episode};
 
@@ -30,8 +31,9 @@ pub struct IngestReport {
 
 /// One recorded episode as a replay episode. Fails with the reason when
 /// the episode is unusable (no step, an invalid observation, actions that
-/// do not match the escorts).
-pub fn episode(ep: &Episode) -> anyhow::Result<StoredEpisode> {
+/// do not match the escorts). `tactics` is the doctrine of the model the
+/// episode will train (its tactical modality).
+pub fn episode(ep: &Episode, tactics: &TacticsConfig) -> anyhow::Result<StoredEpisode> {
     let n = ep.steps.len().min(ep.actions.len());
     anyhow::ensure!(n > 0, "no complete step");
     anyhow::ensure!(
@@ -41,7 +43,7 @@ pub fn episode(ep: &Episode) -> anyhow::Result<StoredEpisode> {
     );
     let cfg = service::config::ServiceConfig::default();
     let mut ticks = Vec::with_capacity(n + 1);
-    let mut previous: Vec<AttackerKinematics> = Vec::new();
+    let mut encoder = TickEncoder::new(tactics);
     let mut escorts = None;
     for (t, req) in ep.observations.iter().take(n + 1).enumerate() {
         let tick = service::convert::tick_from_request(req, &cfg)
@@ -52,8 +54,7 @@ pub fn episode(ep: &Episode) -> anyhow::Result<StoredEpisode> {
             "observation {t} has {} escorts, the episode {e}",
             tick.escorts.len()
         );
-        ticks.push(encode_tick(&tick, &previous));
-        previous = tick.attackers;
+        ticks.push(encoder.encode(&tick));
     }
     let e = escorts.unwrap_or(0);
     let mut actions = Vec::with_capacity(n * e * 2);
@@ -104,8 +105,8 @@ pub fn mcap_files(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// Ingests one file into `report`.
-pub fn file(path: &Path, report: &mut IngestReport) {
+/// Ingests one file into `report`, encoded for a model with `tactics`.
+pub fn file(path: &Path, tactics: &TacticsConfig, report: &mut IngestReport) {
     let recording = match replay::read_file(path, Decode::WithoutScenes) {
         Ok(r) => r,
         Err(e) => {
@@ -124,7 +125,7 @@ pub fn file(path: &Path, report: &mut IngestReport) {
         ));
     }
     for (i, ep) in recording.episodes.iter().enumerate() {
-        match episode(ep) {
+        match episode(ep, tactics) {
             Ok(s) => report.episodes.push(s),
             Err(e) => report.warnings.push(format!(
                 "skipped episode {i} ({}) of {}: {e:#}",
@@ -135,11 +136,11 @@ pub fn file(path: &Path, report: &mut IngestReport) {
     }
 }
 
-/// Ingests every `.mcap` file in `dir`.
-pub fn directory(dir: &Path) -> anyhow::Result<IngestReport> {
+/// Ingests every `.mcap` file in `dir`, encoded for a model with `tactics`.
+pub fn directory(dir: &Path, tactics: &TacticsConfig) -> anyhow::Result<IngestReport> {
     let mut report = IngestReport::default();
     for path in mcap_files(dir)? {
-        file(&path, &mut report);
+        file(&path, tactics, &mut report);
     }
     Ok(report)
 }

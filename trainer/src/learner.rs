@@ -122,6 +122,45 @@ fn gaussian_log_prob(eps: &Tensor, log_std: &Tensor) -> candle_core::Result<Tens
         .sum(D::Minus1)
 }
 
+/// Labels are clipped to this before `atanh`: a label at the bound (full
+/// thrust, hard rudder) becomes a finite pre-squash target of about 2.65.
+const LABEL_CLIP: f64 = 0.99;
+
+/// The behaviour-cloning loss: the negative log-likelihood of the teacher's
+/// actions under the policy's Gaussian *before* the tanh squash, the labels
+/// mapped back through `atanh`. A squared error on `tanh(mean)` vanishes
+/// where most labels sit (at the bounds, where tanh is flat) and leaves the
+/// mean shrunk toward zero; the likelihood keeps a gradient there, and it
+/// fits `log_std` too, so exploration starts from the clone's own
+/// uncertainty. Summed over escorts and outputs, averaged over labelled
+/// ticks; `None` when the batch has no label. `mean`, `log_std`: `[B, E, T, 2]`.
+fn cloning_loss(
+    mean: &Tensor,
+    log_std: &Tensor,
+    batch: &Batch<'_>,
+    escorts: usize,
+) -> candle_core::Result<Option<Tensor>> {
+    if batch.label_count <= 0.0 {
+        return Ok(None);
+    }
+    let (b, _, t, _) = mean.dims4()?;
+    let label = batch
+        .labels
+        .reshape((b, t, escorts, 2))?
+        .transpose(1, 2)?
+        .contiguous()?
+        .clamp(-LABEL_CLIP, LABEL_CLIP)?; // [B, E, T, 2]
+                                          // atanh(x) = ln((1 + x) / (1 - x)) / 2
+    let target = (((&label + 1.0)?.log()? - (label.neg()? + 1.0)?.log()?)? * 0.5)?;
+    let z = ((target - mean)? * log_std.neg()?.exp()?)?;
+    let nll = ((z.sqr()? * 0.5)? + log_std)?.sum(D::Minus1)?.sum(1)?; // [B, T]
+    Ok(Some(masked_mean(
+        &nll,
+        &batch.label_mask,
+        batch.label_count,
+    )?))
+}
+
 /// A batch rebuilt from sampled segments, left-padded to `T` ticks.
 pub struct Batch<'a> {
     /// The segments' ticks.
@@ -347,7 +386,7 @@ impl Learner {
     }
 
     /// One update on `batch`. `pretrain` trains the actor by behaviour
-    /// cloning alone (the critics learn as usual); otherwise the actor
+    /// cloning alone (no critic work); otherwise the actor
     /// takes the entropy-regularized policy gradient plus `bc_weight` times
     /// the cloning term.
     pub fn update(
@@ -356,6 +395,9 @@ impl Learner {
         pretrain: bool,
         bc_weight: f64,
     ) -> anyhow::Result<UpdateStats> {
+        if pretrain {
+            return self.clone_update(batch);
+        }
         let a = self.cfg.algorithm.clone();
         let l = self.losses(batch, pretrain, bc_weight)?;
         let critic_grads = l.critic.backward()?;
@@ -372,6 +414,28 @@ impl Learner {
             q_policy: scalar(&masked_mean(&l.q_policy, &batch.loss_mask, batch.count)?)?,
             log_prob: scalar(&masked_mean(&l.log_prob, &batch.loss_mask, batch.count)?)?,
             grad_norms: [norms_a[0], norms_a[1], norms_c[0]],
+        })
+    }
+
+    /// One behaviour-cloning update of the actor alone: the actor's
+    /// sequence forward and [`cloning_loss`], no critic work (a few times
+    /// cheaper than an actor-critic update; the critics start learning with RL).
+    fn clone_update(&mut self, batch: &Batch<'_>) -> anyhow::Result<UpdateStats> {
+        let a = self.cfg.algorithm.clone();
+        let out = self
+            .policy
+            .forward_sequences(&batch.ticks, Pass::Training)?;
+        let mean = out.head.narrow(D::Minus1, 0, 2)?;
+        let log_std = out.head.narrow(D::Minus1, 2, 2)?.clamp(-5.0, 1.0)?;
+        let bc = cloning_loss(&mean, &log_std, batch, self.escorts)?
+            .ok_or_else(|| anyhow::anyhow!("a cloning batch without labelled ticks"))?;
+        let grads = bc.backward()?;
+        let norms = self.opt_actor.step(&grads, a.grad_clip)?;
+        self.updates += 1;
+        Ok(UpdateStats {
+            bc_loss: f64::from(bc.to_scalar::<f32>()?),
+            grad_norms: [norms[0], norms[1], 0.0],
+            ..UpdateStats::default()
         })
     }
 
@@ -450,17 +514,7 @@ impl Learner {
             &batch.loss_mask,
             batch.count,
         )?;
-        let bc = if batch.label_count > 0.0 {
-            let target = batch
-                .labels
-                .reshape((b, t, e, 2))?
-                .transpose(1, 2)?
-                .contiguous()?; // [B, E, T, 2]
-            let err = (mean.tanh()? - target)?.sqr()?.sum(D::Minus1)?.sum(1)?; // [B, T]
-            Some(masked_mean(&err, &batch.label_mask, batch.label_count)?)
-        } else {
-            None
-        };
+        let bc = cloning_loss(&mean, &log_std, batch, e)?;
         let actor_loss = match (&bc, pretrain) {
             (Some(bc), true) => bc.clone(),
             (None, true) => (sac.clone() * 0.0)?,

@@ -12,6 +12,8 @@
 //! - [`rollout`]: many simulator episodes stepped together, the policy
 //!   acting through the service's own batched code path.
 //! - [`curriculum`]: rule tactics, then the adaptive attacker.
+//! - [`doctrine`]: `trainer tune-doctrine`, the cross-entropy method over
+//!   the scripted escort's doctrine on win rate.
 //! - [`ingest`]: MCAP episodes into replay episodes.
 //! - [`eval`]: fixed-seed evaluation tables with 95% intervals.
 //! - [`train`]: the run (`trainer train`): warm start, pretraining,
@@ -32,6 +34,7 @@ pub mod adam;
 pub mod config;
 pub mod critic;
 pub mod curriculum;
+pub mod doctrine;
 pub mod eval;
 pub mod ingest;
 pub mod learner;

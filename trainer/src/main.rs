@@ -139,9 +139,14 @@ enum Command {
         /// Opponents (`all`, or names as `sim-client eval --opponent` takes them).
         #[arg(long, default_value = "all")]
         opponent: String,
-        /// Controllers, comma-separated: `policy`, `scripted`, `random`, `none`.
-        #[arg(long, default_value = "policy,scripted,random")]
+        /// Controllers, comma-separated: `policy`, `scripted`, `scripted-tuned`,
+        /// `random`, `no-escorts`.
+        #[arg(long, default_value = "policy,scripted,scripted-tuned,random")]
         controllers: String,
+        /// Scenario preset (`2v2`, `4v3`, `4v4`, `6v5`, `4v3-noise`); a policy
+        /// trained at one size serves any swarm size.
+        #[arg(long, default_value = "4v3")]
+        scenario: String,
         /// Base seed of the episodes.
         #[arg(long, default_value_t = 2026)]
         seed: u64,
@@ -151,6 +156,16 @@ enum Command {
         /// Write the cells as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+    },
+    /// Tune the scripted escort's doctrine on win rate (cross-entropy method)
+    /// and write it, with its evaluation beside the default doctrine.
+    TuneDoctrine {
+        /// Where to write the doctrine file (JSON).
+        #[arg(long, default_value = "trainer/results/doctrine/tuned.json")]
+        out: PathBuf,
+        /// The search.
+        #[command(flatten)]
+        opts: trainer::doctrine::TuneOptions,
     },
     /// Validate the MCAP episodes in a directory and report what training would use.
     Ingest {
@@ -415,10 +430,12 @@ fn main() -> anyhow::Result<()> {
             episodes,
             opponent,
             controllers,
+            scenario,
             seed,
             concurrency,
             json,
         } => {
+            let preset = sim::Preset::from_name(&scenario)?;
             let ck = policy::checkpoint::load(&checkpoint, &candle_core::Device::Cpu)
                 .with_context(|| format!("cannot load {}", checkpoint.display()))?;
             let opponents = sim_client::setup::Opponent::parse_list(&opponent)?;
@@ -428,14 +445,14 @@ fn main() -> anyhow::Result<()> {
                     "policy" => Ok(trainer::rollout::Controller::Policy),
                     other => sim::Baseline::ALL.into_iter().find(|b| b.name() == other)
                         .map(trainer::rollout::Controller::Baseline)
-                        .ok_or_else(|| anyhow::anyhow!("unknown controller {other:?} (policy, scripted, random, no-escorts)")),
+                        .ok_or_else(|| anyhow::anyhow!("unknown controller {other:?} (policy, scripted, scripted-tuned, random, no-escorts)")),
                 })
                 .collect::<anyhow::Result<Vec<_>>>()?;
             let total = episodes * opponents.len() as u64 * controllers.len() as u64;
             let bar = indicatif::ProgressBar::new(total);
             let t0 = std::time::Instant::now();
             let plan = trainer::eval::Plan {
-                preset: sim::Preset::V4v3,
+                preset,
                 controllers: &controllers,
                 opponents: &opponents,
                 episodes,
@@ -456,8 +473,46 @@ fn main() -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::TuneDoctrine { out, opts } => {
+            let bar = indicatif::ProgressBar::new(opts.iterations as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} iterations {msg}",
+                )
+                .expect("a valid template"),
+            );
+            let file = trainer::doctrine::tune(&opts, |it| {
+                bar.inc(1);
+                bar.set_message(format!(
+                    "best {:.3} elites {:.3}",
+                    it.best_win_rate, it.elite_win_rate
+                ));
+                let line = format!(
+                    "iteration {:>2}: best {:.3}, elites {:.3}",
+                    it.iteration, it.best_win_rate, it.elite_win_rate
+                );
+                // A hidden bar (no terminal: a log file) prints nothing itself.
+                if bar.is_hidden() {
+                    eprintln!("{line}");
+                } else {
+                    bar.println(line);
+                }
+            })?;
+            bar.finish_and_clear();
+            trainer::doctrine::write(&out, &file)?;
+            println!("doctrine: {}", serde_json::to_string(&file.doctrine)?);
+            for e in file.evaluation.iter().filter(|e| e.opponent == "overall") {
+                println!(
+                    "{:<15} win rate {} over {} episodes",
+                    e.controller, e.metrics.win_rate, e.metrics.episodes
+                );
+            }
+            println!("written to {}", out.display());
+            Ok(())
+        }
         Command::Ingest { dir } => {
-            let report = trainer::ingest::directory(&dir)?;
+            let report =
+                trainer::ingest::directory(&dir, &policy::config::TacticsConfig::default())?;
             for w in &report.warnings {
                 eprintln!("warning: {w}");
             }

@@ -46,7 +46,7 @@ impl Moments {
 /// Per-feature mean and deviation of every element of every modality in `ticks`.
 pub fn measure<'a>(ticks: impl IntoIterator<Item = &'a TickFeatures>) -> Normalization {
     use policy::encoding::*;
-    let [mut ego, mut radar, mut optical, mut friendly, mut adversary] =
+    let [mut ego, mut radar, mut optical, mut friendly, mut threats, mut tactical, mut adversary] =
         std::array::from_fn(|_| Moments::default());
     for t in ticks {
         t.adversary.iter().for_each(|r| adversary.add(r));
@@ -55,6 +55,8 @@ pub fn measure<'a>(ticks: impl IntoIterator<Item = &'a TickFeatures>) -> Normali
             e.radar.iter().for_each(|r| radar.add(r));
             e.optical.iter().for_each(|r| optical.add(r));
             e.friendly.iter().for_each(|r| friendly.add(r));
+            e.threats.iter().for_each(|r| threats.add(r));
+            tactical.add(&e.tactical);
         }
     }
     Normalization {
@@ -62,6 +64,8 @@ pub fn measure<'a>(ticks: impl IntoIterator<Item = &'a TickFeatures>) -> Normali
         radar: radar.stats(RADAR_FEATURES),
         optical: optical.stats(OPTICAL_FEATURES),
         friendly: friendly.stats(FRIENDLY_FEATURES),
+        threats: threats.stats(THREAT_FEATURES),
+        tactical: tactical.stats(TACTICAL_FEATURES),
         adversary: adversary.stats(ADVERSARY_FEATURES),
     }
 }

@@ -53,11 +53,13 @@ fn tick_bytes(t: &TickFeatures) -> usize {
             .iter()
             .map(|e| {
                 (e.ego.len()
+                    + e.tactical.len()
+                    + e.threats.len() * policy::encoding::THREAT_FEATURES
                     + e.radar.len() * policy::encoding::RADAR_FEATURES
                     + e.optical.len() * policy::encoding::OPTICAL_FEATURES
                     + e.friendly.len() * policy::encoding::FRIENDLY_FEATURES)
                     * f
-                    + 4 * std::mem::size_of::<Vec<f32>>()
+                    + 5 * std::mem::size_of::<Vec<f32>>()
             })
             .sum::<usize>()
         + std::mem::size_of::<TickFeatures>()
@@ -291,6 +293,8 @@ mod tests {
                 radar: vec![],
                 optical: vec![],
                 friendly: vec![],
+                threats: vec![],
+                tactical: [0.0; policy::encoding::TACTICAL_FEATURES],
             }],
             adversary: vec![],
         };

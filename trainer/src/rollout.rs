@@ -6,16 +6,20 @@
 //!
 //! A slot can record its episode for the replay buffer: the encoding's
 //! features of every tick, the actions taken and the team rewards, and for
-//! a policy episode optionally the scripted escort's answer to each of its
+//! a policy episode optionally the teacher's answer to each of its
 //! observations (DAgger labels: the expert queried on the states the
-//! learner reaches, which plain cloning never shows it).
+//! learner reaches, which plain cloning never shows it). The teacher is the
+//! scripted escort following the policy's own doctrine
+//! (`ModelConfig::tactics`), the doctrine its tactical modality encodes.
 
-use domain::{Action, AttackerKinematics};
-use policy::encoding::encode_tick;
+use domain::Action;
+use policy::encoding::TickEncoder;
 use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
 use rand::rngs::StdRng;
-use sim::{Baseline, Env, EpisodeSummary, EscortController, Preset};
+use sim::{
+    Baseline, Env, EpisodeSummary, EscortController, Preset, ScenarioConfig, ScriptedEscort,
+};
 use sim_client::setup::{self, Opponent};
 
 use crate::replay::{Source, StoredEpisode};
@@ -27,6 +31,18 @@ pub enum Controller {
     Policy,
     /// An in-process baseline (scripted, random, none).
     Baseline(Baseline),
+    /// The teacher: the scripted escort with the policy's own doctrine
+    /// (demonstrations for cloning).
+    Teacher,
+}
+
+/// The teacher of `policy` on a scenario: the scripted escort following the
+/// doctrine the policy's tactical modality encodes.
+pub fn teacher(policy: &Policy, cfg: &ScenarioConfig) -> Box<dyn EscortController + Send> {
+    Box::new(ScriptedEscort::with_doctrine(
+        cfg,
+        policy.config().tactics.doctrine,
+    ))
 }
 
 /// One episode to run.
@@ -60,15 +76,14 @@ struct Recorder {
     ticks: Vec<policy::encoding::TickFeatures>,
     actions: Vec<f32>,
     rewards: Vec<f32>,
-    previous: Vec<AttackerKinematics>,
-    /// The scripted escort asked at every tick, and its answers.
+    encoder: TickEncoder,
+    /// The teacher asked at every tick, and its answers.
     teacher: Option<(Box<dyn EscortController + Send>, Vec<f32>)>,
 }
 
 impl Recorder {
     fn observe(&mut self, tick: &domain::SwarmTick) {
-        self.ticks.push(encode_tick(tick, &self.previous));
-        self.previous.clone_from(&tick.attackers);
+        self.ticks.push(self.encoder.encode(tick));
     }
 }
 
@@ -126,14 +141,15 @@ impl Fleet {
         let (baseline, state) = match spec.controller {
             Controller::Policy => (None, Some(SwarmState::new(policy, escorts))),
             Controller::Baseline(b) => (Some(b.build(&cfg, spec.seed)), None),
+            Controller::Teacher => (Some(teacher(policy, &cfg)), None),
         };
         let labelled = spec.label && spec.controller == Controller::Policy;
         let mut recorder = spec.record.then(|| Recorder {
             ticks: Vec::new(),
             actions: Vec::new(),
             rewards: Vec::new(),
-            previous: Vec::new(),
-            teacher: labelled.then(|| (Baseline::Scripted.build(&cfg, spec.seed), Vec::new())),
+            encoder: TickEncoder::new(&policy.config().tactics),
+            teacher: labelled.then(|| (teacher(policy, &cfg), Vec::new())),
         });
         if let Some(r) = recorder.as_mut() {
             r.observe(env.observation());
@@ -209,7 +225,7 @@ impl Fleet {
                 let escorts = s.env.config().num_escorts;
                 let source = match s.spec.controller {
                     Controller::Policy => Source::Policy,
-                    Controller::Baseline(_) => Source::Demonstration,
+                    Controller::Baseline(_) | Controller::Teacher => Source::Demonstration,
                 };
                 finished.push(Finished {
                     summary: s.env.summary(),

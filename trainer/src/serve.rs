@@ -50,6 +50,7 @@ use crate::ingest::{self, IngestReport};
 use crate::push::PushReport;
 use crate::replay::StoredEpisode;
 use crate::train::{self, Flow, Run, RunOptions, TrainerState};
+use policy::config::TacticsConfig;
 
 /// Default listen address of `trainer serve`.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:50061";
@@ -254,15 +255,25 @@ fn sync_dir(dir: &Path) -> Result<(), ServeError> {
         .map_err(|e| internal("sync", dir, e))
 }
 
-/// Reads `path` as an episode file for a swarm of `escorts`: the usable
+/// What an episode must fit to be learned from, and how it is encoded.
+#[derive(Debug, Clone, Copy)]
+struct Intake {
+    /// The run's scenario's escort count.
+    escorts: usize,
+    /// The run's model's doctrine (its tactical modality).
+    tactics: TacticsConfig,
+}
+
+/// Reads `path` as an episode file for the run's swarm: the usable
 /// episodes, and the report's warnings with `path` shown as `shown`.
 fn read_episodes(
     path: &Path,
     shown: &str,
-    escorts: usize,
+    intake: &Intake,
 ) -> (IngestReport, Vec<StoredEpisode>, Vec<String>) {
+    let escorts = intake.escorts;
     let mut report = IngestReport::default();
-    ingest::file(path, &mut report);
+    ingest::file(path, &intake.tactics, &mut report);
     let at = path.display().to_string();
     let mut warnings: Vec<String> = report
         .warnings
@@ -316,7 +327,7 @@ pub struct TrainerApi {
     shared: Arc<Shared>,
     dir: PathBuf,
     out: PathBuf,
-    escorts: usize,
+    intake: Intake,
     max_upload_bytes: u64,
 }
 
@@ -414,7 +425,7 @@ impl TrainerApi {
         size: u64,
         sha: String,
     ) -> Result<pb::UploadEpisodesResponse, ServeError> {
-        let (report, usable, warnings) = read_episodes(&tmp.0, shown, self.escorts);
+        let (report, usable, warnings) = read_episodes(&tmp.0, shown, &self.intake);
         if usable.is_empty() {
             let why = if warnings.is_empty() {
                 "it holds no episode".to_string()
@@ -622,7 +633,7 @@ impl TrainerService for TrainerApi {
 struct Watcher {
     dir: PathBuf,
     pending: HashMap<String, (u64, Option<SystemTime>)>,
-    escorts: usize,
+    intake: Intake,
 }
 
 impl Watcher {
@@ -661,7 +672,7 @@ impl Watcher {
                 continue; // an upload took it meanwhile
             }
             let (report, usable, warnings) =
-                read_episodes(&path, &path.display().to_string(), self.escorts);
+                read_episodes(&path, &path.display().to_string(), &self.intake);
             for w in &warnings {
                 tracing::warn!("{w}");
             }
@@ -832,8 +843,8 @@ fn clean_temporaries(dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The escort count of the run `opts` would start or resume.
-fn escorts_of(opts: &ServeOptions) -> anyhow::Result<usize> {
+/// The escort count and doctrine of the run `opts` would start or resume.
+fn intake_of(opts: &ServeOptions) -> anyhow::Result<Intake> {
     let cfg = match train::latest_checkpoint(&opts.run.out)? {
         Some(dir) => {
             let path = dir.join(train::STATE_JSON);
@@ -846,7 +857,10 @@ fn escorts_of(opts: &ServeOptions) -> anyhow::Result<usize> {
         None => opts.run.config.clone(),
     };
     cfg.validate()?;
-    Ok(sim::Preset::from_name(&cfg.scenario)?.config().num_escorts)
+    Ok(Intake {
+        escorts: sim::Preset::from_name(&cfg.scenario)?.config().num_escorts,
+        tactics: cfg.model.tactics,
+    })
 }
 
 /// Serves the trainer API on `listener` and learns until `shutdown`
@@ -866,7 +880,7 @@ pub async fn serve(
     std::fs::create_dir_all(opts.run.out.join("checkpoints"))
         .with_context(|| format!("cannot create {}", opts.run.out.display()))?;
     clean_temporaries(&opts.episodes_dir)?;
-    let escorts = escorts_of(&opts)?;
+    let intake = intake_of(&opts)?;
     let (tx, rx) = mpsc::channel();
     let shared = Arc::new(Shared {
         status: Mutex::new(ServeStatus::default()),
@@ -878,7 +892,7 @@ pub async fn serve(
         shared: shared.clone(),
         dir: opts.episodes_dir.clone(),
         out: opts.run.out.clone(),
-        escorts,
+        intake,
         max_upload_bytes: opts.max_upload_bytes,
     };
     let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
@@ -886,7 +900,7 @@ pub async fn serve(
         watcher: Watcher {
             dir: opts.episodes_dir.clone(),
             pending: HashMap::new(),
-            escorts,
+            intake,
         },
         opts,
         shared: shared.clone(),

@@ -11,7 +11,8 @@
 //!   episode; `eval.jsonl`: every periodic evaluation; `curriculum.jsonl`:
 //!   every curriculum advance;
 //! - `learning_curve.png`: evaluation win rate per opponent against
-//!   environment steps (the paper's Figure 9);
+//!   environment steps (the paper's Figure 9), and `learning_curve_wall.png`
+//!   against wall-clock minutes;
 //! - `checkpoints/step-NNNNNNN/`: a servable checkpoint (manifest with
 //!   provenance and evaluation metrics, weights) plus `trainer.safetensors`
 //!   and `trainer.json` (critics, optimizer moments, counters) for `--resume`;
@@ -37,7 +38,7 @@ use policy::encoding::Normalization;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
-use sim::{Baseline, Outcome, Preset};
+use sim::{Outcome, Preset};
 use sim_client::setup::{episode_seed, Opponent};
 
 use crate::config::TrainConfig;
@@ -165,13 +166,22 @@ pub struct Run {
     next_seed: u64,
     parent: Option<String>,
     best: f64,
-    curve: Vec<(u64, Vec<(String, f64)>)>,
+    /// The evaluations so far, for the learning curves.
+    curve: Vec<CurvePoint>,
     started: Instant,
     collect: Option<Collect>,
     pusher: Option<Pusher>,
     last_push: Option<PushReport>,
     last_checkpoint: Option<(PathBuf, Manifest)>,
     resumed_from: Option<PathBuf>,
+}
+
+/// One evaluation on the learning curves.
+struct CurvePoint {
+    env_steps: u64,
+    elapsed_s: f64,
+    /// Win rate per opponent (and `overall`).
+    win_rates: Vec<(String, f64)>,
 }
 
 /// Runs training as `opts` says; returns the last checkpoint's directory.
@@ -189,7 +199,7 @@ pub fn run(opts: RunOptions) -> anyhow::Result<PathBuf> {
     );
     let logged = match &opts.episodes_dir {
         Some(dir) => {
-            let report = crate::ingest::directory(dir)?;
+            let report = crate::ingest::directory(dir, &opts.config.model.tactics)?;
             for w in &report.warnings {
                 tracing::warn!("{w}");
             }
@@ -311,12 +321,12 @@ impl Run {
             .map(|k| EpisodeSpec {
                 opponent: curriculum.opponent(&mut rng),
                 seed: episode_seed(seed ^ 0x5eed, k),
-                controller: Controller::Baseline(Baseline::Scripted),
+                controller: Controller::Teacher,
                 record: true,
                 label: false,
             })
             .collect();
-        progress.set_message(format!("warm start: {} scripted episodes", warm.len()));
+        progress.set_message(format!("warm start: {} teacher episodes", warm.len()));
         let mut pushed = Ok(());
         fleet.run_all(warm, &bootstrap, |f| {
             if let Some(ep) = f.stored {
@@ -370,7 +380,8 @@ impl Run {
             last_push: None,
             last_checkpoint: None,
             resumed_from: opts.resume.clone(),
-            env_steps: resumed.as_ref().map_or(0, |s| s.env_steps),
+            // A fresh run's steps start with its warm-start demonstrations.
+            env_steps: resumed.as_ref().map_or(fleet.env_steps(), |s| s.env_steps),
             episodes: resumed.as_ref().map_or(0, |s| s.episodes),
             next_seed: resumed.as_ref().map_or(0, |s| s.episodes) + 1_000_000,
             curriculum,
@@ -446,6 +457,9 @@ impl Run {
                 if self.out_of_time() {
                     break;
                 }
+                // Each round's clone evaluated and checkpointed: the
+                // learning curve of the cloning phase, and `best` among them.
+                self.evaluate_and_checkpoint()?;
                 self.dagger_round(round)?;
                 self.pretrain(self.cfg.data.dagger_updates, in_time)?;
             }
@@ -573,7 +587,7 @@ impl Run {
                         opponent: self.curriculum.opponent(&mut self.rng),
                         seed: episode_seed(self.opts.seed, self.next_seed),
                         controller: if demo {
-                            Controller::Baseline(Baseline::Scripted)
+                            Controller::Teacher
                         } else {
                             Controller::Policy
                         },
@@ -747,13 +761,14 @@ impl Run {
                 win_rate = metrics.get("win_rate.overall").copied().unwrap_or(0.0),
                 "evaluation"
             );
-            self.curve.push((
-                self.env_steps,
-                cells
+            self.curve.push(CurvePoint {
+                env_steps: self.env_steps,
+                elapsed_s: self.started.elapsed().as_secs_f64(),
+                win_rates: cells
                     .iter()
                     .map(|c| (c.opponent.clone(), c.metrics.win_rate.value))
                     .collect(),
-            ));
+            });
             self.plot()?;
         }
         let overall = metrics.get("win_rate.overall").copied();
@@ -850,41 +865,57 @@ impl Run {
         Ok(dir)
     }
 
+    /// `learning_curve.png` (win rate against environment steps) and
+    /// `learning_curve_wall.png` (against wall-clock minutes).
     fn plot(&self) -> anyhow::Result<()> {
         let mut names: Vec<String> = Vec::new();
-        for (_, row) in &self.curve {
-            for (n, _) in row {
+        for p in &self.curve {
+            for (n, _) in &p.win_rates {
                 if !names.contains(n) {
                     names.push(n.clone());
                 }
             }
         }
-        let curves: Vec<sim_client::plot::Curve> = names
-            .iter()
-            .map(|n| sim_client::plot::Curve {
-                label: n.clone(),
-                points: self
-                    .curve
-                    .iter()
-                    .filter_map(|(x, row)| {
-                        row.iter()
-                            .find(|(m, _)| m == n)
-                            .map(|(_, y)| (*x as f64, *y))
-                    })
-                    .collect(),
-                dashed: false,
-            })
-            .collect();
-        sim_client::plot::curves(
-            &curves,
-            &format!(
-                "{}: evaluation win rate ({} episodes per opponent, fixed seeds)",
-                self.cfg.name, self.cfg.schedule.eval_episodes
-            ),
-            "environment steps",
-            "win rate",
-            0.0..1.0,
-            &self.opts.out.join("learning_curve.png"),
-        )
+        let title = format!(
+            "{}: evaluation win rate ({} episodes per opponent, fixed seeds)",
+            self.cfg.name, self.cfg.schedule.eval_episodes
+        );
+        type XOf = fn(&CurvePoint) -> f64;
+        let axes: [(&str, &str, XOf); 2] = [
+            ("learning_curve.png", "environment steps", |p| {
+                p.env_steps as f64
+            }),
+            ("learning_curve_wall.png", "wall clock, minutes", |p| {
+                p.elapsed_s / 60.0
+            }),
+        ];
+        for (file, x_desc, x_of) in axes {
+            let curves: Vec<sim_client::plot::Curve> = names
+                .iter()
+                .map(|n| sim_client::plot::Curve {
+                    label: n.clone(),
+                    points: self
+                        .curve
+                        .iter()
+                        .filter_map(|p| {
+                            p.win_rates
+                                .iter()
+                                .find(|(m, _)| m == n)
+                                .map(|(_, y)| (x_of(p), *y))
+                        })
+                        .collect(),
+                    dashed: false,
+                })
+                .collect();
+            sim_client::plot::curves(
+                &curves,
+                &title,
+                x_desc,
+                "win rate",
+                0.0..1.0,
+                &self.opts.out.join(file),
+            )?;
+        }
+        Ok(())
     }
 }

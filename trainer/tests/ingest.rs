@@ -19,7 +19,8 @@ async fn complete_truncated_and_corrupt_files() {
     .unwrap();
     std::fs::write(dir.path().join("notes.txt"), b"ignored: not .mcap").unwrap();
 
-    let report = trainer::ingest::directory(dir.path()).unwrap();
+    let report =
+        trainer::ingest::directory(dir.path(), &policy::config::TacticsConfig::default()).unwrap();
     for w in &report.warnings {
         println!("warning: {w}");
     }

@@ -9,8 +9,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use domain::AttackerKinematics;
-use policy::encoding::encode_tick;
+use policy::encoding::TickEncoder;
 use policy::nn::Pass;
 use policy::state::{ActionMode, SwarmState};
 use sim::{EscortController, Preset, ScriptedEscort};
@@ -27,10 +26,9 @@ fn scripted_episode(seed: u64, ticks: usize) -> (StoredEpisode, Vec<domain::Swar
     let cfg = scenario(Preset::V4v3, &opponent);
     let mut env = sim::Env::new(cfg.clone(), seed).unwrap();
     let mut ctrl = ScriptedEscort::new(&cfg);
-    let mut previous: Vec<AttackerKinematics> = Vec::new();
+    let mut encoder = TickEncoder::new(&TrainConfig::cpu().model.tactics);
     let mut raw = vec![env.observation().clone()];
-    let mut features = vec![encode_tick(env.observation(), &previous)];
-    previous.clone_from(&env.observation().attackers);
+    let mut features = vec![encoder.encode(env.observation())];
     let (mut actions, mut rewards) = (Vec::new(), Vec::new());
     for _ in 0..ticks {
         let a = ctrl.act(env.observation());
@@ -38,8 +36,7 @@ fn scripted_episode(seed: u64, ticks: usize) -> (StoredEpisode, Vec<domain::Swar
         let r = env.step(&a);
         rewards.push(r.reward);
         raw.push(env.observation().clone());
-        features.push(encode_tick(env.observation(), &previous));
-        previous.clone_from(&env.observation().attackers);
+        features.push(encoder.encode(env.observation()));
         if r.done {
             break;
         }
@@ -118,12 +115,15 @@ fn every_trainable_tensor_receives_a_gradient() {
     let cfg = small_config();
     // The learned empty-set embeddings only matter where a set is empty: a
     // 4-escort swarm always sees friendlies, and these episodes always track
-    // attackers, so empty both sets at every tick of one episode.
+    // attackers, so empty those sets at every tick of one episode.
     let mut replay = replay_of(1, 60);
     let (mut lonely, _) = scripted_episode(99, 60);
     for t in &mut lonely.ticks {
         t.adversary.clear();
-        t.escorts.iter_mut().for_each(|e| e.friendly.clear());
+        t.escorts.iter_mut().for_each(|e| {
+            e.friendly.clear();
+            e.threats.clear();
+        });
     }
     replay.push(lonely).unwrap();
     let learner = learner(&cfg, &replay);
@@ -290,22 +290,32 @@ fn losses_fall_on_a_fixed_batch() {
     let mut cfg = small_config();
     cfg.algorithm.lr_critic = 1e-3;
     let replay = replay_of(2, 60);
-    let mut learner = learner(&cfg, &replay);
+    // Cloning alone: the likelihood of the teacher's actions rises (the
+    // negative log-likelihood falls by more than a nat per escort-tick).
+    let mut cloning = learner(&cfg, &replay);
     let batch = fixed_batch(&cfg, &replay);
-    let first = learner.update(&batch, true, 1.0).unwrap();
+    let first = cloning.update(&batch, true, 1.0).unwrap();
     let mut last = first;
     for _ in 0..40 {
-        last = learner.update(&batch, true, 1.0).unwrap();
+        last = cloning.update(&batch, true, 1.0).unwrap();
+    }
+    assert_eq!(last.critic_loss, 0.0, "cloning does no critic work");
+    // Actor-critic: the critics' TD error falls.
+    let mut ac = learner(&cfg, &replay);
+    let first_ac = ac.update(&batch, false, 1.0).unwrap();
+    let mut last_ac = first_ac;
+    for _ in 0..40 {
+        last_ac = ac.update(&batch, false, 1.0).unwrap();
     }
     println!(
         "critic {:.4} -> {:.4}, cloning {:.4} -> {:.4}",
-        first.critic_loss, last.critic_loss, first.bc_loss, last.bc_loss
+        first_ac.critic_loss, last_ac.critic_loss, first.bc_loss, last.bc_loss
     );
     assert!(
-        last.critic_loss < 0.5 * first.critic_loss,
-        "{first:?} -> {last:?}"
+        last_ac.critic_loss < 0.5 * first_ac.critic_loss,
+        "{first_ac:?} -> {last_ac:?}"
     );
-    assert!(last.bc_loss < 0.7 * first.bc_loss, "{first:?} -> {last:?}");
+    assert!(last.bc_loss < first.bc_loss - 4.0, "{first:?} -> {last:?}");
 }
 
 #[test]
@@ -439,7 +449,8 @@ fn dagger_labels_are_the_scripted_answers_on_the_policys_own_states() {
 
     let labels = labelled.labels.as_ref().unwrap();
     let mut env = sim::Env::new(sc.clone(), 77).unwrap();
-    let mut teacher = ScriptedEscort::new(&sc);
+    // The teacher: the scripted escort with the policy's own doctrine.
+    let mut teacher = ScriptedEscort::with_doctrine(&sc, cfg.model.tactics.doctrine);
     for j in 0..labelled.transitions() {
         let want: Vec<f32> = teacher
             .act(env.observation())

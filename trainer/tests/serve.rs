@@ -186,7 +186,8 @@ async fn an_upload_is_acknowledged_once_on_disk_and_valid() {
     let dir = root.path().join("episodes");
     assert_eq!(entries(&dir), vec![ack.stored_name.clone()]);
     assert_eq!(std::fs::read(dir.join(&ack.stored_name)).unwrap(), bytes);
-    let report = trainer::ingest::directory(&dir).unwrap();
+    let report =
+        trainer::ingest::directory(&dir, &policy::config::TacticsConfig::default()).unwrap();
     assert_eq!(report.episodes.len(), 2);
     assert_eq!(ack.episodes, 2);
     let transitions: usize = report.episodes.iter().map(|e| e.transitions()).sum();

@@ -19,10 +19,9 @@ async fn trainer_evaluation_and_service_act_agree() {
     let scen = scenario(sim::Preset::V4v3, &opponent);
     let mut env = sim::Env::new(scen.clone(), 77).unwrap();
     let mut seen = Vec::new();
-    let mut prev = Vec::new();
+    let mut encoder = policy::encoding::TickEncoder::new(&cfg.model.tactics);
     for _ in 0..30 {
-        seen.push(policy::encoding::encode_tick(env.observation(), &prev));
-        prev.clone_from(&env.observation().attackers);
+        seen.push(encoder.encode(env.observation()));
         env.step(&[domain::Action::default(); 4]);
     }
     let dir = tempfile::tempdir().unwrap();

@@ -7,6 +7,10 @@
 //! fleet. This crate depends on nothing but `serde`: it must never pull in
 //! candle, tokio, tonic or protobuf (see `ARCHITECTURE.md`).
 //!
+//! [`tactics`] holds the escort doctrine's picture of a tick (threat ranking,
+//! assignment, screen stations, desired velocities): the scripted escort
+//! steers by it and the policy encodes it, so both read one definition.
+//!
 //! Conventions, everywhere in Picket:
 //! - positions are metres in a local east-north world frame (`x` east, `y` north);
 //! - headings are radians, counter-clockwise from east (`atan2(vy, vx)`);
@@ -15,6 +19,8 @@
 //!   the threshold at which the HVU is lost).
 
 use serde::{Deserialize, Serialize};
+
+pub mod tactics;
 
 /// A point or vector in the world frame, metres (or metres per second).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -199,6 +205,18 @@ pub struct SwarmTick {
     pub hvu: HvuState,
     /// Observed attacker kinematics (the swarm's fused picture).
     pub attackers: Vec<AttackerKinematics>,
+}
+
+impl SwarmTick {
+    /// The same tick with its escorts in another order: escort `order[i]`
+    /// of `self` becomes escort `i`. Nothing Picket computes from a tick may
+    /// depend on this order beyond reordering its output the same way.
+    pub fn reordered(&self, order: &[usize]) -> SwarmTick {
+        SwarmTick {
+            escorts: order.iter().map(|&i| self.escorts[i].clone()).collect(),
+            ..self.clone()
+        }
+    }
 }
 
 /// One escort's command: both components in `[-1, 1]`.

@@ -25,7 +25,7 @@ use domain::{
     OpticalDetection, RadarTrack, SwarmTick, Vec2,
 };
 use policy::checkpoint::{self, Manifest, Provenance};
-use policy::encoding::{encode_tick, FeatureStats, FusionInput, Normalization, SetBatch};
+use policy::encoding::{FeatureStats, FusionInput, Normalization, SetBatch, TickEncoder};
 use policy::nn::Pass;
 use policy::state::{ActionMode, SwarmState};
 use policy::{ModelConfig, Policy, TemporalMode};
@@ -83,6 +83,8 @@ fn seeded_normalization(seed: u64) -> Normalization {
         radar: seeded_stats(d.radar.mean.len(), &mut rng),
         optical: seeded_stats(d.optical.mean.len(), &mut rng),
         friendly: seeded_stats(d.friendly.mean.len(), &mut rng),
+        threats: seeded_stats(d.threats.mean.len(), &mut rng),
+        tactical: seeded_stats(d.tactical.mean.len(), &mut rng),
         adversary: seeded_stats(d.adversary.mean.len(), &mut rng),
     }
 }
@@ -267,14 +269,13 @@ fn run(ck_dir: &Path, out: &Path, reps: usize) -> Result<()> {
 
     // The same episode through the public pieces, keeping every input and
     // intermediate tensor.
-    let mut previous: Vec<AttackerKinematics> = Vec::new();
+    let mut encoder = TickEncoder::new(&cfg.tactics);
     let mut inputs = Vec::with_capacity(TICKS);
     let mut fused = Vec::with_capacity(TICKS);
     let mut tokens = Vec::with_capacity(TICKS);
     let mut steps = Vec::with_capacity(TICKS);
     for tick in &ticks {
-        let features = encode_tick(tick, &previous);
-        previous.clone_from(&tick.attackers);
+        let features = encoder.encode(tick);
         let rows: Vec<_> = features.escorts.iter().collect();
         let fusion_input = FusionInput::new(&rows, &norm, &dev)?;
         let adversary = SetBatch::new(&[&features.adversary[..]], &norm.adversary, &dev)?;

@@ -2,9 +2,35 @@
 //! paper's sizes (Table 1) as one preset and a CPU preset that trains on two
 //! cores as another. A checkpoint carries its configuration.
 
+use domain::tactics::{Doctrine, Platform};
 use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
+
+/// The doctrine and platform the tactical modality computes its picture
+/// with ([`domain::tactics::picture`]). A checkpoint carries them, so the
+/// service encodes exactly what the trainer encoded.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TacticsConfig {
+    /// The doctrine's ten constants.
+    pub doctrine: Doctrine,
+    /// The escorts' top speed and intercept radius.
+    pub platform: Platform,
+}
+
+impl Default for TacticsConfig {
+    /// The default doctrine on the simulator's default escort (17 m/s, 100 m intercept radius).
+    fn default() -> Self {
+        Self {
+            doctrine: Doctrine::default(),
+            platform: Platform {
+                max_speed_mps: 17.0,
+                intercept_radius_m: 100.0,
+            },
+        }
+    }
+}
 
 /// How the temporal transformers (actor and opponent encoder) see their window.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -113,6 +139,8 @@ pub struct ModelConfig {
     /// The scale of the hypernetwork's additive update, `theta' = theta + scale * delta`
     /// (paper: 0.1).
     pub hyper_scale: f32,
+    /// The doctrine behind the tactical modality.
+    pub tactics: TacticsConfig,
 }
 
 impl ModelConfig {
@@ -144,6 +172,7 @@ impl ModelConfig {
             hyper_hidden: 128,
             hyper_rank: 4,
             hyper_scale: 0.1,
+            tactics: TacticsConfig::default(),
         }
     }
 
@@ -173,6 +202,7 @@ impl ModelConfig {
             hyper_hidden: 32,
             hyper_rank: 2,
             hyper_scale: 0.1,
+            tactics: TacticsConfig::default(),
         }
     }
 
@@ -204,6 +234,14 @@ impl ModelConfig {
         }
         if !self.hyper_scale.is_finite() {
             return Err(Error::Config("hyper_scale must be finite".into()));
+        }
+        self.tactics.doctrine.validate().map_err(Error::Config)?;
+        let p = &self.tactics.platform;
+        let positive = |x: f32| x > 0.0 && x.is_finite();
+        if !positive(p.max_speed_mps) || !positive(p.intercept_radius_m) {
+            return Err(Error::Config(
+                "tactics.platform speeds and radii must be positive and finite".into(),
+            ));
         }
         Ok(())
     }

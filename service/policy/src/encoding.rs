@@ -1,35 +1,49 @@
 //! The one observation-to-feature encoding, used by the service for inference
-//! and by the trainer for learning: a [`domain::SwarmTick`] becomes per-escort
-//! modality features (ego, radar, optical, friendly) and one swarm-level
+//! and by the trainer for learning: a [`TickEncoder`] turns each
+//! [`domain::SwarmTick`] of an episode into per-escort modality features
+//! (ego, radar, optical, friendly, threats, tactical) and one swarm-level
 //! adversary token set, then padded batches with masks.
 //!
 //! Escort features are egocentric: world vectors are rotated into the
-//! escort's heading frame, so the policy is invariant to the world's
-//! orientation. Adversary features are in the HVU's frame. Every feature is
+//! escort's heading frame and no absolute coordinate is kept, so the policy is
+//! invariant to the world's orientation and position, and every escort
+//! feature is computed the same way for every escort (reordering the escorts
+//! reorders the features). The `threats` set is the swarm's fused attacker
+//! picture seen from the escort; the `tactical` vector is the doctrine's
+//! picture ([`domain::tactics`]) for this escort: its role, the threat or
+//! station it is given, the velocity the doctrine orders and its nearest
+//! friend. Adversary features are in the HVU's frame. Every feature is
 //! scaled to order one (km, tens of m/s) here; standardizing with the
 //! checkpoint's [`Normalization`] statistics happens when a batch is built,
 //! so a swarm's stored history stays valid across weight versions.
 
 use candle_core::{Device, Tensor};
+use domain::tactics::{self, Intent, Pursuits, Role};
 use domain::{AttackerKinematics, ContactKind, EscortObservation, HvuState, SwarmTick, Vec2};
 use serde::{Deserialize, Serialize};
 
+use crate::config::TacticsConfig;
 use crate::{Error, Result};
 
 /// Features of the ego modality: own state and the HVU relative to it.
-pub const EGO_FEATURES: usize = 11;
+pub const EGO_FEATURES: usize = 9;
 /// Features of one radar track.
 pub const RADAR_FEATURES: usize = 7;
 /// Features of one optical detection.
 pub const OPTICAL_FEATURES: usize = 10;
 /// Features of one friendly escort.
 pub const FRIENDLY_FEATURES: usize = 5;
+/// Features of one attacker of the fused picture, seen from an escort.
+pub const THREAT_FEATURES: usize = 8;
+/// Features of the tactical modality: the doctrine's picture for one escort.
+pub const TACTICAL_FEATURES: usize = 17;
 /// Features of one attacker in the adversary history.
 pub const ADVERSARY_FEATURES: usize = 7;
 
 const KM: f32 = 1.0 / 1000.0;
 const SPEED: f32 = 1.0 / 10.0;
-const WORLD: f32 = 1.0 / 5000.0;
+/// Distance feature of a missing nearest friend, km (farther than any real one that matters).
+const NO_FRIEND_KM: f32 = 5.0;
 
 /// Mean and standard deviation of one modality's features.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -87,6 +101,10 @@ pub struct Normalization {
     pub optical: FeatureStats,
     /// Friendly features.
     pub friendly: FeatureStats,
+    /// Fused attacker picture features, per escort.
+    pub threats: FeatureStats,
+    /// Tactical features.
+    pub tactical: FeatureStats,
     /// Adversary features; also the reference for the anomaly flag.
     pub adversary: FeatureStats,
 }
@@ -98,6 +116,8 @@ impl Default for Normalization {
             radar: FeatureStats::identity(RADAR_FEATURES),
             optical: FeatureStats::identity(OPTICAL_FEATURES),
             friendly: FeatureStats::identity(FRIENDLY_FEATURES),
+            threats: FeatureStats::identity(THREAT_FEATURES),
+            tactical: FeatureStats::identity(TACTICAL_FEATURES),
             adversary: FeatureStats::identity(ADVERSARY_FEATURES),
         }
     }
@@ -110,6 +130,8 @@ impl Normalization {
         self.radar.check("radar", RADAR_FEATURES)?;
         self.optical.check("optical", OPTICAL_FEATURES)?;
         self.friendly.check("friendly", FRIENDLY_FEATURES)?;
+        self.threats.check("threats", THREAT_FEATURES)?;
+        self.tactical.check("tactical", TACTICAL_FEATURES)?;
         self.adversary.check("adversary", ADVERSARY_FEATURES)
     }
 }
@@ -125,6 +147,10 @@ pub struct EscortFeatures {
     pub optical: Vec<[f32; OPTICAL_FEATURES]>,
     /// One row per friendly escort.
     pub friendly: Vec<[f32; FRIENDLY_FEATURES]>,
+    /// One row per attacker of the swarm's fused picture.
+    pub threats: Vec<[f32; THREAT_FEATURES]>,
+    /// The doctrine's picture for this escort.
+    pub tactical: [f32; TACTICAL_FEATURES],
 }
 
 /// One swarm's features for one tick: escorts in request order, plus the
@@ -143,7 +169,12 @@ fn rotate(v: Vec2, heading: f32) -> Vec2 {
     Vec2::new(c * v.x + s * v.y, -s * v.x + c * v.y)
 }
 
-fn encode_escort(e: &EscortObservation, hvu: &HvuState) -> EscortFeatures {
+fn encode_escort(
+    e: &EscortObservation,
+    hvu: &HvuState,
+    attackers: &[AttackerKinematics],
+    intent: &Intent,
+) -> EscortFeatures {
     let own = e.nav.position;
     let own_vel = e.nav.velocity();
     let h = e.nav.heading;
@@ -160,8 +191,6 @@ fn encode_escort(e: &EscortObservation, hvu: &HvuState) -> EscortFeatures {
         rel_s,
         rel_c,
         hvu.damage / 100.0,
-        own.x * WORLD,
-        own.y * WORLD,
     ];
 
     let radar = e
@@ -221,26 +250,135 @@ fn encode_escort(e: &EscortObservation, hvu: &HvuState) -> EscortFeatures {
         })
         .collect();
 
+    let threats = attackers
+        .iter()
+        .map(|a| {
+            let rel = rotate(a.position.sub(own), h);
+            let vel = rotate(a.velocity.sub(own_vel), h);
+            let from_hvu = a.position.sub(hvu.position);
+            let from_hvu_own = rotate(from_hvu, h);
+            [
+                rel.x * KM,
+                rel.y * KM,
+                vel.x * SPEED,
+                vel.y * SPEED,
+                rel.norm() * KM,
+                from_hvu_own.x * KM,
+                from_hvu_own.y * KM,
+                from_hvu.norm() * KM,
+            ]
+        })
+        .collect();
+
     EscortFeatures {
         ego,
         radar,
         optical,
         friendly,
+        threats,
+        tactical: tactical_features(e, intent, attackers.len()),
     }
 }
 
-/// Encodes one swarm tick. `previous` is the previous tick's attacker
-/// kinematics of the same episode (empty on the first tick): the adversary
-/// token carries each attacker's velocity change since then, matched by track id.
-pub fn encode_tick(tick: &SwarmTick, previous: &[AttackerKinematics]) -> TickFeatures {
-    let escorts = tick
-        .escorts
+/// The doctrine's picture for one escort, in its own frame.
+fn tactical_features(
+    e: &EscortObservation,
+    intent: &Intent,
+    attackers: usize,
+) -> [f32; TACTICAL_FEATURES] {
+    let own = e.nav.position;
+    let own_vel = e.nav.velocity();
+    let h = e.nav.heading;
+    let point = rotate(intent.point.sub(own), h);
+    let point_vel = rotate(intent.point_velocity.sub(own_vel), h);
+    let (turn_s, turn_c) = (intent.heading - h).sin_cos();
+    let role = |r: Role| f32::from(u8::from(intent.role == r));
+    // Ties (a symmetric formation) go to the lower escort id, never to list order.
+    let nearest = e
+        .friendlies
         .iter()
-        .map(|e| encode_escort(e, &tick.hvu))
-        .collect();
+        .map(|f| (f.position.sub(own), f.velocity.sub(own_vel), f.escort_id))
+        .min_by(|a, b| a.0.norm().total_cmp(&b.0.norm()).then(a.2.cmp(&b.2)));
+    let (friend, closing) = match nearest {
+        Some((rel, vel, _)) => {
+            let d = rel.norm().max(1e-3);
+            // Positive when the friend and the escort close on each other.
+            let closing = -(rel.x * vel.x + rel.y * vel.y) / d;
+            (rotate(rel, h), closing)
+        }
+        None => (Vec2::new(NO_FRIEND_KM / KM, 0.0), 0.0),
+    };
+    [
+        role(Role::Primary),
+        role(Role::Second),
+        role(Role::Screen),
+        1.0 / (1.0 + intent.rank as f32),
+        attackers as f32 / 4.0,
+        point.x * KM,
+        point.y * KM,
+        point.norm() * KM,
+        point_vel.x * SPEED,
+        point_vel.y * SPEED,
+        turn_s,
+        turn_c,
+        intent.speed * SPEED,
+        friend.x * KM,
+        friend.y * KM,
+        friend.norm() * KM,
+        closing * SPEED,
+    ]
+}
+
+/// Encodes the ticks of one episode, in order. It keeps what the encoding
+/// needs from earlier ticks: the previous attacker kinematics (the adversary
+/// token carries each attacker's velocity change, matched by track id) and
+/// the doctrine's pursuit memory (which escort pursued which threat).
+#[derive(Debug, Clone)]
+pub struct TickEncoder {
+    tactics: TacticsConfig,
+    previous: Vec<AttackerKinematics>,
+    pursuits: Pursuits,
+}
+
+impl TickEncoder {
+    /// An encoder at the start of an episode, with the checkpoint's doctrine.
+    pub fn new(tactics: &TacticsConfig) -> Self {
+        Self {
+            tactics: *tactics,
+            previous: Vec::new(),
+            pursuits: Pursuits::default(),
+        }
+    }
+
+    /// Encodes the next tick of the episode.
+    pub fn encode(&mut self, tick: &SwarmTick) -> TickFeatures {
+        let intents = tactics::picture(
+            tick,
+            &self.tactics.doctrine,
+            &self.tactics.platform,
+            &mut self.pursuits,
+        );
+        let escorts = tick
+            .escorts
+            .iter()
+            .zip(&intents)
+            .map(|(e, intent)| encode_escort(e, &tick.hvu, &tick.attackers, intent))
+            .collect();
+        let adversary = encode_adversary(tick, &self.previous);
+        self.previous.clone_from(&tick.attackers);
+        TickFeatures { escorts, adversary }
+    }
+}
+
+/// The adversary token set of one tick, in the HVU's frame. `previous` is the
+/// previous tick's attacker kinematics of the same episode (empty on the
+/// first tick).
+pub fn encode_adversary(
+    tick: &SwarmTick,
+    previous: &[AttackerKinematics],
+) -> Vec<[f32; ADVERSARY_FEATURES]> {
     let hvu = &tick.hvu;
-    let adversary = tick
-        .attackers
+    tick.attackers
         .iter()
         .map(|a| {
             let rel = rotate(a.position.sub(hvu.position), hvu.heading);
@@ -260,8 +398,7 @@ pub fn encode_tick(tick: &SwarmTick, previous: &[AttackerKinematics]) -> TickFea
                 rel.norm() * KM,
             ]
         })
-        .collect();
-    TickFeatures { escorts, adversary }
+        .collect()
 }
 
 /// A padded batch of variable-size sets: `features: [rows, max_len, F]`,
@@ -311,6 +448,10 @@ pub struct FusionInput {
     pub optical: SetBatch,
     /// Friendly escorts.
     pub friendly: SetBatch,
+    /// The fused attacker picture, per escort.
+    pub threats: SetBatch,
+    /// `[rows, TACTICAL_FEATURES]`.
+    pub tactical: Tensor,
 }
 
 impl FusionInput {
@@ -325,11 +466,18 @@ impl FusionInput {
             rows.iter().map(|r| &r.optical[..]).collect();
         let friendly: Vec<&[[f32; FRIENDLY_FEATURES]]> =
             rows.iter().map(|r| &r.friendly[..]).collect();
+        let threats: Vec<&[[f32; THREAT_FEATURES]]> = rows.iter().map(|r| &r.threats[..]).collect();
+        let mut tactical: Vec<f32> = rows.iter().flat_map(|r| r.tactical).collect();
+        for row in tactical.chunks_mut(TACTICAL_FEATURES) {
+            norm.tactical.apply(row);
+        }
         Ok(Self {
             ego: Tensor::from_vec(ego, (rows.len(), EGO_FEATURES), device)?,
             radar: SetBatch::new(&radar, &norm.radar, device)?,
             optical: SetBatch::new(&optical, &norm.optical, device)?,
             friendly: SetBatch::new(&friendly, &norm.friendly, device)?,
+            threats: SetBatch::new(&threats, &norm.threats, device)?,
+            tactical: Tensor::from_vec(tactical, (rows.len(), TACTICAL_FEATURES), device)?,
         })
     }
 }
@@ -365,26 +513,50 @@ mod tests {
                 speed: 5.0,
                 ..Default::default()
             },
+            attackers: vec![AttackerKinematics {
+                track_id: 4,
+                position: r(Vec2::new(1100.0, 500.0)),
+                velocity: r(Vec2::new(-10.0, 0.0)),
+            }],
             ..Default::default()
         }
     }
 
     #[test]
-    fn escort_features_are_rotation_invariant_except_world_position() {
-        let a = encode_tick(&tick(0.0), &[]);
-        let b = encode_tick(&tick(1.3), &[]);
-        for (x, y) in a.escorts[0].ego[..9].iter().zip(&b.escorts[0].ego[..9]) {
-            assert!((x - y).abs() < 1e-4, "{x} vs {y}");
-        }
-        for (x, y) in a.escorts[0].radar[0].iter().zip(&b.escorts[0].radar[0]) {
+    fn escort_features_are_rotation_invariant() {
+        let enc = || TickEncoder::new(&TacticsConfig::default());
+        let a = enc().encode(&tick(0.0));
+        let b = enc().encode(&tick(1.3));
+        let (ea, eb) = (&a.escorts[0], &b.escorts[0]);
+        let pairs = ea
+            .ego
+            .iter()
+            .zip(&eb.ego)
+            .chain(ea.radar[0].iter().zip(&eb.radar[0]))
+            .chain(ea.threats[0].iter().zip(&eb.threats[0]))
+            .chain(ea.tactical.iter().zip(&eb.tactical));
+        for (x, y) in pairs {
             assert!((x - y).abs() < 1e-4, "{x} vs {y}");
         }
     }
 
     #[test]
+    fn the_tactical_modality_names_the_threat_the_doctrine_assigns() {
+        let f = TickEncoder::new(&TacticsConfig::default()).encode(&tick(0.0));
+        let tac = f.escorts[0].tactical;
+        assert_eq!(&tac[..3], &[1.0, 0.0, 0.0], "the lone escort is primary");
+        // The threat is 1 km ahead and 0.5 km to port of the escort (heading east).
+        assert!(
+            (tac[5] - 1.0).abs() < 1e-5 && (tac[6] - 0.5).abs() < 1e-5,
+            "{tac:?}"
+        );
+        assert_eq!(f.escorts[0].threats.len(), 1);
+    }
+
+    #[test]
     fn empty_sets_batch_with_a_zero_mask() {
         let n = Normalization::default();
-        let f = encode_tick(&tick(0.0), &[]);
+        let f = TickEncoder::new(&TacticsConfig::default()).encode(&tick(0.0));
         let input = FusionInput::new(&[&f.escorts[0]], &n, &Device::Cpu).unwrap();
         assert_eq!(input.optical.features.dims(), &[1, 1, OPTICAL_FEATURES]);
         assert_eq!(

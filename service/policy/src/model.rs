@@ -15,19 +15,25 @@ use candle_nn::VarBuilder;
 use crate::config::{ModelConfig, TemporalMode};
 use crate::encoding::{
     FusionInput, Normalization, SetBatch, ADVERSARY_FEATURES, EGO_FEATURES, FRIENDLY_FEATURES,
-    OPTICAL_FEATURES, RADAR_FEATURES,
+    OPTICAL_FEATURES, RADAR_FEATURES, TACTICAL_FEATURES, THREAT_FEATURES,
 };
 use crate::nn::{softmax, Kernels, Linear, Mlp};
 use crate::temporal::TemporalEncoder;
 use crate::Result;
 
-/// Encodes a variable-size set: a per-element MLP, then the masked mean, plus
-/// a learned `empty` embedding for rows whose set is empty (an empty set is
-/// information, not a zero vector).
+/// Encodes a variable-size set: a per-element MLP, then attention pooling
+/// (a learned score per element, softmax over the set's real elements, the
+/// weighted sum), plus a learned `empty` embedding for rows whose set is
+/// empty (an empty set is information, not a zero vector). Pooling lets the
+/// encoder pick out the element that matters (the closest threat, the
+/// friend on a collision course) where a mean blurs it with the rest; it is
+/// invariant to the order of the elements.
 #[derive(Debug, Clone)]
 pub struct SetEncoder {
     element: Mlp,
+    score: Linear,
     empty: Tensor,
+    kernels: Kernels,
 }
 
 impl SetEncoder {
@@ -41,6 +47,8 @@ impl SetEncoder {
     ) -> Result<Self> {
         Ok(Self {
             element: Mlp::new(features, d, d, cfg.activation, vb.pp("element"), kernels)?,
+            score: Linear::new(d, 1, vb.pp("score"), kernels)?,
+            kernels,
             empty: vb.get_with_hints(
                 d,
                 "empty",
@@ -55,12 +63,15 @@ impl SetEncoder {
     /// `set.features: [N, S, F]`, `set.mask: [N, S]` -> `[N, d]`.
     pub fn forward(&self, set: &SetBatch) -> Result<Tensor> {
         let h = self.element.forward(&set.features)?; // [N, S, d]
-        let mask = set.mask.unsqueeze(D::Minus1)?; // [N, S, 1]
-        let sum = h.broadcast_mul(&mask)?.sum(1)?; // [N, d]
+        let score = self.score.forward(&h)?.squeeze(D::Minus1)?; // [N, S]
+                                                                 // Padding scores MASKED: exactly zero weight after the softmax.
+        let pad = ((set.mask.neg()? + 1.0)? * f64::from(crate::nn::MASKED))?; // 0 or MASKED
+        let weight = softmax(&(score + pad)?, self.kernels)?; // [N, S]
+        let weight = (weight * &set.mask)?.unsqueeze(D::Minus1)?; // [N, S, 1], 0 for empty rows
+        let pooled = h.broadcast_mul(&weight)?.sum(1)?; // [N, d]
         let count = set.mask.sum_keepdim(1)?; // [N, 1]
-        let mean = sum.broadcast_div(&count.clamp(1.0, f64::MAX)?)?;
-        let is_empty = count.eq(0.0)?.to_dtype(mean.dtype())?; // [N, 1]
-        Ok(mean.broadcast_add(&is_empty.broadcast_mul(&self.empty.unsqueeze(0)?)?)?)
+        let is_empty = count.eq(0.0)?.to_dtype(pooled.dtype())?; // [N, 1]
+        Ok(pooled.broadcast_add(&is_empty.broadcast_mul(&self.empty.unsqueeze(0)?)?)?)
     }
 }
 
@@ -72,15 +83,20 @@ pub struct FusionEncoder {
     radar: SetEncoder,
     optical: SetEncoder,
     friendly: SetEncoder,
+    threats: SetEncoder,
+    tactical: Mlp,
     attention: Linear,
     kernels: Kernels,
 }
 
-/// Modalities fused: ego, radar, optical, friendly.
-pub const MODALITIES: usize = 4;
+/// Modalities fused: ego, radar, optical, friendly, threats (the swarm's
+/// fused attacker picture from the escort) and tactical (the doctrine's
+/// picture for the escort).
+pub const MODALITIES: usize = 6;
 
 impl FusionEncoder {
-    /// Builds the encoders; weights `ego`, `radar`, `optical`, `friendly`, `attention`.
+    /// Builds the encoders; weights `ego`, `radar`, `optical`, `friendly`,
+    /// `threats`, `tactical`, `attention`.
     pub fn new(cfg: &ModelConfig, vb: VarBuilder, kernels: Kernels) -> Result<Self> {
         let d = cfg.actor.d_model;
         Ok(Self {
@@ -88,6 +104,15 @@ impl FusionEncoder {
             radar: SetEncoder::new(RADAR_FEATURES, d, cfg, vb.pp("radar"), kernels)?,
             optical: SetEncoder::new(OPTICAL_FEATURES, d, cfg, vb.pp("optical"), kernels)?,
             friendly: SetEncoder::new(FRIENDLY_FEATURES, d, cfg, vb.pp("friendly"), kernels)?,
+            threats: SetEncoder::new(THREAT_FEATURES, d, cfg, vb.pp("threats"), kernels)?,
+            tactical: Mlp::new(
+                TACTICAL_FEATURES,
+                d,
+                d,
+                cfg.activation,
+                vb.pp("tactical"),
+                kernels,
+            )?,
             attention: Linear::new(MODALITIES * d, MODALITIES, vb.pp("attention"), kernels)?,
             kernels,
         })
@@ -101,6 +126,8 @@ impl FusionEncoder {
                 self.radar.forward(&input.radar)?,
                 self.optical.forward(&input.optical)?,
                 self.friendly.forward(&input.friendly)?,
+                self.threats.forward(&input.threats)?,
+                self.tactical.forward(&input.tactical)?,
             ],
             1,
         )?; // [N, M, d]

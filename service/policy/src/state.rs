@@ -14,12 +14,15 @@
 use std::collections::VecDeque;
 
 use candle_core::{Tensor, D};
-use domain::{Action, AttackerKinematics, SwarmTick};
+use domain::{Action, SwarmTick};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
 use crate::config::TemporalMode;
-use crate::encoding::{encode_tick, FusionInput, SetBatch, TickFeatures};
+use crate::encoding::{
+    FusionInput, SetBatch, TickEncoder, TickFeatures, EGO_FEATURES, FRIENDLY_FEATURES,
+    OPTICAL_FEATURES, RADAR_FEATURES, TACTICAL_FEATURES, THREAT_FEATURES,
+};
 use crate::model::{Policy, ACTION_OUTPUTS};
 use crate::nn::{KeyValues, Pass};
 use crate::temporal::TemporalEncoder;
@@ -87,7 +90,7 @@ pub struct SwarmState {
     raw: VecDeque<TickFeatures>,
     capacity: usize,
     pushed: u64,
-    previous_attackers: Vec<AttackerKinematics>,
+    encoder: TickEncoder,
     escorts: usize,
     actor_window: usize,
     cache: Option<Cache>,
@@ -103,7 +106,7 @@ impl SwarmState {
             raw: VecDeque::with_capacity(capacity + 1),
             capacity,
             pushed: 0,
-            previous_attackers: Vec::new(),
+            encoder: TickEncoder::new(&policy.config().tactics),
             escorts,
             actor_window: policy.config().actor.window,
             cache: None,
@@ -120,8 +123,7 @@ impl SwarmState {
                 self.escorts
             )));
         }
-        let features = encode_tick(tick, &self.previous_attackers);
-        self.previous_attackers.clone_from(&tick.attackers);
+        let features = self.encoder.encode(tick);
         if self.raw.len() == self.capacity {
             self.raw.pop_front();
         }
@@ -150,7 +152,11 @@ impl SwarmState {
                     + t.escorts
                         .iter()
                         .map(|e| {
-                            44 + e.radar.len() * 28 + e.optical.len() * 40 + e.friendly.len() * 20
+                            (EGO_FEATURES + TACTICAL_FEATURES) * 4
+                                + e.radar.len() * RADAR_FEATURES * 4
+                                + e.optical.len() * OPTICAL_FEATURES * 4
+                                + e.friendly.len() * FRIENDLY_FEATURES * 4
+                                + e.threats.len() * THREAT_FEATURES * 4
                         })
                         .sum::<usize>()
             })

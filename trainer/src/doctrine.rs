@@ -1,0 +1,234 @@
+//! `trainer tune-doctrine`: the cross-entropy method over the scripted
+//! escort's ten doctrine constants ([`domain::tactics::Doctrine`]) on win
+//! rate. Each iteration draws a population around the current mean, plays
+//! every candidate on the same fresh search episodes (common random numbers,
+//! so candidates are compared on equal footing), and refits mean and spread
+//! to the elites. Search seeds come from `search_seed` and never meet the
+//! evaluation seeds; the result is then evaluated beside the default doctrine
+//! on `eval_seed`, episode for episode, and written as a doctrine file.
+
+use std::path::Path;
+
+use anyhow::Context;
+use domain::tactics::Doctrine;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use sim::{EscortController, MetricsSummary, Preset, ScriptedEscort};
+use sim_client::setup::{scenario, Opponent};
+
+/// Lower and upper bounds of each parameter (order of [`Doctrine::NAMES`]).
+const BOUNDS: [(f32, f32); 10] = [
+    (800.0, 5_000.0),   // engage radius
+    (0.02, 0.5),        // pursuit gain
+    (0.0, 1.5),         // side offset
+    (0.0, 2_000.0),     // lead offset
+    (150.0, 1_200.0),   // formation radius
+    (1_000.0, 6_000.0), // leash
+    (0.0, 1_500.0),     // stickiness
+    (20.0, 200.0),      // separation
+    (0.5, 6.2),         // spread
+    (0.0, 30.0),        // HVU lead
+];
+
+/// What a search runs (also the `trainer tune-doctrine` options).
+#[derive(Debug, Clone, Serialize, Deserialize, clap::Args)]
+pub struct TuneOptions {
+    /// Scenario preset the doctrine is tuned on.
+    #[arg(long, default_value = "4v3")]
+    pub scenario: String,
+    /// Candidates per iteration.
+    #[arg(long, default_value_t = 24)]
+    pub population: usize,
+    /// Candidates kept to refit the distribution.
+    #[arg(long, default_value_t = 6)]
+    pub elites: usize,
+    /// Iterations.
+    #[arg(long, default_value_t = 15)]
+    pub iterations: usize,
+    /// Search episodes per opponent for each candidate, per iteration.
+    #[arg(long, default_value_t = 16)]
+    pub episodes_per_opponent: u64,
+    /// Base of the search seeds (iteration `i` plays `episode_seed(search_seed + i, k)`),
+    /// disjoint from the evaluation's.
+    #[arg(long, default_value_t = 7_000_000)]
+    pub search_seed: u64,
+    /// Episodes per opponent of the final evaluation.
+    #[arg(long, default_value_t = 1000)]
+    pub eval_episodes: u64,
+    /// Base seed of the final evaluation (`trainer eval`'s default, 2026).
+    #[arg(long, default_value_t = 2026)]
+    pub eval_seed: u64,
+    /// Seed of the sampler.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// One iteration of the search.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Iteration {
+    /// 1-based.
+    pub iteration: usize,
+    /// Win rate of the best candidate on this iteration's search episodes.
+    pub best_win_rate: f64,
+    /// Mean win rate of the elites.
+    pub elite_win_rate: f64,
+    /// The refitted mean.
+    pub mean: Doctrine,
+}
+
+/// One row of the final evaluation.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Evaluated {
+    /// `scripted` (default doctrine) or `scripted-tuned`.
+    pub controller: String,
+    /// The opponent, or `overall`.
+    pub opponent: String,
+    /// Win rate with its 95% Wilson interval, and the rest of the metrics.
+    pub metrics: MetricsSummary,
+}
+
+/// A doctrine file: the tuned doctrine, how it was found and how it plays.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DoctrineFile {
+    /// The tuned doctrine.
+    pub doctrine: Doctrine,
+    /// The search that found it.
+    pub options: TuneOptions,
+    /// The search's course.
+    pub iterations: Vec<Iteration>,
+    /// Tuned and default doctrines on the evaluation seeds.
+    pub evaluation: Vec<Evaluated>,
+}
+
+fn clamp(v: [f32; 10]) -> [f32; 10] {
+    std::array::from_fn(|i| v[i].clamp(BOUNDS[i].0, BOUNDS[i].1))
+}
+
+/// Episodes of `doctrine` against each opponent, pooled and per opponent.
+fn play(
+    preset: Preset,
+    doctrine: Doctrine,
+    opponents: &[Opponent],
+    episodes: u64,
+    base_seed: u64,
+) -> anyhow::Result<(MetricsSummary, Vec<(String, MetricsSummary)>)> {
+    let mut all = Vec::new();
+    let mut per = Vec::new();
+    for o in opponents {
+        let cfg = scenario(preset, o);
+        let (m, eps) = sim::evaluate(&cfg, episodes, base_seed, |_| {
+            Box::new(ScriptedEscort::with_doctrine(&cfg, doctrine))
+                as Box<dyn EscortController + Send>
+        })?;
+        per.push((o.name.to_string(), m));
+        all.extend(eps);
+    }
+    Ok((MetricsSummary::from_episodes(&all), per))
+}
+
+/// Runs the search, reporting each iteration to `on_iteration`.
+pub fn tune(
+    opts: &TuneOptions,
+    mut on_iteration: impl FnMut(&Iteration),
+) -> anyhow::Result<DoctrineFile> {
+    anyhow::ensure!(
+        opts.population >= 2 && opts.elites >= 1 && opts.elites < opts.population,
+        "need a population of at least 2 and 1 <= elites < population"
+    );
+    let preset = Preset::from_name(&opts.scenario)?;
+    let opponents = Opponent::parse_list("all")?;
+    let mut rng = StdRng::seed_from_u64(opts.seed);
+    let mut mean = Doctrine::default().to_array();
+    // Start with a spread of a quarter of each parameter's range.
+    let mut spread: [f32; 10] = std::array::from_fn(|i| (BOUNDS[i].1 - BOUNDS[i].0) * 0.25);
+    let mut iterations = Vec::with_capacity(opts.iterations);
+    for it in 0..opts.iterations {
+        let search_seed = opts.search_seed + it as u64;
+        let mut scored: Vec<([f32; 10], f64)> = Vec::with_capacity(opts.population);
+        for c in 0..opts.population {
+            // The current mean is always a candidate, so the search never loses it.
+            let x = if c == 0 {
+                mean
+            } else {
+                clamp(std::array::from_fn(|i| {
+                    let n: f32 = rng.sample(rand_distr::StandardNormal);
+                    mean[i] + spread[i] * n
+                }))
+            };
+            let (m, _) = play(
+                preset,
+                Doctrine::from_array(x),
+                &opponents,
+                opts.episodes_per_opponent,
+                search_seed,
+            )?;
+            scored.push((x, m.win_rate.value));
+        }
+        scored.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let elites = &scored[..opts.elites];
+        let k = elites.len() as f32;
+        let fit_mean: [f32; 10] =
+            std::array::from_fn(|i| elites.iter().map(|(x, _)| x[i]).sum::<f32>() / k);
+        let fit_spread: [f32; 10] = std::array::from_fn(|i| {
+            (elites
+                .iter()
+                .map(|(x, _)| (x[i] - fit_mean[i]).powi(2))
+                .sum::<f32>()
+                / k)
+                .sqrt()
+        });
+        // Smoothed refit with a floor on the spread (2% of the range), so the
+        // search keeps exploring while it narrows.
+        for i in 0..10 {
+            mean[i] = 0.3 * mean[i] + 0.7 * fit_mean[i];
+            let floor = (BOUNDS[i].1 - BOUNDS[i].0) * 0.02;
+            spread[i] = (0.3 * spread[i] + 0.7 * fit_spread[i]).max(floor);
+        }
+        mean = clamp(mean);
+        let report = Iteration {
+            iteration: it + 1,
+            best_win_rate: scored[0].1,
+            elite_win_rate: elites.iter().map(|(_, w)| w).sum::<f64>() / f64::from(k),
+            mean: Doctrine::from_array(mean),
+        };
+        on_iteration(&report);
+        iterations.push(report);
+    }
+    let doctrine = Doctrine::from_array(mean);
+    doctrine.validate().map_err(|e| anyhow::anyhow!(e))?;
+    let mut evaluation = Vec::new();
+    for (name, d) in [
+        ("scripted-tuned", doctrine),
+        ("scripted", Doctrine::default()),
+    ] {
+        let (overall, per) = play(preset, d, &opponents, opts.eval_episodes, opts.eval_seed)?;
+        for (opponent, metrics) in per {
+            evaluation.push(Evaluated {
+                controller: name.into(),
+                opponent,
+                metrics,
+            });
+        }
+        evaluation.push(Evaluated {
+            controller: name.into(),
+            opponent: "overall".into(),
+            metrics: overall,
+        });
+    }
+    Ok(DoctrineFile {
+        doctrine,
+        options: opts.clone(),
+        iterations,
+        evaluation,
+    })
+}
+
+/// Writes `file` as pretty JSON at `path`.
+pub fn write(path: &Path, file: &DoctrineFile) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    std::fs::write(path, serde_json::to_vec_pretty(file)?)
+        .with_context(|| format!("cannot write {}", path.display()))
+}

@@ -1,0 +1,48 @@
+//! The tuned doctrine the simulator ships (`Doctrine::tuned`, the
+//! `scripted-tuned` baseline and the `cpu` preset's teacher) is the one
+//! `trainer tune-doctrine` wrote with its evaluation, and a short search
+//! runs end to end: it never returns a doctrine that loses to its start on
+//! the search episodes, and its evaluation compares it with the default.
+
+use domain::tactics::Doctrine;
+use trainer::doctrine::{tune, DoctrineFile, TuneOptions};
+
+#[test]
+fn the_shipped_tuned_doctrine_is_the_searched_one() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/results/doctrine/tuned.json");
+    let file: DoctrineFile = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
+    assert_eq!(file.doctrine, Doctrine::tuned());
+    let win = |c: &str| {
+        file.evaluation
+            .iter()
+            .find(|e| e.controller == c && e.opponent == "overall")
+            .unwrap()
+            .metrics
+            .win_rate
+    };
+    // The file's own evaluation: tuned beats default with disjoint intervals.
+    assert!(win("scripted-tuned").lo > win("scripted").hi);
+}
+
+#[test]
+fn a_short_search_runs_and_evaluates_beside_the_default() {
+    let opts = TuneOptions {
+        scenario: "2v2".into(),
+        population: 4,
+        elites: 2,
+        iterations: 2,
+        episodes_per_opponent: 1,
+        search_seed: 7_000_000,
+        eval_episodes: 2,
+        eval_seed: 2026,
+        seed: 3,
+    };
+    let mut seen = Vec::new();
+    let file = tune(&opts, |it| seen.push(it.iteration)).unwrap();
+    assert_eq!(seen, vec![1, 2]);
+    file.doctrine.validate().unwrap();
+    assert_ne!(file.doctrine, Doctrine::default(), "the search moved");
+    // Six opponents plus the pooled row, for each of the two doctrines.
+    assert_eq!(file.evaluation.len(), 14);
+    assert!(file.evaluation.iter().all(|e| e.metrics.episodes > 0));
+}
