@@ -318,12 +318,11 @@ fn main() -> anyhow::Result<()> {
             push,
         } => {
             let mut config = trainer::TrainConfig::preset(&preset)?;
-            if let Some(u) = updates {
-                config.schedule.updates = u;
-            }
-            if let Some(t) = time_limit_s {
-                config.schedule.time_limit_s = t;
-            }
+            let length = trainer::train::RunLength {
+                updates,
+                time_limit_s,
+            };
+            length.apply(&mut config.schedule);
             if let Some(e) = eval_every {
                 config.schedule.eval_every = e.max(1);
             }
@@ -338,6 +337,7 @@ fn main() -> anyhow::Result<()> {
                 progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
                 push: push.target()?,
                 rollouts: trainer::train::Rollouts::Simulator,
+                length,
             })?;
             println!("last checkpoint: {}", last.display());
             Ok(())
@@ -374,6 +374,7 @@ fn main() -> anyhow::Result<()> {
                     progress: false,
                     push: push.target()?,
                     rollouts,
+                    length: trainer::train::RunLength::default(),
                 },
                 episodes_dir,
                 updates_per_cycle,

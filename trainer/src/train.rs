@@ -41,7 +41,7 @@ use serde::{Deserialize, Serialize};
 use sim::{Outcome, Preset};
 use sim_client::setup::{episode_seed, Opponent};
 
-use crate::config::TrainConfig;
+use crate::config::{ScheduleConfig, TrainConfig};
 use crate::curriculum::Curriculum;
 use crate::eval;
 use crate::learner::{Batch, Learner, UpdateStats};
@@ -76,7 +76,7 @@ pub const STATE_TENSORS: &str = "trainer.safetensors";
 /// How to run.
 #[derive(Debug, Clone)]
 pub struct RunOptions {
-    /// The configuration (ignored on resume: the checkpoint's is used).
+    /// The configuration (on resume the checkpoint's is used, with `length` applied).
     pub config: TrainConfig,
     /// Output directory.
     pub out: PathBuf,
@@ -94,6 +94,30 @@ pub struct RunOptions {
     pub push: Option<PushTarget>,
     /// Where new experience comes from besides logged episodes.
     pub rollouts: Rollouts,
+    /// The run's length as given on the command line: it applies on resume
+    /// too, so a finished run can be continued for more updates.
+    pub length: RunLength,
+}
+
+/// Run length overrides (`--updates`, `--time-limit-s`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RunLength {
+    /// Total updates of the run.
+    pub updates: Option<u64>,
+    /// Wall-clock limit of this invocation, seconds (0 for none).
+    pub time_limit_s: Option<u64>,
+}
+
+impl RunLength {
+    /// Writes the overrides into `schedule`.
+    pub fn apply(&self, schedule: &mut ScheduleConfig) {
+        if let Some(u) = self.updates {
+            schedule.updates = u;
+        }
+        if let Some(t) = self.time_limit_s {
+            schedule.time_limit_s = t;
+        }
+    }
 }
 
 /// Whether a run also collects experience by rolling out the simulator.
@@ -292,7 +316,9 @@ impl Run {
                     &std::fs::read(dir.join(STATE_JSON))
                         .with_context(|| format!("{} has no trainer state", dir.display()))?,
                 )?;
-                (s.config.clone(), Some(s))
+                let mut cfg = s.config.clone();
+                opts.length.apply(&mut cfg.schedule);
+                (cfg, Some(s))
             }
             None => (opts.config.clone(), None),
         };

@@ -52,6 +52,7 @@ fn options(root: &Path, push: Option<PushTarget>) -> ServeOptions {
             progress: false,
             push,
             rollouts: Rollouts::LoggedOnly,
+            length: trainer::train::RunLength::default(),
         },
         episodes_dir: root.join("episodes"),
         updates_per_cycle: 2,
@@ -466,6 +467,7 @@ fn trainer_train_pushes_its_checkpoints() {
         progress: false,
         push: Some(target),
         rollouts: Rollouts::Simulator,
+        length: trainer::train::RunLength::default(),
     })
     .unwrap();
     let last = policy::checkpoint::read_manifest(&last).unwrap();
