@@ -328,8 +328,17 @@ impl TrainConfig {
             (0.0..=1.0).contains(&self.schedule.advance_threshold),
             "advance_threshold must be in [0, 1]"
         );
-        sim::Preset::from_name(&self.scenario)
-            .map_err(|e| anyhow::anyhow!("scenario {:?}: {e}", self.scenario))?;
+        let scenario = sim::Preset::from_name(&self.scenario)
+            .map_err(|e| anyhow::anyhow!("scenario {:?}: {e}", self.scenario))?
+            .config();
+        // The tactical modality must see the platform the teacher steers.
+        let platform = sim::controllers::platform(&scenario);
+        anyhow::ensure!(
+            self.model.tactics.platform == platform,
+            "model.tactics.platform {:?} is not the {} scenario's escorts {platform:?}",
+            self.model.tactics.platform,
+            self.scenario
+        );
         Ok(())
     }
 
@@ -370,6 +379,14 @@ mod tests {
         assert_eq!(p.data.replay_transitions, 1_000_000);
         assert_eq!((p.algorithm.gamma, p.algorithm.tau), (0.99, 0.005));
         assert_eq!((p.algorithm.entropy, p.algorithm.lr_meta), (0.01, 1e-3));
+    }
+
+    #[test]
+    fn a_tactical_platform_other_than_the_scenarios_is_refused() {
+        let mut cfg = TrainConfig::cpu();
+        cfg.model.tactics.platform.max_speed_mps = 25.0;
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("model.tactics.platform"), "{err}");
     }
 
     #[test]

@@ -75,7 +75,7 @@ pub struct Learner {
 pub struct Losses {
     /// Both critics' TD loss.
     pub critic: Tensor,
-    /// What the actor minimizes (cloning alone in pretraining).
+    /// What the actor minimizes: the policy loss plus the weighted cloning term.
     pub actor: Tensor,
     /// The entropy-regularized policy loss.
     pub sac: Tensor,
@@ -399,7 +399,7 @@ impl Learner {
             return self.clone_update(batch);
         }
         let a = self.cfg.algorithm.clone();
-        let l = self.losses(batch, pretrain, bc_weight)?;
+        let l = self.losses(batch, bc_weight)?;
         let critic_grads = l.critic.backward()?;
         let actor_grads = l.actor.backward()?;
         let norms_c = self.opt_critic.step(&critic_grads, a.grad_clip)?;
@@ -439,15 +439,11 @@ impl Learner {
         })
     }
 
-    /// The losses of `batch` at the current weights (see [`Learner::update`]).
+    /// The actor-critic losses of `batch` at the current weights (see
+    /// [`Learner::update`]; cloning alone is [`Learner::clone_update`]).
     /// The exploration noise is a function of the run's seed and the update
     /// count, so a resumed run takes the same steps as an uninterrupted one.
-    pub fn losses(
-        &self,
-        batch: &Batch<'_>,
-        pretrain: bool,
-        bc_weight: f64,
-    ) -> anyhow::Result<Losses> {
+    pub fn losses(&self, batch: &Batch<'_>, bc_weight: f64) -> anyhow::Result<Losses> {
         let a = self.cfg.algorithm.clone();
         let mut rng =
             StdRng::seed_from_u64(self.seed ^ self.updates.wrapping_mul(0x9e37_79b9_7f4a_7c15));
@@ -515,11 +511,9 @@ impl Learner {
             batch.count,
         )?;
         let bc = cloning_loss(&mean, &log_std, batch, e)?;
-        let actor_loss = match (&bc, pretrain) {
-            (Some(bc), true) => bc.clone(),
-            (None, true) => (sac.clone() * 0.0)?,
-            (Some(bc), false) => (&sac + (bc * bc_weight)?)?,
-            (None, false) => sac.clone(),
+        let actor_loss = match &bc {
+            Some(bc) => (&sac + (bc * bc_weight)?)?,
+            None => sac.clone(),
         };
 
         Ok(Losses {

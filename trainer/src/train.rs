@@ -99,6 +99,27 @@ pub struct RunOptions {
     pub length: RunLength,
 }
 
+impl RunOptions {
+    /// The configuration the run uses, validated: the resumed checkpoint's
+    /// (with `length` applied) and its trainer state, or `config` for a fresh run.
+    pub fn resolve(&self) -> anyhow::Result<(TrainConfig, Option<TrainerState>)> {
+        let (cfg, resumed) = match &self.resume {
+            Some(dir) => {
+                let s: TrainerState = serde_json::from_slice(
+                    &std::fs::read(dir.join(STATE_JSON))
+                        .with_context(|| format!("{} has no trainer state", dir.display()))?,
+                )?;
+                let mut cfg = s.config.clone();
+                self.length.apply(&mut cfg.schedule);
+                (cfg, Some(s))
+            }
+            None => (self.config.clone(), None),
+        };
+        cfg.validate()?;
+        Ok((cfg, resumed))
+    }
+}
+
 /// Run length overrides (`--updates`, `--time-limit-s`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct RunLength {
@@ -223,7 +244,10 @@ pub fn run(opts: RunOptions) -> anyhow::Result<PathBuf> {
     );
     let logged = match &opts.episodes_dir {
         Some(dir) => {
-            let report = crate::ingest::directory(dir, &opts.config.model.tactics)?;
+            // Encoded with the doctrine of the model they will train (the
+            // resumed checkpoint's on resume).
+            let (cfg, _) = opts.resolve()?;
+            let report = crate::ingest::directory(dir, &cfg.model.tactics)?;
             for w in &report.warnings {
                 tracing::warn!("{w}");
             }
@@ -299,7 +323,7 @@ pub struct Counters {
 
 impl Run {
     /// Starts a run: configuration (the resumed checkpoint's, if any),
-    /// the warm start (scripted episodes), then `logged` episodes (those
+    /// the warm start (teacher episodes), then `logged` episodes (those
     /// with another escort count than the scenario's are left out), the
     /// learner (normalization measured on that data for a fresh run, the
     /// checkpoint's on resume) and the metrics files.
@@ -310,19 +334,7 @@ impl Run {
     ) -> anyhow::Result<Self> {
         std::fs::create_dir_all(opts.out.join("checkpoints"))
             .with_context(|| format!("cannot create {}", opts.out.display()))?;
-        let (cfg, resumed) = match &opts.resume {
-            Some(dir) => {
-                let s: TrainerState = serde_json::from_slice(
-                    &std::fs::read(dir.join(STATE_JSON))
-                        .with_context(|| format!("{} has no trainer state", dir.display()))?,
-                )?;
-                let mut cfg = s.config.clone();
-                opts.length.apply(&mut cfg.schedule);
-                (cfg, Some(s))
-            }
-            None => (opts.config.clone(), None),
-        };
-        cfg.validate()?;
+        let (cfg, resumed) = opts.resolve()?;
         let config_path = opts.out.join("config.json");
         std::fs::write(&config_path, serde_json::to_vec_pretty(&cfg)?)?;
         let preset = Preset::from_name(&cfg.scenario)?;

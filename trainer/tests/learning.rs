@@ -131,7 +131,7 @@ fn every_trainable_tensor_receives_a_gradient() {
         .map(|i| replay.segment_at(i, 59, cfg.algorithm.segment, cfg.burn_in()))
         .collect();
     let batch = Batch::new(&replay, &segments, &Device::Cpu).unwrap();
-    let losses = learner.losses(&batch, false, 0.5).unwrap();
+    let losses = learner.losses(&batch, 0.5).unwrap();
     let actor = losses.actor.backward().unwrap();
     let critic = losses.critic.backward().unwrap();
 

@@ -4,9 +4,10 @@
 //! each escort to make good. Pure geometry over a [`SwarmTick`].
 //!
 //! Two users share it, so they can never disagree about the picture: the
-//! simulator's scripted escort steers toward [`Intent::desired`] (plus its
-//! boat's steering law), and the policy's tactical modality encodes the same
-//! intents as features, so the learned actor sees what the doctrine decides.
+//! simulator's scripted escort steers toward [`Intent::heading`] and
+//! [`Intent::speed`] (with its boat's steering law), and the policy's
+//! tactical modality encodes the same intents as features, so the learned
+//! actor sees what the doctrine decides.
 //!
 //! The picture is **order-equivariant**: reordering the tick's escorts
 //! reorders the intents and changes nothing else. Ties are broken by
@@ -192,8 +193,6 @@ pub struct Intent {
     pub heading: f32,
     /// The speed the doctrine orders, m/s.
     pub speed: f32,
-    /// `heading` and `speed` as a velocity, m/s.
-    pub desired: Vec2,
 }
 
 /// Memory the doctrine keeps from one tick to the next: the track each
@@ -329,7 +328,8 @@ pub fn picture(
     for (e, eo) in tick.escorts.iter().enumerate() {
         let me = &eo.nav;
         let pos = me.position;
-        let mut intent = match role[e] {
+        // The intent, and the direction the doctrine wants before separation.
+        let (mut intent, want_dir) = match role[e] {
             Some((ti, second)) => {
                 let t = threats[ti];
                 memory.by_escort.push((eo.escort_id, t.track_id));
@@ -359,16 +359,16 @@ pub fn picture(
                 if want.norm() > vmax {
                     want = unit_or(want, Vec2::new(1.0, 0.0)).scale(vmax);
                 }
-                Intent {
+                let intent = Intent {
                     role: if second { Role::Second } else { Role::Primary },
                     track_id: t.track_id,
                     rank: ti,
                     point: t.position,
                     point_velocity: t.velocity,
-                    heading: 0.0,
+                    heading: me.heading,
                     speed: want.norm(),
-                    desired: want,
-                }
+                };
+                (intent, want)
             }
             None => {
                 let slot = free.iter().position(|&(f, _)| f == e).unwrap_or(0);
@@ -383,16 +383,16 @@ pub fn picture(
                     .add(hvu_vel.scale(doctrine.hvu_lead_s));
                 let d = station.sub(pos);
                 let speed = (tick.hvu.speed + d.norm() * 0.05).clamp(0.0, vmax);
-                Intent {
+                let intent = Intent {
                     role: Role::Screen,
                     track_id: 0,
                     rank: slot,
                     point: station,
                     point_velocity: hvu_vel,
-                    heading: 0.0,
+                    heading: me.heading,
                     speed,
-                    desired: d,
-                }
+                };
+                (intent, d)
             }
         };
         // Separation from friendlies and the HVU.
@@ -411,9 +411,8 @@ pub fn picture(
         if dh < hvu_sep && dh > 1e-3 {
             push = push.add(away.scale((1.0 - dh / hvu_sep) * 3.0 / dh));
         }
-        let dir = unit_or(intent.desired, Vec2::from_heading(me.heading, 1.0)).add(push);
+        let dir = unit_or(want_dir, Vec2::from_heading(me.heading, 1.0)).add(push);
         intent.heading = bearing(dir);
-        intent.desired = Vec2::from_heading(intent.heading, intent.speed);
         out.push(intent);
     }
     out

@@ -437,6 +437,22 @@ impl SetBatch {
     }
 }
 
+/// One fixed-width feature vector per row, standardized by `stats`: `[rows, F]`.
+fn fixed_rows<'a, const F: usize>(
+    rows: impl ExactSizeIterator<Item = &'a [f32; F]>,
+    stats: &FeatureStats,
+    device: &Device,
+) -> Result<Tensor> {
+    let n = rows.len();
+    let mut data: Vec<f32> = Vec::with_capacity(n * F);
+    for row in rows {
+        let at = data.len();
+        data.extend_from_slice(row);
+        stats.apply(&mut data[at..]);
+    }
+    Ok(Tensor::from_vec(data, (n, F), device)?)
+}
+
 /// The fusion encoder's input for a batch of escort-ticks.
 #[derive(Debug, Clone)]
 pub struct FusionInput {
@@ -457,27 +473,19 @@ pub struct FusionInput {
 impl FusionInput {
     /// Batches escort features, one row each, standardized by `norm`.
     pub fn new(rows: &[&EscortFeatures], norm: &Normalization, device: &Device) -> Result<Self> {
-        let mut ego: Vec<f32> = rows.iter().flat_map(|r| r.ego).collect();
-        for row in ego.chunks_mut(EGO_FEATURES) {
-            norm.ego.apply(row);
-        }
         let radar: Vec<&[[f32; RADAR_FEATURES]]> = rows.iter().map(|r| &r.radar[..]).collect();
         let optical: Vec<&[[f32; OPTICAL_FEATURES]]> =
             rows.iter().map(|r| &r.optical[..]).collect();
         let friendly: Vec<&[[f32; FRIENDLY_FEATURES]]> =
             rows.iter().map(|r| &r.friendly[..]).collect();
         let threats: Vec<&[[f32; THREAT_FEATURES]]> = rows.iter().map(|r| &r.threats[..]).collect();
-        let mut tactical: Vec<f32> = rows.iter().flat_map(|r| r.tactical).collect();
-        for row in tactical.chunks_mut(TACTICAL_FEATURES) {
-            norm.tactical.apply(row);
-        }
         Ok(Self {
-            ego: Tensor::from_vec(ego, (rows.len(), EGO_FEATURES), device)?,
+            ego: fixed_rows(rows.iter().map(|r| &r.ego), &norm.ego, device)?,
             radar: SetBatch::new(&radar, &norm.radar, device)?,
             optical: SetBatch::new(&optical, &norm.optical, device)?,
             friendly: SetBatch::new(&friendly, &norm.friendly, device)?,
             threats: SetBatch::new(&threats, &norm.threats, device)?,
-            tactical: Tensor::from_vec(tactical, (rows.len(), TACTICAL_FEATURES), device)?,
+            tactical: fixed_rows(rows.iter().map(|r| &r.tactical), &norm.tactical, device)?,
         })
     }
 }

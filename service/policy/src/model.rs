@@ -64,8 +64,8 @@ impl SetEncoder {
     pub fn forward(&self, set: &SetBatch) -> Result<Tensor> {
         let h = self.element.forward(&set.features)?; // [N, S, d]
         let score = self.score.forward(&h)?.squeeze(D::Minus1)?; // [N, S]
-                                                                 // Padding scores MASKED: exactly zero weight after the softmax.
-        let pad = ((set.mask.neg()? + 1.0)? * f64::from(crate::nn::MASKED))?; // 0 or MASKED
+                                                                 // Padding scores MASKED, so it gets exactly zero weight after the softmax.
+        let pad = ((set.mask.neg()? + 1.0)? * f64::from(crate::nn::MASKED))?; // [N, S]: 0 or MASKED
         let weight = softmax(&(score + pad)?, self.kernels)?; // [N, S]
         let weight = (weight * &set.mask)?.unsqueeze(D::Minus1)?; // [N, S, 1], 0 for empty rows
         let pooled = h.broadcast_mul(&weight)?.sum(1)?; // [N, d]
