@@ -47,7 +47,10 @@ fuzz_target!(|data: &[u8]| {
             && a.thrust.abs() <= 1.0
             && a.rudder.abs() <= 1.0
     };
-    assert!(service::defense::defensive_actions(&cur).iter().all(limits));
+    assert!(service::defense::ring_actions(&cur).iter().all(limits));
+    let mut posture = service::defense::Posture::new(&Default::default());
+    assert!(posture.actions(&prev).iter().all(limits));
+    assert!(posture.actions(&cur).iter().all(limits));
     let anchors: Vec<_> = prev.escorts.iter().map(|e| e.nav.position).collect();
     assert!(service::defense::hold_actions(&cur, &anchors)
         .iter()

@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
+use crate::defense::DefenseConfig;
 use crate::monitor::{AnomalyConfig, MonitorConfig};
 
 /// Everything the policy service can be configured with.
@@ -93,6 +94,8 @@ pub struct ServiceConfig {
     pub monitor: MonitorConfig,
     /// The attacker-behaviour anomaly flag.
     pub anomaly: AnomalyConfig,
+    /// The defensive posture (fallback, monitor and operator override).
+    pub defense: DefenseConfig,
 }
 
 impl Default for ServiceConfig {
@@ -132,6 +135,7 @@ impl Default for ServiceConfig {
             alert_buffer: 1024,
             monitor: MonitorConfig::default(),
             anomaly: AnomalyConfig::default(),
+            defense: DefenseConfig::default(),
         }
     }
 }
@@ -195,7 +199,8 @@ impl ServiceConfig {
         );
         anyhow::ensure!(self.alert_buffer > 0, "alert_buffer must be positive");
         self.monitor.validate()?;
-        self.anomaly.validate()
+        self.anomaly.validate()?;
+        self.defense.validate()
     }
 
     /// The admin listener's TLS pair: its own, else the policy listener's.
@@ -252,6 +257,7 @@ mod tests {
         assert_eq!(cfg.alert_buffer, d.alert_buffer);
         assert_eq!(cfg.monitor, d.monitor);
         assert_eq!(cfg.anomaly, d.anomaly);
+        assert_eq!(cfg.defense, d.defense);
         assert_eq!(cfg.admin_tls(), None);
     }
 

@@ -1,19 +1,134 @@
-//! The deterministic defensive posture: escorts take stations on a ring
-//! around the HVU, spread across the bearing of the nearest threat, and steer
-//! there within the USV action limits. It answers when the model cannot (the
-//! `FALLBACK` mode), and the same posture is what the safety monitor and an
-//! operator force (`DEFENSIVE_OVERRIDE`): one controller for all three. It
-//! needs nothing but the tick itself. Station keeping (`OPERATOR_HOLD`)
-//! steers each escort back to an anchor with the same [`steer`].
+//! The deterministic defensive posture: what answers when the model cannot
+//! (the `FALLBACK` mode), and what the safety monitor and an operator force
+//! (`DEFENSIVE_OVERRIDE`): one controller for all three, chosen by
+//! [`DefenseConfig::posture`]. It needs nothing but the ticks themselves.
+//!
+//! - [`PostureKind::Doctrine`] (the default): the escort doctrine of
+//!   [`domain::tactics`] (threats engaged by distance to the HVU, each taken
+//!   by the closest free escort, double teams, a screen between the HVU and
+//!   the threat axis), steered by the escorts' [`Helm`]. With the tuned
+//!   doctrine it wins 91.8% of 4v3 episodes as a whole-episode controller
+//!   (`sim-client/examples/fallback_compare.rs`); it keeps the doctrine's
+//!   pursuit memory per swarm episode, so it lives in each swarm's
+//!   [`Posture`].
+//! - [`PostureKind::Ring`]: escorts take stations on a ring around the HVU,
+//!   spread across the bearing of the nearest threat. Stateless and
+//!   passive: it wins 0.1% of the same episodes, and is kept for fleets
+//!   that want escorts never to leave the HVU's side.
+//!
+//! Station keeping (`OPERATOR_HOLD`) steers each escort back to an anchor
+//! with the ring's [`steer`].
 
+use domain::tactics::{Doctrine, DoctrineController, Helm, Platform};
 use domain::{wrap_angle, Action, SwarmTick, Vec2};
+use serde::Deserialize;
+
+/// Which controller the defensive posture steers by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PostureKind {
+    /// The escort doctrine ([`domain::tactics`]) with [`DefenseConfig::doctrine`].
+    Doctrine,
+    /// Stations on a ring around the HVU facing the nearest threat.
+    Ring,
+}
+
+/// The defensive posture's settings.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DefenseConfig {
+    /// The controller.
+    pub posture: PostureKind,
+    /// The doctrine's ten constants (default: the tuned doctrine,
+    /// [`Doctrine::tuned`]); all ten when given.
+    pub doctrine: Doctrine,
+    /// The escorts' top speed and intercept radius.
+    pub platform: Platform,
+    /// The escorts' steering law and the fleet's control period.
+    pub helm: Helm,
+}
+
+impl Default for DefenseConfig {
+    /// The tuned doctrine on the simulator's default escort (17 m/s,
+    /// 1.5 m/s^2 ahead, 3 m/s^2 astern, 15 deg/s, 100 m intercept radius)
+    /// at the fleet's 5 Hz (a test keeps these equal to the simulator's).
+    fn default() -> Self {
+        Self {
+            posture: PostureKind::Doctrine,
+            doctrine: Doctrine::tuned(),
+            platform: Platform {
+                max_speed_mps: 17.0,
+                intercept_radius_m: 100.0,
+            },
+            helm: Helm {
+                max_speed_mps: 17.0,
+                accel_mps2: 1.5,
+                brake_mps2: 3.0,
+                max_turn_rate_dps: 15.0,
+                period_s: 0.2,
+            },
+        }
+    }
+}
+
+impl DefenseConfig {
+    /// Checks the doctrine, platform and helm.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        self.doctrine
+            .validate()
+            .map_err(|e| anyhow::anyhow!("defense.{e}"))?;
+        self.helm
+            .validate()
+            .map_err(|e| anyhow::anyhow!("defense.{e}"))?;
+        let p = &self.platform;
+        anyhow::ensure!(
+            p.max_speed_mps.is_finite()
+                && p.max_speed_mps > 0.0
+                && p.intercept_radius_m.is_finite()
+                && p.intercept_radius_m > 0.0,
+            "defense.platform: max_speed_mps and intercept_radius_m must be finite and positive"
+        );
+        Ok(())
+    }
+}
+
+/// One swarm episode's defensive posture (with the doctrine's memory).
+#[derive(Debug, Clone)]
+pub enum Posture {
+    /// The escort doctrine.
+    Doctrine(DoctrineController),
+    /// The ring.
+    Ring,
+}
+
+impl Posture {
+    /// A fresh posture for a new episode.
+    pub fn new(cfg: &DefenseConfig) -> Posture {
+        match cfg.posture {
+            PostureKind::Doctrine => Posture::Doctrine(DoctrineController::new(
+                cfg.doctrine,
+                cfg.platform,
+                cfg.helm,
+            )),
+            PostureKind::Ring => Posture::Ring,
+        }
+    }
+
+    /// The posture's action for every escort of the tick, in order.
+    pub fn actions(&mut self, tick: &SwarmTick) -> Vec<Action> {
+        match self {
+            Posture::Doctrine(c) => c.act(tick),
+            Posture::Ring => ring_actions(tick),
+        }
+    }
+}
 
 /// Radius of the defensive ring around the HVU, m.
 pub const RING_RADIUS: f32 = 250.0;
 /// Half the arc the escorts spread over, centred on the threat bearing, rad.
 pub const SPREAD: f32 = std::f32::consts::FRAC_PI_3;
 
-/// The point the defensive posture places escort `index` of `count` at.
+/// The point the ring places escort `index` of `count` at.
 pub fn station(tick: &SwarmTick, index: usize, count: usize) -> Vec2 {
     let hvu = tick.hvu.position;
     // The nearest threat to the HVU: fused attackers first, else any radar track.
@@ -62,8 +177,8 @@ pub fn steer(position: Vec2, heading: f32, target: Vec2, cruise_thrust: f32) -> 
     Action { thrust, rudder }.clamped()
 }
 
-/// The defensive posture for every escort of the tick, in order.
-pub fn defensive_actions(tick: &SwarmTick) -> Vec<Action> {
+/// The ring posture for every escort of the tick, in order.
+pub fn ring_actions(tick: &SwarmTick) -> Vec<Action> {
     // Stations are assigned by escort id order so the assignment does not
     // depend on the order escorts appear in a request.
     let mut order: Vec<usize> = (0..tick.escorts.len()).collect();
@@ -132,13 +247,49 @@ mod tests {
     #[test]
     fn actions_are_deterministic_and_within_limits() {
         let t = tick();
-        let a = defensive_actions(&t);
-        assert_eq!(a, defensive_actions(&t));
+        let a = ring_actions(&t);
+        assert_eq!(a, ring_actions(&t));
         assert!(a
             .iter()
             .all(|x| x.thrust.abs() <= 1.0 && x.rudder.abs() <= 1.0));
         // Escorts south of the HVU heading east must turn north (counter-clockwise).
         assert!(a.iter().all(|x| x.rudder > 0.0), "{a:?}");
+    }
+
+    #[test]
+    fn the_doctrine_posture_sends_an_escort_at_the_threat_and_keeps_its_memory_per_episode() {
+        let cfg = DefenseConfig::default();
+        assert!(cfg.validate().is_ok());
+        let t = tick();
+        let mut posture = Posture::new(&cfg);
+        let a = posture.actions(&t);
+        assert_eq!(a.len(), 4);
+        assert!(a
+            .iter()
+            .all(|x| x.thrust.abs() <= 1.0 && x.rudder.abs() <= 1.0));
+        // The threat is 2 km north of the HVU, the escorts 500 m south and
+        // heading east: every one of them turns north (to the threat or to
+        // the screen on its axis), and at least one goes at full thrust.
+        assert!(a.iter().all(|x| x.rudder > 0.0), "{a:?}");
+        assert!(a.iter().any(|x| x.thrust == 1.0), "{a:?}");
+        // It is the doctrine controller: same ticks, same answers.
+        let mut twin = DoctrineController::new(cfg.doctrine, cfg.platform, cfg.helm);
+        assert_eq!(a, twin.act(&t));
+        assert_ne!(a, ring_actions(&t), "the doctrine is not the ring");
+        let ring = DefenseConfig {
+            posture: PostureKind::Ring,
+            ..DefenseConfig::default()
+        };
+        assert_eq!(Posture::new(&ring).actions(&t), ring_actions(&t));
+        let bad = DefenseConfig {
+            helm: Helm {
+                max_turn_rate_dps: f32::NAN,
+                ..cfg.helm
+            },
+            ..DefenseConfig::default()
+        };
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("defense.helm max_turn_rate_dps"), "{e}");
     }
 
     #[test]

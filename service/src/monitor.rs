@@ -16,8 +16,10 @@
 
 use std::collections::VecDeque;
 
-use domain::{AttackerKinematics, SwarmMode, SwarmTick, Vec2};
+use domain::{Action, AttackerKinematics, SwarmMode, SwarmTick, Vec2};
 use policy::encoding::FeatureStats;
+
+use crate::defense::{DefenseConfig, Posture};
 use serde::Deserialize;
 
 /// Most samples the rate estimator keeps in its window.
@@ -382,6 +384,7 @@ pub struct Verdict {
 pub struct SwarmGuard {
     monitor: Monitor,
     anomaly: Anomaly,
+    posture: Posture,
     hold_anchors: Option<Vec<Vec2>>,
     /// Mode of the last answer.
     pub last_mode: Option<SwarmMode>,
@@ -397,10 +400,11 @@ pub struct SwarmGuard {
 
 impl SwarmGuard {
     /// Fresh state for a new episode.
-    pub fn new(monitor: &MonitorConfig, anomaly: &AnomalyConfig) -> Self {
+    pub fn new(monitor: &MonitorConfig, anomaly: &AnomalyConfig, defense: &DefenseConfig) -> Self {
         Self {
             monitor: Monitor::new(monitor),
             anomaly: Anomaly::new(anomaly),
+            posture: Posture::new(defense),
             hold_anchors: None,
             last_mode: None,
             last_version: String::new(),
@@ -431,6 +435,12 @@ impl SwarmGuard {
     pub fn hold_anchors(&mut self, tick: &SwarmTick) -> &[Vec2] {
         self.hold_anchors
             .get_or_insert_with(|| tick.escorts.iter().map(|e| e.nav.position).collect())
+    }
+
+    /// The defensive posture's actions for `tick` (the fallback and the
+    /// forced posture; the doctrine posture remembers its pursuits).
+    pub fn defensive_actions(&mut self, tick: &SwarmTick) -> Vec<Action> {
+        self.posture.actions(tick)
     }
 
     /// Forgets the hold anchors (the hold ended).

@@ -28,7 +28,7 @@ use tonic::{Request, Response, Status};
 
 use crate::config::ServiceConfig;
 use crate::convert;
-use crate::defense::{defensive_actions, hold_actions};
+use crate::defense::hold_actions;
 use crate::engine::{BatchConfig, Engine, Loaded, Outcome};
 use crate::error::AdminError;
 use crate::models::{meta_of, LoadReport, Models, ReloadConfig, VersionMeta, WatchState};
@@ -124,7 +124,12 @@ impl Shared {
             },
         );
         Ok(Arc::new(Self {
-            sessions: Sessions::new(cfg.max_sessions, cfg.monitor.clone(), cfg.anomaly.clone()),
+            sessions: Sessions::new(
+                cfg.max_sessions,
+                cfg.monitor.clone(),
+                cfg.anomaly.clone(),
+                cfg.defense.clone(),
+            ),
             alerts: Alerts::new(cfg.alert_buffer),
             overrides: Overrides::default(),
             cfg,
@@ -338,7 +343,7 @@ impl Shared {
                     hold_actions(&tick, &anchors)
                 } else {
                     g.end_hold();
-                    defensive_actions(&tick)
+                    g.defensive_actions(&tick)
                 }
             };
             (actions, mode, model.version.clone(), fill)
@@ -383,7 +388,7 @@ impl Shared {
                     (a, SwarmMode::Normal, loaded.version.clone(), window_fill)
                 }
                 Outcome::Skipped => (
-                    defensive_actions(&tick),
+                    lock(&opened.guard).defensive_actions(&tick),
                     SwarmMode::Fallback,
                     model.version.clone(),
                     window_fill,
@@ -391,7 +396,7 @@ impl Shared {
                 Outcome::Failed(why) => {
                     tracing::error!(swarm = %tick.swarm_id, %why, "model failed; answering with the fallback");
                     (
-                        defensive_actions(&tick),
+                        lock(&opened.guard).defensive_actions(&tick),
                         SwarmMode::Fallback,
                         model.version.clone(),
                         window_fill,

@@ -23,6 +23,7 @@ use domain::SwarmTick;
 use policy::state::SwarmState;
 use policy::Policy;
 
+use crate::defense::DefenseConfig;
 use crate::engine::Loaded;
 use crate::error::ServiceError;
 use crate::monitor::{AnomalyConfig, MonitorConfig, SwarmGuard};
@@ -67,6 +68,7 @@ pub struct Sessions {
     max_sessions: usize,
     monitor: MonitorConfig,
     anomaly: AnomalyConfig,
+    defense: DefenseConfig,
 }
 
 /// Why a session was freed without `EndEpisode`.
@@ -108,13 +110,19 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 
 impl Sessions {
     /// An empty table bounded to `max_sessions`; new episodes get a guard
-    /// with these monitor and anomaly settings.
-    pub fn new(max_sessions: usize, monitor: MonitorConfig, anomaly: AnomalyConfig) -> Self {
+    /// with these monitor, anomaly and defensive-posture settings.
+    pub fn new(
+        max_sessions: usize,
+        monitor: MonitorConfig,
+        anomaly: AnomalyConfig,
+        defense: DefenseConfig,
+    ) -> Self {
         Self {
             table: Mutex::new(HashMap::new()),
             max_sessions,
             monitor,
             anomaly,
+            defense,
         }
     }
 
@@ -167,7 +175,11 @@ impl Sessions {
             state: SwarmState::new(policy, tick.escorts.len()),
             served_by: None,
         }));
-        let guard = Arc::new(Mutex::new(SwarmGuard::new(&self.monitor, &self.anomaly)));
+        let guard = Arc::new(Mutex::new(SwarmGuard::new(
+            &self.monitor,
+            &self.anomaly,
+            &self.defense,
+        )));
         table.insert(
             tick.swarm_id.clone(),
             Entry {

@@ -1,24 +1,33 @@
-//! Which controller should answer when the model cannot: the service's
-//! defensive ring (`service::defense::defensive_actions`, what `FALLBACK`
-//! and `DEFENSIVE_OVERRIDE` steer by today) or the scripted escort with the
-//! tuned doctrine (`scripted-tuned`)? Both play the same fixed-seed episodes
-//! of every opponent (the evaluation tables' seeds, 2026) as whole-episode
-//! controllers, beside the default doctrine, and the table says which one
-//! protects the HVU better.
+//! Which controller should answer when the model cannot? The service's two
+//! defensive postures (`service::defense::Posture`, what `FALLBACK` and
+//! `DEFENSIVE_OVERRIDE` steer by: the ring, and the doctrine posture, its
+//! default) play the same fixed-seed episodes of every opponent (the
+//! evaluation tables' seeds, 2026) as whole-episode controllers, beside the
+//! scripted escort with its default and tuned doctrines, and the table says
+//! which one protects the HVU better. The doctrine posture's row must equal
+//! `scripted-tuned`'s: it is the same controller.
 //!
 //! `cargo run --release -p sim-client --example fallback_compare -- [episodes per opponent]`
 
 use domain::{Action, SwarmTick};
+use service::defense::{DefenseConfig, Posture, PostureKind};
 use sim::{Baseline, EscortController, MetricsSummary, Preset};
 use sim_client::setup::{scenario, Opponent};
 
-/// The service's defensive posture as an episode controller.
-struct DefensiveRing;
+/// One of the service's defensive postures as an episode controller.
+struct Served(Posture);
 
-impl EscortController for DefensiveRing {
+impl EscortController for Served {
     fn act_into(&mut self, obs: &SwarmTick, out: &mut Vec<Action>) {
-        *out = service::defense::defensive_actions(obs);
+        *out = self.0.actions(obs);
     }
+}
+
+fn posture(kind: PostureKind) -> Box<dyn EscortController + Send> {
+    Box::new(Served(Posture::new(&DefenseConfig {
+        posture: kind,
+        ..DefenseConfig::default()
+    })))
 }
 
 fn main() -> anyhow::Result<()> {
@@ -30,12 +39,18 @@ fn main() -> anyhow::Result<()> {
     let opponents = Opponent::parse_list("all")?;
     println!("| controller | win % [95% CI] | HVU damage | attackers neutralized % | episodes |");
     println!("|---|---|---|---|---|");
-    for name in ["defensive-ring", "scripted", "scripted-tuned"] {
+    for name in [
+        "service posture: ring",
+        "service posture: doctrine (default)",
+        "scripted",
+        "scripted-tuned",
+    ] {
         let mut all = Vec::new();
         for o in &opponents {
             let cfg = scenario(Preset::V4v3, o);
             let (_, eps) = sim::evaluate(&cfg, episodes, 2026, |seed| match name {
-                "defensive-ring" => Box::new(DefensiveRing) as Box<dyn EscortController + Send>,
+                "service posture: ring" => posture(PostureKind::Ring),
+                "service posture: doctrine (default)" => posture(PostureKind::Doctrine),
                 "scripted" => Baseline::Scripted.build(&cfg, seed),
                 _ => Baseline::ScriptedTuned.build(&cfg, seed),
             })?;

@@ -24,7 +24,9 @@ async fn a_deadline_too_short_for_the_model_gets_the_fallback() {
     let resp = c.act(req).await.unwrap().into_inner();
     assert_eq!(resp.mode, pb::SwarmMode::Fallback as i32);
     assert_eq!(resp.model_version, tests::default_version());
-    let expected = service::defense::defensive_actions(&ticks[0]);
+    // The fallback is the configured defensive posture, fresh for the episode.
+    let expected =
+        service::defense::Posture::new(&ServiceConfig::default().defense).actions(&ticks[0]);
     assert_eq!(resp.actions.len(), expected.len());
     for (got, want) in resp.actions.iter().zip(&expected) {
         assert_eq!((got.thrust, got.rudder), (want.thrust, want.rudder));

@@ -38,11 +38,13 @@ async fn a_damage_surge_forces_the_defensive_posture_until_the_rate_falls_back()
     // Calm for 4 s, 6 points/s from 4 s to 10 s, then calm again.
     let damage = |t: f64| (6.0 * (t.clamp(4.0, 10.0) - 4.0)) as f32;
     let mut modes = Vec::new();
+    // The forced posture is the configured deterministic controller (the
+    // doctrine), fed the ticks it answered, in order.
+    let mut posture = service::defense::Posture::new(&ServiceConfig::default().defense);
     for t in ticks("m", 150, damage) {
         let r = c.act(request(&t)).await.unwrap().into_inner();
         if r.mode == pb::SwarmMode::DefensiveOverride as i32 {
-            // The forced posture is the deterministic defensive controller.
-            let want = service::defense::defensive_actions(&t);
+            let want = posture.actions(&t);
             let got: Vec<_> = r.actions.iter().map(|x| (x.thrust, x.rudder)).collect();
             let want: Vec<_> = want.iter().map(|x| (x.thrust, x.rudder)).collect();
             assert_eq!(got, want);

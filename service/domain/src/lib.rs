@@ -8,8 +8,9 @@
 //! candle, tokio, tonic or protobuf (see `ARCHITECTURE.md`).
 //!
 //! [`tactics`] holds the escort doctrine's picture of a tick (threat ranking,
-//! assignment, screen stations, desired velocities): the scripted escort
-//! steers by it and the policy encodes it, so both read one definition.
+//! assignment, screen stations, desired velocities) and the steering law
+//! that follows it: the scripted escort and the service's defensive posture
+//! steer by it and the policy encodes it, so all three read one definition.
 //!
 //! Conventions, everywhere in Picket:
 //! - positions are metres in a local east-north world frame (`x` east, `y` north);

@@ -3,11 +3,12 @@
 //! double team) or which screen station, and the velocity the doctrine wants
 //! each escort to make good. Pure geometry over a [`SwarmTick`].
 //!
-//! Two users share it, so they can never disagree about the picture: the
-//! simulator's scripted escort steers toward [`Intent::heading`] and
-//! [`Intent::speed`] (with its boat's steering law), and the policy's
-//! tactical modality encodes the same intents as features, so the learned
-//! actor sees what the doctrine decides.
+//! Three users share it, so they can never disagree about the picture: the
+//! [`DoctrineController`] steers toward [`Intent::heading`] and
+//! [`Intent::speed`] with the boat's [`Helm`] (the simulator's scripted
+//! escort, and the service's defensive posture, what answers when the model
+//! does not), and the policy's tactical modality encodes the same intents as
+//! features, so the learned actor sees what the doctrine decides.
 //!
 //! The picture is **order-equivariant**: reordering the tick's escorts
 //! reorders the intents and changes nothing else. Ties are broken by
@@ -17,7 +18,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::{wrap_angle, SwarmTick, Vec2};
+use crate::{wrap_angle, Action, SwarmTick, Vec2};
 
 /// The ten constants of the escort doctrine. The defaults are the hand-set
 /// doctrine the scripted escort has always used; `trainer tune-doctrine`
@@ -416,4 +417,159 @@ pub fn picture(
         out.push(intent);
     }
     out
+}
+
+/// A boat's steering law: the thrust and rudder that bring it from its
+/// heading and speed to an ordered heading and speed, within its limits,
+/// over one control period. The simulator's boats and the service's
+/// defensive posture steer by this one law.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Helm {
+    /// Top speed through the water (full thrust holds it), m/s.
+    pub max_speed_mps: f32,
+    /// Acceleration at full thrust, m/s^2.
+    pub accel_mps2: f32,
+    /// Deceleration at full astern, m/s^2.
+    pub brake_mps2: f32,
+    /// Turn rate at full rudder, deg/s.
+    pub max_turn_rate_dps: f32,
+    /// Time until the next command (the control tick), s.
+    pub period_s: f32,
+}
+
+impl Helm {
+    /// The command that makes good `ordered_heading` at `ordered_speed`
+    /// from `heading` at `speed`: rudder proportional to the heading error
+    /// (full rudder from twice the turn one period at full rudder makes),
+    /// thrust as feed-forward against hull drag plus a term that closes the
+    /// speed error in about one period.
+    pub fn order(
+        &self,
+        heading: f32,
+        speed: f32,
+        ordered_heading: f32,
+        ordered_speed: f32,
+    ) -> Action {
+        let err = wrap_angle(ordered_heading - heading);
+        let max_turn = self.max_turn_rate_dps.to_radians() * self.period_s;
+        let rudder = (err / (2.0 * max_turn)).clamp(-1.0, 1.0);
+        let target = ordered_speed.clamp(0.0, self.max_speed_mps);
+        let dv = target - speed;
+        let hold = target / self.max_speed_mps;
+        let thrust = if dv >= 0.0 {
+            hold + dv / (self.accel_mps2 * self.period_s)
+        } else {
+            hold + dv / (self.brake_mps2 * self.period_s)
+        };
+        Action {
+            thrust: thrust.clamp(-1.0, 1.0),
+            rudder,
+        }
+        .clamped()
+    }
+
+    /// Checks that every limit is finite and positive.
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("max_speed_mps", self.max_speed_mps),
+            ("accel_mps2", self.accel_mps2),
+            ("brake_mps2", self.brake_mps2),
+            ("max_turn_rate_dps", self.max_turn_rate_dps),
+            ("period_s", self.period_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("helm {name} must be finite and positive, got {v}"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The doctrine as a controller: each tick's [`picture`], steered by the
+/// [`Helm`], with the pursuit memory of the episode (forgotten when the
+/// tick's `episode_id` changes). This is the scripted escort.
+#[derive(Debug, Clone)]
+pub struct DoctrineController {
+    doctrine: Doctrine,
+    platform: Platform,
+    helm: Helm,
+    episode: String,
+    memory: Pursuits,
+}
+
+impl DoctrineController {
+    /// A controller with empty memory.
+    pub fn new(doctrine: Doctrine, platform: Platform, helm: Helm) -> DoctrineController {
+        DoctrineController {
+            doctrine,
+            platform,
+            helm,
+            episode: String::new(),
+            memory: Pursuits::default(),
+        }
+    }
+
+    /// The doctrine it follows.
+    pub fn doctrine(&self) -> &Doctrine {
+        &self.doctrine
+    }
+
+    /// One action per escort of `tick`, in its order, written into `out`.
+    pub fn act_into(&mut self, tick: &SwarmTick, out: &mut Vec<Action>) {
+        if self.episode != tick.episode_id {
+            self.episode.clone_from(&tick.episode_id);
+            self.memory = Pursuits::default();
+        }
+        let intents = picture(tick, &self.doctrine, &self.platform, &mut self.memory);
+        out.clear();
+        out.extend(tick.escorts.iter().zip(&intents).map(|(e, intent)| {
+            self.helm
+                .order(e.nav.heading, e.nav.speed, intent.heading, intent.speed)
+        }));
+    }
+
+    /// One action per escort of `tick`, in its order.
+    pub fn act(&mut self, tick: &SwarmTick) -> Vec<Action> {
+        let mut out = Vec::with_capacity(tick.escorts.len());
+        self.act_into(tick, &mut out);
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn helm() -> Helm {
+        Helm {
+            max_speed_mps: 17.0,
+            accel_mps2: 1.5,
+            brake_mps2: 3.0,
+            max_turn_rate_dps: 15.0,
+            period_s: 0.2,
+        }
+    }
+
+    #[test]
+    fn the_helm_holds_course_and_speed_and_saturates_large_errors() {
+        let h = helm();
+        let hold = h.order(0.3, 10.0, 0.3, 10.0);
+        assert_eq!(hold.rudder, 0.0);
+        assert!((hold.thrust - 10.0 / 17.0).abs() < 1e-6);
+        // A right-angle turn to port at rest: full port rudder, full ahead.
+        let turn = h.order(0.0, 0.0, std::f32::consts::FRAC_PI_2, 17.0);
+        assert_eq!((turn.thrust, turn.rudder), (1.0, 1.0));
+        // Ordered to stop from top speed: full astern, and the wrap of the
+        // heading error picks the short way round (starboard here).
+        let stop = h.order(3.0, 17.0, -3.0, 0.0);
+        assert_eq!(stop.thrust, -1.0);
+        assert!(
+            stop.rudder > 0.0,
+            "3.0 -> -3.0 rad is a left turn of 0.28 rad"
+        );
+        assert!(h.validate().is_ok());
+        let bad = Helm { period_s: 0.0, ..h };
+        assert!(bad.validate().unwrap_err().contains("period_s"));
+    }
 }

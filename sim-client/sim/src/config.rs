@@ -43,6 +43,19 @@ pub struct BoatConfig {
     pub radius_m: f32,
 }
 
+impl BoatConfig {
+    /// The steering law of this boat at a control period of `dt_s`.
+    pub fn helm(&self, dt_s: f32) -> domain::tactics::Helm {
+        domain::tactics::Helm {
+            max_speed_mps: self.max_speed_mps,
+            accel_mps2: self.accel_mps2,
+            brake_mps2: self.brake_mps2,
+            max_turn_rate_dps: self.max_turn_rate_dps,
+            period_s: dt_s,
+        }
+    }
+}
+
 /// The high-value unit and its route.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

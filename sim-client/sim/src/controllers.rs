@@ -5,14 +5,13 @@
 //! only on the `domain::SwarmTick` (the policy's own information) plus static
 //! platform knowledge (its boats' speed and turn limits, the intercept radius).
 
-use domain::tactics::{self, Doctrine, Platform, Pursuits};
+use domain::tactics::{Doctrine, DoctrineController, Platform};
 use domain::{Action, SwarmTick};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{BoatConfig, ScenarioConfig};
-use crate::opponents::steer;
+use crate::config::ScenarioConfig;
 
 /// Anything that turns one swarm observation into one action per escort.
 pub trait EscortController {
@@ -128,14 +127,7 @@ impl EscortController for HoldStill {
 /// threat axis, taken in the order of their bearing around the HVU. The
 /// picture is order-equivariant: reordering the escorts reorders the actions.
 #[derive(Debug, Clone)]
-pub struct ScriptedEscort {
-    doctrine: Doctrine,
-    platform: Platform,
-    boat: BoatConfig,
-    dt: f32,
-    episode: String,
-    memory: Pursuits,
-}
+pub struct ScriptedEscort(DoctrineController);
 
 impl ScriptedEscort {
     /// The scripted escort with default doctrine for a scenario's platforms.
@@ -145,19 +137,16 @@ impl ScriptedEscort {
 
     /// The scripted escort with explicit doctrine.
     pub fn with_doctrine(scenario: &ScenarioConfig, doctrine: Doctrine) -> ScriptedEscort {
-        ScriptedEscort {
+        ScriptedEscort(DoctrineController::new(
             doctrine,
-            platform: platform(scenario),
-            boat: scenario.escort,
-            dt: scenario.dt_s,
-            episode: String::new(),
-            memory: Pursuits::default(),
-        }
+            platform(scenario),
+            scenario.escort.helm(scenario.dt_s),
+        ))
     }
 
     /// The doctrine it follows.
     pub fn doctrine(&self) -> &Doctrine {
-        &self.doctrine
+        self.0.doctrine()
     }
 }
 
@@ -171,21 +160,6 @@ pub fn platform(scenario: &ScenarioConfig) -> Platform {
 
 impl EscortController for ScriptedEscort {
     fn act_into(&mut self, obs: &SwarmTick, out: &mut Vec<Action>) {
-        if self.episode != obs.episode_id {
-            self.episode.clone_from(&obs.episode_id);
-            self.memory = Pursuits::default();
-        }
-        let intents = tactics::picture(obs, &self.doctrine, &self.platform, &mut self.memory);
-        out.clear();
-        out.extend(obs.escorts.iter().zip(&intents).map(|(eo, intent)| {
-            steer(
-                eo.nav.heading,
-                eo.nav.speed,
-                intent.heading,
-                intent.speed,
-                &self.boat,
-                self.dt,
-            )
-        }));
+        self.0.act_into(obs, out);
     }
 }

@@ -167,34 +167,6 @@ fn to_v(p: domain::Vec2) -> V2 {
     V2::new(p.x, p.y)
 }
 
-/// Steers toward `heading` at `speed` within the boat's limits.
-pub(crate) fn steer(
-    cur_heading: f32,
-    cur_speed: f32,
-    heading: f32,
-    speed: f32,
-    boat: &BoatConfig,
-    dt: f32,
-) -> Action {
-    let err = domain::wrap_angle(heading - cur_heading);
-    let max_turn = boat.max_turn_rate_dps.to_radians() * dt;
-    let rudder = (err / (2.0 * max_turn)).clamp(-1.0, 1.0);
-    // Feed-forward against hull drag (full thrust holds top speed) plus a
-    // proportional term that closes the speed error in about one tick.
-    let target = speed.clamp(0.0, boat.max_speed_mps);
-    let dv = target - cur_speed;
-    let hold = target / boat.max_speed_mps;
-    let thrust = if dv >= 0.0 {
-        hold + dv / (boat.accel_mps2 * dt)
-    } else {
-        hold + dv / (boat.brake_mps2 * dt)
-    };
-    Action {
-        thrust: thrust.clamp(-1.0, 1.0),
-        rudder,
-    }
-}
-
 /// Deflects a desired heading around obstacles on the chart (tangent to the
 /// obstacle's inflated bounding circle).
 pub(crate) fn avoid(
@@ -476,7 +448,7 @@ impl AttackerPolicy for RuleOpponent {
                 }
             }
             heading = avoid(map, p, a.heading, heading, 400.0, 40.0);
-            out[i] = steer(a.heading, a.speed, heading, speed, &obs.boat, dt);
+            out[i] = obs.boat.helm(dt).order(a.heading, a.speed, heading, speed);
             slot += 1;
         }
     }
