@@ -1,5 +1,5 @@
 //! The `picket.admin.v1.PolicyAdmin` service on its own listener: thin
-//! handlers over [`Shared`] (load, list, rollback, overrides, alerts, swarm
+//! handlers over [`App`] (load, list, rollback, overrides, alerts, swarm
 //! status), every call authenticated by a bearer token compared in
 //! constant time, optional TLS, a message size bound, health, and the same
 //! graceful shutdown as the policy listener. The policy listener never
@@ -27,10 +27,11 @@ use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::app::App;
 use crate::convert::mode_to_proto;
 use crate::error::AdminError;
 use crate::operator::{Alert, AlertKind, Order, Target};
-use crate::server::{with_tls, Shared};
+use crate::server::with_tls;
 
 /// Shortest accepted admin token, bytes.
 pub const MIN_TOKEN_BYTES: usize = 16;
@@ -115,7 +116,7 @@ impl tonic::service::Interceptor for Auth {
 /// The `PolicyAdmin` implementation.
 #[derive(Debug, Clone)]
 pub struct AdminApi {
-    shared: Arc<Shared>,
+    app: Arc<App>,
 }
 
 fn order_to_proto(o: Option<Order>) -> pb::OverrideAction {
@@ -171,7 +172,7 @@ impl AdminApi {
         first: pb::FileChunk,
         stream: &mut Streaming<pb::LoadWeightsRequest>,
     ) -> Result<Staging, Status> {
-        let cfg = self.shared.config();
+        let cfg = self.app.config();
         let root = cfg
             .upload_dir
             .clone()
@@ -270,11 +271,11 @@ impl PolicyAdmin for AdminApi {
                 if p.is_empty() {
                     return Err(bad("path: must not be empty").into());
                 }
-                self.shared.load_dir(Path::new(&p), p.clone()).await?
+                self.app.load_dir(Path::new(&p), p.clone()).await?
             }
             pb::load_weights_request::Item::Chunk(c) => {
                 let staging = self.receive(c, &mut stream).await?;
-                let r = self.shared.load_dir(&staging.0, "upload".into()).await?;
+                let r = self.app.load_dir(&staging.0, "upload".into()).await?;
                 drop(staging);
                 r
             }
@@ -294,7 +295,7 @@ impl PolicyAdmin for AdminApi {
         _req: Request<pb::ListVersionsRequest>,
     ) -> Result<Response<pb::ListVersionsResponse>, Status> {
         let versions = self
-            .shared
+            .app
             .models()
             .list()
             .into_iter()
@@ -318,7 +319,7 @@ impl PolicyAdmin for AdminApi {
     ) -> Result<Response<pb::RollbackResponse>, Status> {
         let v = req.into_inner().version;
         let (version, previous_version) = self
-            .shared
+            .app
             .rollback((!v.is_empty()).then_some(v.as_str()))
             .await?;
         Ok(Response::new(pb::RollbackResponse {
@@ -356,7 +357,7 @@ impl PolicyAdmin for AdminApi {
                 ))
             }
         };
-        let (n, all) = self.shared.set_override(&target, order, &r.reason);
+        let (n, all) = self.app.set_override(&target, order, &r.reason);
         Ok(Response::new(pb::SetOverrideResponse {
             swarm_overrides: n as u32,
             all: order_to_proto(all) as i32,
@@ -370,7 +371,7 @@ impl PolicyAdmin for AdminApi {
         _req: Request<pb::WatchAlertsRequest>,
     ) -> Result<Response<Self::WatchAlertsStream>, Status> {
         use tokio::sync::broadcast::error::RecvError;
-        let mut rx = self.shared.alerts().subscribe();
+        let mut rx = self.app.alerts().subscribe();
         let (tx, out) = tokio::sync::mpsc::channel(64);
         tokio::spawn(async move {
             loop {
@@ -398,24 +399,38 @@ impl PolicyAdmin for AdminApi {
         req: Request<pb::GetSwarmRequest>,
     ) -> Result<Response<pb::SwarmStatus>, Status> {
         let swarm_id = req.into_inner().swarm_id;
-        let Some((episode_id, guard)) = self.shared.sessions().guard(&swarm_id) else {
+        let Some(status) = self.app.sessions().status(&swarm_id) else {
             return Err(AdminError::NotFound(format!("swarm {swarm_id:?} has no session")).into());
         };
-        let g = guard.lock().unwrap_or_else(|e| e.into_inner()).clone();
-        let rate = g.rate();
+        let episode_id = status.episode_id;
+        let (engaged, anomalous, rate, last_tick, hvu_damage) = {
+            let g = status.guard.lock().unwrap_or_else(|e| e.into_inner());
+            (
+                g.engaged(),
+                g.anomalous(),
+                g.rate(),
+                g.last_tick,
+                g.hvu_damage,
+            )
+        };
+        let last = status
+            .answer
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone();
         Ok(Response::new(pb::SwarmStatus {
-            operator_override: order_to_proto(self.shared.override_for(&swarm_id)) as i32,
+            operator_override: order_to_proto(self.app.override_for(&swarm_id)) as i32,
             swarm_id,
             episode_id,
-            mode: g.last_mode.map_or(0, |m| mode_to_proto(m) as i32),
+            mode: last.mode.map_or(0, |m| mode_to_proto(m) as i32),
             damage_rate: rate.unwrap_or(0.0),
             damage_rate_known: rate.is_some(),
-            monitor_engaged: g.engaged(),
-            anomalous: g.anomalous(),
-            model_version: g.last_version.clone(),
-            window_fill: g.window_fill,
-            last_tick: g.last_tick,
-            hvu_damage: f64::from(g.hvu_damage),
+            monitor_engaged: engaged,
+            anomalous,
+            model_version: last.version,
+            window_fill: last.window_fill,
+            last_tick,
+            hvu_damage: f64::from(hvu_damage),
         }))
     }
 }
@@ -423,17 +438,17 @@ impl PolicyAdmin for AdminApi {
 /// Serves `PolicyAdmin` (and health) on `listener` until `shutdown`
 /// resolves, then drains.
 pub async fn serve(
-    shared: Arc<Shared>,
+    app: Arc<App>,
     listener: TcpListener,
     token: AdminToken,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    let cfg = shared.config().clone();
+    let cfg = app.config().clone();
     let (health, health_service) = tonic_health::server::health_reporter();
     type Server =
         PolicyAdminServer<tonic::service::interceptor::InterceptedService<AdminApi, Auth>>;
     health.set_serving::<Server>().await;
-    let api = PolicyAdminServer::new(AdminApi { shared })
+    let api = PolicyAdminServer::new(AdminApi { app })
         .max_decoding_message_size(cfg.admin_max_message_bytes);
     let api = tonic::service::interceptor::InterceptedService::new(api, Auth(token));
     let signal = async move {

@@ -25,19 +25,10 @@ use std::time::{Duration, Instant};
 
 use domain::Action;
 use policy::state::{ActionMode, SwarmState};
-use policy::Policy;
 use tokio::sync::oneshot;
 
+use crate::models::Loaded;
 use crate::sessions::SessionRef;
-
-/// A servable model: the weights and their version.
-#[derive(Debug)]
-pub struct Loaded {
-    /// The checkpoint version.
-    pub version: String,
-    /// The policy.
-    pub policy: Policy,
-}
 
 /// What became of a job.
 #[derive(Debug)]

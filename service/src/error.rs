@@ -11,6 +11,10 @@ pub enum ServiceError {
         /// What is wrong with it.
         reason: String,
     },
+    /// Two calls for one swarm overlapped and the later tick was
+    /// recorded first.
+    #[error("{0}")]
+    Conflict(String),
     /// The model failed.
     #[error("model error: {0}")]
     Model(#[from] policy::Error),
@@ -29,6 +33,7 @@ impl ServiceError {
     pub fn code(&self) -> tonic::Code {
         match self {
             Self::InvalidArgument { .. } => tonic::Code::InvalidArgument,
+            Self::Conflict(_) => tonic::Code::Aborted,
             Self::Model(_) => tonic::Code::Internal,
         }
     }

@@ -2,12 +2,14 @@
 //! and get one action per escort from the Adv-TransAC actor.
 //!
 //! A call flows through [`server`] (thin gRPC adapters, health, reflection,
-//! overload layers, shutdown) into [`convert`] (protobuf to validated domain
-//! types), [`sessions`] (one live episode per swarm: window, cache,
-//! adversary history), then [`engine`] (the inference worker that batches
-//! swarms into one forward off the async threads). When the model cannot
-//! answer within the deadline, [`defense`] answers with the deterministic
-//! defensive posture, marked `FALLBACK`. [`config`] is the typed configuration.
+//! overload layers, shutdown) and [`convert`] (protobuf to validated domain
+//! types) into [`app`], the application core on domain types: [`sessions`]
+//! (one live episode per swarm: window, cache, adversary history, and its
+//! safety state from [`monitor`]), then [`engine`] (the inference worker
+//! that batches swarms into one forward off the async threads). When the
+//! model cannot answer within the deadline, [`defense`] answers with the
+//! deterministic defensive posture, marked `FALLBACK`. [`config`] is the
+//! typed configuration.
 //!
 //! Around the call path: [`models`] (the serving model, kept versions, hot
 //! reload with validation and warm-up, the checkpoint watcher), [`monitor`]
@@ -20,13 +22,14 @@
 //! ```no_run
 //! # async fn run() -> anyhow::Result<()> {
 //! let cfg = service::config::ServiceConfig::default();
-//! let shared = service::Shared::new(cfg.clone(), service::load_model(&cfg.checkpoint)?)?;
+//! let app = service::App::new(cfg.clone(), service::load_model(&cfg.checkpoint)?)?;
 //! let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-//! service::server::serve(shared, listener, std::future::pending()).await
+//! service::server::serve(app, listener, std::future::pending()).await
 //! # }
 //! ```
 
 pub mod admin;
+pub mod app;
 pub mod config;
 pub mod convert;
 pub mod defense;
@@ -38,8 +41,8 @@ pub mod operator;
 pub mod server;
 pub mod sessions;
 
-pub use engine::Loaded;
-pub use server::Shared;
+pub use app::App;
+pub use models::Loaded;
 
 /// Runs a binary's async `main` the way the service wants its process:
 /// candle on one thread per forward unless `RAYON_NUM_THREADS` says

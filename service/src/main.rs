@@ -470,7 +470,7 @@ async fn run() -> anyhow::Result<()> {
         }
     };
     let drain = std::time::Duration::from_secs(cfg.drain_timeout_s);
-    let shared = service::Shared::new(cfg, model)?;
+    let app = service::App::new(cfg, model)?;
     // One signal for both listeners.
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     tokio::spawn(async move {
@@ -480,11 +480,11 @@ async fn run() -> anyhow::Result<()> {
     let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|v| *v).await;
     };
-    let serving = service::server::serve(shared.clone(), listener, stopped(stop_rx.clone()));
+    let serving = service::server::serve(app.clone(), listener, stopped(stop_rx.clone()));
     let admin_serving = async {
         match (admin_listener, token) {
             (Some(l), Some(t)) => {
-                service::admin::serve(shared.clone(), l, t, stopped(stop_rx.clone())).await
+                service::admin::serve(app.clone(), l, t, stopped(stop_rx.clone())).await
             }
             _ => Ok(()),
         }

@@ -32,9 +32,17 @@ use policy::checkpoint::{MANIFEST_FILE, WEIGHTS_FILE};
 use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
 
-use crate::engine::Loaded;
 use crate::error::AdminError;
 use crate::operator::unix_ms;
+
+/// A servable model: the weights and their version.
+#[derive(Debug)]
+pub struct Loaded {
+    /// The checkpoint version.
+    pub version: String,
+    /// The policy.
+    pub policy: Policy,
+}
 
 /// What is known about a kept version.
 #[derive(Debug, Clone, PartialEq)]

@@ -1,9 +1,11 @@
-//! The per-swarm safety state: the HVU-damage safety monitor (estimate
-//! d(damage)/dt from the damage the requests report; above a threshold,
-//! force the defensive posture until the rate has stayed below a lower
-//! threshold for a minimum hold), the optional attacker-behaviour anomaly
-//! flag, the hold anchors of an operator hold, and the swarm's last answer
-//! (what `GetSwarm` reports).
+//! The per-swarm safety state ([`SwarmGuard`]): the episode's bookkeeping
+//! that every tick is validated against, the HVU-damage safety monitor
+//! (estimate d(damage)/dt from the damage the requests report; above a
+//! threshold, force the defensive posture until the rate has stayed below a
+//! lower threshold for a minimum hold), the optional attacker-behaviour
+//! anomaly flag, the defensive posture and the hold anchors of an operator
+//! hold; beside it the swarm's last answer ([`LastAnswer`], what `GetSwarm`
+//! reports).
 //!
 //! The rate estimator works in mission time (`sim_time` of the requests), so
 //! it is indifferent to how regularly ticks arrive: it keeps the samples of
@@ -19,7 +21,9 @@ use std::collections::VecDeque;
 use domain::{Action, AttackerKinematics, SwarmMode, SwarmTick, Vec2};
 use policy::encoding::FeatureStats;
 
-use crate::defense::{DefenseConfig, Posture};
+use crate::defense::{hold_actions, DefenseConfig, Posture};
+use crate::error::ServiceError;
+use crate::operator::Order;
 use serde::Deserialize;
 
 /// Most samples the rate estimator keeps in its window.
@@ -379,73 +383,129 @@ pub struct Verdict {
     pub rate: Option<f64>,
 }
 
-/// One swarm episode's safety state and last answer.
+/// One swarm episode's safety state: the episode's tick and escort
+/// bookkeeping (what a tick is validated against), the safety monitor, the
+/// anomaly flag, the defensive posture and the hold anchors. A call takes
+/// its lock once ([`SwarmGuard::step`]), so everything it decides for a
+/// tick is decided on one consistent state.
 #[derive(Debug, Clone)]
 pub struct SwarmGuard {
+    escort_ids: Vec<u32>,
+    ticks: u64,
     monitor: Monitor,
     anomaly: Anomaly,
     posture: Posture,
     hold_anchors: Option<Vec<Vec2>>,
-    /// Mode of the last answer.
-    pub last_mode: Option<SwarmMode>,
-    /// Model version of the last answer.
-    pub last_version: String,
-    /// Window fill of the last answer.
-    pub window_fill: u32,
-    /// Last tick number seen.
+    /// Last tick accepted.
     pub last_tick: u64,
-    /// Last HVU damage seen.
+    /// HVU damage of the last tick accepted.
     pub hvu_damage: f32,
 }
 
+/// What the guard decided for one tick.
+#[derive(Debug, Clone)]
+pub struct Step {
+    /// The safety monitor's and anomaly flag's reading.
+    pub verdict: Verdict,
+    /// The mode forced on the swarm (an operator hold, or an operator's or
+    /// the monitor's defensive posture) and its actions; `None`: the model
+    /// answers.
+    pub forced: Option<(SwarmMode, Vec<Action>)>,
+}
+
 impl SwarmGuard {
-    /// Fresh state for a new episode.
-    pub fn new(monitor: &MonitorConfig, anomaly: &AnomalyConfig, defense: &DefenseConfig) -> Self {
+    /// Fresh state for a new episode whose escorts are `escort_ids` (in
+    /// the order every tick of the episode must keep).
+    pub fn new(
+        monitor: &MonitorConfig,
+        anomaly: &AnomalyConfig,
+        defense: &DefenseConfig,
+        escort_ids: Vec<u32>,
+    ) -> Self {
         Self {
+            escort_ids,
+            ticks: 0,
             monitor: Monitor::new(monitor),
             anomaly: Anomaly::new(anomaly),
             posture: Posture::new(defense),
             hold_anchors: None,
-            last_mode: None,
-            last_version: String::new(),
-            window_fill: 0,
             last_tick: 0,
             hvu_damage: 0.0,
         }
     }
 
-    /// Takes one (validated) tick.
-    pub fn observe(&mut self, tick: &SwarmTick, adversary: &FeatureStats) -> Verdict {
+    /// One tick, in order: validated against the episode (the tick number
+    /// strictly increases, the escorts are the episode's ids in its order;
+    /// a refused tick changes nothing here), then the safety monitor and
+    /// the anomaly flag, then the operator's `order`, and the forced
+    /// answer if any.
+    pub fn step(
+        &mut self,
+        tick: &SwarmTick,
+        adversary: &FeatureStats,
+        order: Option<Order>,
+    ) -> Result<Step, ServiceError> {
+        if self.ticks > 0 && tick.tick <= self.last_tick {
+            return Err(ServiceError::invalid(
+                "tick",
+                format!(
+                    "{} is not after the episode's last tick {}",
+                    tick.tick, self.last_tick
+                ),
+            ));
+        }
+        if !tick
+            .escorts
+            .iter()
+            .map(|e| e.escort_id)
+            .eq(self.escort_ids.iter().copied())
+        {
+            return Err(ServiceError::invalid(
+                "escorts",
+                format!(
+                    "escort ids {:?} differ from the episode's {:?} (the same ids in the \
+                     same order for a whole episode; start a new episode_id to change them)",
+                    tick.escorts.iter().map(|e| e.escort_id).collect::<Vec<_>>(),
+                    self.escort_ids
+                ),
+            ));
+        }
+        self.ticks += 1;
+        self.last_tick = tick.tick;
+        self.hvu_damage = tick.hvu.damage;
         let transition = self
             .monitor
             .observe(tick.sim_time, f64::from(tick.hvu.damage));
         let anomaly = self.anomaly.observe(tick, adversary);
-        self.last_tick = tick.tick;
-        self.hvu_damage = tick.hvu.damage;
-        Verdict {
+        let verdict = Verdict {
             engaged: self.monitor.engaged(),
             transition,
             anomaly,
             rate: self.monitor.rate(),
-        }
+        };
+        let forced = match (order, verdict.engaged) {
+            (Some(Order::Hold), _) => {
+                let anchors = self
+                    .hold_anchors
+                    .get_or_insert_with(|| tick.escorts.iter().map(|e| e.nav.position).collect());
+                Some((SwarmMode::OperatorHold, hold_actions(tick, anchors)))
+            }
+            (Some(Order::Defensive), _) | (None, true) => {
+                self.hold_anchors = None;
+                Some((SwarmMode::DefensiveOverride, self.posture.actions(tick)))
+            }
+            (None, false) => {
+                self.hold_anchors = None;
+                None
+            }
+        };
+        Ok(Step { verdict, forced })
     }
 
-    /// Where each escort holds station: its position at the first tick of
-    /// the hold (kept until the hold ends).
-    pub fn hold_anchors(&mut self, tick: &SwarmTick) -> &[Vec2] {
-        self.hold_anchors
-            .get_or_insert_with(|| tick.escorts.iter().map(|e| e.nav.position).collect())
-    }
-
-    /// The defensive posture's actions for `tick` (the fallback and the
-    /// forced posture; the doctrine posture remembers its pursuits).
+    /// The defensive posture's actions for `tick` (the fallback, when the
+    /// model cannot answer it).
     pub fn defensive_actions(&mut self, tick: &SwarmTick) -> Vec<Action> {
         self.posture.actions(tick)
-    }
-
-    /// Forgets the hold anchors (the hold ended).
-    pub fn end_hold(&mut self) {
-        self.hold_anchors = None;
     }
 
     /// Whether the monitor forces the defensive posture.
@@ -462,6 +522,17 @@ impl SwarmGuard {
     pub fn anomalous(&self) -> bool {
         self.anomaly.raised()
     }
+}
+
+/// A swarm's last answer (what `GetSwarm` reports), beside its guard.
+#[derive(Debug, Clone, Default)]
+pub struct LastAnswer {
+    /// Mode of the last answer.
+    pub mode: Option<SwarmMode>,
+    /// Model version of the last answer.
+    pub version: String,
+    /// Window fill of the last answer (0 until the model's window holds a tick).
+    pub window_fill: u32,
 }
 
 #[cfg(test)]

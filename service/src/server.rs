@@ -1,15 +1,8 @@
-//! The gRPC server: `PolicyService` handlers (thin adapters: decode, call
-//! [`Shared::act`], encode), health, reflection, metrics, the overload
-//! layers, TLS, the idle sweeper, the checkpoint watcher and graceful
-//! shutdown. [`Shared`] is the state every call sees: sessions, the
-//! inference engine, the model registry, overrides and alerts.
-//!
-//! The mode of an answer, in order: an operator hold (`OPERATOR_HOLD`), an
-//! operator's or the safety monitor's defensive posture
-//! (`DEFENSIVE_OVERRIDE`), else the model (`NORMAL`) or, when it cannot
-//! answer in time, the fallback (`FALLBACK`). Forced answers still record
-//! the tick in the session, so the window is current when the swarm is
-//! released; they run no forward.
+//! The gRPC server: `PolicyService` handlers (thin adapters: decode the
+//! request into a [`SwarmTick`] and its deadline, one call of
+//! [`App::act`], encode the answer), health, reflection, metrics, the
+//! overload layers, TLS, the idle sweeper, the checkpoint watcher and
+//! graceful shutdown. What a tick does is in [`crate::app`].
 
 use std::future::Future;
 use std::pin::Pin;
@@ -26,30 +19,13 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::server::NamedService;
 use tonic::{Request, Response, Status};
 
-use crate::config::ServiceConfig;
+use crate::app::{Answer, App};
 use crate::convert;
-use crate::defense::hold_actions;
-use crate::engine::{BatchConfig, Engine, Loaded, Outcome};
-use crate::error::AdminError;
-use crate::models::{meta_of, LoadReport, Models, ReloadConfig, VersionMeta, WatchState};
-use crate::monitor::Transition;
-use crate::operator::{unix_ms, Alert, AlertKind, Alerts, Order, Overrides, Target};
-use crate::sessions::{Eviction, Sessions};
+use crate::models::WatchState;
 
 /// The routing header: clients send the swarm id in it so a router can hash
 /// on it; the service refuses a request whose header and body disagree.
 pub const SWARM_HEADER: &str = "x-swarm-id";
-
-/// State shared by every call.
-#[derive(Debug)]
-pub struct Shared {
-    cfg: ServiceConfig,
-    sessions: Sessions,
-    engine: Engine,
-    models: Models,
-    overrides: Overrides,
-    alerts: Alerts,
-}
 
 fn mode_label(mode: SwarmMode) -> &'static str {
     match mode {
@@ -58,11 +34,6 @@ fn mode_label(mode: SwarmMode) -> &'static str {
         SwarmMode::OperatorHold => "operator_hold",
         SwarmMode::Fallback => "fallback",
     }
-}
-
-fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    // Guard state holds no invariant a panicking holder could break halfway.
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 fn count_error(code: tonic::Code) {
@@ -87,187 +58,17 @@ pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
     })
 }
 
-impl Shared {
-    /// Builds the shared state and starts the inference workers. `model`
-    /// is the checkpoint at `cfg.checkpoint`.
-    pub fn new(cfg: ServiceConfig, model: Loaded) -> anyhow::Result<Arc<Self>> {
-        let engine = Engine::start(BatchConfig {
-            max_swarms: cfg.max_batch_swarms,
-            window: Duration::from_micros(cfg.batch_window_us),
-            max_queued: cfg.max_queued,
-            threads: cfg.inference_threads,
-        })
-        .context("cannot start inference workers")?;
-        let source = cfg.checkpoint.display().to_string();
-        let meta = match policy::checkpoint::read_manifest(&cfg.checkpoint) {
-            Ok(m) if m.version == model.version => meta_of(&m, &cfg.checkpoint, source),
-            _ => VersionMeta {
-                version: model.version.clone(),
-                parent: None,
-                step: 0,
-                weights_sha256: String::new(),
-                weights_bytes: 0,
-                source,
-                loaded_unix_ms: unix_ms(),
-                architecture: model.policy.config().name.clone(),
-            },
-        };
-        metrics::gauge!("picket_model_info", "version" => model.version.clone()).set(1.0);
-        let models = Models::new(
-            model,
-            meta,
-            ReloadConfig {
-                keep: cfg.keep_versions,
-                warmup_budget: Duration::from_millis(cfg.warmup_budget_ms),
-                nice: cfg.reload_nice,
-                rebuilds_per_s: cfg.reload_rebuilds_per_s,
-            },
-        );
-        Ok(Arc::new(Self {
-            sessions: Sessions::new(
-                cfg.max_sessions,
-                cfg.monitor.clone(),
-                cfg.anomaly.clone(),
-                cfg.defense.clone(),
-            ),
-            alerts: Alerts::new(cfg.alert_buffer),
-            overrides: Overrides::default(),
-            cfg,
-            engine,
-            models,
-        }))
-    }
+/// The `PolicyService` implementation.
+#[derive(Debug, Clone)]
+pub struct PolicyApi {
+    app: Arc<App>,
+}
 
-    /// Live sessions.
-    pub fn live_sessions(&self) -> usize {
-        self.sessions.len()
-    }
-
-    /// The version being served.
-    pub fn version(&self) -> String {
-        self.models.current().version.clone()
-    }
-
-    /// The configuration.
-    pub fn config(&self) -> &ServiceConfig {
-        &self.cfg
-    }
-
-    /// The model registry.
-    pub fn models(&self) -> &Models {
-        &self.models
-    }
-
-    /// The alert hub.
-    pub fn alerts(&self) -> &Alerts {
-        &self.alerts
-    }
-
-    /// The sessions.
-    pub fn sessions(&self) -> &Sessions {
-        &self.sessions
-    }
-
-    /// The operator override in force for `swarm`.
-    pub fn override_for(&self, swarm: &str) -> Option<Order> {
-        self.overrides.get(swarm)
-    }
-
-    fn alert(&self, kind: AlertKind, swarm_id: &str, damage_rate: f64, message: String) {
-        self.alerts.raise(Alert {
-            kind,
-            swarm_id: swarm_id.to_string(),
-            model_version: self.version(),
-            damage_rate,
-            message,
-            unix_ms: unix_ms(),
-        });
-    }
-
-    /// Loads, validates and swaps in the checkpoint at `dir`, with alerts
-    /// and metrics either way.
-    pub async fn load_dir(
-        &self,
-        dir: &std::path::Path,
-        source: String,
-    ) -> Result<LoadReport, AdminError> {
-        let started = Instant::now();
-        let result = self.models.load_dir(dir, source.clone()).await;
-        match &result {
-            Ok(r) => {
-                metrics::counter!("picket_reloads_total", "result" => "ok").increment(1);
-                metrics::histogram!("picket_reload_seconds")
-                    .record(started.elapsed().as_secs_f64());
-                metrics::gauge!("picket_model_info", "version" => r.previous.clone()).set(0.0);
-                metrics::gauge!("picket_model_info", "version" => r.meta.version.clone()).set(1.0);
-                self.alert(
-                    AlertKind::VersionChanged,
-                    "",
-                    0.0,
-                    format!(
-                        "serving {} (was {}) from {source}: load {:.0} ms, warm-up {:.0} ms",
-                        r.meta.version, r.previous, r.load_ms, r.warmup_ms
-                    ),
-                );
-            }
-            Err(e) => {
-                metrics::counter!("picket_reloads_total", "result" => "refused").increment(1);
-                self.alert(
-                    AlertKind::LoadFailed,
-                    "",
-                    0.0,
-                    format!("{source}: {e}; still serving {}", self.version()),
-                );
-            }
-        }
-        result
-    }
-
-    /// Serves a kept version again.
-    pub async fn rollback(&self, version: Option<&str>) -> Result<(String, String), AdminError> {
-        let (now, before) = self.models.rollback(version).await?;
-        metrics::counter!("picket_rollbacks_total").increment(1);
-        metrics::gauge!("picket_model_info", "version" => before.clone()).set(0.0);
-        metrics::gauge!("picket_model_info", "version" => now.clone()).set(1.0);
-        self.alert(
-            AlertKind::VersionChanged,
-            "",
-            0.0,
-            format!("rolled back: serving {now} (was {before})"),
-        );
-        Ok((now, before))
-    }
-
-    /// Sets or releases an operator override.
-    pub fn set_override(
-        &self,
-        target: &Target,
-        order: Option<Order>,
-        reason: &str,
-    ) -> (usize, Option<Order>) {
-        let result = self.overrides.set(target, order);
-        let (swarm, whom) = match target {
-            Target::Swarm(s) => (s.as_str(), format!("swarm {s}")),
-            Target::All => ("", "all swarms".to_string()),
-        };
-        let what = match order {
-            Some(Order::Defensive) => "defensive posture",
-            Some(Order::Hold) => "hold",
-            None => "release",
-        };
-        self.alert(
-            AlertKind::Override,
-            swarm,
-            0.0,
-            format!("operator override for {whom}: {what} ({reason})"),
-        );
-        result
-    }
-
-    /// One tick: validate, record in the session, act within the deadline.
-    /// `header_swarm` is the `x-swarm-id` header, `client_timeout` the
-    /// client's deadline, both if sent.
-    pub async fn act(
+impl PolicyApi {
+    /// One `Act`: decode, act, encode, with the latency histogram and the
+    /// error counter. `header_swarm` is the `x-swarm-id` header,
+    /// `client_timeout` the client's deadline, both if sent.
+    async fn act_once(
         &self,
         req: pb::ActRequest,
         header_swarm: Option<&str>,
@@ -275,30 +76,40 @@ impl Shared {
     ) -> Result<pb::ActResponse, Status> {
         let start = Instant::now();
         let result = self
-            .act_inner(req, header_swarm, client_timeout, start)
+            .decode_and_act(req, header_swarm, client_timeout, start)
             .await;
         match &result {
-            Ok((resp, mode, version)) => {
+            Ok((tick, answer)) => {
                 metrics::histogram!(
                     "picket_act_latency_seconds",
-                    "version" => version.clone(),
-                    "mode" => mode_label(*mode),
+                    "version" => answer.version.clone(),
+                    "mode" => mode_label(answer.mode),
                 )
                 .record(start.elapsed().as_secs_f64());
-                let _ = resp;
+                let us = start.elapsed().as_micros().min(u128::from(u32::MAX)) as u32;
+                Ok(convert::response(
+                    tick,
+                    &answer.actions,
+                    answer.mode,
+                    &answer.version,
+                    us,
+                    answer.window_fill,
+                ))
             }
-            Err(status) => count_error(status.code()),
+            Err(status) => {
+                count_error(status.code());
+                Err(status.clone())
+            }
         }
-        result.map(|(resp, _, _)| resp)
     }
 
-    async fn act_inner(
+    async fn decode_and_act(
         &self,
         req: pb::ActRequest,
         header_swarm: Option<&str>,
         client_timeout: Option<Duration>,
         start: Instant,
-    ) -> Result<(pb::ActResponse, SwarmMode, String), Status> {
+    ) -> Result<(SwarmTick, Answer), Status> {
         if let Some(h) = header_swarm {
             if h != req.swarm_id {
                 return Err(Status::invalid_argument(format!(
@@ -307,188 +118,15 @@ impl Shared {
                 )));
             }
         }
-        let tick = convert::tick_from_request(&req, &self.cfg)?;
-        let mut budget = self.cfg.budget();
+        let cfg = self.app.config();
+        let tick = convert::tick_from_request(&req, cfg)?;
+        let mut budget = cfg.budget();
         if let Some(t) = client_timeout {
-            budget =
-                budget.min(t.saturating_sub(Duration::from_millis(self.cfg.deadline_margin_ms)));
+            budget = budget.min(t.saturating_sub(Duration::from_millis(cfg.deadline_margin_ms)));
         }
-        let deadline = start + budget;
-        // One snapshot for the whole call: the forward runs on it even if a
-        // new version is swapped in meanwhile.
-        let model = self.models.current();
-        let opened = self.sessions.open(&tick, &model.policy);
-        if opened.evicted == Some(Eviction::Bound) {
-            metrics::counter!("picket_sessions_evicted_total", "reason" => "bound").increment(1);
-        }
-        metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
-        let verdict = lock(&opened.guard).observe(&tick, &model.policy.normalization().adversary);
-        self.report_verdict(&tick, &verdict);
-        let forced = match (self.overrides.get(&tick.swarm_id), verdict.engaged) {
-            (Some(Order::Hold), _) => Some(SwarmMode::OperatorHold),
-            (Some(Order::Defensive), _) | (None, true) => Some(SwarmMode::DefensiveOverride),
-            (None, false) => None,
-        };
-        let (actions, mode, version, window_fill) = if let Some(mode) = forced {
-            // The tick goes into the window, no forward runs.
-            let fill = self
-                .sessions
-                .record(&tick, &opened.session, deadline)
-                .await?
-                .map_or(0, |r| r.window_fill as u32);
-            let actions = {
-                let mut g = lock(&opened.guard);
-                if mode == SwarmMode::OperatorHold {
-                    let anchors = g.hold_anchors(&tick).to_vec();
-                    hold_actions(&tick, &anchors)
-                } else {
-                    g.end_hold();
-                    g.defensive_actions(&tick)
-                }
-            };
-            (actions, mode, model.version.clone(), fill)
-        } else {
-            lock(&opened.guard).end_hold();
-            let left = deadline.saturating_duration_since(Instant::now());
-            let recorded = if self.engine.admits(left, self.cfg.inference_threads) {
-                self.sessions
-                    .record(&tick, &opened.session, deadline)
-                    .await?
-            } else {
-                metrics::counter!("picket_act_shed_total").increment(1);
-                None
-            };
-            let (outcome, window_fill) = match recorded {
-                None => {
-                    tracing::debug!(swarm = %tick.swarm_id, "no time left for the model; fallback, tick not recorded");
-                    (Outcome::Skipped, 0)
-                }
-                Some(r) => {
-                    let model = self.models.for_swarm(&model, r.served_by.as_ref());
-                    let outcome = match self.engine.submit(
-                        opened.session.clone(),
-                        model,
-                        r.seq,
-                        deadline,
-                    ) {
-                        Ok(rx) => match tokio::time::timeout_at(deadline.into(), rx).await {
-                            Ok(Ok(outcome)) => outcome,
-                            Ok(Err(_)) | Err(_) => Outcome::Skipped,
-                        },
-                        Err(e) => {
-                            tracing::warn!(swarm = %tick.swarm_id, reason = ?e, "inference queue refused the tick");
-                            Outcome::Skipped
-                        }
-                    };
-                    (outcome, r.window_fill as u32)
-                }
-            };
-            match outcome {
-                Outcome::Actions(a, loaded) => {
-                    (a, SwarmMode::Normal, loaded.version.clone(), window_fill)
-                }
-                Outcome::Skipped => (
-                    lock(&opened.guard).defensive_actions(&tick),
-                    SwarmMode::Fallback,
-                    model.version.clone(),
-                    window_fill,
-                ),
-                Outcome::Failed(why) => {
-                    tracing::error!(swarm = %tick.swarm_id, %why, "model failed; answering with the fallback");
-                    (
-                        lock(&opened.guard).defensive_actions(&tick),
-                        SwarmMode::Fallback,
-                        model.version.clone(),
-                        window_fill,
-                    )
-                }
-            }
-        };
-        {
-            let mut g = lock(&opened.guard);
-            g.last_mode = Some(mode);
-            g.last_version.clone_from(&version);
-            if window_fill > 0 {
-                g.window_fill = window_fill;
-            }
-        }
-        let us = start.elapsed().as_micros().min(u128::from(u32::MAX)) as u32;
-        let resp = convert::response(&tick, &actions, mode, &version, us, window_fill);
-        Ok((resp, mode, version))
+        let answer = self.app.act(&tick, start + budget).await?;
+        Ok((tick, answer))
     }
-
-    fn report_verdict(&self, tick: &SwarmTick, v: &crate::monitor::Verdict) {
-        match v.transition {
-            Some(Transition::Engaged(rate)) => self.alert(
-                AlertKind::MonitorEngaged,
-                &tick.swarm_id,
-                rate,
-                format!(
-                    "HVU damage rate {rate:.2}/s above {:.2}/s at tick {}: defensive posture forced",
-                    self.cfg.monitor.engage_rate, tick.tick
-                ),
-            ),
-            Some(Transition::Released(rate)) => self.alert(
-                AlertKind::MonitorReleased,
-                &tick.swarm_id,
-                rate,
-                format!(
-                    "HVU damage rate {rate:.2}/s below {:.2}/s for {:.1} s at tick {}: released",
-                    self.cfg.monitor.release_rate, self.cfg.monitor.hold_s, tick.tick
-                ),
-            ),
-            None => {}
-        }
-        if let Some(raised) = v.anomaly {
-            self.alert(
-                AlertKind::Anomaly,
-                &tick.swarm_id,
-                v.rate.unwrap_or(0.0),
-                if raised {
-                    format!(
-                        "attacker behaviour beyond {} sigma of the checkpoint's statistics",
-                        self.cfg.anomaly.sigma
-                    )
-                } else {
-                    "attacker behaviour back within the checkpoint's statistics".to_string()
-                },
-            );
-        }
-    }
-
-    /// Ends an episode.
-    pub async fn end_episode(
-        &self,
-        req: &pb::EndEpisodeRequest,
-    ) -> Result<pb::EndEpisodeResponse, Status> {
-        if req.swarm_id.is_empty() {
-            return Err(Status::invalid_argument("swarm_id: must not be empty"));
-        }
-        let ended = self.sessions.end(&req.swarm_id, &req.episode_id).await;
-        metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
-        Ok(pb::EndEpisodeResponse {
-            ended: ended.is_some(),
-            ticks: ended.unwrap_or(0),
-        })
-    }
-
-    /// Frees idle sessions.
-    pub fn sweep(&self) -> usize {
-        let n = self.sessions.sweep(self.cfg.idle_timeout());
-        if n > 0 {
-            metrics::counter!("picket_sessions_evicted_total", "reason" => "idle")
-                .increment(n as u64);
-            tracing::info!(freed = n, "idle sessions freed");
-        }
-        metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
-        n
-    }
-}
-
-/// The `PolicyService` implementation.
-#[derive(Debug, Clone)]
-pub struct PolicyApi {
-    shared: Arc<Shared>,
 }
 
 fn header_swarm<T>(req: &Request<T>) -> Result<Option<String>, Status> {
@@ -515,8 +153,7 @@ impl PolicyService for PolicyApi {
         let header = header_swarm(&req)?;
         let timeout = client_timeout(&req);
         let resp = self
-            .shared
-            .act(req.into_inner(), header.as_deref(), timeout)
+            .act_once(req.into_inner(), header.as_deref(), timeout)
             .await?;
         Ok(Response::new(resp))
     }
@@ -531,7 +168,7 @@ impl PolicyService for PolicyApi {
         let header = header_swarm(&req)?;
         let mut inbound = req.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel(4);
-        let shared = self.shared.clone();
+        let api = self.clone();
         tokio::spawn(async move {
             // The episodes this stream served: freed when it ends, however
             // it ends (closed, reset, or the client vanished).
@@ -540,7 +177,7 @@ impl PolicyService for PolicyApi {
                 let answer = match msg {
                     Ok(r) => {
                         let key = (r.swarm_id.clone(), r.episode_id.clone());
-                        let answer = shared.act(r, header.as_deref(), None).await;
+                        let answer = api.act_once(r, header.as_deref(), None).await;
                         if answer.is_ok() && !served.contains(&key) {
                             served.push(key);
                         }
@@ -554,12 +191,11 @@ impl PolicyService for PolicyApi {
                 }
             }
             for (swarm, episode) in served {
-                if shared.sessions.end(&swarm, &episode).await.is_some() {
+                if api.app.end_episode(&swarm, &episode).await.is_some() {
                     metrics::counter!("picket_sessions_evicted_total", "reason" => "stream_closed")
                         .increment(1);
                 }
             }
-            metrics::gauge!("picket_sessions_live").set(shared.sessions.len() as f64);
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
@@ -569,18 +205,26 @@ impl PolicyService for PolicyApi {
         &self,
         req: Request<pb::EndEpisodeRequest>,
     ) -> Result<Response<pb::EndEpisodeResponse>, Status> {
-        Ok(Response::new(self.shared.end_episode(req.get_ref()).await?))
+        let req = req.into_inner();
+        if req.swarm_id.is_empty() {
+            return Err(Status::invalid_argument("swarm_id: must not be empty"));
+        }
+        let ended = self.app.end_episode(&req.swarm_id, &req.episode_id).await;
+        Ok(Response::new(pb::EndEpisodeResponse {
+            ended: ended.is_some(),
+            ticks: ended.unwrap_or(0),
+        }))
     }
 }
 
 /// Serves on `listener` until `shutdown` resolves, then stops accepting,
 /// reports NOT_SERVING and drains in-flight calls.
 pub async fn serve(
-    shared: Arc<Shared>,
+    app: Arc<App>,
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    let cfg = shared.cfg.clone();
+    let cfg = app.config().clone();
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<PolicyServiceServer<PolicyApi>>().await;
     // Both reflection versions: grpcurl 1.8 and many tools still speak v1alpha.
@@ -602,19 +246,17 @@ pub async fn serve(
     let reflection_v1alpha = reflection()
         .build_v1alpha()
         .context("cannot build reflection service")?;
-    let api = PolicyServiceServer::new(PolicyApi {
-        shared: shared.clone(),
-    })
-    .max_decoding_message_size(cfg.max_message_bytes);
+    let api = PolicyServiceServer::new(PolicyApi { app: app.clone() })
+        .max_decoding_message_size(cfg.max_message_bytes);
 
     let sweeper = {
-        let shared = shared.clone();
+        let app = app.clone();
         let every = (cfg.idle_timeout() / 4).max(Duration::from_millis(50));
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(every);
             loop {
                 tick.tick().await;
-                shared.sweep();
+                app.sweep();
             }
         })
     };
@@ -622,7 +264,7 @@ pub async fn serve(
     let watcher = cfg
         .watch_dir
         .clone()
-        .map(|dir| tokio::spawn(watch(shared.clone(), dir)));
+        .map(|dir| tokio::spawn(watch(app.clone(), dir)));
 
     let layers = tower::ServiceBuilder::new()
         .load_shed()
@@ -670,8 +312,8 @@ pub fn with_tls(
 
 /// Polls `dir` for new complete checkpoint directories and loads the
 /// newest of each poll (see [`WatchState`]).
-async fn watch(shared: Arc<Shared>, dir: std::path::PathBuf) {
-    let every = Duration::from_millis(shared.cfg.watch_interval_ms);
+async fn watch(app: Arc<App>, dir: std::path::PathBuf) {
+    let every = Duration::from_millis(app.config().watch_interval_ms);
     let mut state = {
         let d = dir.clone();
         tokio::task::spawn_blocking(move || WatchState::starting_at(&d))
@@ -694,7 +336,7 @@ async fn watch(shared: Arc<Shared>, dir: std::path::PathBuf) {
         state = s;
         if let Some(newest) = ready.first() {
             let source = format!("watch:{}", newest.display());
-            if let Err(e) = shared.load_dir(newest, source).await {
+            if let Err(e) = app.load_dir(newest, source).await {
                 tracing::warn!(dir = %newest.display(), error = %e, "watched checkpoint not loaded");
             }
             for older in &ready[1..] {
@@ -704,6 +346,7 @@ async fn watch(shared: Arc<Shared>, dir: std::path::PathBuf) {
         for d in &ready {
             state.handled(d);
         }
+        app.watch_polled();
     }
 }
 

@@ -1,6 +1,7 @@
 //! Per-swarm sessions: one live episode per swarm, holding the model state
-//! (observation window, attention cache, adversary history) and the
-//! bookkeeping that validates each tick against the episode so far.
+//! (observation window, attention cache, adversary history) and, outside
+//! it, the episode's [`SwarmGuard`] that validates each tick against the
+//! episode so far.
 //!
 //! Rules, in one place:
 //! - the first tick of a `(swarm_id, episode_id)` opens a session; a tick with
@@ -10,10 +11,11 @@
 //! - a session not ticked for `idle_timeout` is freed by the sweeper;
 //! - at `max_sessions`, opening a session evicts the longest idle one.
 //!
-//! Each entry also holds the episode's [`SwarmGuard`] (safety monitor,
-//! anomaly flag, hold anchors, last answer) behind a small lock of its own,
-//! outside the session's async mutex: every tick reaches the monitor, even
-//! one the model has no time for.
+//! Each entry holds the episode's [`SwarmGuard`] (episode validation, safety
+//! monitor, anomaly flag, defensive posture, hold anchors) and its
+//! [`LastAnswer`], each behind a small lock of its own, outside the
+//! session's async mutex: every valid tick reaches the monitor at once,
+//! even one the model has no time for.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -24,16 +26,14 @@ use policy::state::SwarmState;
 use policy::Policy;
 
 use crate::defense::DefenseConfig;
-use crate::engine::Loaded;
 use crate::error::ServiceError;
-use crate::monitor::{AnomalyConfig, MonitorConfig, SwarmGuard};
+use crate::models::Loaded;
+use crate::monitor::{AnomalyConfig, LastAnswer, MonitorConfig, SwarmGuard};
 
 /// One swarm's live episode: what the inference worker needs.
 #[derive(Debug)]
 pub struct Session {
-    /// Escort ids in the order of the first tick.
-    pub escort_ids: Vec<u32>,
-    /// The last tick accepted.
+    /// The last tick recorded.
     pub last_tick: u64,
     /// The model-side state.
     pub state: SwarmState,
@@ -51,6 +51,9 @@ pub type SessionRef = Arc<tokio::sync::Mutex<Session>>;
 /// A swarm episode's safety state, shared by its calls (held only briefly).
 pub type GuardRef = Arc<Mutex<SwarmGuard>>;
 
+/// A swarm episode's last answer.
+pub type AnswerRef = Arc<Mutex<LastAnswer>>;
+
 /// A table entry: the bookkeeping the table itself needs, kept outside the
 /// session's lock so table operations never wait on a forward pass.
 #[derive(Debug)]
@@ -59,6 +62,18 @@ struct Entry {
     last_seen: Instant,
     session: SessionRef,
     guard: GuardRef,
+    answer: AnswerRef,
+}
+
+/// What `GetSwarm` reads of a live swarm.
+#[derive(Debug, Clone)]
+pub struct Status {
+    /// The episode being served.
+    pub episode_id: String,
+    /// Its safety state.
+    pub guard: GuardRef,
+    /// Its last answer.
+    pub answer: AnswerRef,
 }
 
 /// The table of live sessions.
@@ -87,6 +102,8 @@ pub struct Opened {
     pub session: SessionRef,
     /// Its safety state.
     pub guard: GuardRef,
+    /// Its last answer.
+    pub answer: AnswerRef,
     /// Whether opening the session evicted another.
     pub evicted: Option<Eviction>,
 }
@@ -126,11 +143,13 @@ impl Sessions {
         }
     }
 
-    /// The episode id and safety state of `swarm_id`'s live session.
-    pub fn guard(&self, swarm_id: &str) -> Option<(String, GuardRef)> {
-        lock(&self.table)
-            .get(swarm_id)
-            .map(|e| (e.episode_id.clone(), e.guard.clone()))
+    /// The episode, safety state and last answer of `swarm_id`'s live session.
+    pub fn status(&self, swarm_id: &str) -> Option<Status> {
+        lock(&self.table).get(swarm_id).map(|e| Status {
+            episode_id: e.episode_id.clone(),
+            guard: e.guard.clone(),
+            answer: e.answer.clone(),
+        })
     }
 
     /// Live sessions.
@@ -154,6 +173,7 @@ impl Sessions {
                 return Opened {
                     session: e.session.clone(),
                     guard: e.guard.clone(),
+                    answer: e.answer.clone(),
                     evicted: None,
                 };
             }
@@ -170,7 +190,6 @@ impl Sessions {
             }
         }
         let session = Arc::new(tokio::sync::Mutex::new(Session {
-            escort_ids: tick.escorts.iter().map(|e| e.escort_id).collect(),
             last_tick: 0,
             state: SwarmState::new(policy, tick.escorts.len()),
             served_by: None,
@@ -179,7 +198,9 @@ impl Sessions {
             &self.monitor,
             &self.anomaly,
             &self.defense,
+            tick.escorts.iter().map(|e| e.escort_id).collect(),
         )));
+        let answer = AnswerRef::default();
         table.insert(
             tick.swarm_id.clone(),
             Entry {
@@ -187,19 +208,23 @@ impl Sessions {
                 last_seen: now,
                 session: session.clone(),
                 guard: guard.clone(),
+                answer: answer.clone(),
             },
         );
         Opened {
             session,
             guard,
+            answer,
             evicted,
         }
     }
 
-    /// Validates `tick` against its episode's session and records it. Waits
-    /// for the session at most until `deadline` (the worker may be computing
-    /// on it); `Ok(None)` means the deadline passed first and nothing was
-    /// recorded.
+    /// Records `tick` (validated against its episode by the guard) in the
+    /// session's model state. Waits for the session at most until
+    /// `deadline` (the worker may be computing on it); `Ok(None)` means the
+    /// deadline passed first and nothing was recorded. A tick not after the
+    /// last one recorded is refused with `Conflict`: only concurrent calls
+    /// for one swarm, racing past each other, can cause it.
     pub async fn record(
         &self,
         tick: &SwarmTick,
@@ -210,25 +235,11 @@ impl Sessions {
             return Ok(None);
         };
         if s.state.ticks() > 0 && tick.tick <= s.last_tick {
-            return Err(ServiceError::invalid(
-                "tick",
-                format!(
-                    "{} is not after the episode's last tick {}",
-                    tick.tick, s.last_tick
-                ),
-            ));
-        }
-        let ids = tick.escorts.iter().map(|e| e.escort_id);
-        if !ids.eq(s.escort_ids.iter().copied()) {
-            return Err(ServiceError::invalid(
-                "escorts",
-                format!(
-                    "escort ids {:?} differ from the episode's {:?} (the same ids in the \
-                     same order for a whole episode; start a new episode_id to change them)",
-                    tick.escorts.iter().map(|e| e.escort_id).collect::<Vec<_>>(),
-                    s.escort_ids
-                ),
-            ));
+            return Err(ServiceError::Conflict(format!(
+                "tick {} arrived after tick {} of the same episode was recorded: one \
+                 swarm's calls must not overlap",
+                tick.tick, s.last_tick
+            )));
         }
         s.state.observe(tick)?;
         s.last_tick = tick.tick;

@@ -81,8 +81,8 @@ pub fn default_checkpoint() -> PathBuf {
 pub struct SpawnedService {
     /// Where it listens.
     pub addr: SocketAddr,
-    /// Its shared state (sessions, model).
-    pub shared: Arc<service::Shared>,
+    /// Its application state (sessions, model).
+    pub app: Arc<service::App>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     done: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
 }
@@ -93,22 +93,18 @@ impl SpawnedService {
     pub async fn start(cfg: service::config::ServiceConfig) -> anyhow::Result<SpawnedService> {
         cfg.validate()?;
         let model = service::load_model(&cfg.checkpoint)?;
-        let shared = service::Shared::new(cfg, model)?;
+        let app = service::App::new(cfg, model)?;
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
             .await
             .context("cannot bind 127.0.0.1:0")?;
         let addr = listener.local_addr()?;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let done = tokio::spawn(service::server::serve(
-            shared.clone(),
-            listener,
-            async move {
-                let _ = stopped.await;
-            },
-        ));
+        let done = tokio::spawn(service::server::serve(app.clone(), listener, async move {
+            let _ = stopped.await;
+        }));
         Ok(SpawnedService {
             addr,
-            shared,
+            app,
             stop: Some(stop),
             done: Some(done),
         })

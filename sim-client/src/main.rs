@@ -107,7 +107,7 @@ impl ServerArgs {
                     "spawned policy service on {} serving {} (version {})",
                     s.url(),
                     self.checkpoint.display(),
-                    s.shared.version()
+                    s.app.version()
                 );
                 (s.url(), Some(s))
             }

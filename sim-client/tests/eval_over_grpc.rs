@@ -30,7 +30,7 @@ async fn service() -> (SpawnedService, PolicyClient) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn eval_drives_episodes_through_the_service() {
     let (svc, client) = service().await;
-    let version = svc.shared.version();
+    let version = svc.app.version();
     let cfg = EvalConfig {
         preset: sim::Preset::V4v3,
         opponents: Opponent::parse_list("straight-charge,adaptive").unwrap(),
@@ -70,7 +70,7 @@ async fn eval_drives_episodes_through_the_service() {
     assert!(r.modes.contains_key("NORMAL") || r.modes.contains_key("FALLBACK"));
     assert_eq!(r.act_latency.count, ticks);
     // EndEpisode freed every session.
-    assert_eq!(svc.shared.live_sessions(), 0);
+    assert_eq!(svc.app.live_sessions(), 0);
     let text = eval::render(&r);
     assert!(text.contains(&version), "{text}");
     assert!(text.contains("| straight-charge |"), "{text}");
@@ -82,7 +82,7 @@ async fn eval_drives_episodes_through_the_service() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_recording_carries_the_served_actions() {
     let (svc, client) = service().await;
-    let version = svc.shared.version();
+    let version = svc.app.version();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("policy.mcap");
     let cfg = sim_client::record::RecordConfig {
@@ -113,7 +113,7 @@ async fn a_recording_carries_the_served_actions() {
         }
     }
     assert_eq!(ep.end.as_ref().unwrap().model_versions, vec![version]);
-    assert_eq!(svc.shared.live_sessions(), 0);
+    assert_eq!(svc.app.live_sessions(), 0);
     svc.shutdown().await.unwrap();
 }
 
@@ -137,10 +137,7 @@ async fn load_reports_latency_modes_and_no_errors() {
     // Flat out there is no expected interval, so nothing is synthesized.
     assert_eq!(h.corrected.len(), h.raw.len());
     assert_eq!(r.modes.values().sum::<u64>(), r.answered);
-    assert_eq!(
-        r.model_versions.get(&svc.shared.version()),
-        Some(&r.answered)
-    );
+    assert_eq!(r.model_versions.get(&svc.app.version()), Some(&r.answered));
     assert!(r.latency.p50_ms <= r.latency.p99_ms && r.latency.p99_ms <= r.latency.max_ms);
     svc.shutdown().await.unwrap();
 }

@@ -27,8 +27,8 @@ pub struct Running {
     pub addr: SocketAddr,
     /// Where its admin API listens, if started.
     pub admin_addr: Option<SocketAddr>,
-    /// Its shared state (sessions, model).
-    pub shared: Arc<service::Shared>,
+    /// Its application state (sessions, model).
+    pub app: Arc<service::App>,
     stop: tokio::sync::watch::Sender<bool>,
     /// Resolves when the server has drained and stopped.
     pub done: tokio::task::JoinHandle<anyhow::Result<()>>,
@@ -73,7 +73,7 @@ async fn start_with(mut cfg: ServiceConfig, token: Option<service::admin::AdminT
         cfg.checkpoint = default_checkpoint();
     }
     let model = service::load_model(&cfg.checkpoint).expect("load checkpoint");
-    let shared = service::Shared::new(cfg, model).expect("start service");
+    let app = service::App::new(cfg, model).expect("start service");
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .expect("bind loopback");
@@ -89,21 +89,21 @@ async fn start_with(mut cfg: ServiceConfig, token: Option<service::admin::AdminT
             .expect("bind loopback");
         admin_addr = Some(l.local_addr().expect("local addr"));
         tokio::spawn(service::admin::serve(
-            shared.clone(),
+            app.clone(),
             l,
             token,
             signal(stopped.clone()),
         ));
     }
     let done = tokio::spawn(service::server::serve(
-        shared.clone(),
+        app.clone(),
         listener,
         signal(stopped),
     ));
     Running {
         addr,
         admin_addr,
-        shared,
+        app,
         stop,
         done,
     }

@@ -31,14 +31,14 @@ async fn dropping_an_act_stream_frees_its_sessions() {
     c.act(request(&sim_ticks("unary", "e", 1, 2)[0]))
         .await
         .unwrap();
-    assert_eq!(svc.shared.live_sessions(), 3);
+    assert_eq!(svc.app.live_sessions(), 3);
     // The client vanishes: its end of the stream and the connection go away.
     drop(tx);
     drop(answers);
     drop(c);
     assert!(
-        eventually(Duration::from_secs(10), || svc.shared.live_sessions() == 1).await,
+        eventually(Duration::from_secs(10), || svc.app.live_sessions() == 1).await,
         "sessions left: {}",
-        svc.shared.live_sessions()
+        svc.app.live_sessions()
     );
 }

@@ -74,7 +74,7 @@ async fn admin_calls_without_or_with_a_wrong_token_are_unauthenticated() {
         assert_eq!(err.code(), Code::Unauthenticated, "{wrong}");
     }
     // Nothing was changed by the refused calls.
-    assert_eq!(svc.shared.override_for("any"), None);
+    assert_eq!(svc.app.override_for("any"), None);
     // A streaming call is refused before its stream is read.
     let err = a
         .load_weights(tonic::Request::new(tokio_stream::iter(Vec::<
@@ -190,7 +190,7 @@ async fn admin_messages_and_uploads_are_bounded() {
         .await
         .unwrap_err();
     assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
-    assert_eq!(svc.shared.version(), tests::default_version());
+    assert_eq!(svc.app.version(), tests::default_version());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -125,7 +125,7 @@ async fn malformed_requests_name_the_field() {
     refused(&mut c, req, bad, "x-swarm-id").await;
 
     // Nothing above opened a session.
-    assert_eq!(svc.shared.live_sessions(), 0);
+    assert_eq!(svc.app.live_sessions(), 0);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -161,7 +161,7 @@ async fn episode_rules_hold_tick_order_and_escort_set() {
     let r = c.act(fresh).await.unwrap().into_inner();
     assert_eq!(r.window_fill, 1);
     assert_eq!(r.actions.len(), 3);
-    assert_eq!(svc.shared.live_sessions(), 1);
+    assert_eq!(svc.app.live_sessions(), 1);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -40,31 +40,54 @@ async fn a_deadline_too_short_for_the_model_gets_the_fallback() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_inference_queue_answers_with_the_fallback_at_once() {
-    // One queued tick at most and a long batch window keep the worker busy.
+    // One queued tick at most and one swarm per forward: while the worker
+    // computes one swarm and one more waits, every other call finds the
+    // queue full. The calls are released together from a barrier, so most
+    // of them arrive while the worker is busy.
+    let swarms = 48;
     let svc = start(ServiceConfig {
         max_queued: 1,
         max_batch_swarms: 1,
-        batch_window_us: 0,
         budget_ms: 2000,
         ..ServiceConfig::default()
     })
     .await;
+    let barrier = std::sync::Arc::new(tokio::sync::Barrier::new(swarms));
     let mut handles = Vec::new();
-    for s in 0..24 {
+    for s in 0..swarms {
         let mut c = svc.client().await;
+        let barrier = barrier.clone();
         handles.push(tokio::spawn(async move {
-            let t = &sim_ticks(&format!("q{s}"), "e", 1, s)[0];
-            c.act(request(t)).await.unwrap().into_inner().mode
+            let t = &sim_ticks(&format!("q{s}"), "e", 1, s as u64)[0];
+            barrier.wait().await;
+            let started = std::time::Instant::now();
+            let mode = c.act(request(t)).await.unwrap().into_inner().mode;
+            (mode, started.elapsed())
         }));
     }
-    let mut modes = Vec::new();
+    let mut answers = Vec::new();
     for h in handles {
-        modes.push(h.await.unwrap());
+        answers.push(h.await.unwrap());
     }
-    // Every call got an answer; those the queue could not take got the fallback.
-    assert_eq!(modes.len(), 24);
-    assert!(modes
-        .iter()
-        .all(|m| *m == pb::SwarmMode::Normal as i32 || *m == pb::SwarmMode::Fallback as i32));
-    assert!(modes.contains(&(pb::SwarmMode::Normal as i32)));
+    // Every call got an answer: the model's, or the fallback, and the
+    // fallback at once (long before the 2 s budget), not after waiting.
+    assert_eq!(answers.len(), swarms);
+    let normal = pb::SwarmMode::Normal as i32;
+    let fallback = pb::SwarmMode::Fallback as i32;
+    assert!(answers.iter().all(|(m, _)| *m == normal || *m == fallback));
+    assert!(
+        answers.iter().any(|(m, _)| *m == normal),
+        "the model answered some"
+    );
+    let refused: Vec<_> = answers.iter().filter(|(m, _)| *m == fallback).collect();
+    assert!(
+        !refused.is_empty(),
+        "a full queue answered no call with the fallback"
+    );
+    assert!(
+        refused
+            .iter()
+            .all(|(_, took)| *took < Duration::from_millis(1000)),
+        "{refused:?}"
+    );
 }

@@ -141,7 +141,7 @@ async fn broken_checkpoints_are_refused_while_the_old_version_serves() {
         assert_eq!(a.kind, admin::AlertKind::LoadFailed as i32);
         assert!(a.message.contains(&serving()), "{}", a.message);
     }
-    assert_eq!(svc.shared.version(), serving());
+    assert_eq!(svc.app.version(), serving());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -237,7 +237,7 @@ async fn calls_in_flight_during_a_swap_finish_on_the_old_weights() {
             c.act(request(t)).await.unwrap().into_inner()
         }));
     }
-    assert!(eventually(Duration::from_secs(10), || svc.shared.live_sessions() == 4).await);
+    assert!(eventually(Duration::from_secs(10), || svc.app.live_sessions() == 4).await);
     let r = load_path(&svc, &dir).await.unwrap();
     assert_eq!(r.version, "v2");
     for c in calls {
@@ -257,6 +257,8 @@ async fn calls_in_flight_during_a_swap_finish_on_the_old_weights() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_answer_names_its_version_across_reloads_and_none_fails() {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    use std::sync::Arc;
     let svc = start_with_admin(ServiceConfig::default()).await;
     let tmp = TempDir::new("every");
     let dirs: Vec<_> = (0..3)
@@ -267,20 +269,49 @@ async fn every_answer_names_its_version_across_reloads_and_none_fails() {
         })
         .collect();
     let mut c = svc.client().await;
-    let ticks = sim_ticks("every", "e", 60, 9);
-    let driver = tokio::spawn(async move {
-        let mut seen = Vec::new();
-        for t in &ticks {
-            let r = c.act(request(t)).await.expect("no call fails").into_inner();
-            assert!(!r.model_version.is_empty());
-            seen.push(r.model_version);
-            tokio::time::sleep(Duration::from_millis(5)).await;
-        }
-        seen
-    });
+    let ticks = sim_ticks("every", "e", 3000, 9);
+    // The driver calls back to back until the loads are done (and twice
+    // more); `loading` is up while a load is in progress, and the calls
+    // that start while it is up are counted, so overlap is measured, not
+    // hoped for.
+    let loading = Arc::new(AtomicBool::new(false));
+    let done = Arc::new(AtomicBool::new(false));
+    let overlapped = Arc::new(AtomicUsize::new(0));
+    let (first_tx, first_rx) = tokio::sync::oneshot::channel();
+    let driver = {
+        let (loading, done, overlapped) = (loading.clone(), done.clone(), overlapped.clone());
+        tokio::spawn(async move {
+            let mut seen = Vec::new();
+            let mut first = Some(first_tx);
+            let mut after = 0;
+            for t in &ticks {
+                let during = loading.load(Ordering::Acquire);
+                let r = c.act(request(t)).await.expect("no call fails").into_inner();
+                if during {
+                    overlapped.fetch_add(1, Ordering::AcqRel);
+                }
+                assert!(!r.model_version.is_empty());
+                seen.push(r.model_version);
+                if let Some(tx) = first.take() {
+                    let _ = tx.send(());
+                }
+                if done.load(Ordering::Acquire) {
+                    after += 1;
+                    if after > 2 {
+                        return seen;
+                    }
+                }
+            }
+            panic!("the loads outlasted {} calls", ticks.len());
+        })
+    };
+    first_rx.await.unwrap();
     for d in &dirs {
+        loading.store(true, Ordering::Release);
         load_path(&svc, d).await.unwrap();
+        loading.store(false, Ordering::Release);
     }
+    done.store(true, Ordering::Release);
     let seen = driver.await.unwrap();
     let serving = serving();
     let allowed = [serving.as_str(), "r0", "r1", "r2"];
@@ -294,5 +325,11 @@ async fn every_answer_names_its_version_across_reloads_and_none_fails() {
         .map(|v| allowed.iter().position(|a| a == v).unwrap())
         .collect();
     assert!(order.windows(2).all(|w| w[0] <= w[1]), "{seen:?}");
-    assert_eq!(svc.shared.version(), "r2");
+    assert_eq!(seen.first().map(String::as_str), Some(serving.as_str()));
+    assert!(
+        overlapped.load(Ordering::Acquire) > 0,
+        "no call started while a load was in progress ({} calls)",
+        seen.len()
+    );
+    assert_eq!(svc.app.version(), "r2");
 }

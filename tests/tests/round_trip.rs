@@ -33,7 +33,7 @@ async fn an_episode_of_act_calls_gets_one_valid_action_per_escort() {
         }
         assert!(resp.server_compute_us > 0);
     }
-    assert_eq!(svc.shared.live_sessions(), 1);
+    assert_eq!(svc.app.live_sessions(), 1);
     let end = client
         .end_episode(pb::EndEpisodeRequest {
             swarm_id: "alpha".into(),
@@ -44,7 +44,7 @@ async fn an_episode_of_act_calls_gets_one_valid_action_per_escort() {
         .into_inner();
     assert!(end.ended);
     assert_eq!(end.ticks, 30);
-    assert_eq!(svc.shared.live_sessions(), 0);
+    assert_eq!(svc.app.live_sessions(), 0);
     let again = client
         .end_episode(pb::EndEpisodeRequest {
             swarm_id: "alpha".into(),

@@ -166,3 +166,52 @@ async fn operator_overrides_persist_across_reloads_until_released() {
     let r = c.act(request(&other[4])).await.unwrap().into_inner();
     assert_eq!(mode(&r), pb::SwarmMode::Normal);
 }
+
+async fn swarm_status(svc: &tests::Running, swarm: &str) -> admin::SwarmStatus {
+    svc.admin()
+        .await
+        .get_swarm(admin_request(admin::GetSwarmRequest {
+            swarm_id: swarm.into(),
+        }))
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_refused_tick_does_not_reach_the_safety_monitor() {
+    let svc = start_with_admin(ServiceConfig::default()).await;
+    let mut c = svc.client().await;
+    let ts = ticks("r", 12, |_| 0.0);
+    for t in &ts[..10] {
+        c.act(request(t)).await.unwrap();
+    }
+    let before = swarm_status(&svc, "r").await;
+    assert_eq!(before.last_tick, ts[9].tick);
+    // Two ticks the episode refuses, each claiming the HVU is nearly
+    // destroyed: one not after the last tick, one with other escorts.
+    let mut stale = ts[10].clone();
+    stale.tick = ts[9].tick;
+    stale.hvu.damage = 90.0;
+    let mut strangers = ts[10].clone();
+    strangers.escorts[0].escort_id += 100;
+    strangers.hvu.damage = 90.0;
+    for bad in [&stale, &strangers] {
+        let e = c.act(request(bad)).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    }
+    let after = swarm_status(&svc, "r").await;
+    assert_eq!(
+        after.last_tick, before.last_tick,
+        "refused ticks move nothing"
+    );
+    assert_eq!(after.hvu_damage, 0.0);
+    assert_eq!(
+        (after.damage_rate, after.monitor_engaged),
+        (before.damage_rate, false)
+    );
+    // The episode goes on: the next valid tick is the model's.
+    let r = c.act(request(&ts[10])).await.unwrap().into_inner();
+    assert_eq!(r.mode, pb::SwarmMode::Normal as i32);
+    assert_eq!(swarm_status(&svc, "r").await.last_tick, ts[10].tick);
+}

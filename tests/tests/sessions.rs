@@ -18,13 +18,13 @@ async fn idle_sessions_are_freed_after_the_timeout() {
         let t = &sim_ticks(&format!("swarm-{s}"), "e", 1, s)[0];
         c.act(request(t)).await.unwrap();
     }
-    assert_eq!(svc.shared.live_sessions(), 5);
+    assert_eq!(svc.app.live_sessions(), 5);
     // The clients vanish without EndEpisode.
     drop(c);
     assert!(
-        eventually(Duration::from_secs(5), || svc.shared.live_sessions() == 0).await,
+        eventually(Duration::from_secs(5), || svc.app.live_sessions() == 0).await,
         "sessions left: {}",
-        svc.shared.live_sessions()
+        svc.app.live_sessions()
     );
 }
 
@@ -43,7 +43,7 @@ async fn at_the_bound_a_new_swarm_evicts_the_longest_idle_session() {
     c.act(request(&b[0])).await.unwrap();
     c.act(request(&b[1])).await.unwrap(); // a is now the longest idle
     c.act(request(&d[0])).await.unwrap();
-    assert_eq!(svc.shared.live_sessions(), 2);
+    assert_eq!(svc.app.live_sessions(), 2);
     // b kept its window; a lost its session and starts over.
     let rb = c
         .act(request(&sim_ticks("b", "e", 3, 2)[2]))

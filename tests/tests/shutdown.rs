@@ -26,7 +26,7 @@ async fn shutdown_drains_in_flight_calls() {
         }));
     }
     // Every call has opened its session, so all are in flight.
-    assert!(eventually(Duration::from_secs(10), || svc.shared.live_sessions() == 8).await);
+    assert!(eventually(Duration::from_secs(10), || svc.app.live_sessions() == 8).await);
     svc.shutdown();
     for c in calls {
         let resp = c

@@ -39,11 +39,20 @@ async fn only_completely_written_checkpoints_are_loaded() {
     std::fs::write(partial.join(MANIFEST_FILE), &manifest).unwrap();
     std::fs::write(partial.join(WEIGHTS_FILE), &weights[..weights.len() / 2]).unwrap();
 
-    // Many polls later the old version still serves: none of them loaded.
-    tokio::time::sleep(Duration::from_millis(600)).await;
-    assert_eq!(svc.shared.version(), tests::default_version());
+    // Five whole polls later the old version still serves: none of them
+    // loaded (the count is the watcher's own, so a watcher that never
+    // polled fails here instead of passing).
+    let polled = svc.app.watch_polls();
+    assert!(
+        eventually(Duration::from_secs(20), || svc.app.watch_polls()
+            >= polled + 5)
+        .await,
+        "the watcher polled {} times",
+        svc.app.watch_polls() - polled
+    );
+    assert_eq!(svc.app.version(), tests::default_version());
     let versions: Vec<_> = svc
-        .shared
+        .app
         .models()
         .list()
         .into_iter()
@@ -54,11 +63,11 @@ async fn only_completely_written_checkpoints_are_loaded() {
     // When the copy completes, the checkpoint is loaded.
     std::fs::write(partial.join(WEIGHTS_FILE), &weights).unwrap();
     assert!(
-        eventually(Duration::from_secs(20), || svc.shared.version() == "w2").await,
+        eventually(Duration::from_secs(20), || svc.app.version() == "w2").await,
         "serving {}",
-        svc.shared.version()
+        svc.app.version()
     );
     // A complete checkpoint renamed into place is loaded too.
     write_checkpoint(&root.join("w6"), "w6", 6);
-    assert!(eventually(Duration::from_secs(20), || svc.shared.version() == "w6").await);
+    assert!(eventually(Duration::from_secs(20), || svc.app.version() == "w6").await);
 }

@@ -481,7 +481,7 @@ fn trainer_train_pushes_its_checkpoints() {
         "{episodes}"
     );
     let versions: Vec<(String, bool)> = svc
-        .shared
+        .app
         .models()
         .list()
         .into_iter()

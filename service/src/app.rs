@@ -1,0 +1,428 @@
+//! The application core: what the service does with a tick, on domain types
+//! only. The gRPC adapters (`server` for `PolicyService`, `admin` for
+//! `PolicyAdmin`) decode a request, make one call here and encode the
+//! result; nothing here knows protobuf.
+//!
+//! [`App::act`] runs one tick in this order, one step after the other:
+//!
+//! 1. the swarm's session is found or opened (`Sessions::open`);
+//! 2. under one lock of the swarm's guard ([`SwarmGuard::step`]): the tick
+//!    is validated against the episode (a refused tick stops here and moves
+//!    nothing), then the safety monitor and anomaly flag take it, then the
+//!    operator's override is applied, and a forced answer computed (the
+//!    defensive posture, or station keeping for a hold);
+//! 3. forced: the tick is recorded in the session's window and the forced
+//!    answer goes out (`OPERATOR_HOLD` or `DEFENSIVE_OVERRIDE`), no forward;
+//! 4. else, if the engine admits it in the time left, the tick is recorded
+//!    and the model answers (`NORMAL`), or, when it cannot in time, the
+//!    defensive posture does (`FALLBACK`; the one path that takes the
+//!    guard's lock a second time);
+//! 5. the answer is kept as the swarm's last ([`LastAnswer`], for `GetSwarm`).
+//!
+//! [`LastAnswer`]: crate::monitor::LastAnswer
+//!
+//! [`SwarmGuard::step`]: crate::monitor::SwarmGuard::step
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use domain::{Action, SwarmMode, SwarmTick};
+
+use crate::config::ServiceConfig;
+use crate::engine::{BatchConfig, Engine, Outcome};
+use crate::error::{AdminError, ServiceError};
+use crate::models::{meta_of, LoadReport, Loaded, Models, ReloadConfig, VersionMeta};
+use crate::monitor::Transition;
+use crate::operator::{unix_ms, Alert, AlertKind, Alerts, Order, Overrides, Target};
+use crate::sessions::{Eviction, Opened, Sessions};
+
+/// The service's application state, shared by every call: sessions, the
+/// inference engine, the model registry, operator overrides and alerts.
+#[derive(Debug)]
+pub struct App {
+    cfg: ServiceConfig,
+    sessions: Sessions,
+    engine: Engine,
+    models: Models,
+    overrides: Overrides,
+    alerts: Alerts,
+    watch_polls: AtomicU64,
+}
+
+/// The answer to one tick.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Answer {
+    /// One action per escort, in the tick's order.
+    pub actions: Vec<Action>,
+    /// The mode the swarm was answered in.
+    pub mode: SwarmMode,
+    /// The model version that produced it (or that was serving, for a
+    /// deterministic answer).
+    pub version: String,
+    /// Ticks in the actor's window after this one (0: not recorded).
+    pub window_fill: u32,
+}
+
+fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    // Guard state holds no invariant a panicking holder could break halfway.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl App {
+    /// Builds the shared state and starts the inference workers. `model`
+    /// is the checkpoint at `cfg.checkpoint`.
+    pub fn new(cfg: ServiceConfig, model: Loaded) -> anyhow::Result<Arc<Self>> {
+        let engine = Engine::start(BatchConfig {
+            max_swarms: cfg.max_batch_swarms,
+            window: Duration::from_micros(cfg.batch_window_us),
+            max_queued: cfg.max_queued,
+            threads: cfg.inference_threads,
+        })
+        .context("cannot start inference workers")?;
+        let source = cfg.checkpoint.display().to_string();
+        let meta = match policy::checkpoint::read_manifest(&cfg.checkpoint) {
+            Ok(m) if m.version == model.version => meta_of(&m, &cfg.checkpoint, source),
+            _ => VersionMeta {
+                version: model.version.clone(),
+                parent: None,
+                step: 0,
+                weights_sha256: String::new(),
+                weights_bytes: 0,
+                source,
+                loaded_unix_ms: unix_ms(),
+                architecture: model.policy.config().name.clone(),
+            },
+        };
+        metrics::gauge!("picket_model_info", "version" => model.version.clone()).set(1.0);
+        let models = Models::new(
+            model,
+            meta,
+            ReloadConfig {
+                keep: cfg.keep_versions,
+                warmup_budget: Duration::from_millis(cfg.warmup_budget_ms),
+                nice: cfg.reload_nice,
+                rebuilds_per_s: cfg.reload_rebuilds_per_s,
+            },
+        );
+        Ok(Arc::new(Self {
+            sessions: Sessions::new(
+                cfg.max_sessions,
+                cfg.monitor.clone(),
+                cfg.anomaly.clone(),
+                cfg.defense.clone(),
+            ),
+            alerts: Alerts::new(cfg.alert_buffer),
+            overrides: Overrides::default(),
+            cfg,
+            engine,
+            models,
+            watch_polls: AtomicU64::new(0),
+        }))
+    }
+
+    /// Live sessions.
+    pub fn live_sessions(&self) -> usize {
+        self.sessions.len()
+    }
+
+    /// The version being served.
+    pub fn version(&self) -> String {
+        self.models.current().version.clone()
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ServiceConfig {
+        &self.cfg
+    }
+
+    /// The model registry.
+    pub fn models(&self) -> &Models {
+        &self.models
+    }
+
+    /// The alert hub.
+    pub fn alerts(&self) -> &Alerts {
+        &self.alerts
+    }
+
+    /// The sessions.
+    pub fn sessions(&self) -> &Sessions {
+        &self.sessions
+    }
+
+    /// Polls of the watched checkpoint directory completed so far (0 when
+    /// nothing is watched); also `picket_watch_polls_total`.
+    pub fn watch_polls(&self) -> u64 {
+        self.watch_polls.load(Ordering::Acquire)
+    }
+
+    /// Counts one completed poll of the watched directory (its loads done).
+    pub(crate) fn watch_polled(&self) {
+        self.watch_polls.fetch_add(1, Ordering::AcqRel);
+        metrics::counter!("picket_watch_polls_total").increment(1);
+    }
+
+    /// The operator override in force for `swarm`.
+    pub fn override_for(&self, swarm: &str) -> Option<Order> {
+        self.overrides.get(swarm)
+    }
+
+    fn alert(&self, kind: AlertKind, swarm_id: &str, damage_rate: f64, message: String) {
+        self.alerts.raise(Alert {
+            kind,
+            swarm_id: swarm_id.to_string(),
+            model_version: self.version(),
+            damage_rate,
+            message,
+            unix_ms: unix_ms(),
+        });
+    }
+
+    /// Loads, validates and swaps in the checkpoint at `dir`, with alerts
+    /// and metrics either way.
+    pub async fn load_dir(
+        &self,
+        dir: &std::path::Path,
+        source: String,
+    ) -> Result<LoadReport, AdminError> {
+        let started = Instant::now();
+        let result = self.models.load_dir(dir, source.clone()).await;
+        match &result {
+            Ok(r) => {
+                metrics::counter!("picket_reloads_total", "result" => "ok").increment(1);
+                metrics::histogram!("picket_reload_seconds")
+                    .record(started.elapsed().as_secs_f64());
+                metrics::gauge!("picket_model_info", "version" => r.previous.clone()).set(0.0);
+                metrics::gauge!("picket_model_info", "version" => r.meta.version.clone()).set(1.0);
+                self.alert(
+                    AlertKind::VersionChanged,
+                    "",
+                    0.0,
+                    format!(
+                        "serving {} (was {}) from {source}: load {:.0} ms, warm-up {:.0} ms",
+                        r.meta.version, r.previous, r.load_ms, r.warmup_ms
+                    ),
+                );
+            }
+            Err(e) => {
+                metrics::counter!("picket_reloads_total", "result" => "refused").increment(1);
+                self.alert(
+                    AlertKind::LoadFailed,
+                    "",
+                    0.0,
+                    format!("{source}: {e}; still serving {}", self.version()),
+                );
+            }
+        }
+        result
+    }
+
+    /// Serves a kept version again.
+    pub async fn rollback(&self, version: Option<&str>) -> Result<(String, String), AdminError> {
+        let (now, before) = self.models.rollback(version).await?;
+        metrics::counter!("picket_rollbacks_total").increment(1);
+        metrics::gauge!("picket_model_info", "version" => before.clone()).set(0.0);
+        metrics::gauge!("picket_model_info", "version" => now.clone()).set(1.0);
+        self.alert(
+            AlertKind::VersionChanged,
+            "",
+            0.0,
+            format!("rolled back: serving {now} (was {before})"),
+        );
+        Ok((now, before))
+    }
+
+    /// Sets or releases an operator override.
+    pub fn set_override(
+        &self,
+        target: &Target,
+        order: Option<Order>,
+        reason: &str,
+    ) -> (usize, Option<Order>) {
+        let result = self.overrides.set(target, order);
+        let (swarm, whom) = match target {
+            Target::Swarm(s) => (s.as_str(), format!("swarm {s}")),
+            Target::All => ("", "all swarms".to_string()),
+        };
+        let what = match order {
+            Some(Order::Defensive) => "defensive posture",
+            Some(Order::Hold) => "hold",
+            None => "release",
+        };
+        self.alert(
+            AlertKind::Override,
+            swarm,
+            0.0,
+            format!("operator override for {whom}: {what} ({reason})"),
+        );
+        result
+    }
+
+    /// One tick, answered by `deadline` (see the module doc for the order).
+    /// Errors only for a tick its episode refuses, or overlapping calls
+    /// for one swarm; everything else is an answer.
+    pub async fn act(&self, tick: &SwarmTick, deadline: Instant) -> Result<Answer, ServiceError> {
+        // One snapshot for the whole call: the forward runs on it even if a
+        // new version is swapped in meanwhile.
+        let model = self.models.current();
+        let opened = self.sessions.open(tick, &model.policy);
+        if opened.evicted == Some(Eviction::Bound) {
+            metrics::counter!("picket_sessions_evicted_total", "reason" => "bound").increment(1);
+        }
+        metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
+        let order = self.overrides.get(&tick.swarm_id);
+        let step =
+            lock(&opened.guard).step(tick, &model.policy.normalization().adversary, order)?;
+        self.report_verdict(tick, &step.verdict);
+        let answer = match step.forced {
+            Some((mode, actions)) => {
+                // The tick goes into the window, no forward runs.
+                let window_fill = self
+                    .sessions
+                    .record(tick, &opened.session, deadline)
+                    .await?
+                    .map_or(0, |r| r.window_fill as u32);
+                Answer {
+                    actions,
+                    mode,
+                    version: model.version.clone(),
+                    window_fill,
+                }
+            }
+            None => {
+                let (outcome, window_fill) = self.infer(tick, &opened, &model, deadline).await?;
+                match outcome {
+                    Outcome::Actions(actions, loaded) => Answer {
+                        actions,
+                        mode: SwarmMode::Normal,
+                        version: loaded.version.clone(),
+                        window_fill,
+                    },
+                    Outcome::Skipped | Outcome::Failed(_) => {
+                        if let Outcome::Failed(why) = &outcome {
+                            tracing::error!(swarm = %tick.swarm_id, %why, "model failed; answering with the fallback");
+                        }
+                        Answer {
+                            actions: lock(&opened.guard).defensive_actions(tick),
+                            mode: SwarmMode::Fallback,
+                            version: model.version.clone(),
+                            window_fill,
+                        }
+                    }
+                }
+            }
+        };
+        {
+            let mut last = lock(&opened.answer);
+            last.mode = Some(answer.mode);
+            last.version.clone_from(&answer.version);
+            if answer.window_fill > 0 {
+                last.window_fill = answer.window_fill;
+            }
+        }
+        Ok(answer)
+    }
+
+    /// The model's part of a tick: admission (is there time for it?),
+    /// recording in the window, the engine, the wait until `deadline`.
+    /// `Skipped` when there is no time; the window fill either way (0 when
+    /// the tick could not be recorded).
+    async fn infer(
+        &self,
+        tick: &SwarmTick,
+        opened: &Opened,
+        model: &Arc<Loaded>,
+        deadline: Instant,
+    ) -> Result<(Outcome, u32), ServiceError> {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if !self.engine.admits(left, self.cfg.inference_threads) {
+            metrics::counter!("picket_act_shed_total").increment(1);
+            tracing::debug!(swarm = %tick.swarm_id, "no time left for the model; fallback, tick not recorded");
+            return Ok((Outcome::Skipped, 0));
+        }
+        let Some(r) = self
+            .sessions
+            .record(tick, &opened.session, deadline)
+            .await?
+        else {
+            tracing::debug!(swarm = %tick.swarm_id, "session busy past the deadline; fallback, tick not recorded");
+            return Ok((Outcome::Skipped, 0));
+        };
+        let model = self.models.for_swarm(model, r.served_by.as_ref());
+        let outcome = match self
+            .engine
+            .submit(opened.session.clone(), model, r.seq, deadline)
+        {
+            Ok(rx) => match tokio::time::timeout_at(deadline.into(), rx).await {
+                Ok(Ok(outcome)) => outcome,
+                Ok(Err(_)) | Err(_) => Outcome::Skipped,
+            },
+            Err(e) => {
+                tracing::warn!(swarm = %tick.swarm_id, reason = ?e, "inference queue refused the tick");
+                Outcome::Skipped
+            }
+        };
+        Ok((outcome, r.window_fill as u32))
+    }
+
+    fn report_verdict(&self, tick: &SwarmTick, v: &crate::monitor::Verdict) {
+        match v.transition {
+            Some(Transition::Engaged(rate)) => self.alert(
+                AlertKind::MonitorEngaged,
+                &tick.swarm_id,
+                rate,
+                format!(
+                    "HVU damage rate {rate:.2}/s above {:.2}/s at tick {}: defensive posture forced",
+                    self.cfg.monitor.engage_rate, tick.tick
+                ),
+            ),
+            Some(Transition::Released(rate)) => self.alert(
+                AlertKind::MonitorReleased,
+                &tick.swarm_id,
+                rate,
+                format!(
+                    "HVU damage rate {rate:.2}/s below {:.2}/s for {:.1} s at tick {}: released",
+                    self.cfg.monitor.release_rate, self.cfg.monitor.hold_s, tick.tick
+                ),
+            ),
+            None => {}
+        }
+        if let Some(raised) = v.anomaly {
+            self.alert(
+                AlertKind::Anomaly,
+                &tick.swarm_id,
+                v.rate.unwrap_or(0.0),
+                if raised {
+                    format!(
+                        "attacker behaviour beyond {} sigma of the checkpoint's statistics",
+                        self.cfg.anomaly.sigma
+                    )
+                } else {
+                    "attacker behaviour back within the checkpoint's statistics".to_string()
+                },
+            );
+        }
+    }
+
+    /// Ends `episode_id` of `swarm_id`: the ticks it served, or `None`
+    /// when that episode has no session.
+    pub async fn end_episode(&self, swarm_id: &str, episode_id: &str) -> Option<u64> {
+        let ended = self.sessions.end(swarm_id, episode_id).await;
+        metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
+        ended
+    }
+
+    /// Frees idle sessions.
+    pub fn sweep(&self) -> usize {
+        let n = self.sessions.sweep(self.cfg.idle_timeout());
+        if n > 0 {
+            metrics::counter!("picket_sessions_evicted_total", "reason" => "idle")
+                .increment(n as u64);
+            tracing::info!(freed = n, "idle sessions freed");
+        }
+        metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
+        n
+    }
+}
