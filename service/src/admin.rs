@@ -23,7 +23,7 @@ use proto::admin::v1::policy_admin_server::{PolicyAdmin, PolicyAdminServer};
 use sha2::{Digest, Sha256};
 use tokio::io::AsyncWriteExt;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
@@ -31,7 +31,7 @@ use crate::app::App;
 use crate::convert::mode_to_proto;
 use crate::error::AdminError;
 use crate::operator::{Alert, AlertKind, Order, Target};
-use crate::server::with_tls;
+use crate::server::{incoming, with_tls};
 
 /// Shortest accepted admin token, bytes.
 pub const MIN_TOKEN_BYTES: usize = 16;
@@ -458,7 +458,7 @@ pub async fn serve(
     with_tls(tonic::transport::Server::builder(), cfg.admin_tls())?
         .add_service(health_service)
         .add_service(api)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal)
+        .serve_with_incoming_shutdown(incoming(listener), signal)
         .await
         .context("admin gRPC server failed")
 }

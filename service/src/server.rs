@@ -14,7 +14,7 @@ use domain::{SwarmMode, SwarmTick};
 use proto::policy::v1 as pb;
 use proto::policy::v1::policy_service_server::{PolicyService, PolicyServiceServer};
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::server::NamedService;
 use tonic::{Request, Response, Status};
@@ -283,13 +283,24 @@ pub async fn serve(
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(api)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal)
+        .serve_with_incoming_shutdown(incoming(listener), signal)
         .await;
     sweeper.abort();
     if let Some(w) = watcher {
         w.abort();
     }
     result.context("gRPC server failed")
+}
+
+/// The accepted connections of `listener`, with `TCP_NODELAY` on each.
+/// Serving from a listener bypasses the server builder's `tcp_nodelay`, and
+/// with Nagle's algorithm on an accepted socket a small reply can wait for
+/// the client's delayed ACK (about 40 ms here): the one-swarm flat-out
+/// p99.9 of `Act` went from 43 ms to 14 ms with it off (BENCHMARKS.md,
+/// section 3). Every
+/// Picket listener (policy, admin, trainer) accepts through this.
+pub fn incoming(listener: TcpListener) -> tonic::transport::server::TcpIncoming {
+    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
 }
 
 /// The server builder with TLS from a PEM certificate chain and key, if given.

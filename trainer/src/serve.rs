@@ -43,7 +43,6 @@ use proto::trainer::v1 as pb;
 use proto::trainer::v1::trainer_service_server::{TrainerService, TrainerServiceServer};
 use sha2::{Digest, Sha256};
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::ingest::{self, IngestReport};
@@ -936,7 +935,7 @@ pub async fn serve(
     let served = tonic::transport::Server::builder()
         .add_service(health_service)
         .add_service(server)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal)
+        .serve_with_incoming_shutdown(service::server::incoming(listener), signal)
         .await
         .context("trainer gRPC server failed");
     shared.stop.store(true, Ordering::Relaxed);
