@@ -6,8 +6,8 @@
 
 use domain::{Action, SwarmMode, SwarmTick};
 use parry2d::math::Vector as V2;
-use sim::env::BoatState;
 use sim::geometry::ObstacleKind;
+use sim::world::BoatState;
 use sim::{Env, EpisodeSummary, Outcome, RewardComponents, StepEvents, StepResult, World};
 
 use crate::pb::policy as pb;

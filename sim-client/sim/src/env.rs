@@ -8,57 +8,22 @@
 //! sensors) seeded from the episode seed; nothing iterates a hash map; so the
 //! same seed and the same actions give the same episode, bit for bit.
 
-use domain::{Action, HvuState, SwarmTick};
+use domain::{Action, SwarmTick};
 use parry2d::math::Vector as V2;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{BoatConfig, ConfigError, ScenarioConfig};
+use crate::boat::BoatConfig;
+use crate::config::ScenarioConfig;
+use crate::error::ConfigError;
 use crate::geometry::Map;
-use crate::metrics::EpisodeSummary;
 use crate::opponents::{
     build_opponent, AttackerObservation, AttackerPolicy, AttackerSelf, BoatTruth, Tactic,
 };
 use crate::sensors::Sensors;
-
-/// One boat's true kinematic state.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct BoatState {
-    /// Position, m.
-    pub position: V2,
-    /// Heading, rad.
-    pub heading: f32,
-    /// Speed through the water, m/s.
-    pub speed: f32,
-    /// Velocity over ground (including current and noise), m/s.
-    pub velocity: V2,
-}
-
-/// One attacker's true state.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct AttackerState {
-    /// Kinematics.
-    pub boat: BoatState,
-    /// Not yet neutralized.
-    pub alive: bool,
-    /// Neutralization progress, 0..1 (1 = neutralized).
-    pub progress: f32,
-    /// Two escorts currently close on it from complementary angles.
-    pub double_teamed: bool,
-}
-
-/// The HVU's true state.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct HvuTruth {
-    /// Kinematics (on rails along the path).
-    pub boat: BoatState,
-    /// Arc length travelled along the path, m.
-    pub path_s: f32,
-    /// Cumulative damage, points.
-    pub damage: f32,
-}
+use crate::world::{dv, hvu_state, AttackerState, BoatState, HvuTruth, World};
 
 /// How an episode ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -114,23 +79,35 @@ pub struct StepResult {
     pub outcome: Option<Outcome>,
 }
 
-/// The ground truth of one episode (for recording, plotting and a centralized critic).
-#[derive(Debug, Clone)]
-pub struct World {
-    /// Obstacles and HVU path.
-    pub map: Map,
-    /// Escorts, in id order.
-    pub escorts: Vec<BoatState>,
-    /// Attackers.
-    pub attackers: Vec<AttackerState>,
-    /// The HVU.
-    pub hvu: HvuTruth,
-    /// The episode's ocean current, m/s.
-    pub current: V2,
-    /// Ticks stepped so far.
-    pub tick: u64,
-    /// Ticks after which the episode times out.
-    pub max_ticks: u64,
+/// One episode's outcome and counts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    /// The episode seed.
+    pub seed: u64,
+    /// How it ended (`None` if it was cut short).
+    pub outcome: Option<Outcome>,
+    /// Control ticks stepped.
+    pub steps: u64,
+    /// Final cumulative HVU damage, points.
+    pub damage: f32,
+    /// Friendly-friendly collision events.
+    pub friendly_collisions: u32,
+    /// Escort-obstacle contact events.
+    pub obstacle_contacts: u32,
+    /// Attackers in the scenario.
+    pub attackers: u32,
+    /// Attackers neutralized.
+    pub neutralized: u32,
+    /// Attackers neutralized while double-teamed.
+    pub double_team_kills: u32,
+    /// Double-team engagements begun.
+    pub double_team_onsets: u32,
+    /// Tactic switches of an adaptive opponent.
+    pub tactic_switches: u32,
+    /// Sum of each reward term over the episode (unweighted).
+    pub return_components: RewardComponents,
+    /// Sum of the weighted reward over the episode.
+    pub episode_return: f32,
 }
 
 /// Per-episode tallies behind [`EpisodeSummary`].
@@ -673,17 +650,4 @@ fn settle(map: &Map, b: &mut BoatState, radius: f32, sea: f32) -> bool {
 
 fn gauss2(rng: &mut StdRng) -> V2 {
     V2::new(rng.sample(StandardNormal), rng.sample(StandardNormal))
-}
-
-pub(crate) fn dv(p: V2) -> domain::Vec2 {
-    domain::Vec2::new(p.x, p.y)
-}
-
-pub(crate) fn hvu_state(h: &HvuTruth) -> HvuState {
-    HvuState {
-        position: dv(h.boat.position),
-        heading: h.boat.heading,
-        speed: h.boat.speed,
-        damage: h.damage,
-    }
 }

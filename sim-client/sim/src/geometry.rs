@@ -14,7 +14,7 @@ use parry2d::shape::{Ball, ConvexPolygon};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::ConfigError;
+use crate::error::ConfigError;
 
 /// Distance a pushed-out boat is left clear of the obstacle surface, m.
 const PUSH_OUT_SLACK_M: f32 = 0.05;

@@ -20,22 +20,28 @@
 //! the attackers, for learned opponents), [`evaluate`] / [`MetricsSummary`]
 //! (the paper's metrics with 95% intervals).
 
+pub mod boat;
 pub mod config;
 pub mod controllers;
 pub mod env;
+pub mod error;
 pub mod geometry;
 pub mod metrics;
 pub mod opponents;
 mod sensors;
 pub mod vec_env;
+pub mod world;
 
-pub use config::{ConfigError, Preset, ScenarioConfig};
+pub use boat::BoatConfig;
+pub use config::{Preset, ScenarioConfig};
 pub use controllers::{Baseline, EscortController, HoldStill, RandomEscort, ScriptedEscort};
-pub use env::{Env, Outcome, RewardComponents, StepEvents, StepResult, World};
+pub use env::{Env, EpisodeSummary, Outcome, RewardComponents, StepEvents, StepResult};
+pub use error::ConfigError;
 pub use geometry::{LayoutConfig, Map, NamedLayout, ProceduralLayout};
-pub use metrics::{evaluate, run_episode, EpisodeSummary, Interval, MetricsSummary};
+pub use metrics::{evaluate, run_episode, Interval, MetricsSummary};
 pub use opponents::{
     AdaptiveConfig, AdaptiveOpponent, AttackerObservation, AttackerPolicy, OpponentConfig,
     RuleOpponent, Tactic,
 };
 pub use vec_env::VecEnv;
+pub use world::{AttackerState, BoatState, HvuTruth, World};

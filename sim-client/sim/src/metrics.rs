@@ -5,40 +5,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, ScenarioConfig};
+use crate::config::ScenarioConfig;
 use crate::controllers::EscortController;
-use crate::env::{mix, Env, Outcome, RewardComponents};
-
-/// One episode's outcome and counts.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeSummary {
-    /// The episode seed.
-    pub seed: u64,
-    /// How it ended (`None` if it was cut short).
-    pub outcome: Option<Outcome>,
-    /// Control ticks stepped.
-    pub steps: u64,
-    /// Final cumulative HVU damage, points.
-    pub damage: f32,
-    /// Friendly-friendly collision events.
-    pub friendly_collisions: u32,
-    /// Escort-obstacle contact events.
-    pub obstacle_contacts: u32,
-    /// Attackers in the scenario.
-    pub attackers: u32,
-    /// Attackers neutralized.
-    pub neutralized: u32,
-    /// Attackers neutralized while double-teamed.
-    pub double_team_kills: u32,
-    /// Double-team engagements begun.
-    pub double_team_onsets: u32,
-    /// Tactic switches of an adaptive opponent.
-    pub tactic_switches: u32,
-    /// Sum of each reward term over the episode (unweighted).
-    pub return_components: RewardComponents,
-    /// Sum of the weighted reward over the episode.
-    pub episode_return: f32,
-}
+use crate::env::{mix, Env, EpisodeSummary, Outcome};
+use crate::error::ConfigError;
 
 /// A point estimate with its 95% interval.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

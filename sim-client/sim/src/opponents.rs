@@ -16,7 +16,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use crate::config::BoatConfig;
+use crate::boat::BoatConfig;
 use crate::geometry::Map;
 
 /// Who drives the attackers in a scenario.

@@ -23,7 +23,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 
 use crate::config::ScenarioConfig;
-use crate::env::{dv, hvu_state, World};
+use crate::world::{dv, hvu_state, World};
 
 /// Sensor state carried across ticks (track ids) plus per-tick scratch space.
 #[derive(Debug, Clone)]

@@ -6,9 +6,10 @@
 
 use domain::{Action, SwarmTick};
 
-use crate::config::{ConfigError, ScenarioConfig};
+use crate::config::ScenarioConfig;
+use crate::env::EpisodeSummary;
 use crate::env::{mix, Env, StepResult};
-use crate::metrics::EpisodeSummary;
+use crate::error::ConfigError;
 
 /// `num_envs` environments of one scenario, reset automatically when done.
 pub struct VecEnv {

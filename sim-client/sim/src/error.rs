@@ -1,0 +1,18 @@
+//! The simulator's one error: a scenario configuration that cannot run
+//! (a field out of range, an unknown preset name).
+
+/// A configuration that cannot run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// A field is out of its allowed range.
+    #[error("invalid scenario config: {field} {reason}")]
+    Invalid {
+        /// The offending field, dotted path.
+        field: &'static str,
+        /// What is wrong with it.
+        reason: &'static str,
+    },
+    /// No preset by that name.
+    #[error("unknown scenario preset {0:?} (known: 2v2, 4v3, 6v5, 4v4, 4v3-noise)")]
+    UnknownPreset(String),
+}
