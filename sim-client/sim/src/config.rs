@@ -69,6 +69,19 @@ pub struct OpticalConfig {
     pub speed_sigma_mps: f32,
 }
 
+impl OpticalConfig {
+    /// The cosine of half the field of view (-1 for all round): a contact
+    /// at `rel` from the sensor, `d` away, is in view when
+    /// `rel.dot(forward) >= cos_half_fov * d`.
+    pub fn cos_half_fov(&self) -> f32 {
+        if self.fov_deg >= 360.0 {
+            -1.0
+        } else {
+            (self.fov_deg.to_radians() / 2.0).cos()
+        }
+    }
+}
+
 /// Both sensors plus the noise multiplier of the "increased sensor noise" condition.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -86,11 +86,7 @@ impl Sensors {
         let mult = cfg.sensors.noise_multiplier;
         let radar = cfg.sensors.radar;
         let opt = cfg.sensors.optical;
-        let cos_half_fov = if opt.fov_deg >= 360.0 {
-            -1.0
-        } else {
-            (opt.fov_deg.to_radians() / 2.0).cos()
-        };
+        let cos_half_fov = opt.cos_half_fov();
         let map = &world.map;
         for j in 0..m {
             self.acc_pos[j] = V2::ZERO;
