@@ -95,9 +95,9 @@ impl tonic::service::Interceptor for Auth {
     fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
         let Some(v) = req.metadata().get("authorization") else {
             metrics::counter!("picket_admin_unauthenticated_total").increment(1);
-            return Err(Status::unauthenticated(
-                "missing authorization: Bearer <token>",
-            ));
+            return Err(
+                AdminError::Unauthenticated("missing authorization: Bearer <token>").into(),
+            );
         };
         let bytes = v.as_bytes();
         let token = bytes
@@ -107,7 +107,7 @@ impl tonic::service::Interceptor for Auth {
             Some(t) if self.0.matches(t) => Ok(req),
             _ => {
                 metrics::counter!("picket_admin_unauthenticated_total").increment(1);
-                Err(Status::unauthenticated("invalid admin token"))
+                Err(AdminError::Unauthenticated("invalid admin token").into())
             }
         }
     }
@@ -336,15 +336,19 @@ impl PolicyAdmin for AdminApi {
         let target = match r.target {
             Some(pb::set_override_request::Target::SwarmId(s)) => {
                 if s.is_empty() || s.len() > crate::convert::MAX_ID_BYTES {
-                    return Err(Status::invalid_argument("swarm_id: must be 1 to 128 bytes"));
+                    return Err(AdminError::BadRequest(format!(
+                        "swarm_id: must be 1 to {} bytes",
+                        crate::convert::MAX_ID_BYTES
+                    ))
+                    .into());
                 }
                 Target::Swarm(s)
             }
             Some(pb::set_override_request::Target::All(true)) => Target::All,
             _ => {
-                return Err(Status::invalid_argument(
-                    "target: give swarm_id or all = true",
-                ))
+                return Err(
+                    AdminError::BadRequest("target: give swarm_id or all = true".into()).into(),
+                )
             }
         };
         let order = match pb::OverrideAction::try_from(r.action) {
@@ -352,9 +356,9 @@ impl PolicyAdmin for AdminApi {
             Ok(pb::OverrideAction::Hold) => Some(Order::Hold),
             Ok(pb::OverrideAction::Release) => None,
             _ => {
-                return Err(Status::invalid_argument(
-                    "action: DEFENSIVE, HOLD or RELEASE",
-                ))
+                return Err(
+                    AdminError::BadRequest("action: DEFENSIVE, HOLD or RELEASE".into()).into(),
+                )
             }
         };
         let (n, all) = self.app.set_override(&target, order, &r.reason);

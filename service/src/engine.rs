@@ -39,7 +39,23 @@ pub enum Outcome {
     /// the same session superseded it.
     Skipped,
     /// The forward failed.
-    Failed(String),
+    Failed(Failure),
+}
+
+/// Why a forward gave no answer for a job.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum Failure {
+    /// The batched forward returned an error (shared by every job of the batch).
+    #[error("batched forward failed: {0}")]
+    Model(Arc<policy::Error>),
+    /// The forward returned fewer answers than the batch had swarms.
+    #[error("the batch returned {answers} answers for {swarms} swarms")]
+    ShortBatch {
+        /// Answers returned.
+        answers: usize,
+        /// Swarms in the batch.
+        swarms: usize,
+    },
 }
 
 struct Job {
@@ -238,12 +254,13 @@ fn run_group(live: Vec<Job>) {
     drop(guards);
     match result {
         Ok(actions) => {
+            let (answers, swarms) = (actions.len(), current.iter().filter(|f| **f).count());
             let mut actions = actions.into_iter();
             for (j, fresh) in live.into_iter().zip(current) {
                 let outcome = if fresh {
                     match actions.next() {
                         Some(a) => Outcome::Actions(a, loaded.clone()),
-                        None => Outcome::Failed("batch returned too few answers".into()),
+                        None => Outcome::Failed(Failure::ShortBatch { answers, swarms }),
                     }
                 } else {
                     Outcome::Skipped
@@ -253,8 +270,9 @@ fn run_group(live: Vec<Job>) {
         }
         Err(e) => {
             tracing::error!(error = %e, "batched forward failed");
+            let e = Failure::Model(Arc::new(e));
             for j in live {
-                let _ = j.reply.send(Outcome::Failed(e.to_string()));
+                let _ = j.reply.send(Outcome::Failed(e.clone()));
             }
         }
     }

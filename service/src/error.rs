@@ -1,4 +1,7 @@
-//! The service's errors and their one mapping to gRPC status codes.
+//! The service's errors and their one mapping to gRPC status codes: each
+//! type has one `code()`, and every `Status` the service sends is built
+//! from one of them ([`ServiceError`] for `PolicyService`, [`AdminError`]
+//! for `PolicyAdmin`; a refused checkpoint says why in a [`Refusal`]).
 
 /// What can go wrong serving a call.
 #[derive(Debug, thiserror::Error)]
@@ -45,18 +48,75 @@ impl From<ServiceError> for tonic::Status {
     }
 }
 
+/// Why a checkpoint was refused (the serving version is unchanged).
+#[derive(Debug, thiserror::Error)]
+pub enum Refusal {
+    /// Its manifest or weights failed the checks of `policy::checkpoint`
+    /// (format, hash, dtype, finiteness, names and shapes).
+    #[error(transparent)]
+    Checkpoint(#[from] policy::Error),
+    /// It needs another history length than the live sessions keep.
+    #[error(
+        "needs {new} ticks of history, the live sessions keep {serving} (a different window or \
+         temporal mode; restart the service to change it)"
+    )]
+    History {
+        /// Ticks the new version needs.
+        new: usize,
+        /// Ticks the live sessions keep.
+        serving: usize,
+    },
+    /// Its actor window differs from the serving version's.
+    #[error("actor window {new} differs from the serving {serving}")]
+    Window {
+        /// The new version's window.
+        new: usize,
+        /// The serving version's window.
+        serving: usize,
+    },
+    /// Its doctrine or platform differs from the serving version's.
+    #[error(
+        "its tactics (doctrine and platform) differ from the serving version's: the live \
+         sessions' history is encoded with the serving doctrine (restart the service to \
+         change it)"
+    )]
+    Tactics,
+    /// The warm-up forward failed.
+    #[error("warm-up {step} failed: {source}")]
+    WarmUp {
+        /// `observe` or `forward`.
+        step: &'static str,
+        /// What the model said.
+        source: policy::Error,
+    },
+    /// The warm-up forward gave actions that are not finite or out of range.
+    #[error("warm-up forward gave non-finite or out-of-range actions: {0}")]
+    WarmUpActions(String),
+    /// The warm-up forward took longer than its budget.
+    #[error("warm-up forward took {took_ms:.0} ms, more than the {budget_ms} ms budget")]
+    WarmUpSlow {
+        /// How long it took, ms.
+        took_ms: f64,
+        /// The budget, ms.
+        budget_ms: u128,
+    },
+}
+
 /// Why an admin call (a load, a rollback, an override) was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum AdminError {
     /// The checkpoint failed validation; the serving version is unchanged.
     #[error("checkpoint refused: {0}")]
-    Refused(String),
+    Refused(#[from] Refusal),
     /// That version is kept already.
     #[error("version {0} is already loaded; use Rollback to serve it again")]
     Exists(String),
     /// The request is malformed.
     #[error("{0}")]
     BadRequest(String),
+    /// The caller did not present the admin token.
+    #[error("{0}")]
+    Unauthenticated(&'static str),
     /// An upload is larger than allowed.
     #[error("upload exceeds the {0} bytes allowed")]
     TooLarge(u64),
@@ -75,6 +135,7 @@ impl AdminError {
             Self::Refused(_) => tonic::Code::FailedPrecondition,
             Self::Exists(_) => tonic::Code::AlreadyExists,
             Self::BadRequest(_) => tonic::Code::InvalidArgument,
+            Self::Unauthenticated(_) => tonic::Code::Unauthenticated,
             Self::TooLarge(_) => tonic::Code::ResourceExhausted,
             Self::NotFound(_) => tonic::Code::NotFound,
             Self::Internal(_) => tonic::Code::Internal,

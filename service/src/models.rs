@@ -32,7 +32,7 @@ use policy::checkpoint::{MANIFEST_FILE, WEIGHTS_FILE};
 use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
 
-use crate::error::AdminError;
+use crate::error::{AdminError, Refusal};
 use crate::operator::unix_ms;
 
 /// A servable model: the weights and their version.
@@ -203,8 +203,7 @@ impl Models {
     pub async fn load_dir(&self, dir: &Path, source: String) -> Result<LoadReport, AdminError> {
         let _one_at_a_time = self.loading.lock().await;
         let serving = self.current();
-        let manifest = policy::checkpoint::read_manifest(dir)
-            .map_err(|e| AdminError::Refused(e.to_string()))?;
+        let manifest = policy::checkpoint::read_manifest(dir).map_err(Refusal::from)?;
         if lock(&self.kept)
             .iter()
             .any(|k| k.meta.version == manifest.version)
@@ -312,19 +311,18 @@ struct Prepared {
 /// Reads, checks and warms up the checkpoint at `dir` against the serving policy.
 fn prepare(dir: &Path, serving: &Policy, budget: Duration) -> Result<Prepared, AdminError> {
     let t0 = Instant::now();
-    let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu)
-        .map_err(|e| AdminError::Refused(e.to_string()))?;
-    compatible(&ck.policy, serving).map_err(AdminError::Refused)?;
+    let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu).map_err(Refusal::from)?;
+    compatible(&ck.policy, serving)?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
-    warm_up(&ck.policy).map_err(AdminError::Refused)?;
+    warm_up(&ck.policy)?;
     let warm = t1.elapsed();
     if warm > budget {
-        return Err(AdminError::Refused(format!(
-            "warm-up forward took {:.0} ms, more than the {} ms budget",
-            warm.as_secs_f64() * 1e3,
-            budget.as_millis()
-        )));
+        return Err(Refusal::WarmUpSlow {
+            took_ms: warm.as_secs_f64() * 1e3,
+            budget_ms: budget.as_millis(),
+        }
+        .into());
     }
     Ok(Prepared {
         manifest: ck.manifest,
@@ -339,29 +337,21 @@ fn prepare(dir: &Path, serving: &Policy, budget: Duration) -> Result<Prepared, A
 /// counted against the actor window, both fixed when a session opens.
 /// (The observation encoding is the one `policy::encoding`, the same for
 /// every version; the tensor shapes were checked against it on load.)
-pub fn compatible(new: &Policy, serving: &Policy) -> Result<(), String> {
+pub fn compatible(new: &Policy, serving: &Policy) -> Result<(), Refusal> {
     if new.history_needed() != serving.history_needed() {
-        return Err(format!(
-            "needs {} ticks of history, the live sessions keep {} (a different window or \
-             temporal mode; restart the service to change it)",
-            new.history_needed(),
-            serving.history_needed()
-        ));
+        return Err(Refusal::History {
+            new: new.history_needed(),
+            serving: serving.history_needed(),
+        });
     }
     if new.config().actor.window != serving.config().actor.window {
-        return Err(format!(
-            "actor window {} differs from the serving {}",
-            new.config().actor.window,
-            serving.config().actor.window
-        ));
+        return Err(Refusal::Window {
+            new: new.config().actor.window,
+            serving: serving.config().actor.window,
+        });
     }
     if new.config().tactics != serving.config().tactics {
-        return Err(
-            "its tactics (doctrine and platform) differ from the serving version's: the live \
-             sessions' history is encoded with the serving doctrine (restart the service to \
-             change it)"
-                .into(),
-        );
+        return Err(Refusal::Tactics);
     }
     Ok(())
 }
@@ -428,16 +418,22 @@ pub fn warmup_tick(i: u64) -> SwarmTick {
 
 /// Runs the serving path (a cold rebuild, then warm steps) on the warm-up
 /// tick and checks every action is finite and within the limits.
-pub fn warm_up(policy: &Policy) -> Result<(), String> {
+pub fn warm_up(policy: &Policy) -> Result<(), Refusal> {
     let mut state = SwarmState::new(policy, 4);
     for i in 0..3 {
         state
             .observe(&warmup_tick(i))
-            .map_err(|e| format!("warm-up observe failed: {e}"))?;
+            .map_err(|source| Refusal::WarmUp {
+                step: "observe",
+                source,
+            })?;
         let mut states = vec![&mut state];
         let actions = policy
             .act_batch(&mut states, ActionMode::Deterministic)
-            .map_err(|e| format!("warm-up forward failed: {e}"))?;
+            .map_err(|source| Refusal::WarmUp {
+                step: "forward",
+                source,
+            })?;
         let ok = actions.len() == 1
             && actions[0].len() == 4
             && actions[0].iter().all(|a| {
@@ -447,9 +443,7 @@ pub fn warm_up(policy: &Policy) -> Result<(), String> {
                     && a.rudder.abs() <= 1.0
             });
         if !ok {
-            return Err(format!(
-                "warm-up forward gave non-finite or out-of-range actions: {actions:?}"
-            ));
+            return Err(Refusal::WarmUpActions(format!("{actions:?}")));
         }
     }
     Ok(())

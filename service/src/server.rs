@@ -21,6 +21,7 @@ use tonic::{Request, Response, Status};
 
 use crate::app::{Answer, App};
 use crate::convert;
+use crate::error::ServiceError;
 use crate::models::WatchState;
 
 /// The routing header: clients send the swarm id in it so a router can hash
@@ -112,10 +113,14 @@ impl PolicyApi {
     ) -> Result<(SwarmTick, Answer), Status> {
         if let Some(h) = header_swarm {
             if h != req.swarm_id {
-                return Err(Status::invalid_argument(format!(
-                    "swarm_id: the body says {:?} but the {SWARM_HEADER} header says {h:?}",
-                    req.swarm_id
-                )));
+                return Err(ServiceError::invalid(
+                    "swarm_id",
+                    format!(
+                        "the body says {:?} but the {SWARM_HEADER} header says {h:?}",
+                        req.swarm_id
+                    ),
+                )
+                .into());
             }
         }
         let cfg = self.app.config();
@@ -135,7 +140,7 @@ fn header_swarm<T>(req: &Request<T>) -> Result<Option<String>, Status> {
         Some(v) => v
             .to_str()
             .map(|s| Some(s.to_string()))
-            .map_err(|_| Status::invalid_argument(format!("{SWARM_HEADER}: not valid ASCII"))),
+            .map_err(|_| ServiceError::invalid(SWARM_HEADER, "not valid ASCII").into()),
     }
 }
 
@@ -207,7 +212,7 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::EndEpisodeResponse>, Status> {
         let req = req.into_inner();
         if req.swarm_id.is_empty() {
-            return Err(Status::invalid_argument("swarm_id: must not be empty"));
+            return Err(ServiceError::invalid("swarm_id", "must not be empty").into());
         }
         let ended = self.app.end_episode(&req.swarm_id, &req.episode_id).await;
         Ok(Response::new(pb::EndEpisodeResponse {
