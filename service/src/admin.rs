@@ -408,20 +408,16 @@ impl PolicyAdmin for AdminApi {
         };
         let episode_id = status.episode_id;
         let (engaged, anomalous, rate, last_tick, hvu_damage) = {
-            let g = status.guard.lock().unwrap_or_else(|e| e.into_inner());
+            let g = crate::lock(&status.guard);
             (
                 g.engaged(),
                 g.anomalous(),
                 g.rate(),
-                g.last_tick,
+                g.last_tick.unwrap_or(0),
                 g.hvu_damage,
             )
         };
-        let last = status
-            .answer
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .clone();
+        let last = crate::lock(&status.answer).clone();
         Ok(Response::new(pb::SwarmStatus {
             operator_override: order_to_proto(self.app.override_for(&swarm_id)) as i32,
             swarm_id,

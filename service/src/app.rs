@@ -33,6 +33,7 @@ use domain::{Action, SwarmMode, SwarmTick};
 use crate::config::ServiceConfig;
 use crate::engine::{BatchConfig, Engine, Outcome};
 use crate::error::{AdminError, ServiceError};
+use crate::lock;
 use crate::models::{meta_of, LoadReport, Loaded, Models, ReloadConfig, VersionMeta};
 use crate::monitor::Transition;
 use crate::operator::{unix_ms, Alert, AlertKind, Alerts, Order, Overrides, Target};
@@ -63,11 +64,6 @@ pub struct Answer {
     pub version: String,
     /// Ticks in the actor's window after this one (0: not recorded).
     pub window_fill: u32,
-}
-
-fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    // Guard state holds no invariant a panicking holder could break halfway.
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl App {
@@ -293,6 +289,9 @@ impl App {
             }
             None => {
                 let (outcome, window_fill) = self.infer(tick, &opened, &model, deadline).await?;
+                if let Outcome::Failed(why) = &outcome {
+                    tracing::error!(swarm = %tick.swarm_id, %why, "model failed; answering with the fallback");
+                }
                 match outcome {
                     Outcome::Actions(actions, loaded) => Answer {
                         actions,
@@ -300,17 +299,12 @@ impl App {
                         version: loaded.version.clone(),
                         window_fill,
                     },
-                    Outcome::Skipped | Outcome::Failed(_) => {
-                        if let Outcome::Failed(why) = &outcome {
-                            tracing::error!(swarm = %tick.swarm_id, %why, "model failed; answering with the fallback");
-                        }
-                        Answer {
-                            actions: lock(&opened.guard).defensive_actions(tick),
-                            mode: SwarmMode::Fallback,
-                            version: model.version.clone(),
-                            window_fill,
-                        }
-                    }
+                    Outcome::Skipped | Outcome::Failed(_) => Answer {
+                        actions: lock(&opened.guard).defensive_actions(tick),
+                        mode: SwarmMode::Fallback,
+                        version: model.version.clone(),
+                        window_fill,
+                    },
                 }
             }
         };

@@ -56,10 +56,7 @@ impl Default for DefenseConfig {
         Self {
             posture: PostureKind::Doctrine,
             doctrine: Doctrine::tuned(),
-            platform: Platform {
-                max_speed_mps: 17.0,
-                intercept_radius_m: 100.0,
-            },
+            platform: policy::config::TacticsConfig::default().platform,
             helm: Helm {
                 max_speed_mps: 17.0,
                 accel_mps2: 1.5,

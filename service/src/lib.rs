@@ -44,6 +44,14 @@ pub mod sessions;
 pub use app::App;
 pub use models::Loaded;
 
+/// Locks `m`, taking the data of a poisoned lock as it is: the service's
+/// mutexes (session table, swarm guards and last answers, kept versions,
+/// the inference queue) hold no invariant a panicking holder could leave
+/// half-made, and one panicked call must not take every later call down.
+pub(crate) fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Runs a binary's async `main` the way the service wants its process:
 /// candle on one thread per forward unless `RAYON_NUM_THREADS` says
 /// otherwise (each inference worker runs whole batches, small-batch forwards

@@ -33,6 +33,7 @@ use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
 
 use crate::error::{AdminError, Refusal};
+use crate::lock;
 use crate::operator::unix_ms;
 
 /// A servable model: the weights and their version.
@@ -120,10 +121,6 @@ impl std::fmt::Debug for Models {
             .field("serving", &self.current.load().version)
             .finish_non_exhaustive()
     }
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Metadata of a checkpoint loaded at start-up or by a reload.

@@ -391,13 +391,12 @@ pub struct Verdict {
 #[derive(Debug, Clone)]
 pub struct SwarmGuard {
     escort_ids: Vec<u32>,
-    ticks: u64,
     monitor: Monitor,
     anomaly: Anomaly,
     posture: Posture,
     hold_anchors: Option<Vec<Vec2>>,
-    /// Last tick accepted.
-    pub last_tick: u64,
+    /// Last tick accepted (`None` before the first).
+    pub last_tick: Option<u64>,
     /// HVU damage of the last tick accepted.
     pub hvu_damage: f32,
 }
@@ -424,12 +423,11 @@ impl SwarmGuard {
     ) -> Self {
         Self {
             escort_ids,
-            ticks: 0,
             monitor: Monitor::new(monitor),
             anomaly: Anomaly::new(anomaly),
             posture: Posture::new(defense),
             hold_anchors: None,
-            last_tick: 0,
+            last_tick: None,
             hvu_damage: 0.0,
         }
     }
@@ -445,13 +443,10 @@ impl SwarmGuard {
         adversary: &FeatureStats,
         order: Option<Order>,
     ) -> Result<Step, ServiceError> {
-        if self.ticks > 0 && tick.tick <= self.last_tick {
+        if let Some(last) = self.last_tick.filter(|&last| tick.tick <= last) {
             return Err(ServiceError::invalid(
                 "tick",
-                format!(
-                    "{} is not after the episode's last tick {}",
-                    tick.tick, self.last_tick
-                ),
+                format!("{} is not after the episode's last tick {last}", tick.tick),
             ));
         }
         if !tick
@@ -470,8 +465,7 @@ impl SwarmGuard {
                 ),
             ));
         }
-        self.ticks += 1;
-        self.last_tick = tick.tick;
+        self.last_tick = Some(tick.tick);
         self.hvu_damage = tick.hvu.damage;
         let transition = self
             .monitor

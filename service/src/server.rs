@@ -79,17 +79,18 @@ impl PolicyApi {
         let result = self
             .decode_and_act(req, header_swarm, client_timeout, start)
             .await;
-        match &result {
+        match result {
             Ok((tick, answer)) => {
+                let elapsed = start.elapsed();
                 metrics::histogram!(
                     "picket_act_latency_seconds",
                     "version" => answer.version.clone(),
                     "mode" => mode_label(answer.mode),
                 )
-                .record(start.elapsed().as_secs_f64());
-                let us = start.elapsed().as_micros().min(u128::from(u32::MAX)) as u32;
+                .record(elapsed.as_secs_f64());
+                let us = elapsed.as_micros().min(u128::from(u32::MAX)) as u32;
                 Ok(convert::response(
-                    tick,
+                    &tick,
                     &answer.actions,
                     answer.mode,
                     &answer.version,
@@ -99,7 +100,7 @@ impl PolicyApi {
             }
             Err(status) => {
                 count_error(status.code());
-                Err(status.clone())
+                Err(status)
             }
         }
     }

@@ -27,6 +27,7 @@ use policy::Policy;
 
 use crate::defense::DefenseConfig;
 use crate::error::ServiceError;
+use crate::lock;
 use crate::models::Loaded;
 use crate::monitor::{AnomalyConfig, LastAnswer, MonitorConfig, SwarmGuard};
 
@@ -118,11 +119,6 @@ pub struct Recorded {
     pub window_fill: usize,
     /// The model the session's cache belongs to, if any.
     pub served_by: Option<Arc<Loaded>>,
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    // The table holds no invariant a panicking holder could break halfway.
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl Sessions {

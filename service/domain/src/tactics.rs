@@ -453,7 +453,7 @@ impl Helm {
     ) -> Action {
         let err = wrap_angle(ordered_heading - heading);
         let max_turn = self.max_turn_rate_dps.to_radians() * self.period_s;
-        let rudder = (err / (2.0 * max_turn)).clamp(-1.0, 1.0);
+        let rudder = err / (2.0 * max_turn);
         let target = ordered_speed.clamp(0.0, self.max_speed_mps);
         let dv = target - speed;
         let hold = target / self.max_speed_mps;
@@ -462,11 +462,7 @@ impl Helm {
         } else {
             hold + dv / (self.brake_mps2 * self.period_s)
         };
-        Action {
-            thrust: thrust.clamp(-1.0, 1.0),
-            rudder,
-        }
-        .clamped()
+        Action { thrust, rudder }.clamped()
     }
 
     /// Checks that every limit is finite and positive.
