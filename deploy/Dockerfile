@@ -27,6 +27,8 @@ FROM rust:1.95-bookworm AS build
 WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY proto proto
+COPY wire wire
+COPY charts charts
 COPY service service
 COPY trainer trainer
 COPY sim-client sim-client

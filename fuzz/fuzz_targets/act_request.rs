@@ -8,14 +8,14 @@
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
 use proto::policy::v1 as pb;
-use service::config::ServiceConfig;
-use service::convert::{request_from_tick, tick_from_request, MAX_HEADING, MAX_MAGNITUDE};
+use wire::convert::{request_from_tick, tick_from_request, MAX_HEADING, MAX_MAGNITUDE};
+use wire::Limits;
 
 fuzz_target!(|data: &[u8]| {
     let Ok(req) = pb::ActRequest::decode(data) else {
         return;
     };
-    let cfg = ServiceConfig::default();
+    let cfg = Limits::default();
     let tick = match tick_from_request(&req, &cfg) {
         Ok(t) => t,
         Err(e) => {

@@ -7,8 +7,8 @@
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
 use proto::policy::v1 as pb;
-use service::config::ServiceConfig;
-use service::convert::tick_from_request;
+use wire::Limits;
+use wire::convert::tick_from_request;
 
 fuzz_target!(|data: &[u8]| {
     // Two length-delimited requests: the previous tick, then the current one.
@@ -19,7 +19,7 @@ fuzz_target!(|data: &[u8]| {
     let Ok(cur) = pb::ActRequest::decode_length_delimited(&mut buf) else {
         return;
     };
-    let cfg = ServiceConfig::default();
+    let cfg = Limits::default();
     let (Ok(prev), Ok(cur)) = (
         tick_from_request(&prev, &cfg),
         tick_from_request(&cur, &cfg),

@@ -13,9 +13,9 @@ fn main() -> std::io::Result<()> {
     std::fs::create_dir_all(&enc)?;
     for i in 0..8u64 {
         let t = service::models::warmup_tick(i);
-        let req = service::convert::request_from_tick(&t);
+        let req = wire::convert::request_from_tick(&t);
         std::fs::write(act.join(format!("warmup-{i}")), req.encode_to_vec())?;
-        let next = service::convert::request_from_tick(&service::models::warmup_tick(i + 1));
+        let next = wire::convert::request_from_tick(&service::models::warmup_tick(i + 1));
         let mut two = req.encode_length_delimited_to_vec();
         two.extend(next.encode_length_delimited_to_vec());
         std::fs::write(enc.join(format!("warmup-{i}")), two)?;

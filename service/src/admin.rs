@@ -11,7 +11,7 @@
 //! loaded through the same validation as any checkpoint, and removed.
 
 use std::future::Future;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -21,17 +21,18 @@ use policy::checkpoint::{MANIFEST_FILE, WEIGHTS_FILE};
 use proto::admin::v1 as pb;
 use proto::admin::v1::policy_admin_server::{PolicyAdmin, PolicyAdminServer};
 use sha2::{Digest, Sha256};
-use tokio::io::AsyncWriteExt;
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::app::App;
-use crate::convert::mode_to_proto;
 use crate::error::AdminError;
 use crate::operator::{Alert, AlertKind, Order, Target};
-use crate::server::{incoming, with_tls};
+use crate::server::with_tls;
+use wire::convert::{mode_to_proto, MAX_ID_BYTES};
+use wire::net::incoming;
+use wire::upload::{Spool, SpoolError, Staged};
 
 /// Shortest accepted admin token, bytes.
 pub const MIN_TOKEN_BYTES: usize = 16;
@@ -154,24 +155,25 @@ fn bad(why: impl Into<String>) -> AdminError {
     AdminError::BadRequest(why.into())
 }
 
-/// A staging directory removed when dropped.
-struct Staging(PathBuf);
+static UPLOADS: AtomicU64 = AtomicU64::new(0);
 
-impl Drop for Staging {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
+impl From<SpoolError> for AdminError {
+    fn from(e: SpoolError) -> Self {
+        match e {
+            SpoolError::TooLarge(n) => AdminError::TooLarge(n),
+            e @ SpoolError::Io { .. } => AdminError::Internal(e.to_string()),
+        }
     }
 }
 
-static UPLOADS: AtomicU64 = AtomicU64::new(0);
-
 impl AdminApi {
-    /// Receives a streamed checkpoint into a staging directory.
+    /// Receives a streamed checkpoint into a staging directory (removed
+    /// when the returned guard drops).
     async fn receive(
         &self,
         first: pb::FileChunk,
         stream: &mut Streaming<pb::LoadWeightsRequest>,
-    ) -> Result<Staging, Status> {
+    ) -> Result<Staged, Status> {
         let cfg = self.app.config();
         let root = cfg
             .upload_dir
@@ -180,21 +182,21 @@ impl AdminApi {
         tokio::fs::create_dir_all(&root)
             .await
             .map_err(|e| AdminError::Internal(format!("cannot create {}: {e}", root.display())))?;
-        let staging = Staging(root.join(format!(
+        let staging = Staged::new(root.join(format!(
             ".upload-{}-{}",
             std::process::id(),
             UPLOADS.fetch_add(1, Ordering::Relaxed)
         )));
-        tokio::fs::create_dir(&staging.0).await.map_err(|e| {
-            AdminError::Internal(format!("cannot create {}: {e}", staging.0.display()))
+        tokio::fs::create_dir(staging.path()).await.map_err(|e| {
+            AdminError::Internal(format!("cannot create {}: {e}", staging.path().display()))
         })?;
-        let mut files: [(Option<tokio::fs::File>, u64); 2] = [(None, 0), (None, 0)];
+        let mut files: [Option<Spool>; 2] = [None, None];
         let mut total = 0u64;
         let mut next = Some(first);
         while let Some(chunk) = next.take() {
-            let slot = match chunk.name.as_str() {
-                MANIFEST_FILE => 0,
-                WEIGHTS_FILE => 1,
+            let (slot, limit) = match chunk.name.as_str() {
+                MANIFEST_FILE => (0, MAX_MANIFEST_BYTES),
+                WEIGHTS_FILE => (1, cfg.max_upload_bytes),
                 other => {
                     return Err(bad(format!(
                         "chunk.name: {other:?} is not {MANIFEST_FILE} or {WEIGHTS_FILE}"
@@ -202,11 +204,20 @@ impl AdminApi {
                     .into())
                 }
             };
-            let (file, written) = &mut files[slot];
-            if chunk.offset != *written {
+            let file = match &mut files[slot] {
+                Some(f) => f,
+                empty => empty.insert(
+                    Spool::create(staging.path().join(&chunk.name), limit)
+                        .await
+                        .map_err(AdminError::from)?,
+                ),
+            };
+            if chunk.offset != file.written() {
                 return Err(bad(format!(
                     "chunk.offset: {} for {}, but {} bytes of it were received (chunks in order)",
-                    chunk.offset, chunk.name, written
+                    chunk.offset,
+                    chunk.name,
+                    file.written()
                 ))
                 .into());
             }
@@ -214,21 +225,7 @@ impl AdminApi {
             if total > cfg.max_upload_bytes {
                 return Err(AdminError::TooLarge(cfg.max_upload_bytes).into());
             }
-            if slot == 0 && *written + chunk.data.len() as u64 > MAX_MANIFEST_BYTES {
-                return Err(AdminError::TooLarge(MAX_MANIFEST_BYTES).into());
-            }
-            if file.is_none() {
-                let path = staging.0.join(&chunk.name);
-                *file = Some(tokio::fs::File::create(&path).await.map_err(|e| {
-                    AdminError::Internal(format!("cannot create {}: {e}", path.display()))
-                })?);
-            }
-            if let Some(f) = file.as_mut() {
-                f.write_all(&chunk.data)
-                    .await
-                    .map_err(|e| AdminError::Internal(format!("cannot write the upload: {e}")))?;
-            }
-            *written += chunk.data.len() as u64;
+            file.append(&chunk.data).await.map_err(AdminError::from)?;
             // A transport error (e.g. a message over the size limit) keeps its own status.
             next = match stream.message().await? {
                 None => None,
@@ -238,14 +235,16 @@ impl AdminApi {
                 Some(_) => return Err(bad("a streamed checkpoint is chunks only").into()),
             };
         }
-        for (i, (file, _)) in files.iter_mut().enumerate() {
-            let Some(f) = file.as_mut() else {
-                let name = if i == 0 { MANIFEST_FILE } else { WEIGHTS_FILE };
+        for (file, name) in files.into_iter().zip([MANIFEST_FILE, WEIGHTS_FILE]) {
+            let Some(f) = file else {
                 return Err(bad(format!("the upload has no {name}")).into());
             };
-            f.flush()
+            // The files stay until the staging directory goes.
+            f.finish(false)
                 .await
-                .map_err(|e| AdminError::Internal(format!("cannot write the upload: {e}")))?;
+                .map_err(AdminError::from)?
+                .staged
+                .keep();
         }
         Ok(staging)
     }
@@ -275,7 +274,7 @@ impl PolicyAdmin for AdminApi {
             }
             pb::load_weights_request::Item::Chunk(c) => {
                 let staging = self.receive(c, &mut stream).await?;
-                let r = self.app.load_dir(&staging.0, "upload".into()).await?;
+                let r = self.app.load_dir(staging.path(), "upload".into()).await?;
                 drop(staging);
                 r
             }
@@ -335,10 +334,10 @@ impl PolicyAdmin for AdminApi {
         let r = req.into_inner();
         let target = match r.target {
             Some(pb::set_override_request::Target::SwarmId(s)) => {
-                if s.is_empty() || s.len() > crate::convert::MAX_ID_BYTES {
+                if s.is_empty() || s.len() > MAX_ID_BYTES {
                     return Err(AdminError::BadRequest(format!(
                         "swarm_id: must be 1 to {} bytes",
-                        crate::convert::MAX_ID_BYTES
+                        MAX_ID_BYTES
                     ))
                     .into());
                 }
@@ -384,7 +383,7 @@ impl PolicyAdmin for AdminApi {
                     Err(RecvError::Lagged(n)) => pb::Alert {
                         kind: pb::AlertKind::Lagged as i32,
                         message: format!("this watcher missed {n} alerts"),
-                        unix_ms: crate::operator::unix_ms(),
+                        unix_ms: wire::unix_ms(),
                         count: n,
                         ..Default::default()
                     },
@@ -408,7 +407,7 @@ impl PolicyAdmin for AdminApi {
         };
         let episode_id = status.episode_id;
         let (engaged, anomalous, rate, last_tick, hvu_damage) = {
-            let g = crate::lock(&status.guard);
+            let g = wire::lock(&status.guard);
             (
                 g.engaged(),
                 g.anomalous(),
@@ -417,7 +416,7 @@ impl PolicyAdmin for AdminApi {
                 g.hvu_damage,
             )
         };
-        let last = crate::lock(&status.answer).clone();
+        let last = wire::lock(&status.answer).clone();
         Ok(Response::new(pb::SwarmStatus {
             operator_override: order_to_proto(self.app.override_for(&swarm_id)) as i32,
             swarm_id,
@@ -461,42 +460,6 @@ pub async fn serve(
         .serve_with_incoming_shutdown(incoming(listener), signal)
         .await
         .context("admin gRPC server failed")
-}
-
-/// The requests that stream the checkpoint at `dir` in chunks of at most
-/// `chunk` bytes (what a client of `LoadWeights` sends; used by
-/// `picket-service admin upload` and the tests).
-pub fn upload_requests(dir: &Path, chunk: usize) -> anyhow::Result<Vec<pb::LoadWeightsRequest>> {
-    let mut out = Vec::new();
-    for name in [MANIFEST_FILE, WEIGHTS_FILE] {
-        let path = dir.join(name);
-        let bytes =
-            std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
-        let mut offset = 0usize;
-        for piece in bytes.chunks(chunk.max(1)) {
-            out.push(pb::LoadWeightsRequest {
-                item: Some(pb::load_weights_request::Item::Chunk(pb::FileChunk {
-                    name: name.to_string(),
-                    offset: offset as u64,
-                    data: piece.to_vec(),
-                })),
-            });
-            offset += piece.len();
-        }
-    }
-    Ok(out)
-}
-
-/// A request carrying `authorization: Bearer <token>`.
-pub fn authorized<T>(msg: T, token: &str) -> anyhow::Result<Request<T>> {
-    let mut r = Request::new(msg);
-    r.metadata_mut().insert(
-        "authorization",
-        format!("Bearer {}", token.trim())
-            .parse()
-            .context("the token is not a valid header value")?,
-    );
-    Ok(r)
 }
 
 #[cfg(test)]

@@ -33,11 +33,12 @@ use domain::{Action, SwarmMode, SwarmTick};
 use crate::config::ServiceConfig;
 use crate::engine::{BatchConfig, Engine, Outcome};
 use crate::error::{AdminError, ServiceError};
-use crate::lock;
 use crate::models::{meta_of, LoadReport, Loaded, Models, ReloadConfig, VersionMeta};
 use crate::monitor::Transition;
-use crate::operator::{unix_ms, Alert, AlertKind, Alerts, Order, Overrides, Target};
+use crate::operator::{Alert, AlertKind, Alerts, Order, Overrides, Target};
 use crate::sessions::{Eviction, Opened, Sessions};
+use wire::lock;
+use wire::unix_ms;
 
 /// The service's application state, shared by every call: sessions, the
 /// inference engine, the model registry, operator overrides and alerts.

@@ -31,12 +31,8 @@ pub struct ServiceConfig {
     /// Most live sessions. At the bound, a new session evicts the longest
     /// idle one (counted in `picket_sessions_evicted_total`).
     pub max_sessions: usize,
-    /// Most escorts in one request.
-    pub max_escorts: usize,
-    /// Most radar tracks or optical detections per escort, and attackers per request.
-    pub max_tracks: usize,
-    /// Largest accepted request message, bytes.
-    pub max_message_bytes: usize,
+    /// How large a request may be (`[limits]`: escorts, tracks, message bytes).
+    pub limits: wire::Limits,
     /// Most swarms in one batched forward.
     pub max_batch_swarms: usize,
     /// How long the inference worker waits for more swarms to join a batch
@@ -108,9 +104,7 @@ impl Default for ServiceConfig {
             deadline_margin_ms: 5,
             idle_timeout_s: 60,
             max_sessions: 10_000,
-            max_escorts: 16,
-            max_tracks: 16,
-            max_message_bytes: 256 * 1024,
+            limits: wire::Limits::default(),
             max_batch_swarms: 64,
             batch_window_us: 0,
             max_queued: 4096,
@@ -153,7 +147,7 @@ impl ServiceConfig {
     pub fn validate(&self) -> anyhow::Result<()> {
         anyhow::ensure!(self.budget_ms > 0, "budget_ms must be positive");
         anyhow::ensure!(self.max_sessions > 0, "max_sessions must be positive");
-        anyhow::ensure!(self.max_escorts > 0, "max_escorts must be positive");
+        self.limits.validate()?;
         anyhow::ensure!(
             self.max_batch_swarms > 0,
             "max_batch_swarms must be positive"
@@ -164,10 +158,6 @@ impl ServiceConfig {
             "inference_threads must be positive"
         );
         anyhow::ensure!(self.idle_timeout_s > 0, "idle_timeout_s must be positive");
-        anyhow::ensure!(
-            self.max_message_bytes >= 1024,
-            "max_message_bytes must be at least 1024"
-        );
         anyhow::ensure!(
             self.tls_cert.is_some() == self.tls_key.is_some(),
             "tls_cert and tls_key go together"
@@ -258,6 +248,7 @@ mod tests {
         assert_eq!(cfg.monitor, d.monitor);
         assert_eq!(cfg.anomaly, d.anomaly);
         assert_eq!(cfg.defense, d.defense);
+        assert_eq!(cfg.limits, d.limits);
         assert_eq!(cfg.admin_tls(), None);
     }
 

@@ -161,7 +161,7 @@ impl Engine {
 }
 
 fn next_batch(rx: &std::sync::Mutex<Receiver<Job>>, cfg: BatchConfig) -> Option<Vec<Job>> {
-    let rx = crate::lock(rx);
+    let rx = wire::lock(rx);
     let first = rx.recv().ok()?;
     let mut jobs = vec![first];
     let until = Instant::now() + cfg.window;

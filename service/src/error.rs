@@ -7,13 +7,8 @@
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
     /// The request is malformed; names the offending field.
-    #[error("{field}: {reason}")]
-    InvalidArgument {
-        /// Path of the field, e.g. `escorts[2].nav.heading`.
-        field: String,
-        /// What is wrong with it.
-        reason: String,
-    },
+    #[error(transparent)]
+    Invalid(#[from] wire::Invalid),
     /// Two calls for one swarm overlapped and the later tick was
     /// recorded first.
     #[error("{0}")]
@@ -26,16 +21,13 @@ pub enum ServiceError {
 impl ServiceError {
     /// An invalid-argument error for `field`.
     pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self::InvalidArgument {
-            field: field.into(),
-            reason: reason.into(),
-        }
+        Self::Invalid(wire::Invalid::new(field, reason))
     }
 
     /// The gRPC status code for this error.
     pub fn code(&self) -> tonic::Code {
         match self {
-            Self::InvalidArgument { .. } => tonic::Code::InvalidArgument,
+            Self::Invalid(e) => e.code(),
             Self::Conflict(_) => tonic::Code::Aborted,
             Self::Model(_) => tonic::Code::Internal,
         }

@@ -2,8 +2,8 @@
 //! and get one action per escort from the Adv-TransAC actor.
 //!
 //! A call flows through [`server`] (thin gRPC adapters, health, reflection,
-//! overload layers, shutdown) and [`convert`] (protobuf to validated domain
-//! types) into [`app`], the application core on domain types: [`sessions`]
+//! overload layers, shutdown) and `wire::convert` (protobuf to validated
+//! domain types) into [`app`], the application core on domain types: [`sessions`]
 //! (one live episode per swarm: window, cache, adversary history, and its
 //! safety state from [`monitor`]), then [`engine`] (the inference worker
 //! that batches swarms into one forward off the async threads). When the
@@ -17,21 +17,21 @@
 //! (operator overrides and the alert hub) and [`admin`] (the authenticated
 //! `PolicyAdmin` API on its own listener).
 //!
-//! Start one in-process (tests and benchmarks do this on `127.0.0.1:0`):
+//! Start one in-process with [`spawn::InProcess`] (the sim client's
+//! `--spawn`, the tests and the benchmarks do this on `127.0.0.1:0`):
 //!
 //! ```no_run
 //! # async fn run() -> anyhow::Result<()> {
 //! let cfg = service::config::ServiceConfig::default();
-//! let app = service::App::new(cfg.clone(), service::load_model(&cfg.checkpoint)?)?;
-//! let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-//! service::server::serve(app, listener, std::future::pending()).await
+//! let svc = service::spawn::InProcess::start(cfg, None).await?;
+//! println!("serving on {}", svc.url());
+//! svc.shutdown().await
 //! # }
 //! ```
 
 pub mod admin;
 pub mod app;
 pub mod config;
-pub mod convert;
 pub mod defense;
 pub mod engine;
 pub mod error;
@@ -40,17 +40,10 @@ pub mod monitor;
 pub mod operator;
 pub mod server;
 pub mod sessions;
+pub mod spawn;
 
 pub use app::App;
 pub use models::Loaded;
-
-/// Locks `m`, taking the data of a poisoned lock as it is: the service's
-/// mutexes (session table, swarm guards and last answers, kept versions,
-/// the inference queue) hold no invariant a panicking holder could leave
-/// half-made, and one panicked call must not take every later call down.
-pub(crate) fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 /// Runs a binary's async `main` the way the service wants its process:
 /// candle on one thread per forward unless `RAYON_NUM_THREADS` says

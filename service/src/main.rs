@@ -234,8 +234,10 @@ fn unix_us() -> u128 {
 }
 
 async fn admin(a: AdminArgs) -> anyhow::Result<()> {
+    use policy::checkpoint::{MANIFEST_FILE, WEIGHTS_FILE};
     use proto::admin::v1 as pb;
-    use service::admin::{authorized, upload_requests};
+    use wire::net::authorized;
+    use wire::upload::checkpoint_requests;
     let token = match &a.admin_token_file {
         Some(p) => {
             std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?
@@ -273,7 +275,7 @@ async fn admin(a: AdminArgs) -> anyhow::Result<()> {
             println!("{}", load_line(&r, started));
         }
         AdminCall::Upload { dir, chunk_bytes } => {
-            let reqs = upload_requests(&dir, chunk_bytes)?;
+            let reqs = checkpoint_requests(&dir, &[MANIFEST_FILE, WEIGHTS_FILE], chunk_bytes)?;
             let r = c
                 .load_weights(authorized(tokio_stream::iter(reqs), &token)?)
                 .await?
@@ -388,27 +390,6 @@ fn load_line(r: &proto::admin::v1::LoadWeightsResponse, started: u128) -> String
     )
 }
 
-async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
-    #[cfg(unix)]
-    {
-        let mut term =
-            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(s) => s,
-                Err(_) => {
-                    let _ = ctrl_c.await;
-                    return;
-                }
-            };
-        tokio::select! {
-            _ = ctrl_c => {}
-            _ = term.recv() => {}
-        }
-    }
-    #[cfg(not(unix))]
-    let _ = ctrl_c.await;
-}
-
 fn install_metrics(addr: SocketAddr) -> anyhow::Result<()> {
     use metrics_exporter_prometheus::{Matcher, PrometheusBuilder};
     let buckets = [
@@ -474,7 +455,7 @@ async fn run() -> anyhow::Result<()> {
     // One signal for both listeners.
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     tokio::spawn(async move {
-        shutdown_signal().await;
+        wire::net::shutdown_signal().await;
         let _ = stop_tx.send(true);
     });
     let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {

@@ -33,8 +33,8 @@ use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
 
 use crate::error::{AdminError, Refusal};
-use crate::lock;
-use crate::operator::unix_ms;
+use wire::lock;
+use wire::unix_ms;
 
 /// A servable model: the weights and their version.
 #[derive(Debug)]

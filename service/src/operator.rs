@@ -125,13 +125,6 @@ pub struct Alert {
     pub unix_ms: u64,
 }
 
-/// Milliseconds since the Unix epoch.
-pub fn unix_ms() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_millis() as u64)
-}
-
 /// The alert hub.
 #[derive(Debug)]
 pub struct Alerts {

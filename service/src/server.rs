@@ -20,13 +20,10 @@ use tonic::server::NamedService;
 use tonic::{Request, Response, Status};
 
 use crate::app::{Answer, App};
-use crate::convert;
 use crate::error::ServiceError;
 use crate::models::WatchState;
-
-/// The routing header: clients send the swarm id in it so a router can hash
-/// on it; the service refuses a request whose header and body disagree.
-pub const SWARM_HEADER: &str = "x-swarm-id";
+use wire::convert;
+use wire::net::SWARM_HEADER;
 
 fn mode_label(mode: SwarmMode) -> &'static str {
     match mode {
@@ -125,7 +122,7 @@ impl PolicyApi {
             }
         }
         let cfg = self.app.config();
-        let tick = convert::tick_from_request(&req, cfg)?;
+        let tick = convert::tick_from_request(&req, &cfg.limits)?;
         let mut budget = cfg.budget();
         if let Some(t) = client_timeout {
             budget = budget.min(t.saturating_sub(Duration::from_millis(cfg.deadline_margin_ms)));
@@ -253,7 +250,7 @@ pub async fn serve(
         .build_v1alpha()
         .context("cannot build reflection service")?;
     let api = PolicyServiceServer::new(PolicyApi { app: app.clone() })
-        .max_decoding_message_size(cfg.max_message_bytes);
+        .max_decoding_message_size(cfg.limits.max_message_bytes);
 
     let sweeper = {
         let app = app.clone();
@@ -289,24 +286,13 @@ pub async fn serve(
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(api)
-        .serve_with_incoming_shutdown(incoming(listener), signal)
+        .serve_with_incoming_shutdown(wire::net::incoming(listener), signal)
         .await;
     sweeper.abort();
     if let Some(w) = watcher {
         w.abort();
     }
     result.context("gRPC server failed")
-}
-
-/// The accepted connections of `listener`, with `TCP_NODELAY` on each.
-/// Serving from a listener bypasses the server builder's `tcp_nodelay`, and
-/// with Nagle's algorithm on an accepted socket a small reply can wait for
-/// the client's delayed ACK (about 40 ms here): the one-swarm flat-out
-/// p99.9 of `Act` went from 43 ms to 14 ms with it off (BENCHMARKS.md,
-/// section 3). Every
-/// Picket listener (policy, admin, trainer) accepts through this.
-pub fn incoming(listener: TcpListener) -> tonic::transport::server::TcpIncoming {
-    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
 }
 
 /// The server builder with TLS from a PEM certificate chain and key, if given.

@@ -27,9 +27,9 @@ use policy::Policy;
 
 use crate::defense::DefenseConfig;
 use crate::error::ServiceError;
-use crate::lock;
 use crate::models::Loaded;
 use crate::monitor::{AnomalyConfig, LastAnswer, MonitorConfig, SwarmGuard};
+use wire::lock;
 
 /// One swarm's live episode: what the inference worker needs.
 #[derive(Debug)]

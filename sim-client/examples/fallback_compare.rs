@@ -11,8 +11,8 @@
 
 use domain::{Action, SwarmTick};
 use service::defense::{DefenseConfig, Posture, PostureKind};
+use sim::Opponent;
 use sim::{Baseline, EscortController, MetricsSummary, Preset};
-use sim_client::setup::{scenario, Opponent};
 
 /// One of the service's defensive postures as an episode controller.
 struct Served(Posture);
@@ -47,7 +47,7 @@ fn main() -> anyhow::Result<()> {
     ] {
         let mut all = Vec::new();
         for o in &opponents {
-            let cfg = scenario(Preset::V4v3, o);
+            let cfg = o.scenario(Preset::V4v3);
             let (_, eps) = sim::evaluate(&cfg, episodes, 2026, |seed| match name {
                 "service posture: ring" => posture(PostureKind::Ring),
                 "service posture: doctrine (default)" => posture(PostureKind::Doctrine),

@@ -1,19 +1,15 @@
 //! The gRPC side of the sim client: a `PolicyService` client that sends the
-//! `x-swarm-id` routing header and a per-call deadline, and an in-process
-//! policy service started on `127.0.0.1:0` for `--spawn` runs and tests.
+//! `x-swarm-id` routing header and a per-call deadline. (`--spawn` starts
+//! the real service in this process with `service::spawn::InProcess`.)
 
-use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
 use proto::policy::v1 as pb;
 use proto::policy::v1::policy_service_client::PolicyServiceClient;
 use tonic::transport::{Channel, Endpoint};
-
-/// The routing header the service checks against `ActRequest.swarm_id`.
-pub const SWARM_HEADER: &str = "x-swarm-id";
+use wire::net::SWARM_HEADER;
 
 /// A cheap-to-clone client of one policy service (one HTTP/2 connection).
 #[derive(Clone)]
@@ -75,71 +71,4 @@ impl PolicyClient {
 /// The bundled, seeded (untrained) checkpoint, relative to the repository root.
 pub fn default_checkpoint() -> PathBuf {
     PathBuf::from("checkpoints/default")
-}
-
-/// A policy service running inside this process on loopback.
-pub struct SpawnedService {
-    /// Where it listens.
-    pub addr: SocketAddr,
-    /// Its application state (sessions, model).
-    pub app: Arc<service::App>,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    done: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
-}
-
-impl SpawnedService {
-    /// Starts the real service with `cfg` (its `checkpoint` is loaded) on
-    /// `127.0.0.1:0`. Must be called inside a tokio runtime.
-    pub async fn start(cfg: service::config::ServiceConfig) -> anyhow::Result<SpawnedService> {
-        cfg.validate()?;
-        let model = service::load_model(&cfg.checkpoint)?;
-        let app = service::App::new(cfg, model)?;
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .context("cannot bind 127.0.0.1:0")?;
-        let addr = listener.local_addr()?;
-        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let done = tokio::spawn(service::server::serve(app.clone(), listener, async move {
-            let _ = stopped.await;
-        }));
-        Ok(SpawnedService {
-            addr,
-            app,
-            stop: Some(stop),
-            done: Some(done),
-        })
-    }
-
-    /// Starts the service with default settings serving `checkpoint`.
-    pub async fn start_with_checkpoint(checkpoint: &Path) -> anyhow::Result<SpawnedService> {
-        let cfg = service::config::ServiceConfig {
-            checkpoint: checkpoint.to_path_buf(),
-            ..Default::default()
-        };
-        Self::start(cfg).await
-    }
-
-    /// `http://ADDR`, for [`PolicyClient::connect`].
-    pub fn url(&self) -> String {
-        format!("http://{}", self.addr)
-    }
-
-    /// Stops accepting, drains in-flight calls, and waits for the server to end.
-    pub async fn shutdown(mut self) -> anyhow::Result<()> {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        match self.done.take() {
-            Some(h) => h.await.context("service task panicked")?,
-            None => Ok(()),
-        }
-    }
-}
-
-impl Drop for SpawnedService {
-    fn drop(&mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-    }
 }

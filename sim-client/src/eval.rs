@@ -15,7 +15,8 @@ use sim::{Env, EpisodeSummary, MetricsSummary, Preset};
 use crate::client::PolicyClient;
 use crate::convert::EpisodeInfo;
 use crate::runner::{run_episode, ControllerKind, Driver, NoObserver, ServiceTally};
-use crate::setup::{self, Opponent};
+use crate::setup;
+use sim::Opponent;
 
 /// What an evaluation runs.
 #[derive(Debug, Clone)]
@@ -147,9 +148,9 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
                 let j = next.fetch_add(1, Ordering::Relaxed) as usize;
                 let Some(job) = jobs.get(j) else { break };
                 let opp = cfg.opponents[job.opponent];
-                let mut scenario = setup::scenario(cfg.preset, &opp);
+                let mut scenario = opp.scenario(cfg.preset);
                 scenario.swarm_id.clone_from(&swarm_id);
-                let seed = setup::episode_seed(cfg.seed, job.k);
+                let seed = sim::episode_seed(cfg.seed, job.k);
                 let env = match envs.entry(job.opponent) {
                     std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
                     std::collections::btree_map::Entry::Vacant(v) => {

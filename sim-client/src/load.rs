@@ -21,8 +21,9 @@ use serde::Serialize;
 use sim::{Env, Preset};
 
 use crate::client::PolicyClient;
-use crate::convert;
-use crate::setup::{self, Opponent};
+use crate::setup;
+use sim::Opponent;
+use wire::convert;
 
 /// What a load test runs.
 #[derive(Debug, Clone)]
@@ -169,10 +170,10 @@ async fn swarm(
     start: Instant,
 ) -> anyhow::Result<SwarmResult> {
     let swarm_id = format!("load-{run_id}-{i}");
-    let mut scenario = setup::scenario(cfg.preset, &cfg.opponent);
+    let mut scenario = cfg.opponent.scenario(cfg.preset);
     scenario.swarm_id.clone_from(&swarm_id);
     let mut k = 0u64;
-    let seed_of = |k: u64| setup::episode_seed(cfg.seed, (i as u64) << 32 | k);
+    let seed_of = |k: u64| sim::episode_seed(cfg.seed, (i as u64) << 32 | k);
     let mut env = Env::new(scenario, seed_of(k))?;
     let mut episode_id = format!("load-{i}-{k}");
     let n = env.config().num_escorts;

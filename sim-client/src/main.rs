@@ -16,11 +16,13 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use service::spawn::InProcess;
+use sim::Opponent;
 use sim::{Baseline, Preset};
-use sim_client::client::{default_checkpoint, PolicyClient, SpawnedService};
+use sim_client::client::{default_checkpoint, PolicyClient};
 use sim_client::runner::ControllerKind;
-use sim_client::setup::Opponent;
-use sim_client::{eval, load, plot, record, replay};
+use sim_client::{eval, load, plot, record};
+use wire::log as replay;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -90,7 +92,7 @@ impl ServerArgs {
     async fn connect(
         &self,
         connections: usize,
-    ) -> anyhow::Result<(Vec<PolicyClient>, Option<SpawnedService>)> {
+    ) -> anyhow::Result<(Vec<PolicyClient>, Option<InProcess>)> {
         let deadline = Duration::from_millis(self.deadline_ms);
         let (url, spawned) = match (&self.server, self.spawn) {
             (Some(url), _) => (url.clone(), None),
@@ -100,7 +102,7 @@ impl ServerArgs {
                     None => service::config::ServiceConfig::default(),
                 };
                 cfg.checkpoint.clone_from(&self.checkpoint);
-                let s = SpawnedService::start(cfg)
+                let s = InProcess::start(cfg, None)
                     .await
                     .context("cannot start the in-process service")?;
                 eprintln!(
@@ -396,21 +398,21 @@ async fn cmd_load(a: LoadArgs) -> anyhow::Result<()> {
             "Act latency: {} swarms at {rate}, {:.0} s, {} calls",
             a.swarms, a.duration_s, report.calls
         );
-        let mut series = vec![plot::LatencySeries {
+        let mut series = vec![charts::LatencySeries {
             label: "end to end, measured".into(),
             hist: &h.raw,
         }];
         if a.rate_hz > 0.0 {
-            series.push(plot::LatencySeries {
+            series.push(charts::LatencySeries {
                 label: "end to end, corrected for coordinated omission".into(),
                 hist: &h.corrected,
             });
         }
-        series.push(plot::LatencySeries {
+        series.push(charts::LatencySeries {
             label: "server compute".into(),
             hist: &h.server,
         });
-        plot::latency(&series, report.deadline_ms, &title, p)?;
+        charts::latency(&series, report.deadline_ms, &title, p)?;
         println!("wrote {}", p.display());
     }
     drop(clients);

@@ -1,16 +1,6 @@
 //! `sim-client record`: episodes to an MCAP file that a trainer can learn
-//! from and Foxglove can open. Every channel is protobuf-encoded, and every
-//! schema record carries a self-contained `FileDescriptorSet`:
-//!
-//! | topic | schema | when |
-//! |---|---|---|
-//! | `/picket/episode` | `picket.sim.v1.EpisodeStart` | once, first (chart, ranges, config) |
-//! | `/picket/observation` | `picket.policy.v1.ActRequest` | every tick, and the terminal one |
-//! | `/picket/action` | `picket.policy.v1.ActResponse` | every tick (what was applied) |
-//! | `/picket/step` | `picket.sim.v1.Step` | every tick: reward terms, events, done, outcome |
-//! | `/picket/truth` | `picket.sim.v1.WorldTruth` | tick 0 and after every step |
-//! | `/picket/episode_end` | `picket.sim.v1.EpisodeEnd` | once, last |
-//! | `/scene` | `foxglove.SceneUpdate` | tick 0 (chart) and every tick (boats) |
+//! from and Foxglove can open, in the layout of `wire::log` (its topics,
+//! schemas and reader).
 //!
 //! Log times are simulated time: episode `i` starts one second after episode
 //! `i - 1` ended, and tick `t` is logged at `start + t * dt`. Each episode is
@@ -26,36 +16,12 @@ use anyhow::Context;
 use prost::Message;
 use sim::{Env, StepResult};
 
+use proto::policy::v1 as pb;
+use wire::log::CHANNELS;
+
 use crate::convert::{self, EpisodeInfo};
-use crate::pb::policy as pb;
 use crate::runner::{Finished, Observer};
 use crate::scene::SceneBuilder;
-
-/// Topic of [`crate::pb::sim::EpisodeStart`].
-pub const TOPIC_EPISODE: &str = "/picket/episode";
-/// Topic of the observations (`picket.policy.v1.ActRequest`).
-pub const TOPIC_OBSERVATION: &str = "/picket/observation";
-/// Topic of the actions (`picket.policy.v1.ActResponse`).
-pub const TOPIC_ACTION: &str = "/picket/action";
-/// Topic of the transitions ([`crate::pb::sim::Step`]).
-pub const TOPIC_STEP: &str = "/picket/step";
-/// Topic of the ground truth ([`crate::pb::sim::WorldTruth`]).
-pub const TOPIC_TRUTH: &str = "/picket/truth";
-/// Topic of [`crate::pb::sim::EpisodeEnd`].
-pub const TOPIC_EPISODE_END: &str = "/picket/episode_end";
-/// Topic of the Foxglove scene (`foxglove.SceneUpdate`).
-pub const TOPIC_SCENE: &str = "/scene";
-
-/// Every topic with its schema's full name, in the order above.
-pub const CHANNELS: [(&str, &str); 7] = [
-    (TOPIC_EPISODE, "picket.sim.v1.EpisodeStart"),
-    (TOPIC_OBSERVATION, "picket.policy.v1.ActRequest"),
-    (TOPIC_ACTION, "picket.policy.v1.ActResponse"),
-    (TOPIC_STEP, "picket.sim.v1.Step"),
-    (TOPIC_TRUTH, "picket.sim.v1.WorldTruth"),
-    (TOPIC_EPISODE_END, "picket.sim.v1.EpisodeEnd"),
-    (TOPIC_SCENE, "foxglove.SceneUpdate"),
-];
 
 const NS: u64 = 1_000_000_000;
 
@@ -95,7 +61,7 @@ impl<W: Write + Seek> McapRecorder<W> {
             .context("cannot start the MCAP file")?;
         let mut channels = [0u16; 7];
         for (i, (topic, schema)) in CHANNELS.iter().enumerate() {
-            let data = crate::pb::schema_for(schema)
+            let data = proto::schema_for(schema)
                 .ok_or_else(|| anyhow::anyhow!("no descriptor for {schema}"))?;
             let sid = writer.add_schema(schema, "protobuf", &data)?;
             channels[i] = writer.add_channel(sid, topic, "protobuf", &BTreeMap::new())?;
@@ -233,7 +199,7 @@ pub struct RecordConfig {
     /// Scenario preset.
     pub preset: sim::Preset,
     /// Opponents, cycled over the episodes.
-    pub opponents: Vec<crate::setup::Opponent>,
+    pub opponents: Vec<sim::Opponent>,
     /// Episodes to record.
     pub episodes: u64,
     /// Base seed (episode k uses [`crate::setup::episode_seed`]`(seed, k)`).
@@ -268,9 +234,9 @@ pub async fn run(
     let mut out = Vec::new();
     for k in 0..cfg.episodes {
         let opp = cfg.opponents[(k as usize) % cfg.opponents.len()];
-        let mut scenario = crate::setup::scenario(cfg.preset, &opp);
+        let mut scenario = opp.scenario(cfg.preset);
         scenario.swarm_id.clone_from(&swarm_id);
-        let seed = crate::setup::episode_seed(cfg.seed, k);
+        let seed = sim::episode_seed(cfg.seed, k);
         let mut env = Env::new(scenario.clone(), seed)?;
         let mut driver =
             crate::runner::Driver::new(cfg.controller, &scenario, seed, client.as_ref())?;

@@ -11,8 +11,9 @@ use domain::Action;
 use sim::{Baseline, Env, EpisodeSummary, EscortController, StepResult};
 
 use crate::client::PolicyClient;
-use crate::convert::{self, EpisodeInfo};
-use crate::pb::policy as pb;
+use crate::convert::EpisodeInfo;
+use proto::policy::v1 as pb;
+use wire::convert;
 
 /// Which controller an `eval`/`record` run uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -281,7 +282,7 @@ pub async fn run_episode<O: Observer + ?Sized>(
                 tally.error(&e);
                 let hold = vec![Action::default(); n];
                 let mut resp = convert::local_response(tick, &info.swarm_id, &hold, "", 0);
-                resp.mode = crate::pb::policy::SwarmMode::Unspecified as i32;
+                resp.mode = proto::policy::v1::SwarmMode::Unspecified as i32;
                 (resp, hold)
             }
         };

@@ -7,8 +7,8 @@
 
 use std::collections::VecDeque;
 
-use crate::pb::foxglove as fg;
-use crate::pb::sim as rec;
+use proto::foxglove as fg;
+use proto::sim::v1 as rec;
 
 /// The frame every entity is drawn in.
 pub const FRAME: &str = "world";

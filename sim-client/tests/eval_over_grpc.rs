@@ -6,17 +6,22 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use sim_client::client::{PolicyClient, SpawnedService};
+use service::spawn::InProcess;
+use sim::Opponent;
+use sim_client::client::PolicyClient;
 use sim_client::eval::{self, EvalConfig};
 use sim_client::runner::ControllerKind;
-use sim_client::setup::Opponent;
 
 fn checkpoint() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/default")
 }
 
-async fn service() -> (SpawnedService, PolicyClient) {
-    let svc = SpawnedService::start_with_checkpoint(&checkpoint())
+async fn service() -> (InProcess, PolicyClient) {
+    let cfg = service::config::ServiceConfig {
+        checkpoint: checkpoint(),
+        ..Default::default()
+    };
+    let svc = InProcess::start(cfg, None)
         .await
         .expect("start the policy service");
     // A generous deadline: this test checks answers, not speed, and debug
@@ -98,8 +103,7 @@ async fn a_recording_carries_the_served_actions() {
         .await
         .unwrap();
     assert_eq!(done[0].tally.errors.len(), 0, "{:?}", done[0].tally.errors);
-    let rec =
-        sim_client::replay::read_file(&path, sim_client::replay::Decode::WithoutScenes).unwrap();
+    let rec = wire::log::read_file(&path, wire::log::Decode::WithoutScenes).unwrap();
     let ep = &rec.episodes[0];
     assert_eq!(ep.start.controller, "policy");
     assert_eq!(ep.actions.len(), 25);

@@ -10,12 +10,15 @@ use std::sync::{Arc, Mutex};
 
 use prost::Message;
 use prost_types::FileDescriptorSet;
+use proto::foxglove as fg;
+use proto::policy::v1 as pb;
+use proto::sim::v1 as rec;
 use sim::Baseline;
-use sim_client::pb::{foxglove as fg, policy as pb, sim as rec};
-use sim_client::record::{self, RecordConfig, CHANNELS};
-use sim_client::replay::{self, Decode};
+use sim::Opponent;
+use sim_client::record::{self, RecordConfig};
 use sim_client::runner::ControllerKind;
-use sim_client::setup::Opponent;
+use wire::log::CHANNELS;
+use wire::log::{self as replay, Decode};
 
 const TICKS: u64 = 60;
 
@@ -138,8 +141,7 @@ async fn messages_round_trip_with_counts_and_content() {
 
         // The first observation is the simulator's own for that seed.
         let mut env = sim::Env::new(cfg, s.seed).unwrap();
-        let expect =
-            sim_client::convert::act_request(env.observation(), &s.swarm_id, &s.episode_id);
+        let expect = wire::convert::act_request(env.observation(), &s.swarm_id, &s.episode_id);
         assert_eq!(ep.observations[0], expect);
         assert_eq!(s.obstacles.len(), env.world().map.obstacles.len());
 
@@ -172,7 +174,7 @@ async fn messages_round_trip_with_counts_and_content() {
         // Replaying the recorded actions reproduces the recorded rewards and truth.
         for (act, st) in ep.actions.iter().zip(&ep.steps) {
             let tick = env.observation().clone();
-            let actions = sim_client::convert::actions_from_response(act, &tick).unwrap();
+            let actions = wire::convert::actions_from_response(act, &tick).unwrap();
             let r = env.step(&actions);
             assert_eq!(r.reward, st.reward);
             assert_eq!(r.events.damage, st.events.as_ref().unwrap().damage);
@@ -288,7 +290,7 @@ async fn a_crash_loses_only_the_episode_in_progress() {
     env.reset(1);
     rec.start(&env, &info(1)).unwrap();
     for _ in 0..10 {
-        let req = sim_client::convert::act_request(env.observation(), "crash", "crash-1");
+        let req = wire::convert::act_request(env.observation(), "crash", "crash-1");
         rec.observation(&env, &req).unwrap();
         let actions = vec![domain::Action::default(); 2];
         let t = env.world().tick;

@@ -2,10 +2,10 @@
 //! interceptions it marks are the neutralizations of the recording.
 
 use sim::Baseline;
+use sim::Opponent;
 use sim_client::record::{self, RecordConfig};
-use sim_client::replay::{self, Decode};
 use sim_client::runner::ControllerKind;
-use sim_client::setup::Opponent;
+use wire::log::{self as replay, Decode};
 
 fn png_size(bytes: &[u8]) -> (u32, u32) {
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "a PNG signature");
@@ -60,10 +60,10 @@ fn a_latency_plot_is_drawn() {
     }
     let dir = tempfile::tempdir().unwrap();
     let png = dir.path().join("lat.png");
-    let series = [sim_client::plot::LatencySeries {
+    let series = [charts::LatencySeries {
         label: "measured".into(),
         hist: &h,
     }];
-    sim_client::plot::latency(&series, 200.0, "test", &png).unwrap();
+    charts::latency(&series, 200.0, "test", &png).unwrap();
     assert_eq!(png_size(&std::fs::read(&png).unwrap()), (1100, 700));
 }

@@ -16,7 +16,7 @@
   and survives Dockerfile.dockerignore, the cargo build names the
   workspace's binaries, non-root USER, HEALTHCHECK through grpc.health.v1.
 - The Foxglove layout: panels, topics and message paths that the recorder
-  (sim-client/src/record.rs and its .proto files) really writes.
+  (wire/src/log.rs and its .proto files) really writes.
 
 Every failed check is collected and printed; the exit status is 1 if any failed.
 """
@@ -628,13 +628,13 @@ def check_foxglove(repo):
     path = repo / "deploy/foxglove/picket-episode.layout.json"
     layout = json.loads(path.read_text())
     name = str(path.relative_to(repo))
-    record_rs = (repo / "sim-client/src/record.rs").read_text()
+    record_rs = (repo / "wire/src/log.rs").read_text()
     consts = dict(re.findall(r'pub const (TOPIC_\w+): &str = "([^"]+)";', record_rs))
     channels = {consts[t]: s for t, s in re.findall(r'\((TOPIC_\w+),\s*"([\w.]+)"\)', record_rs)}
-    check(len(channels) == 7, f"{name}: read the recorder's 7 channels from record.rs (got {len(channels)})")
+    check(len(channels) == 7, f"{name}: read the recorder's 7 channels from wire/src/log.rs (got {len(channels)})")
     msgs = proto_messages([
         repo / "proto/picket/policy/v1/policy.proto",
-        repo / "sim-client/proto/picket/sim/v1/record.proto",
+        repo / "proto/picket/sim/v1/record.proto",
     ])
 
     def leaves(node):
@@ -651,7 +651,7 @@ def check_foxglove(repo):
         if kind == "3D":
             topics = cfg.get("topics", {})
             check("/scene" in topics and topics["/scene"].get("visible") is True, f"{name}: 3D panel shows /scene")
-            check(channels.get("/scene") == "foxglove.SceneUpdate", f"{name}: /scene is foxglove.SceneUpdate in record.rs")
+            check(channels.get("/scene") == "foxglove.SceneUpdate", f"{name}: /scene is foxglove.SceneUpdate in wire/src/log.rs")
             check(cfg.get("followTf") == "world", f"{name}: 3D panel in the recorder's frame 'world'")
         paths = [p["value"] for p in cfg.get("paths", [])]
         if "topicPath" in cfg:

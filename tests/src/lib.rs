@@ -2,15 +2,14 @@
 //! in-process on `127.0.0.1:0`, connect real tonic clients, and make
 //! observations from the real simulator.
 
-use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use domain::SwarmTick;
 use proto::policy::v1 as pb;
 use proto::policy::v1::policy_service_client::PolicyServiceClient;
 use service::config::ServiceConfig;
+use service::spawn::InProcess;
 use tonic::transport::Channel;
 
 /// The bundled default checkpoint.
@@ -21,23 +20,23 @@ pub fn default_checkpoint() -> PathBuf {
 /// The admin token the tests' services accept.
 pub const ADMIN_TOKEN: &str = "test-admin-token-0123456789";
 
-/// A running in-process service.
-pub struct Running {
-    /// Where it listens.
-    pub addr: SocketAddr,
-    /// Where its admin API listens, if started.
-    pub admin_addr: Option<SocketAddr>,
-    /// Its application state (sessions, model).
-    pub app: Arc<service::App>,
-    stop: tokio::sync::watch::Sender<bool>,
-    /// Resolves when the server has drained and stopped.
-    pub done: tokio::task::JoinHandle<anyhow::Result<()>>,
+/// A running in-process service (`service::spawn::InProcess`: its `addr`,
+/// `admin_addr`, `app` and `begin_shutdown` through `Deref`) with the
+/// tests' client helpers.
+pub struct Running(InProcess);
+
+impl std::ops::Deref for Running {
+    type Target = InProcess;
+
+    fn deref(&self) -> &InProcess {
+        &self.0
+    }
 }
 
 impl Running {
-    /// Begins graceful shutdown (both listeners).
-    pub fn shutdown(&mut self) {
-        let _ = self.stop.send(true);
+    /// Shuts down and waits for the drain; the server's own result.
+    pub async fn stop(self) -> anyhow::Result<()> {
+        self.0.shutdown().await
     }
 
     /// An admin client (no token attached; see [`admin_request`]).
@@ -72,46 +71,27 @@ async fn start_with(mut cfg: ServiceConfig, token: Option<service::admin::AdminT
     if cfg.checkpoint == ServiceConfig::default().checkpoint {
         cfg.checkpoint = default_checkpoint();
     }
-    let model = service::load_model(&cfg.checkpoint).expect("load checkpoint");
-    let app = service::App::new(cfg, model).expect("start service");
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-        .await
-        .expect("bind loopback");
-    let addr = listener.local_addr().expect("local addr");
-    let (stop, stopped) = tokio::sync::watch::channel(false);
-    let signal = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
-        let _ = rx.wait_for(|v| *v).await;
-    };
-    let mut admin_addr = None;
-    if let Some(token) = token {
-        let l = tokio::net::TcpListener::bind("127.0.0.1:0")
+    Running(
+        InProcess::start(cfg, token)
             .await
-            .expect("bind loopback");
-        admin_addr = Some(l.local_addr().expect("local addr"));
-        tokio::spawn(service::admin::serve(
-            app.clone(),
-            l,
-            token,
-            signal(stopped.clone()),
-        ));
-    }
-    let done = tokio::spawn(service::server::serve(
-        app.clone(),
-        listener,
-        signal(stopped),
-    ));
-    Running {
-        addr,
-        admin_addr,
-        app,
-        stop,
-        done,
-    }
+            .expect("start the service"),
+    )
+}
+
+/// The `LoadWeights` requests that stream the checkpoint at `dir` in
+/// chunks of at most `chunk` bytes (as `picket-service admin upload` does).
+pub fn checkpoint_upload(
+    dir: &std::path::Path,
+    chunk: usize,
+) -> Vec<proto::admin::v1::LoadWeightsRequest> {
+    use policy::checkpoint::{MANIFEST_FILE, WEIGHTS_FILE};
+    wire::upload::checkpoint_requests(dir, &[MANIFEST_FILE, WEIGHTS_FILE], chunk)
+        .expect("read the checkpoint")
 }
 
 /// A request carrying the tests' admin token.
 pub fn admin_request<T>(msg: T) -> tonic::Request<T> {
-    service::admin::authorized(msg, ADMIN_TOKEN).expect("valid header")
+    wire::net::authorized(msg, ADMIN_TOKEN).expect("valid header")
 }
 
 /// A directory under the system's temporary directory, removed when dropped.
@@ -205,7 +185,7 @@ pub fn sim_ticks(swarm: &str, episode: &str, n: usize, seed: u64) -> Vec<SwarmTi
 
 /// The request for a tick.
 pub fn request(t: &SwarmTick) -> pb::ActRequest {
-    service::convert::request_from_tick(t)
+    wire::convert::request_from_tick(t)
 }
 
 /// A unary `Act` request carrying the routing header.
@@ -213,7 +193,7 @@ pub fn with_header(req: pb::ActRequest) -> tonic::Request<pb::ActRequest> {
     let swarm = req.swarm_id.clone();
     let mut r = tonic::Request::new(req);
     r.metadata_mut().insert(
-        service::server::SWARM_HEADER,
+        wire::net::SWARM_HEADER,
         swarm.parse().expect("ascii swarm id"),
     );
     r

@@ -174,7 +174,7 @@ async fn admin_messages_and_uploads_are_bounded() {
     write_checkpoint(&dir, "v2", 2);
     let mut a = svc.admin().await;
     // One chunk larger than the message limit.
-    let big = service::admin::upload_requests(&dir, 1 << 20).unwrap();
+    let big = tests::checkpoint_upload(&dir, 1 << 20);
     let err = a
         .load_weights(admin_request(tokio_stream::iter(big)))
         .await
@@ -184,7 +184,7 @@ async fn admin_messages_and_uploads_are_bounded() {
         "{err:?}"
     );
     // Chunks within the message limit whose total exceeds the upload bound.
-    let small = service::admin::upload_requests(&dir, 32 * 1024).unwrap();
+    let small = tests::checkpoint_upload(&dir, 32 * 1024);
     let err = a
         .load_weights(admin_request(tokio_stream::iter(small)))
         .await

@@ -167,7 +167,10 @@ async fn episode_rules_hold_tick_order_and_escort_set() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn oversized_messages_are_refused_by_the_size_limit() {
     let svc = start(ServiceConfig {
-        max_message_bytes: 4096,
+        limits: wire::Limits {
+            max_message_bytes: 4096,
+            ..wire::Limits::default()
+        },
         ..ServiceConfig::default()
     })
     .await;

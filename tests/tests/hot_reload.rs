@@ -152,7 +152,7 @@ async fn a_streamed_checkpoint_swaps_in_and_versions_list_and_roll_back() {
     write_checkpoint(&dir, "v2", 2);
     let mut a = svc.admin().await;
     // Small chunks, so the stream has many messages.
-    let reqs = service::admin::upload_requests(&dir, 64 * 1024).unwrap();
+    let reqs = tests::checkpoint_upload(&dir, 64 * 1024);
     assert!(reqs.len() > 3);
     let r = a
         .load_weights(admin_request(tokio_stream::iter(reqs)))
@@ -202,8 +202,7 @@ async fn a_streamed_checkpoint_swaps_in_and_versions_list_and_roll_back() {
         .unwrap_err();
     assert_eq!(missing.code(), Code::NotFound);
     // An upload missing its weights is malformed.
-    let only_manifest: Vec<_> = service::admin::upload_requests(&dir, 1 << 20)
-        .unwrap()
+    let only_manifest: Vec<_> = tests::checkpoint_upload(&dir, 1 << 20)
         .into_iter()
         .filter(|r| {
             matches!(&r.item, Some(admin::load_weights_request::Item::Chunk(c)) if c.name == MANIFEST_FILE)

@@ -8,7 +8,7 @@ use tokio_stream::StreamExt;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_episode_of_act_calls_gets_one_valid_action_per_escort() {
-    let mut svc = start(ServiceConfig::default()).await;
+    let svc = start(ServiceConfig::default()).await;
     let mut client = svc.client().await;
     let ticks = sim_ticks("alpha", "ep-1", 30, 1);
     for (i, t) in ticks.iter().enumerate() {
@@ -54,8 +54,7 @@ async fn an_episode_of_act_calls_gets_one_valid_action_per_escort() {
         .unwrap()
         .into_inner();
     assert!(!again.ended);
-    svc.shutdown();
-    svc.done.await.unwrap().unwrap();
+    svc.stop().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

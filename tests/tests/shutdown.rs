@@ -10,7 +10,7 @@ use tests::{eventually, request, sim_ticks, start};
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_drains_in_flight_calls() {
     // A long batch window holds accepted calls in the inference queue.
-    let mut svc = start(ServiceConfig {
+    let svc = start(ServiceConfig {
         batch_window_us: 400_000,
         max_batch_swarms: 64,
         budget_ms: 5_000,
@@ -27,7 +27,7 @@ async fn shutdown_drains_in_flight_calls() {
     }
     // Every call has opened its session, so all are in flight.
     assert!(eventually(Duration::from_secs(10), || svc.app.live_sessions() == 8).await);
-    svc.shutdown();
+    svc.begin_shutdown();
     for c in calls {
         let resp = c
             .await
@@ -36,10 +36,10 @@ async fn shutdown_drains_in_flight_calls() {
             .into_inner();
         assert_eq!(resp.mode, pb::SwarmMode::Normal as i32);
     }
-    svc.done.await.unwrap().unwrap();
+    let addr = svc.addr;
+    svc.stop().await.unwrap();
     // After shutdown no new call is served.
     let after =
-        pb::policy_service_client::PolicyServiceClient::connect(format!("http://{}", svc.addr))
-            .await;
+        pb::policy_service_client::PolicyServiceClient::connect(format!("http://{addr}")).await;
     assert!(after.is_err());
 }

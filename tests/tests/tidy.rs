@@ -3,8 +3,11 @@
 //! graph is what `ARCHITECTURE.md` says it is: `domain` depends on nothing
 //! but `serde`; `policy` and `sim` know nothing of tokio, tonic or protobuf
 //! (not even through another crate); `sim` does not depend on candle;
-//! `service` does not depend on `sim`. The graph comes from
-//! `cargo metadata` (the resolved, locked graph, normal dependencies only).
+//! `service` does not depend on `sim`; `wire` knows neither the model nor
+//! the simulator; `trainer` depends on no binary crate (`service`,
+//! `sim-client`), and `sim-client` on `service` only to spawn it. The
+//! graph comes from `cargo metadata` (the resolved, locked graph, normal
+//! dependencies only).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -142,6 +145,8 @@ fn the_crate_graph_is_the_one_architecture_md_states() {
         "trainer",
         "sim-client",
         "proto",
+        "wire",
+        "charts",
     ] {
         assert!(
             direct.contains_key(c),
@@ -161,4 +166,69 @@ fn the_crate_graph_is_the_one_architecture_md_states() {
     }
     assert!(!all["sim"].contains("candle-core"), "sim depends on candle");
     assert!(!all["service"].contains("sim"), "service depends on sim");
+    for c in ["policy", "sim", "candle-core"] {
+        assert!(!all["wire"].contains(c), "wire depends on {c}");
+    }
+    let binaries = ["service", "sim-client", "tests"];
+    let found: Vec<_> = binaries
+        .iter()
+        .filter(|b| all["trainer"].contains(**b))
+        .collect();
+    assert!(found.is_empty(), "trainer depends on {found:?}");
+    assert_eq!(
+        direct["trainer"]
+            .intersection(&workspace(&direct))
+            .collect::<Vec<_>>(),
+        ["charts", "domain", "policy", "proto", "sim", "wire"],
+        "trainer's workspace dependencies"
+    );
+    assert_eq!(
+        direct["sim-client"]
+            .intersection(&workspace(&direct))
+            .collect::<Vec<_>>(),
+        ["charts", "domain", "proto", "service", "sim", "wire"],
+        "sim-client's workspace dependencies"
+    );
+}
+
+/// The workspace crates' names.
+fn workspace(direct: &BTreeMap<String, BTreeSet<String>>) -> BTreeSet<String> {
+    direct.keys().cloned().collect()
+}
+
+/// `sim-client` uses `service` for one thing: starting it in-process
+/// (`spawn`, with its `config` and process setup `run_main`). The one
+/// exception is `examples/fallback_compare.rs`, which measures the
+/// service's own defensive posture (`defense`) against the scripted escorts.
+#[test]
+fn sim_client_uses_the_service_only_to_spawn_it() {
+    let mut files = Vec::new();
+    rust_files(&root().join("sim-client/src"), &mut files);
+    rust_files(&root().join("sim-client/tests"), &mut files);
+    rust_files(&root().join("sim-client/examples"), &mut files);
+    let allowed = [
+        "service::spawn::",
+        "service::config::",
+        "service::run_main",
+        "service::defense::",
+    ];
+    let mut offenders = Vec::new();
+    for f in files {
+        let text = std::fs::read_to_string(&f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            let mut rest = line;
+            while let Some(at) = rest.find("service::") {
+                let before = rest[..at].chars().last();
+                let word = before.is_none_or(|c| !(c.is_alphanumeric() || c == '_' || c == ':'));
+                if word && !allowed.iter().any(|a| rest[at..].starts_with(a)) {
+                    offenders.push(format!("{}:{}: {}", f.display(), i + 1, line.trim()));
+                }
+                rest = &rest[at + "service::".len()..];
+            }
+        }
+    }
+    assert!(
+        offenders.is_empty(),
+        "sim-client reaches into the service beyond spawning it: {offenders:#?}"
+    );
 }

@@ -7,8 +7,8 @@
 
 use candle_core::Device;
 use policy::nn::Pass;
+use sim::{episode_seed, Opponent};
 use sim::{Baseline, Preset};
-use sim_client::setup::{episode_seed, Opponent};
 use trainer::rollout::{Controller, EpisodeSpec, Fleet};
 
 fn main() -> anyhow::Result<()> {

@@ -8,8 +8,8 @@ use std::time::Instant;
 
 use candle_core::Device;
 use policy::nn::Pass;
+use sim::{episode_seed, Opponent};
 use sim::{Baseline, Preset};
-use sim_client::setup::{episode_seed, Opponent};
 use trainer::learner::{Batch, Learner};
 use trainer::replay::Replay;
 use trainer::rollout::{Controller, EpisodeSpec, Fleet};

@@ -132,6 +132,11 @@ pub struct TrainConfig {
     pub schedule: ScheduleConfig,
     /// Simulator preset name (`4v3`, ...).
     pub scenario: String,
+    /// The size limits logged episodes are validated against on ingest,
+    /// as the service validates a call (`[limits]`; keep them equal to the
+    /// service's).
+    #[serde(default)]
+    pub limits: wire::Limits,
 }
 
 impl TrainConfig {
@@ -193,6 +198,7 @@ impl TrainConfig {
                 time_limit_s: 0,
             },
             scenario: "4v3".into(),
+            limits: wire::Limits::default(),
         }
     }
 
@@ -261,6 +267,7 @@ impl TrainConfig {
                 time_limit_s: 3_300,
             },
             scenario: "4v3".into(),
+            limits: wire::Limits::default(),
         }
     }
 

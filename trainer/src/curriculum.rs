@@ -14,7 +14,7 @@ use std::collections::VecDeque;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use sim::opponents::{AdaptiveConfig, OpponentConfig};
-use sim_client::setup::Opponent;
+use sim::Opponent;
 
 /// A curriculum stage.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

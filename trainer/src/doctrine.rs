@@ -14,8 +14,8 @@ use domain::tactics::Doctrine;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
+use sim::Opponent;
 use sim::{EscortController, MetricsSummary, Preset, ScriptedEscort};
-use sim_client::setup::{scenario, Opponent};
 
 /// Lower and upper bounds of each parameter (order of [`Doctrine::NAMES`]).
 const BOUNDS: [(f32, f32); 10] = [
@@ -116,7 +116,7 @@ fn play(
     let mut all = Vec::new();
     let mut per = Vec::new();
     for o in opponents {
-        let cfg = scenario(preset, o);
+        let cfg = o.scenario(preset);
         let (m, eps) = sim::evaluate(&cfg, episodes, base_seed, |_| {
             Box::new(ScriptedEscort::with_doctrine(&cfg, doctrine))
                 as Box<dyn EscortController + Send>

@@ -1,14 +1,14 @@
 //! Evaluation on fixed seeds: the learned policy and the baselines against
 //! each opponent, the paper's metrics with 95% intervals. Episode `k` of
-//! every cell uses [`sim_client::setup::episode_seed`]`(seed, k)`, the seeds
+//! every cell uses [`sim::episode_seed`]`(seed, k)`, the seeds
 //! `sim-client eval` uses, so every controller meets the same episodes.
 
 use std::collections::BTreeMap;
 
 use policy::Policy;
 use serde::Serialize;
+use sim::{episode_seed, Opponent};
 use sim::{EpisodeSummary, MetricsSummary, Preset};
-use sim_client::setup::{episode_seed, Opponent};
 
 use crate::rollout::{Controller, EpisodeSpec, Fleet};
 

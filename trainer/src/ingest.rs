@@ -1,7 +1,7 @@
 //! Logged episodes (MCAP files written by `sim-client record` or by a fleet)
 //! into replay episodes. Every observation is validated exactly as the
-//! policy service validates an `ActRequest` (`service::convert`), then
-//! encoded with the one encoding. A file that cannot be read is skipped with
+//! policy service validates an `ActRequest` (`wire::convert`, against the
+//! run's `[limits]`), then encoded with the one encoding. A file that cannot be read is skipped with
 //! a warning that says why; a truncated file (its writer died) is read up to
 //! its last complete chunk, and an episode cut short is kept without a
 //! terminal flag, so learning bootstraps past its last step.
@@ -11,8 +11,9 @@ use std::path::{Path, PathBuf};
 use domain::Action;
 use policy::config::TacticsConfig;
 use policy::encoding::TickEncoder;
-use sim_client::pb::sim as rec;
-use sim_client::replay::{self, Decode, Episode};
+use proto::sim::v1 as rec;
+use wire::log::{self as replay, Decode, Episode};
+use wire::Limits;
 
 use crate::replay::{Source, StoredEpisode};
 
@@ -32,8 +33,13 @@ pub struct IngestReport {
 /// One recorded episode as a replay episode. Fails with the reason when
 /// the episode is unusable (no step, an invalid observation, actions that
 /// do not match the escorts). `tactics` is the doctrine of the model the
-/// episode will train (its tactical modality).
-pub fn episode(ep: &Episode, tactics: &TacticsConfig) -> anyhow::Result<StoredEpisode> {
+/// episode will train (its tactical modality); `limits` what a request may
+/// hold.
+pub fn episode(
+    ep: &Episode,
+    tactics: &TacticsConfig,
+    limits: &Limits,
+) -> anyhow::Result<StoredEpisode> {
     let n = ep.steps.len().min(ep.actions.len());
     anyhow::ensure!(n > 0, "no complete step");
     anyhow::ensure!(
@@ -41,13 +47,12 @@ pub fn episode(ep: &Episode, tactics: &TacticsConfig) -> anyhow::Result<StoredEp
         "{} observations for {n} steps (one more is needed: the state after the last step)",
         ep.observations.len()
     );
-    let cfg = service::config::ServiceConfig::default();
     let mut ticks = Vec::with_capacity(n + 1);
     let mut encoder = TickEncoder::new(tactics);
     let mut escorts = None;
     for (t, req) in ep.observations.iter().take(n + 1).enumerate() {
-        let tick = service::convert::tick_from_request(req, &cfg)
-            .map_err(|s| anyhow::anyhow!("observation {t}: {s}"))?;
+        let tick = wire::convert::tick_from_request(req, limits)
+            .map_err(|e| anyhow::anyhow!("observation {t}: {e}"))?;
         let e = *escorts.get_or_insert(tick.escorts.len());
         anyhow::ensure!(
             tick.escorts.len() == e,
@@ -106,7 +111,7 @@ pub fn mcap_files(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
 }
 
 /// Ingests one file into `report`, encoded for a model with `tactics`.
-pub fn file(path: &Path, tactics: &TacticsConfig, report: &mut IngestReport) {
+pub fn file(path: &Path, tactics: &TacticsConfig, limits: &Limits, report: &mut IngestReport) {
     let recording = match replay::read_file(path, Decode::WithoutScenes) {
         Ok(r) => r,
         Err(e) => {
@@ -125,7 +130,7 @@ pub fn file(path: &Path, tactics: &TacticsConfig, report: &mut IngestReport) {
         ));
     }
     for (i, ep) in recording.episodes.iter().enumerate() {
-        match episode(ep, tactics) {
+        match episode(ep, tactics, limits) {
             Ok(s) => report.episodes.push(s),
             Err(e) => report.warnings.push(format!(
                 "skipped episode {i} ({}) of {}: {e:#}",
@@ -137,10 +142,14 @@ pub fn file(path: &Path, tactics: &TacticsConfig, report: &mut IngestReport) {
 }
 
 /// Ingests every `.mcap` file in `dir`, encoded for a model with `tactics`.
-pub fn directory(dir: &Path, tactics: &TacticsConfig) -> anyhow::Result<IngestReport> {
+pub fn directory(
+    dir: &Path,
+    tactics: &TacticsConfig,
+    limits: &Limits,
+) -> anyhow::Result<IngestReport> {
     let mut report = IngestReport::default();
     for path in mcap_files(dir)? {
-        file(&path, tactics, &mut report);
+        file(&path, tactics, limits, &mut report);
     }
     Ok(report)
 }

@@ -23,7 +23,7 @@ use std::path::PathBuf;
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use anyhow::Context;
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use policy::checkpoint::{save, seeded_weights, Manifest, Provenance};
 use policy::{ModelConfig, TemporalMode};
 
@@ -171,6 +171,8 @@ enum Command {
     Ingest {
         /// Directory of `.mcap` files.
         dir: PathBuf,
+        #[command(flatten)]
+        limits: LimitArgs,
     },
     /// Write a checkpoint of seeded-initialization (untrained) weights.
     Init {
@@ -217,10 +219,37 @@ struct Overrides {
     /// Override whether actor-critic rollouts get DAgger labels too.
     #[arg(long)]
     label_rollouts: Option<bool>,
+    #[command(flatten)]
+    limits: LimitArgs,
+}
+
+/// The request limits logged episodes are validated against, as the
+/// service's `[limits]` (defaults: the service's defaults).
+#[derive(Args, Clone, Debug)]
+struct LimitArgs {
+    /// Most escorts in one logged observation.
+    #[arg(long)]
+    max_escorts: Option<usize>,
+    /// Most radar tracks or detections per escort, and attackers, in one
+    /// logged observation.
+    #[arg(long)]
+    max_tracks: Option<usize>,
+}
+
+impl LimitArgs {
+    fn apply(&self, limits: &mut wire::Limits) -> anyhow::Result<()> {
+        if let Some(e) = self.max_escorts {
+            limits.max_escorts = e;
+        }
+        if let Some(t) = self.max_tracks {
+            limits.max_tracks = t;
+        }
+        Ok(limits.validate()?)
+    }
 }
 
 impl Overrides {
-    fn apply(&self, config: &mut trainer::TrainConfig) {
+    fn apply(&self, config: &mut trainer::TrainConfig) -> anyhow::Result<()> {
         if let Some(w) = self.warmup_episodes {
             config.data.warmup_episodes = w;
         }
@@ -242,6 +271,7 @@ impl Overrides {
         if let Some(l) = self.label_rollouts {
             config.data.label_rollouts = l;
         }
+        self.limits.apply(&mut config.limits)
     }
 }
 
@@ -326,7 +356,7 @@ fn main() -> anyhow::Result<()> {
             if let Some(e) = eval_every {
                 config.schedule.eval_every = e.max(1);
             }
-            overrides.apply(&mut config);
+            overrides.apply(&mut config)?;
             let last = trainer::train::run(trainer::train::RunOptions {
                 config,
                 out,
@@ -357,7 +387,7 @@ fn main() -> anyhow::Result<()> {
             push,
         } => {
             let mut config = trainer::TrainConfig::preset(&preset)?;
-            overrides.apply(&mut config);
+            overrides.apply(&mut config)?;
             let rollouts = match rollouts.as_str() {
                 "simulator" => trainer::train::Rollouts::Simulator,
                 "logged-only" => trainer::train::Rollouts::LoggedOnly,
@@ -387,7 +417,7 @@ fn main() -> anyhow::Result<()> {
         Command::Upload { server, files } => runtime()?.block_on(async {
             let mut c = trainer_client(&server).await?;
             for f in &files {
-                let reqs = trainer::serve::upload_requests(f, trainer::push::CHUNK_BYTES)?;
+                let reqs = wire::upload::episode_requests(f, trainer::push::CHUNK_BYTES)?;
                 let r = c
                     .upload_episodes(tokio_stream::iter(reqs))
                     .await
@@ -439,7 +469,7 @@ fn main() -> anyhow::Result<()> {
             let preset = sim::Preset::from_name(&scenario)?;
             let ck = policy::checkpoint::load(&checkpoint, &candle_core::Device::Cpu)
                 .with_context(|| format!("cannot load {}", checkpoint.display()))?;
-            let opponents = sim_client::setup::Opponent::parse_list(&opponent)?;
+            let opponents = sim::Opponent::parse_list(&opponent)?;
             let controllers = controllers
                 .split(',')
                 .map(|c| match c.trim() {
@@ -511,9 +541,14 @@ fn main() -> anyhow::Result<()> {
             println!("written to {}", out.display());
             Ok(())
         }
-        Command::Ingest { dir } => {
-            let report =
-                trainer::ingest::directory(&dir, &policy::config::TacticsConfig::default())?;
+        Command::Ingest { dir, limits } => {
+            let mut checked = wire::Limits::default();
+            limits.apply(&mut checked)?;
+            let report = trainer::ingest::directory(
+                &dir,
+                &policy::config::TacticsConfig::default(),
+                &checked,
+            )?;
             for w in &report.warnings {
                 eprintln!("warning: {w}");
             }

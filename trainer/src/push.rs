@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::Context;
+use policy::checkpoint::{MANIFEST_FILE, WEIGHTS_FILE};
 use proto::admin::v1 as pb;
 use proto::admin::v1::policy_admin_client::PolicyAdminClient;
 
@@ -52,7 +53,7 @@ impl PushTarget {
         let token = token.trim().to_string();
         anyhow::ensure!(!token.is_empty(), "the push token is empty");
         // It travels in a header: check now rather than at the first push.
-        service::admin::authorized((), &token).context("the push token")?;
+        wire::net::authorized((), &token).context("the push token")?;
         Ok(Self {
             url: url.to_string(),
             ca_cert,
@@ -209,17 +210,11 @@ impl Pusher {
             target: self.target.url.clone(),
             version: version.to_string(),
             result,
-            unix_ms: unix_ms(),
+            unix_ms: wire::unix_ms(),
             succeeded: self.succeeded,
             failed: self.failed,
         }
     }
-}
-
-fn unix_ms() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_millis() as u64)
 }
 
 fn refused(code: tonic::Code, message: impl Into<String>) -> Refused {
@@ -231,8 +226,9 @@ fn refused(code: tonic::Code, message: impl Into<String>) -> Refused {
 
 /// One `LoadWeights` call streaming `dir`.
 async fn load_weights(target: &PushTarget, dir: &Path) -> Result<pb::LoadWeightsResponse, Refused> {
-    let requests = service::admin::upload_requests(dir, CHUNK_BYTES)
-        .map_err(|e| refused(tonic::Code::Internal, format!("{e:#}")))?;
+    let requests =
+        wire::upload::checkpoint_requests(dir, &[MANIFEST_FILE, WEIGHTS_FILE], CHUNK_BYTES)
+            .map_err(|e| refused(tonic::Code::Internal, format!("{e:#}")))?;
     let mut endpoint = tonic::transport::Endpoint::from_shared(target.url.clone())
         .map_err(|e| refused(tonic::Code::InvalidArgument, format!("bad URL: {e}")))?
         .connect_timeout(Duration::from_secs(10));
@@ -256,7 +252,7 @@ async fn load_weights(target: &PushTarget, dir: &Path) -> Result<pb::LoadWeights
             format!("cannot connect to {}: {e}", target.url),
         )
     })?;
-    let request = service::admin::authorized(tokio_stream::iter(requests), &target.token)
+    let request = wire::net::authorized(tokio_stream::iter(requests), &target.token)
         .map_err(|e| refused(tonic::Code::InvalidArgument, format!("{e:#}")))?;
     PolicyAdminClient::new(channel)
         .load_weights(request)

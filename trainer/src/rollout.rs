@@ -17,10 +17,10 @@ use policy::encoding::TickEncoder;
 use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
 use rand::rngs::StdRng;
+use sim::Opponent;
 use sim::{
     Baseline, Env, EpisodeSummary, EscortController, Preset, ScenarioConfig, ScriptedEscort,
 };
-use sim_client::setup::{self, Opponent};
 
 use crate::replay::{Source, StoredEpisode};
 
@@ -135,7 +135,7 @@ impl Fleet {
             .iter()
             .position(Option::is_none)
             .ok_or_else(|| anyhow::anyhow!("no free slot"))?;
-        let cfg = setup::scenario(self.preset, &spec.opponent);
+        let cfg = spec.opponent.scenario(self.preset);
         let env = Env::new(cfg.clone(), spec.seed)?;
         let escorts = cfg.num_escorts;
         let (baseline, state) = match spec.controller {

@@ -38,8 +38,8 @@ use policy::encoding::Normalization;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
+use sim::{episode_seed, Opponent};
 use sim::{Outcome, Preset};
-use sim_client::setup::{episode_seed, Opponent};
 
 use crate::config::{ScheduleConfig, TrainConfig};
 use crate::curriculum::Curriculum;
@@ -247,7 +247,7 @@ pub fn run(opts: RunOptions) -> anyhow::Result<PathBuf> {
             // Encoded with the doctrine of the model they will train (the
             // resumed checkpoint's on resume).
             let (cfg, _) = opts.resolve()?;
-            let report = crate::ingest::directory(dir, &cfg.model.tactics)?;
+            let report = crate::ingest::directory(dir, &cfg.model.tactics, &cfg.limits)?;
             for w in &report.warnings {
                 tracing::warn!("{w}");
             }
@@ -928,9 +928,9 @@ impl Run {
             }),
         ];
         for (file, x_desc, x_of) in axes {
-            let curves: Vec<sim_client::plot::Curve> = names
+            let curves: Vec<charts::Curve> = names
                 .iter()
-                .map(|n| sim_client::plot::Curve {
+                .map(|n| charts::Curve {
                     label: n.clone(),
                     points: self
                         .curve
@@ -945,7 +945,7 @@ impl Run {
                     dashed: false,
                 })
                 .collect();
-            sim_client::plot::curves(
+            charts::curves(
                 &curves,
                 &title,
                 x_desc,

@@ -10,8 +10,8 @@ use domain::SwarmTick;
 use policy::checkpoint::seeded_weights;
 use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
+use sim::Opponent;
 use sim::{EscortController, Preset, ScriptedEscort};
-use sim_client::setup::{scenario, Opponent};
 
 /// `tick` with its escorts in `order`, each escort's friendlies reversed too.
 fn permuted(tick: &SwarmTick, order: &[usize]) -> SwarmTick {
@@ -26,7 +26,7 @@ fn permuting_escorts_permutes_the_policys_actions() {
     let vm = seeded_weights(&cfg, 5).unwrap();
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
     let opponent = Opponent::parse_list("pack").unwrap()[0];
-    let scen = scenario(Preset::V4v3, &opponent);
+    let scen = opponent.scenario(Preset::V4v3);
     let mut env = sim::Env::new(scen.clone(), 11).unwrap();
     let mut driver = ScriptedEscort::new(&scen);
     let order = [2usize, 0, 3, 1];

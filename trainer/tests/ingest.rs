@@ -1,6 +1,7 @@
 //! Logged MCAP episodes into replay episodes: a complete file, a file cut
 //! short by a dying writer (read up to its last complete chunk), and a file
-//! that is not MCAP at all (skipped with a warning naming it).
+//! that is not MCAP at all (skipped with a warning naming it); and the
+//! configured request limits applied to every logged observation.
 
 mod common;
 
@@ -19,8 +20,12 @@ async fn complete_truncated_and_corrupt_files() {
     .unwrap();
     std::fs::write(dir.path().join("notes.txt"), b"ignored: not .mcap").unwrap();
 
-    let report =
-        trainer::ingest::directory(dir.path(), &policy::config::TacticsConfig::default()).unwrap();
+    let report = trainer::ingest::directory(
+        dir.path(),
+        &policy::config::TacticsConfig::default(),
+        &wire::Limits::default(),
+    )
+    .unwrap();
     for w in &report.warnings {
         println!("warning: {w}");
     }
@@ -55,4 +60,29 @@ async fn complete_truncated_and_corrupt_files() {
         );
         assert_eq!(ep.source, trainer::replay::Source::Demonstration);
     }
+}
+
+#[tokio::test]
+async fn observations_over_the_configured_limits_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    common::record(&dir.path().join("four.mcap"), 1, 20, 100, "limits").await;
+    let tactics = policy::config::TacticsConfig::default();
+    let roomy = trainer::ingest::directory(dir.path(), &tactics, &wire::Limits::default()).unwrap();
+    assert_eq!(roomy.episodes.len(), 1, "{:?}", roomy.warnings);
+    // A deployment that accepts at most 3 escorts per request: the 4-escort
+    // episode is skipped, and the warning names the field and the limit.
+    let tight = wire::Limits {
+        max_escorts: 3,
+        ..wire::Limits::default()
+    };
+    let report = trainer::ingest::directory(dir.path(), &tactics, &tight).unwrap();
+    assert!(report.episodes.is_empty());
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("observation 0: escorts: has 4 entries, at most 3 allowed")),
+        "{:?}",
+        report.warnings
+    );
 }

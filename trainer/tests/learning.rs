@@ -12,8 +12,8 @@ use candle_nn::{VarBuilder, VarMap};
 use policy::encoding::TickEncoder;
 use policy::nn::Pass;
 use policy::state::{ActionMode, SwarmState};
+use sim::Opponent;
 use sim::{EscortController, Preset, ScriptedEscort};
-use sim_client::setup::{scenario, Opponent};
 use trainer::critic::{Critic, GatLayer};
 use trainer::learner::{Batch, Learner};
 use trainer::replay::{Replay, Source, StoredEpisode};
@@ -23,7 +23,7 @@ use trainer::TrainConfig;
 /// as the trainer records rollouts.
 fn scripted_episode(seed: u64, ticks: usize) -> (StoredEpisode, Vec<domain::SwarmTick>) {
     let opponent = Opponent::parse_list("pack").unwrap()[0];
-    let cfg = scenario(Preset::V4v3, &opponent);
+    let cfg = opponent.scenario(Preset::V4v3);
     let mut env = sim::Env::new(cfg.clone(), seed).unwrap();
     let mut ctrl = ScriptedEscort::new(&cfg);
     let mut encoder = TickEncoder::new(&TrainConfig::cpu().model.tactics);
@@ -423,7 +423,7 @@ fn dagger_labels_are_the_scripted_answers_on_the_policys_own_states() {
 
     let cfg = small_config();
     let opponent = Opponent::parse_list("pack").unwrap()[0];
-    let sc = scenario(Preset::V4v3, &opponent);
+    let sc = opponent.scenario(Preset::V4v3);
     let e = sc.num_escorts;
     let policy = learner(&cfg, &replay_of(1, 20)).snapshot().unwrap();
     let spec = |label| EpisodeSpec {

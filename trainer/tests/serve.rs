@@ -173,7 +173,7 @@ async fn an_upload_is_acknowledged_once_on_disk_and_valid() {
     let bytes = std::fs::read(&src).unwrap();
     let t = Trainer::start(options(root.path(), None)).await;
 
-    let reqs = trainer::serve::upload_requests(&src, 4096).unwrap();
+    let reqs = wire::upload::episode_requests(&src, 4096).unwrap();
     assert!(reqs.len() > 2, "streamed in several chunks");
     let ack = upload(&t, reqs.clone()).await.unwrap();
     // At the moment of the answer the file is in place, complete, readable
@@ -187,8 +187,12 @@ async fn an_upload_is_acknowledged_once_on_disk_and_valid() {
     let dir = root.path().join("episodes");
     assert_eq!(entries(&dir), vec![ack.stored_name.clone()]);
     assert_eq!(std::fs::read(dir.join(&ack.stored_name)).unwrap(), bytes);
-    let report =
-        trainer::ingest::directory(&dir, &policy::config::TacticsConfig::default()).unwrap();
+    let report = trainer::ingest::directory(
+        &dir,
+        &policy::config::TacticsConfig::default(),
+        &wire::Limits::default(),
+    )
+    .unwrap();
     assert_eq!(report.episodes.len(), 2);
     assert_eq!(ack.episodes, 2);
     let transitions: usize = report.episodes.iter().map(|e| e.transitions()).sum();
@@ -253,7 +257,7 @@ async fn corrupt_empty_and_malformed_uploads_are_refused_and_leave_nothing() {
     assert!(m.contains("must not start with '.'"), "{m}");
     let m = refused(upload(&t, vec![chunk(&good)]).await);
     assert!(m.contains("header"), "{m}");
-    let mut bad_sha = trainer::serve::upload_requests(&src, 1 << 20).unwrap();
+    let mut bad_sha = wire::upload::episode_requests(&src, 1 << 20).unwrap();
     if let Some(pb::upload_episodes_request::Item::Header(h)) = &mut bad_sha[0].item {
         h.sha256 = "0".repeat(64);
     }
@@ -286,7 +290,7 @@ async fn a_restart_resumes_and_sees_every_acknowledged_episode() {
     let t = Trainer::start(options(root.path(), None)).await;
     let mut acked = 0;
     for f in [&a, &b] {
-        let r = upload(&t, trainer::serve::upload_requests(f, 1 << 20).unwrap())
+        let r = upload(&t, wire::upload::episode_requests(f, 1 << 20).unwrap())
             .await
             .unwrap();
         acked += u64::from(r.episodes);
@@ -388,7 +392,7 @@ async fn a_pushed_checkpoint_is_served_and_a_wrong_token_is_refused() {
     )
     .unwrap();
     let t = Trainer::start(options(&wrong_root, Some(wrong))).await;
-    upload(&t, trainer::serve::upload_requests(&src, 1 << 20).unwrap())
+    upload(&t, wire::upload::episode_requests(&src, 1 << 20).unwrap())
         .await
         .unwrap();
     let s = t
@@ -405,7 +409,7 @@ async fn a_pushed_checkpoint_is_served_and_a_wrong_token_is_refused() {
     // Still learning after the failed push: new episodes, a new cycle, a new refusal.
     let more = root.path().join("more.mcap");
     record(&more, 1, 40, 90).await;
-    upload(&t, trainer::serve::upload_requests(&more, 1 << 20).unwrap())
+    upload(&t, wire::upload::episode_requests(&more, 1 << 20).unwrap())
         .await
         .unwrap();
     let s = t
@@ -420,7 +424,7 @@ async fn a_pushed_checkpoint_is_served_and_a_wrong_token_is_refused() {
     let right =
         PushTarget::from_file(&admin, &token_file(root.path(), tests::ADMIN_TOKEN), None).unwrap();
     let t = Trainer::start(options(root.path(), Some(right))).await;
-    upload(&t, trainer::serve::upload_requests(&src, 1 << 20).unwrap())
+    upload(&t, wire::upload::episode_requests(&src, 1 << 20).unwrap())
         .await
         .unwrap();
     let s = t

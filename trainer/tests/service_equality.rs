@@ -7,7 +7,7 @@
 
 use policy::checkpoint::{self, Manifest};
 use policy::state::{ActionMode, SwarmState};
-use sim_client::setup::{scenario, Opponent};
+use sim::Opponent;
 use trainer::TrainConfig;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -16,7 +16,7 @@ async fn trainer_evaluation_and_service_act_agree() {
     // normalization statistics measured on real episodes.
     let cfg = TrainConfig::cpu();
     let opponent = Opponent::parse_list("decoy-flank").unwrap()[0];
-    let scen = scenario(sim::Preset::V4v3, &opponent);
+    let scen = opponent.scenario(sim::Preset::V4v3);
     let mut env = sim::Env::new(scen.clone(), 77).unwrap();
     let mut seen = Vec::new();
     let mut encoder = policy::encoding::TickEncoder::new(&cfg.model.tactics);

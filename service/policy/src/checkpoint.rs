@@ -120,10 +120,6 @@ pub struct Checkpoint {
     pub policy: Policy,
 }
 
-fn hex(digest: &[u8]) -> String {
-    digest.iter().map(|b| format!("{b:02x}")).collect()
-}
-
 fn io(path: &Path, what: &str) -> impl FnOnce(std::io::Error) -> Error {
     let path = path.display().to_string();
     let what = what.to_string();
@@ -159,7 +155,7 @@ pub fn load(dir: &Path, device: &Device) -> Result<Checkpoint> {
     // before this function returns, and dropped then.
     #[allow(unsafe_code)]
     let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(io(&path, "cannot map"))?;
-    let digest = hex(&Sha256::digest(&mmap[..]));
+    let digest = format!("{:x}", Sha256::digest(&mmap[..]));
     if digest != manifest.weights_sha256 {
         return Err(Error::Checkpoint(format!(
             "weights hash mismatch: {} has sha256 {digest}, the manifest says {}",
@@ -276,10 +272,11 @@ pub fn seeded_weights(cfg: &ModelConfig, seed: u64) -> Result<VarMap> {
     Ok(vm)
 }
 
-fn sync_dir(dir: &Path) -> Result<()> {
-    File::open(dir)
-        .and_then(|f| f.sync_all())
-        .map_err(io(dir, "cannot sync"))
+/// Fsyncs the directory `dir`, so that a rename, link or new file in it
+/// survives a crash: the checkpoint writer's last step, and the trainer's
+/// episode store's after it links an upload into place.
+pub fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    File::open(dir).and_then(|f| f.sync_all())
 }
 
 /// Writes `weights` with `manifest` (its hash and time filled in here) as the
@@ -338,7 +335,7 @@ pub fn save_with(
                 .map_err(io(&weights_path, "cannot set permissions of"))?;
         }
         let bytes = std::fs::read(&weights_path).map_err(io(&weights_path, "cannot read"))?;
-        manifest.weights_sha256 = hex(&Sha256::digest(&bytes));
+        manifest.weights_sha256 = format!("{:x}", Sha256::digest(&bytes));
         manifest.created_unix_s = nanos.as_secs();
         manifest.format = FORMAT;
         manifest.validate()?;
@@ -359,9 +356,9 @@ pub fn save_with(
         f.write_all(&json)
             .and_then(|_| f.sync_all())
             .map_err(io(&manifest_path, "cannot write"))?;
-        sync_dir(&tmp)?;
+        sync_dir(&tmp).map_err(io(&tmp, "cannot sync"))?;
         std::fs::rename(&tmp, dir).map_err(io(dir, "cannot rename into"))?;
-        sync_dir(parent)
+        sync_dir(parent).map_err(io(parent, "cannot sync"))
     })();
     if result.is_err() {
         let _ = std::fs::remove_dir_all(&tmp);

@@ -1,5 +1,5 @@
 //! The simulator's one error: a scenario configuration that cannot run
-//! (a field out of range, an unknown preset name).
+//! (a field out of range, an unknown preset or opponent name).
 
 /// A configuration that cannot run.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -15,4 +15,13 @@ pub enum ConfigError {
     /// No preset by that name.
     #[error("unknown scenario preset {0:?} (known: 2v2, 4v3, 6v5, 4v4, 4v3-noise)")]
     UnknownPreset(String),
+    /// No opponent by that name.
+    #[error(
+        "unknown opponent {0:?} (known: straight-charge, pack, circle-patrol, decoy-flank, \
+         evasive-charge, adaptive, random-rule, all)"
+    )]
+    UnknownOpponent(String),
+    /// An opponent list that names none.
+    #[error("no opponent given")]
+    NoOpponent,
 }

@@ -15,7 +15,8 @@
 //! of 4v3 episodes, random and absent escorts almost none.
 //!
 //! Entry points: [`Env`] (one episode at a time), [`VecEnv`] (many, auto-reset),
-//! [`Preset`] / [`ScenarioConfig`] (what to simulate), [`Baseline`] and
+//! [`Preset`] / [`ScenarioConfig`] / [`Opponent`] (what to simulate; [`episode_seed`]
+//! numbers a run's episodes), [`Baseline`] and
 //! [`EscortController`] (who drives the escorts), [`AttackerPolicy`] (who drives
 //! the attackers, for learned opponents), [`evaluate`] / [`MetricsSummary`]
 //! (the paper's metrics with 95% intervals).
@@ -29,6 +30,7 @@ pub mod geometry;
 pub mod metrics;
 pub mod opponents;
 mod sensors;
+pub mod setup;
 pub mod vec_env;
 pub mod world;
 
@@ -43,5 +45,6 @@ pub use opponents::{
     AdaptiveConfig, AdaptiveOpponent, AttackerObservation, AttackerPolicy, OpponentConfig,
     RuleOpponent, Tactic,
 };
+pub use setup::{episode_seed, Opponent};
 pub use vec_env::VecEnv;
 pub use world::{AttackerState, BoatState, HvuTruth, World};

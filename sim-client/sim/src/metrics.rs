@@ -9,6 +9,7 @@ use crate::config::ScenarioConfig;
 use crate::controllers::EscortController;
 use crate::env::{mix, Env, EpisodeSummary, Outcome};
 use crate::error::ConfigError;
+use crate::setup::episode_seed;
 
 /// A point estimate with its 95% interval.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -191,7 +192,7 @@ pub fn evaluate(
     let mut env = Env::new(cfg.clone(), mix(base_seed, 0))?;
     let mut eps = Vec::with_capacity(episodes as usize);
     for k in 0..episodes {
-        let seed = mix(base_seed, k + 1);
+        let seed = episode_seed(base_seed, k);
         env.reset(seed);
         let mut ctrl = make(seed);
         eps.push(run_episode(&mut env, ctrl.as_mut()));

@@ -1,17 +1,56 @@
-//! Reading recordings back: an MCAP file written by [`crate::record`] as
-//! decoded episodes (start, observations, actions, transitions, ground
-//! truth, end). `plot` reads through this, the round-trip test checks it,
-//! and it is the shape a trainer-side reader wants.
+//! The MCAP episode log: the layout `sim-client record` writes and fleets
+//! log in, and its reader. Every channel is protobuf-encoded, and every
+//! schema record carries a self-contained `FileDescriptorSet`
+//! ([`proto::schema_for`]):
+//!
+//! | topic | schema | when |
+//! |---|---|---|
+//! | `/picket/episode` | `picket.sim.v1.EpisodeStart` | once, first (chart, ranges, config) |
+//! | `/picket/observation` | `picket.policy.v1.ActRequest` | every tick, and the terminal one |
+//! | `/picket/action` | `picket.policy.v1.ActResponse` | every tick (what was applied) |
+//! | `/picket/step` | `picket.sim.v1.Step` | every tick: reward terms, events, done, outcome |
+//! | `/picket/truth` | `picket.sim.v1.WorldTruth` | tick 0 and after every step |
+//! | `/picket/episode_end` | `picket.sim.v1.EpisodeEnd` | once, last |
+//! | `/scene` | `foxglove.SceneUpdate` | tick 0 (chart) and every tick (boats) |
+//!
+//! [`read`] decodes a file into episodes (start, observations, actions,
+//! transitions, ground truth, end): the trainer's ingest and
+//! `sim-client plot` read through it, and a file whose writer died is read
+//! up to its last complete chunk.
 
 use std::path::Path;
 
 use anyhow::Context;
 use prost::Message;
+use proto::foxglove as fg;
+use proto::policy::v1 as pb;
+use proto::sim::v1 as rec;
 
-use crate::pb::foxglove as fg;
-use crate::pb::policy as pb;
-use crate::pb::sim as rec;
-use crate::record;
+/// Topic of [`proto::sim::v1::EpisodeStart`].
+pub const TOPIC_EPISODE: &str = "/picket/episode";
+/// Topic of the observations (`picket.policy.v1.ActRequest`).
+pub const TOPIC_OBSERVATION: &str = "/picket/observation";
+/// Topic of the actions (`picket.policy.v1.ActResponse`).
+pub const TOPIC_ACTION: &str = "/picket/action";
+/// Topic of the transitions ([`proto::sim::v1::Step`]).
+pub const TOPIC_STEP: &str = "/picket/step";
+/// Topic of the ground truth ([`proto::sim::v1::WorldTruth`]).
+pub const TOPIC_TRUTH: &str = "/picket/truth";
+/// Topic of [`proto::sim::v1::EpisodeEnd`].
+pub const TOPIC_EPISODE_END: &str = "/picket/episode_end";
+/// Topic of the Foxglove scene (`foxglove.SceneUpdate`).
+pub const TOPIC_SCENE: &str = "/scene";
+
+/// Every topic with its schema's full name, in the order above.
+pub const CHANNELS: [(&str, &str); 7] = [
+    (TOPIC_EPISODE, "picket.sim.v1.EpisodeStart"),
+    (TOPIC_OBSERVATION, "picket.policy.v1.ActRequest"),
+    (TOPIC_ACTION, "picket.policy.v1.ActResponse"),
+    (TOPIC_STEP, "picket.sim.v1.Step"),
+    (TOPIC_TRUTH, "picket.sim.v1.WorldTruth"),
+    (TOPIC_EPISODE_END, "picket.sim.v1.EpisodeEnd"),
+    (TOPIC_SCENE, "foxglove.SceneUpdate"),
+];
 
 /// One recorded episode, decoded.
 #[derive(Debug, Clone, Default)]
@@ -88,45 +127,40 @@ pub fn read(bytes: &[u8], what: Decode) -> anyhow::Result<Recording> {
             out.schemas.insert(topic.to_string(), (name, enc));
         }
         let data: &[u8] = &m.data;
-        let cur = || {
-            anyhow::anyhow!(
-                "a {topic} message before the first {}",
-                record::TOPIC_EPISODE
-            )
-        };
+        let cur = || anyhow::anyhow!("a {topic} message before the first {}", TOPIC_EPISODE);
         match topic {
-            record::TOPIC_EPISODE => out.episodes.push(Episode {
+            TOPIC_EPISODE => out.episodes.push(Episode {
                 start: rec::EpisodeStart::decode(data)?,
                 ..Default::default()
             }),
-            record::TOPIC_OBSERVATION => out
+            TOPIC_OBSERVATION => out
                 .episodes
                 .last_mut()
                 .ok_or_else(cur)?
                 .observations
                 .push(pb::ActRequest::decode(data)?),
-            record::TOPIC_ACTION => out
+            TOPIC_ACTION => out
                 .episodes
                 .last_mut()
                 .ok_or_else(cur)?
                 .actions
                 .push(pb::ActResponse::decode(data)?),
-            record::TOPIC_STEP => out
+            TOPIC_STEP => out
                 .episodes
                 .last_mut()
                 .ok_or_else(cur)?
                 .steps
                 .push(rec::Step::decode(data)?),
-            record::TOPIC_TRUTH => out
+            TOPIC_TRUTH => out
                 .episodes
                 .last_mut()
                 .ok_or_else(cur)?
                 .truth
                 .push(rec::WorldTruth::decode(data)?),
-            record::TOPIC_EPISODE_END => {
+            TOPIC_EPISODE_END => {
                 out.episodes.last_mut().ok_or_else(cur)?.end = Some(rec::EpisodeEnd::decode(data)?)
             }
-            record::TOPIC_SCENE if what == Decode::All => out
+            TOPIC_SCENE if what == Decode::All => out
                 .episodes
                 .last_mut()
                 .ok_or_else(cur)?

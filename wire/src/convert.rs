@@ -1,6 +1,7 @@
-//! The edge between protobuf and the domain: decodes and validates an
-//! `ActRequest` into a [`domain::SwarmTick`] (every problem is an
-//! INVALID_ARGUMENT naming the field) and encodes answers back.
+//! `picket.policy.v1` and the domain, both ways: decodes and validates an
+//! `ActRequest` into a [`domain::SwarmTick`] against the [`Limits`] (every
+//! problem is an [`Invalid`] naming the field), encodes ticks and answers
+//! back, and reads answers into domain actions (what clients apply).
 
 use std::collections::HashSet;
 
@@ -10,8 +11,39 @@ use domain::{
 };
 use proto::policy::v1 as pb;
 
-use crate::config::ServiceConfig;
-use crate::error::ServiceError;
+use crate::Limits;
+
+/// A request that is malformed: the offending field and what is wrong with
+/// it. INVALID_ARGUMENT on the wire.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {reason}")]
+pub struct Invalid {
+    /// Path of the field, e.g. `escorts[2].nav.heading`.
+    pub field: String,
+    /// What is wrong with it.
+    pub reason: String,
+}
+
+impl Invalid {
+    /// `field` is wrong for `reason`.
+    pub fn new(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+
+    /// The gRPC status code of a malformed request.
+    pub fn code(&self) -> tonic::Code {
+        tonic::Code::InvalidArgument
+    }
+}
+
+impl From<Invalid> for tonic::Status {
+    fn from(e: Invalid) -> Self {
+        tonic::Status::new(e.code(), e.to_string())
+    }
+}
 
 /// Longest accepted swarm or episode id, bytes.
 pub const MAX_ID_BYTES: usize = 128;
@@ -24,7 +56,7 @@ pub const MAX_MAGNITUDE: f32 = 1.0e7;
 /// Largest accepted magnitude of a heading, rad (unwrapped headings are fine).
 pub const MAX_HEADING: f32 = 1.0e4;
 
-type Result<T> = std::result::Result<T, ServiceError>;
+type Result<T> = std::result::Result<T, Invalid>;
 
 fn finite(field: &str, v: f32) -> Result<f32> {
     bounded(field, v, MAX_MAGNITUDE)
@@ -32,13 +64,10 @@ fn finite(field: &str, v: f32) -> Result<f32> {
 
 fn bounded(field: &str, v: f32, max: f32) -> Result<f32> {
     if !v.is_finite() {
-        return Err(ServiceError::invalid(
-            field,
-            format!("must be finite, got {v}"),
-        ));
+        return Err(Invalid::new(field, format!("must be finite, got {v}")));
     }
     if v.abs() > max {
-        return Err(ServiceError::invalid(
+        return Err(Invalid::new(
             field,
             format!("must be within +-{max:e}, got {v:e}"),
         ));
@@ -53,16 +82,13 @@ fn heading(field: &str, v: f32) -> Result<f32> {
 fn non_negative(field: &str, v: f32) -> Result<f32> {
     let v = finite(field, v)?;
     if v < 0.0 {
-        return Err(ServiceError::invalid(
-            field,
-            format!("must be >= 0, got {v}"),
-        ));
+        return Err(Invalid::new(field, format!("must be >= 0, got {v}")));
     }
     Ok(v)
 }
 
 fn vec2(field: &str, v: Option<&pb::Vec2>) -> Result<Vec2> {
-    let v = v.ok_or_else(|| ServiceError::invalid(field, "is required"))?;
+    let v = v.ok_or_else(|| Invalid::new(field, "is required"))?;
     Ok(Vec2::new(
         finite(&format!("{field}.x"), v.x)?,
         finite(&format!("{field}.y"), v.y)?,
@@ -71,10 +97,10 @@ fn vec2(field: &str, v: Option<&pb::Vec2>) -> Result<Vec2> {
 
 fn id(field: &str, v: &str) -> Result<String> {
     if v.is_empty() {
-        return Err(ServiceError::invalid(field, "must not be empty"));
+        return Err(Invalid::new(field, "must not be empty"));
     }
     if v.len() > MAX_ID_BYTES {
-        return Err(ServiceError::invalid(
+        return Err(Invalid::new(
             field,
             format!("is {} bytes, at most {MAX_ID_BYTES} allowed", v.len()),
         ));
@@ -84,7 +110,7 @@ fn id(field: &str, v: &str) -> Result<String> {
 
 fn at_most(field: &str, len: usize, max: usize) -> Result<()> {
     if len > max {
-        return Err(ServiceError::invalid(
+        return Err(Invalid::new(
             field,
             format!("has {len} entries, at most {max} allowed"),
         ));
@@ -98,31 +124,26 @@ fn kind(field: &str, k: i32) -> Result<ContactKind> {
         Ok(pb::ContactKind::Attacker) => ContactKind::Attacker,
         Ok(pb::ContactKind::Escort) => ContactKind::Escort,
         Ok(pb::ContactKind::Hvu) => ContactKind::Hvu,
-        Err(_) => {
-            return Err(ServiceError::invalid(
-                field,
-                format!("unknown contact kind {k}"),
-            ))
-        }
+        Err(_) => return Err(Invalid::new(field, format!("unknown contact kind {k}"))),
     })
 }
 
-fn escort(i: usize, e: &pb::EscortObservation, cfg: &ServiceConfig) -> Result<EscortObservation> {
+fn escort(i: usize, e: &pb::EscortObservation, limits: &Limits) -> Result<EscortObservation> {
     let f = |s: &str| format!("escorts[{i}].{s}");
     let nav = e
         .nav
         .as_ref()
-        .ok_or_else(|| ServiceError::invalid(f("nav"), "is required"))?;
-    at_most(&f("radar_tracks"), e.radar_tracks.len(), cfg.max_tracks)?;
+        .ok_or_else(|| Invalid::new(f("nav"), "is required"))?;
+    at_most(&f("radar_tracks"), e.radar_tracks.len(), limits.max_tracks)?;
     at_most(
         &f("optical_detections"),
         e.optical_detections.len(),
-        cfg.max_tracks,
+        limits.max_tracks,
     )?;
     at_most(
         &f("friendlies"),
         e.friendlies.len(),
-        cfg.max_escorts.saturating_sub(1),
+        limits.max_escorts.saturating_sub(1),
     )?;
     Ok(EscortObservation {
         escort_id: e.escort_id,
@@ -185,27 +206,24 @@ fn escort(i: usize, e: &pb::EscortObservation, cfg: &ServiceConfig) -> Result<Es
 }
 
 /// Decodes and validates one request against the configured limits.
-pub fn tick_from_request(req: &pb::ActRequest, cfg: &ServiceConfig) -> Result<SwarmTick> {
+pub fn tick_from_request(req: &pb::ActRequest, limits: &Limits) -> Result<SwarmTick> {
     let swarm_id = id("swarm_id", &req.swarm_id)?;
     let episode_id = id("episode_id", &req.episode_id)?;
     if !req.sim_time.is_finite() || req.sim_time < 0.0 {
-        return Err(ServiceError::invalid(
+        return Err(Invalid::new(
             "sim_time",
             format!("must be finite and >= 0, got {}", req.sim_time),
         ));
     }
     if req.escorts.is_empty() {
-        return Err(ServiceError::invalid(
-            "escorts",
-            "must hold at least one escort",
-        ));
+        return Err(Invalid::new("escorts", "must hold at least one escort"));
     }
-    at_most("escorts", req.escorts.len(), cfg.max_escorts)?;
-    at_most("attackers", req.attackers.len(), cfg.max_tracks)?;
+    at_most("escorts", req.escorts.len(), limits.max_escorts)?;
+    at_most("attackers", req.attackers.len(), limits.max_tracks)?;
     let mut seen = HashSet::with_capacity(req.escorts.len());
     for (i, e) in req.escorts.iter().enumerate() {
         if !seen.insert(e.escort_id) {
-            return Err(ServiceError::invalid(
+            return Err(Invalid::new(
                 format!("escorts[{i}].escort_id"),
                 format!("duplicate escort id {}", e.escort_id),
             ));
@@ -215,12 +233,12 @@ pub fn tick_from_request(req: &pb::ActRequest, cfg: &ServiceConfig) -> Result<Sw
         .escorts
         .iter()
         .enumerate()
-        .map(|(i, e)| escort(i, e, cfg))
+        .map(|(i, e)| escort(i, e, limits))
         .collect::<Result<_>>()?;
     let hvu = req
         .hvu
         .as_ref()
-        .ok_or_else(|| ServiceError::invalid("hvu", "is required"))?;
+        .ok_or_else(|| Invalid::new("hvu", "is required"))?;
     let hvu = HvuState {
         position: vec2("hvu.position", hvu.position.as_ref())?,
         heading: heading("hvu.heading", hvu.heading)?,
@@ -361,5 +379,224 @@ pub fn request_from_tick(t: &SwarmTick) -> pb::ActRequest {
                 velocity: v(a.velocity),
             })
             .collect(),
+    }
+}
+
+/// The observation of one tick as an `Act` request, under the given ids.
+pub fn act_request(tick: &SwarmTick, swarm_id: &str, episode_id: &str) -> pb::ActRequest {
+    let mut req = request_from_tick(tick);
+    req.swarm_id = swarm_id.to_string();
+    req.episode_id = episode_id.to_string();
+    req
+}
+
+/// Why an `Act` answer cannot be applied.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BadResponse {
+    /// The answer is for another tick.
+    #[error("response is for tick {got}, not {want}")]
+    WrongTick {
+        /// The tick asked for.
+        want: u64,
+        /// The tick answered.
+        got: u64,
+    },
+    /// The answer does not hold one action per escort, in request order.
+    #[error("response actions do not match the request's escorts: {0}")]
+    Escorts(String),
+}
+
+/// The answer's actions in the order of `tick.escorts`, clamped into `[-1, 1]`.
+pub fn actions_from_response(
+    resp: &pb::ActResponse,
+    tick: &SwarmTick,
+) -> std::result::Result<Vec<Action>, BadResponse> {
+    if resp.tick != tick.tick {
+        return Err(BadResponse::WrongTick {
+            want: tick.tick,
+            got: resp.tick,
+        });
+    }
+    if resp.actions.len() != tick.escorts.len() {
+        return Err(BadResponse::Escorts(format!(
+            "{} actions for {} escorts",
+            resp.actions.len(),
+            tick.escorts.len()
+        )));
+    }
+    tick.escorts
+        .iter()
+        .zip(&resp.actions)
+        .map(|(e, a)| {
+            if a.escort_id != e.escort_id {
+                return Err(BadResponse::Escorts(format!(
+                    "action for escort {} where escort {} was asked",
+                    a.escort_id, e.escort_id
+                )));
+            }
+            Ok(Action {
+                thrust: a.thrust,
+                rudder: a.rudder,
+            }
+            .clamped())
+        })
+        .collect()
+}
+
+/// A locally computed answer in the service's form, so that recordings and
+/// statistics treat scripted and served actions alike: mode NORMAL, the
+/// controller's name as the model version.
+pub fn local_response(
+    tick: &SwarmTick,
+    swarm_id: &str,
+    actions: &[Action],
+    controller: &str,
+    compute_us: u32,
+) -> pb::ActResponse {
+    pb::ActResponse {
+        swarm_id: swarm_id.to_string(),
+        tick: tick.tick,
+        actions: tick
+            .escorts
+            .iter()
+            .zip(actions)
+            .map(|(e, a)| pb::EscortAction {
+                escort_id: e.escort_id,
+                thrust: a.thrust,
+                rudder: a.rudder,
+            })
+            .collect(),
+        mode: pb::SwarmMode::Normal as i32,
+        model_version: controller.to_string(),
+        server_compute_us: compute_us,
+        window_fill: 0,
+    }
+}
+
+/// The domain mode of an answer (`None` for UNSPECIFIED or an unknown value).
+pub fn mode_from_proto(mode: i32) -> Option<SwarmMode> {
+    match pb::SwarmMode::try_from(mode).ok()? {
+        pb::SwarmMode::Unspecified => None,
+        pb::SwarmMode::Normal => Some(SwarmMode::Normal),
+        pb::SwarmMode::DefensiveOverride => Some(SwarmMode::DefensiveOverride),
+        pb::SwarmMode::OperatorHold => Some(SwarmMode::OperatorHold),
+        pb::SwarmMode::Fallback => Some(SwarmMode::Fallback),
+    }
+}
+
+/// A short, stable label of a mode value (for reports): `NORMAL`, `FALLBACK`, ...
+pub fn mode_label(mode: i32) -> String {
+    match pb::SwarmMode::try_from(mode) {
+        Ok(m) => m
+            .as_str_name()
+            .trim_start_matches("SWARM_MODE_")
+            .to_string(),
+        Err(_) => format!("UNKNOWN({mode})"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    use domain::{EscortObservation, HvuState, Navigation, RadarTrack, Vec2};
+
+    /// A 4-escort tick with one radar track.
+    fn tick() -> SwarmTick {
+        SwarmTick {
+            swarm_id: "s".into(),
+            episode_id: "e".into(),
+            tick: 7,
+            sim_time: 1.4,
+            escorts: (0..4)
+                .map(|i| EscortObservation {
+                    escort_id: 10 + i,
+                    nav: Navigation {
+                        position: Vec2::new(i as f32 * 100.0, -50.0),
+                        heading: 0.3,
+                        speed: 12.0,
+                    },
+                    radar_tracks: vec![RadarTrack {
+                        track_id: 1,
+                        position: Vec2::new(900.0, 40.0),
+                        velocity: Vec2::new(-15.0, 0.0),
+                    }],
+                    ..Default::default()
+                })
+                .collect(),
+            hvu: HvuState {
+                position: Vec2::new(0.0, 0.0),
+                heading: 1.0,
+                speed: 6.0,
+                damage: 2.5,
+            },
+            attackers: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_tick_survives_the_round_trip() {
+        let t = tick();
+        let back = tick_from_request(&request_from_tick(&t), &Limits::default()).unwrap();
+        assert_eq!(back, t);
+    }
+
+    #[test]
+    fn requests_over_the_limits_name_the_field() {
+        let req = request_from_tick(&tick());
+        let tight = Limits {
+            max_escorts: 3,
+            ..Limits::default()
+        };
+        let e = tick_from_request(&req, &tight).unwrap_err();
+        assert_eq!(e.field, "escorts");
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        let mut bad = req.clone();
+        bad.escorts[2].nav.as_mut().unwrap().heading = f32::NAN;
+        let e = tick_from_request(&bad, &Limits::default()).unwrap_err();
+        assert_eq!(e.field, "escorts[2].nav.heading");
+    }
+
+    #[test]
+    fn served_actions_come_back_in_escort_order_and_clamped() {
+        let t = tick();
+        let actions: Vec<Action> = (0..t.escorts.len())
+            .map(|i| Action {
+                thrust: i as f32,
+                rudder: -0.5,
+            })
+            .collect();
+        let resp = local_response(&t, "s", &actions, "scripted", 1);
+        let back = actions_from_response(&resp, &t).unwrap();
+        assert_eq!(back.len(), t.escorts.len());
+        assert_eq!(back[0].thrust, 0.0);
+        assert_eq!(back[2].thrust, 1.0, "clamped");
+        assert_eq!(back[1].rudder, -0.5);
+    }
+
+    #[test]
+    fn mismatched_answers_are_refused() {
+        let t = tick();
+        let mut resp = local_response(&t, "s", &[Action::default(); 4], "x", 0);
+        resp.tick += 1;
+        assert!(matches!(
+            actions_from_response(&resp, &t),
+            Err(BadResponse::WrongTick { .. })
+        ));
+        resp.tick -= 1;
+        resp.actions.swap(0, 1);
+        assert!(matches!(
+            actions_from_response(&resp, &t),
+            Err(BadResponse::Escorts(_))
+        ));
+        resp.actions.pop();
+        assert!(actions_from_response(&resp, &t).is_err());
+    }
+
+    #[test]
+    fn mode_labels_are_short() {
+        assert_eq!(mode_label(pb::SwarmMode::Fallback as i32), "FALLBACK");
+        assert_eq!(mode_label(99), "UNKNOWN(99)");
+        assert_eq!(mode_from_proto(0), None);
     }
 }
