@@ -9,8 +9,7 @@ use proto::trainer::v1 as pb;
 use proto::trainer::v1::trainer_service_server::TrainerService;
 use tonic::{Request, Response, Status, Streaming};
 
-use super::store::Intake;
-use super::{ServeError, ServeOptions, ServeState, ServeStatus};
+use super::{Intake, ServeError, ServeOptions, ServeState, ServeStatus};
 use crate::push::PushReport;
 use crate::train;
 

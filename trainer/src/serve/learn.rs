@@ -9,8 +9,8 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use super::store::{Intake, Watcher};
-use super::{Event, Phase, ServeOptions, ServeState};
+use super::store::Watcher;
+use super::{Event, Intake, Phase, ServeOptions, ServeState};
 use crate::replay::StoredEpisode;
 use crate::train::{self, Flow, Run, TrainerState};
 

@@ -55,6 +55,8 @@ use wire::lock;
 use crate::push::PushReport;
 use crate::replay::StoredEpisode;
 use crate::train::{self, RunOptions};
+use policy::config::TacticsConfig;
+use wire::Limits;
 
 pub use api::{code_name, describe_status, describe_upload, TrainerApi};
 pub use store::check_name;
@@ -185,6 +187,17 @@ pub struct ServeStatus {
     pub cycles: u64,
     /// The checkpoint this process resumed from.
     pub resumed_from: Option<PathBuf>,
+}
+
+/// What an episode must fit to be learned from, and how it is encoded.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Intake {
+    /// The run's scenario's escort count.
+    pub(crate) escorts: usize,
+    /// The run's model's doctrine (its tactical modality).
+    pub(crate) tactics: TacticsConfig,
+    /// What one logged observation may hold (the run's `[limits]`).
+    pub(crate) limits: Limits,
 }
 
 /// Episodes of a file taken in by an upload, handed to the learner.

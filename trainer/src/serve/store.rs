@@ -10,15 +10,13 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::SystemTime;
 
 use anyhow::Context;
-use policy::config::TacticsConfig;
 use proto::trainer::v1 as pb;
 use sha2::{Digest, Sha256};
 use tonic::{Status, Streaming};
 use wire::upload::{Spool, SpoolError, Spooled, Staged};
-use wire::Limits;
 
 use super::api::TrainerApi;
-use super::{internal, Event, ServeError, ServeState, Uploaded, MAX_NAME_BYTES};
+use super::{internal, Event, Intake, ServeError, ServeState, Uploaded, MAX_NAME_BYTES};
 use crate::ingest::{self, IngestReport};
 use crate::replay::StoredEpisode;
 
@@ -57,17 +55,6 @@ fn sha256_file(path: &Path) -> std::io::Result<String> {
     let mut h = Sha256::new();
     std::io::copy(&mut f, &mut h)?;
     Ok(format!("{:x}", h.finalize()))
-}
-
-/// What an episode must fit to be learned from, and how it is encoded.
-#[derive(Debug, Clone, Copy)]
-pub(super) struct Intake {
-    /// The run's scenario's escort count.
-    pub(super) escorts: usize,
-    /// The run's model's doctrine (its tactical modality).
-    pub(super) tactics: TacticsConfig,
-    /// What one logged observation may hold (the run's `[limits]`).
-    pub(super) limits: Limits,
 }
 
 /// Reads `path` as an episode file for the run's swarm: the usable

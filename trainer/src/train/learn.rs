@@ -1,0 +1,300 @@
+//! The learning steps of a [`Run`]: behaviour-cloning pretraining, DAgger
+//! rounds, and the actor-critic loop (rollouts and updates interleaved,
+//! each finished episode logged and fed to the curriculum).
+
+use std::io::Write;
+use std::time::Instant;
+
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use sim::episode_seed;
+use sim::Outcome;
+
+use crate::eval;
+use crate::learner::{Batch, UpdateStats};
+use crate::rollout::{Controller, EpisodeSpec, Finished, Fleet};
+
+use super::{Collect, Flow, Rollouts, Run};
+
+impl Run {
+    pub(super) fn sample_update(
+        &mut self,
+        pretrain: bool,
+        rl_updates: u64,
+    ) -> anyhow::Result<UpdateStats> {
+        let a = &self.cfg.algorithm;
+        let segments = self.replay.sample(
+            &mut self.rng,
+            self.cfg.segments_per_update(),
+            a.segment,
+            self.cfg.burn_in(),
+        );
+        let batch = Batch::new(&self.replay, &segments, &candle_core::Device::Cpu)?;
+        let bc = self.learner.bc_weight(rl_updates);
+        self.learner.update(&batch, pretrain, bc)
+    }
+
+    pub(super) fn log_update(&mut self, s: &UpdateStats) -> anyhow::Result<()> {
+        writeln!(
+            self.files.updates,
+            "{},{},{:.1},{:.5},{:.5},{:.5},{:.4},{:.3},{:.3},{:.3},{:.3}",
+            self.learner.updates(),
+            self.env_steps,
+            self.started.elapsed().as_secs_f64(),
+            s.critic_loss,
+            s.actor_loss,
+            s.bc_loss,
+            s.q_policy,
+            s.log_prob,
+            s.grad_norms[0],
+            s.grad_norms[1],
+            s.grad_norms[2]
+        )?;
+        Ok(())
+    }
+
+    pub(super) fn out_of_time(&self) -> bool {
+        let limit = self.cfg.schedule.time_limit_s;
+        limit > 0 && self.started.elapsed().as_secs() >= limit
+    }
+
+    /// `trainer train`: cloning pretraining (fresh runs), a checkpoint,
+    /// then learning with a checkpoint every `eval_every` updates until the
+    /// run's updates or time are spent, and a last checkpoint.
+    pub(super) fn train(&mut self) -> anyhow::Result<()> {
+        let total = self.cfg.schedule.updates;
+        self.progress.set_length(total);
+        self.progress.set_position(self.learner.updates());
+        let in_time = |r: &Run| {
+            if r.out_of_time() {
+                Flow::Stop
+            } else {
+                Flow::Continue
+            }
+        };
+        // Behaviour cloning, then the DAgger rounds (fresh runs only).
+        if self.opts.resume.is_none() {
+            self.pretrain(self.cfg.data.pretrain_updates, in_time)?;
+            for round in 0..self.cfg.data.dagger_rounds {
+                if self.out_of_time() {
+                    break;
+                }
+                // Each round's clone evaluated and checkpointed: the
+                // learning curve of the cloning phase, and `best` among them.
+                self.evaluate_and_checkpoint()?;
+                self.dagger_round(round)?;
+                self.pretrain(self.cfg.data.dagger_updates, in_time)?;
+            }
+        }
+        self.evaluate_and_checkpoint()?;
+        let every = self.cfg.schedule.eval_every;
+        while self.learner.updates() < total && !self.out_of_time() {
+            let next = ((self.learner.updates() / every + 1) * every).min(total);
+            self.learn(next, in_time)?;
+            if self.learner.updates().is_multiple_of(every) {
+                self.evaluate_and_checkpoint()?;
+            }
+        }
+        if let Some(c) = &self.collect {
+            let dt = c.t0.elapsed().as_secs_f64().max(1e-9);
+            tracing::info!(
+                env_steps_per_s = (self.env_steps - c.steps0) as f64 / dt,
+                updates_per_s = (self.learner.updates() - c.updates0) as f64 / dt,
+                "training loop finished"
+            );
+        }
+        self.evaluate_and_checkpoint()?;
+        Ok(())
+    }
+
+    /// Up to `updates` behaviour-cloning updates on the replay (the critic
+    /// learns too), `observer` asked after each whether to go on.
+    pub fn pretrain(
+        &mut self,
+        updates: u64,
+        mut observer: impl FnMut(&Run) -> Flow,
+    ) -> anyhow::Result<()> {
+        for _ in 0..updates {
+            let s = self.sample_update(true, 0)?;
+            if self.learner.updates().is_multiple_of(25) {
+                self.log_update(&s)?;
+                self.progress.set_message(format!(
+                    "pretrain (cloning) bc {:.4} critic {:.4}",
+                    s.bc_loss, s.critic_loss
+                ));
+            }
+            self.progress.set_position(self.learner.updates());
+            if observer(self) == Flow::Stop {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    /// One DAgger round: `data.dagger_episodes` episodes of the current
+    /// policy (deterministic, as it is evaluated and served), each tick
+    /// labelled with the scripted escort's answer, logged and added to the
+    /// replay, so the next cloning updates correct the policy on the states
+    /// it reaches itself rather than only on the scripted escort's.
+    pub fn dagger_round(&mut self, round: u32) -> anyhow::Result<()> {
+        let n = self.cfg.data.dagger_episodes;
+        self.progress.set_message(format!(
+            "DAgger round {}: {n} labelled policy episodes",
+            round + 1
+        ));
+        let specs: Vec<EpisodeSpec> = (0..n)
+            .map(|_| {
+                let spec = EpisodeSpec {
+                    opponent: self.curriculum.opponent(&mut self.rng),
+                    seed: episode_seed(self.opts.seed, self.next_seed),
+                    controller: Controller::Policy,
+                    record: true,
+                    label: true,
+                };
+                self.next_seed += 1;
+                spec
+            })
+            .collect();
+        let policy = self.learner.snapshot()?;
+        let mut fleet = Fleet::new(self.preset, self.cfg.data.envs.max(8));
+        let mut finished = Vec::with_capacity(n);
+        fleet.run_all(specs, &policy, |f| finished.push(f))?;
+        self.env_steps += fleet.env_steps();
+        let wins = finished
+            .iter()
+            .filter(|f| f.summary.outcome == Some(Outcome::Success))
+            .count();
+        tracing::info!(
+            round = round + 1,
+            episodes = n,
+            wins,
+            "DAgger round collected"
+        );
+        for f in finished {
+            self.finish_episode(f)?;
+        }
+        Ok(())
+    }
+
+    /// Actor-critic learning until `until` updates are done: with
+    /// [`Rollouts::Simulator`], simulator episodes (the policy with
+    /// exploration, snapshotted every 50 updates, and scripted
+    /// demonstrations) step between updates and land in the replay; with
+    /// [`Rollouts::LoggedOnly`], updates only. `observer` is asked after
+    /// each update whether to go on. The rollouts in flight carry over to
+    /// the next call.
+    pub fn learn(
+        &mut self,
+        until: u64,
+        mut observer: impl FnMut(&Run) -> Flow,
+    ) -> anyhow::Result<()> {
+        let mut c = match self.collect.take() {
+            Some(c) => c,
+            None => Collect {
+                policy: self.learner.snapshot()?,
+                fleet: Fleet::new(self.preset, self.cfg.data.envs),
+                explore: StdRng::seed_from_u64(self.opts.seed ^ 0xe4b1),
+                steps_since: 0,
+                t0: Instant::now(),
+                steps0: self.env_steps,
+                updates0: self.learner.updates(),
+                rl_start: self.learner.updates(),
+            },
+        };
+        while self.learner.updates() < until {
+            if self.opts.rollouts == Rollouts::Simulator {
+                while c.fleet.free() > 0 {
+                    let demo = self.rng.random_bool(self.cfg.data.demo_fraction);
+                    let spec = EpisodeSpec {
+                        opponent: self.curriculum.opponent(&mut self.rng),
+                        seed: episode_seed(self.opts.seed, self.next_seed),
+                        controller: if demo {
+                            Controller::Teacher
+                        } else {
+                            Controller::Policy
+                        },
+                        record: true,
+                        label: self.cfg.data.label_rollouts,
+                    };
+                    self.next_seed += 1;
+                    c.fleet.start(spec, &c.policy)?;
+                }
+                let finished = c.fleet.step(&c.policy, Some(&mut c.explore))?;
+                self.env_steps += c.fleet.running() as u64 + finished.len() as u64;
+                for f in finished {
+                    self.finish_episode(f)?;
+                }
+                c.steps_since += 1;
+                if c.steps_since < self.cfg.data.steps_per_update {
+                    continue;
+                }
+                c.steps_since = 0;
+            }
+            let rl = self.learner.updates() - c.rl_start;
+            let s = self.sample_update(false, rl)?;
+            if self.learner.updates().is_multiple_of(25) {
+                self.log_update(&s)?;
+                let dt = c.t0.elapsed().as_secs_f64().max(1e-9);
+                self.progress.set_message(format!(
+                    "{} | {:.0} env-steps/s {:.2} updates/s | critic {:.4} q {:.3} bc {:.4} | replay {}",
+                    self.curriculum.stage().name(),
+                    (self.env_steps - c.steps0) as f64 / dt,
+                    (self.learner.updates() - c.updates0) as f64 / dt,
+                    s.critic_loss,
+                    s.q_policy,
+                    s.bc_loss,
+                    self.replay.transitions()
+                ));
+            }
+            self.progress.set_position(self.learner.updates());
+            if self.opts.rollouts == Rollouts::Simulator
+                && self.learner.updates().is_multiple_of(50)
+            {
+                c.policy = self.learner.snapshot()?;
+            }
+            if observer(self) == Flow::Stop {
+                break;
+            }
+        }
+        self.collect = Some(c);
+        Ok(())
+    }
+
+    pub(super) fn finish_episode(&mut self, f: Finished) -> anyhow::Result<()> {
+        let won = f.summary.outcome == Some(Outcome::Success);
+        self.episodes += 1;
+        writeln!(
+            self.files.episodes,
+            "{},{},{},{},{},{:?},{:.2},{},{:.3}",
+            self.episodes,
+            self.learner.updates(),
+            self.env_steps,
+            eval::controller_name(f.spec.controller),
+            f.spec.opponent.name,
+            f.summary.outcome,
+            f.summary.damage,
+            f.summary.steps,
+            f.summary.episode_return
+        )?;
+        if f.spec.controller == Controller::Policy {
+            if let Some(adv) = self.curriculum.record(&f.spec.opponent, won) {
+                tracing::info!(
+                    from = adv.from.name(),
+                    to = adv.to.name(),
+                    win_rate = adv.win_rate,
+                    "curriculum advance"
+                );
+                let line = serde_json::json!({
+                    "update": self.learner.updates(),
+                    "env_steps": self.env_steps,
+                    "advance": adv,
+                });
+                writeln!(self.files.curriculum, "{line}")?;
+            }
+        }
+        if let Some(ep) = f.stored {
+            self.replay.push(ep)?;
+        }
+        Ok(())
+    }
+}
