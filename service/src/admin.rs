@@ -13,7 +13,6 @@
 use std::future::Future;
 use std::path::Path;
 use std::pin::Pin;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use anyhow::Context;
@@ -32,7 +31,7 @@ use crate::operator::{Alert, AlertKind, Order, Target};
 use crate::server::with_tls;
 use wire::convert::{mode_to_proto, MAX_ID_BYTES};
 use wire::net::incoming;
-use wire::upload::{Spool, SpoolError, Staged};
+use wire::upload::{staging_name, Spool, SpoolError, Staged};
 
 /// Shortest accepted admin token, bytes.
 pub const MIN_TOKEN_BYTES: usize = 16;
@@ -155,8 +154,6 @@ fn bad(why: impl Into<String>) -> AdminError {
     AdminError::BadRequest(why.into())
 }
 
-static UPLOADS: AtomicU64 = AtomicU64::new(0);
-
 impl From<SpoolError> for AdminError {
     fn from(e: SpoolError) -> Self {
         match e {
@@ -182,11 +179,7 @@ impl AdminApi {
         tokio::fs::create_dir_all(&root)
             .await
             .map_err(|e| AdminError::Internal(format!("cannot create {}: {e}", root.display())))?;
-        let staging = Staged::new(root.join(format!(
-            ".upload-{}-{}",
-            std::process::id(),
-            UPLOADS.fetch_add(1, Ordering::Relaxed)
-        )));
+        let staging = Staged::new(root.join(staging_name()));
         tokio::fs::create_dir(staging.path()).await.map_err(|e| {
             AdminError::Internal(format!("cannot create {}: {e}", staging.path().display()))
         })?;

@@ -27,7 +27,7 @@ pub struct EvalConfig {
     pub opponents: Vec<Opponent>,
     /// Episodes per opponent.
     pub episodes: u64,
-    /// Base seed (episode k uses [`setup::episode_seed`]`(seed, k)`, the same
+    /// Base seed (episode k uses [`sim::episode_seed`]`(seed, k)`, the same
     /// episodes for every opponent and controller).
     pub seed: u64,
     /// Who drives the escorts.

@@ -202,7 +202,7 @@ pub struct RecordConfig {
     pub opponents: Vec<sim::Opponent>,
     /// Episodes to record.
     pub episodes: u64,
-    /// Base seed (episode k uses [`crate::setup::episode_seed`]`(seed, k)`).
+    /// Base seed (episode k uses [`sim::episode_seed`]`(seed, k)`).
     pub seed: u64,
     /// Who drives the escorts.
     pub controller: crate::runner::ControllerKind,

@@ -444,8 +444,9 @@ pub fn actions_from_response(
 }
 
 /// A locally computed answer in the service's form, so that recordings and
-/// statistics treat scripted and served actions alike: mode NORMAL, the
-/// controller's name as the model version.
+/// statistics treat scripted and served actions alike: [`response`] with
+/// mode NORMAL, the controller's name as the model version, under
+/// `swarm_id` (a simulator tick carries its scenario's id, not the run's).
 pub fn local_response(
     tick: &SwarmTick,
     swarm_id: &str,
@@ -453,24 +454,9 @@ pub fn local_response(
     controller: &str,
     compute_us: u32,
 ) -> pb::ActResponse {
-    pb::ActResponse {
-        swarm_id: swarm_id.to_string(),
-        tick: tick.tick,
-        actions: tick
-            .escorts
-            .iter()
-            .zip(actions)
-            .map(|(e, a)| pb::EscortAction {
-                escort_id: e.escort_id,
-                thrust: a.thrust,
-                rudder: a.rudder,
-            })
-            .collect(),
-        mode: pb::SwarmMode::Normal as i32,
-        model_version: controller.to_string(),
-        server_compute_us: compute_us,
-        window_fill: 0,
-    }
+    let mut resp = response(tick, actions, SwarmMode::Normal, controller, compute_us, 0);
+    swarm_id.clone_into(&mut resp.swarm_id);
+    resp
 }
 
 /// The domain mode of an answer (`None` for UNSPECIFIED or an unknown value).

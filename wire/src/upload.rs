@@ -9,6 +9,7 @@
 //! leaves a half-written upload behind nor reads the bytes twice.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::Context;
 use proto::admin::v1 as admin;
@@ -86,6 +87,21 @@ pub fn episode_requests(
         }),
     );
     Ok(out)
+}
+
+/// The prefix of every staging name: hidden (a watcher of the directory
+/// skips it) and recognizable (a restart removes what a dead process left).
+pub const STAGING_PREFIX: &str = ".upload-";
+
+/// A name no other upload of any process uses at the same time, for a
+/// staging file or directory: `.upload-<pid>-<n>`.
+pub fn staging_name() -> String {
+    static UPLOADS: AtomicU64 = AtomicU64::new(0);
+    format!(
+        "{STAGING_PREFIX}{}-{}",
+        std::process::id(),
+        UPLOADS.fetch_add(1, Ordering::Relaxed)
+    )
 }
 
 /// Why a spool refused or failed.

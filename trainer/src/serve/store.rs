@@ -6,14 +6,13 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::SystemTime;
 
 use anyhow::Context;
 use proto::trainer::v1 as pb;
 use sha2::{Digest, Sha256};
 use tonic::{Status, Streaming};
-use wire::upload::{Spool, SpoolError, Spooled, Staged};
+use wire::upload::{staging_name, Spool, SpoolError, Spooled, Staged, STAGING_PREFIX};
 
 use super::api::TrainerApi;
 use super::{internal, Event, Intake, ServeError, ServeState, Uploaded, MAX_NAME_BYTES};
@@ -103,8 +102,6 @@ impl Drop for Claim<'_> {
     }
 }
 
-static UPLOADS: AtomicU64 = AtomicU64::new(0);
-
 impl TrainerApi {
     /// Stores an uploaded file whose header was `header`: the bytes to a
     /// hidden temporary file, fsync, validation, link into place, directory
@@ -125,11 +122,7 @@ impl TrainerApi {
             return Err(ServeError::TooLarge(self.max_upload_bytes).into());
         }
         let mut spool = Spool::create(
-            self.dir.join(format!(
-                ".upload-{}-{}.tmp",
-                std::process::id(),
-                UPLOADS.fetch_add(1, Ordering::Relaxed)
-            )),
+            self.dir.join(format!("{}.tmp", staging_name())),
             self.max_upload_bytes,
         )
         .await
@@ -346,7 +339,7 @@ pub(super) fn clean_temporaries(dir: &Path) -> anyhow::Result<()> {
         let ours = path
             .file_name()
             .and_then(|n| n.to_str())
-            .is_some_and(|n| n.starts_with(".upload-") && n.ends_with(".tmp"));
+            .is_some_and(|n| n.starts_with(STAGING_PREFIX) && n.ends_with(".tmp"));
         if ours {
             std::fs::remove_file(&path)
                 .with_context(|| format!("cannot remove {}", path.display()))?;
