@@ -13,7 +13,7 @@
 //! on it (see `engine`), and a swarm's attention cache, bound to one
 //! `Policy` instance, is rebuilt from its raw window on its next tick.
 //!
-//! [`watch`] polls a directory for new checkpoints, as an alternative to
+//! The watcher (`server::serve` runs it) polls a directory for new checkpoints, as an alternative to
 //! `LoadWeights`: it ignores hidden entries (where `checkpoint::save`
 //! writes before its atomic rename) and loads a directory only once its
 //! files have been the same size and modification time for two polls.

@@ -440,7 +440,7 @@ impl Learner {
     }
 
     /// The actor-critic losses of `batch` at the current weights (see
-    /// [`Learner::update`]; cloning alone is [`Learner::clone_update`]).
+    /// [`Learner::update`]; cloning alone is `Learner::clone_update`).
     /// The exploration noise is a function of the run's seed and the update
     /// count, so a resumed run takes the same steps as an uninterrupted one.
     pub fn losses(&self, batch: &Batch<'_>, bc_weight: f64) -> anyhow::Result<Losses> {

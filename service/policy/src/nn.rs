@@ -352,7 +352,7 @@ impl EncoderLayer {
 
 /// Softmax, layer-norm normalization and erf GELU as single-pass CPU kernels
 /// with explicit backward passes, for [`Kernels::Composed`]. Each works on
-/// contiguous f32 rows; [`applies`] says when, and the callers fall back to
+/// contiguous f32 rows; [`applies`](trainable::applies) says when, and the callers fall back to
 /// the primitive compositions otherwise. The backward kernels are not
 /// themselves differentiable (no second derivatives, which training never
 /// takes).

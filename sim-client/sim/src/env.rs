@@ -2,7 +2,7 @@
 //! kinematics with ocean disturbance, obstacle and boat contacts, weapons and
 //! interception, termination, the three reward terms) and the observation it
 //! hands the escorts after every step (a `domain::SwarmTick`, built by
-//! [`crate::sensors`]).
+//! `sensors`).
 //!
 //! Determinism: every random draw comes from two `StdRng` streams (world and
 //! sensors) seeded from the episode seed; nothing iterates a hash map; so the

@@ -1,6 +1,6 @@
 //! The ground truth of one episode: every boat's true state, the HVU's, the
 //! map and the current ([`World`]). The environment steps it
-//! ([`crate::env`]), the sensors observe it ([`crate::sensors`]), and the
+//! ([`crate::env`]), the sensors observe it (`sensors`), and the
 //! recorder, the plots and a centralized critic read it.
 
 use domain::HvuState;

@@ -19,14 +19,14 @@
 //! were the same at two polls, so a file copied in non-atomically is not
 //! read half-written. Writers should still write a hidden name and rename.
 //!
-//! The parts: [`api`] (the gRPC handlers), [`store`] (the durable episode
-//! directory: uploads into it, the watcher out of it), [`learn`] (the
+//! The parts: `api` (the gRPC handlers), `store` (the durable episode
+//! directory: uploads into it, the watcher out of it), `learn` (the
 //! learning loop). Pushing a checkpoint into a service is `crate::push`,
 //! shared with `trainer train --push`.
 //!
 //! Threads: the gRPC server runs on a small tokio runtime; learning runs
-//! on one plain thread (`picket-learn`) that owns the [`Run`]. The two
-//! share only [`ServeState`]: the status, the names already taken in, and a
+//! on one plain thread (`picket-learn`) that owns the [`Run`](crate::train::Run). The two
+//! share only `ServeState`: the status, the names already taken in, and a
 //! channel of uploaded episodes (which the learner takes without reading
 //! the file again). Shutdown (SIGINT/SIGTERM) stops the server, then the
 //! learner after its current update (or evaluation, or warm start), without
