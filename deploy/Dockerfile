@@ -27,6 +27,7 @@ FROM rust:1.95-bookworm AS build
 WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY proto proto
+COPY domain domain
 COPY wire wire
 COPY charts charts
 COPY service service
