@@ -58,40 +58,44 @@ pub const MAX_HEADING: f32 = 1.0e4;
 
 type Result<T> = std::result::Result<T, Invalid>;
 
-fn finite(field: &str, v: f32) -> Result<f32> {
+/// The path of a field (`escorts[2].nav.heading`), built only when an error
+/// names it: a valid request formats no string.
+type Field<'a> = &'a dyn Fn() -> String;
+
+fn finite(field: Field, v: f32) -> Result<f32> {
     bounded(field, v, MAX_MAGNITUDE)
 }
 
-fn bounded(field: &str, v: f32, max: f32) -> Result<f32> {
+fn bounded(field: Field, v: f32, max: f32) -> Result<f32> {
     if !v.is_finite() {
-        return Err(Invalid::new(field, format!("must be finite, got {v}")));
+        return Err(Invalid::new(field(), format!("must be finite, got {v}")));
     }
     if v.abs() > max {
         return Err(Invalid::new(
-            field,
+            field(),
             format!("must be within +-{max:e}, got {v:e}"),
         ));
     }
     Ok(v)
 }
 
-fn heading(field: &str, v: f32) -> Result<f32> {
+fn heading(field: Field, v: f32) -> Result<f32> {
     bounded(field, v, MAX_HEADING)
 }
 
-fn non_negative(field: &str, v: f32) -> Result<f32> {
+fn non_negative(field: Field, v: f32) -> Result<f32> {
     let v = finite(field, v)?;
     if v < 0.0 {
-        return Err(Invalid::new(field, format!("must be >= 0, got {v}")));
+        return Err(Invalid::new(field(), format!("must be >= 0, got {v}")));
     }
     Ok(v)
 }
 
-fn vec2(field: &str, v: Option<&pb::Vec2>) -> Result<Vec2> {
-    let v = v.ok_or_else(|| Invalid::new(field, "is required"))?;
+fn vec2(field: Field, v: Option<&pb::Vec2>) -> Result<Vec2> {
+    let v = v.ok_or_else(|| Invalid::new(field(), "is required"))?;
     Ok(Vec2::new(
-        finite(&format!("{field}.x"), v.x)?,
-        finite(&format!("{field}.y"), v.y)?,
+        finite(&|| format!("{}.x", field()), v.x)?,
+        finite(&|| format!("{}.y", field()), v.y)?,
     ))
 }
 
@@ -108,32 +112,37 @@ fn id(field: &str, v: &str) -> Result<String> {
     Ok(v.to_string())
 }
 
-fn at_most(field: &str, len: usize, max: usize) -> Result<()> {
+fn at_most(field: Field, len: usize, max: usize) -> Result<()> {
     if len > max {
         return Err(Invalid::new(
-            field,
+            field(),
             format!("has {len} entries, at most {max} allowed"),
         ));
     }
     Ok(())
 }
 
-fn kind(field: &str, k: i32) -> Result<ContactKind> {
+fn kind(field: Field, k: i32) -> Result<ContactKind> {
     Ok(match pb::ContactKind::try_from(k) {
         Ok(pb::ContactKind::Unknown) => ContactKind::Unknown,
         Ok(pb::ContactKind::Attacker) => ContactKind::Attacker,
         Ok(pb::ContactKind::Escort) => ContactKind::Escort,
         Ok(pb::ContactKind::Hvu) => ContactKind::Hvu,
-        Err(_) => return Err(Invalid::new(field, format!("unknown contact kind {k}"))),
+        Err(_) => return Err(Invalid::new(field(), format!("unknown contact kind {k}"))),
     })
 }
 
+/// A fixed field name.
+fn named(name: &'static str) -> impl Fn() -> String {
+    move || name.to_string()
+}
+
 fn escort(i: usize, e: &pb::EscortObservation, limits: &Limits) -> Result<EscortObservation> {
-    let f = |s: &str| format!("escorts[{i}].{s}");
+    let f = |s: &'static str| move || format!("escorts[{i}].{s}");
     let nav = e
         .nav
         .as_ref()
-        .ok_or_else(|| Invalid::new(f("nav"), "is required"))?;
+        .ok_or_else(|| Invalid::new(f("nav")(), "is required"))?;
     at_most(&f("radar_tracks"), e.radar_tracks.len(), limits.max_tracks)?;
     at_most(
         &f("optical_detections"),
@@ -157,16 +166,11 @@ fn escort(i: usize, e: &pb::EscortObservation, limits: &Limits) -> Result<Escort
             .iter()
             .enumerate()
             .map(|(j, t)| {
+                let g = |s: &'static str| move || format!("escorts[{i}].radar_tracks[{j}].{s}");
                 Ok(RadarTrack {
                     track_id: t.track_id,
-                    position: vec2(
-                        &f(&format!("radar_tracks[{j}].position")),
-                        t.position.as_ref(),
-                    )?,
-                    velocity: vec2(
-                        &f(&format!("radar_tracks[{j}].velocity")),
-                        t.velocity.as_ref(),
-                    )?,
+                    position: vec2(&g("position"), t.position.as_ref())?,
+                    velocity: vec2(&g("velocity"), t.velocity.as_ref())?,
                 })
             })
             .collect::<Result<_>>()?,
@@ -175,7 +179,8 @@ fn escort(i: usize, e: &pb::EscortObservation, limits: &Limits) -> Result<Escort
             .iter()
             .enumerate()
             .map(|(j, d)| {
-                let g = |s: &str| f(&format!("optical_detections[{j}].{s}"));
+                let g =
+                    |s: &'static str| move || format!("escorts[{i}].optical_detections[{j}].{s}");
                 Ok(OpticalDetection {
                     position: vec2(&g("position"), d.position.as_ref())?,
                     heading: heading(&g("heading"), d.heading)?,
@@ -189,16 +194,11 @@ fn escort(i: usize, e: &pb::EscortObservation, limits: &Limits) -> Result<Escort
             .iter()
             .enumerate()
             .map(|(j, fr)| {
+                let g = |s: &'static str| move || format!("escorts[{i}].friendlies[{j}].{s}");
                 Ok(FriendlyState {
                     escort_id: fr.escort_id,
-                    position: vec2(
-                        &f(&format!("friendlies[{j}].position")),
-                        fr.position.as_ref(),
-                    )?,
-                    velocity: vec2(
-                        &f(&format!("friendlies[{j}].velocity")),
-                        fr.velocity.as_ref(),
-                    )?,
+                    position: vec2(&g("position"), fr.position.as_ref())?,
+                    velocity: vec2(&g("velocity"), fr.velocity.as_ref())?,
                 })
             })
             .collect::<Result<_>>()?,
@@ -218,8 +218,8 @@ pub fn tick_from_request(req: &pb::ActRequest, limits: &Limits) -> Result<SwarmT
     if req.escorts.is_empty() {
         return Err(Invalid::new("escorts", "must hold at least one escort"));
     }
-    at_most("escorts", req.escorts.len(), limits.max_escorts)?;
-    at_most("attackers", req.attackers.len(), limits.max_tracks)?;
+    at_most(&named("escorts"), req.escorts.len(), limits.max_escorts)?;
+    at_most(&named("attackers"), req.attackers.len(), limits.max_tracks)?;
     let mut seen = HashSet::with_capacity(req.escorts.len());
     for (i, e) in req.escorts.iter().enumerate() {
         if !seen.insert(e.escort_id) {
@@ -240,20 +240,21 @@ pub fn tick_from_request(req: &pb::ActRequest, limits: &Limits) -> Result<SwarmT
         .as_ref()
         .ok_or_else(|| Invalid::new("hvu", "is required"))?;
     let hvu = HvuState {
-        position: vec2("hvu.position", hvu.position.as_ref())?,
-        heading: heading("hvu.heading", hvu.heading)?,
-        speed: non_negative("hvu.speed", hvu.speed)?,
-        damage: non_negative("hvu.damage", hvu.damage)?,
+        position: vec2(&named("hvu.position"), hvu.position.as_ref())?,
+        heading: heading(&named("hvu.heading"), hvu.heading)?,
+        speed: non_negative(&named("hvu.speed"), hvu.speed)?,
+        damage: non_negative(&named("hvu.damage"), hvu.damage)?,
     };
     let attackers = req
         .attackers
         .iter()
         .enumerate()
         .map(|(i, a)| {
+            let g = |s: &'static str| move || format!("attackers[{i}].{s}");
             Ok(AttackerKinematics {
                 track_id: a.track_id,
-                position: vec2(&format!("attackers[{i}].position"), a.position.as_ref())?,
-                velocity: vec2(&format!("attackers[{i}].velocity"), a.velocity.as_ref())?,
+                position: vec2(&g("position"), a.position.as_ref())?,
+                velocity: vec2(&g("velocity"), a.velocity.as_ref())?,
             })
         })
         .collect::<Result<_>>()?;
@@ -541,6 +542,15 @@ mod tests {
         bad.escorts[2].nav.as_mut().unwrap().heading = f32::NAN;
         let e = tick_from_request(&bad, &Limits::default()).unwrap_err();
         assert_eq!(e.field, "escorts[2].nav.heading");
+        let mut bad = req.clone();
+        bad.escorts[1].radar_tracks[0].velocity.as_mut().unwrap().y = f32::INFINITY;
+        let e = tick_from_request(&bad, &Limits::default()).unwrap_err();
+        assert_eq!(e.field, "escorts[1].radar_tracks[0].velocity.y");
+        assert_eq!(e.reason, "must be finite, got inf");
+        let mut bad = req.clone();
+        bad.hvu.as_mut().unwrap().position = None;
+        let e = tick_from_request(&bad, &Limits::default()).unwrap_err();
+        assert_eq!(e.to_string(), "hvu.position: is required");
     }
 
     #[test]
