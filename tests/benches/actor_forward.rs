@@ -1,11 +1,21 @@
-//! In-process actor forward: the time of one tick's `Policy::act_batch` at
-//! paper size and at the CPU preset, for 1, 4 and 64 escort rows, in
-//! streaming and full-window modes. Prints a table of medians and p90s.
+//! In-process act step: one tick's `Policy::act_batch` on the packed path
+//! (what the service and the rollouts run) beside the candle reference
+//! (`Policy::unpacked`), in one run, at paper size and at the CPU preset.
 //!
-//! `cargo bench -p tests --bench actor_forward` (set `RAYON_NUM_THREADS` to
-//! choose candle's thread count; the table says what was used;
-//! `BENCH_ONLY=paper/streaming` runs one preset/mode, e.g. for `perf record`).
+//! Per case it prints the median and p90 of a warm tick with the weights in
+//! cache (back to back), the median with the caches flushed before each tick
+//! (what a swarm paced at 5 Hz meets: the weights have left the cache
+//! between its ticks), heap allocations per tick, and the cold rebuild of
+//! one swarm from its whole raw history (a reload or an eviction). The two
+//! paths alternate tick by tick, so noise from the shared machine lands on
+//! both. Then the full-window mode (the paper's recompute, candle only).
+//!
+//! `cargo bench -p tests --bench actor_forward` (set `RAYON_NUM_THREADS=1`,
+//! what the service's inference workers use; the table says what was used;
+//! `BENCH_ONLY=paper` or `BENCH_ONLY=cpu` runs one preset).
 
+use std::alloc::{GlobalAlloc, Layout};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use candle_core::{DType, Device};
@@ -15,9 +25,32 @@ use policy::checkpoint::seeded_weights;
 use policy::state::{ActionMode, SwarmState};
 use policy::{ModelConfig, Policy, TemporalMode};
 
-// The allocator the service binary uses.
+/// The service binary's allocator, counting allocations.
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+#[allow(unsafe_code)]
+// SAFETY: forwards every call unchanged to mimalloc, only counting.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: the caller's contract is passed on as is.
+        unsafe { mimalloc::MiMalloc.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: as above.
+        unsafe { mimalloc::MiMalloc.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: as above.
+        unsafe { mimalloc::MiMalloc.realloc(ptr, layout, new_size) }
+    }
+}
+
 #[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static GLOBAL: Counting = Counting;
 
 fn policy(cfg: &ModelConfig) -> Policy {
     let vm = seeded_weights(cfg, 1).expect("weights");
@@ -39,59 +72,175 @@ fn episodes(swarms: usize, escorts: usize, ticks: usize) -> Vec<Vec<SwarmTick>> 
         .collect()
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+fn median(v: &mut [f64]) -> f64 {
+    percentile(v, 0.5)
+}
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Streams through more memory than the last-level cache holds.
+struct Flush(Vec<u64>);
+
+impl Flush {
+    fn new() -> Self {
+        Self(vec![1; 64 << 17]) // 64 MiB
+    }
+    fn run(&mut self) -> u64 {
+        self.0.iter_mut().step_by(8).fold(0, |acc, v| {
+            *v = v.wrapping_add(1);
+            acc ^ *v
+        })
+    }
+}
+
+/// One path's figures for one case.
+#[derive(Default)]
+struct Figures {
+    warm: Vec<f64>,
+    flushed: Vec<f64>,
+    allocations: Vec<f64>,
+    rebuild: Vec<f64>,
+}
+
+/// Times one `act_batch` of `states` on `p`, in ms, and counts its allocations.
+fn tick(p: &Policy, states: &mut [SwarmState]) -> (f64, f64) {
+    let mut refs: Vec<&mut SwarmState> = states.iter_mut().collect();
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let start = Instant::now();
+    p.act_batch(&mut refs, ActionMode::Deterministic)
+        .expect("act");
+    let ms = start.elapsed().as_secs_f64() * 1e3;
+    (ms, (ALLOCATIONS.load(Ordering::Relaxed) - before) as f64)
+}
+
+fn streaming(preset: &str, flush: &mut Flush) {
+    let cfg = ModelConfig::preset(preset).expect("preset");
+    let packed = policy(&cfg);
+    let candle = packed.clone().unpacked();
+    let warmup = packed.history_needed() + 5;
+    let reps = 120;
+    let flushed_reps = 30;
+    for (swarms, escorts) in [(1, 1), (1, 4), (16, 4), (64, 4)] {
+        let eps = episodes(swarms, escorts, warmup + reps + flushed_reps);
+        let fresh = || -> Vec<SwarmState> {
+            (0..swarms)
+                .map(|_| SwarmState::new(&packed, escorts))
+                .collect()
+        };
+        let (mut on_packed, mut on_candle) = (fresh(), fresh());
+        let mut figures = [Figures::default(), Figures::default()];
+        for t in 0..warmup + reps + flushed_reps {
+            for states in [&mut on_packed, &mut on_candle] {
+                for (s, ep) in states.iter_mut().zip(&eps) {
+                    s.observe(&ep[t]).expect("observe");
+                }
+            }
+            for (k, (p, states)) in [(&packed, &mut on_packed), (&candle, &mut on_candle)]
+                .into_iter()
+                .enumerate()
+            {
+                let flushed = t >= warmup + reps;
+                if flushed {
+                    std::hint::black_box(flush.run());
+                }
+                let (ms, allocs) = tick(p, states);
+                if t >= warmup {
+                    let f = &mut figures[k];
+                    if flushed {
+                        f.flushed.push(ms);
+                    } else {
+                        f.warm.push(ms);
+                        f.allocations.push(allocs);
+                    }
+                }
+            }
+        }
+        // Cold rebuilds: a new weight instance (a reload) finds every cache stale.
+        for _ in 0..3 {
+            let reloaded = policy(&cfg);
+            let reloaded_candle = reloaded.clone().unpacked();
+            for (k, (p, states)) in [
+                (&reloaded, &mut on_packed),
+                (&reloaded_candle, &mut on_candle),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let (ms, _) = tick(p, &mut states[..1]);
+                figures[k].rebuild.push(ms);
+            }
+        }
+        let [mut fp, mut fc] = figures;
+        let (wp, wc) = (median(&mut fp.warm), median(&mut fc.warm));
+        let (xp, xc) = (median(&mut fp.flushed), median(&mut fc.flushed));
+        let (rp, rc) = (median(&mut fp.rebuild), median(&mut fc.rebuild));
+        println!(
+            "| {preset} | {} | {swarms} | {wp:.3} / {wc:.3} | **{:.2}x** | {:.3} / {:.3} | {xp:.3} / {xc:.3} | **{:.2}x** | {:.0} / {:.0} | {:.0} / {:.0} | {rp:.1} / {rc:.1} |",
+            swarms * escorts,
+            wc / wp,
+            percentile(&mut fp.warm, 0.9),
+            percentile(&mut fc.warm, 0.9),
+            xc / xp,
+            median(&mut fp.allocations),
+            median(&mut fc.allocations),
+            swarms as f64 / (wp / 1e3),
+            swarms as f64 / (wc / 1e3),
+        );
+    }
+}
+
+fn full_window(preset: &str) {
+    let cfg = ModelConfig::preset(preset)
+        .expect("preset")
+        .with_temporal(TemporalMode::FullWindow);
+    let p = policy(&cfg);
+    assert!(p.packed().is_none(), "full window acts through candle");
+    let (warmup, reps) = (40, 100);
+    for (swarms, escorts) in [(1, 4), (16, 4)] {
+        let eps = episodes(swarms, escorts, warmup + reps);
+        let mut states: Vec<SwarmState> =
+            (0..swarms).map(|_| SwarmState::new(&p, escorts)).collect();
+        let mut times = Vec::new();
+        for t in 0..warmup + reps {
+            for (s, ep) in states.iter_mut().zip(&eps) {
+                s.observe(&ep[t]).expect("observe");
+            }
+            let (ms, _) = tick(&p, &mut states);
+            if t >= warmup {
+                times.push(ms);
+            }
+        }
+        println!(
+            "| {preset} | {} | {swarms} | {:.3} | {:.3} |",
+            swarms * escorts,
+            median(&mut times),
+            percentile(&mut times, 0.9)
+        );
+    }
 }
 
 fn main() {
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default (2)".into());
-    println!("candle threads: {threads}");
+    let only = std::env::var("BENCH_ONLY").ok();
+    let presets: Vec<&str> = ["paper", "cpu"]
+        .into_iter()
+        .filter(|p| only.as_deref().is_none_or(|o| o == *p))
+        .collect();
+    println!("candle threads: {threads}; packed path: one thread");
+    println!("\nStreaming, packed / candle (ratio = candle time / packed time):\n");
     println!(
-        "| preset | mode | escort rows | swarms | median ms | p90 ms | rows/s |\n|---|---|---|---|---|---|---|"
+        "| preset | escort rows | swarms | warm median ms | ratio | warm p90 ms | caches flushed median ms | ratio | allocations per tick | swarm-ticks/s | cold rebuild of 1 swarm, ms |\n|---|---|---|---|---|---|---|---|---|---|---|"
     );
-    let warm = 40;
-    let reps = 200;
-    for preset in ["paper", "cpu"] {
-        for mode in [TemporalMode::Streaming, TemporalMode::FullWindow] {
-            let label = match mode {
-                TemporalMode::Streaming => "streaming",
-                TemporalMode::FullWindow => "full-window",
-            };
-            if let Ok(only) = std::env::var("BENCH_ONLY") {
-                if only != format!("{preset}/{label}") {
-                    continue;
-                }
-            }
-            let cfg = ModelConfig::preset(preset)
-                .expect("preset")
-                .with_temporal(mode);
-            let p = policy(&cfg);
-            for (swarms, escorts) in [(1, 1), (1, 4), (16, 4)] {
-                let eps = episodes(swarms, escorts, warm + reps);
-                let mut states: Vec<SwarmState> =
-                    (0..swarms).map(|_| SwarmState::new(&p, escorts)).collect();
-                let mut times = Vec::with_capacity(reps);
-                for t in 0..warm + reps {
-                    for (s, ep) in states.iter_mut().zip(&eps) {
-                        s.observe(&ep[t]).expect("observe");
-                    }
-                    let start = Instant::now();
-                    let mut refs: Vec<&mut SwarmState> = states.iter_mut().collect();
-                    p.act_batch(&mut refs, ActionMode::Deterministic)
-                        .expect("act");
-                    if t >= warm {
-                        times.push(start.elapsed().as_secs_f64() * 1e3);
-                    }
-                }
-                times.sort_by(f64::total_cmp);
-                let med = percentile(&times, 0.5);
-                println!(
-                    "| {preset} | {label} | {} | {swarms} | {med:.3} | {:.3} | {:.0} |",
-                    swarms * escorts,
-                    percentile(&times, 0.9),
-                    (swarms * escorts) as f64 / (med / 1e3),
-                );
-            }
-        }
+    let mut flush = Flush::new();
+    for preset in &presets {
+        streaming(preset, &mut flush);
+    }
+    println!("\nFull window (the paper's recompute; candle):\n");
+    println!("| preset | escort rows | swarms | median ms | p90 ms |\n|---|---|---|---|---|");
+    for preset in &presets {
+        full_window(preset);
     }
 }

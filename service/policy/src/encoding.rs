@@ -82,7 +82,7 @@ impl FeatureStats {
         Ok(())
     }
 
-    fn apply(&self, f: &mut [f32]) {
+    pub(crate) fn apply(&self, f: &mut [f32]) {
         for ((v, m), s) in f.iter_mut().zip(&self.mean).zip(&self.std) {
             *v = (*v - m) / s;
         }

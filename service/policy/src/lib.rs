@@ -5,6 +5,8 @@
 //! - [`encoding`]: the one observation-to-feature encoding of a [`domain::SwarmTick`].
 //! - [`nn`], [`temporal`], [`model`]: the networks (fusion encoder, actor,
 //!   opponent encoder, hypernetwork) built on candle.
+//! - [`packed`]: the act step on packed `f32` weights and in-place caches,
+//!   what [`Policy::act_batch`] runs for a streaming inference policy.
 //! - [`state`]: per-swarm model state (raw history plus a version-bound
 //!   attention cache) and the batched act step.
 //! - [`checkpoint`]: checkpoint directories (manifest plus safetensors),
@@ -27,6 +29,7 @@ pub mod config;
 pub mod encoding;
 pub mod model;
 pub mod nn;
+pub mod packed;
 pub mod sequence;
 pub mod state;
 pub mod temporal;

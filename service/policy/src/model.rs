@@ -8,6 +8,7 @@
 //! [`Policy::new`].
 
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 
 use candle_core::{Device, Tensor, D};
 use candle_nn::VarBuilder;
@@ -18,6 +19,7 @@ use crate::encoding::{
     OPTICAL_FEATURES, RADAR_FEATURES, TACTICAL_FEATURES, THREAT_FEATURES,
 };
 use crate::nn::{softmax, Kernels, Linear, Mlp};
+use crate::packed::PackedPolicy;
 use crate::temporal::TemporalEncoder;
 use crate::Result;
 
@@ -30,10 +32,10 @@ use crate::Result;
 /// invariant to the order of the elements.
 #[derive(Debug, Clone)]
 pub struct SetEncoder {
-    element: Mlp,
-    score: Linear,
-    empty: Tensor,
-    kernels: Kernels,
+    pub(crate) element: Mlp,
+    pub(crate) score: Linear,
+    pub(crate) empty: Tensor,
+    pub(crate) kernels: Kernels,
 }
 
 impl SetEncoder {
@@ -79,14 +81,14 @@ impl SetEncoder {
 /// `alpha = softmax(W [e_1..e_M] + b)`, `z = sum_m alpha_m e_m`.
 #[derive(Debug, Clone)]
 pub struct FusionEncoder {
-    ego: Mlp,
-    radar: SetEncoder,
-    optical: SetEncoder,
-    friendly: SetEncoder,
-    threats: SetEncoder,
-    tactical: Mlp,
-    attention: Linear,
-    kernels: Kernels,
+    pub(crate) ego: Mlp,
+    pub(crate) radar: SetEncoder,
+    pub(crate) optical: SetEncoder,
+    pub(crate) friendly: SetEncoder,
+    pub(crate) threats: SetEncoder,
+    pub(crate) tactical: Mlp,
+    pub(crate) attention: Linear,
+    pub(crate) kernels: Kernels,
 }
 
 /// Modalities fused: ego, radar, optical, friendly, threats (the swarm's
@@ -172,9 +174,9 @@ impl LayerDelta {
 /// for the action head's two layers.
 #[derive(Debug, Clone)]
 pub struct HyperNet {
-    mlp: Mlp,
-    shapes: [(usize, usize); 2],
-    rank: usize,
+    pub(crate) mlp: Mlp,
+    pub(crate) shapes: [(usize, usize); 2],
+    pub(crate) rank: usize,
 }
 
 impl HyperNet {
@@ -227,10 +229,10 @@ pub const ACTION_OUTPUTS: usize = 4;
 /// The actor's MLP head: `fc2(act(fc1(h)))`, each layer with its hypernetwork delta.
 #[derive(Debug, Clone)]
 pub struct ActionHead {
-    fc1: Linear,
-    fc2: Linear,
-    scale: f64,
-    cfg: ModelConfig,
+    pub(crate) fc1: Linear,
+    pub(crate) fc2: Linear,
+    pub(crate) scale: f64,
+    pub(crate) cfg: ModelConfig,
 }
 
 impl ActionHead {
@@ -273,12 +275,17 @@ pub struct Policy {
     normalization: Normalization,
     device: Device,
     instance: u64,
+    /// The same weights packed for the act step (inference kernels, streaming).
+    packed: Option<Arc<PackedPolicy>>,
 }
 
 impl Policy {
-    /// Builds the policy for inference (fused kernels).
+    /// Builds the policy for inference (fused kernels), its weights also
+    /// packed for the act step when it is a streaming policy.
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
-        Self::with_kernels(cfg, vb, Kernels::Fused)
+        let mut policy = Self::with_kernels(cfg, vb, Kernels::Fused)?;
+        policy.packed = PackedPolicy::pack(&policy)?.map(Arc::new);
+        Ok(policy)
     }
 
     /// Builds the policy with the given kernels; training needs [`Kernels::Composed`].
@@ -314,7 +321,21 @@ impl Policy {
             normalization: Normalization::default(),
             device,
             instance: NEXT_INSTANCE.fetch_add(1, Ordering::Relaxed),
+            packed: None,
         })
+    }
+
+    /// The same policy acting through candle only: the reference the packed
+    /// path is checked against. It keeps the instance, so both read and
+    /// write the same swarm caches.
+    pub fn unpacked(mut self) -> Self {
+        self.packed = None;
+        self
+    }
+
+    /// The packed weights [`Policy::act_batch`] runs on, if any.
+    pub fn packed(&self) -> Option<&PackedPolicy> {
+        self.packed.as_deref()
     }
 
     /// The same weights standardizing observations with `normalization`.

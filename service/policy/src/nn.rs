@@ -63,9 +63,9 @@ fn normalize_composed(x: &Tensor) -> candle_core::Result<Tensor> {
 /// Layer normalization over the last dimension with learned scale and shift.
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
-    weight: Tensor,
-    bias: Tensor,
-    kernels: Kernels,
+    pub(crate) weight: Tensor,
+    pub(crate) bias: Tensor,
+    pub(crate) kernels: Kernels,
 }
 
 impl LayerNorm {
@@ -115,8 +115,8 @@ impl LayerNorm {
 #[derive(Debug, Clone)]
 pub struct Linear {
     /// `[in, out]`, contiguous (fused) or a view of the variable (composed).
-    weight_t: Tensor,
-    bias: Tensor,
+    pub(crate) weight_t: Tensor,
+    pub(crate) bias: Tensor,
 }
 
 impl Linear {
@@ -179,10 +179,10 @@ pub fn activate_with(x: &Tensor, activation: Activation, kernels: Kernels) -> Re
 /// A two-layer perceptron `fc2(act(fc1(x)))`.
 #[derive(Debug, Clone)]
 pub struct Mlp {
-    fc1: Linear,
-    fc2: Linear,
-    activation: Activation,
-    kernels: Kernels,
+    pub(crate) fc1: Linear,
+    pub(crate) fc2: Linear,
+    pub(crate) activation: Activation,
+    pub(crate) kernels: Kernels,
 }
 
 impl Mlp {
@@ -213,11 +213,11 @@ impl Mlp {
 /// Multi-head self-attention with a fused QKV projection.
 #[derive(Debug, Clone)]
 pub struct Attention {
-    qkv: Linear,
-    out: Linear,
-    heads: usize,
-    head_dim: usize,
-    kernels: Kernels,
+    pub(crate) qkv: Linear,
+    pub(crate) out: Linear,
+    pub(crate) heads: usize,
+    pub(crate) head_dim: usize,
+    pub(crate) kernels: Kernels,
 }
 
 /// Keys and values of one layer: `[batch, heads, time, head_dim]` each.
@@ -271,11 +271,11 @@ impl Attention {
 /// `x += attn(ln1(x)); x += ff(ln2(x))`.
 #[derive(Debug, Clone)]
 pub struct EncoderLayer {
-    ln1: LayerNorm,
-    attn: Attention,
-    ln2: LayerNorm,
-    ff: Mlp,
-    dropout: f32,
+    pub(crate) ln1: LayerNorm,
+    pub(crate) attn: Attention,
+    pub(crate) ln2: LayerNorm,
+    pub(crate) ff: Mlp,
+    pub(crate) dropout: f32,
 }
 
 /// Whether a forward pass is for inference or for training (dropout on).

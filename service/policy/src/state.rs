@@ -36,34 +36,72 @@ pub enum ActionMode<'a> {
     Sampled(&'a mut dyn rand::RngCore),
 }
 
-/// A fixed-capacity queue of `d`-wide vectors, oldest first.
+/// A fixed-capacity queue of `width`-wide vectors, oldest first, in one
+/// flat buffer allocated when the cache is made: a push overwrites the
+/// oldest slot in place, so a warm tick allocates nothing for its cache.
 #[derive(Debug, Clone, Default)]
-struct Ring {
+pub(crate) struct Ring {
     cap: usize,
-    items: VecDeque<Vec<f32>>,
+    width: usize,
+    len: usize,
+    /// Slot of the oldest vector.
+    head: usize,
+    data: Vec<f32>,
 }
 
 impl Ring {
-    fn new(cap: usize) -> Self {
+    pub(crate) fn new(cap: usize, width: usize) -> Self {
         Self {
             cap,
-            items: VecDeque::with_capacity(cap + 1),
+            width,
+            len: 0,
+            head: 0,
+            data: vec![0.0; cap * width],
         }
     }
-    fn push(&mut self, v: Vec<f32>) {
+
+    /// Vectors held (at most the capacity).
+    pub(crate) fn len(&self) -> usize {
+        self.len
+    }
+
+    /// The `i`-th oldest vector.
+    pub(crate) fn get(&self, i: usize) -> &[f32] {
+        debug_assert!(i < self.len);
+        let slot = (self.head + i) % self.cap;
+        &self.data[slot * self.width..(slot + 1) * self.width]
+    }
+
+    /// Oldest first.
+    pub(crate) fn iter(&self) -> impl Iterator<Item = &[f32]> {
+        (0..self.len).map(|i| self.get(i))
+    }
+
+    /// Appends `v` (`width` wide), dropping the oldest vector when full.
+    pub(crate) fn push(&mut self, v: &[f32]) {
+        debug_assert_eq!(v.len(), self.width);
         if self.cap == 0 {
             return;
         }
-        if self.items.len() == self.cap {
-            self.items.pop_front();
-        }
-        self.items.push_back(v);
+        let slot = if self.len < self.cap {
+            self.len += 1;
+            (self.head + self.len - 1) % self.cap
+        } else {
+            let oldest = self.head;
+            self.head = (self.head + 1) % self.cap;
+            oldest
+        };
+        self.data[slot * self.width..(slot + 1) * self.width].copy_from_slice(v);
+    }
+
+    fn bytes(&self) -> usize {
+        self.data.len() * 4
     }
 }
 
 /// One row's (escort's, or the swarm's adversary stream's) temporal cache.
 #[derive(Debug, Clone)]
-enum RowCache {
+pub(crate) enum RowCache {
     /// Inputs of the last `window` ticks (layer-0 embeddings).
     Full { inputs: Ring },
     /// Keys and values per layer of the last `window - 1` tokens, and the
@@ -76,24 +114,24 @@ enum RowCache {
 }
 
 #[derive(Debug, Clone)]
-struct Cache {
-    instance: u64,
+pub(crate) struct Cache {
+    pub(crate) instance: u64,
     /// Raw ticks folded into this cache.
-    consumed: u64,
-    escorts: Vec<RowCache>,
-    adversary: RowCache,
+    pub(crate) consumed: u64,
+    pub(crate) escorts: Vec<RowCache>,
+    pub(crate) adversary: RowCache,
 }
 
 /// The model-side state of one swarm episode.
 #[derive(Debug, Clone)]
 pub struct SwarmState {
-    raw: VecDeque<TickFeatures>,
+    pub(crate) raw: VecDeque<TickFeatures>,
     capacity: usize,
-    pushed: u64,
+    pub(crate) pushed: u64,
     encoder: TickEncoder,
-    escorts: usize,
+    pub(crate) escorts: usize,
     actor_window: usize,
-    cache: Option<Cache>,
+    pub(crate) cache: Option<Cache>,
 }
 
 impl SwarmState {
@@ -161,7 +199,7 @@ impl SwarmState {
                         .sum::<usize>()
             })
             .sum();
-        let ring = |r: &Ring| r.items.iter().map(|v| v.len() * 4).sum::<usize>();
+        let ring = Ring::bytes;
         let row = |c: &RowCache| match c {
             RowCache::Full { inputs } => ring(inputs),
             RowCache::Streaming {
@@ -176,21 +214,29 @@ impl SwarmState {
         raw + cache
     }
 
-    fn is_warm(&self, policy: &Policy) -> bool {
+    pub(crate) fn is_warm(&self, policy: &Policy) -> bool {
+        self.lag(policy) == Some(1)
+    }
+
+    /// Ticks observed since the cache was last brought up to date, when
+    /// the cache belongs to `policy` (`None`: no cache, or another
+    /// version's).
+    pub(crate) fn lag(&self, policy: &Policy) -> Option<u64> {
         self.cache
             .as_ref()
-            .is_some_and(|c| c.instance == policy.instance() && c.consumed + 1 == self.pushed)
+            .filter(|c| c.instance == policy.instance())
+            .map(|c| self.pushed - c.consumed)
     }
 }
 
 /// Left-pads each row's ring into `[rows, n, d]` plus validity `[rows, n]`.
 fn pad_rings(rings: &[&Ring], d: usize, device: &candle_core::Device) -> Result<(Tensor, Tensor)> {
-    let n = rings.iter().map(|r| r.items.len()).max().unwrap_or(0);
+    let n = rings.iter().map(|r| r.len()).max().unwrap_or(0);
     let mut data = vec![0f32; rings.len() * n * d];
     let mut valid = vec![0f32; rings.len() * n];
     for (i, ring) in rings.iter().enumerate() {
-        let pad = n - ring.items.len();
-        for (j, item) in ring.items.iter().enumerate() {
+        let pad = n - ring.len();
+        for (j, item) in ring.iter().enumerate() {
             let at = (i * n + pad + j) * d;
             data[at..at + d].copy_from_slice(item);
             valid[i * n + pad + j] = 1.0;
@@ -244,7 +290,7 @@ fn warm_step(
                 let RowCache::Full { inputs } = &mut **c else {
                     return Err(Error::Shape("cache mode differs from the model's".into()));
                 };
-                inputs.push(row);
+                inputs.push(&row);
             }
             for c in caches.iter() {
                 if let RowCache::Full { inputs } = &**c {
@@ -297,10 +343,10 @@ fn warm_step(
                     unreachable!("checked above");
                 };
                 for (l, (k, v)) in news.iter().enumerate() {
-                    keys[l].push(k[r][0].clone());
-                    values[l].push(v[r][0].clone());
+                    keys[l].push(&k[r][0]);
+                    values[l].push(&v[r][0]);
                 }
-                outputs.push(out_rows[r].clone());
+                outputs.push(&out_rows[r]);
             }
             if mean {
                 let refs: Vec<&Ring> = caches
@@ -349,8 +395,8 @@ fn cold_rebuild(enc: &TemporalEncoder, x: &Tensor, mean: bool) -> Result<(Tensor
                 .to_vec3::<f32>()?
                 .into_iter()
                 .map(|row| {
-                    let mut inputs = Ring::new(w);
-                    row.into_iter().for_each(|v| inputs.push(v));
+                    let mut inputs = Ring::new(w, d);
+                    row.iter().for_each(|v| inputs.push(v));
                     RowCache::Full { inputs }
                 })
                 .collect();
@@ -378,15 +424,15 @@ fn cold_rebuild(enc: &TemporalEncoder, x: &Tensor, mean: bool) -> Result<(Tensor
                     let mut keys: Vec<Ring> = Vec::new();
                     let mut values: Vec<Ring> = Vec::new();
                     for (k, v) in &layer_rows {
-                        let mut kr = Ring::new(w - 1);
-                        let mut vr = Ring::new(w - 1);
-                        k[r].iter().for_each(|e| kr.push(e.clone()));
-                        v[r].iter().for_each(|e| vr.push(e.clone()));
+                        let mut kr = Ring::new(w - 1, d);
+                        let mut vr = Ring::new(w - 1, d);
+                        k[r].iter().for_each(|e| kr.push(e));
+                        v[r].iter().for_each(|e| vr.push(e));
                         keys.push(kr);
                         values.push(vr);
                     }
-                    let mut outputs = Ring::new(w);
-                    outs[r].iter().for_each(|e| outputs.push(e.clone()));
+                    let mut outputs = Ring::new(w, d);
+                    outs[r].iter().for_each(|e| outputs.push(e));
                     debug_assert!(outs[r].iter().all(|e| e.len() == d));
                     RowCache::Streaming {
                         keys,
@@ -415,16 +461,31 @@ fn adversary_tokens(policy: &Policy, ticks: &[&TickFeatures]) -> Result<Tensor> 
 }
 
 impl Policy {
-    /// Acts for a batch of swarms whose newest tick has just been observed:
-    /// one forward for all warm swarms, one per cold swarm. Returns one action
-    /// list per swarm, escorts in observation order. On error every swarm's
-    /// cache is dropped (the next tick rebuilds it) and nothing is half-updated.
+    /// Acts for a batch of swarms whose newest tick has just been observed.
+    /// Returns one action list per swarm, escorts in observation order. On
+    /// error every swarm's cache is dropped (the next tick rebuilds it) and
+    /// nothing is half-updated.
+    ///
+    /// A streaming inference policy runs the packed path
+    /// ([`crate::packed`]): one pass for every swarm, warm or cold. Otherwise
+    /// (full window, training kernels, or [`Policy::unpacked`]) candle runs
+    /// it: one forward for all warm swarms, one per cold swarm. Both read
+    /// and write the same caches.
     pub fn act_batch(
         &self,
         swarms: &mut [&mut SwarmState],
         mode: ActionMode<'_>,
     ) -> Result<Vec<Vec<Action>>> {
-        let result = self.act_batch_inner(swarms, mode);
+        if let Some(s) = swarms.iter().find(|s| s.raw.is_empty()) {
+            return Err(Error::Shape(format!(
+                "a swarm of {} escorts has no observation to act on",
+                s.escorts
+            )));
+        }
+        let result = match self.packed() {
+            Some(packed) => packed.act_batch(self, swarms, mode),
+            None => self.act_batch_inner(swarms, mode),
+        };
         if result.is_err() {
             for s in swarms.iter_mut() {
                 s.cache = None;
@@ -438,12 +499,6 @@ impl Policy {
         swarms: &mut [&mut SwarmState],
         mode: ActionMode<'_>,
     ) -> Result<Vec<Vec<Action>>> {
-        if let Some(s) = swarms.iter().find(|s| s.raw.is_empty()) {
-            return Err(Error::Shape(format!(
-                "a swarm of {} escorts has no observation to act on",
-                s.escorts
-            )));
-        }
         let warm: Vec<usize> = (0..swarms.len())
             .filter(|&i| swarms[i].is_warm(self))
             .collect();
@@ -473,7 +528,7 @@ impl Policy {
                 .map(|&i| {
                     let c = swarms[i].cache.as_mut().expect("warm swarms have a cache");
                     let placeholder = RowCache::Full {
-                        inputs: Ring::new(0),
+                        inputs: Ring::default(),
                     };
                     (
                         std::mem::take(&mut c.escorts),
@@ -542,34 +597,38 @@ impl Policy {
         let owner = Tensor::from_vec(owner, h.dim(0)?, self.device())?;
         let deltas = self.hyper.forward(&z_adv)?;
         let deltas = [deltas[0].select(&owner)?, deltas[1].select(&owner)?];
-        let out = self.head.forward(&h, &deltas)?.to_vec2::<f32>()?; // [R, 4]
-        let actions = sample_actions(&out, mode);
-        let mut at = 0;
-        Ok(swarms
-            .iter()
-            .map(|s| {
-                let a = actions[at..at + s.escorts].to_vec();
-                at += s.escorts;
-                a
-            })
-            .collect())
+        let out = self
+            .head
+            .forward(&h, &deltas)?
+            .flatten_all()?
+            .to_vec1::<f32>()?; // [R * 4]
+        Ok(per_swarm(sample_actions(&out, mode), swarms))
     }
 }
 
-/// Turns head outputs `[mean_thrust, mean_rudder, log_std_thrust,
-/// log_std_rudder]` into actions in `[-1, 1]`.
-pub fn sample_actions(out: &[Vec<f32>], mode: ActionMode<'_>) -> Vec<Action> {
-    debug_assert!(out.iter().all(|r| r.len() == ACTION_OUTPUTS));
+/// Splits one action per escort row, swarms one after another, into one
+/// list per swarm.
+pub(crate) fn per_swarm(actions: Vec<Action>, swarms: &[&mut SwarmState]) -> Vec<Vec<Action>> {
+    let mut rest = actions.into_iter();
+    swarms
+        .iter()
+        .map(|s| rest.by_ref().take(s.escorts).collect())
+        .collect()
+}
+
+/// Turns head outputs, `[mean_thrust, mean_rudder, log_std_thrust,
+/// log_std_rudder]` per row and rows one after another, into actions in `[-1, 1]`.
+pub fn sample_actions(out: &[f32], mode: ActionMode<'_>) -> Vec<Action> {
+    debug_assert!(out.len().is_multiple_of(ACTION_OUTPUTS));
+    let out = out.chunks_exact(ACTION_OUTPUTS);
     match mode {
         ActionMode::Deterministic => out
-            .iter()
             .map(|r| Action {
                 thrust: r[0].tanh(),
                 rudder: r[1].tanh(),
             })
             .collect(),
         ActionMode::Sampled(rng) => out
-            .iter()
             .map(|r| {
                 let mut draw = |mean: f32, log_std: f32| {
                     let eps: f32 = rng.sample(StandardNormal);

@@ -22,13 +22,13 @@ use crate::{Error, Result};
 /// A stack of encoder layers plus a final layer norm.
 #[derive(Debug, Clone)]
 pub struct TemporalEncoder {
-    cfg: TransformerConfig,
-    mode: TemporalMode,
+    pub(crate) cfg: TransformerConfig,
+    pub(crate) mode: TemporalMode,
     /// `[window, d]`, full-window mode only.
-    pos: Option<Tensor>,
-    layers: Vec<EncoderLayer>,
-    norm: LayerNorm,
-    slopes: Vec<f32>,
+    pub(crate) pos: Option<Tensor>,
+    pub(crate) layers: Vec<EncoderLayer>,
+    pub(crate) norm: LayerNorm,
+    pub(crate) slopes: Vec<f32>,
 }
 
 /// ALiBi head slopes `2^(-8 (h + 1) / H)`.

@@ -1,0 +1,827 @@
+//! The packed inference path: the streaming policy's act step on raw `f32`
+//! slices, the way the service and the trainer's rollouts run it.
+//!
+//! [`PackedPolicy`] copies a [`Policy`]'s weights once, when the policy is
+//! built, into contiguous `[in, out]` matrices. A batch of swarms then goes
+//! through each layer as one matrix product over all of its rows (every
+//! escort-tick of every swarm), with layer norm, softmax and the activation
+//! done in place on buffers that live with the worker thread and only grow.
+//! Attention reads each row's keys and values straight from its cache
+//! ring and the new token's keys and values are written into the ring in
+//! place, so a warm tick builds no tensor and copies no history.
+//!
+//! The same pass serves a cold swarm (no cache, or one from other weights):
+//! its rows carry the whole needed history as new tokens instead of one, so
+//! the rebuild is one batched, banded pass through each layer rather than a
+//! tick-by-tick replay. A swarm whose cache is a few ticks behind (the
+//! service skipped ticks it had no time for) catches up the same way: the
+//! missed ticks are its new tokens, against the cache it has. The actor's rebuild starts at its receptive field
+//! ([`crate::config::TransformerConfig::receptive_field`]): older ticks cannot
+//! change its output or its cached keys and values.
+//!
+//! The candle networks in [`crate::model`] stay the reference and the
+//! training path: `tests/packed.rs` pins this path to them at every tick of
+//! an episode, in both action modes, with both paths sharing one cache, and
+//! across a weight swap. Only [`TemporalMode::Streaming`] is packed; a
+//! full-window policy acts through candle.
+//!
+//! Products go through the `gemm` crate (what candle's CPU backend calls,
+//! here with its AVX-512 kernels on), one thread per call: the service runs
+//! one call per inference worker.
+
+use std::cell::RefCell;
+
+use candle_core::{DType, Tensor};
+use domain::Action;
+
+use crate::config::{Activation, TemporalMode};
+use crate::encoding::{
+    EscortFeatures, FeatureStats, Normalization, ADVERSARY_FEATURES, EGO_FEATURES,
+    TACTICAL_FEATURES,
+};
+use crate::model::{ActionHead, FusionEncoder, HyperNet, Policy, SetEncoder, ACTION_OUTPUTS};
+use crate::nn::{LayerNorm, Linear, Mlp};
+use crate::state::{per_swarm, sample_actions, ActionMode, Cache, Ring, RowCache, SwarmState};
+use crate::temporal::TemporalEncoder;
+use crate::{Error, Result};
+
+fn values(t: &Tensor) -> Result<Vec<f32>> {
+    Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+}
+
+/// `c[m, n] += a[m, k] b[k, n]`, all row-major and contiguous.
+#[allow(unsafe_code)]
+fn matmul_add(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    // SAFETY: the assert above bounds every element the product reads or
+    // writes (row strides k, n and n, column stride 1), and `c` is borrowed
+    // mutably, so it aliases neither `a` nor `b`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            true,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            1,
+            n as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// A linear layer `y = x W + b` with `W: [in, out]` row-major.
+#[derive(Clone)]
+struct Dense {
+    input: usize,
+    output: usize,
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl std::fmt::Debug for Dense {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Dense({} -> {})", self.input, self.output)
+    }
+}
+
+impl Dense {
+    fn pack(l: &Linear) -> Result<Self> {
+        let (input, output) = l.weight_t.dims2()?;
+        Ok(Self {
+            input,
+            output,
+            weight: values(&l.weight_t)?,
+            bias: values(&l.bias)?,
+        })
+    }
+
+    /// `y[rows, out] = x[rows, in] W + b`.
+    fn forward(&self, x: &[f32], rows: usize, y: &mut [f32]) {
+        for row in y[..rows * self.output].chunks_exact_mut(self.output) {
+            row.copy_from_slice(&self.bias);
+        }
+        matmul_add(rows, self.input, self.output, x, &self.weight, y);
+    }
+
+    /// `y[rows, out] += x[rows, in] W + b` (a residual connection).
+    fn forward_add(&self, x: &[f32], rows: usize, y: &mut [f32]) {
+        for row in y[..rows * self.output].chunks_exact_mut(self.output) {
+            row.iter_mut().zip(&self.bias).for_each(|(v, b)| *v += b);
+        }
+        matmul_add(rows, self.input, self.output, x, &self.weight, y);
+    }
+}
+
+/// Layer norm with learned scale and shift, computed as candle's CPU kernel does.
+#[derive(Clone)]
+struct Norm {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl std::fmt::Debug for Norm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Norm({})", self.weight.len())
+    }
+}
+
+impl Norm {
+    fn pack(n: &LayerNorm) -> Result<Self> {
+        Ok(Self {
+            weight: values(&n.weight)?,
+            bias: values(&n.bias)?,
+        })
+    }
+
+    /// Row by row, `x: [rows, d]` into `y`.
+    fn forward(&self, x: &[f32], y: &mut [f32]) {
+        let d = self.weight.len();
+        let eps = crate::nn::trainable::LN_EPS as f32;
+        for (src, dst) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+            let (sum, sum2) = src
+                .iter()
+                .fold((0f32, 0f32), |(s, s2), &v| (s + v, s2 + v * v));
+            let mean = sum / d as f32;
+            let var = sum2 / d as f32 - mean * mean;
+            let inv_std = (var + eps).sqrt().recip();
+            for (((o, &v), &w), &b) in dst.iter_mut().zip(src).zip(&self.weight).zip(&self.bias) {
+                *o = (v - mean) * inv_std * w + b;
+            }
+        }
+    }
+}
+
+fn activate(x: &mut [f32], activation: Activation) {
+    match activation {
+        Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
+        Activation::Gelu => x.iter_mut().for_each(|v| {
+            *v = (candle_core::cpu::erf::erf_f32(*v * std::f32::consts::FRAC_1_SQRT_2) + 1.0)
+                * 0.5
+                * *v
+        }),
+    }
+}
+
+/// Softmax of `x` in place (max subtracted first, as candle does).
+fn softmax(x: &mut [f32]) {
+    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0;
+    for v in x.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    x.iter_mut().for_each(|v| *v /= sum);
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// `buf[..n]`, grown (never shrunk) to fit: steady-state calls allocate nothing.
+fn grown(buf: &mut Vec<f32>, n: usize) -> &mut [f32] {
+    if buf.len() < n {
+        buf.resize(n, 0.0);
+    }
+    &mut buf[..n]
+}
+
+/// `fc2(act(fc1(x)))`.
+#[derive(Debug, Clone)]
+struct Perceptron {
+    fc1: Dense,
+    fc2: Dense,
+    activation: Activation,
+}
+
+impl Perceptron {
+    fn pack(m: &Mlp) -> Result<Self> {
+        Ok(Self {
+            fc1: Dense::pack(&m.fc1)?,
+            fc2: Dense::pack(&m.fc2)?,
+            activation: m.activation,
+        })
+    }
+
+    fn forward(&self, x: &[f32], rows: usize, hidden: &mut Vec<f32>, y: &mut [f32]) {
+        let hidden = grown(hidden, rows * self.fc1.output);
+        self.fc1.forward(x, rows, hidden);
+        activate(hidden, self.activation);
+        self.fc2.forward(hidden, rows, y);
+    }
+}
+
+/// Buffers of one inference thread, grown to the largest batch seen.
+#[derive(Debug, Default)]
+struct Scratch {
+    features: Vec<f32>,
+    elements: Vec<f32>,
+    hidden: Vec<f32>,
+    wide: Vec<f32>,
+    scores: Vec<f32>,
+    modalities: Vec<f32>,
+    logits: Vec<f32>,
+    actor_x: Vec<f32>,
+    opponent_x: Vec<f32>,
+    normed: Vec<f32>,
+    qkv: Vec<f32>,
+    context: Vec<f32>,
+    outputs: Vec<f32>,
+    attention: Vec<f32>,
+    h: Vec<f32>,
+    z_adv: Vec<f32>,
+    deltas: Vec<f32>,
+    head_hidden: Vec<f32>,
+    head_out: Vec<f32>,
+    offsets: Vec<usize>,
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+/// Attention-pooled set encoder (see [`SetEncoder`]).
+#[derive(Clone)]
+struct SetPool {
+    element: Perceptron,
+    score: Dense,
+    empty: Vec<f32>,
+}
+
+impl std::fmt::Debug for SetPool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "SetPool({:?})", self.element)
+    }
+}
+
+impl SetPool {
+    fn pack(s: &SetEncoder) -> Result<Self> {
+        Ok(Self {
+            element: Perceptron::pack(&s.element)?,
+            score: Dense::pack(&s.score)?,
+            empty: values(&s.empty)?,
+        })
+    }
+
+    /// One pooled `d`-wide row of `out` per set.
+    fn forward<'a, const F: usize>(
+        &self,
+        sets: impl Iterator<Item = &'a [[f32; F]]> + Clone,
+        stats: &FeatureStats,
+        out: &mut [f32],
+        s: &mut Scratch,
+    ) {
+        let d = self.empty.len();
+        s.offsets.clear();
+        s.offsets.push(0);
+        let mut total = 0;
+        for set in sets.clone() {
+            total += set.len();
+            s.offsets.push(total);
+        }
+        let features = grown(&mut s.features, total * F);
+        for (dst, el) in features.chunks_exact_mut(F).zip(sets.flatten()) {
+            dst.copy_from_slice(el);
+            stats.apply(dst);
+        }
+        let elements = grown(&mut s.elements, total * d);
+        self.element
+            .forward(features, total, &mut s.hidden, elements);
+        let scores = grown(&mut s.scores, total);
+        self.score.forward(elements, total, scores);
+        for (row, pooled) in out.chunks_exact_mut(d).enumerate() {
+            let (lo, hi) = (s.offsets[row], s.offsets[row + 1]);
+            if lo == hi {
+                pooled.copy_from_slice(&self.empty);
+                continue;
+            }
+            softmax(&mut scores[lo..hi]);
+            pooled.fill(0.0);
+            for (w, el) in scores[lo..hi]
+                .iter()
+                .zip(elements[lo * d..hi * d].chunks_exact(d))
+            {
+                pooled.iter_mut().zip(el).for_each(|(p, v)| *p += w * v);
+            }
+        }
+    }
+}
+
+/// Fixed-width features, standardized, one row each.
+fn fixed<'a, const F: usize>(
+    rows: impl Iterator<Item = &'a [f32; F]>,
+    stats: &FeatureStats,
+    out: &mut [f32],
+) {
+    for (dst, row) in out.chunks_exact_mut(F).zip(rows) {
+        dst.copy_from_slice(row);
+        stats.apply(dst);
+    }
+}
+
+/// The fusion encoder (see [`FusionEncoder`]).
+#[derive(Debug, Clone)]
+struct Fusion {
+    ego: Perceptron,
+    radar: SetPool,
+    optical: SetPool,
+    friendly: SetPool,
+    threats: SetPool,
+    tactical: Perceptron,
+    attention: Dense,
+}
+
+impl Fusion {
+    fn pack(f: &FusionEncoder) -> Result<Self> {
+        Ok(Self {
+            ego: Perceptron::pack(&f.ego)?,
+            radar: SetPool::pack(&f.radar)?,
+            optical: SetPool::pack(&f.optical)?,
+            friendly: SetPool::pack(&f.friendly)?,
+            threats: SetPool::pack(&f.threats)?,
+            tactical: Perceptron::pack(&f.tactical)?,
+            attention: Dense::pack(&f.attention)?,
+        })
+    }
+
+    /// Fused embeddings of `rows` into `z: [rows, d]`.
+    fn forward(
+        &self,
+        rows: &[&EscortFeatures],
+        norm: &Normalization,
+        z: &mut [f32],
+        s: &mut Scratch,
+    ) {
+        let n = rows.len();
+        let d = self.ego.fc2.output;
+        const M: usize = crate::model::MODALITIES;
+        // [n, M, d]: ego, radar, optical, friendly, threats, tactical.
+        let mut modalities = std::mem::take(&mut s.modalities);
+        let e = grown(&mut modalities, n * M * d);
+        let mut wide = std::mem::take(&mut s.wide);
+        let one = grown(&mut wide, n * d);
+        for m in 0..M {
+            match m {
+                0 => {
+                    let input = grown(&mut s.features, n * EGO_FEATURES);
+                    fixed(rows.iter().map(|r| &r.ego), &norm.ego, input);
+                    self.ego.forward(input, n, &mut s.hidden, one);
+                }
+                1 => self
+                    .radar
+                    .forward(rows.iter().map(|r| &r.radar[..]), &norm.radar, one, s),
+                2 => {
+                    self.optical
+                        .forward(rows.iter().map(|r| &r.optical[..]), &norm.optical, one, s)
+                }
+                3 => self.friendly.forward(
+                    rows.iter().map(|r| &r.friendly[..]),
+                    &norm.friendly,
+                    one,
+                    s,
+                ),
+                4 => {
+                    self.threats
+                        .forward(rows.iter().map(|r| &r.threats[..]), &norm.threats, one, s)
+                }
+                _ => {
+                    let input = grown(&mut s.features, n * TACTICAL_FEATURES);
+                    fixed(rows.iter().map(|r| &r.tactical), &norm.tactical, input);
+                    self.tactical.forward(input, n, &mut s.hidden, one);
+                }
+            }
+            for (row, src) in one.chunks_exact(d).enumerate() {
+                e[(row * M + m) * d..(row * M + m + 1) * d].copy_from_slice(src);
+            }
+        }
+        let logits = grown(&mut s.logits, n * M);
+        self.attention.forward(e, n, logits);
+        for (row, (alpha, out)) in logits
+            .chunks_exact_mut(M)
+            .zip(z.chunks_exact_mut(d))
+            .enumerate()
+        {
+            softmax(alpha);
+            out.fill(0.0);
+            for (m, a) in alpha.iter().enumerate() {
+                let em = &e[(row * M + m) * d..(row * M + m + 1) * d];
+                out.iter_mut().zip(em).for_each(|(o, v)| *o += a * v);
+            }
+        }
+        s.modalities = modalities;
+        s.wide = wide;
+    }
+}
+
+/// One pre-norm encoder layer.
+#[derive(Debug, Clone)]
+struct Layer {
+    ln1: Norm,
+    qkv: Dense,
+    out: Dense,
+    ln2: Norm,
+    ff: Perceptron,
+}
+
+/// A streaming temporal encoder (see [`TemporalEncoder`]).
+#[derive(Debug, Clone)]
+struct Encoder {
+    layers: Vec<Layer>,
+    norm: Norm,
+    d: usize,
+    heads: usize,
+    window: usize,
+    slopes: Vec<f32>,
+}
+
+/// One cache row's new tokens: `len` rows of the token matrix from `start`.
+#[derive(Debug, Clone, Copy)]
+struct Span {
+    start: usize,
+    len: usize,
+}
+
+impl Encoder {
+    fn pack(enc: &TemporalEncoder) -> Result<Self> {
+        let cfg = enc.config();
+        Ok(Self {
+            layers: enc
+                .layers
+                .iter()
+                .map(|l| {
+                    Ok(Layer {
+                        ln1: Norm::pack(&l.ln1)?,
+                        qkv: Dense::pack(&l.attn.qkv)?,
+                        out: Dense::pack(&l.attn.out)?,
+                        ln2: Norm::pack(&l.ln2)?,
+                        ff: Perceptron::pack(&l.ff)?,
+                    })
+                })
+                .collect::<Result<_>>()?,
+            norm: Norm::pack(&enc.norm)?,
+            d: cfg.d_model,
+            heads: cfg.heads,
+            window: cfg.window,
+            slopes: enc.slopes.clone(),
+        })
+    }
+
+    /// A fresh cache row for this encoder.
+    fn empty_row(&self) -> RowCache {
+        let ring = |cap| Ring::new(cap, self.d);
+        RowCache::Streaming {
+            keys: (0..self.layers.len())
+                .map(|_| ring(self.window - 1))
+                .collect(),
+            values: (0..self.layers.len())
+                .map(|_| ring(self.window - 1))
+                .collect(),
+            outputs: ring(self.window),
+        }
+    }
+
+    /// The causal sliding-window model over new tokens `x: [tokens, d]`
+    /// (overwritten), row `r`'s tokens at `spans[r]` following the tokens
+    /// its cache `rows[r]` holds. Writes the final outputs `[tokens, d]`
+    /// into `s.outputs` and appends every new token's keys, values and
+    /// output to its row's rings.
+    fn forward(
+        &self,
+        x: &mut [f32],
+        spans: &[Span],
+        rows: &mut [&mut RowCache],
+        s: &mut Scratch,
+    ) -> Result<()> {
+        let d = self.d;
+        let n = x.len() / d;
+        let hd = d / self.heads;
+        let scale = 1.0 / (hd as f32).sqrt();
+        for (l, layer) in self.layers.iter().enumerate() {
+            let normed = grown(&mut s.normed, n * d);
+            layer.ln1.forward(x, normed);
+            let qkv = grown(&mut s.qkv, n * 3 * d);
+            layer.qkv.forward(normed, n, qkv);
+            let context = grown(&mut s.context, n * d);
+            for (span, row) in spans.iter().zip(rows.iter_mut()) {
+                let RowCache::Streaming { keys, values, .. } = &mut **row else {
+                    return Err(Error::Shape("cache mode differs from the model's".into()));
+                };
+                let (keys, values) = (&mut keys[l], &mut values[l]);
+                let cached = keys.len();
+                for i in 0..span.len {
+                    let token = span.start + i;
+                    // Token i sees the last window - 1 tokens before it
+                    // (cached ones first, then this span's) and itself.
+                    let before = cached + i;
+                    let from = before.saturating_sub(self.window - 1);
+                    let scores = grown(&mut s.attention, before - from + 1);
+                    for h in 0..self.heads {
+                        let head = h * hd..(h + 1) * hd;
+                        let q = &qkv[token * 3 * d..][head.clone()];
+                        let key = |p: usize| -> &[f32] {
+                            if p < cached {
+                                &keys.get(p)[head.clone()]
+                            } else {
+                                let t = span.start + p - cached;
+                                &qkv[t * 3 * d + d..][head.clone()]
+                            }
+                        };
+                        for (j, p) in (from..=before).enumerate() {
+                            let age = (before - p) as f32;
+                            scores[j] = dot(q, key(p)) * scale + -self.slopes[h] * age;
+                        }
+                        softmax(scores);
+                        let ctx = &mut context[token * d..][head.clone()];
+                        ctx.fill(0.0);
+                        for (j, p) in (from..=before).enumerate() {
+                            let value = if p < cached {
+                                &values.get(p)[head.clone()]
+                            } else {
+                                let t = span.start + p - cached;
+                                &qkv[t * 3 * d + 2 * d..][head.clone()]
+                            };
+                            let w = scores[j];
+                            ctx.iter_mut().zip(value).for_each(|(c, v)| *c += w * v);
+                        }
+                    }
+                }
+                for t in span.start..span.start + span.len {
+                    keys.push(&qkv[t * 3 * d + d..t * 3 * d + 2 * d]);
+                    values.push(&qkv[t * 3 * d + 2 * d..t * 3 * d + 3 * d]);
+                }
+            }
+            layer.out.forward_add(context, n, x);
+            layer.ln2.forward(x, normed);
+            let hidden = grown(&mut s.hidden, n * layer.ff.fc1.output);
+            layer.ff.fc1.forward(normed, n, hidden);
+            activate(hidden, layer.ff.activation);
+            layer.ff.fc2.forward_add(hidden, n, x);
+        }
+        let outputs = grown(&mut s.outputs, n * d);
+        self.norm.forward(x, outputs);
+        for (span, row) in spans.iter().zip(rows.iter_mut()) {
+            if let RowCache::Streaming { outputs: ring, .. } = &mut **row {
+                for t in span.start..span.start + span.len {
+                    ring.push(&outputs[t * d..(t + 1) * d]);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The hypernetwork and the action head it modulates.
+#[derive(Debug, Clone)]
+struct Head {
+    hyper: Perceptron,
+    fc1: Dense,
+    fc2: Dense,
+    rank: usize,
+    scale: f32,
+    activation: Activation,
+}
+
+impl Head {
+    fn pack(hyper: &HyperNet, head: &ActionHead) -> Result<Self> {
+        Ok(Self {
+            hyper: Perceptron::pack(&hyper.mlp)?,
+            fc1: Dense::pack(&head.fc1)?,
+            fc2: Dense::pack(&head.fc2)?,
+            rank: hyper.rank,
+            scale: head.scale as f32,
+            activation: head.cfg.activation,
+        })
+    }
+
+    /// `y[row] += scale * ((x[row] B) A^T + b)` with row `row`'s swarm's
+    /// low-rank delta read from `deltas` at `offset` (`A: [out, r]`, `B: [in, r]`).
+    fn add_delta(
+        &self,
+        layer: &Dense,
+        x: &[f32],
+        y: &mut [f32],
+        owners: &[usize],
+        deltas: &[f32],
+        offset: usize,
+    ) {
+        let (i, o, r) = (layer.input, layer.output, self.rank);
+        let stride = self.hyper.fc2.output;
+        for ((x, y), &swarm) in x.chunks_exact(i).zip(y.chunks_exact_mut(o)).zip(owners) {
+            let delta = &deltas[swarm * stride + offset..];
+            let (a, rest) = delta.split_at(o * r);
+            let (b, bias) = rest.split_at(i * r);
+            let mut xb = [0f32; 16];
+            let xb = &mut xb[..r];
+            for (xi, brow) in x.iter().zip(b.chunks_exact(r)) {
+                xb.iter_mut()
+                    .zip(brow)
+                    .for_each(|(acc, bv)| *acc += xi * bv);
+            }
+            for ((yo, arow), bo) in y.iter_mut().zip(a.chunks_exact(r)).zip(&bias[..o]) {
+                *yo += self.scale * (dot(xb, arow) + bo);
+            }
+        }
+    }
+
+    /// Head outputs `[rows, ACTION_OUTPUTS]` into `s.head_out` for hidden
+    /// states `h: [rows, d]`, row `row` belonging to swarm `owners[row]`
+    /// whose opponent embedding is row `owners[row]` of `z_adv`.
+    fn forward(&self, h: &[f32], z_adv: &[f32], swarms: usize, owners: &[usize], s: &mut Scratch) {
+        let rows = owners.len();
+        let deltas = grown(&mut s.deltas, swarms * self.hyper.fc2.output);
+        self.hyper.forward(z_adv, swarms, &mut s.hidden, deltas);
+        let first = self.rank * (self.fc1.input + self.fc1.output) + self.fc1.output;
+        let y1 = grown(&mut s.head_hidden, rows * self.fc1.output);
+        self.fc1.forward(h, rows, y1);
+        self.add_delta(&self.fc1, h, y1, owners, deltas, 0);
+        activate(y1, self.activation);
+        let y2 = grown(&mut s.head_out, rows * ACTION_OUTPUTS);
+        self.fc2.forward(y1, rows, y2);
+        self.add_delta(&self.fc2, y1, y2, owners, deltas, first);
+    }
+}
+
+/// A streaming [`Policy`]'s weights packed for inference; built by
+/// [`Policy::new`] and used by [`Policy::act_batch`].
+#[derive(Debug, Clone)]
+pub struct PackedPolicy {
+    fusion: Fusion,
+    actor: Encoder,
+    adversary_tokens: SetPool,
+    opponent: Encoder,
+    head: Head,
+    /// Ticks a cold actor row replays (its receptive field).
+    actor_history: usize,
+    /// Ticks a cold adversary row replays (receptive field plus the mean's window).
+    opponent_history: usize,
+}
+
+impl PackedPolicy {
+    /// Packs `policy`'s weights; `None` for a full-window policy.
+    pub fn pack(policy: &Policy) -> Result<Option<Self>> {
+        let cfg = policy.config();
+        if cfg.temporal != TemporalMode::Streaming {
+            return Ok(None);
+        }
+        if cfg.hyper_rank > 16 {
+            return Err(Error::Config(format!(
+                "the packed head supports hyper_rank up to 16, got {}",
+                cfg.hyper_rank
+            )));
+        }
+        let o = &cfg.opponent;
+        Ok(Some(Self {
+            fusion: Fusion::pack(&policy.fusion)?,
+            actor: Encoder::pack(&policy.actor)?,
+            adversary_tokens: SetPool::pack(&policy.adversary_tokens)?,
+            opponent: Encoder::pack(&policy.opponent)?,
+            head: Head::pack(&policy.hyper, &policy.head)?,
+            actor_history: cfg.actor.receptive_field(cfg.temporal),
+            opponent_history: o.receptive_field(cfg.temporal) + o.window - 1,
+        }))
+    }
+
+    /// [`Policy::act_batch`] on the packed weights: `policy` is the policy
+    /// these weights were packed from (its instance owns the caches, its
+    /// normalization standardizes the features).
+    pub(crate) fn act_batch(
+        &self,
+        policy: &Policy,
+        swarms: &mut [&mut SwarmState],
+        mode: ActionMode<'_>,
+    ) -> Result<Vec<Vec<Action>>> {
+        SCRATCH.with_borrow_mut(|s| self.act_with(policy, swarms, mode, s))
+    }
+
+    fn act_with(
+        &self,
+        policy: &Policy,
+        swarms: &mut [&mut SwarmState],
+        mode: ActionMode<'_>,
+        s: &mut Scratch,
+    ) -> Result<Vec<Vec<Action>>> {
+        let norm = policy.normalization();
+        let count = swarms.len();
+        // Per swarm: ticks its rows bring (1 when warm, the history when cold).
+        let mut plan: Vec<(usize, usize)> = Vec::with_capacity(swarms.len());
+        for swarm in swarms.iter_mut() {
+            let t = swarm.raw.len();
+            // Warm (one new tick), or behind by a few ticks the service
+            // skipped: those ticks are replayed against the cache, k warm
+            // steps in one pass, instead of a rebuild.
+            if let Some(lag) = swarm.lag(policy) {
+                let lag = lag as usize;
+                if (1..self.actor_history.min(t + 1)).contains(&lag) {
+                    plan.push((lag, lag));
+                    continue;
+                }
+            }
+            plan.push((t.min(self.actor_history), t.min(self.opponent_history)));
+            swarm.cache = Some(Cache {
+                instance: policy.instance(),
+                consumed: swarm.pushed,
+                escorts: (0..swarm.escorts).map(|_| self.actor.empty_row()).collect(),
+                adversary: self.opponent.empty_row(),
+            });
+        }
+
+        // Tokens, escort-major within each swarm, oldest tick first.
+        let rows: usize = swarms.iter().map(|s| s.escorts).sum();
+        let tokens: usize = swarms.iter().zip(&plan).map(|(s, p)| s.escorts * p.0).sum();
+        let adversary: usize = plan.iter().map(|p| p.1).sum();
+        let mut actor_tokens: Vec<&EscortFeatures> = Vec::with_capacity(tokens);
+        let mut adversary_sets: Vec<&[[f32; ADVERSARY_FEATURES]]> = Vec::with_capacity(adversary);
+        let mut actor_spans = Vec::with_capacity(rows);
+        let mut adversary_spans = Vec::with_capacity(count);
+        let mut actor_rows: Vec<&mut RowCache> = Vec::with_capacity(rows);
+        let mut adversary_rows: Vec<&mut RowCache> = Vec::with_capacity(count);
+        let mut owners = Vec::with_capacity(rows);
+        for (k, (swarm, &(na, no))) in swarms.iter_mut().zip(&plan).enumerate() {
+            let SwarmState {
+                raw,
+                cache,
+                escorts,
+                ..
+            } = &mut **swarm;
+            let t = raw.len();
+            for e in 0..*escorts {
+                actor_spans.push(Span {
+                    start: actor_tokens.len(),
+                    len: na,
+                });
+                actor_tokens.extend(raw.range(t - na..).map(|tick| &tick.escorts[e]));
+                owners.push(k);
+            }
+            adversary_spans.push(Span {
+                start: adversary_sets.len(),
+                len: no,
+            });
+            adversary_sets.extend(raw.range(t - no..).map(|tick| &tick.adversary[..]));
+            let cache = cache.as_mut().expect("every swarm has a cache now");
+            actor_rows.extend(cache.escorts.iter_mut());
+            adversary_rows.push(&mut cache.adversary);
+        }
+
+        // The actor over its new tokens; each row's newest output.
+        let d = self.actor.d;
+        let mut x = std::mem::take(&mut s.actor_x);
+        let xa = grown(&mut x, actor_tokens.len() * d);
+        self.fusion.forward(&actor_tokens, norm, xa, s);
+        self.actor.forward(xa, &actor_spans, &mut actor_rows, s)?;
+        let h = grown(&mut s.h, actor_spans.len() * d);
+        for (dst, span) in h.chunks_exact_mut(d).zip(&actor_spans) {
+            let last = span.start + span.len - 1;
+            dst.copy_from_slice(&s.outputs[last * d..(last + 1) * d]);
+        }
+        s.actor_x = x;
+
+        // The opponent encoder; each swarm's mean over its window of outputs.
+        let dz = self.opponent.d;
+        let mut x = std::mem::take(&mut s.opponent_x);
+        let xo = grown(&mut x, adversary_sets.len() * dz);
+        self.adversary_tokens
+            .forward(adversary_sets.iter().copied(), &norm.adversary, xo, s);
+        self.opponent
+            .forward(xo, &adversary_spans, &mut adversary_rows, s)?;
+        s.opponent_x = x;
+        let z_adv = grown(&mut s.z_adv, count * dz);
+        for (dst, row) in z_adv.chunks_exact_mut(dz).zip(&adversary_rows) {
+            let RowCache::Streaming { outputs, .. } = &**row else {
+                return Err(Error::Shape("cache mode differs from the model's".into()));
+            };
+            dst.fill(0.0);
+            for v in outputs.iter() {
+                dst.iter_mut().zip(v).for_each(|(a, b)| *a += b);
+            }
+            let window = outputs.len().max(1) as f32;
+            dst.iter_mut().for_each(|a| *a /= window);
+        }
+        drop((actor_rows, adversary_rows, actor_tokens, adversary_sets));
+
+        let (h, z_adv) = (std::mem::take(&mut s.h), std::mem::take(&mut s.z_adv));
+        self.head.forward(&h, &z_adv, count, &owners, s);
+        (s.h, s.z_adv) = (h, z_adv);
+        for swarm in swarms.iter_mut() {
+            let pushed = swarm.pushed;
+            if let Some(c) = swarm.cache.as_mut() {
+                c.consumed = pushed;
+            }
+        }
+        let actions = sample_actions(&s.head_out[..owners.len() * ACTION_OUTPUTS], mode);
+        Ok(per_swarm(actions, swarms))
+    }
+}

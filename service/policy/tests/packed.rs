@@ -1,0 +1,188 @@
+//! The packed act step ([`policy::packed`]) equals the candle reference
+//! ([`Policy::unpacked`]) at every tick of an episode: warm ticks, cold
+//! rebuilds past the history's capacity, batches of swarms at different
+//! points of their episodes, both action modes, one cache shared by the two
+//! paths, a weight swap, and the bundled checkpoint.
+
+mod common;
+
+use common::{episode, max_diff, policy};
+use domain::{Action, SwarmTick};
+use policy::state::{ActionMode, SwarmState};
+use policy::{ModelConfig, Policy};
+use rand::SeedableRng;
+
+/// The tolerance the issue sets for the f32 packed path.
+const TOLERANCE: f32 = 1e-5;
+
+/// Actions of `swarms` on `p`, deterministic or sampled from `rng`.
+fn act(
+    p: &Policy,
+    swarms: &mut [&mut SwarmState],
+    rng: Option<&mut rand::rngs::StdRng>,
+) -> Vec<Vec<Action>> {
+    let mode = match rng {
+        Some(r) => ActionMode::Sampled(r),
+        None => ActionMode::Deterministic,
+    };
+    p.act_batch(swarms, mode).unwrap()
+}
+
+/// A comparison means something only if the actions are not all saturated.
+fn assert_informative(actions: &[Action]) {
+    assert!(
+        actions
+            .iter()
+            .any(|a| a.thrust.abs() < 0.99 && a.rudder.abs() < 0.99),
+        "every action saturated: {actions:?}"
+    );
+}
+
+/// Two swarms, the second joining later, through both paths tick by tick.
+/// Returns the worst difference over every tick and escort.
+fn compare(packed: &Policy, sampled: bool, ticks: usize) -> f32 {
+    let reference = packed.clone().unpacked();
+    assert!(packed.packed().is_some() && reference.packed().is_none());
+    let long = episode(ticks, 21);
+    let late = episode(ticks / 2, 22);
+    let mut p_states = [SwarmState::new(packed, 4), SwarmState::new(packed, 4)];
+    let mut r_states = [SwarmState::new(packed, 4), SwarmState::new(packed, 4)];
+    let mut p_rng = rand::rngs::StdRng::seed_from_u64(5);
+    let mut r_rng = rand::rngs::StdRng::seed_from_u64(5);
+    let mut worst = 0f32;
+    for (i, tick) in long.iter().enumerate() {
+        let joined = i >= ticks - late.len();
+        let feed = |states: &mut [SwarmState; 2]| {
+            states[0].observe(tick).unwrap();
+            if joined {
+                states[1].observe(&late[i - (ticks - late.len())]).unwrap();
+            }
+        };
+        feed(&mut p_states);
+        feed(&mut r_states);
+        let (a, b) = {
+            let [p0, p1] = &mut p_states;
+            let [r0, r1] = &mut r_states;
+            let (mut ps, mut rs): (Vec<&mut SwarmState>, Vec<&mut SwarmState>) = match joined {
+                true => (vec![p0, p1], vec![r0, r1]),
+                false => (vec![p0], vec![r0]),
+            };
+            let a = act(packed, &mut ps, sampled.then_some(&mut p_rng));
+            let b = act(&reference, &mut rs, sampled.then_some(&mut r_rng));
+            (a, b)
+        };
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.len(), y.len());
+            worst = worst.max(max_diff(x, y));
+        }
+        if i == ticks - 1 {
+            assert_informative(&b[0]);
+        }
+    }
+    eprintln!("packed against candle over {ticks} ticks (sampled: {sampled}): worst {worst:.2e}");
+    worst
+}
+
+#[test]
+fn the_packed_step_equals_candle_at_every_tick_of_an_episode() {
+    for (cfg, seed) in [(ModelConfig::cpu(), 1), (ModelConfig::paper(), 2)] {
+        let p = policy(&cfg, seed);
+        // Past the raw history's capacity, so the ring buffers wrap.
+        let ticks = p.history_needed() + 20;
+        for sampled in [false, true] {
+            let worst = compare(&p, sampled, ticks);
+            assert!(
+                worst < TOLERANCE,
+                "{} sampled={sampled}: packed differs from candle by {worst}",
+                cfg.name
+            );
+        }
+    }
+}
+
+#[test]
+fn the_bundled_checkpoint_acts_the_same_on_both_paths() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../checkpoints/default");
+    let ck = policy::checkpoint::load(&dir, &candle_core::Device::Cpu).unwrap();
+    for sampled in [false, true] {
+        let worst = compare(&ck.policy, sampled, ck.policy.history_needed() + 10);
+        assert!(worst < TOLERANCE, "sampled={sampled}: {worst}");
+    }
+}
+
+/// Feeds `ticks` to `state`, acting on each with `p`; returns the last
+/// tick's actions.
+fn run(p: &Policy, state: &mut SwarmState, ticks: &[SwarmTick]) -> Vec<Action> {
+    let mut last = Vec::new();
+    for t in ticks {
+        state.observe(t).unwrap();
+        last = act(p, &mut [&mut *state], None).remove(0);
+    }
+    last
+}
+
+#[test]
+fn both_paths_read_and_write_one_cache() {
+    let p = policy(&ModelConfig::paper(), 3);
+    let reference = p.clone().unpacked();
+    let ticks = episode(40, 23);
+    let mut alternating = SwarmState::new(&p, 4);
+    let mut candle_only = SwarmState::new(&p, 4);
+    for i in 0..ticks.len() {
+        // Packed on even ticks, candle on odd ones, one cache.
+        let by = if i % 2 == 0 { &p } else { &reference };
+        let a = run(by, &mut alternating, &ticks[i..=i]);
+        let b = run(&reference, &mut candle_only, &ticks[i..=i]);
+        let diff = max_diff(&a, &b);
+        assert!(diff < TOLERANCE, "tick {i}: {diff}");
+    }
+}
+
+#[test]
+fn a_weight_swap_rebuilds_on_the_packed_path_as_candle_does() {
+    let cfg = ModelConfig::paper();
+    let old = policy(&cfg, 4);
+    let new = policy(&cfg, 5);
+    let ticks = episode(old.history_needed() + 15, 24);
+    let (before, after) = ticks.split_at(ticks.len() - 6);
+    let mut packed = SwarmState::new(&old, 4);
+    let mut reference = SwarmState::new(&old, 4);
+    run(&old, &mut packed, before);
+    run(&old.clone().unpacked(), &mut reference, before);
+    // The swap: the first tick on `new` is a cold rebuild from the raw
+    // history, the next ones warm steps on the rebuilt cache.
+    let new_reference = new.clone().unpacked();
+    for t in after {
+        let a = run(&new, &mut packed, std::slice::from_ref(t));
+        let b = run(&new_reference, &mut reference, std::slice::from_ref(t));
+        let diff = max_diff(&a, &b);
+        assert!(diff < TOLERANCE, "after the swap: {diff}");
+    }
+}
+
+#[test]
+fn a_swarm_behind_by_a_few_ticks_catches_up_as_a_rebuild_would() {
+    let p = policy(&ModelConfig::paper(), 6);
+    let reference = p.clone().unpacked();
+    let ticks = episode(70, 25);
+    let mut behind = SwarmState::new(&p, 4);
+    let mut cold = SwarmState::new(&p, 4);
+    let mut worst = 0f32;
+    for (i, t) in ticks.iter().enumerate() {
+        behind.observe(t).unwrap();
+        cold.observe(t).unwrap();
+        // Act on one tick in four: the three before it were observed and
+        // not acted on, as when the service skips superseded ticks.
+        if i % 4 == 3 {
+            let a = act(&p, &mut [&mut behind], None).remove(0);
+            // Candle rebuilds from the raw history (its cache is always stale here).
+            let mut fresh = cold.clone();
+            let b = act(&reference, &mut [&mut fresh], None).remove(0);
+            worst = worst.max(max_diff(&a, &b));
+        }
+    }
+    assert!(
+        worst < TOLERANCE,
+        "catch-up differs from a rebuild by {worst}"
+    );
+}
