@@ -76,6 +76,7 @@ impl App {
             window: Duration::from_micros(cfg.batch_window_us),
             max_queued: cfg.max_queued,
             threads: cfg.inference_threads,
+            overload_wait: Duration::from_millis(cfg.budget_ms) / 2,
         })
         .context("cannot start inference workers")?;
         let source = cfg.checkpoint.display().to_string();
@@ -332,11 +333,14 @@ impl App {
         deadline: Instant,
     ) -> Result<(Outcome, u32), ServiceError> {
         let left = deadline.saturating_duration_since(Instant::now());
-        if !self.engine.admits(left, self.cfg.inference_threads) {
-            metrics::counter!("picket_act_shed_total").increment(1);
-            tracing::debug!(swarm = %tick.swarm_id, "no time left for the model; fallback, tick not recorded");
-            return Ok((Outcome::Skipped, 0));
-        }
+        let admitted = match self.engine.admit(&tick.swarm_id, left) {
+            Ok(a) => a,
+            Err(shed) => {
+                metrics::counter!("picket_act_shed_total", "reason" => shed.label()).increment(1);
+                tracing::debug!(swarm = %tick.swarm_id, reason = shed.label(), "no room for the model; fallback, tick not recorded");
+                return Ok((Outcome::Skipped, 0));
+            }
+        };
         let Some(r) = self
             .sessions
             .record(tick, &opened.session, deadline)
@@ -346,10 +350,13 @@ impl App {
             return Ok((Outcome::Skipped, 0));
         };
         let model = self.models.for_swarm(model, r.served_by.as_ref());
-        let outcome = match self
-            .engine
-            .submit(opened.session.clone(), model, r.seq, deadline)
-        {
+        let outcome = match self.engine.submit(
+            admitted,
+            opened.session.clone(),
+            model,
+            r.seq,
+            deadline,
+        ) {
             Ok(rx) => match tokio::time::timeout_at(deadline.into(), rx).await {
                 Ok(Ok(outcome)) => outcome,
                 Ok(Err(_)) | Err(_) => Outcome::Skipped,

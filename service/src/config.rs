@@ -43,7 +43,9 @@ pub struct ServiceConfig {
     pub max_queued: usize,
     /// Concurrent requests at most per connection; beyond it RESOURCE_EXHAUSTED.
     pub max_in_flight_per_connection: usize,
-    /// Inference worker threads (each runs whole batches).
+    /// Inference worker threads, each with its own queue and its own
+    /// swarms (pinned by a hash of the swarm id); 0: one per core the
+    /// process may use (its CPU affinity and cgroup quota).
     pub inference_threads: usize,
     /// How long shutdown waits for in-flight calls, seconds.
     pub drain_timeout_s: u64,
@@ -109,7 +111,7 @@ impl Default for ServiceConfig {
             batch_window_us: 0,
             max_queued: 4096,
             max_in_flight_per_connection: 1024,
-            inference_threads: 1,
+            inference_threads: 0,
             drain_timeout_s: 10,
             tls_cert: None,
             tls_key: None,
@@ -153,10 +155,6 @@ impl ServiceConfig {
             "max_batch_swarms must be positive"
         );
         anyhow::ensure!(self.max_queued > 0, "max_queued must be positive");
-        anyhow::ensure!(
-            self.inference_threads > 0,
-            "inference_threads must be positive"
-        );
         anyhow::ensure!(self.idle_timeout_s > 0, "idle_timeout_s must be positive");
         anyhow::ensure!(
             self.tls_cert.is_some() == self.tls_key.is_some(),

@@ -1,24 +1,47 @@
-//! The inference worker: swarm ticks queued by calls are batched into one
-//! forward on a dedicated thread (never on the async runtime's threads), with
-//! a bounded queue and an optional bounded wait for more swarms.
+//! The inference workers: swarm ticks queued by calls are batched into one
+//! forward on a dedicated thread (never on the async runtime's threads),
+//! with a bounded queue per worker and an optional bounded wait for more
+//! swarms.
+//!
+//! **Every core serving, each swarm on one worker.** There is one worker
+//! per core the process may use (or as configured), each with its own
+//! queue. A swarm is pinned to a worker by a hash of its id, so its cache
+//! stays in that core's caches and its ticks are computed in order. A batch
+//! is whatever the worker's queue holds when it wakes (up to
+//! `max_batch_swarms`): one swarm alone at low load, many at high load.
 //!
 //! Each job carries the model snapshot its call took when it started, and
 //! the worker runs one forward per snapshot in a batch: a forward never
 //! mixes two versions, and a call in flight during a hot swap finishes on
 //! the weights it started with (the next tick takes the new ones and
 //! rebuilds the swarm's cache from raw history). A job whose session has moved on (a newer tick
-//! arrived) is skipped, and that session's cache is rebuilt from raw history
-//! on its next tick. A job whose call has already given up is still
+//! arrived) is skipped, and on its next tick that session's cache catches
+//! up on the ticks it missed (a few warm steps in one pass, see
+//! `policy::packed`), not a rebuild from raw history. A job whose call has already given up is still
 //! computed: a warm step now is far cheaper than the cold rebuild its session
 //! would need otherwise, which under overload would spiral.
 //!
-//! Admission: the engine keeps a moving average of the cost per queued swarm;
-//! [`Engine::admits`] refuses a tick whose expected wait exceeds the time its
-//! call has left, so the caller can answer with the fallback at once,
-//! without recording the tick, instead of queueing work that cannot finish
-//! in time.
+//! **Admission counts the batch.** A reply arrives only when its whole
+//! batch ends, so [`Engine::admit`] expects a new tick to wait for the batch
+//! running now (its expected end) plus the next batch (everything queued,
+//! and this tick, at the recent cost per swarm); a tick that cannot be
+//! answered in the time its call has left is refused at once, not recorded,
+//! and its call answers with the fallback.
+//!
+//! **Overload degrades by swarm, not by tick.** Each swarm has a fixed
+//! priority (a second hash of its id). Each worker keeps a share of the
+//! priority range it serves: a tick that would wait, or waited, longer than
+//! `overload_wait` (half the server's budget) shrinks the share by a tenth
+//! (at most once per [`SHRINK_EVERY`]); a batch whose ticks all waited less,
+//! with the worker below [`GROW_BELOW_UTILIZATION`] busy, grows it by a
+//! hundredth. The signal is the worker's own queueing, never a call's
+//! deadline, so a client asking for impossible deadlines sheds only itself.
+//! Swarms outside the share get the fallback on every tick
+//! (`picket_act_shed_total{reason="capacity"}`, and the gauge
+//! `picket_model_share`), so under overload the same swarms keep the model
+//! on every tick instead of every swarm flipping between model and fallback.
 
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -59,6 +82,7 @@ pub enum Failure {
 }
 
 struct Job {
+    queued_at: Instant,
     session: SessionRef,
     model: Arc<Loaded>,
     seq: u64,
@@ -69,16 +93,115 @@ struct Job {
 /// Handle to the inference workers.
 #[derive(Debug, Clone)]
 pub struct Engine {
+    workers: Arc<[Worker]>,
+    epoch: Instant,
+    overload_wait: Duration,
+}
+
+#[derive(Debug)]
+struct Worker {
     tx: SyncSender<Job>,
     load: Arc<Load>,
 }
 
-/// What the admission check reads: queued jobs and the recent cost of one.
-#[derive(Debug, Default)]
+/// What admission reads of one worker; written by the worker.
+#[derive(Debug)]
 struct Load {
     queued: AtomicUsize,
     /// Exponential moving average of batch time per swarm, ns.
     cost_ns: AtomicU64,
+    /// When the batch running now is expected to end, ns since the
+    /// engine's epoch (0: idle).
+    busy_until_ns: AtomicU64,
+    /// Swarms with a priority below this are served by the model.
+    share: AtomicU32,
+    /// When the share last shrank, ns since the epoch.
+    shrunk_ns: AtomicU64,
+    /// Exponential moving average of the busy fraction, in millionths.
+    utilization_ppm: AtomicU64,
+}
+
+impl Load {
+    fn new() -> Self {
+        Self {
+            queued: AtomicUsize::new(0),
+            cost_ns: AtomicU64::new(0),
+            busy_until_ns: AtomicU64::new(0),
+            share: AtomicU32::new(u32::MAX),
+            shrunk_ns: AtomicU64::new(0),
+            utilization_ppm: AtomicU64::new(0),
+        }
+    }
+
+    /// Serves a tenth fewer swarms, at most once per [`SHRINK_EVERY`].
+    fn shrink(&self, now_ns: u64, worker: usize) {
+        let last = self.shrunk_ns.load(Ordering::Relaxed);
+        if last != 0 && now_ns.saturating_sub(last) < SHRINK_EVERY.as_nanos() as u64 {
+            return;
+        }
+        if self
+            .shrunk_ns
+            .compare_exchange(last, now_ns.max(1), Ordering::Relaxed, Ordering::Relaxed)
+            .is_err()
+        {
+            return;
+        }
+        let share = self.share.load(Ordering::Relaxed);
+        let smaller = (share - share / 10).max(MIN_SHARE);
+        self.share.store(smaller, Ordering::Relaxed);
+        publish_share(worker, smaller);
+    }
+
+    /// Serves a hundredth of the swarms more.
+    fn grow(&self, worker: usize) {
+        let share = self.share.load(Ordering::Relaxed);
+        if share == u32::MAX {
+            return;
+        }
+        let larger = share.saturating_add(u32::MAX / 100);
+        self.share.store(larger, Ordering::Relaxed);
+        publish_share(worker, larger);
+    }
+}
+
+fn publish_share(worker: usize, share: u32) {
+    metrics::gauge!("picket_model_share", "worker" => worker.to_string())
+        .set(f64::from(share) / f64::from(u32::MAX));
+}
+
+/// The shortest time between two shrinks of a worker's share: one control
+/// period of a fleet at 5 Hz, so one overloaded tick costs one step.
+pub const SHRINK_EVERY: Duration = Duration::from_millis(200);
+
+/// A worker busier than this (moving average) does not grow its share.
+pub const GROW_BELOW_UTILIZATION: f64 = 0.8;
+
+/// The share never falls below a thousandth of the swarms.
+const MIN_SHARE: u32 = u32::MAX / 1000;
+
+/// Why a tick was not admitted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Shed {
+    /// The swarm is outside the share its worker serves under this load.
+    Capacity,
+    /// Its worker's queue would answer after the call's deadline.
+    Deadline,
+}
+
+impl Shed {
+    /// The metric label.
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Capacity => "capacity",
+            Self::Deadline => "deadline",
+        }
+    }
+}
+
+/// A tick the engine has room for, on its swarm's worker.
+#[derive(Debug, Clone, Copy)]
+pub struct Admitted {
+    worker: usize,
 }
 
 /// Why a job was not queued.
@@ -97,41 +220,104 @@ pub struct BatchConfig {
     pub max_swarms: usize,
     /// Wait this long for more swarms once one is queued.
     pub window: Duration,
-    /// Queue bound.
+    /// Queue bound, over all workers.
     pub max_queued: usize,
-    /// Worker threads.
+    /// Worker threads; 0: one per core the process may use.
     pub threads: usize,
+    /// A tick waiting longer than this for its answer means its worker is
+    /// overloaded (its share shrinks).
+    pub overload_wait: Duration,
+}
+
+impl BatchConfig {
+    /// The worker count `threads` stands for.
+    pub fn workers(&self) -> usize {
+        match self.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        }
+    }
+}
+
+/// Two independent, stable hashes of a swarm id: its worker and its priority.
+fn swarm_hashes(swarm_id: &str) -> (u64, u32) {
+    use std::hash::{Hash, Hasher};
+    // SipHash with fixed keys: the same swarm maps the same way in every
+    // process of a build, as the router's ring hash on `x-swarm-id` does.
+    let mut h = std::hash::DefaultHasher::new();
+    swarm_id.hash(&mut h);
+    let v = h.finish();
+    (v & 0xffff_ffff, (v >> 32) as u32)
 }
 
 impl Engine {
     /// Starts the workers.
     pub fn start(cfg: BatchConfig) -> std::io::Result<Self> {
-        let (tx, rx) = mpsc::sync_channel(cfg.max_queued);
-        let rx = Arc::new(std::sync::Mutex::new(rx));
-        let load = Arc::new(Load::default());
-        for i in 0..cfg.threads {
-            let rx = rx.clone();
-            let load = load.clone();
+        let n = cfg.workers();
+        let epoch = Instant::now();
+        let per_worker = cfg.max_queued.div_ceil(n).max(1);
+        let mut workers = Vec::with_capacity(n);
+        for i in 0..n {
+            let (tx, rx) = mpsc::sync_channel(per_worker);
+            let load = Arc::new(Load::new());
+            publish_share(i, u32::MAX);
+            let state = load.clone();
             std::thread::Builder::new()
                 .name(format!("picket-inference-{i}"))
-                .spawn(move || worker(&rx, &load, cfg))?;
+                .spawn(move || worker(i, &rx, &state, cfg, epoch))?;
+            workers.push(Worker { tx, load });
         }
-        Ok(Self { tx, load })
+        Ok(Self {
+            workers: workers.into(),
+            epoch,
+            overload_wait: cfg.overload_wait,
+        })
     }
 
-    /// Whether a tick submitted now is expected to be answered within `left`:
-    /// the queued work at the recent cost per swarm, shared by the workers.
-    pub fn admits(&self, left: Duration, threads: usize) -> bool {
-        let queued = (self.load.queued.load(Ordering::Relaxed) as u64).saturating_add(1);
-        let cost = self.load.cost_ns.load(Ordering::Relaxed);
-        let wait = Duration::from_nanos(queued.saturating_mul(cost) / threads.max(1) as u64);
-        wait <= left
+    /// Worker threads running.
+    pub fn workers(&self) -> usize {
+        self.workers.len()
     }
 
-    /// Queues the newest tick (`seq`) of `session`, to be computed with
-    /// `model`; the answer arrives on the returned receiver.
+    fn now_ns(&self) -> u64 {
+        self.epoch.elapsed().as_nanos() as u64
+    }
+
+    /// Whether a tick of `swarm_id` submitted now is to be computed: its
+    /// swarm inside its worker's share, and an answer expected within
+    /// `left` (the batch running now, then the next one with everything
+    /// queued and this tick). An expected wait over `overload_wait` shrinks
+    /// the share.
+    pub fn admit(&self, swarm_id: &str, left: Duration) -> Result<Admitted, Shed> {
+        let (which, priority) = swarm_hashes(swarm_id);
+        let worker = (which % self.workers.len() as u64) as usize;
+        let load = &self.workers[worker].load;
+        if priority > load.share.load(Ordering::Relaxed) {
+            return Err(Shed::Capacity);
+        }
+        let now = self.now_ns();
+        let running = load
+            .busy_until_ns
+            .load(Ordering::Relaxed)
+            .saturating_sub(now);
+        let queued = (load.queued.load(Ordering::Relaxed) as u64).saturating_add(1);
+        let next = queued.saturating_mul(load.cost_ns.load(Ordering::Relaxed));
+        let wait = Duration::from_nanos(running.saturating_add(next));
+        if wait > self.overload_wait {
+            load.shrink(now, worker);
+        }
+        if wait > left {
+            return Err(Shed::Deadline);
+        }
+        Ok(Admitted { worker })
+    }
+
+    /// Queues the newest tick (`seq`) of `session` on the worker that
+    /// admitted it, to be computed with `model`; the answer arrives on the
+    /// returned receiver.
     pub fn submit(
         &self,
+        admitted: Admitted,
         session: SessionRef,
         model: Arc<Loaded>,
         seq: u64,
@@ -139,18 +325,20 @@ impl Engine {
     ) -> Result<oneshot::Receiver<Outcome>, SubmitError> {
         let (reply, rx) = oneshot::channel();
         let job = Job {
+            queued_at: Instant::now(),
             session,
             model,
             seq,
             deadline,
             reply,
         };
+        let w = &self.workers[admitted.worker];
         // Counted before the send: the worker may take the job (and
         // subtract it) before `try_send` returns.
-        self.load.queued.fetch_add(1, Ordering::Relaxed);
-        let sent = self.tx.try_send(job);
+        w.load.queued.fetch_add(1, Ordering::Relaxed);
+        let sent = w.tx.try_send(job);
         if sent.is_err() {
-            self.load.queued.fetch_sub(1, Ordering::Relaxed);
+            w.load.queued.fetch_sub(1, Ordering::Relaxed);
         }
         match sent {
             Ok(()) => Ok(rx),
@@ -160,8 +348,7 @@ impl Engine {
     }
 }
 
-fn next_batch(rx: &std::sync::Mutex<Receiver<Job>>, cfg: BatchConfig) -> Option<Vec<Job>> {
-    let rx = wire::lock(rx);
+fn next_batch(rx: &Receiver<Job>, cfg: BatchConfig) -> Option<Vec<Job>> {
     let first = rx.recv().ok()?;
     let mut jobs = vec![first];
     let until = Instant::now() + cfg.window;
@@ -178,14 +365,18 @@ fn next_batch(rx: &std::sync::Mutex<Receiver<Job>>, cfg: BatchConfig) -> Option<
     Some(jobs)
 }
 
-fn worker(rx: &std::sync::Mutex<Receiver<Job>>, load: &Load, cfg: BatchConfig) {
+fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch: Instant) {
+    let ns = |t: Instant| t.duration_since(epoch).as_nanos() as u64;
+    let mut idle_since = Instant::now();
     while let Some(mut jobs) = next_batch(rx, cfg) {
         load.queued.fetch_sub(jobs.len(), Ordering::Relaxed);
         let started = Instant::now();
-        // Lock sessions in address order: two workers never deadlock.
+        let expected = (jobs.len() as u64).saturating_mul(load.cost_ns.load(Ordering::Relaxed));
+        load.busy_until_ns
+            .store(ns(started).saturating_add(expected), Ordering::Relaxed);
+        // The same session twice: only its newest tick can be acted on.
         jobs.sort_by_key(|j| Arc::as_ptr(&j.session) as usize);
         jobs.dedup_by(|later, earlier| {
-            // The same session twice: only its newest tick can be acted on.
             if Arc::ptr_eq(&later.session, &earlier.session) {
                 std::mem::swap(later, earlier);
                 true
@@ -193,11 +384,9 @@ fn worker(rx: &std::sync::Mutex<Receiver<Job>>, load: &Load, cfg: BatchConfig) {
                 false
             }
         });
-        let late = jobs.iter().filter(|j| j.deadline <= started).count();
-        if late > 0 {
-            metrics::counter!("picket_inference_late_total").increment(late as u64);
-        }
         let swarms = jobs.len().max(1) as u64;
+        let late = jobs.iter().filter(|j| j.deadline <= started).count();
+        let first_queued = jobs.iter().map(|j| j.queued_at).min().unwrap_or(started);
         // One forward per model snapshot (more than one only around a swap);
         // the stable sort keeps each group in session-address order.
         jobs.sort_by_key(|j| Arc::as_ptr(&j.model) as usize);
@@ -211,7 +400,10 @@ fn worker(rx: &std::sync::Mutex<Receiver<Job>>, load: &Load, cfg: BatchConfig) {
             run_group(rest);
             rest = tail;
         }
-        let per_swarm = started.elapsed().as_nanos() as u64 / swarms;
+        let ended = Instant::now();
+        load.busy_until_ns.store(0, Ordering::Relaxed);
+        let busy = ended - started;
+        let per_swarm = busy.as_nanos() as u64 / swarms;
         let old = load.cost_ns.load(Ordering::Relaxed);
         let ewma = if old == 0 {
             per_swarm
@@ -219,6 +411,19 @@ fn worker(rx: &std::sync::Mutex<Receiver<Job>>, load: &Load, cfg: BatchConfig) {
             (old * 7 + per_swarm) / 8
         };
         load.cost_ns.store(ewma, Ordering::Relaxed);
+        let busy_ppm = 1_000_000 * busy.as_nanos() / (ended - idle_since).as_nanos().max(1);
+        let old = load.utilization_ppm.load(Ordering::Relaxed);
+        let utilization = (old * 7 + busy_ppm as u64) / 8;
+        load.utilization_ppm.store(utilization, Ordering::Relaxed);
+        idle_since = ended;
+        if late > 0 {
+            metrics::counter!("picket_inference_late_total").increment(late as u64);
+        }
+        if ended - first_queued > cfg.overload_wait {
+            load.shrink(ns(ended), index);
+        } else if (utilization as f64) < GROW_BELOW_UTILIZATION * 1e6 {
+            load.grow(index);
+        }
     }
 }
 
@@ -275,5 +480,112 @@ fn run_group(live: Vec<Job>) {
                 let _ = j.reply.send(Outcome::Failed(e.clone()));
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn engine(threads: usize) -> Engine {
+        Engine::start(BatchConfig {
+            max_swarms: 64,
+            window: Duration::ZERO,
+            max_queued: 64,
+            threads,
+            overload_wait: Duration::from_millis(75),
+        })
+        .unwrap()
+    }
+
+    /// Swarm ids whose priority is below (`true`) or above the half share.
+    fn swarms(low: bool, n: usize) -> Vec<String> {
+        (0..)
+            .map(|i| format!("swarm-{i}"))
+            .filter(|id| (swarm_hashes(id).1 < u32::MAX / 2) == low)
+            .take(n)
+            .collect()
+    }
+
+    #[test]
+    fn under_a_reduced_share_the_same_swarms_keep_the_model_on_every_tick() {
+        let e = engine(1);
+        e.workers[0]
+            .load
+            .share
+            .store(u32::MAX / 2, Ordering::Relaxed);
+        let left = Duration::from_millis(150);
+        for _tick in 0..10 {
+            for id in swarms(true, 20) {
+                assert!(e.admit(&id, left).is_ok(), "{id} lost the model");
+            }
+            for id in swarms(false, 20) {
+                assert_eq!(e.admit(&id, left).unwrap_err(), Shed::Capacity, "{id}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_long_expected_wait_sheds_the_tick_and_shrinks_the_share_once_per_period() {
+        let e = engine(1);
+        let load = &e.workers[0].load;
+        // 20 queued swarms at 10 ms each: 210 ms until this tick's answer.
+        load.cost_ns.store(10_000_000, Ordering::Relaxed);
+        load.queued.store(20, Ordering::Relaxed);
+        let id = &swarms(true, 1)[0];
+        assert_eq!(
+            e.admit(id, Duration::from_millis(150)).unwrap_err(),
+            Shed::Deadline
+        );
+        let once = load.share.load(Ordering::Relaxed);
+        assert_eq!(once, u32::MAX - u32::MAX / 10);
+        // Within the same control period the share holds.
+        let _ = e.admit(id, Duration::from_millis(150));
+        assert_eq!(load.share.load(Ordering::Relaxed), once);
+        // A call with time enough is admitted even while the worker is
+        // overloaded (the share still shrinks by the queue, not by the call).
+        load.queued.store(0, Ordering::Relaxed);
+        assert!(e.admit(id, Duration::from_millis(150)).is_ok());
+        // Growth, a hundredth at a time, up to every swarm.
+        for _ in 0..20 {
+            load.grow(0);
+        }
+        assert_eq!(load.share.load(Ordering::Relaxed), u32::MAX);
+    }
+
+    #[test]
+    fn a_short_deadline_alone_does_not_shrink_the_share() {
+        let e = engine(1);
+        let load = &e.workers[0].load;
+        load.cost_ns.store(2_000_000, Ordering::Relaxed);
+        let id = &swarms(true, 1)[0];
+        // 2 ms expected, 1 ms left: this call is shed, nobody else.
+        assert_eq!(
+            e.admit(id, Duration::from_millis(1)).unwrap_err(),
+            Shed::Deadline
+        );
+        assert_eq!(load.share.load(Ordering::Relaxed), u32::MAX);
+    }
+
+    #[test]
+    fn swarms_spread_over_the_workers_and_stay_on_theirs() {
+        let e = engine(2);
+        assert_eq!(e.workers(), 2);
+        let left = Duration::from_millis(150);
+        let on_first = (0..1000)
+            .filter(|i| e.admit(&format!("s{i}"), left).unwrap().worker == 0)
+            .count();
+        assert!((400..600).contains(&on_first), "{on_first} of 1000");
+        for i in 0..50 {
+            let id = format!("s{i}");
+            let w = e.admit(&id, left).unwrap().worker;
+            assert!((0..5).all(|_| e.admit(&id, left).unwrap().worker == w));
+        }
+    }
+
+    #[test]
+    fn zero_threads_means_one_worker_per_core() {
+        let cores = std::thread::available_parallelism().unwrap().get();
+        assert_eq!(engine(0).workers(), cores);
     }
 }

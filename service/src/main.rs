@@ -81,7 +81,7 @@ struct ServeArgs {
     /// Most live sessions.
     #[arg(long, env = "PICKET_MAX_SESSIONS")]
     max_sessions: Option<usize>,
-    /// Inference worker threads.
+    /// Inference worker threads (0: one per core the process may use).
     #[arg(long, env = "PICKET_INFERENCE_THREADS")]
     inference_threads: Option<usize>,
     /// Wait for more swarms to batch, µs.

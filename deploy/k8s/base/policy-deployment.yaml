@@ -107,8 +107,9 @@ spec:
               exec:
                 command: ["sleep", "8"]
           resources:
-            # One inference thread (inference_threads = 1) plus the gRPC
-            # runtime: one core requested, two allowed for bursts.
+            # inference_threads = 0: one inference worker per core the
+            # cgroup quota allows (two here), beside the gRPC runtime; one
+            # core requested, two allowed for bursts.
             requests:
               cpu: "1"
               memory: 512Mi
