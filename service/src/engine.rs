@@ -28,13 +28,20 @@
 //! answered in the time its call has left is refused at once, not recorded,
 //! and its call answers with the fallback.
 //!
+//! **Hot at the fleet's cadence.** A fleet ticks each swarm at 5 Hz, so at
+//! low load a worker idles about 200 ms between ticks, long enough for its
+//! thread to park and the weights to leave its caches. A worker that sees a
+//! steady cadence wakes [`PREWARM_LEAD`] before the next expected tick,
+//! reads the weights back in (`PackedPolicy::prefetch`) and spins for the
+//! tick up to [`PREWARM_SPIN`] before parking again.
+//!
 //! **Overload degrades by swarm, not by tick.** Each swarm has a fixed
 //! priority (a second hash of its id). Each worker keeps a share of the
 //! priority range it serves: a tick that would wait, or waited, longer than
 //! `overload_wait` (half the server's budget) shrinks the share by a tenth
 //! (at most once per [`SHRINK_EVERY`]); a batch whose ticks all waited less,
 //! with the worker below [`GROW_BELOW_UTILIZATION`] busy, grows it by a
-//! hundredth. The signal is the worker's own queueing, never a call's
+//! hundredth (at most once per the same period). The signal is the worker's own queueing, never a call's
 //! deadline, so a client asking for impossible deadlines sheds only itself.
 //! Swarms outside the share get the fallback on every tick
 //! (`picket_act_shed_total{reason="capacity"}`, and the gauge
@@ -42,7 +49,7 @@
 //! on every tick instead of every swarm flipping between model and fallback.
 
 use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -117,6 +124,8 @@ struct Load {
     share: AtomicU32,
     /// When the share last shrank, ns since the epoch.
     shrunk_ns: AtomicU64,
+    /// When it last grew (written by the worker only).
+    grown_ns: AtomicU64,
     /// Exponential moving average of the busy fraction, in millionths.
     utilization_ppm: AtomicU64,
 }
@@ -129,6 +138,7 @@ impl Load {
             busy_until_ns: AtomicU64::new(0),
             share: AtomicU32::new(u32::MAX),
             shrunk_ns: AtomicU64::new(0),
+            grown_ns: AtomicU64::new(0),
             utilization_ppm: AtomicU64::new(0),
         }
     }
@@ -152,12 +162,19 @@ impl Load {
         publish_share(worker, smaller);
     }
 
-    /// Serves a hundredth of the swarms more.
-    fn grow(&self, worker: usize) {
+    /// Serves a hundredth of the swarms more, at most once per
+    /// [`SHRINK_EVERY`] (so the share climbs back over seconds, not in a
+    /// burst of fast batches that would overshoot).
+    fn grow(&self, now_ns: u64, worker: usize) {
         let share = self.share.load(Ordering::Relaxed);
         if share == u32::MAX {
             return;
         }
+        let last = self.grown_ns.load(Ordering::Relaxed);
+        if now_ns.saturating_sub(last) < SHRINK_EVERY.as_nanos() as u64 {
+            return;
+        }
+        self.grown_ns.store(now_ns, Ordering::Relaxed);
         let larger = share.saturating_add(u32::MAX / 100);
         self.share.store(larger, Ordering::Relaxed);
         publish_share(worker, larger);
@@ -348,8 +365,59 @@ impl Engine {
     }
 }
 
-fn next_batch(rx: &Receiver<Job>, cfg: BatchConfig) -> Option<Vec<Job>> {
-    let first = rx.recv().ok()?;
+/// How long before a swarm's expected tick an idle worker wakes to bring
+/// the weights back into its caches and wait for the tick spinning.
+pub const PREWARM_LEAD: Duration = Duration::from_millis(2);
+
+/// How long it spins for the tick after that, at most, before parking.
+pub const PREWARM_SPIN: Duration = Duration::from_millis(4);
+
+/// Ticks spaced less than this apart keep the worker busy (and its caches
+/// hot) without help; more than [`PREWARM_MAX_GAP`] apart is no cadence.
+const PREWARM_MIN_GAP: Duration = Duration::from_millis(20);
+const PREWARM_MAX_GAP: Duration = Duration::from_secs(2);
+
+/// An idle worker's expectation of its next job: when, and the model it
+/// will most likely run.
+struct Expected {
+    at: Instant,
+    model: Arc<Loaded>,
+}
+
+/// The first job of the next batch. With an expectation, the worker sleeps
+/// until [`PREWARM_LEAD`] before it, reads the model's weights back into its
+/// caches and spins up to [`PREWARM_SPIN`] for the job: a tick arriving on
+/// its fleet's cadence meets a running worker with its weights in cache
+/// (no thread wake-up, no cold weights). Then, or without one, it parks.
+fn first_job(rx: &Receiver<Job>, expected: Option<&Expected>) -> Option<Job> {
+    if let Some(e) = expected {
+        let wake = e.at.checked_sub(PREWARM_LEAD).unwrap_or(e.at);
+        match rx.recv_timeout(wake.saturating_duration_since(Instant::now())) {
+            Ok(j) => return Some(j),
+            Err(RecvTimeoutError::Disconnected) => return None,
+            Err(RecvTimeoutError::Timeout) => {}
+        }
+        if let Some(p) = e.model.policy.packed() {
+            std::hint::black_box(p.prefetch());
+        }
+        let until = Instant::now() + PREWARM_SPIN;
+        while Instant::now() < until {
+            match rx.try_recv() {
+                Ok(j) => return Some(j),
+                Err(TryRecvError::Disconnected) => return None,
+                Err(TryRecvError::Empty) => std::hint::spin_loop(),
+            }
+        }
+    }
+    rx.recv().ok()
+}
+
+fn next_batch(
+    rx: &Receiver<Job>,
+    cfg: BatchConfig,
+    expected: Option<&Expected>,
+) -> Option<Vec<Job>> {
+    let first = first_job(rx, expected)?;
     let mut jobs = vec![first];
     let until = Instant::now() + cfg.window;
     while jobs.len() < cfg.max_swarms {
@@ -368,12 +436,17 @@ fn next_batch(rx: &Receiver<Job>, cfg: BatchConfig) -> Option<Vec<Job>> {
 fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch: Instant) {
     let ns = |t: Instant| t.duration_since(epoch).as_nanos() as u64;
     let mut idle_since = Instant::now();
-    while let Some(mut jobs) = next_batch(rx, cfg) {
+    // The cadence of this worker's batches: when the last one's first job
+    // arrived, and the moving average of the gap between them.
+    let mut last_arrival: Option<Instant> = None;
+    let mut gap: Option<Duration> = None;
+    let mut expected: Option<Expected> = None;
+    while let Some(mut jobs) = next_batch(rx, cfg, expected.as_ref()) {
         load.queued.fetch_sub(jobs.len(), Ordering::Relaxed);
         let started = Instant::now();
-        let expected = (jobs.len() as u64).saturating_mul(load.cost_ns.load(Ordering::Relaxed));
+        let batch_ns = (jobs.len() as u64).saturating_mul(load.cost_ns.load(Ordering::Relaxed));
         load.busy_until_ns
-            .store(ns(started).saturating_add(expected), Ordering::Relaxed);
+            .store(ns(started).saturating_add(batch_ns), Ordering::Relaxed);
         // The same session twice: only its newest tick can be acted on.
         jobs.sort_by_key(|j| Arc::as_ptr(&j.session) as usize);
         jobs.dedup_by(|later, earlier| {
@@ -387,6 +460,12 @@ fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch
         let swarms = jobs.len().max(1) as u64;
         let late = jobs.iter().filter(|j| j.deadline <= started).count();
         let first_queued = jobs.iter().map(|j| j.queued_at).min().unwrap_or(started);
+        if let Some(last) = last_arrival {
+            let g = first_queued.saturating_duration_since(last);
+            gap = Some(gap.map_or(g, |old| (old * 3 + g) / 4));
+        }
+        last_arrival = Some(first_queued);
+        let model = jobs[0].model.clone();
         // One forward per model snapshot (more than one only around a swap);
         // the stable sort keeps each group in session-address order.
         jobs.sort_by_key(|j| Arc::as_ptr(&j.model) as usize);
@@ -416,13 +495,19 @@ fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch
         let utilization = (old * 7 + busy_ppm as u64) / 8;
         load.utilization_ppm.store(utilization, Ordering::Relaxed);
         idle_since = ended;
+        expected = gap
+            .filter(|g| (PREWARM_MIN_GAP..=PREWARM_MAX_GAP).contains(g))
+            .map(|g| Expected {
+                at: first_queued + g,
+                model,
+            });
         if late > 0 {
             metrics::counter!("picket_inference_late_total").increment(late as u64);
         }
         if ended - first_queued > cfg.overload_wait {
             load.shrink(ns(ended), index);
         } else if (utilization as f64) < GROW_BELOW_UTILIZATION * 1e6 {
-            load.grow(index);
+            load.grow(ns(ended), index);
         }
     }
 }
@@ -546,9 +631,16 @@ mod tests {
         // overloaded (the share still shrinks by the queue, not by the call).
         load.queued.store(0, Ordering::Relaxed);
         assert!(e.admit(id, Duration::from_millis(150)).is_ok());
-        // Growth, a hundredth at a time, up to every swarm.
-        for _ in 0..20 {
-            load.grow(0);
+        // Growth, a hundredth per control period, up to every swarm.
+        let period = SHRINK_EVERY.as_nanos() as u64;
+        load.grow(period, 0);
+        load.grow(period + 1, 0); // the same period: no second step
+        assert_eq!(
+            load.share.load(Ordering::Relaxed),
+            once.saturating_add(u32::MAX / 100)
+        );
+        for k in 2..20 {
+            load.grow(k * period, 0);
         }
         assert_eq!(load.share.load(Ordering::Relaxed), u32::MAX);
     }

@@ -119,6 +119,8 @@ pub struct LoadReport {
     pub server_compute: Percentiles,
     /// Episodes the swarms finished during the run.
     pub episodes_finished: u64,
+    /// How the model's answers spread over the swarms.
+    pub model_share: ModelShare,
     /// Wall-clock time, s.
     pub wall_s: f64,
 }
@@ -135,6 +137,42 @@ pub struct LoadHistograms {
 
 fn hist() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 120_000_000, 3).expect("valid histogram bounds")
+}
+
+/// How the model's answers (any mode but `FALLBACK`) spread over the
+/// swarms: under overload a service that sheds by swarm gives some swarms
+/// every answer and others none, one that sheds by tick flips every
+/// swarm between the two.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ModelShare {
+    /// Swarms answered by the model on at least 99% of their ticks.
+    pub swarms_all: usize,
+    /// Swarms answered by the model on at most 1% of their ticks.
+    pub swarms_none: usize,
+    /// The rest.
+    pub swarms_mixed: usize,
+    /// Changes between a model answer and `FALLBACK` from one tick to the
+    /// next, per swarm: the median.
+    pub flips_median: u64,
+    /// ... and the most.
+    pub flips_max: u64,
+}
+
+impl ModelShare {
+    fn of(per_swarm: &[(u64, u64, u64)]) -> Self {
+        let mut flips: Vec<u64> = per_swarm.iter().map(|s| s.2).collect();
+        flips.sort_unstable();
+        let share = |&(model, answered, _): &(u64, u64, u64)| model as f64 / answered.max(1) as f64;
+        let all = per_swarm.iter().filter(|s| share(s) >= 0.99).count();
+        let none = per_swarm.iter().filter(|s| share(s) <= 0.01).count();
+        Self {
+            swarms_all: all,
+            swarms_none: none,
+            swarms_mixed: per_swarm.len() - all - none,
+            flips_median: flips.get(flips.len() / 2).copied().unwrap_or(0),
+            flips_max: flips.last().copied().unwrap_or(0),
+        }
+    }
 }
 
 /// One call, for the samples file.
@@ -160,6 +198,10 @@ struct SwarmResult {
     modes: BTreeMap<String, u64>,
     versions: BTreeMap<String, u64>,
     episodes: u64,
+    /// Answers by the model (not `FALLBACK`), and changes between a model
+    /// answer and `FALLBACK` from one answer to the next.
+    model: u64,
+    flips: u64,
 }
 
 async fn swarm(
@@ -198,7 +240,10 @@ async fn swarm(
         modes: BTreeMap::new(),
         versions: BTreeMap::new(),
         episodes: 0,
+        model: 0,
+        flips: 0,
     };
+    let mut last_by_model: Option<bool> = None;
     let cap = r.h.raw.high();
     loop {
         if interval.is_some() {
@@ -238,6 +283,12 @@ async fn swarm(
                     r.misses += 1;
                 }
                 *r.modes.entry(convert::mode_label(resp.mode)).or_default() += 1;
+                let by_model = resp.mode != proto::policy::v1::SwarmMode::Fallback as i32;
+                r.model += u64::from(by_model);
+                if last_by_model.is_some_and(|last| last != by_model) {
+                    r.flips += 1;
+                }
+                last_by_model = Some(by_model);
                 *r.versions.entry(resp.model_version.clone()).or_default() += 1;
                 convert::actions_from_response(&resp, env.observation()).unwrap_or_else(|e| {
                     *r.errors.entry(format!("BadResponse: {e}")).or_default() += 1;
@@ -304,8 +355,10 @@ pub async fn run(
     let mut versions = BTreeMap::new();
     let samples_path = std::env::var_os("SIM_CLIENT_LOAD_SAMPLES");
     let mut samples = Vec::new();
+    let mut per_swarm = Vec::with_capacity(cfg.swarms);
     for t in tasks {
         let mut r = t.await??;
+        per_swarm.push((r.model, r.answered, r.flips));
         samples.append(&mut r.samples);
         total.corrected.add(&r.h.corrected)?;
         total.raw.add(&r.h.raw)?;
@@ -350,6 +403,7 @@ pub async fn run(
         latency_raw: Percentiles::of(&total.raw),
         server_compute: Percentiles::of(&total.server),
         episodes_finished: episodes,
+        model_share: ModelShare::of(&per_swarm),
         wall_s: wall,
     };
     Ok((report, total))
@@ -424,6 +478,12 @@ pub fn render(r: &LoadReport) -> String {
     };
     let _ = writeln!(s, "errors: {}", fmt(&r.errors));
     let _ = writeln!(s, "modes: {}", fmt(&r.modes));
+    let m = &r.model_share;
+    let _ = writeln!(
+        s,
+        "swarms by model share: {} all (>= 99% of ticks), {} none (<= 1%), {} mixed; model/FALLBACK flips per swarm: median {}, max {}",
+        m.swarms_all, m.swarms_none, m.swarms_mixed, m.flips_median, m.flips_max
+    );
     let _ = writeln!(s, "model versions: {}", fmt(&r.model_versions));
     s
 }

@@ -15,7 +15,7 @@
 //! `BENCH_ONLY=paper` or `BENCH_ONLY=cpu` runs one preset).
 
 use std::alloc::{GlobalAlloc, Layout};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
 use std::time::Instant;
 
 use candle_core::{DType, Device};
@@ -29,21 +29,25 @@ use policy::{ModelConfig, Policy, TemporalMode};
 struct Counting;
 
 static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+static LIVE_BYTES: AtomicI64 = AtomicI64::new(0);
 
 #[allow(unsafe_code)]
 // SAFETY: forwards every call unchanged to mimalloc, only counting.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        LIVE_BYTES.fetch_add(layout.size() as i64, Ordering::Relaxed);
         // SAFETY: the caller's contract is passed on as is.
         unsafe { mimalloc::MiMalloc.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        LIVE_BYTES.fetch_sub(layout.size() as i64, Ordering::Relaxed);
         // SAFETY: as above.
         unsafe { mimalloc::MiMalloc.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        LIVE_BYTES.fetch_add(new_size as i64 - layout.size() as i64, Ordering::Relaxed);
         // SAFETY: as above.
         unsafe { mimalloc::MiMalloc.realloc(ptr, layout, new_size) }
     }
@@ -105,6 +109,22 @@ struct Figures {
     rebuild: Vec<f64>,
 }
 
+/// Heap bytes one swarm's model state holds once its history is full
+/// (observed and acted on every tick of `episode`; the inference thread's
+/// buffers are already grown by then).
+fn session_bytes(p: &Policy, episode: &[SwarmTick]) -> usize {
+    let before = LIVE_BYTES.load(Ordering::Relaxed);
+    let mut state = SwarmState::new(p, episode[0].escorts.len());
+    for t in &episode[..p.history_needed() + 5] {
+        state.observe(t).expect("observe");
+        p.act_batch(&mut [&mut state], ActionMode::Deterministic)
+            .expect("act");
+    }
+    let bytes = LIVE_BYTES.load(Ordering::Relaxed) - before;
+    drop(state);
+    bytes.max(0) as usize
+}
+
 /// Times one `act_batch` of `states` on `p`, in ms, and counts its allocations.
 fn tick(p: &Policy, states: &mut [SwarmState]) -> (f64, f64) {
     let mut refs: Vec<&mut SwarmState> = states.iter_mut().collect();
@@ -116,7 +136,7 @@ fn tick(p: &Policy, states: &mut [SwarmState]) -> (f64, f64) {
     (ms, (ALLOCATIONS.load(Ordering::Relaxed) - before) as f64)
 }
 
-fn streaming(preset: &str, flush: &mut Flush) {
+fn streaming(preset: &str, flush: &mut Flush, sessions: &mut Vec<(String, usize)>) {
     let cfg = ModelConfig::preset(preset).expect("preset");
     let packed = policy(&cfg);
     let candle = packed.clone().unpacked();
@@ -172,6 +192,9 @@ fn streaming(preset: &str, flush: &mut Flush) {
                 let (ms, _) = tick(p, &mut states[..1]);
                 figures[k].rebuild.push(ms);
             }
+        }
+        if swarms == 1 && escorts == 4 {
+            sessions.push((preset.to_string(), session_bytes(&packed, &eps[0])));
         }
         let [mut fp, mut fc] = figures;
         let (wp, wc) = (median(&mut fp.warm), median(&mut fc.warm));
@@ -235,8 +258,14 @@ fn main() {
         "| preset | escort rows | swarms | warm median ms | ratio | warm p90 ms | caches flushed median ms | ratio | allocations per tick | swarm-ticks/s | cold rebuild of 1 swarm, ms |\n|---|---|---|---|---|---|---|---|---|---|---|"
     );
     let mut flush = Flush::new();
+    let mut sessions = Vec::new();
     for preset in &presets {
-        streaming(preset, &mut flush);
+        streaming(preset, &mut flush, &mut sessions);
+    }
+    println!("\nA 4-escort swarm's model state with its history full (heap bytes, counted):\n");
+    println!("| preset | KiB |\n|---|---|");
+    for (preset, bytes) in sessions {
+        println!("| {preset} | {:.0} |", bytes as f64 / 1024.0);
     }
     println!("\nFull window (the paper's recompute; candle):\n");
     println!("| preset | escort rows | swarms | median ms | p90 ms |\n|---|---|---|---|---|");

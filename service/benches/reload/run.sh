@@ -7,7 +7,7 @@
 # $CKPTS/paper-NN, made with `trainer init --preset paper` (see BENCHMARKS.md).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/../../.." && pwd)"
-bin="$root/target/release"
+bin="${BIN:-$root/target/release}"
 out="${OUT:-/tmp/picket-reload}"
 ckpts="${CKPTS:-/tmp/paper-ckpts}"
 swarms="${SWARMS:-256}"

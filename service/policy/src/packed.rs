@@ -110,6 +110,13 @@ impl Dense {
         })
     }
 
+    /// Reads one value per cache line of the weights (see [`PackedPolicy::prefetch`]).
+    fn touch(&self) -> f32 {
+        let line = 64 / std::mem::size_of::<f32>();
+        let w: f32 = self.weight.iter().step_by(line).sum();
+        w + self.bias.iter().step_by(line).sum::<f32>()
+    }
+
     /// `y[rows, out] = x[rows, in] W + b`.
     fn forward(&self, x: &[f32], rows: usize, y: &mut [f32]) {
         for row in y[..rows * self.output].chunks_exact_mut(self.output) {
@@ -217,6 +224,10 @@ impl Perceptron {
         })
     }
 
+    fn touch(&self) -> f32 {
+        self.fc1.touch() + self.fc2.touch()
+    }
+
     fn forward(&self, x: &[f32], rows: usize, hidden: &mut Vec<f32>, y: &mut [f32]) {
         let hidden = grown(hidden, rows * self.fc1.output);
         self.fc1.forward(x, rows, hidden);
@@ -275,6 +286,10 @@ impl SetPool {
             score: Dense::pack(&s.score)?,
             empty: values(&s.empty)?,
         })
+    }
+
+    fn touch(&self) -> f32 {
+        self.element.touch() + self.score.touch()
     }
 
     /// One pooled `d`-wide row of `out` per set.
@@ -356,6 +371,16 @@ impl Fusion {
             tactical: Perceptron::pack(&f.tactical)?,
             attention: Dense::pack(&f.attention)?,
         })
+    }
+
+    fn touch(&self) -> f32 {
+        self.ego.touch()
+            + self.radar.touch()
+            + self.optical.touch()
+            + self.friendly.touch()
+            + self.threats.touch()
+            + self.tactical.touch()
+            + self.attention.touch()
     }
 
     /// Fused embeddings of `rows` into `z: [rows, d]`.
@@ -480,8 +505,16 @@ impl Encoder {
         })
     }
 
-    /// A fresh cache row for this encoder.
-    fn empty_row(&self) -> RowCache {
+    fn touch(&self) -> f32 {
+        self.layers
+            .iter()
+            .map(|l| l.qkv.touch() + l.out.touch() + l.ff.touch())
+            .sum()
+    }
+
+    /// A fresh cache row for this encoder; `mean`: its output is the mean
+    /// over the window (the opponent encoder), so past outputs are kept.
+    fn empty_row(&self, mean: bool) -> RowCache {
         let ring = |cap| Ring::new(cap, self.d);
         RowCache::Streaming {
             keys: (0..self.layers.len())
@@ -490,7 +523,7 @@ impl Encoder {
             values: (0..self.layers.len())
                 .map(|_| ring(self.window - 1))
                 .collect(),
-            outputs: ring(self.window),
+            outputs: ring(if mean { self.window } else { 0 }),
         }
     }
 
@@ -607,6 +640,10 @@ impl Head {
         })
     }
 
+    fn touch(&self) -> f32 {
+        self.hyper.touch() + self.fc1.touch() + self.fc2.touch()
+    }
+
     /// `y[row] += scale * ((x[row] B) A^T + b)` with row `row`'s swarm's
     /// low-rank delta read from `deltas` at `offset` (`A: [out, r]`, `B: [in, r]`).
     fn add_delta(
@@ -695,6 +732,19 @@ impl PackedPolicy {
         }))
     }
 
+    /// Reads the weights once, one value per cache line, so that a tick
+    /// arriving next finds them in the core's caches: the service's
+    /// inference worker calls it shortly before a swarm's expected tick
+    /// when it has been idle (at 5 Hz the weights leave the caches between
+    /// ticks). Returns a value only so the reads cannot be optimized away.
+    pub fn prefetch(&self) -> f32 {
+        self.fusion.touch()
+            + self.actor.touch()
+            + self.adversary_tokens.touch()
+            + self.opponent.touch()
+            + self.head.touch()
+    }
+
     /// [`Policy::act_batch`] on the packed weights: `policy` is the policy
     /// these weights were packed from (its instance owns the caches, its
     /// normalization standardizes the features).
@@ -734,8 +784,10 @@ impl PackedPolicy {
             swarm.cache = Some(Cache {
                 instance: policy.instance(),
                 consumed: swarm.pushed,
-                escorts: (0..swarm.escorts).map(|_| self.actor.empty_row()).collect(),
-                adversary: self.opponent.empty_row(),
+                escorts: (0..swarm.escorts)
+                    .map(|_| self.actor.empty_row(false))
+                    .collect(),
+                adversary: self.opponent.empty_row(true),
             });
         }
 

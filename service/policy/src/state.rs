@@ -105,7 +105,8 @@ pub(crate) enum RowCache {
     /// Inputs of the last `window` ticks (layer-0 embeddings).
     Full { inputs: Ring },
     /// Keys and values per layer of the last `window - 1` tokens, and the
-    /// last `window` outputs (for the opponent encoder's mean).
+    /// last `window` outputs (for the opponent encoder's mean; an empty
+    /// ring for the actor, which reads only its newest output).
     Streaming {
         keys: Vec<Ring>,
         values: Vec<Ring>,
@@ -431,7 +432,8 @@ fn cold_rebuild(enc: &TemporalEncoder, x: &Tensor, mean: bool) -> Result<(Tensor
                         keys.push(kr);
                         values.push(vr);
                     }
-                    let mut outputs = Ring::new(w, d);
+                    // Only a mean over the window reads past outputs.
+                    let mut outputs = Ring::new(if mean { w } else { 0 }, d);
                     outs[r].iter().for_each(|e| outputs.push(e));
                     debug_assert!(outs[r].iter().all(|e| e.len() == d));
                     RowCache::Streaming {

@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# One swarm paced at 5 Hz (then flat out), measured by the independent
+# Python grpcio client (tests/python/grpc_client/paced.py), against each
+# picket-service binary given, in turn, ROUNDS times alternating, all on
+# the same checkpoint:
+#
+#   service/benches/paced/run.sh CHECKPOINT LABEL=BINARY [LABEL=BINARY ...]
+#
+# TICKS (default 500) calls per phase. The venv is the client test's
+# (target/py/grpc-client-venv, made by tests/python/grpc_client/run.sh).
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+repo="$(cd "$here/../../.." && pwd)"
+client="$repo/tests/python/grpc_client"
+checkpoint="$1"
+shift
+venv="${PICKET_GRPC_VENV:-$repo/target/py/grpc-client-venv}"
+py="$venv/bin/python"
+[ -x "$py" ] || { echo "no venv at $venv: run tests/python/grpc_client/run.sh first" >&2; exit 1; }
+work="$(mktemp -d)"
+trap 'kill "${pid:-}" 2>/dev/null || true; rm -rf "$work"' EXIT
+"$py" -m grpc_tools.protoc -I "$repo/proto" -I "$client/protos" \
+    --python_out="$work" --grpc_python_out="$work" \
+    picket/policy/v1/policy.proto grpc_health/v1/health.proto grpc_reflection/v1/reflection.proto
+echo "load average: $(cut -d' ' -f1-3 /proc/loadavg)"
+echo "| binary | phase | calls | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | server_compute p50 ms | modes |"
+echo "|---|---|---|---|---|---|---|---|---|---|"
+for _round in $(seq 1 "${ROUNDS:-2}"); do
+    for pair in "$@"; do
+        label="${pair%%=*}"
+        bin="${pair#*=}"
+        port=$(( 40000 + RANDOM % 20000 ))
+        env -u PICKET_CONFIG "$bin" serve --listen "127.0.0.1:$port" --checkpoint "$checkpoint" \
+            > "$work/service.log" 2>&1 &
+        pid=$!
+        PICKET_TEST_CHECKPOINT="$checkpoint" PYTHONPATH="$work:$client" "$py" "$client/paced.py" \
+            --target "127.0.0.1:$port" --label "$label" --ticks "${TICKS:-500}"
+        kill -TERM "$pid"; wait "$pid" || true
+    done
+done
+echo "load average: $(cut -d' ' -f1-3 /proc/loadavg)"
