@@ -151,7 +151,9 @@ fn client_timeout<T>(req: &Request<T>) -> Option<Duration> {
 
 #[tonic::async_trait]
 impl PolicyService for PolicyApi {
-    #[tracing::instrument(skip_all, fields(swarm = %req.get_ref().swarm_id, tick = req.get_ref().tick))]
+    // A DEBUG span: at the default INFO filter the per-call span costs
+    // nothing; the warnings inside name their swarm themselves.
+    #[tracing::instrument(level = "debug", skip_all, fields(swarm = %req.get_ref().swarm_id, tick = req.get_ref().tick))]
     async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
         let header = header_swarm(&req)?;
         let timeout = client_timeout(&req);
