@@ -357,9 +357,13 @@ impl App {
             r.seq,
             deadline,
         ) {
+            // An answer that is ready only after the deadline is not used
+            // (`timeout_at` hands over a ready value even past it): the
+            // call was promised its answer by then, and a fast worker can
+            // finish a job whose deadline had already passed at submission.
             Ok(rx) => match tokio::time::timeout_at(deadline.into(), rx).await {
-                Ok(Ok(outcome)) => outcome,
-                Ok(Err(_)) | Err(_) => Outcome::Skipped,
+                Ok(Ok(outcome)) if Instant::now() <= deadline => outcome,
+                Ok(Ok(_)) | Ok(Err(_)) | Err(_) => Outcome::Skipped,
             },
             Err(e) => {
                 tracing::warn!(swarm = %tick.swarm_id, reason = ?e, "inference queue refused the tick");
