@@ -58,6 +58,18 @@ pub enum Refusal {
         /// Ticks the live sessions keep.
         serving: usize,
     },
+    /// Its actor reaches further back than the live sessions keep escort
+    /// features for.
+    #[error(
+        "its actor reaches {new} ticks back, the live sessions keep escort features for \
+         {serving} (more actor layers or a longer window; restart the service to change it)"
+    )]
+    EscortHistory {
+        /// Ticks the new version's actor reaches.
+        new: usize,
+        /// Ticks of escort features the live sessions keep.
+        serving: usize,
+    },
     /// Its actor window differs from the serving version's.
     #[error("actor window {new} differs from the serving {serving}")]
     Window {

@@ -341,6 +341,12 @@ pub fn compatible(new: &Policy, serving: &Policy) -> Result<(), Refusal> {
             serving: serving.history_needed(),
         });
     }
+    if new.escort_history_needed() > serving.escort_history_needed() {
+        return Err(Refusal::EscortHistory {
+            new: new.escort_history_needed(),
+            serving: serving.escort_history_needed(),
+        });
+    }
     if new.config().actor.window != serving.config().actor.window {
         return Err(Refusal::Window {
             new: new.config().actor.window,
@@ -648,5 +654,33 @@ mod tests {
         let p = Policy::new(&cfg, vb).unwrap();
         warm_up(&p).unwrap();
         compatible(&p, &p).unwrap();
+    }
+
+    #[test]
+    fn a_deeper_actor_is_refused_where_sessions_keep_too_little_escort_history() {
+        let policy = |cfg: &policy::ModelConfig| {
+            let vm = policy::checkpoint::seeded_weights(cfg, 4).unwrap();
+            let vb = candle_nn::VarBuilder::from_varmap(
+                &vm,
+                candle_core::DType::F32,
+                &candle_core::Device::Cpu,
+            );
+            Policy::new(cfg, vb).unwrap()
+        };
+        // Paper size: the opponent encoder sets the history (94 ticks), the
+        // actor reaches 46; a fourth actor layer reaches 61 within the same
+        // history, further back than the sessions keep escort features.
+        let serving = policy(&policy::ModelConfig::paper());
+        let mut deeper = policy::ModelConfig::paper();
+        deeper.actor.layers = 4;
+        let new = policy(&deeper);
+        assert_eq!(new.history_needed(), serving.history_needed());
+        let err = compatible(&new, &serving).unwrap_err().to_string();
+        assert!(
+            err.contains("reaches 61 ticks back") && err.contains("46"),
+            "{err}"
+        );
+        // The other way round is fine: a shallower actor needs less.
+        compatible(&serving, &new).unwrap();
     }
 }

@@ -371,6 +371,13 @@ impl Policy {
         self.cfg.temporal
     }
 
+    /// Raw ticks whose escort features a swarm must keep: the actor's
+    /// receptive field (its newest output and every key and value it caches
+    /// depend on no older tick).
+    pub fn escort_history_needed(&self) -> usize {
+        self.cfg.actor.receptive_field(self.cfg.temporal)
+    }
+
     /// Raw ticks a swarm must keep to rebuild its caches exactly: the
     /// receptive field of the actor's newest output, and of the opponent
     /// encoder's mean over its window.

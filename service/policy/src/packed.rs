@@ -770,6 +770,12 @@ impl PackedPolicy {
         let mut plan: Vec<(usize, usize)> = Vec::with_capacity(swarms.len());
         for swarm in swarms.iter_mut() {
             let t = swarm.raw.len();
+            if self.actor_history.min(t) > swarm.escort_history.min(t) {
+                return Err(Error::Shape(format!(
+                    "the actor reaches {} ticks back, the swarm kept escort features for {}",
+                    self.actor_history, swarm.escort_history
+                )));
+            }
             // Warm (one new tick), or behind by a few ticks the service
             // skipped: those ticks are replayed against the cache, k warm
             // steps in one pass, instead of a rebuild.

@@ -132,6 +132,10 @@ pub struct SwarmState {
     encoder: TickEncoder,
     pub(crate) escorts: usize,
     actor_window: usize,
+    /// Ticks whose escort features are kept ([`Policy::escort_history_needed`]);
+    /// older ticks keep only their adversary features, which the opponent
+    /// encoder reaches further back for.
+    pub(crate) escort_history: usize,
     pub(crate) cache: Option<Cache>,
 }
 
@@ -148,6 +152,7 @@ impl SwarmState {
             encoder: TickEncoder::new(&policy.config().tactics),
             escorts,
             actor_window: policy.config().actor.window,
+            escort_history: policy.escort_history_needed(),
             cache: None,
         }
     }
@@ -167,6 +172,11 @@ impl SwarmState {
             self.raw.pop_front();
         }
         self.raw.push_back(features);
+        // The tick that just left the actor's reach keeps its adversary
+        // features only (most of a tick's bytes are its escorts').
+        if let Some(old) = self.raw.len().checked_sub(self.escort_history + 1) {
+            self.raw[old].escorts = Vec::new();
+        }
         self.pushed += 1;
         Ok(())
     }
@@ -567,11 +577,20 @@ impl Policy {
             }
             let s = &mut *swarms[i];
             let t = s.raw.len();
-            // Escort-major rows: escort e, ticks 0..t.
+            // The actor's reach (older ticks cannot change its output or
+            // its cached keys and values); escort-major rows: escort e,
+            // ticks t - ta..t.
+            let ta = t.min(self.escort_history_needed());
+            if ta > s.escort_history.min(t) {
+                return Err(Error::Shape(format!(
+                    "the actor reaches {ta} ticks back, the swarm kept escort features for {}",
+                    s.escort_history
+                )));
+            }
             let rows: Vec<&crate::encoding::EscortFeatures> = (0..s.escorts)
-                .flat_map(|e| s.raw.iter().map(move |tick| &tick.escorts[e]))
+                .flat_map(|e| s.raw.range(t - ta..).map(move |tick| &tick.escorts[e]))
                 .collect();
-            let z = fuse(self, &rows)?.reshape((s.escorts, t, ()))?;
+            let z = fuse(self, &rows)?.reshape((s.escorts, ta, ()))?;
             let ticks: Vec<&TickFeatures> = s.raw.iter().collect();
             let tokens = adversary_tokens(self, &ticks)?.unsqueeze(0)?; // [1, t, d_opp]
             let (h, escorts) = cold_rebuild(&self.actor, &z, false)?;

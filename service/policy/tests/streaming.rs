@@ -63,10 +63,16 @@ fn streaming_steps_equal_the_banded_recompute_over_a_long_sequence() {
 
 #[test]
 fn a_warm_session_acts_like_a_cold_rebuild_at_every_tick() {
-    for mode in [TemporalMode::Streaming, TemporalMode::FullWindow] {
-        let cfg = ModelConfig::cpu().with_temporal(mode);
+    for cfg in [
+        ModelConfig::cpu(),
+        ModelConfig::cpu().with_temporal(TemporalMode::FullWindow),
+        // Paper size: the actor reaches 46 ticks back, the opponent 94, so
+        // the oldest ticks of the history keep no escort features.
+        ModelConfig::paper(),
+    ] {
+        let mode = cfg.temporal;
         let p = policy(&cfg, 2);
-        let ticks = episode(60, 3); // > history_needed: raw history wraps
+        let ticks = episode(p.history_needed() + 12, 3); // raw history wraps
         assert!(ticks.len() > p.history_needed());
         let mut warm = SwarmState::new(&p, 4);
         let mut worst = 0f32;
