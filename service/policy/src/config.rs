@@ -7,6 +7,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
 
+/// Modalities the fusion encoder fuses: ego, radar, optical, friendly,
+/// threats (the swarm's fused attacker picture from the escort) and
+/// tactical (the doctrine's picture for the escort).
+pub const MODALITIES: usize = 6;
+
+/// Outputs of the action head: mean thrust, mean rudder, and their log deviations.
+pub const ACTION_OUTPUTS: usize = 4;
+
 /// The doctrine and platform the tactical modality computes its picture
 /// with ([`domain::tactics::picture`]). A checkpoint carries them, so the
 /// service encodes exactly what the trainer encoded.

@@ -24,6 +24,7 @@
 //! # Ok(()) }
 //! ```
 
+mod cache;
 pub mod checkpoint;
 pub mod config;
 pub mod encoding;

@@ -19,7 +19,7 @@ use crate::encoding::{
     OPTICAL_FEATURES, RADAR_FEATURES, TACTICAL_FEATURES, THREAT_FEATURES,
 };
 use crate::nn::{softmax, Kernels, Linear, Mlp};
-use crate::packed::PackedPolicy;
+use crate::packed::{PackedPolicy, Parts, SetParts};
 use crate::temporal::TemporalEncoder;
 use crate::Result;
 
@@ -91,10 +91,7 @@ pub struct FusionEncoder {
     pub(crate) kernels: Kernels,
 }
 
-/// Modalities fused: ego, radar, optical, friendly, threats (the swarm's
-/// fused attacker picture from the escort) and tactical (the doctrine's
-/// picture for the escort).
-pub const MODALITIES: usize = 6;
+pub use crate::config::MODALITIES;
 
 impl FusionEncoder {
     /// Builds the encoders; weights `ego`, `radar`, `optical`, `friendly`,
@@ -223,8 +220,7 @@ impl HyperNet {
     }
 }
 
-/// Outputs of the action head: mean thrust, mean rudder, and their log deviations.
-pub const ACTION_OUTPUTS: usize = 4;
+pub use crate::config::ACTION_OUTPUTS;
 
 /// The actor's MLP head: `fc2(act(fc1(h)))`, each layer with its hypernetwork delta.
 #[derive(Debug, Clone)]
@@ -284,8 +280,35 @@ impl Policy {
     /// packed for the act step when it is a streaming policy.
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let mut policy = Self::with_kernels(cfg, vb, Kernels::Fused)?;
-        policy.packed = PackedPolicy::pack(&policy)?.map(Arc::new);
+        policy.packed = PackedPolicy::pack(cfg, &policy.parts())?.map(Arc::new);
         Ok(policy)
+    }
+
+    /// The networks, for [`PackedPolicy::pack`].
+    fn parts(&self) -> Parts<'_> {
+        fn set(s: &SetEncoder) -> SetParts<'_> {
+            SetParts {
+                element: &s.element,
+                score: &s.score,
+                empty: &s.empty,
+            }
+        }
+        let f = &self.fusion;
+        Parts {
+            ego: &f.ego,
+            radar: set(&f.radar),
+            optical: set(&f.optical),
+            friendly: set(&f.friendly),
+            threats: set(&f.threats),
+            tactical: &f.tactical,
+            attention: &f.attention,
+            actor: &self.actor,
+            adversary_tokens: set(&self.adversary_tokens),
+            opponent: &self.opponent,
+            hyper: &self.hyper.mlp,
+            head_fc1: &self.head.fc1,
+            head_fc2: &self.head.fc2,
+        }
     }
 
     /// Builds the policy with the given kernels; training needs [`Kernels::Composed`].

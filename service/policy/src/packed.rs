@@ -1,7 +1,7 @@
 //! The packed inference path: the streaming policy's act step on raw `f32`
 //! slices, the way the service and the trainer's rollouts run it.
 //!
-//! [`PackedPolicy`] copies a [`Policy`]'s weights once, when the policy is
+//! [`PackedPolicy`] copies a [`Policy`](crate::Policy)'s weights once, when the policy is
 //! built, into contiguous `[in, out]` matrices. A batch of swarms then goes
 //! through each layer as one matrix product over all of its rows (every
 //! escort-tick of every swarm), with layer norm, softmax and the activation
@@ -32,16 +32,14 @@
 use std::cell::RefCell;
 
 use candle_core::{DType, Tensor};
-use domain::Action;
 
-use crate::config::{Activation, TemporalMode};
+use crate::cache::RowCache;
+use crate::config::{Activation, ModelConfig, TemporalMode, ACTION_OUTPUTS, MODALITIES};
 use crate::encoding::{
     EscortFeatures, FeatureStats, Normalization, ADVERSARY_FEATURES, EGO_FEATURES,
     TACTICAL_FEATURES,
 };
-use crate::model::{ActionHead, FusionEncoder, HyperNet, Policy, SetEncoder, ACTION_OUTPUTS};
 use crate::nn::{LayerNorm, Linear, Mlp};
-use crate::state::{per_swarm, sample_actions, ActionMode, Cache, Ring, RowCache, SwarmState};
 use crate::temporal::TemporalEncoder;
 use crate::{Error, Result};
 
@@ -265,7 +263,7 @@ thread_local! {
     static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
 }
 
-/// Attention-pooled set encoder (see [`SetEncoder`]).
+/// Attention-pooled set encoder (see [`SetEncoder`](crate::model::SetEncoder)).
 #[derive(Clone)]
 struct SetPool {
     element: Perceptron,
@@ -280,11 +278,11 @@ impl std::fmt::Debug for SetPool {
 }
 
 impl SetPool {
-    fn pack(s: &SetEncoder) -> Result<Self> {
+    fn pack(set: &SetParts<'_>) -> Result<Self> {
         Ok(Self {
-            element: Perceptron::pack(&s.element)?,
-            score: Dense::pack(&s.score)?,
-            empty: values(&s.empty)?,
+            element: Perceptron::pack(set.element)?,
+            score: Dense::pack(set.score)?,
+            empty: values(set.empty)?,
         })
     }
 
@@ -348,7 +346,7 @@ fn fixed<'a, const F: usize>(
     }
 }
 
-/// The fusion encoder (see [`FusionEncoder`]).
+/// The fusion encoder (see [`FusionEncoder`](crate::model::FusionEncoder)).
 #[derive(Debug, Clone)]
 struct Fusion {
     ego: Perceptron,
@@ -361,15 +359,15 @@ struct Fusion {
 }
 
 impl Fusion {
-    fn pack(f: &FusionEncoder) -> Result<Self> {
+    fn pack(p: &Parts<'_>) -> Result<Self> {
         Ok(Self {
-            ego: Perceptron::pack(&f.ego)?,
-            radar: SetPool::pack(&f.radar)?,
-            optical: SetPool::pack(&f.optical)?,
-            friendly: SetPool::pack(&f.friendly)?,
-            threats: SetPool::pack(&f.threats)?,
-            tactical: Perceptron::pack(&f.tactical)?,
-            attention: Dense::pack(&f.attention)?,
+            ego: Perceptron::pack(p.ego)?,
+            radar: SetPool::pack(&p.radar)?,
+            optical: SetPool::pack(&p.optical)?,
+            friendly: SetPool::pack(&p.friendly)?,
+            threats: SetPool::pack(&p.threats)?,
+            tactical: Perceptron::pack(p.tactical)?,
+            attention: Dense::pack(p.attention)?,
         })
     }
 
@@ -393,7 +391,7 @@ impl Fusion {
     ) {
         let n = rows.len();
         let d = self.ego.fc2.output;
-        const M: usize = crate::model::MODALITIES;
+        const M: usize = MODALITIES;
         // [n, M, d]: ego, radar, optical, friendly, threats, tactical.
         let mut modalities = std::mem::take(&mut s.modalities);
         let e = grown(&mut modalities, n * M * d);
@@ -475,9 +473,9 @@ struct Encoder {
 
 /// One cache row's new tokens: `len` rows of the token matrix from `start`.
 #[derive(Debug, Clone, Copy)]
-struct Span {
-    start: usize,
-    len: usize,
+pub(crate) struct Span {
+    pub(crate) start: usize,
+    pub(crate) len: usize,
 }
 
 impl Encoder {
@@ -510,21 +508,6 @@ impl Encoder {
             .iter()
             .map(|l| l.qkv.touch() + l.out.touch() + l.ff.touch())
             .sum()
-    }
-
-    /// A fresh cache row for this encoder; `mean`: its output is the mean
-    /// over the window (the opponent encoder), so past outputs are kept.
-    fn empty_row(&self, mean: bool) -> RowCache {
-        let ring = |cap| Ring::new(cap, self.d);
-        RowCache::Streaming {
-            keys: (0..self.layers.len())
-                .map(|_| ring(self.window - 1))
-                .collect(),
-            values: (0..self.layers.len())
-                .map(|_| ring(self.window - 1))
-                .collect(),
-            outputs: ring(if mean { self.window } else { 0 }),
-        }
     }
 
     /// The causal sliding-window model over new tokens `x: [tokens, d]`
@@ -629,14 +612,14 @@ struct Head {
 }
 
 impl Head {
-    fn pack(hyper: &HyperNet, head: &ActionHead) -> Result<Self> {
+    fn pack(p: &Parts<'_>, cfg: &ModelConfig) -> Result<Self> {
         Ok(Self {
-            hyper: Perceptron::pack(&hyper.mlp)?,
-            fc1: Dense::pack(&head.fc1)?,
-            fc2: Dense::pack(&head.fc2)?,
-            rank: hyper.rank,
-            scale: head.scale as f32,
-            activation: head.cfg.activation,
+            hyper: Perceptron::pack(p.hyper)?,
+            fc1: Dense::pack(p.head_fc1)?,
+            fc2: Dense::pack(p.head_fc2)?,
+            rank: cfg.hyper_rank,
+            scale: cfg.hyper_scale,
+            activation: cfg.activation,
         })
     }
 
@@ -692,8 +675,49 @@ impl Head {
     }
 }
 
-/// A streaming [`Policy`]'s weights packed for inference; built by
-/// [`Policy::new`] and used by [`Policy::act_batch`].
+/// One set encoder's weights, as the model holds them.
+pub(crate) struct SetParts<'a> {
+    pub(crate) element: &'a Mlp,
+    pub(crate) score: &'a Linear,
+    pub(crate) empty: &'a Tensor,
+}
+
+/// The networks of a policy, as the model holds them: what
+/// [`PackedPolicy::pack`] copies (the model builds it, so this module does
+/// not import the model).
+pub(crate) struct Parts<'a> {
+    pub(crate) ego: &'a Mlp,
+    pub(crate) radar: SetParts<'a>,
+    pub(crate) optical: SetParts<'a>,
+    pub(crate) friendly: SetParts<'a>,
+    pub(crate) threats: SetParts<'a>,
+    pub(crate) tactical: &'a Mlp,
+    pub(crate) attention: &'a Linear,
+    pub(crate) actor: &'a TemporalEncoder,
+    pub(crate) adversary_tokens: SetParts<'a>,
+    pub(crate) opponent: &'a TemporalEncoder,
+    pub(crate) hyper: &'a Mlp,
+    pub(crate) head_fc1: &'a Linear,
+    pub(crate) head_fc2: &'a Linear,
+}
+
+/// One act step's rows, gathered by [`crate::state`] from the swarms of a
+/// batch: the actor's new tokens (escort-ticks, each cache row's `Span`
+/// of them) and the adversary stream's, the cache rows they follow, and
+/// the swarm of each escort row.
+pub(crate) struct Step<'t, 'c> {
+    pub(crate) actor_tokens: &'t [&'t EscortFeatures],
+    pub(crate) actor_spans: &'t [Span],
+    pub(crate) actor_rows: &'t mut [&'c mut RowCache],
+    pub(crate) adversary_sets: &'t [&'t [[f32; ADVERSARY_FEATURES]]],
+    pub(crate) adversary_spans: &'t [Span],
+    pub(crate) adversary_rows: &'t mut [&'c mut RowCache],
+    pub(crate) owners: &'t [usize],
+    pub(crate) normalization: &'t Normalization,
+}
+
+/// A streaming policy's weights packed for inference; built by
+/// `Policy::new` and used by `Policy::act_batch`.
 #[derive(Debug, Clone)]
 pub struct PackedPolicy {
     fusion: Fusion,
@@ -708,9 +732,9 @@ pub struct PackedPolicy {
 }
 
 impl PackedPolicy {
-    /// Packs `policy`'s weights; `None` for a full-window policy.
-    pub fn pack(policy: &Policy) -> Result<Option<Self>> {
-        let cfg = policy.config();
+    /// Packs the networks of a policy of architecture `cfg`; `None` for a
+    /// full-window one.
+    pub(crate) fn pack(cfg: &ModelConfig, parts: &Parts<'_>) -> Result<Option<Self>> {
         if cfg.temporal != TemporalMode::Streaming {
             return Ok(None);
         }
@@ -722,14 +746,24 @@ impl PackedPolicy {
         }
         let o = &cfg.opponent;
         Ok(Some(Self {
-            fusion: Fusion::pack(&policy.fusion)?,
-            actor: Encoder::pack(&policy.actor)?,
-            adversary_tokens: SetPool::pack(&policy.adversary_tokens)?,
-            opponent: Encoder::pack(&policy.opponent)?,
-            head: Head::pack(&policy.hyper, &policy.head)?,
+            fusion: Fusion::pack(parts)?,
+            actor: Encoder::pack(parts.actor)?,
+            adversary_tokens: SetPool::pack(&parts.adversary_tokens)?,
+            opponent: Encoder::pack(parts.opponent)?,
+            head: Head::pack(parts, cfg)?,
             actor_history: cfg.actor.receptive_field(cfg.temporal),
             opponent_history: o.receptive_field(cfg.temporal) + o.window - 1,
         }))
+    }
+
+    /// Ticks a cold actor row replays: the actor's receptive field.
+    pub(crate) fn actor_history(&self) -> usize {
+        self.actor_history
+    }
+
+    /// Ticks a cold adversary row replays.
+    pub(crate) fn opponent_history(&self) -> usize {
+        self.opponent_history
     }
 
     /// Reads the weights once, one value per cache line, so that a tick
@@ -745,103 +779,27 @@ impl PackedPolicy {
             + self.head.touch()
     }
 
-    /// [`Policy::act_batch`] on the packed weights: `policy` is the policy
-    /// these weights were packed from (its instance owns the caches, its
-    /// normalization standardizes the features).
-    pub(crate) fn act_batch(
-        &self,
-        policy: &Policy,
-        swarms: &mut [&mut SwarmState],
-        mode: ActionMode<'_>,
-    ) -> Result<Vec<Vec<Action>>> {
-        SCRATCH.with_borrow_mut(|s| self.act_with(policy, swarms, mode, s))
+    /// The act step over `step`'s rows: fusion and the actor over the new
+    /// escort-ticks, the opponent encoder over the new adversary ticks (every
+    /// new token's keys, values and output appended to its cache row), the
+    /// hypernetwork and the head. Returns the head's outputs,
+    /// `ACTION_OUTPUTS` per escort row, rows in `step`'s order.
+    pub(crate) fn step(&self, step: Step<'_, '_>) -> Result<Vec<f32>> {
+        SCRATCH.with_borrow_mut(|s| self.step_with(step, s))
     }
 
-    fn act_with(
-        &self,
-        policy: &Policy,
-        swarms: &mut [&mut SwarmState],
-        mode: ActionMode<'_>,
-        s: &mut Scratch,
-    ) -> Result<Vec<Vec<Action>>> {
-        let norm = policy.normalization();
-        let count = swarms.len();
-        // Per swarm: ticks its rows bring (1 when warm, the history when cold).
-        let mut plan: Vec<(usize, usize)> = Vec::with_capacity(swarms.len());
-        for swarm in swarms.iter_mut() {
-            let t = swarm.raw.len();
-            if self.actor_history.min(t) > swarm.escort_history.min(t) {
-                return Err(Error::Shape(format!(
-                    "the actor reaches {} ticks back, the swarm kept escort features for {}",
-                    self.actor_history, swarm.escort_history
-                )));
-            }
-            // Warm (one new tick), or behind by a few ticks the service
-            // skipped: those ticks are replayed against the cache, k warm
-            // steps in one pass, instead of a rebuild.
-            if let Some(lag) = swarm.lag(policy) {
-                let lag = lag as usize;
-                if (1..self.actor_history.min(t + 1)).contains(&lag) {
-                    plan.push((lag, lag));
-                    continue;
-                }
-            }
-            plan.push((t.min(self.actor_history), t.min(self.opponent_history)));
-            swarm.cache = Some(Cache {
-                instance: policy.instance(),
-                consumed: swarm.pushed,
-                escorts: (0..swarm.escorts)
-                    .map(|_| self.actor.empty_row(false))
-                    .collect(),
-                adversary: self.opponent.empty_row(true),
-            });
-        }
-
-        // Tokens, escort-major within each swarm, oldest tick first.
-        let rows: usize = swarms.iter().map(|s| s.escorts).sum();
-        let tokens: usize = swarms.iter().zip(&plan).map(|(s, p)| s.escorts * p.0).sum();
-        let adversary: usize = plan.iter().map(|p| p.1).sum();
-        let mut actor_tokens: Vec<&EscortFeatures> = Vec::with_capacity(tokens);
-        let mut adversary_sets: Vec<&[[f32; ADVERSARY_FEATURES]]> = Vec::with_capacity(adversary);
-        let mut actor_spans = Vec::with_capacity(rows);
-        let mut adversary_spans = Vec::with_capacity(count);
-        let mut actor_rows: Vec<&mut RowCache> = Vec::with_capacity(rows);
-        let mut adversary_rows: Vec<&mut RowCache> = Vec::with_capacity(count);
-        let mut owners = Vec::with_capacity(rows);
-        for (k, (swarm, &(na, no))) in swarms.iter_mut().zip(&plan).enumerate() {
-            let SwarmState {
-                raw,
-                cache,
-                escorts,
-                ..
-            } = &mut **swarm;
-            let t = raw.len();
-            for e in 0..*escorts {
-                actor_spans.push(Span {
-                    start: actor_tokens.len(),
-                    len: na,
-                });
-                actor_tokens.extend(raw.range(t - na..).map(|tick| &tick.escorts[e]));
-                owners.push(k);
-            }
-            adversary_spans.push(Span {
-                start: adversary_sets.len(),
-                len: no,
-            });
-            adversary_sets.extend(raw.range(t - no..).map(|tick| &tick.adversary[..]));
-            let cache = cache.as_mut().expect("every swarm has a cache now");
-            actor_rows.extend(cache.escorts.iter_mut());
-            adversary_rows.push(&mut cache.adversary);
-        }
-
+    fn step_with(&self, step: Step<'_, '_>, s: &mut Scratch) -> Result<Vec<f32>> {
+        let norm = step.normalization;
+        let swarms = step.adversary_spans.len();
         // The actor over its new tokens; each row's newest output.
         let d = self.actor.d;
         let mut x = std::mem::take(&mut s.actor_x);
-        let xa = grown(&mut x, actor_tokens.len() * d);
-        self.fusion.forward(&actor_tokens, norm, xa, s);
-        self.actor.forward(xa, &actor_spans, &mut actor_rows, s)?;
-        let h = grown(&mut s.h, actor_spans.len() * d);
-        for (dst, span) in h.chunks_exact_mut(d).zip(&actor_spans) {
+        let xa = grown(&mut x, step.actor_tokens.len() * d);
+        self.fusion.forward(step.actor_tokens, norm, xa, s);
+        self.actor
+            .forward(xa, step.actor_spans, step.actor_rows, s)?;
+        let h = grown(&mut s.h, step.actor_spans.len() * d);
+        for (dst, span) in h.chunks_exact_mut(d).zip(step.actor_spans) {
             let last = span.start + span.len - 1;
             dst.copy_from_slice(&s.outputs[last * d..(last + 1) * d]);
         }
@@ -850,14 +808,14 @@ impl PackedPolicy {
         // The opponent encoder; each swarm's mean over its window of outputs.
         let dz = self.opponent.d;
         let mut x = std::mem::take(&mut s.opponent_x);
-        let xo = grown(&mut x, adversary_sets.len() * dz);
+        let xo = grown(&mut x, step.adversary_sets.len() * dz);
         self.adversary_tokens
-            .forward(adversary_sets.iter().copied(), &norm.adversary, xo, s);
+            .forward(step.adversary_sets.iter().copied(), &norm.adversary, xo, s);
         self.opponent
-            .forward(xo, &adversary_spans, &mut adversary_rows, s)?;
+            .forward(xo, step.adversary_spans, step.adversary_rows, s)?;
         s.opponent_x = x;
-        let z_adv = grown(&mut s.z_adv, count * dz);
-        for (dst, row) in z_adv.chunks_exact_mut(dz).zip(&adversary_rows) {
+        let z_adv = grown(&mut s.z_adv, swarms * dz);
+        for (dst, row) in z_adv.chunks_exact_mut(dz).zip(step.adversary_rows.iter()) {
             let RowCache::Streaming { outputs, .. } = &**row else {
                 return Err(Error::Shape("cache mode differs from the model's".into()));
             };
@@ -868,18 +826,10 @@ impl PackedPolicy {
             let window = outputs.len().max(1) as f32;
             dst.iter_mut().for_each(|a| *a /= window);
         }
-        drop((actor_rows, adversary_rows, actor_tokens, adversary_sets));
 
         let (h, z_adv) = (std::mem::take(&mut s.h), std::mem::take(&mut s.z_adv));
-        self.head.forward(&h, &z_adv, count, &owners, s);
+        self.head.forward(&h, &z_adv, swarms, step.owners, s);
         (s.h, s.z_adv) = (h, z_adv);
-        for swarm in swarms.iter_mut() {
-            let pushed = swarm.pushed;
-            if let Some(c) = swarm.cache.as_mut() {
-                c.consumed = pushed;
-            }
-        }
-        let actions = sample_actions(&s.head_out[..owners.len() * ACTION_OUTPUTS], mode);
-        Ok(per_swarm(actions, swarms))
+        Ok(s.head_out[..step.owners.len() * ACTION_OUTPUTS].to_vec())
     }
 }

@@ -18,13 +18,17 @@ use domain::{Action, SwarmTick};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
+use crate::cache::{Cache, Ring, RowCache};
 use crate::config::TemporalMode;
+use crate::config::ACTION_OUTPUTS;
 use crate::encoding::{
-    FusionInput, SetBatch, TickEncoder, TickFeatures, EGO_FEATURES, FRIENDLY_FEATURES,
-    OPTICAL_FEATURES, RADAR_FEATURES, TACTICAL_FEATURES, THREAT_FEATURES,
+    EscortFeatures, FusionInput, SetBatch, TickEncoder, TickFeatures, ADVERSARY_FEATURES,
+    EGO_FEATURES, FRIENDLY_FEATURES, OPTICAL_FEATURES, RADAR_FEATURES, TACTICAL_FEATURES,
+    THREAT_FEATURES,
 };
-use crate::model::{Policy, ACTION_OUTPUTS};
+use crate::model::Policy;
 use crate::nn::{KeyValues, Pass};
+use crate::packed::{PackedPolicy, Span, Step};
 use crate::temporal::TemporalEncoder;
 use crate::{Error, Result};
 
@@ -34,93 +38,6 @@ pub enum ActionMode<'a> {
     Deterministic,
     /// `tanh(mean + std * eps)`, `eps` from the given generator.
     Sampled(&'a mut dyn rand::RngCore),
-}
-
-/// A fixed-capacity queue of `width`-wide vectors, oldest first, in one
-/// flat buffer allocated when the cache is made: a push overwrites the
-/// oldest slot in place, so a warm tick allocates nothing for its cache.
-#[derive(Debug, Clone, Default)]
-pub(crate) struct Ring {
-    cap: usize,
-    width: usize,
-    len: usize,
-    /// Slot of the oldest vector.
-    head: usize,
-    data: Vec<f32>,
-}
-
-impl Ring {
-    pub(crate) fn new(cap: usize, width: usize) -> Self {
-        Self {
-            cap,
-            width,
-            len: 0,
-            head: 0,
-            data: vec![0.0; cap * width],
-        }
-    }
-
-    /// Vectors held (at most the capacity).
-    pub(crate) fn len(&self) -> usize {
-        self.len
-    }
-
-    /// The `i`-th oldest vector.
-    pub(crate) fn get(&self, i: usize) -> &[f32] {
-        debug_assert!(i < self.len);
-        let slot = (self.head + i) % self.cap;
-        &self.data[slot * self.width..(slot + 1) * self.width]
-    }
-
-    /// Oldest first.
-    pub(crate) fn iter(&self) -> impl Iterator<Item = &[f32]> {
-        (0..self.len).map(|i| self.get(i))
-    }
-
-    /// Appends `v` (`width` wide), dropping the oldest vector when full.
-    pub(crate) fn push(&mut self, v: &[f32]) {
-        debug_assert_eq!(v.len(), self.width);
-        if self.cap == 0 {
-            return;
-        }
-        let slot = if self.len < self.cap {
-            self.len += 1;
-            (self.head + self.len - 1) % self.cap
-        } else {
-            let oldest = self.head;
-            self.head = (self.head + 1) % self.cap;
-            oldest
-        };
-        self.data[slot * self.width..(slot + 1) * self.width].copy_from_slice(v);
-    }
-
-    fn bytes(&self) -> usize {
-        self.data.len() * 4
-    }
-}
-
-/// One row's (escort's, or the swarm's adversary stream's) temporal cache.
-#[derive(Debug, Clone)]
-pub(crate) enum RowCache {
-    /// Inputs of the last `window` ticks (layer-0 embeddings).
-    Full { inputs: Ring },
-    /// Keys and values per layer of the last `window - 1` tokens, and the
-    /// last `window` outputs (for the opponent encoder's mean; an empty
-    /// ring for the actor, which reads only its newest output).
-    Streaming {
-        keys: Vec<Ring>,
-        values: Vec<Ring>,
-        outputs: Ring,
-    },
-}
-
-#[derive(Debug, Clone)]
-pub(crate) struct Cache {
-    pub(crate) instance: u64,
-    /// Raw ticks folded into this cache.
-    pub(crate) consumed: u64,
-    pub(crate) escorts: Vec<RowCache>,
-    pub(crate) adversary: RowCache,
 }
 
 /// The model-side state of one swarm episode.
@@ -495,7 +412,7 @@ impl Policy {
             )));
         }
         let result = match self.packed() {
-            Some(packed) => packed.act_batch(self, swarms, mode),
+            Some(packed) => self.act_packed(packed, swarms, mode),
             None => self.act_batch_inner(swarms, mode),
         };
         if result.is_err() {
@@ -504,6 +421,106 @@ impl Policy {
             }
         }
         result
+    }
+
+    /// The packed path: per swarm, what its cache rows need (one new tick
+    /// when warm, the ticks missed when a few behind, the history when
+    /// cold), gathered into one [`Step`] for every swarm.
+    fn act_packed(
+        &self,
+        packed: &PackedPolicy,
+        swarms: &mut [&mut SwarmState],
+        mode: ActionMode<'_>,
+    ) -> Result<Vec<Vec<Action>>> {
+        let cfg = self.config();
+        let (actor_history, opponent_history) = (packed.actor_history(), packed.opponent_history());
+        let count = swarms.len();
+        // Per swarm: ticks its actor and adversary rows bring.
+        let mut plan: Vec<(usize, usize)> = Vec::with_capacity(count);
+        for swarm in swarms.iter_mut() {
+            let t = swarm.raw.len();
+            if actor_history.min(t) > swarm.escort_history.min(t) {
+                return Err(Error::Shape(format!(
+                    "the actor reaches {actor_history} ticks back, the swarm kept escort features for {}",
+                    swarm.escort_history
+                )));
+            }
+            // Warm (one new tick), or behind by a few ticks the service
+            // skipped: those ticks are replayed against the cache, k warm
+            // steps in one pass, instead of a rebuild.
+            if let Some(lag) = swarm.lag(self) {
+                let lag = lag as usize;
+                if (1..actor_history.min(t + 1)).contains(&lag) {
+                    plan.push((lag, lag));
+                    continue;
+                }
+            }
+            plan.push((t.min(actor_history), t.min(opponent_history)));
+            let (a, o) = (&cfg.actor, &cfg.opponent);
+            swarm.cache = Some(Cache {
+                instance: self.instance(),
+                consumed: swarm.pushed,
+                escorts: (0..swarm.escorts)
+                    .map(|_| RowCache::streaming(a.layers, a.window, a.d_model, false))
+                    .collect(),
+                adversary: RowCache::streaming(o.layers, o.window, o.d_model, true),
+            });
+        }
+
+        // Tokens, escort-major within each swarm, oldest tick first.
+        let rows: usize = swarms.iter().map(|s| s.escorts).sum();
+        let tokens: usize = swarms.iter().zip(&plan).map(|(s, p)| s.escorts * p.0).sum();
+        let adversary: usize = plan.iter().map(|p| p.1).sum();
+        let mut actor_tokens: Vec<&EscortFeatures> = Vec::with_capacity(tokens);
+        let mut adversary_sets: Vec<&[[f32; ADVERSARY_FEATURES]]> = Vec::with_capacity(adversary);
+        let mut actor_spans = Vec::with_capacity(rows);
+        let mut adversary_spans = Vec::with_capacity(count);
+        let mut actor_rows: Vec<&mut RowCache> = Vec::with_capacity(rows);
+        let mut adversary_rows: Vec<&mut RowCache> = Vec::with_capacity(count);
+        let mut owners = Vec::with_capacity(rows);
+        for (k, (swarm, &(na, no))) in swarms.iter_mut().zip(&plan).enumerate() {
+            let SwarmState {
+                raw,
+                cache,
+                escorts,
+                ..
+            } = &mut **swarm;
+            let t = raw.len();
+            for e in 0..*escorts {
+                actor_spans.push(Span {
+                    start: actor_tokens.len(),
+                    len: na,
+                });
+                actor_tokens.extend(raw.range(t - na..).map(|tick| &tick.escorts[e]));
+                owners.push(k);
+            }
+            adversary_spans.push(Span {
+                start: adversary_sets.len(),
+                len: no,
+            });
+            adversary_sets.extend(raw.range(t - no..).map(|tick| &tick.adversary[..]));
+            let cache = cache.as_mut().expect("every swarm has a cache now");
+            actor_rows.extend(cache.escorts.iter_mut());
+            adversary_rows.push(&mut cache.adversary);
+        }
+        let out = packed.step(Step {
+            actor_tokens: &actor_tokens,
+            actor_spans: &actor_spans,
+            actor_rows: &mut actor_rows,
+            adversary_sets: &adversary_sets,
+            adversary_spans: &adversary_spans,
+            adversary_rows: &mut adversary_rows,
+            owners: &owners,
+            normalization: self.normalization(),
+        })?;
+        drop((actor_rows, adversary_rows, actor_tokens, adversary_sets));
+        for swarm in swarms.iter_mut() {
+            let pushed = swarm.pushed;
+            if let Some(c) = swarm.cache.as_mut() {
+                c.consumed = pushed;
+            }
+        }
+        Ok(per_swarm(sample_actions(&out, mode), swarms))
     }
 
     fn act_batch_inner(
@@ -629,7 +646,7 @@ impl Policy {
 
 /// Splits one action per escort row, swarms one after another, into one
 /// list per swarm.
-pub(crate) fn per_swarm(actions: Vec<Action>, swarms: &[&mut SwarmState]) -> Vec<Vec<Action>> {
+fn per_swarm(actions: Vec<Action>, swarms: &[&mut SwarmState]) -> Vec<Vec<Action>> {
     let mut rest = actions.into_iter();
     swarms
         .iter()
