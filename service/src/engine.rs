@@ -37,11 +37,12 @@
 //!
 //! **Overload degrades by swarm, not by tick.** Each swarm has a fixed
 //! priority (a second hash of its id). Each worker keeps a share of the
-//! priority range it serves: a tick that would wait, or waited, longer than
+//! priority range it serves: a tick that waited longer than
 //! `overload_wait` (half the server's budget) shrinks the share by a tenth
-//! (at most once per [`SHRINK_EVERY`]); a batch whose ticks all waited less,
-//! with the worker below [`GROW_BELOW_UTILIZATION`] busy, grows it by a
-//! hundredth (at most once per the same period). The signal is the worker's own queueing, never a call's
+//! (at most once per [`SHRINK_EVERY`]); a batch whose ticks all waited
+//! less than half that grows it by a hundredth (at most once per the same
+//! period). Growth reads the queue, not how busy the worker is: a client
+//! calling flat out keeps a worker busy without overloading it. The signal is the worker's own queueing, never a call's
 //! deadline, so a client asking for impossible deadlines sheds only itself.
 //! Swarms outside the share get the fallback on every tick
 //! (`picket_act_shed_total{reason="capacity"}`, and the gauge
@@ -102,7 +103,6 @@ struct Job {
 pub struct Engine {
     workers: Arc<[Worker]>,
     epoch: Instant,
-    overload_wait: Duration,
 }
 
 #[derive(Debug)]
@@ -126,8 +126,6 @@ struct Load {
     shrunk_ns: AtomicU64,
     /// When it last grew (written by the worker only).
     grown_ns: AtomicU64,
-    /// Exponential moving average of the busy fraction, in millionths.
-    utilization_ppm: AtomicU64,
 }
 
 impl Load {
@@ -139,7 +137,6 @@ impl Load {
             share: AtomicU32::new(u32::MAX),
             shrunk_ns: AtomicU64::new(0),
             grown_ns: AtomicU64::new(0),
-            utilization_ppm: AtomicU64::new(0),
         }
     }
 
@@ -189,9 +186,6 @@ fn publish_share(worker: usize, share: u32) {
 /// The shortest time between two shrinks of a worker's share: one control
 /// period of a fleet at 5 Hz, so one overloaded tick costs one step.
 pub const SHRINK_EVERY: Duration = Duration::from_millis(200);
-
-/// A worker busier than this (moving average) does not grow its share.
-pub const GROW_BELOW_UTILIZATION: f64 = 0.8;
 
 /// The share never falls below a thousandth of the swarms.
 const MIN_SHARE: u32 = u32::MAX / 1000;
@@ -287,7 +281,6 @@ impl Engine {
         Ok(Self {
             workers: workers.into(),
             epoch,
-            overload_wait: cfg.overload_wait,
         })
     }
 
@@ -303,8 +296,10 @@ impl Engine {
     /// Whether a tick of `swarm_id` submitted now is to be computed: its
     /// swarm inside its worker's share, and an answer expected within
     /// `left` (the batch running now, then the next one with everything
-    /// queued and this tick). An expected wait over `overload_wait` shrinks
-    /// the share.
+    /// queued and this tick). Only the worker's measured waits move the
+    /// share: an estimate inflated by one slow batch (a first tick's page
+    /// faults, a stall of the shared core) sheds this tick, not a tenth of
+    /// the swarms for seconds.
     pub fn admit(&self, swarm_id: &str, left: Duration) -> Result<Admitted, Shed> {
         let (which, priority) = swarm_hashes(swarm_id);
         let worker = (which % self.workers.len() as u64) as usize;
@@ -320,9 +315,6 @@ impl Engine {
         let queued = (load.queued.load(Ordering::Relaxed) as u64).saturating_add(1);
         let next = queued.saturating_mul(load.cost_ns.load(Ordering::Relaxed));
         let wait = Duration::from_nanos(running.saturating_add(next));
-        if wait > self.overload_wait {
-            load.shrink(now, worker);
-        }
         if wait > left {
             return Err(Shed::Deadline);
         }
@@ -435,7 +427,6 @@ fn next_batch(
 
 fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch: Instant) {
     let ns = |t: Instant| t.duration_since(epoch).as_nanos() as u64;
-    let mut idle_since = Instant::now();
     // The cadence of this worker's batches: when the last one's first job
     // arrived, and the moving average of the gap between them.
     let mut last_arrival: Option<Instant> = None;
@@ -490,11 +481,6 @@ fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch
             (old * 7 + per_swarm) / 8
         };
         load.cost_ns.store(ewma, Ordering::Relaxed);
-        let busy_ppm = 1_000_000 * busy.as_nanos() / (ended - idle_since).as_nanos().max(1);
-        let old = load.utilization_ppm.load(Ordering::Relaxed);
-        let utilization = (old * 7 + busy_ppm as u64) / 8;
-        load.utilization_ppm.store(utilization, Ordering::Relaxed);
-        idle_since = ended;
         expected = gap
             .filter(|g| (PREWARM_MIN_GAP..=PREWARM_MAX_GAP).contains(g))
             .map(|g| Expected {
@@ -506,7 +492,7 @@ fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch
         }
         if ended - first_queued > cfg.overload_wait {
             load.shrink(ns(ended), index);
-        } else if (utilization as f64) < GROW_BELOW_UTILIZATION * 1e6 {
+        } else if ended - first_queued <= cfg.overload_wait / 2 {
             load.grow(ns(ended), index);
         }
     }
@@ -611,7 +597,7 @@ mod tests {
     }
 
     #[test]
-    fn a_long_expected_wait_sheds_the_tick_and_shrinks_the_share_once_per_period() {
+    fn a_long_expected_wait_sheds_the_tick_and_only_measured_waits_move_the_share() {
         let e = engine(1);
         let load = &e.workers[0].load;
         // 20 queued swarms at 10 ms each: 210 ms until this tick's answer.
@@ -622,17 +608,19 @@ mod tests {
             e.admit(id, Duration::from_millis(150)).unwrap_err(),
             Shed::Deadline
         );
+        // An estimate sheds the tick but leaves the share to measured waits.
+        assert_eq!(load.share.load(Ordering::Relaxed), u32::MAX);
+        // A measured overload shrinks it by a tenth, once per control period.
+        let period = SHRINK_EVERY.as_nanos() as u64;
+        load.shrink(period, 0);
         let once = load.share.load(Ordering::Relaxed);
         assert_eq!(once, u32::MAX - u32::MAX / 10);
-        // Within the same control period the share holds.
-        let _ = e.admit(id, Duration::from_millis(150));
+        load.shrink(period + 1, 0);
         assert_eq!(load.share.load(Ordering::Relaxed), once);
-        // A call with time enough is admitted even while the worker is
-        // overloaded (the share still shrinks by the queue, not by the call).
+        // A call with time enough is admitted.
         load.queued.store(0, Ordering::Relaxed);
         assert!(e.admit(id, Duration::from_millis(150)).is_ok());
         // Growth, a hundredth per control period, up to every swarm.
-        let period = SHRINK_EVERY.as_nanos() as u64;
         load.grow(period, 0);
         load.grow(period + 1, 0); // the same period: no second step
         assert_eq!(
