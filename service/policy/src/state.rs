@@ -142,6 +142,19 @@ impl SwarmState {
         raw + cache
     }
 
+    /// Refuses an actor that reaches `reach` ticks back when this swarm
+    /// kept escort features for fewer of the ticks it holds.
+    fn check_reach(&self, reach: usize) -> Result<()> {
+        let t = self.raw.len();
+        if reach.min(t) > self.escort_history.min(t) {
+            return Err(Error::Shape(format!(
+                "the actor reaches {reach} ticks back, the swarm kept escort features for {}",
+                self.escort_history
+            )));
+        }
+        Ok(())
+    }
+
     pub(crate) fn is_warm(&self, policy: &Policy) -> bool {
         self.lag(policy) == Some(1)
     }
@@ -439,12 +452,7 @@ impl Policy {
         let mut plan: Vec<(usize, usize)> = Vec::with_capacity(count);
         for swarm in swarms.iter_mut() {
             let t = swarm.raw.len();
-            if actor_history.min(t) > swarm.escort_history.min(t) {
-                return Err(Error::Shape(format!(
-                    "the actor reaches {actor_history} ticks back, the swarm kept escort features for {}",
-                    swarm.escort_history
-                )));
-            }
+            swarm.check_reach(actor_history)?;
             // Warm (one new tick), or behind by a few ticks the service
             // skipped: those ticks are replayed against the cache, k warm
             // steps in one pass, instead of a rebuild.
@@ -597,13 +605,8 @@ impl Policy {
             // The actor's reach (older ticks cannot change its output or
             // its cached keys and values); escort-major rows: escort e,
             // ticks t - ta..t.
+            s.check_reach(self.escort_history_needed())?;
             let ta = t.min(self.escort_history_needed());
-            if ta > s.escort_history.min(t) {
-                return Err(Error::Shape(format!(
-                    "the actor reaches {ta} ticks back, the swarm kept escort features for {}",
-                    s.escort_history
-                )));
-            }
             let rows: Vec<&crate::encoding::EscortFeatures> = (0..s.escorts)
                 .flat_map(|e| s.raw.range(t - ta..).map(move |tick| &tick.escorts[e]))
                 .collect();
