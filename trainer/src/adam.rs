@@ -31,6 +31,8 @@ pub struct Adam {
     beta2: f64,
     eps: f64,
     step: u64,
+    /// Factor on every group's learning rate (a schedule's current value).
+    lr_scale: f64,
 }
 
 impl Adam {
@@ -59,7 +61,14 @@ impl Adam {
             beta2: 0.999,
             eps: 1e-8,
             step: 0,
+            lr_scale: 1.0,
         })
+    }
+
+    /// Scales every group's learning rate by `factor` from the next step on
+    /// (1 restores the configured rates).
+    pub fn set_lr_scale(&mut self, factor: f64) {
+        self.lr_scale = factor;
     }
 
     /// Updates taken so far.
@@ -101,7 +110,8 @@ impl Adam {
                 let m_hat = (&p.m / c1)?;
                 let v_hat = (&p.v / c2)?;
                 let delta = (m_hat / (v_hat.sqrt()? + self.eps)?)?;
-                p.var.set(&(p.var.as_tensor() - (delta * group.lr)?)?)?;
+                p.var
+                    .set(&(p.var.as_tensor() - (delta * (group.lr * self.lr_scale))?)?)?;
             }
         }
         Ok(norms)

@@ -89,10 +89,35 @@ pub struct DataConfig {
     /// Cloning updates per DAgger round.
     #[serde(default)]
     pub dagger_updates: u64,
+    /// The actor's learning-rate factor in the last DAgger round: the
+    /// rounds' factors fall geometrically from 1 in the first to this in
+    /// the last (1: every round at the configured rate). Late rounds add
+    /// little new data, and at the full rate each round's clone moves as
+    /// far as the first did, so its win rate swings from round to round.
+    #[serde(default = "no_decay")]
+    pub dagger_lr_floor: f64,
     /// Label the policy's own rollouts during actor-critic learning too,
     /// so the cloning term keeps seeing the states the policy reaches.
     #[serde(default)]
     pub label_rollouts: bool,
+}
+
+/// Serde's default for [`DataConfig::dagger_lr_floor`]: configurations
+/// written before it existed ran every round at the full rate.
+fn no_decay() -> f64 {
+    1.0
+}
+
+impl DataConfig {
+    /// The actor's learning-rate factor in DAgger round `round` (0-based):
+    /// geometric from 1 in the first round to `dagger_lr_floor` in the last.
+    pub fn dagger_lr_factor(&self, round: u32) -> f64 {
+        if self.dagger_rounds <= 1 {
+            return 1.0;
+        }
+        let t = f64::from(round.min(self.dagger_rounds - 1)) / f64::from(self.dagger_rounds - 1);
+        self.dagger_lr_floor.powf(t)
+    }
 }
 
 /// Curriculum and evaluation.
@@ -187,6 +212,7 @@ impl TrainConfig {
                 dagger_rounds: 0,
                 dagger_episodes: 0,
                 dagger_updates: 0,
+                dagger_lr_floor: 1.0,
                 label_rollouts: false,
             },
             schedule: ScheduleConfig {
@@ -253,9 +279,10 @@ impl TrainConfig {
                 pretrain_updates: 2_500,
                 steps_per_update: 4,
                 demo_fraction: 0.125,
-                dagger_rounds: 10,
+                dagger_rounds: 16,
                 dagger_episodes: 64,
                 dagger_updates: 400,
+                dagger_lr_floor: 0.1,
                 label_rollouts: true,
             },
             schedule: ScheduleConfig {
@@ -263,7 +290,7 @@ impl TrainConfig {
                 advance_window: 40,
                 eval_every: 1_000,
                 eval_episodes: 50,
-                updates: 6_500,
+                updates: 8_900,
                 time_limit_s: 3_300,
             },
             scenario: "4v3".into(),
@@ -309,6 +336,11 @@ impl TrainConfig {
             d.dagger_rounds == 0 || d.dagger_episodes > 0,
             "{} DAgger rounds of 0 episodes each",
             d.dagger_rounds
+        );
+        anyhow::ensure!(
+            d.dagger_lr_floor > 0.0 && d.dagger_lr_floor <= 1.0,
+            "dagger_lr_floor must be in (0, 1], not {}",
+            d.dagger_lr_floor
         );
         let a = &self.algorithm;
         anyhow::ensure!((0.0..1.0).contains(&a.gamma), "gamma must be in [0, 1)");
@@ -402,5 +434,31 @@ mod tests {
         cfg.model.temporal = TemporalMode::FullWindow;
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("streaming"), "{err}");
+    }
+
+    #[test]
+    fn dagger_rounds_clone_at_a_rate_falling_from_one_to_the_floor() {
+        let d = TrainConfig::cpu().data;
+        let factors: Vec<f64> = (0..d.dagger_rounds)
+            .map(|r| d.dagger_lr_factor(r))
+            .collect();
+        assert_eq!(factors[0], 1.0);
+        assert!((factors[factors.len() - 1] - d.dagger_lr_floor).abs() < 1e-12);
+        assert!(factors.windows(2).all(|w| w[1] < w[0]), "{factors:?}");
+        // A configuration written before the floor existed keeps full rates.
+        let mut old = serde_json::to_value(TrainConfig::cpu()).unwrap();
+        old["data"]
+            .as_object_mut()
+            .unwrap()
+            .remove("dagger_lr_floor");
+        let old: TrainConfig = serde_json::from_value(old).unwrap();
+        assert_eq!(old.data.dagger_lr_factor(5), 1.0);
+        let mut bad = TrainConfig::cpu();
+        bad.data.dagger_lr_floor = 0.0;
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("dagger_lr_floor"));
     }
 }

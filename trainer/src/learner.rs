@@ -336,6 +336,12 @@ impl Learner {
         })
     }
 
+    /// Scales the actor's (and the opponent encoder's) learning rates by
+    /// `factor` from the next update on; 1 restores the configured rates.
+    pub fn set_actor_lr_scale(&mut self, factor: f64) {
+        self.opt_actor.set_lr_scale(factor);
+    }
+
     /// Updates taken.
     pub fn updates(&self) -> u64 {
         self.updates

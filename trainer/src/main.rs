@@ -216,11 +216,28 @@ struct Overrides {
     /// Override the cloning updates per DAgger round.
     #[arg(long)]
     dagger_updates: Option<u64>,
+    /// Override the actor's learning-rate factor in the last DAgger round.
+    #[arg(long)]
+    dagger_lr_floor: Option<f64>,
+    /// Switch a part of the architecture off (repeatable), to measure what
+    /// it earns: `entity-attention` (set encoders pool by the mean),
+    /// `tactics` (the tactical modality sees zeros).
+    #[arg(long, value_enum)]
+    ablate: Vec<Ablated>,
     /// Override whether actor-critic rollouts get DAgger labels too.
     #[arg(long)]
     label_rollouts: Option<bool>,
     #[command(flatten)]
     limits: LimitArgs,
+}
+
+/// A part of the architecture `--ablate` switches off.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum Ablated {
+    /// Attention pooling in the set encoders (they take the mean instead).
+    EntityAttention,
+    /// The tactical modality's picture (its features are zeros).
+    Tactics,
 }
 
 /// The request limits logged episodes are validated against, as the
@@ -267,6 +284,16 @@ impl Overrides {
         }
         if let Some(u) = self.dagger_updates {
             config.data.dagger_updates = u;
+        }
+        if let Some(f) = self.dagger_lr_floor {
+            config.data.dagger_lr_floor = f;
+        }
+        for part in &self.ablate {
+            let a = &mut config.model.ablation;
+            match part {
+                Ablated::EntityAttention => a.mean_pooling = true,
+                Ablated::Tactics => a.no_tactics = true,
+            }
         }
         if let Some(l) = self.label_rollouts {
             config.data.label_rollouts = l;

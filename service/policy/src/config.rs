@@ -65,6 +65,20 @@ pub enum Activation {
     Gelu,
 }
 
+/// Parts of the architecture switched off, to measure what each earns (the
+/// paper's Table 4). The default, everything on, is the full model; a
+/// checkpoint carries its ablation, so the service serves what was trained.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Ablation {
+    /// Set encoders pool their elements by the mean instead of attention
+    /// (no entity attention): the closest threat is blurred with the rest.
+    pub mean_pooling: bool,
+    /// The tactical modality sees zeros instead of the doctrine's picture
+    /// (its encoder keeps its weights, so only the information is gone).
+    pub no_tactics: bool,
+}
+
 /// One temporal transformer encoder (the actor's or the opponent encoder's).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -149,6 +163,9 @@ pub struct ModelConfig {
     pub hyper_scale: f32,
     /// The doctrine behind the tactical modality.
     pub tactics: TacticsConfig,
+    /// What is switched off (nothing, by default and in every preset).
+    #[serde(default)]
+    pub ablation: Ablation,
 }
 
 impl ModelConfig {
@@ -181,6 +198,7 @@ impl ModelConfig {
             hyper_rank: 4,
             hyper_scale: 0.1,
             tactics: TacticsConfig::default(),
+            ablation: Ablation::default(),
         }
     }
 
@@ -211,6 +229,7 @@ impl ModelConfig {
             hyper_rank: 2,
             hyper_scale: 0.1,
             tactics: TacticsConfig::default(),
+            ablation: Ablation::default(),
         }
     }
 

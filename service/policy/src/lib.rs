@@ -35,7 +35,7 @@ pub mod sequence;
 pub mod state;
 pub mod temporal;
 
-pub use config::{ModelConfig, TemporalMode};
+pub use config::{Ablation, ModelConfig, TemporalMode};
 pub use model::Policy;
 
 /// Everything that can go wrong in the model crate.

@@ -29,12 +29,15 @@ use crate::Result;
 /// empty (an empty set is information, not a zero vector). Pooling lets the
 /// encoder pick out the element that matters (the closest threat, the
 /// friend on a collision course) where a mean blurs it with the rest; it is
-/// invariant to the order of the elements.
+/// invariant to the order of the elements. With
+/// [`Ablation::mean_pooling`](crate::Ablation) the weights are uniform (the
+/// mean), the score unused.
 #[derive(Debug, Clone)]
 pub struct SetEncoder {
     pub(crate) element: Mlp,
     pub(crate) score: Linear,
     pub(crate) empty: Tensor,
+    pub(crate) mean: bool,
     pub(crate) kernels: Kernels,
 }
 
@@ -50,6 +53,7 @@ impl SetEncoder {
         Ok(Self {
             element: Mlp::new(features, d, d, cfg.activation, vb.pp("element"), kernels)?,
             score: Linear::new(d, 1, vb.pp("score"), kernels)?,
+            mean: cfg.ablation.mean_pooling,
             kernels,
             empty: vb.get_with_hints(
                 d,
@@ -65,15 +69,21 @@ impl SetEncoder {
     /// `set.features: [N, S, F]`, `set.mask: [N, S]` -> `[N, d]`.
     pub fn forward(&self, set: &SetBatch) -> Result<Tensor> {
         let h = self.element.forward(&set.features)?; // [N, S, d]
+        let count = set.mask.sum_keepdim(1)?; // [N, 1]
+        let is_empty = count.eq(0.0)?.to_dtype(h.dtype())?; // [N, 1]
+        let empty = is_empty.broadcast_mul(&self.empty.unsqueeze(0)?)?;
+        if self.mean {
+            let weight = set.mask.broadcast_div(&count.clamp(1.0, f64::INFINITY)?)?; // [N, S]
+            let pooled = h.broadcast_mul(&weight.unsqueeze(D::Minus1)?)?.sum(1)?;
+            return Ok(pooled.broadcast_add(&empty)?);
+        }
         let score = self.score.forward(&h)?.squeeze(D::Minus1)?; // [N, S]
                                                                  // Padding scores MASKED, so it gets exactly zero weight after the softmax.
         let pad = ((set.mask.neg()? + 1.0)? * f64::from(crate::nn::MASKED))?; // [N, S]: 0 or MASKED
         let weight = softmax(&(score + pad)?, self.kernels)?; // [N, S]
         let weight = (weight * &set.mask)?.unsqueeze(D::Minus1)?; // [N, S, 1], 0 for empty rows
         let pooled = h.broadcast_mul(&weight)?.sum(1)?; // [N, d]
-        let count = set.mask.sum_keepdim(1)?; // [N, 1]
-        let is_empty = count.eq(0.0)?.to_dtype(pooled.dtype())?; // [N, 1]
-        Ok(pooled.broadcast_add(&is_empty.broadcast_mul(&self.empty.unsqueeze(0)?)?)?)
+        Ok(pooled.broadcast_add(&empty)?)
     }
 }
 
@@ -88,6 +98,8 @@ pub struct FusionEncoder {
     pub(crate) threats: SetEncoder,
     pub(crate) tactical: Mlp,
     pub(crate) attention: Linear,
+    /// [`Ablation::no_tactics`](crate::Ablation): the tactical encoder sees zeros.
+    pub(crate) no_tactics: bool,
     pub(crate) kernels: Kernels,
 }
 
@@ -113,12 +125,18 @@ impl FusionEncoder {
                 kernels,
             )?,
             attention: Linear::new(MODALITIES * d, MODALITIES, vb.pp("attention"), kernels)?,
+            no_tactics: cfg.ablation.no_tactics,
             kernels,
         })
     }
 
     /// Fused embeddings `[N, d]` and modality weights `[N, MODALITIES]`.
     pub fn forward(&self, input: &FusionInput) -> Result<(Tensor, Tensor)> {
+        let tactical = if self.no_tactics {
+            input.tactical.zeros_like()?
+        } else {
+            input.tactical.clone()
+        };
         let e = Tensor::stack(
             &[
                 self.ego.forward(&input.ego)?,
@@ -126,7 +144,7 @@ impl FusionEncoder {
                 self.optical.forward(&input.optical)?,
                 self.friendly.forward(&input.friendly)?,
                 self.threats.forward(&input.threats)?,
-                self.tactical.forward(&input.tactical)?,
+                self.tactical.forward(&tactical)?,
             ],
             1,
         )?; // [N, M, d]
@@ -291,6 +309,7 @@ impl Policy {
                 element: &s.element,
                 score: &s.score,
                 empty: &s.empty,
+                mean: s.mean,
             }
         }
         let f = &self.fusion;
@@ -301,6 +320,7 @@ impl Policy {
             friendly: set(&f.friendly),
             threats: set(&f.threats),
             tactical: &f.tactical,
+            no_tactics: f.no_tactics,
             attention: &f.attention,
             actor: &self.actor,
             adversary_tokens: set(&self.adversary_tokens),

@@ -269,6 +269,7 @@ struct SetPool {
     element: Perceptron,
     score: Dense,
     empty: Vec<f32>,
+    mean: bool,
 }
 
 impl std::fmt::Debug for SetPool {
@@ -283,6 +284,7 @@ impl SetPool {
             element: Perceptron::pack(set.element)?,
             score: Dense::pack(set.score)?,
             empty: values(set.empty)?,
+            mean: set.mean,
         })
     }
 
@@ -322,7 +324,11 @@ impl SetPool {
                 pooled.copy_from_slice(&self.empty);
                 continue;
             }
-            softmax(&mut scores[lo..hi]);
+            if self.mean {
+                scores[lo..hi].fill(1.0 / (hi - lo) as f32);
+            } else {
+                softmax(&mut scores[lo..hi]);
+            }
             pooled.fill(0.0);
             for (w, el) in scores[lo..hi]
                 .iter()
@@ -355,6 +361,7 @@ struct Fusion {
     friendly: SetPool,
     threats: SetPool,
     tactical: Perceptron,
+    no_tactics: bool,
     attention: Dense,
 }
 
@@ -367,6 +374,7 @@ impl Fusion {
             friendly: SetPool::pack(&p.friendly)?,
             threats: SetPool::pack(&p.threats)?,
             tactical: Perceptron::pack(p.tactical)?,
+            no_tactics: p.no_tactics,
             attention: Dense::pack(p.attention)?,
         })
     }
@@ -423,7 +431,11 @@ impl Fusion {
                 }
                 _ => {
                     let input = grown(&mut s.features, n * TACTICAL_FEATURES);
-                    fixed(rows.iter().map(|r| &r.tactical), &norm.tactical, input);
+                    if self.no_tactics {
+                        input.fill(0.0);
+                    } else {
+                        fixed(rows.iter().map(|r| &r.tactical), &norm.tactical, input);
+                    }
                     self.tactical.forward(input, n, &mut s.hidden, one);
                 }
             }
@@ -680,6 +692,8 @@ pub(crate) struct SetParts<'a> {
     pub(crate) element: &'a Mlp,
     pub(crate) score: &'a Linear,
     pub(crate) empty: &'a Tensor,
+    /// Mean pooling instead of attention (an ablation).
+    pub(crate) mean: bool,
 }
 
 /// The networks of a policy, as the model holds them: what
@@ -692,6 +706,8 @@ pub(crate) struct Parts<'a> {
     pub(crate) friendly: SetParts<'a>,
     pub(crate) threats: SetParts<'a>,
     pub(crate) tactical: &'a Mlp,
+    /// The tactical encoder sees zeros (an ablation).
+    pub(crate) no_tactics: bool,
     pub(crate) attention: &'a Linear,
     pub(crate) actor: &'a TemporalEncoder,
     pub(crate) adversary_tokens: SetParts<'a>,

@@ -101,6 +101,44 @@ fn the_packed_step_equals_candle_at_every_tick_of_an_episode() {
 }
 
 #[test]
+fn each_ablation_acts_the_same_on_both_paths_and_changes_the_actions() {
+    use policy::Ablation;
+    let full = policy(&ModelConfig::cpu(), 3);
+    let ticks = 30;
+    let last = |p: &Policy| {
+        let mut state = SwarmState::new(p, 4);
+        run(p, &mut state, &episode(ticks, 21))
+    };
+    let full_actions = last(&full);
+    for ablation in [
+        Ablation {
+            mean_pooling: true,
+            ..Ablation::default()
+        },
+        Ablation {
+            no_tactics: true,
+            ..Ablation::default()
+        },
+    ] {
+        let mut cfg = ModelConfig::cpu();
+        cfg.ablation = ablation;
+        // The same weights: only the switched-off part differs.
+        let p = policy(&cfg, 3);
+        for sampled in [false, true] {
+            let worst = compare(&p, sampled, ticks);
+            assert!(worst < TOLERANCE, "{ablation:?} sampled={sampled}: {worst}");
+        }
+        // Seeded attention scores are small, so attention pooling starts near
+        // the mean: a small move, but far above the paths' 1e-7 agreement.
+        let moved = max_diff(&last(&p), &full_actions);
+        assert!(
+            moved > 1e-4,
+            "{ablation:?} left the actions unchanged ({moved})"
+        );
+    }
+}
+
+#[test]
 fn the_bundled_checkpoint_acts_the_same_on_both_paths() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../checkpoints/default");
     let ck = policy::checkpoint::load(&dir, &candle_core::Device::Cpu).unwrap();

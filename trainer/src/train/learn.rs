@@ -83,8 +83,17 @@ impl Run {
                 // learning curve of the cloning phase, and `best` among them.
                 self.evaluate_and_checkpoint()?;
                 self.dagger_round(round)?;
+                let factor = self.cfg.data.dagger_lr_factor(round);
+                self.learner.set_actor_lr_scale(factor);
+                tracing::info!(
+                    round = round + 1,
+                    lr_factor = factor,
+                    "DAgger round cloning"
+                );
                 self.pretrain(self.cfg.data.dagger_updates, in_time)?;
             }
+            // The actor-critic phase learns at the configured rates.
+            self.learner.set_actor_lr_scale(1.0);
         }
         self.evaluate_and_checkpoint()?;
         let every = self.cfg.schedule.eval_every;
