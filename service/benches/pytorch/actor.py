@@ -5,8 +5,8 @@ Reads what `cargo run --release -p policy --example golden` wrote (a paper-size
 checkpoint per temporal mode and a golden episode JSON with the inputs and
 Picket's outputs per tick), then:
 
-1. builds the identical model (fusion encoder with masked-mean set encoders
-   and modality attention, pre-norm temporal transformers in the checkpoint's
+1. builds the identical model (fusion encoder over six modalities with
+   attention-pooled set encoders and modality attention, pre-norm temporal transformers in the checkpoint's
    mode, adversary token encoder, low-rank hypernetwork, action head) as
    torch modules whose parameter names are the safetensors names, loaded
    with strict=True;
@@ -16,7 +16,8 @@ Picket's outputs per tick), then:
    (intermediate tensors are compared too, to locate a disagreement);
 4. times the paper's full-window forward for the same swarm (4 escorts,
    window 16) with 1 and 2 torch threads under torch.inference_mode(), and
-   prints the table with Picket's timings from the same run.
+   the same tick for 1 / 4 / 16 / 64 / 256 swarms in one batch, and prints
+   the tables with Picket's timings from the same run.
 
 Run through run.sh beside this file.
 """
@@ -59,42 +60,54 @@ class Mlp(nn.Module):
 
 
 class SetEncoder(nn.Module):
-    """Per-element MLP, masked mean, plus the learned `empty` vector for empty sets."""
+    """Per-element MLP, attention pooling (a learned score per element,
+    softmax over the real elements, the weighted sum; the mean under the
+    `mean_pooling` ablation), plus the learned `empty` vector for empty sets."""
 
-    def __init__(self, features, d, act):
+    def __init__(self, features, d, act, mean_pooling=False):
         super().__init__()
         self.element = Mlp(features, d, d, act)
+        self.score = nn.Linear(d, 1)
         self.empty = nn.Parameter(torch.zeros(d))
+        self.mean_pooling = mean_pooling
 
     def forward(self, features, mask):  # [N, S, F], [N, S] -> [N, d]
         h = self.element(features)
-        total = (h * mask.unsqueeze(-1)).sum(1)
         count = mask.sum(1, keepdim=True)
-        mean = total / count.clamp(min=1.0)
-        return mean + (count == 0).to(mean.dtype) * self.empty.unsqueeze(0)
+        if self.mean_pooling:
+            weight = mask / count.clamp(min=1.0)
+        else:
+            score = self.score(h).squeeze(-1) + (1.0 - mask) * MASKED
+            weight = torch.softmax(score, -1) * mask
+        pooled = (h * weight.unsqueeze(-1)).sum(1)
+        return pooled + (count == 0).to(pooled.dtype) * self.empty.unsqueeze(0)
+
+
+SETS = ("radar", "optical", "friendly", "threats")
+MODALITIES = ("ego",) + SETS + ("tactical",)
 
 
 class Fusion(nn.Module):
-    """e_m = Enc_m(o_m); alpha = softmax(W [e_1..e_4] + b); z = sum_m alpha_m e_m."""
+    """e_m = Enc_m(o_m) over ego, radar, optical, friendly, threats (the
+    swarm's fused attacker picture) and tactical (the doctrine's picture);
+    alpha = softmax(W [e_1..e_6] + b); z = sum_m alpha_m e_m."""
 
-    def __init__(self, d, act, sizes):
+    def __init__(self, d, act, sizes, ablation):
         super().__init__()
+        mean = ablation.get("mean_pooling", False)
         self.ego = Mlp(sizes["ego"], d, d, act)
-        self.radar = SetEncoder(sizes["radar"], d, act)
-        self.optical = SetEncoder(sizes["optical"], d, act)
-        self.friendly = SetEncoder(sizes["friendly"], d, act)
-        self.attention = nn.Linear(4 * d, 4)
+        for m in SETS:
+            setattr(self, m, SetEncoder(sizes[m], d, act, mean))
+        self.tactical = Mlp(sizes["tactical"], d, d, act)
+        self.no_tactics = ablation.get("no_tactics", False)
+        self.attention = nn.Linear(len(MODALITIES) * d, len(MODALITIES))
 
     def forward(self, x):
+        tactical = torch.zeros_like(x["tactical"]) if self.no_tactics else x["tactical"]
         e = torch.stack(
-            [
-                self.ego(x["ego"]),
-                self.radar(*x["radar"]),
-                self.optical(*x["optical"]),
-                self.friendly(*x["friendly"]),
-            ],
+            [self.ego(x["ego"])] + [getattr(self, m)(*x[m]) for m in SETS] + [self.tactical(tactical)],
             1,
-        )  # [N, 4, d]
+        )  # [N, M, d]
         n, m, d = e.shape
         alpha = torch.softmax(self.attention(e.reshape(n, m * d)), -1)
         return (e * alpha.unsqueeze(-1)).sum(1), alpha
@@ -233,10 +246,13 @@ class AdvTransAC(nn.Module):
     def __init__(self, cfg, sizes):
         super().__init__()
         act, mode = cfg["activation"], cfg["temporal"]
-        self.fusion = Fusion(cfg["actor"]["d_model"], act, sizes)
+        ablation = cfg.get("ablation", {})
+        self.fusion = Fusion(cfg["actor"]["d_model"], act, sizes, ablation)
         self.actor = Temporal(cfg["actor"], mode, act)
         self.head = Head(cfg)
-        self.opponent_tokens = SetEncoder(sizes["adversary"], cfg["opponent"]["d_model"], act)
+        self.opponent_tokens = SetEncoder(
+            sizes["adversary"], cfg["opponent"]["d_model"], act, ablation.get("mean_pooling", False)
+        )
         self.opponent = Temporal(cfg["opponent"], mode, act)
         self.hyper = HyperNet(cfg)
 
@@ -267,9 +283,10 @@ def pad_set(rows, stats, width):
 
 def own_inputs(step, norm, sizes):
     esc = step["raw"]["escorts"]
-    ego = (tensor([e["ego"] for e in esc]) - tensor(norm["ego"]["mean"])) / tensor(norm["ego"]["std"])
-    fusion = {"ego": ego}
-    for m in ("radar", "optical", "friendly"):
+    fusion = {}
+    for m in ("ego", "tactical"):
+        fusion[m] = (tensor([e[m] for e in esc]) - tensor(norm[m]["mean"])) / tensor(norm[m]["std"])
+    for m in SETS:
         fusion[m] = pad_set([e[m] for e in esc], norm[m], sizes[m])
     adversary = pad_set([step["raw"]["adversary"]], norm["adversary"], sizes["adversary"])
     return fusion, adversary
@@ -277,8 +294,8 @@ def own_inputs(step, norm, sizes):
 
 def picket_inputs(step):
     f = step["fusion_input"]
-    fusion = {"ego": tensor(f["ego"])}
-    for m in ("radar", "optical", "friendly"):
+    fusion = {"ego": tensor(f["ego"]), "tactical": tensor(f["tactical"])}
+    for m in SETS:
         fusion[m] = (tensor(f[m]["features"]), tensor(f[m]["mask"]))
     a = step["adversary_input"]
     return fusion, (tensor(a["features"]), tensor(a["mask"]))
@@ -294,7 +311,7 @@ def max_diff(a, b):
 def check(golden_path):
     doc = json.loads(Path(golden_path).read_text())
     cfg, norm, mode = doc["config"], doc["normalization"], doc["temporal"]
-    sizes = {m: len(norm[m]["mean"]) for m in ("ego", "radar", "optical", "friendly", "adversary")}
+    sizes = {m: len(norm[m]["mean"]) for m in MODALITIES + ("adversary",)}
     model = AdvTransAC(cfg, sizes)
     weights = load_file(str(Path(doc["checkpoint"]) / "weights.safetensors"))
     model.load_state_dict(weights, strict=True)
@@ -307,8 +324,8 @@ def check(golden_path):
         for step in steps:
             fusion, adversary = own_inputs(step, norm, sizes)
             pf, pa = picket_inputs(step)
-            d = max_diff(fusion["ego"], pf["ego"])
-            for m in ("radar", "optical", "friendly"):
+            d = max(max_diff(fusion["ego"], pf["ego"]), max_diff(fusion["tactical"], pf["tactical"]))
+            for m in SETS:
                 assert fusion[m][0].shape == pf[m][0].shape, (m, fusion[m][0].shape, pf[m][0].shape)
                 d = max(d, max_diff(fusion[m][0], pf[m][0]), max_diff(fusion[m][1], pf[m][1]))
             d = max(d, max_diff(adversary[0], pa[0]), max_diff(adversary[1], pa[1]))
@@ -345,6 +362,9 @@ def check(golden_path):
 
 
 # ---------------------------------------------------------------- timing
+
+
+SWARM_COUNTS = (1, 4, 16, 64, 256)
 
 
 def time_us(fn, reps):
@@ -388,7 +408,7 @@ def torch_encoder(temporal):
 def timings(doc, model, reps):
     """The full-window forward for the episode's last tick, window full."""
     cfg, norm = doc["config"], doc["normalization"]
-    sizes = {m: len(norm[m]["mean"]) for m in ("ego", "radar", "optical", "friendly", "adversary")}
+    sizes = {m: len(norm[m]["mean"]) for m in MODALITIES + ("adversary",)}
     steps = doc["steps"]
     wa, wo = cfg["actor"]["window"], cfg["opponent"]["window"]
     out = {}
@@ -411,6 +431,27 @@ def timings(doc, model, reps):
             o = model.opponent.forward_window(torch.cat([tok_prev, tok.unsqueeze(1)], 1), valid_o)
             return model.act(h, o.mean(1))
 
+        def tick_n(n):
+            """The same tick for n swarms in one batch (swarm-major rows)."""
+            tile = lambda t: t.repeat(n, *([1] * (t.dim() - 1)))
+            f_n = {m: tuple(tile(t) for t in v) if isinstance(v, tuple) else tile(v) for m, v in fusion_in.items()}
+            a_n = tuple(tile(t) for t in adversary_in)
+            zp, tp = tile(z_prev), tile(tok_prev)
+            v_a, v_o = torch.ones(zp.shape[0], wa), torch.ones(n, wo)
+            escorts = z_prev.shape[0]
+
+            def run():
+                z, _ = model.fusion(f_n)
+                h = model.actor.forward_window(torch.cat([zp, z.unsqueeze(1)], 1), v_a)[:, -1]
+                tok = model.opponent_tokens(*a_n)
+                o = model.opponent.forward_window(torch.cat([tp, tok.unsqueeze(1)], 1), v_o).mean(1)
+                deltas = [tuple(t.repeat_interleave(escorts, 0) for t in d) for d in model.hyper(o)]
+                return model.head(h, deltas)
+
+            if n == 1:
+                assert max_diff(run(), tick()) < 1e-5
+            return run
+
         for threads in (1, 2):
             torch.set_num_threads(threads)
             out[threads] = {
@@ -418,6 +459,8 @@ def timings(doc, model, reps):
                 "actor_window_fastpath": time_us(lambda: fast(x), reps),
                 "tick_forward": time_us(tick, reps),
             }
+            for n in SWARM_COUNTS:
+                out[threads][f"tick_forward_x{n}"] = time_us(tick_n(n), max(20, reps // n))
     return out, fast_diff
 
 
@@ -492,6 +535,23 @@ def main():
             print(f"{'Picket act_batch, streaming, warm (serving path)':58} {threads:>3} {'':>9} {pc:9.0f}"
                   f" {torch_t[threads]['tick_forward'] / pc:10.2f}")
     print("PyT/Picket > 1: Picket faster. Serving-path rows compare PyTorch's whole full-window tick.")
+
+    streaming = next((json.loads(Path(p).read_text()) for p in args.golden
+                      if json.loads(Path(p).read_text())["temporal"] == "streaming"), None)
+    if streaming is None:
+        return 0
+    print()
+    print("Fleet sizes: n swarms of 4 escorts in one batch, medians in ms. PyTorch: the whole full-window")
+    print("tick (eager, inference_mode); Picket: act_batch on warm streaming swarms (the packed path, one")
+    print("thread, observing the tick included), as one engine worker runs a batch.")
+    print(f"{'swarms':>6} {'PyTorch 1 thr':>13} {'PyTorch 2 thr':>13} {'Picket':>9} {'PyT1/Picket':>11}"
+          f" {'PyT2/Picket':>11} {'Picket swarm-ticks/s':>20}")
+    for n in SWARM_COUNTS:
+        pc = streaming["timing_us"].get(f"act_batch_warm_x{n}", {}).get("median")
+        p1, p2 = torch_t[1][f"tick_forward_x{n}"], torch_t[2][f"tick_forward_x{n}"]
+        if pc:
+            print(f"{n:>6} {p1 / 1e3:13.2f} {p2 / 1e3:13.2f} {pc / 1e3:9.2f} {p1 / pc:11.2f} {p2 / pc:11.2f}"
+                  f" {n / (pc / 1e6):20.0f}")
     return 0
 
 

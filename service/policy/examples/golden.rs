@@ -216,6 +216,10 @@ fn set_json(s: &SetBatch) -> Result<Value> {
     Ok(json!({ "features": v3(&s.features)?, "mask": v2(&s.mask)? }))
 }
 
+/// Swarms per batch the serving path is timed at (the 1 / 4 / 16 /
+/// 64 / 256).
+const SWARM_COUNTS: [usize; 5] = [1, 4, 16, 64, 256];
+
 /// Median, 10th and 90th percentile of `f`'s wall time over `reps` runs, µs.
 fn time_us(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<Value> {
     for _ in 0..reps.div_ceil(10).max(3) {
@@ -279,7 +283,7 @@ fn run(ck_dir: &Path, out: &Path, reps: usize) -> Result<()> {
         let rows: Vec<_> = features.escorts.iter().collect();
         let fusion_input = FusionInput::new(&rows, &norm, &dev)?;
         let adversary = SetBatch::new(&[&features.adversary[..]], &norm.adversary, &dev)?;
-        let (z, alpha) = p.fusion.forward(&fusion_input)?; // [E, d], [E, 4]
+        let (z, alpha) = p.fusion.forward(&fusion_input)?; // [E, d], [E, MODALITIES]
         let token = p.adversary_tokens.forward(&adversary)?; // [1, d_opp]
         steps.push(json!({
             "tick": tick.tick,
@@ -287,6 +291,7 @@ fn run(ck_dir: &Path, out: &Path, reps: usize) -> Result<()> {
             "raw": {
                 "escorts": features.escorts.iter().map(|e| json!({
                     "ego": e.ego, "radar": e.radar, "optical": e.optical, "friendly": e.friendly,
+                    "threats": e.threats, "tactical": e.tactical,
                 })).collect::<Vec<_>>(),
                 "adversary": features.adversary,
             },
@@ -295,6 +300,8 @@ fn run(ck_dir: &Path, out: &Path, reps: usize) -> Result<()> {
                 "radar": set_json(&fusion_input.radar)?,
                 "optical": set_json(&fusion_input.optical)?,
                 "friendly": set_json(&fusion_input.friendly)?,
+                "threats": set_json(&fusion_input.threats)?,
+                "tactical": v2(&fusion_input.tactical)?,
             },
             "adversary_input": set_json(&adversary)?,
             "fused": v2(&z)?,
@@ -429,6 +436,26 @@ fn run(ck_dir: &Path, out: &Path, reps: usize) -> Result<()> {
             Ok(())
         })?,
     );
+    // The serving path at fleet sizes: `n` warm swarms (copies of this
+    // one) observe a tick and act in one batch, as one engine worker runs
+    // them. Each rep feeds the episode's last tick again, so the caches stay
+    // warm and no copies pile up.
+    if mode == TemporalMode::Streaming {
+        for n in SWARM_COUNTS {
+            let mut swarms: Vec<SwarmState> = (0..n).map(|_| before.clone()).collect();
+            timing.insert(
+                format!("act_batch_warm_x{n}"),
+                time_us((reps / n).max(20), || {
+                    for s in &mut swarms {
+                        s.observe(&ticks[last])?;
+                    }
+                    let mut refs: Vec<&mut SwarmState> = swarms.iter_mut().collect();
+                    p.act_batch(&mut refs, ActionMode::Deterministic)?;
+                    Ok(())
+                })?,
+            );
+        }
+    }
     for (k, v) in &timing {
         println!("golden {} timing {k}: {v}", mode_name(mode));
     }
