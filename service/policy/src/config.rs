@@ -79,6 +79,13 @@ pub struct Ablation {
     pub no_tactics: bool,
 }
 
+impl Ablation {
+    /// Nothing switched off.
+    pub fn is_full_model(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
 /// One temporal transformer encoder (the actor's or the opponent encoder's).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -163,8 +170,10 @@ pub struct ModelConfig {
     pub hyper_scale: f32,
     /// The doctrine behind the tactical modality.
     pub tactics: TacticsConfig,
-    /// What is switched off (nothing, by default and in every preset).
-    #[serde(default)]
+    /// What is switched off (nothing, by default and in every preset). Not
+    /// written when nothing is, so a full model's manifest still loads in
+    /// a service built before ablations existed.
+    #[serde(default, skip_serializing_if = "Ablation::is_full_model")]
     pub ablation: Ablation,
 }
 
@@ -285,7 +294,13 @@ mod tests {
             let json = serde_json::to_string(&cfg).unwrap();
             let back: ModelConfig = serde_json::from_str(&json).unwrap();
             assert_eq!(back, cfg);
+            // A full model's manifest has no `ablation` for older readers.
+            assert!(!json.contains("ablation"), "{json}");
         }
+        let mut ablated = ModelConfig::cpu();
+        ablated.ablation.mean_pooling = true;
+        let json = serde_json::to_string(&ablated).unwrap();
+        assert_eq!(serde_json::from_str::<ModelConfig>(&json).unwrap(), ablated);
     }
 
     #[test]
