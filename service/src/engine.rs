@@ -32,7 +32,8 @@
 //! low load a worker idles about 200 ms between ticks, long enough for its
 //! thread to park and the weights to leave its caches. A worker that sees a
 //! steady cadence wakes [`PREWARM_LEAD`] before the next expected tick,
-//! reads the weights back in (`PackedPolicy::prefetch`) and spins for the
+//! reads the weights back in ([`PREWARM_PASSES`] passes of
+//! `PackedPolicy::prefetch`) and spins for the
 //! tick up to [`PREWARM_SPIN`] before parking again.
 //!
 //! **Overload degrades by swarm, not by tick.** Each swarm has a fixed
@@ -358,11 +359,20 @@ impl Engine {
 }
 
 /// How long before a swarm's expected tick an idle worker wakes to bring
-/// the weights back into its caches and wait for the tick spinning.
-pub const PREWARM_LEAD: Duration = Duration::from_millis(2);
+/// the weights back into its caches and wait for the tick spinning: room
+/// for [`PREWARM_PASSES`] passes (about 1.3 ms for the first at paper size,
+/// from memory, 0.65 ms for each after it).
+pub const PREWARM_LEAD: Duration = Duration::from_millis(4);
+
+/// Passes over the weights a prewarm makes. One is not enough on a shared
+/// host: lines read once in a stream do not stay in the shared L3 (one pass
+/// left a paced paper-size tick at 2.8 ms against 0.83 ms flat out; three
+/// to four passes brought it to 1.2-1.4 ms, measured with
+/// `examples/paced_probe`-style ticks 200 ms apart, BENCHMARKS section 3).
+pub const PREWARM_PASSES: usize = 3;
 
 /// How long it spins for the tick after that, at most, before parking.
-pub const PREWARM_SPIN: Duration = Duration::from_millis(4);
+pub const PREWARM_SPIN: Duration = Duration::from_millis(5);
 
 /// Ticks spaced less than this apart keep the worker busy (and its caches
 /// hot) without help; more than [`PREWARM_MAX_GAP`] apart is no cadence.
@@ -390,7 +400,15 @@ fn first_job(rx: &Receiver<Job>, expected: Option<&Expected>) -> Option<Job> {
             Err(RecvTimeoutError::Timeout) => {}
         }
         if let Some(p) = e.model.policy.packed() {
-            std::hint::black_box(p.prefetch());
+            // A tick arriving between passes is served at once.
+            for _ in 0..PREWARM_PASSES {
+                std::hint::black_box(p.prefetch());
+                match rx.try_recv() {
+                    Ok(j) => return Some(j),
+                    Err(TryRecvError::Disconnected) => return None,
+                    Err(TryRecvError::Empty) => {}
+                }
+            }
         }
         let until = Instant::now() + PREWARM_SPIN;
         while Instant::now() < until {
