@@ -279,10 +279,13 @@ impl TrainConfig {
                 pretrain_updates: 2_500,
                 steps_per_update: 4,
                 demo_fraction: 0.125,
-                dagger_rounds: 16,
+                dagger_rounds: 10,
                 dagger_episodes: 64,
                 dagger_updates: 400,
-                dagger_lr_floor: 0.1,
+                // 16 rounds falling to 0.1 (`--dagger-rounds 16
+                // --dagger-lr-floor 0.1 --updates 8900`) steadied the rounds'
+                // evaluations but ended where these rounds do (BENCHMARKS 7).
+                dagger_lr_floor: 1.0,
                 label_rollouts: true,
             },
             schedule: ScheduleConfig {
@@ -290,7 +293,7 @@ impl TrainConfig {
                 advance_window: 40,
                 eval_every: 1_000,
                 eval_episodes: 50,
-                updates: 8_900,
+                updates: 6_500,
                 time_limit_s: 3_300,
             },
             scenario: "4v3".into(),
@@ -438,7 +441,9 @@ mod tests {
 
     #[test]
     fn dagger_rounds_clone_at_a_rate_falling_from_one_to_the_floor() {
-        let d = TrainConfig::cpu().data;
+        let mut d = TrainConfig::cpu().data;
+        d.dagger_rounds = 16;
+        d.dagger_lr_floor = 0.1;
         let factors: Vec<f64> = (0..d.dagger_rounds)
             .map(|r| d.dagger_lr_factor(r))
             .collect();
