@@ -283,6 +283,7 @@ pub async fn serve(
             .await;
     };
     let result = with_tls(tonic::transport::Server::builder(), cfg.policy_tls())?
+        .http2_max_pending_accept_reset_streams(Some(MAX_PENDING_ACCEPT_RESETS))
         .layer(layers)
         .add_service(health_service)
         .add_service(reflection_v1)
@@ -296,6 +297,18 @@ pub async fn serve(
     }
     result.context("gRPC server failed")
 }
+
+/// Streams of one HTTP/2 connection that the client may reset before the
+/// server has accepted them, before h2 closes the connection with
+/// `ENHANCE_YOUR_CALM` (its guard against rapid-reset floods; h2's default
+/// is 20). A fleet controller cancels a call at its deadline, and under
+/// overload more than 20 of a connection's calls can time out while they
+/// wait to be accepted: h2 then closed the whole connection, failing every
+/// other swarm's call on it (`ResourceExhausted` "h2 protocol error",
+/// `Unknown` "transport error"; 46 and 176 such calls in a minute at 1,024
+/// swarms, BENCHMARKS section 3). The guard stays, at a bound no honest
+/// client's deadlines reach.
+pub const MAX_PENDING_ACCEPT_RESETS: usize = 1024;
 
 /// The server builder with TLS from a PEM certificate chain and key, if given.
 pub fn with_tls(

@@ -296,6 +296,7 @@ async fn swarm(
                 })
             }
             Err(status) => {
+                tracing::debug!(swarm = %swarm_id, code = ?status.code(), message = status.message(), "Act failed");
                 *r.errors.entry(format!("{:?}", status.code())).or_default() += 1;
                 vec![Action::default(); n]
             }
