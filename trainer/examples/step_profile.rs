@@ -10,7 +10,7 @@ use candle_core::Device;
 use policy::nn::Pass;
 use sim::{episode_seed, Opponent};
 use sim::{Baseline, Preset};
-use trainer::learner::{Batch, Learner};
+use trainer::learner::{Batch, Learner, Step};
 use trainer::replay::Replay;
 use trainer::rollout::{Controller, EpisodeSpec, Fleet};
 use trainer::TrainConfig;
@@ -93,7 +93,9 @@ fn main() -> anyhow::Result<()> {
     });
     time("critic q head", 5, || critic.q(&s, &batch.actions).unwrap());
     time("whole update", 5, || {
-        learner.update(&batch, false, 0.5).unwrap()
+        learner
+            .update(&batch, Step::ActorCritic { bc_weight: 0.5 })
+            .unwrap()
     });
     Ok(())
 }

@@ -56,6 +56,19 @@ pub struct AlgorithmConfig {
     pub bc_floor: f64,
     /// Reward scale applied before learning.
     pub reward_scale: f64,
+    /// Actor-critic updates at the start of learning that train the
+    /// critics alone: a fresh critic scores actions at random, and its
+    /// gradient would walk a cloned actor away from what it learned before
+    /// the critic knows anything (0: the actor learns from the first update).
+    #[serde(default)]
+    pub critic_warmup_updates: u64,
+    /// Weight `w` of the potential-based shaping on the attackers' distance
+    /// to the HVU (`learner::threat_potential`; Ng, Harada and Russell
+    /// 1999): the critics learn from `r + w (gamma phi(s') - phi(s))`,
+    /// which leaves the optimal policy unchanged and gives the return a
+    /// signal at every tick of an approach (0: none).
+    #[serde(default)]
+    pub threat_shaping: f64,
 }
 
 /// Replay bounds and data collection.
@@ -200,6 +213,8 @@ impl TrainConfig {
                 bc_decay_updates: 50_000,
                 bc_floor: 0.0,
                 reward_scale: 1.0,
+                critic_warmup_updates: 0,
+                threat_shaping: 0.0,
             },
             data: DataConfig {
                 replay_transitions: 1_000_000,
@@ -270,6 +285,8 @@ impl TrainConfig {
                 bc_decay_updates: 4_000,
                 bc_floor: 0.25,
                 reward_scale: 1.0,
+                critic_warmup_updates: 0,
+                threat_shaping: 0.0,
             },
             data: DataConfig {
                 replay_transitions: 1_000_000,
@@ -301,13 +318,58 @@ impl TrainConfig {
         }
     }
 
+    /// The actor-critic phase after cloning, on the `cpu` architecture: a
+    /// run that starts from a cloned checkpoint (`trainer train --preset
+    /// cpu-rl --init-from DIR`) and improves it by the paper's
+    /// entropy-regularized actor-critic, with what a 20 s horizon in
+    /// 150-250 s episodes needs (issue 10): a per-tick discount of 0.995
+    /// (a 40 s horizon, one engagement), potential-based shaping on the
+    /// attackers' distance to the HVU, an entropy weight scaled to those
+    /// rewards, 1,000 critic-only updates before the actor moves, the actor
+    /// at 3% of the cloning rate, and a cloning
+    /// anchor toward the teacher (on its demonstrations and on the policy's
+    /// own rollouts, DAgger-labelled) that decays from 1 to 0.25 and stays.
+    /// 200 teacher episodes seed the replay; no cloning or DAgger of its own.
+    pub fn cpu_rl() -> Self {
+        let mut cfg = Self::cpu();
+        cfg.name = "cpu-rl".into();
+        let a = &mut cfg.algorithm;
+        a.gamma = 0.995;
+        // The clone's joint log-probability is about +30 nats per tick (its
+        // fitted standard deviations are small): at the paper's lambda of
+        // 0.01 the entropy term is 0.3 per tick, against task and shaping
+        // rewards of about 1e-3 per tick, and the critics learn the entropy
+        // and nothing else (a first run at 0.01 fell from 90.7% to 87.0% in
+        // 500 actor updates). At 1e-5 the two are of a size.
+        a.entropy = 1e-5;
+        a.lr_actor = 3e-5;
+        a.lr_meta = 3e-5;
+        a.bc_weight = 1.0;
+        a.bc_floor = 0.25;
+        a.bc_decay_updates = 3_000;
+        a.critic_warmup_updates = 1_000;
+        a.threat_shaping = 0.5;
+        let d = &mut cfg.data;
+        d.warmup_episodes = 200;
+        d.pretrain_updates = 0;
+        d.dagger_rounds = 0;
+        d.label_rollouts = true;
+        let s = &mut cfg.schedule;
+        s.updates = 6_000;
+        s.eval_every = 500;
+        cfg
+    }
+
     /// A preset by name.
     pub fn preset(name: &str) -> anyhow::Result<Self> {
         match name {
             "paper" => Ok(Self::paper()),
             "cpu" => Ok(Self::cpu()),
+            "cpu-rl" => Ok(Self::cpu_rl()),
             other => {
-                anyhow::bail!("unknown training preset {other:?} (expected \"cpu\" or \"paper\")")
+                anyhow::bail!(
+                    "unknown training preset {other:?} (expected \"cpu\", \"cpu-rl\" or \"paper\")"
+                )
             }
         }
     }
@@ -347,6 +409,11 @@ impl TrainConfig {
         );
         let a = &self.algorithm;
         anyhow::ensure!((0.0..1.0).contains(&a.gamma), "gamma must be in [0, 1)");
+        anyhow::ensure!(
+            a.threat_shaping.is_finite() && a.threat_shaping >= 0.0,
+            "threat_shaping must be finite and not negative, not {}",
+            a.threat_shaping
+        );
         anyhow::ensure!(a.tau > 0.0 && a.tau <= 1.0, "tau must be in (0, 1]");
         anyhow::ensure!(
             a.segment > 0 && a.batch >= a.segment,
@@ -410,7 +477,11 @@ mod tests {
 
     #[test]
     fn presets_validate_and_round_trip() {
-        for cfg in [TrainConfig::cpu(), TrainConfig::paper()] {
+        for cfg in [
+            TrainConfig::cpu(),
+            TrainConfig::cpu_rl(),
+            TrainConfig::paper(),
+        ] {
             cfg.validate().unwrap();
             let back: TrainConfig =
                 serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();

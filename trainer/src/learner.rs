@@ -6,7 +6,9 @@
 //!
 //! - critics: `y = r + gamma (1 - done) (min_k Q'_k(s', a') - lambda log pi(a'|s'))`,
 //!   `a' ~ pi(s')`, squared error for both critics (double Q with the minimum
-//!   of the twin targets);
+//!   of the twin targets); `r` optionally carries potential-based shaping,
+//!   `w (gamma phi(s') - phi(s))` with `phi` from the attackers' distance to
+//!   the HVU ([`threat_potential`]), which leaves the optimal policy as it is;
 //! - actor: minimize `lambda log pi(a|s) - min_k Q_k(s, a)` with the
 //!   reparameterized `a ~ pi(s)` (the advantage `Q - V` up to the baseline
 //!   `V`, which does not change the gradient), plus a behaviour-cloning term
@@ -14,6 +16,11 @@
 //!   demonstrations and on DAgger-labelled policy episodes (the scripted
 //!   escort's answer to the states the policy itself reached);
 //! - targets follow the critics by Polyak averaging with `tau`.
+//!
+//! Each update is one [`Step`]: cloning alone (pretraining and DAgger
+//! rounds), the critics alone (the warm-up of a run that starts from a
+//! cloned actor, so the actor's first policy gradients come from a critic
+//! that has seen its actions), or both.
 //!
 //! The actor's parameters are in two Adam groups: the fusion encoder,
 //! transformer and head at `lr_actor`; the opponent encoder and
@@ -51,6 +58,21 @@ pub struct UpdateStats {
     pub log_prob: f64,
     /// Gradient norms before clipping: actor, meta, critics.
     pub grad_norms: [f64; 3],
+}
+
+/// What one update trains.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Step {
+    /// Behaviour cloning of the actor alone (no critic work).
+    Clone,
+    /// The critics alone (the actor's forward pass, no actor step).
+    Critic,
+    /// Critics and actor: the entropy-regularized policy gradient plus
+    /// `bc_weight` times the cloning term.
+    ActorCritic {
+        /// Weight of the cloning term.
+        bc_weight: f64,
+    },
 }
 
 /// The networks being trained and their optimizers.
@@ -179,6 +201,11 @@ pub struct Batch<'a> {
     pub labels: Tensor,
     /// `[B, T]` 1 at loss transitions that have a cloning target.
     pub label_mask: Tensor,
+    /// `[B, T]` the shaping potential ([`threat_potential`]) of each
+    /// transition's source tick, and `[B, T]` of the tick it leads to
+    /// (0 after the episode's last step: a terminal state has no potential).
+    pub potential: Tensor,
+    pub potential_next: Tensor,
     /// Loss transitions.
     pub count: f64,
     /// Loss transitions with a cloning target.
@@ -198,6 +225,8 @@ impl<'a> Batch<'a> {
         let mut not_done = vec![1f32; b * t];
         let mut loss = vec![0f32; b * t];
         let mut labelled = vec![0f32; b * t];
+        let mut potential = vec![0f32; b * t];
+        let mut potential_next = vec![0f32; b * t];
         let mut ticks = Vec::with_capacity(b);
         for (row, s) in segments.iter().enumerate() {
             let ep = replay.episode(s.episode);
@@ -215,8 +244,11 @@ impl<'a> Batch<'a> {
                     labelled[p] = 1.0;
                 }
                 rewards[p] = ep.rewards[j];
+                potential[p] = threat_potential(&ep.ticks[j]);
                 if j + 1 == n && ep.terminal {
                     not_done[p] = 0.0;
+                } else {
+                    potential_next[p] = threat_potential(&ep.ticks[j + 1]);
                 }
                 loss[p] = 1.0;
             }
@@ -231,6 +263,8 @@ impl<'a> Batch<'a> {
             loss_mask: Tensor::from_vec(loss, (b, t), device)?,
             labels: Tensor::from_vec(labels, (b, t, 2 * e), device)?,
             label_mask: Tensor::from_vec(labelled, (b, t), device)?,
+            potential: Tensor::from_vec(potential, (b, t), device)?,
+            potential_next: Tensor::from_vec(potential_next, (b, t), device)?,
             count,
             label_count,
         })
@@ -246,6 +280,25 @@ impl<'a> Batch<'a> {
             .collect();
         Ok(SetBatch::new(&sets, &norm.adversary, device)?)
     }
+}
+
+/// Distance from the HVU, km, inside which an attacker lowers the shaping
+/// potential: the scenarios spawn attackers 2.2-3.2 km out, so the
+/// potential falls through a whole approach.
+pub const SHAPING_RADIUS_KM: f32 = 3.0;
+
+/// The shaping potential of a tick: `-sum over tracked attackers of
+/// max(0, 1 - d / SHAPING_RADIUS_KM)`, `d` each attacker's distance to the
+/// HVU (the adversary token's last feature, km). 0 with no attacker inside
+/// the radius, -1 per attacker at the HVU; an attacker neutralized or
+/// driven off raises it. A function of what the swarm observes, so logged
+/// episodes are shaped like simulator ones.
+pub fn threat_potential(tick: &TickFeatures) -> f32 {
+    -tick
+        .adversary
+        .iter()
+        .map(|a| (1.0 - a[ADVERSARY_FEATURES - 1] / SHAPING_RADIUS_KM).max(0.0))
+        .sum::<f32>()
 }
 
 /// The tracked-attacker sets of a batch's ticks, standardized by `norm`
@@ -391,25 +444,38 @@ impl Learner {
         a.bc_weight + (a.bc_floor - a.bc_weight) * f
     }
 
-    /// One update on `batch`. `pretrain` trains the actor by behaviour
-    /// cloning alone (no critic work); otherwise the actor
-    /// takes the entropy-regularized policy gradient plus `bc_weight` times
-    /// the cloning term.
-    pub fn update(
-        &mut self,
-        batch: &Batch<'_>,
-        pretrain: bool,
-        bc_weight: f64,
-    ) -> anyhow::Result<UpdateStats> {
-        if pretrain {
-            return self.clone_update(batch);
+    /// The kind of the actor-critic update after `rl_updates` of them: the
+    /// critics alone for the first `critic_warmup_updates`, then both, the
+    /// cloning weight decaying from the end of the warm-up.
+    pub fn rl_step(&self, rl_updates: u64) -> Step {
+        let warmup = self.cfg.algorithm.critic_warmup_updates;
+        if rl_updates < warmup {
+            Step::Critic
+        } else {
+            Step::ActorCritic {
+                bc_weight: self.bc_weight(rl_updates - warmup),
+            }
         }
+    }
+
+    /// One update on `batch`, of the kind `step` says.
+    pub fn update(&mut self, batch: &Batch<'_>, step: Step) -> anyhow::Result<UpdateStats> {
+        let bc_weight = match step {
+            Step::Clone => return self.clone_update(batch),
+            Step::Critic => 0.0,
+            Step::ActorCritic { bc_weight } => bc_weight,
+        };
         let a = self.cfg.algorithm.clone();
         let l = self.losses(batch, bc_weight)?;
         let critic_grads = l.critic.backward()?;
-        let actor_grads = l.actor.backward()?;
         let norms_c = self.opt_critic.step(&critic_grads, a.grad_clip)?;
-        let norms_a = self.opt_actor.step(&actor_grads, a.grad_clip)?;
+        let norms_a = match step {
+            Step::Critic => vec![0.0; 2],
+            _ => {
+                let actor_grads = l.actor.backward()?;
+                self.opt_actor.step(&actor_grads, a.grad_clip)?
+            }
+        };
         self.polyak(a.tau)?;
         self.updates += 1;
         let scalar = |x: &Tensor| -> anyhow::Result<f64> { Ok(f64::from(x.to_scalar::<f32>()?)) };
@@ -490,8 +556,11 @@ impl Learner {
             }
             let v = (q_next.expect("two targets") - (log_prob.detach() * a.entropy)?)?;
             let v_next = next_tick(&v)?;
-            ((&batch.rewards * a.reward_scale)? + ((v_next * &batch.not_done)? * a.gamma)?)?
-                .detach()
+            // r + w (gamma phi(s') - phi(s)); phi(s') is 0 past a terminal step.
+            let shaping =
+                (((&batch.potential_next * a.gamma)? - &batch.potential)? * a.threat_shaping)?;
+            let reward = ((&batch.rewards + shaping)? * a.reward_scale)?;
+            (reward + ((v_next * &batch.not_done)? * a.gamma)?)?.detach()
         };
 
         // Critics.

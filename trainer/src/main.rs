@@ -38,7 +38,8 @@ struct Cli {
 enum Command {
     /// Train the escort policy (warm start, cloning, actor-critic, curriculum).
     Train {
-        /// Training preset: `cpu` (trains here) or `paper` (Table 1 sizes).
+        /// Training preset: `cpu` (trains here), `cpu-rl` (the actor-critic
+        /// phase, with `--init-from` a cloned checkpoint) or `paper` (Table 1 sizes).
         #[arg(long, default_value = "cpu")]
         preset: String,
         /// Output directory (created; reused when resuming).
@@ -50,6 +51,11 @@ enum Command {
         /// Resume from a checkpoint written by a run (its config is used).
         #[arg(long)]
         resume: Option<PathBuf>,
+        /// Start a fresh run from a servable checkpoint's policy (its
+        /// architecture and weights; fresh critics), e.g. `--preset cpu-rl
+        /// --init-from checkpoints/default`.
+        #[arg(long, conflicts_with = "resume")]
+        init_from: Option<PathBuf>,
         /// Also learn from the logged MCAP episodes in this directory.
         #[arg(long)]
         episodes: Option<PathBuf>,
@@ -366,6 +372,7 @@ fn main() -> anyhow::Result<()> {
             out,
             seed,
             resume,
+            init_from,
             episodes,
             updates,
             time_limit_s,
@@ -389,6 +396,7 @@ fn main() -> anyhow::Result<()> {
                 out,
                 seed,
                 resume,
+                init_from,
                 episodes_dir: episodes,
                 command: std::env::args().collect::<Vec<_>>().join(" "),
                 progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
@@ -426,6 +434,7 @@ fn main() -> anyhow::Result<()> {
                     out,
                     seed,
                     resume: None,
+                    init_from: None,
                     episodes_dir: None,
                     command: std::env::args().collect::<Vec<_>>().join(" "),
                     progress: false,

@@ -15,7 +15,7 @@ use policy::state::{ActionMode, SwarmState};
 use sim::Opponent;
 use sim::{EscortController, Preset, ScriptedEscort};
 use trainer::critic::{Critic, GatLayer};
-use trainer::learner::{Batch, Learner};
+use trainer::learner::{Batch, Learner, Step};
 use trainer::replay::{Replay, Source, StoredEpisode};
 use trainer::TrainConfig;
 
@@ -294,18 +294,22 @@ fn losses_fall_on_a_fixed_batch() {
     // negative log-likelihood falls by more than a nat per escort-tick).
     let mut cloning = learner(&cfg, &replay);
     let batch = fixed_batch(&cfg, &replay);
-    let first = cloning.update(&batch, true, 1.0).unwrap();
+    let first = cloning.update(&batch, Step::Clone).unwrap();
     let mut last = first;
     for _ in 0..40 {
-        last = cloning.update(&batch, true, 1.0).unwrap();
+        last = cloning.update(&batch, Step::Clone).unwrap();
     }
     assert_eq!(last.critic_loss, 0.0, "cloning does no critic work");
     // Actor-critic: the critics' TD error falls.
     let mut ac = learner(&cfg, &replay);
-    let first_ac = ac.update(&batch, false, 1.0).unwrap();
+    let first_ac = ac
+        .update(&batch, Step::ActorCritic { bc_weight: 1.0 })
+        .unwrap();
     let mut last_ac = first_ac;
     for _ in 0..40 {
-        last_ac = ac.update(&batch, false, 1.0).unwrap();
+        last_ac = ac
+            .update(&batch, Step::ActorCritic { bc_weight: 1.0 })
+            .unwrap();
     }
     println!(
         "critic {:.4} -> {:.4}, cloning {:.4} -> {:.4}",
@@ -324,7 +328,9 @@ fn polyak_moves_targets_by_tau() {
     let replay = replay_of(1, 40);
     let mut learner = learner(&cfg, &replay);
     let batch = fixed_batch(&cfg, &replay);
-    learner.update(&batch, false, 0.5).unwrap();
+    learner
+        .update(&batch, Step::ActorCritic { bc_weight: 0.5 })
+        .unwrap();
     let (_, online) = learner.critics();
     let snapshot = |vm: &VarMap| -> HashMap<String, Vec<f32>> {
         vars(vm)
@@ -354,7 +360,8 @@ fn a_restored_learner_takes_the_same_step() {
     let batch = fixed_batch(&cfg, &replay);
     let mut a = learner(&cfg, &replay);
     for _ in 0..3 {
-        a.update(&batch, false, 0.5).unwrap();
+        a.update(&batch, Step::ActorCritic { bc_weight: 0.5 })
+            .unwrap();
     }
     // Save policy weights and trainer state as a checkpoint does, restore into a fresh learner.
     let dir = tempfile::tempdir().unwrap();
@@ -367,8 +374,12 @@ fn a_restored_learner_takes_the_same_step() {
     let state = candle_core::safetensors::load(&state_path, &Device::Cpu).unwrap();
     b.restore(&state, a.updates(), a.optimizer_steps()).unwrap();
 
-    let sa = a.update(&batch, false, 0.5).unwrap();
-    let sb = b.update(&batch, false, 0.5).unwrap();
+    let sa = a
+        .update(&batch, Step::ActorCritic { bc_weight: 0.5 })
+        .unwrap();
+    let sb = b
+        .update(&batch, Step::ActorCritic { bc_weight: 0.5 })
+        .unwrap();
     assert_eq!(sa.critic_loss, sb.critic_loss);
     assert_eq!(sa.actor_loss, sb.actor_loss);
     for ((n, va), (_, vb)) in vars(&a.policy_vars).iter().zip(vars(&b.policy_vars).iter()) {
@@ -516,4 +527,86 @@ fn dagger_labels_are_the_scripted_answers_on_the_policys_own_states() {
         }
     }
     assert_eq!(batch.label_count, 2.0 * loss as f64);
+}
+
+#[test]
+fn a_critic_step_moves_the_critics_and_leaves_the_actor_where_it_was() {
+    let cfg = small_config();
+    let replay = replay_of(2, 50);
+    let batch = fixed_batch(&cfg, &replay);
+    let mut l = learner(&cfg, &replay);
+    let flat = |vm: &VarMap| -> Vec<Vec<f32>> {
+        vars(vm)
+            .into_iter()
+            .map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
+            .collect()
+    };
+    let (actor0, critic0) = (flat(&l.policy_vars), flat(&l.critics().1[0]));
+    let s = l.update(&batch, Step::Critic).unwrap();
+    assert!(s.critic_loss > 0.0, "{s:?}");
+    assert_eq!(s.grad_norms[..2], [0.0, 0.0], "the actor took no step");
+    assert_eq!(
+        flat(&l.policy_vars),
+        actor0,
+        "a critic step moved the actor"
+    );
+    assert_ne!(
+        flat(&l.critics().1[0]),
+        critic0,
+        "a critic step left the critic"
+    );
+    l.update(&batch, Step::ActorCritic { bc_weight: 0.5 })
+        .unwrap();
+    assert_ne!(
+        flat(&l.policy_vars),
+        actor0,
+        "an actor-critic step left the actor"
+    );
+}
+
+#[test]
+fn the_actor_waits_for_the_critic_warmup_then_its_cloning_anchor_decays() {
+    let mut cfg = small_config();
+    cfg.algorithm.critic_warmup_updates = 10;
+    cfg.algorithm.bc_weight = 1.0;
+    cfg.algorithm.bc_floor = 0.25;
+    cfg.algorithm.bc_decay_updates = 100;
+    let replay = replay_of(1, 40);
+    let l = learner(&cfg, &replay);
+    assert_eq!(l.rl_step(0), Step::Critic);
+    assert_eq!(l.rl_step(9), Step::Critic);
+    assert_eq!(l.rl_step(10), Step::ActorCritic { bc_weight: 1.0 });
+    assert_eq!(l.rl_step(60), Step::ActorCritic { bc_weight: 0.625 });
+    assert_eq!(l.rl_step(10_000), Step::ActorCritic { bc_weight: 0.25 });
+}
+
+#[test]
+fn threat_shaping_adds_the_discounted_change_of_potential_to_the_targets() {
+    // The same batch and weights with and without shaping: the critics'
+    // targets differ by exactly w (gamma phi(s') - phi(s)), so the TD loss
+    // differs, and phi is 0 past the terminal step.
+    let mut cfg = small_config();
+    let replay = replay_of(2, 60);
+    let batch = fixed_batch(&cfg, &replay);
+    let phi: Vec<Vec<f32>> = batch.potential.to_vec2().unwrap();
+    assert!(
+        phi.iter().flatten().any(|&p| p < 0.0),
+        "no attacker inside the shaping radius in the whole batch"
+    );
+    assert!(phi.iter().flatten().all(|&p| p <= 0.0));
+    let plain = learner(&cfg, &replay).losses(&batch, 0.5).unwrap();
+    cfg.algorithm.threat_shaping = 0.5;
+    let shaped = learner(&cfg, &replay).losses(&batch, 0.5).unwrap();
+    let (a, b) = (
+        plain.critic.to_scalar::<f32>().unwrap(),
+        shaped.critic.to_scalar::<f32>().unwrap(),
+    );
+    assert!((a - b).abs() > 1e-6, "shaping changed nothing: {a} vs {b}");
+    let not_done: Vec<Vec<f32>> = batch.not_done.to_vec2().unwrap();
+    let next: Vec<Vec<f32>> = batch.potential_next.to_vec2().unwrap();
+    for (nd, pn) in not_done.iter().flatten().zip(next.iter().flatten()) {
+        if *nd == 0.0 {
+            assert_eq!(*pn, 0.0, "a terminal step's next state has a potential");
+        }
+    }
 }

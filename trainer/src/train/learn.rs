@@ -11,17 +11,13 @@ use sim::episode_seed;
 use sim::Outcome;
 
 use crate::eval;
-use crate::learner::{Batch, UpdateStats};
+use crate::learner::{Batch, Step, UpdateStats};
 use crate::rollout::{Controller, EpisodeSpec, Finished, Fleet};
 
 use super::{Collect, Flow, Rollouts, Run};
 
 impl Run {
-    pub(super) fn sample_update(
-        &mut self,
-        pretrain: bool,
-        rl_updates: u64,
-    ) -> anyhow::Result<UpdateStats> {
+    pub(super) fn sample_update(&mut self, step: Step) -> anyhow::Result<UpdateStats> {
         let a = &self.cfg.algorithm;
         let segments = self.replay.sample(
             &mut self.rng,
@@ -30,8 +26,7 @@ impl Run {
             self.cfg.burn_in(),
         );
         let batch = Batch::new(&self.replay, &segments, &candle_core::Device::Cpu)?;
-        let bc = self.learner.bc_weight(rl_updates);
-        self.learner.update(&batch, pretrain, bc)
+        self.learner.update(&batch, step)
     }
 
     pub(super) fn log_update(&mut self, s: &UpdateStats) -> anyhow::Result<()> {
@@ -124,7 +119,7 @@ impl Run {
         mut observer: impl FnMut(&Run) -> Flow,
     ) -> anyhow::Result<()> {
         for _ in 0..updates {
-            let s = self.sample_update(true, 0)?;
+            let s = self.sample_update(Step::Clone)?;
             if self.learner.updates().is_multiple_of(25) {
                 self.log_update(&s)?;
                 self.progress.set_message(format!(
@@ -240,7 +235,7 @@ impl Run {
                 c.steps_since = 0;
             }
             let rl = self.learner.updates() - c.rl_start;
-            let s = self.sample_update(false, rl)?;
+            let s = self.sample_update(self.learner.rl_step(rl))?;
             if self.learner.updates().is_multiple_of(25) {
                 self.log_update(&s)?;
                 let dt = c.t0.elapsed().as_secs_f64().max(1e-9);

@@ -86,6 +86,10 @@ pub struct RunOptions {
     pub seed: u64,
     /// Resume from this checkpoint (written by a run's `--out`).
     pub resume: Option<PathBuf>,
+    /// A fresh run whose policy starts from this servable checkpoint (its
+    /// architecture, doctrine, normalization and weights; the critics start
+    /// fresh): how the actor-critic phase (`cpu-rl`) improves a clone.
+    pub init_from: Option<PathBuf>,
     /// Also warm-start from the logged episodes in this directory.
     pub episodes_dir: Option<PathBuf>,
     /// The command line, for provenance.
@@ -115,8 +119,20 @@ impl RunOptions {
                 self.length.apply(&mut cfg.schedule);
                 (cfg, Some(s))
             }
-            None => (self.config.clone(), None),
+            None => {
+                let mut cfg = self.config.clone();
+                if let Some(dir) = &self.init_from {
+                    cfg.model = checkpoint::read_manifest(dir)
+                        .with_context(|| format!("--init-from {}", dir.display()))?
+                        .config;
+                }
+                (cfg, None)
+            }
         };
+        anyhow::ensure!(
+            self.resume.is_none() || self.init_from.is_none(),
+            "--resume continues a run and --init-from starts one: give one of them"
+        );
         cfg.validate()?;
         Ok((cfg, resumed))
     }

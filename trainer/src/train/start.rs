@@ -79,25 +79,30 @@ impl Run {
             replay.push(ep)?;
         }
 
-        let (normalization, init_vars, parent) = match &opts.resume {
-            Some(dir) => {
-                let m = checkpoint::read_manifest(dir)?;
-                (m.normalization.clone(), init, Some(m.version.clone()))
-            }
-            None => (
-                crate::normalize::measure(
-                    (0..replay.len()).flat_map(|i| replay.episode(i).ticks.iter()),
+        let (normalization, init_vars, parent) =
+            match opts.resume.as_ref().or(opts.init_from.as_ref()) {
+                Some(dir) => {
+                    let m = checkpoint::read_manifest(dir)?;
+                    (m.normalization.clone(), init, Some(m.version.clone()))
+                }
+                None => (
+                    crate::normalize::measure(
+                        (0..replay.len()).flat_map(|i| replay.episode(i).ticks.iter()),
+                    ),
+                    init,
+                    None,
                 ),
-                init,
-                None,
-            ),
-        };
+            };
         let mut learner = Learner::new(&cfg, escorts, &init_vars, normalization, seed)?;
         if let (Some(dir), Some(s)) = (&opts.resume, &resumed) {
             learner.load_policy_weights(&dir.join(checkpoint::WEIGHTS_FILE))?;
             let state =
                 candle_core::safetensors::load(dir.join(STATE_TENSORS), &candle_core::Device::Cpu)?;
             learner.restore(&state, s.updates, s.optimizer_steps)?;
+        }
+        if let Some(dir) = &opts.init_from {
+            learner.load_policy_weights(&dir.join(checkpoint::WEIGHTS_FILE))?;
+            tracing::info!(from = %dir.display(), "policy weights from a checkpoint");
         }
         let files = Files::open(&opts.out)?;
         let pusher = opts.push.clone().map(Pusher::new);
