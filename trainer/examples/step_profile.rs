@@ -92,7 +92,22 @@ fn main() -> anyhow::Result<()> {
             .unwrap()
     });
     time("critic q head", 5, || critic.q(&s, &batch.actions).unwrap());
-    time("whole update", 5, || {
+    let l = time("losses (forward, no backward)", 5, || {
+        learner.losses(&batch, 0.5).unwrap()
+    });
+    time("critic loss backward", 5, || l.critic.backward().unwrap());
+    time("actor loss backward", 5, || l.actor.backward().unwrap());
+    time("actor sac term backward", 5, || l.sac.backward().unwrap());
+    if let Some(bc) = &l.bc {
+        time("actor cloning term backward", 5, || bc.backward().unwrap());
+    }
+    time("cloning update (Step::Clone)", 5, || {
+        learner.update(&batch, Step::Clone).unwrap()
+    });
+    time("critics-only update (Step::Critic)", 5, || {
+        learner.update(&batch, Step::Critic).unwrap()
+    });
+    time("whole update (Step::ActorCritic)", 5, || {
         learner
             .update(&batch, Step::ActorCritic { bc_weight: 0.5 })
             .unwrap()

@@ -451,6 +451,30 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// Sets one field by its dotted path (`algorithm.lr_actor`,
+    /// `data.envs`, `model.actor.layers`) to `value`, read as JSON (a
+    /// number, `true`, a quoted string; a bare word is taken as a string):
+    /// `trainer train --set FIELD=VALUE` for a setting with no flag of its
+    /// own. A path that names no field, or a value of the wrong type, is
+    /// an error that says which.
+    pub fn set(&mut self, path: &str, value: &str) -> anyhow::Result<()> {
+        let mut doc = serde_json::to_value(&*self)?;
+        let mut at = &mut doc;
+        for key in path.split('.') {
+            at = at
+                .as_object_mut()
+                .and_then(|o| o.get_mut(key))
+                .ok_or_else(|| {
+                    anyhow::anyhow!("the training configuration has no field {path:?}")
+                })?;
+        }
+        *at = serde_json::from_str(value)
+            .unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
+        *self =
+            serde_json::from_value(doc).map_err(|e| anyhow::anyhow!("{path} = {value}: {e}"))?;
+        Ok(())
+    }
+
     /// Segments per update.
     pub fn segments_per_update(&self) -> usize {
         self.algorithm.batch.div_ceil(self.algorithm.segment)
@@ -492,6 +516,25 @@ mod tests {
         assert_eq!(p.data.replay_transitions, 1_000_000);
         assert_eq!((p.algorithm.gamma, p.algorithm.tau), (0.99, 0.005));
         assert_eq!((p.algorithm.entropy, p.algorithm.lr_meta), (0.01, 1e-3));
+    }
+
+    #[test]
+    fn a_field_is_set_by_its_dotted_path_and_a_wrong_one_is_named() {
+        let mut cfg = TrainConfig::cpu_rl();
+        cfg.set("algorithm.lr_actor", "1e-4").unwrap();
+        cfg.set("data.label_rollouts", "false").unwrap();
+        cfg.set("scenario", "4v4").unwrap();
+        assert_eq!(cfg.algorithm.lr_actor, 1e-4);
+        assert!(!cfg.data.label_rollouts);
+        assert_eq!(cfg.scenario, "4v4");
+        let err = cfg
+            .set("algorithm.lr_actr", "1e-4")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("no field \"algorithm.lr_actr\""), "{err}");
+        let err = cfg.set("data.envs", "many").unwrap_err().to_string();
+        assert!(err.contains("data.envs = many"), "{err}");
+        assert_eq!(cfg.data.envs, TrainConfig::cpu_rl().data.envs);
     }
 
     #[test]

@@ -233,6 +233,10 @@ struct Overrides {
     /// Override whether actor-critic rollouts get DAgger labels too.
     #[arg(long)]
     label_rollouts: Option<bool>,
+    /// Set any field of the training configuration by its dotted path
+    /// (repeatable, applied last), e.g. `--set algorithm.lr_actor=1e-4`.
+    #[arg(long = "set", value_name = "FIELD=VALUE")]
+    set: Vec<String>,
     #[command(flatten)]
     limits: LimitArgs,
 }
@@ -304,7 +308,14 @@ impl Overrides {
         if let Some(l) = self.label_rollouts {
             config.data.label_rollouts = l;
         }
-        self.limits.apply(&mut config.limits)
+        self.limits.apply(&mut config.limits)?;
+        for field in &self.set {
+            let (path, value) = field
+                .split_once('=')
+                .ok_or_else(|| anyhow::anyhow!("--set {field:?}: expected FIELD=VALUE"))?;
+            config.set(path.trim(), value.trim())?;
+        }
+        Ok(())
     }
 }
 
