@@ -11,8 +11,8 @@
 //! reorders the features). The `threats` set is the swarm's fused attacker
 //! picture seen from the escort; the `tactical` vector is the doctrine's
 //! picture ([`domain::tactics`]) for this escort: its role, the threat or
-//! station it is given, the velocity the doctrine orders and its nearest
-//! friend. Adversary features are in the HVU's frame. Every feature is
+//! station it is given, the heading and speed the doctrine orders (and the
+//! error of its own speed against that order) and its nearest friend. Adversary features are in the HVU's frame. Every feature is
 //! scaled to order one (km, tens of m/s) here; standardizing with the
 //! checkpoint's [`Normalization`] statistics happens when a batch is built,
 //! so a swarm's stored history stays valid across weight versions.
@@ -36,7 +36,7 @@ pub const FRIENDLY_FEATURES: usize = 5;
 /// Features of one attacker of the fused picture, seen from an escort.
 pub const THREAT_FEATURES: usize = 8;
 /// Features of the tactical modality: the doctrine's picture for one escort.
-pub const TACTICAL_FEATURES: usize = 17;
+pub const TACTICAL_FEATURES: usize = 18;
 /// Features of one attacker in the adversary history.
 pub const ADVERSARY_FEATURES: usize = 7;
 
@@ -44,6 +44,15 @@ const KM: f32 = 1.0 / 1000.0;
 const SPEED: f32 = 1.0 / 10.0;
 /// Distance feature of a missing nearest friend, km (farther than any real one that matters).
 const NO_FRIEND_KM: f32 = 5.0;
+/// Scale of the tactical modality's speed-error feature, m/s. An escort's
+/// helm closes a speed error in about one tick, so its thrust goes from full
+/// astern to full ahead across well under a metre per second of error
+/// (0.3 m/s accelerating, 0.6 braking, for the scenarios' escorts): at the
+/// `SPEED` scale that is 0.03, too fine for the actor to resolve from the
+/// ordered and own speeds (its clone answered the wrong sign of thrust on
+/// 14% of full-thrust ticks). Measured in this unit and clipped to +-2, the
+/// error's sign and saturation are plain.
+const SPEED_ERROR_MPS: f32 = 0.5;
 
 /// Mean and standard deviation of one modality's features.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -322,6 +331,7 @@ fn tactical_features(
         turn_s,
         turn_c,
         intent.speed * SPEED,
+        ((intent.speed - e.nav.speed) / SPEED_ERROR_MPS).clamp(-2.0, 2.0),
         friend.x * KM,
         friend.y * KM,
         friend.norm() * KM,
