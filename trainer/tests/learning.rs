@@ -180,13 +180,18 @@ fn every_trainable_tensor_receives_a_gradient() {
 }
 
 /// Central finite differences of `f` with respect to entries of `var`,
-/// against the analytic gradient.
+/// against the analytic gradient. An entry where `f` has a kink within the
+/// step (a ReLU or leaky ReLU crossing zero: the inputs and initial weights
+/// are random, so it happens now and then) has no derivative to compare; it
+/// is recognized by its one-sided differences disagreeing and skipped, and
+/// most entries must be smooth.
 fn check_gradient(var: &Var, analytic: &Tensor, f: &dyn Fn() -> f64, entries: usize) {
     let h = 1e-6;
     let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
     let grad: Vec<f64> = analytic.flatten_all().unwrap().to_vec1().unwrap();
     let step = (base.len() / entries).max(1);
-    let mut worst: f64 = 0.0;
+    let at = f();
+    let (mut worst, mut checked, mut kinks) = (0f64, 0, 0);
     for i in (0..base.len()).step_by(step) {
         let mut v = base.clone();
         v[i] += h;
@@ -197,15 +202,26 @@ fn check_gradient(var: &Var, analytic: &Tensor, f: &dyn Fn() -> f64, entries: us
         var.set(&Tensor::from_vec(v, var.shape(), &Device::Cpu).unwrap())
             .unwrap();
         let down = f();
+        let (forward, backward) = ((up - at) / h, (at - down) / h);
+        if (forward - backward).abs() > 1e-3 * (1.0 + forward.abs()) {
+            kinks += 1;
+            continue;
+        }
         let numeric = (up - down) / (2.0 * h);
         let err = (numeric - grad[i]).abs() / (1.0 + numeric.abs());
         worst = worst.max(err);
+        checked += 1;
     }
     var.set(&Tensor::from_vec(base, var.shape(), &Device::Cpu).unwrap())
         .unwrap();
     assert!(
+        checked > 2 * kinks,
+        "{kinks} of {} entries sit on a kink",
+        checked + kinks
+    );
+    assert!(
         worst < 1e-5,
-        "finite differences disagree: worst relative error {worst:e}"
+        "finite differences disagree: worst relative error {worst:e} over {checked} entries"
     );
 }
 
