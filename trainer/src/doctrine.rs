@@ -37,6 +37,18 @@ pub struct TuneOptions {
     /// Scenario preset the doctrine is tuned on.
     #[arg(long, default_value = "4v3")]
     pub scenario: String,
+    /// Opponents the doctrine is tuned and evaluated against (`all`, or a
+    /// comma-separated list of `--opponent` names: one name tunes a
+    /// doctrine for that opponent alone).
+    #[arg(long, default_value = "all")]
+    #[serde(default = "all_opponents")]
+    pub opponent: String,
+    /// A doctrine file (this command's output) whose doctrine the search
+    /// starts from, with a tenth of each parameter's range as its spread
+    /// instead of a quarter around the default doctrine.
+    #[arg(long)]
+    #[serde(default)]
+    pub start: Option<std::path::PathBuf>,
     /// Candidates per iteration.
     #[arg(long, default_value_t = 24)]
     pub population: usize,
@@ -62,6 +74,10 @@ pub struct TuneOptions {
     /// Seed of the sampler.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+}
+
+fn all_opponents() -> String {
+    "all".into()
 }
 
 /// One iteration of the search.
@@ -137,11 +153,16 @@ pub fn tune(
         "need a population of at least 2 and 1 <= elites < population"
     );
     let preset = Preset::from_name(&opts.scenario)?;
-    let opponents = Opponent::parse_list("all")?;
+    let opponents = Opponent::parse_list(&opts.opponent)?;
     let mut rng = StdRng::seed_from_u64(opts.seed);
-    let mut mean = Doctrine::default().to_array();
-    // Start with a spread of a quarter of each parameter's range.
-    let mut spread: [f32; 10] = std::array::from_fn(|i| (BOUNDS[i].1 - BOUNDS[i].0) * 0.25);
+    // From the default doctrine with a spread of a quarter of each
+    // parameter's range, or from a tuned one with a tenth.
+    let (start, share) = match &opts.start {
+        Some(path) => (read(path)?.doctrine, 0.1),
+        None => (Doctrine::default(), 0.25),
+    };
+    let mut mean = clamp(start.to_array());
+    let mut spread: [f32; 10] = std::array::from_fn(|i| (BOUNDS[i].1 - BOUNDS[i].0) * share);
     let mut iterations = Vec::with_capacity(opts.iterations);
     for it in 0..opts.iterations {
         let search_seed = opts.search_seed + it as u64;
@@ -222,6 +243,13 @@ pub fn tune(
         iterations,
         evaluation,
     })
+}
+
+/// Reads a doctrine file written by [`write`].
+pub fn read(path: &Path) -> anyhow::Result<DoctrineFile> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_slice(&bytes)
+        .with_context(|| format!("{} is not a doctrine file", path.display()))
 }
 
 /// Writes `file` as pretty JSON at `path`.

@@ -1,25 +1,39 @@
 #!/usr/bin/env bash
-# The safety monitor on and off in the simulator: `sim-client eval --spawn`
-# (the real service in-process) against the pack and decoy-and-flank
-# tactics, EPISODES episodes each, the same seeds for both settings, run
-# back to back; then table.py prints HVU damage, win rate and the share of
-# answers in DEFENSIVE_OVERRIDE (time in override) side by side.
+# The safety monitor's engage threshold against checkpoints of different
+# strength: `sim-client eval --spawn` (the real service in-process) serving
+# each checkpoint of CHECKPOINTS (name=dir pairs) with `[monitor]
+# engage_rate` at each of RATES ("off" disables the monitor), EPISODES
+# episodes per opponent against all six opponents, the same seeds (SEED) for
+# every cell, run back to back; then table.py prints win rate, HVU damage and
+# the share of answers in DEFENSIVE_OVERRIDE side by side.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/../../.." && pwd)"
 bin="$root/target/release"
 out="${OUT:-/tmp/picket-monitor}"
-episodes="${EPISODES:-500}"
-ck="${CHECKPOINT:-$root/checkpoints/default}"
+episodes="${EPISODES:-50}"
+seed="${SEED:-1}"
+rates="${RATES:-1.5 3.0 4.5 off}"
+checkpoints="${CHECKPOINTS:-default=$root/checkpoints/default}"
 mkdir -p "$out"
-printf '[monitor]\nenabled = true\n' > "$out/monitor-on.toml"
-printf '[monitor]\nenabled = false\n' > "$out/monitor-off.toml"
 echo "load average at start: $(cut -d' ' -f1-3 /proc/loadavg)"
-for opp in pack decoy-flank; do
-    for m in on off; do
-        "$bin/sim-client" eval --spawn --checkpoint "$ck" --service-config "$out/monitor-$m.toml" \
-            --opponent "$opp" --episodes "$episodes" --seed 1 --no-progress \
-            --json "$out/eval-$opp-$m.json" > "$out/eval-$opp-$m.txt"
-        echo "$opp monitor $m done; load average: $(cut -d' ' -f1-3 /proc/loadavg)"
+for pair in $checkpoints; do
+    name="${pair%%=*}"
+    ck="${pair#*=}"
+    for rate in $rates; do
+        cfg="$out/monitor-$rate.toml"
+        if [ "$rate" = off ]; then
+            printf '[monitor]\nenabled = false\n' > "$cfg"
+        else
+            printf '[monitor]\nengage_rate = %s\n' "$rate" > "$cfg"
+        fi
+        json="$out/eval-$name-$rate.json"
+        if [ ! -s "$json" ]; then
+            "$bin/sim-client" eval --spawn --checkpoint "$ck" --service-config "$cfg" \
+                --opponent all --episodes "$episodes" --seed "$seed" --concurrency 16 \
+                --no-progress --json "$json.tmp" > "$out/eval-$name-$rate.txt"
+            mv "$json.tmp" "$json"
+        fi
+        echo "$name engage_rate $rate done; load average: $(cut -d' ' -f1-3 /proc/loadavg)"
     done
 done
-python3 "$(dirname "$0")/table.py" "$out"
+python3 "$(dirname "$0")/table.py" "$out" "$checkpoints" "$rates"
