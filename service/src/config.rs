@@ -43,6 +43,10 @@ pub struct ServiceConfig {
     pub max_queued: usize,
     /// Concurrent requests at most per connection; beyond it RESOURCE_EXHAUSTED.
     pub max_in_flight_per_connection: usize,
+    /// How swarm caches store their attention keys, values and outputs:
+    /// `"f32"` (exact, the default) or `"f16"` (half the bytes per live
+    /// swarm; BENCHMARKS.md section 1 gives its error and its win rate).
+    pub cache_precision: policy::CachePrecision,
     /// Inference worker threads, each with its own queue and its own
     /// swarms (pinned by a hash of the swarm id); 0: one per core the
     /// process may use (its CPU affinity and cgroup quota).
@@ -111,6 +115,7 @@ impl Default for ServiceConfig {
             batch_window_us: 0,
             max_queued: 4096,
             max_in_flight_per_connection: 1024,
+            cache_precision: policy::CachePrecision::F32,
             inference_threads: 0,
             drain_timeout_s: 10,
             tls_cert: None,
@@ -247,7 +252,18 @@ mod tests {
         assert_eq!(cfg.anomaly, d.anomaly);
         assert_eq!(cfg.defense, d.defense);
         assert_eq!(cfg.limits, d.limits);
+        assert_eq!(cfg.cache_precision, d.cache_precision);
         assert_eq!(cfg.admin_tls(), None);
+    }
+
+    #[test]
+    fn the_cache_precision_is_f32_or_f16_and_nothing_else() {
+        let cfg = toml::from_str::<ServiceConfig>("cache_precision = \"f16\"").unwrap();
+        assert_eq!(cfg.cache_precision, policy::CachePrecision::F16);
+        let err = toml::from_str::<ServiceConfig>("cache_precision = \"bf16\"")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("bf16") && err.contains("f16"), "{err}");
     }
 
     #[test]

@@ -67,13 +67,18 @@ where
         .block_on(main)
 }
 
-/// Loads the checkpoint at `dir` for serving (CPU).
-pub fn load_model(dir: &std::path::Path) -> anyhow::Result<Loaded> {
+/// Loads the checkpoint at `dir` for serving (CPU), its swarm caches
+/// stored at `cache_precision` (every later version loaded by a reload
+/// keeps the serving one's).
+pub fn load_model(
+    dir: &std::path::Path,
+    cache_precision: policy::CachePrecision,
+) -> anyhow::Result<Loaded> {
     use anyhow::Context;
     let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot load checkpoint {}", dir.display()))?;
     Ok(Loaded {
         version: ck.manifest.version,
-        policy: ck.policy,
+        policy: ck.policy.with_cache_precision(cache_precision),
     })
 }

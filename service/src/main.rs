@@ -423,7 +423,7 @@ async fn run() -> anyhow::Result<()> {
     };
     let cfg = args.config()?;
     let token = admin_token(cfg.admin_token_file.as_deref())?;
-    let model = service::load_model(&cfg.checkpoint)?;
+    let model = service::load_model(&cfg.checkpoint, cfg.cache_precision)?;
     tracing::info!(version = %model.version, checkpoint = %cfg.checkpoint.display(), "model loaded");
     if let Some(addr) = cfg.metrics_listen {
         install_metrics(addr)?;

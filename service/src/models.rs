@@ -309,6 +309,11 @@ struct Prepared {
 fn prepare(dir: &Path, serving: &Policy, budget: Duration) -> Result<Prepared, AdminError> {
     let t0 = Instant::now();
     let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu).map_err(Refusal::from)?;
+    // A new version stores its swarm caches as the serving one does.
+    let ck = policy::checkpoint::Checkpoint {
+        policy: ck.policy.with_cache_precision(serving.cache_precision()),
+        ..ck
+    };
     compatible(&ck.policy, serving)?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
@@ -682,5 +687,20 @@ mod tests {
         );
         // The other way round is fine: a shallower actor needs less.
         compatible(&serving, &new).unwrap();
+    }
+
+    #[test]
+    fn a_reloaded_version_keeps_the_serving_cache_precision() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/default");
+        let serving = crate::load_model(&dir, policy::CachePrecision::F16).unwrap();
+        assert_eq!(
+            serving.policy.cache_precision(),
+            policy::CachePrecision::F16
+        );
+        let new = prepare(&dir, &serving.policy, Duration::from_secs(60)).unwrap();
+        assert_eq!(new.policy.cache_precision(), policy::CachePrecision::F16);
+        let exact = crate::load_model(&dir, policy::CachePrecision::F32).unwrap();
+        let new = prepare(&dir, &exact.policy, Duration::from_secs(60)).unwrap();
+        assert_eq!(new.policy.cache_precision(), policy::CachePrecision::F32);
     }
 }

@@ -125,6 +125,51 @@ fn session_bytes(p: &Policy, episode: &[SwarmTick]) -> usize {
     bytes.max(0) as usize
 }
 
+/// The packed path with its swarm caches in f32 and in f16, side by side.
+fn cache_precisions(preset: &str, flush: &mut Flush) {
+    let cfg = ModelConfig::preset(preset).expect("preset");
+    let exact = policy(&cfg);
+    let half = exact
+        .clone()
+        .with_cache_precision(policy::CachePrecision::F16);
+    let warmup = exact.history_needed() + 5;
+    let (reps, flushed_reps) = (120, 30);
+    for swarms in [1, 16, 64] {
+        let eps = episodes(swarms, 4, warmup + reps + flushed_reps);
+        let mut states: [Vec<SwarmState>; 2] =
+            std::array::from_fn(|_| (0..swarms).map(|_| SwarmState::new(&exact, 4)).collect());
+        let mut figures = [Figures::default(), Figures::default()];
+        for t in 0..warmup + reps + flushed_reps {
+            for (k, p) in [&exact, &half].into_iter().enumerate() {
+                for (s, ep) in states[k].iter_mut().zip(&eps) {
+                    s.observe(&ep[t]).expect("observe");
+                }
+                let flushed = t >= warmup + reps;
+                if flushed {
+                    std::hint::black_box(flush.run());
+                }
+                let (ms, _) = tick(p, &mut states[k]);
+                if t >= warmup {
+                    let f = &mut figures[k];
+                    if flushed { &mut f.flushed } else { &mut f.warm }.push(ms);
+                }
+            }
+        }
+        let [mut a, mut b] = figures;
+        let (sa, sb) = (
+            session_bytes(&exact, &eps[0]) as f64 / 1024.0,
+            session_bytes(&half, &eps[0]) as f64 / 1024.0,
+        );
+        println!(
+            "| {preset} | {swarms} | {:.3} / {:.3} | {:.3} / {:.3} | {sa:.0} / {sb:.0} |",
+            median(&mut a.warm),
+            median(&mut b.warm),
+            median(&mut a.flushed),
+            median(&mut b.flushed),
+        );
+    }
+}
+
 /// Times one `act_batch` of `states` on `p`, in ms, and counts its allocations.
 fn tick(p: &Policy, states: &mut [SwarmState]) -> (f64, f64) {
     let mut refs: Vec<&mut SwarmState> = states.iter_mut().collect();
@@ -266,6 +311,15 @@ fn main() {
     println!("| preset | KiB |\n|---|---|");
     for (preset, bytes) in sessions {
         println!("| {preset} | {:.0} |", bytes as f64 / 1024.0);
+    }
+    println!(
+        "\nThe packed path with an f32 cache / an f16 cache (`Policy::with_cache_precision`), alternating tick by tick:\n"
+    );
+    println!(
+        "| preset | swarms of 4 | warm median ms | caches flushed median ms | session KiB (history full) |\n|---|---|---|---|---|"
+    );
+    for preset in &presets {
+        cache_precisions(preset, &mut flush);
     }
     println!("\nFull window (the paper's recompute; candle):\n");
     println!("| preset | escort rows | swarms | median ms | p90 ms |\n|---|---|---|---|---|");

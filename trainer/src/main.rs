@@ -159,6 +159,10 @@ enum Command {
         /// Episodes in flight at once.
         #[arg(long, default_value_t = 64)]
         concurrency: usize,
+        /// How the policy's swarm caches store their vectors: `f32` or
+        /// `f16` (the service's `cache_precision`).
+        #[arg(long, default_value = "f32", value_parser = parse_cache_precision)]
+        cache_precision: policy::CachePrecision,
         /// Write the cells as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -511,11 +515,13 @@ fn main() -> anyhow::Result<()> {
             scenario,
             seed,
             concurrency,
+            cache_precision,
             json,
         } => {
             let preset = sim::Preset::from_name(&scenario)?;
-            let ck = policy::checkpoint::load(&checkpoint, &candle_core::Device::Cpu)
+            let mut ck = policy::checkpoint::load(&checkpoint, &candle_core::Device::Cpu)
                 .with_context(|| format!("cannot load {}", checkpoint.display()))?;
+            ck.policy = ck.policy.with_cache_precision(cache_precision);
             let opponents = sim::Opponent::parse_list(&opponent)?;
             let controllers = controllers
                 .split(',')
@@ -641,4 +647,9 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// `--cache-precision`: `f32` or `f16`.
+fn parse_cache_precision(s: &str) -> Result<policy::CachePrecision, String> {
+    policy::CachePrecision::parse(s).ok_or_else(|| format!("{s:?} is neither f32 nor f16"))
 }

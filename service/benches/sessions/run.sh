@@ -9,6 +9,8 @@
 # sessions (`picket_sessions_live`), the service's RSS, and RSS less the RSS
 # before the first call, per session.
 #
+# CONFIG names a service configuration file (`cache_precision = "f16"`, say).
+#
 #   service/benches/sessions/run.sh CHECKPOINT [SWARMS [RATE_HZ [DURATION_S]]]
 set -euo pipefail
 root="$(cd "$(dirname "$0")/../../.." && pwd)"
@@ -21,7 +23,9 @@ sample="${SAMPLE_S:-30}"
 port=$(( 40000 + RANDOM % 10000 ))
 mport=$(( port + 10000 ))
 work="$(mktemp -d)"
-env -u PICKET_CONFIG "$bin/picket-service" serve --checkpoint "$checkpoint" \
+config=()
+if [ -n "${CONFIG:-}" ]; then config=(--config "$CONFIG"); fi
+env -u PICKET_CONFIG "$bin/picket-service" serve "${config[@]}" --checkpoint "$checkpoint" \
     --listen "127.0.0.1:$port" --metrics-listen "127.0.0.1:$mport" \
     --max-sessions "$(( swarms + 16 ))" --idle-timeout-s "$(( dur + 600 ))" > "$work/service.log" 2>&1 &
 svc=$!
@@ -31,7 +35,7 @@ sleep 1
 rss_kib() { awk '/^VmRSS/ {print $2}' "/proc/$svc/status"; }
 live() { curl -s "http://127.0.0.1:$mport/metrics" | awk '/^picket_sessions_live / {print $2}'; }
 base=$(rss_kib)
-echo "checkpoint $checkpoint; $swarms swarms at $rate Hz for $dur s; $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg)"
+echo "checkpoint $checkpoint; config ${CONFIG:-none}; $swarms swarms at $rate Hz for $dur s; $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg)"
 echo "RSS before the first call: $(( base / 1024 )) MiB"
 echo "| t s | live sessions | RSS MiB | (RSS - before) per session KiB |"
 echo "|---|---|---|---|"

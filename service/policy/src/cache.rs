@@ -5,9 +5,53 @@
 //! [`crate::packed`] (which computes on them), so neither imports the other
 //! for them.
 
+use half::f16;
+use half::slice::HalfFloatSliceExt;
+
+/// How a streaming cache stores its keys, values and past outputs: a load
+/// option of a [`crate::Policy`] ([`crate::Policy::with_cache_precision`]),
+/// not part of the architecture, so any checkpoint can be served either way.
+/// `F16` halves a swarm's cache (at paper size 438 of a session's 536 KiB
+/// are cache) at the cost of rounding every cached vector to 11 significant
+/// bits; what the model computes is `f32` either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CachePrecision {
+    /// Exact: the packed path equals candle to 1e-5 (the default).
+    #[default]
+    F32,
+    /// IEEE half precision (converted with F16C where the CPU has it).
+    F16,
+}
+
+impl CachePrecision {
+    /// Parses `f32` or `f16`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "f32" => Some(Self::F32),
+            "f16" => Some(Self::F16),
+            _ => None,
+        }
+    }
+}
+
+/// A ring's slots, flat.
+#[derive(Debug, Clone)]
+enum Slots {
+    F32(Vec<f32>),
+    F16(Vec<f16>),
+}
+
+impl Default for Slots {
+    fn default() -> Self {
+        Self::F32(Vec::new())
+    }
+}
+
 /// A fixed-capacity queue of `width`-wide vectors, oldest first, in one
 /// flat buffer allocated when the cache is made: a push overwrites the
 /// oldest slot in place, so a warm tick allocates nothing for its cache.
+/// Vectors go in and come out as `f32`, whatever the ring stores.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Ring {
     cap: usize,
@@ -15,17 +59,26 @@ pub(crate) struct Ring {
     len: usize,
     /// Slot of the oldest vector.
     head: usize,
-    data: Vec<f32>,
+    slots: Slots,
 }
 
 impl Ring {
+    /// An exact (`f32`) ring.
     pub(crate) fn new(cap: usize, width: usize) -> Self {
+        Self::with_precision(cap, width, CachePrecision::F32)
+    }
+
+    pub(crate) fn with_precision(cap: usize, width: usize, precision: CachePrecision) -> Self {
+        let slots = match precision {
+            CachePrecision::F32 => Slots::F32(vec![0.0; cap * width]),
+            CachePrecision::F16 => Slots::F16(vec![f16::ZERO; cap * width]),
+        };
         Self {
             cap,
             width,
             len: 0,
             head: 0,
-            data: vec![0.0; cap * width],
+            slots,
         }
     }
 
@@ -34,16 +87,40 @@ impl Ring {
         self.len
     }
 
-    /// The `i`-th oldest vector.
-    pub(crate) fn get(&self, i: usize) -> &[f32] {
-        debug_assert!(i < self.len);
-        let slot = (self.head + i) % self.cap;
-        &self.data[slot * self.width..(slot + 1) * self.width]
+    /// Flat index range of element range `part` of the `i`-th oldest vector.
+    fn range(&self, i: usize, part: std::ops::Range<usize>) -> std::ops::Range<usize> {
+        debug_assert!(i < self.len && part.end <= self.width);
+        let at = (self.head + i) % self.cap * self.width;
+        at + part.start..at + part.end
     }
 
-    /// Oldest first.
-    pub(crate) fn iter(&self) -> impl Iterator<Item = &[f32]> {
-        (0..self.len).map(|i| self.get(i))
+    /// Elements `part` of the `i`-th oldest vector: borrowed from the ring
+    /// when it stores `f32`, converted into `buf` (at least `part.len()`
+    /// long) when it stores `f16`.
+    pub(crate) fn part<'a>(
+        &'a self,
+        i: usize,
+        part: std::ops::Range<usize>,
+        buf: &'a mut [f32],
+    ) -> &'a [f32] {
+        let n = part.len();
+        let range = self.range(i, part);
+        match &self.slots {
+            Slots::F32(data) => &data[range],
+            Slots::F16(data) => {
+                data[range].convert_to_f32_slice(&mut buf[..n]);
+                &buf[..n]
+            }
+        }
+    }
+
+    /// Copies the `i`-th oldest vector into `out` (`width` long).
+    pub(crate) fn read(&self, i: usize, out: &mut [f32]) {
+        let range = self.range(i, 0..self.width);
+        match &self.slots {
+            Slots::F32(data) => out.copy_from_slice(&data[range]),
+            Slots::F16(data) => data[range].convert_to_f32_slice(out),
+        }
     }
 
     /// Appends `v` (`width` wide), dropping the oldest vector when full.
@@ -60,11 +137,18 @@ impl Ring {
             self.head = (self.head + 1) % self.cap;
             oldest
         };
-        self.data[slot * self.width..(slot + 1) * self.width].copy_from_slice(v);
+        let range = slot * self.width..(slot + 1) * self.width;
+        match &mut self.slots {
+            Slots::F32(data) => data[range].copy_from_slice(v),
+            Slots::F16(data) => data[range].convert_from_f32_slice(v),
+        }
     }
 
     pub(crate) fn bytes(&self) -> usize {
-        self.data.len() * 4
+        match &self.slots {
+            Slots::F32(data) => data.len() * 4,
+            Slots::F16(data) => data.len() * 2,
+        }
     }
 }
 
@@ -95,9 +179,16 @@ pub(crate) struct Cache {
 impl RowCache {
     /// An empty streaming row: `layers` key and value rings of `window - 1`
     /// vectors of width `d`, and `window` past outputs when the encoder's
-    /// output is the mean over its window (`mean`; none otherwise).
-    pub(crate) fn streaming(layers: usize, window: usize, d: usize, mean: bool) -> Self {
-        let ring = |cap| Ring::new(cap, d);
+    /// output is the mean over its window (`mean`; none otherwise), stored
+    /// at `precision`.
+    pub(crate) fn streaming(
+        layers: usize,
+        window: usize,
+        d: usize,
+        mean: bool,
+        precision: CachePrecision,
+    ) -> Self {
+        let ring = |cap| Ring::with_precision(cap, d, precision);
         Self::Streaming {
             keys: (0..layers).map(|_| ring(window - 1)).collect(),
             values: (0..layers).map(|_| ring(window - 1)).collect(),

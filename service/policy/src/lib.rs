@@ -35,6 +35,7 @@ pub mod sequence;
 pub mod state;
 pub mod temporal;
 
+pub use cache::CachePrecision;
 pub use config::{Ablation, ModelConfig, TemporalMode};
 pub use model::Policy;
 

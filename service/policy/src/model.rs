@@ -13,6 +13,7 @@ use std::sync::Arc;
 use candle_core::{Device, Tensor, D};
 use candle_nn::VarBuilder;
 
+use crate::cache::CachePrecision;
 use crate::config::{ModelConfig, TemporalMode};
 use crate::encoding::{
     FusionInput, Normalization, SetBatch, ADVERSARY_FEATURES, EGO_FEATURES, FRIENDLY_FEATURES,
@@ -291,6 +292,8 @@ pub struct Policy {
     instance: u64,
     /// The same weights packed for the act step (inference kernels, streaming).
     packed: Option<Arc<PackedPolicy>>,
+    /// How the swarm caches this policy makes store their vectors.
+    cache_precision: CachePrecision,
 }
 
 impl Policy {
@@ -365,6 +368,7 @@ impl Policy {
             device,
             instance: NEXT_INSTANCE.fetch_add(1, Ordering::Relaxed),
             packed: None,
+            cache_precision: CachePrecision::F32,
         })
     }
 
@@ -374,6 +378,23 @@ impl Policy {
     pub fn unpacked(mut self) -> Self {
         self.packed = None;
         self
+    }
+
+    /// The same weights making swarm caches that store their keys, values
+    /// and outputs at `precision` (both act paths honour it). A new
+    /// instance: caches made before belong to the old one and are rebuilt
+    /// at their next tick, so a swarm never mixes two precisions.
+    pub fn with_cache_precision(mut self, precision: CachePrecision) -> Self {
+        if precision != self.cache_precision {
+            self.cache_precision = precision;
+            self.instance = NEXT_INSTANCE.fetch_add(1, Ordering::Relaxed);
+        }
+        self
+    }
+
+    /// How this policy's swarm caches store their vectors.
+    pub fn cache_precision(&self) -> CachePrecision {
+        self.cache_precision
     }
 
     /// The packed weights [`Policy::act_batch`] runs on, if any.

@@ -251,6 +251,8 @@ struct Scratch {
     context: Vec<f32>,
     outputs: Vec<f32>,
     attention: Vec<f32>,
+    /// One head's key or value, converted from an `f16` cache.
+    cached: Vec<f32>,
     h: Vec<f32>,
     z_adv: Vec<f32>,
     deltas: Vec<f32>,
@@ -544,6 +546,7 @@ impl Encoder {
             let qkv = grown(&mut s.qkv, n * 3 * d);
             layer.qkv.forward(normed, n, qkv);
             let context = grown(&mut s.context, n * d);
+            let buf = grown(&mut s.cached, hd);
             for (span, row) in spans.iter().zip(rows.iter_mut()) {
                 let RowCache::Streaming { keys, values, .. } = &mut **row else {
                     return Err(Error::Shape("cache mode differs from the model's".into()));
@@ -560,24 +563,22 @@ impl Encoder {
                     for h in 0..self.heads {
                         let head = h * hd..(h + 1) * hd;
                         let q = &qkv[token * 3 * d..][head.clone()];
-                        let key = |p: usize| -> &[f32] {
-                            if p < cached {
-                                &keys.get(p)[head.clone()]
+                        for (j, p) in (from..=before).enumerate() {
+                            let key = if p < cached {
+                                keys.part(p, head.clone(), buf)
                             } else {
                                 let t = span.start + p - cached;
                                 &qkv[t * 3 * d + d..][head.clone()]
-                            }
-                        };
-                        for (j, p) in (from..=before).enumerate() {
+                            };
                             let age = (before - p) as f32;
-                            scores[j] = dot(q, key(p)) * scale + -self.slopes[h] * age;
+                            scores[j] = dot(q, key) * scale + -self.slopes[h] * age;
                         }
                         softmax(scores);
                         let ctx = &mut context[token * d..][head.clone()];
                         ctx.fill(0.0);
                         for (j, p) in (from..=before).enumerate() {
                             let value = if p < cached {
-                                &values.get(p)[head.clone()]
+                                values.part(p, head.clone(), buf)
                             } else {
                                 let t = span.start + p - cached;
                                 &qkv[t * 3 * d + 2 * d..][head.clone()]
@@ -836,7 +837,9 @@ impl PackedPolicy {
                 return Err(Error::Shape("cache mode differs from the model's".into()));
             };
             dst.fill(0.0);
-            for v in outputs.iter() {
+            let buf = grown(&mut s.cached, dz);
+            for i in 0..outputs.len() {
+                let v = outputs.part(i, 0..dz, buf);
                 dst.iter_mut().zip(v).for_each(|(a, b)| *a += b);
             }
             let window = outputs.len().max(1) as f32;

@@ -18,7 +18,7 @@ use domain::{Action, SwarmTick};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use crate::cache::{Cache, Ring, RowCache};
+use crate::cache::{Cache, CachePrecision, Ring, RowCache};
 use crate::config::TemporalMode;
 use crate::config::ACTION_OUTPUTS;
 use crate::encoding::{
@@ -177,9 +177,9 @@ fn pad_rings(rings: &[&Ring], d: usize, device: &candle_core::Device) -> Result<
     let mut valid = vec![0f32; rings.len() * n];
     for (i, ring) in rings.iter().enumerate() {
         let pad = n - ring.len();
-        for (j, item) in ring.iter().enumerate() {
+        for j in 0..ring.len() {
             let at = (i * n + pad + j) * d;
-            data[at..at + d].copy_from_slice(item);
+            ring.read(j, &mut data[at..at + d]);
             valid[i * n + pad + j] = 1.0;
         }
     }
@@ -321,7 +321,12 @@ fn pool(out: &Tensor, valid: &Tensor, mean: bool) -> Result<Tensor> {
 
 /// The cold path of one temporal encoder: `x: [rows, T, d]` is the whole raw
 /// history's inputs. Returns the pooled output `[rows, d]` and fresh caches.
-fn cold_rebuild(enc: &TemporalEncoder, x: &Tensor, mean: bool) -> Result<(Tensor, Vec<RowCache>)> {
+fn cold_rebuild(
+    enc: &TemporalEncoder,
+    x: &Tensor,
+    mean: bool,
+    precision: CachePrecision,
+) -> Result<(Tensor, Vec<RowCache>)> {
     let (rows, t, d) = x.dims3()?;
     let w = enc.config().window;
     let device = x.device();
@@ -365,15 +370,15 @@ fn cold_rebuild(enc: &TemporalEncoder, x: &Tensor, mean: bool) -> Result<(Tensor
                     let mut keys: Vec<Ring> = Vec::new();
                     let mut values: Vec<Ring> = Vec::new();
                     for (k, v) in &layer_rows {
-                        let mut kr = Ring::new(w - 1, d);
-                        let mut vr = Ring::new(w - 1, d);
+                        let mut kr = Ring::with_precision(w - 1, d, precision);
+                        let mut vr = Ring::with_precision(w - 1, d, precision);
                         k[r].iter().for_each(|e| kr.push(e));
                         v[r].iter().for_each(|e| vr.push(e));
                         keys.push(kr);
                         values.push(vr);
                     }
                     // Only a mean over the window reads past outputs.
-                    let mut outputs = Ring::new(if mean { w } else { 0 }, d);
+                    let mut outputs = Ring::with_precision(if mean { w } else { 0 }, d, precision);
                     outs[r].iter().for_each(|e| outputs.push(e));
                     debug_assert!(outs[r].iter().all(|e| e.len() == d));
                     RowCache::Streaming {
@@ -465,13 +470,14 @@ impl Policy {
             }
             plan.push((t.min(actor_history), t.min(opponent_history)));
             let (a, o) = (&cfg.actor, &cfg.opponent);
+            let precision = self.cache_precision();
             swarm.cache = Some(Cache {
                 instance: self.instance(),
                 consumed: swarm.pushed,
                 escorts: (0..swarm.escorts)
-                    .map(|_| RowCache::streaming(a.layers, a.window, a.d_model, false))
+                    .map(|_| RowCache::streaming(a.layers, a.window, a.d_model, false, precision))
                     .collect(),
-                adversary: RowCache::streaming(o.layers, o.window, o.d_model, true),
+                adversary: RowCache::streaming(o.layers, o.window, o.d_model, true, precision),
             });
         }
 
@@ -613,8 +619,9 @@ impl Policy {
             let z = fuse(self, &rows)?.reshape((s.escorts, ta, ()))?;
             let ticks: Vec<&TickFeatures> = s.raw.iter().collect();
             let tokens = adversary_tokens(self, &ticks)?.unsqueeze(0)?; // [1, t, d_opp]
-            let (h, escorts) = cold_rebuild(&self.actor, &z, false)?;
-            let (z_adv, mut adversary) = cold_rebuild(&self.opponent, &tokens, true)?;
+            let precision = self.cache_precision();
+            let (h, escorts) = cold_rebuild(&self.actor, &z, false, precision)?;
+            let (z_adv, mut adversary) = cold_rebuild(&self.opponent, &tokens, true, precision)?;
             hidden[i] = Some((h, z_adv));
             s.cache = Some(Cache {
                 instance: self.instance(),

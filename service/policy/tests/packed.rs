@@ -224,3 +224,71 @@ fn a_swarm_behind_by_a_few_ticks_catches_up_as_a_rebuild_would() {
         "catch-up differs from a rebuild by {worst}"
     );
 }
+
+/// An `f16` cache: both paths read and write the same rounded vectors, so
+/// they still agree closely (rounding can fall either side of a half-ulp
+/// where their `f32` keys differ by 1e-7); against the exact `f32` cache
+/// the actions move by the rounding's effect, which is stated here.
+#[test]
+fn an_f16_cache_acts_the_same_on_both_paths_and_close_to_f32() {
+    use policy::CachePrecision;
+    for (cfg, seed) in [(ModelConfig::cpu(), 7), (ModelConfig::paper(), 8)] {
+        let exact = policy(&cfg, seed);
+        let half = exact.clone().with_cache_precision(CachePrecision::F16);
+        assert_eq!(half.cache_precision(), CachePrecision::F16);
+        let ticks = half.history_needed() + 20;
+        for sampled in [false, true] {
+            let worst = compare(&half, sampled, ticks);
+            assert!(
+                worst < 1e-3,
+                "{} sampled={sampled}: f16 packed differs from f16 candle by {worst}",
+                cfg.name
+            );
+        }
+        let episode = episode(ticks, 26);
+        let mut a = SwarmState::new(&exact, 4);
+        let mut b = SwarmState::new(&half, 4);
+        let mut worst = 0f32;
+        for t in &episode {
+            let x = run(&exact, &mut a, std::slice::from_ref(t));
+            let y = run(&half, &mut b, std::slice::from_ref(t));
+            worst = worst.max(max_diff(&x, &y));
+        }
+        eprintln!(
+            "{}: f16 cache against f32 over {ticks} ticks: worst {worst:.2e}",
+            cfg.name
+        );
+        assert!(worst > 0.0, "{}: the f16 cache changed nothing", cfg.name);
+        assert!(
+            worst < 1e-2,
+            "{}: the f16 cache moved an action by {worst}",
+            cfg.name
+        );
+        // Half the bytes for the cache, the raw history unchanged.
+        let (full, halved) = (a.approx_bytes(), b.approx_bytes());
+        assert!(
+            halved < full && halved * 2 > full,
+            "{}: {full} -> {halved}",
+            cfg.name
+        );
+    }
+}
+
+#[test]
+fn switching_the_cache_precision_rebuilds_the_cache() {
+    use policy::CachePrecision;
+    let exact = policy(&ModelConfig::cpu(), 9);
+    let half = exact.clone().with_cache_precision(CachePrecision::F16);
+    let ticks = episode(30, 27);
+    let mut state = SwarmState::new(&exact, 4);
+    run(&exact, &mut state, &ticks[..20]);
+    let before = state.approx_bytes();
+    // The f16 policy is another instance: its first tick rebuilds the
+    // cache at its precision instead of writing f16 into f32 rings.
+    let a = run(&half, &mut state, &ticks[20..]);
+    let mut fresh = SwarmState::new(&half, 4);
+    let b = run(&half, &mut fresh, &ticks);
+    assert!(state.approx_bytes() < before);
+    let diff = max_diff(&a, &b);
+    assert!(diff < 1e-3, "after the switch: {diff}");
+}
