@@ -2,7 +2,9 @@
 //! `scripted-tuned` baseline and the `cpu` preset's teacher) is the one
 //! `trainer tune-doctrine` wrote with its evaluation, and a short search
 //! runs end to end: it never returns a doctrine that loses to its start on
-//! the search episodes, and its evaluation compares it with the default.
+//! the search episodes, and its evaluation compares it with the default;
+//! one for a single opponent, started from a doctrine file, plays and
+//! reports only that opponent.
 
 use domain::tactics::Doctrine;
 use trainer::doctrine::{tune, DoctrineFile, TuneOptions};
@@ -28,6 +30,8 @@ fn the_shipped_tuned_doctrine_is_the_searched_one() {
 fn a_short_search_runs_and_evaluates_beside_the_default() {
     let opts = TuneOptions {
         scenario: "2v2".into(),
+        opponent: "all".into(),
+        start: None,
         population: 4,
         elites: 2,
         iterations: 2,
@@ -45,4 +49,45 @@ fn a_short_search_runs_and_evaluates_beside_the_default() {
     // Six opponents plus the pooled row, for each of the two doctrines.
     assert_eq!(file.evaluation.len(), 14);
     assert!(file.evaluation.iter().all(|e| e.metrics.episodes > 0));
+}
+
+#[test]
+fn a_search_for_one_opponent_starts_from_a_doctrine_file() {
+    let start = std::path::PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/results/doctrine/tuned.json"
+    ));
+    let opts = TuneOptions {
+        scenario: "2v2".into(),
+        opponent: "pack".into(),
+        start: Some(start),
+        population: 3,
+        elites: 1,
+        iterations: 1,
+        episodes_per_opponent: 1,
+        search_seed: 7_000_000,
+        eval_episodes: 1,
+        eval_seed: 2026,
+        seed: 4,
+    };
+    let file = tune(&opts, |_| {}).unwrap();
+    file.doctrine.validate().unwrap();
+    let opponents: Vec<&str> = file
+        .evaluation
+        .iter()
+        .map(|e| e.opponent.as_str())
+        .collect();
+    assert_eq!(opponents, ["pack", "overall", "pack", "overall"]);
+    let unknown = TuneOptions {
+        opponent: "pirates".into(),
+        ..opts.clone()
+    };
+    let err = tune(&unknown, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("pirates"), "{err}");
+    let missing = TuneOptions {
+        start: Some("no/such/doctrine.json".into()),
+        ..opts
+    };
+    let err = format!("{:#}", tune(&missing, |_| {}).unwrap_err());
+    assert!(err.contains("no/such/doctrine.json"), "{err}");
 }
