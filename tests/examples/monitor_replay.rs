@@ -12,7 +12,7 @@
 //! from the first engagement on, so its row counts the monitor observing,
 //! not acting.
 //!
-//! `cargo run --release -p sim-client --example monitor_replay -- [episodes per opponent] [seed]`
+//! `cargo run --release -p tests --example monitor_replay -- [episodes per opponent] [seed]`
 //! (seed 2026 by default; `sim-client eval`'s default is 1)
 
 use std::sync::atomic::{AtomicU64, Ordering};
