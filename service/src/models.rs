@@ -308,12 +308,9 @@ struct Prepared {
 /// Reads, checks and warms up the checkpoint at `dir` against the serving policy.
 fn prepare(dir: &Path, serving: &Policy, budget: Duration) -> Result<Prepared, AdminError> {
     let t0 = Instant::now();
-    let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu).map_err(Refusal::from)?;
+    let mut ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu).map_err(Refusal::from)?;
     // A new version stores its swarm caches as the serving one does.
-    let ck = policy::checkpoint::Checkpoint {
-        policy: ck.policy.with_cache_precision(serving.cache_precision()),
-        ..ck
-    };
+    ck.policy = ck.policy.with_cache_precision(serving.cache_precision());
     compatible(&ck.policy, serving)?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();

@@ -134,6 +134,12 @@ fn cache_precisions(preset: &str, flush: &mut Flush) {
         .with_cache_precision(policy::CachePrecision::F16);
     let warmup = exact.history_needed() + 5;
     let (reps, flushed_reps) = (120, 30);
+    // One swarm's state with its history full: the same at every batch size.
+    let one = episodes(1, 4, warmup);
+    let (sa, sb) = (
+        session_bytes(&exact, &one[0]) as f64 / 1024.0,
+        session_bytes(&half, &one[0]) as f64 / 1024.0,
+    );
     for swarms in [1, 16, 64] {
         let eps = episodes(swarms, 4, warmup + reps + flushed_reps);
         let mut states: [Vec<SwarmState>; 2] =
@@ -156,10 +162,6 @@ fn cache_precisions(preset: &str, flush: &mut Flush) {
             }
         }
         let [mut a, mut b] = figures;
-        let (sa, sb) = (
-            session_bytes(&exact, &eps[0]) as f64 / 1024.0,
-            session_bytes(&half, &eps[0]) as f64 / 1024.0,
-        );
         println!(
             "| {preset} | {swarms} | {:.3} / {:.3} | {:.3} / {:.3} | {sa:.0} / {sb:.0} |",
             median(&mut a.warm),

@@ -161,7 +161,7 @@ enum Command {
         concurrency: usize,
         /// How the policy's swarm caches store their vectors: `f32` or
         /// `f16` (the service's `cache_precision`).
-        #[arg(long, default_value = "f32", value_parser = parse_cache_precision)]
+        #[arg(long, default_value = "f32")]
         cache_precision: policy::CachePrecision,
         /// Write the cells as JSON here.
         #[arg(long)]
@@ -647,9 +647,4 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
     }
-}
-
-/// `--cache-precision`: `f32` or `f16`.
-fn parse_cache_precision(s: &str) -> Result<policy::CachePrecision, String> {
-    policy::CachePrecision::parse(s).ok_or_else(|| format!("{s:?} is neither f32 nor f16"))
 }

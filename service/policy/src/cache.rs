@@ -24,13 +24,16 @@ pub enum CachePrecision {
     F16,
 }
 
-impl CachePrecision {
-    /// Parses `f32` or `f16`.
-    pub fn parse(s: &str) -> Option<Self> {
+/// `f32` or `f16`, the names the service's configuration uses (for
+/// command-line options).
+impl std::str::FromStr for CachePrecision {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
         match s {
-            "f32" => Some(Self::F32),
-            "f16" => Some(Self::F16),
-            _ => None,
+            "f32" => Ok(Self::F32),
+            "f16" => Ok(Self::F16),
+            other => Err(format!("{other:?} is neither f32 nor f16")),
         }
     }
 }
