@@ -184,7 +184,11 @@ struct EvalArgs {
     #[arg(long, default_value_t = 100)]
     episodes: u64,
     /// Opponents: straight-charge, pack, circle-patrol, decoy-flank,
-    /// evasive-charge, adaptive, random-rule or all (comma-separated list allowed).
+    /// evasive-charge, adaptive, random-rule, all (the five tactics and
+    /// adaptive), learned (a learned attacker drawn per episode) or one
+    /// learned attacker by name (learned-vs-scripted,
+    /// learned-decoy-vs-scripted, learned-vs-tuned, learned-vs-policy); a
+    /// comma-separated list is allowed.
     #[arg(long, default_value = "all")]
     opponent: String,
     /// Episodes in flight at once, each its own swarm (default: 64 with the policy, 2 in-process).

@@ -1,13 +1,12 @@
 //! The adversarial curriculum (3.4.2): the escorts first face the rule
-//! tactics, then the adaptive attacker that switches tactics against them.
-//! A stage is passed when the policy's win rate over the last `window`
-//! training episodes of that stage reaches the threshold; every advance is
-//! returned to the caller, which logs it. Later stages keep drawing some
-//! episodes from the earlier ones so that what was learned is not forgotten.
-//!
-//! The paper's middle stage, attackers trained by this trainer with the
-//! roles swapped, is not built: its slot is named here so the order is
-//! explicit, and the curriculum skips it.
+//! tactics, then the learned attackers (attack plans this trainer learned
+//! with the roles swapped, `trainer train-attackers`, bundled in the
+//! simulator as opponent `learned`), then the adaptive attacker that
+//! switches tactics against them. A stage is passed when the policy's win
+//! rate over the last `window` training episodes of that stage reaches the
+//! threshold; every advance is returned to the caller, which logs it. Later
+//! stages keep drawing a third of their episodes from the earlier ones so
+//! that what was learned is not forgotten.
 
 use std::collections::VecDeque;
 
@@ -22,18 +21,21 @@ use sim::Opponent;
 pub enum Stage {
     /// A rule tactic drawn per episode.
     Rules,
-    /// The adaptive attacker (with rule tactics mixed in).
+    /// A learned attacker drawn per episode (with rule tactics mixed in).
+    Learned,
+    /// The adaptive attacker (with the earlier stages mixed in).
     Adaptive,
 }
 
 impl Stage {
     /// Stage order.
-    pub const ORDER: [Stage; 2] = [Stage::Rules, Stage::Adaptive];
+    pub const ORDER: [Stage; 3] = [Stage::Rules, Stage::Learned, Stage::Adaptive];
 
     /// The stage's name in logs.
     pub fn name(self) -> &'static str {
         match self {
             Stage::Rules => "rules",
+            Stage::Learned => "learned",
             Stage::Adaptive => "adaptive",
         }
     }
@@ -70,6 +72,13 @@ fn rule() -> Opponent {
     }
 }
 
+fn learned() -> Opponent {
+    Opponent {
+        name: "learned",
+        config: OpponentConfig::Learned,
+    }
+}
+
 fn adaptive() -> Opponent {
     Opponent {
         name: "adaptive",
@@ -102,10 +111,14 @@ impl Curriculum {
 
     /// The opponent of the next training episode.
     pub fn opponent(&self, rng: &mut impl Rng) -> Opponent {
+        // Keep a third of the episodes on the earlier stages.
+        let earlier = self.stage > 0 && rng.random_bool(1.0 / 3.0);
         match self.stage() {
             Stage::Rules => rule(),
-            // Keep a third of the episodes on the earlier stage.
-            Stage::Adaptive if rng.random_bool(1.0 / 3.0) => rule(),
+            Stage::Learned if earlier => rule(),
+            Stage::Learned => learned(),
+            Stage::Adaptive if earlier && rng.random_bool(0.5) => rule(),
+            Stage::Adaptive if earlier => learned(),
             Stage::Adaptive => adaptive(),
         }
     }
@@ -116,6 +129,7 @@ impl Curriculum {
     pub fn record(&mut self, opponent: &Opponent, won: bool) -> Option<Advance> {
         let counts = match self.stage() {
             Stage::Rules => opponent.name == "random-rule",
+            Stage::Learned => opponent.name == "learned",
             Stage::Adaptive => opponent.name == "adaptive",
         };
         if !counts {
@@ -156,18 +170,57 @@ mod tests {
         }
         // A loss fills it at 3/4 = 0.75: that passes.
         let adv = c.record(&r, false).expect("0.75 reaches the threshold");
-        assert_eq!((adv.from, adv.to), (Stage::Rules, Stage::Adaptive));
-        assert_eq!(c.stage(), Stage::Adaptive);
-        // Rule episodes mixed into the adaptive stage do not count toward it.
+        assert_eq!((adv.from, adv.to), (Stage::Rules, Stage::Learned));
+        assert_eq!(c.stage(), Stage::Learned);
+        // Rule episodes mixed into the learned stage do not count toward it.
         for _ in 0..10 {
             assert_eq!(c.record(&r, true), None);
         }
         assert_eq!(c.window_rate(), None);
-        // The last stage never advances.
+        for _ in 0..3 {
+            assert_eq!(c.record(&learned(), true), None);
+        }
+        let adv = c.record(&learned(), true).expect("4/4 passes");
+        assert_eq!((adv.from, adv.to), (Stage::Learned, Stage::Adaptive));
+        // Neither earlier stage counts toward the adaptive one, and the last
+        // stage never advances.
+        for _ in 0..10 {
+            assert_eq!(c.record(&r, true), None);
+            assert_eq!(c.record(&learned(), true), None);
+        }
+        assert_eq!(c.window_rate(), None);
         for _ in 0..10 {
             assert_eq!(c.record(&adaptive(), true), None);
         }
-        assert_eq!(c.advances.len(), 1);
+        assert_eq!(c.advances.len(), 2);
+    }
+
+    #[test]
+    fn each_stage_draws_its_own_opponent_and_a_third_from_earlier_ones() {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let mut c = Curriculum::new(0.5, 1);
+        let draw = |c: &Curriculum, rng: &mut rand::rngs::StdRng| {
+            let mut names = std::collections::BTreeMap::<&str, usize>::new();
+            for _ in 0..3000 {
+                *names.entry(c.opponent(rng).name).or_default() += 1;
+            }
+            names
+        };
+        assert_eq!(draw(&c, &mut rng).get("random-rule"), Some(&3000));
+        c.record(&rule(), true).expect("advances to learned");
+        let learned_stage = draw(&c, &mut rng);
+        assert!(
+            (1850..2150).contains(&learned_stage["learned"]),
+            "{learned_stage:?}"
+        );
+        c.record(&learned(), true).expect("advances to adaptive");
+        let adaptive_stage = draw(&c, &mut rng);
+        assert!(
+            (1850..2150).contains(&adaptive_stage["adaptive"]),
+            "{adaptive_stage:?}"
+        );
+        assert!(adaptive_stage["learned"] > 350 && adaptive_stage["random-rule"] > 350);
     }
 
     #[test]

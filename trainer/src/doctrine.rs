@@ -1,9 +1,8 @@
-//! `trainer tune-doctrine`: the cross-entropy method over the scripted
-//! escort's ten doctrine constants ([`domain::tactics::Doctrine`]) on win
-//! rate. Each iteration draws a population around the current mean, plays
-//! every candidate on the same fresh search episodes (common random numbers,
-//! so candidates are compared on equal footing), and refits mean and spread
-//! to the elites. Search seeds come from `search_seed` and never meet the
+//! `trainer tune-doctrine`: the cross-entropy method ([`crate::cem`]) over
+//! the scripted escort's ten doctrine constants
+//! ([`domain::tactics::Doctrine`]) on win rate. Each iteration plays every
+//! candidate on the same fresh search episodes (common random numbers, so
+//! candidates are compared on equal footing). Search seeds come from `search_seed` and never meet the
 //! evaluation seeds; the result is then evaluated beside the default doctrine
 //! on `eval_seed`, episode for episode, and written as a doctrine file.
 
@@ -11,11 +10,11 @@ use std::path::Path;
 
 use anyhow::Context;
 use domain::tactics::Doctrine;
-use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use sim::Opponent;
 use sim::{EscortController, MetricsSummary, Preset, ScriptedEscort};
+
+use crate::cem::{Iteration, Search};
 
 /// Lower and upper bounds of each parameter (order of [`Doctrine::NAMES`]).
 const BOUNDS: [(f32, f32); 10] = [
@@ -80,19 +79,6 @@ fn all_opponents() -> String {
     "all".into()
 }
 
-/// One iteration of the search.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Iteration {
-    /// 1-based.
-    pub iteration: usize,
-    /// Win rate of the best candidate on this iteration's search episodes.
-    pub best_win_rate: f64,
-    /// Mean win rate of the elites.
-    pub elite_win_rate: f64,
-    /// The refitted mean.
-    pub mean: Doctrine,
-}
-
 /// One row of the final evaluation.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Evaluated {
@@ -112,13 +98,9 @@ pub struct DoctrineFile {
     /// The search that found it.
     pub options: TuneOptions,
     /// The search's course.
-    pub iterations: Vec<Iteration>,
+    pub iterations: Vec<Iteration<Doctrine>>,
     /// Tuned and default doctrines on the evaluation seeds.
     pub evaluation: Vec<Evaluated>,
-}
-
-fn clamp(v: [f32; 10]) -> [f32; 10] {
-    std::array::from_fn(|i| v[i].clamp(BOUNDS[i].0, BOUNDS[i].1))
 }
 
 /// Episodes of `doctrine` against each opponent, pooled and per opponent.
@@ -146,77 +128,41 @@ fn play(
 /// Runs the search, reporting each iteration to `on_iteration`.
 pub fn tune(
     opts: &TuneOptions,
-    mut on_iteration: impl FnMut(&Iteration),
+    on_iteration: impl FnMut(&Iteration<Doctrine>),
 ) -> anyhow::Result<DoctrineFile> {
-    anyhow::ensure!(
-        opts.population >= 2 && opts.elites >= 1 && opts.elites < opts.population,
-        "need a population of at least 2 and 1 <= elites < population"
-    );
     let preset = Preset::from_name(&opts.scenario)?;
     let opponents = Opponent::parse_list(&opts.opponent)?;
-    let mut rng = StdRng::seed_from_u64(opts.seed);
     // From the default doctrine with a spread of a quarter of each
     // parameter's range, or from a tuned one with a tenth.
     let (start, share) = match &opts.start {
         Some(path) => (read(path)?.doctrine, 0.1),
         None => (Doctrine::default(), 0.25),
     };
-    let mut mean = clamp(start.to_array());
-    let mut spread: [f32; 10] = std::array::from_fn(|i| (BOUNDS[i].1 - BOUNDS[i].0) * share);
-    let mut iterations = Vec::with_capacity(opts.iterations);
-    for it in 0..opts.iterations {
-        let search_seed = opts.search_seed + it as u64;
-        let mut scored: Vec<([f32; 10], f64)> = Vec::with_capacity(opts.population);
-        for c in 0..opts.population {
-            // The current mean is always a candidate, so the search never loses it.
-            let x = if c == 0 {
-                mean
-            } else {
-                clamp(std::array::from_fn(|i| {
-                    let n: f32 = rng.sample(rand_distr::StandardNormal);
-                    mean[i] + spread[i] * n
-                }))
-            };
+    let search = Search {
+        bounds: &BOUNDS,
+        population: opts.population,
+        elites: opts.elites,
+        iterations: opts.iterations,
+        seed: opts.seed,
+    };
+    let (found, iterations) = search.run(
+        start.to_array(),
+        share,
+        |it, x| {
+            let search_seed = opts.search_seed + it as u64;
             let (m, _) = play(
                 preset,
-                Doctrine::from_array(x),
+                Doctrine::from_array(*x),
                 &opponents,
                 opts.episodes_per_opponent,
                 search_seed,
             )?;
-            scored.push((x, m.win_rate.value));
-        }
-        scored.sort_by(|a, b| b.1.total_cmp(&a.1));
-        let elites = &scored[..opts.elites];
-        let k = elites.len() as f32;
-        let fit_mean: [f32; 10] =
-            std::array::from_fn(|i| elites.iter().map(|(x, _)| x[i]).sum::<f32>() / k);
-        let fit_spread: [f32; 10] = std::array::from_fn(|i| {
-            (elites
-                .iter()
-                .map(|(x, _)| (x[i] - fit_mean[i]).powi(2))
-                .sum::<f32>()
-                / k)
-                .sqrt()
-        });
-        // Smoothed refit with a floor on the spread (2% of the range), so the
-        // search keeps exploring while it narrows.
-        for i in 0..10 {
-            mean[i] = 0.3 * mean[i] + 0.7 * fit_mean[i];
-            let floor = (BOUNDS[i].1 - BOUNDS[i].0) * 0.02;
-            spread[i] = (0.3 * spread[i] + 0.7 * fit_spread[i]).max(floor);
-        }
-        mean = clamp(mean);
-        let report = Iteration {
-            iteration: it + 1,
-            best_win_rate: scored[0].1,
-            elite_win_rate: elites.iter().map(|(_, w)| w).sum::<f64>() / f64::from(k),
-            mean: Doctrine::from_array(mean),
-        };
-        on_iteration(&report);
-        iterations.push(report);
-    }
-    let doctrine = Doctrine::from_array(mean);
+            Ok(m.win_rate.value)
+        },
+        Doctrine::from_array,
+        on_iteration,
+    )?;
+    let doctrine = found;
     doctrine.validate().map_err(|e| anyhow::anyhow!(e))?;
     let mut evaluation = Vec::new();
     for (name, d) in [
@@ -250,13 +196,4 @@ pub fn read(path: &Path) -> anyhow::Result<DoctrineFile> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     serde_json::from_slice(&bytes)
         .with_context(|| format!("{} is not a doctrine file", path.display()))
-}
-
-/// Writes `file` as pretty JSON at `path`.
-pub fn write(path: &Path, file: &DoctrineFile) -> anyhow::Result<()> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
-    std::fs::write(path, serde_json::to_vec_pretty(file)?)
-        .with_context(|| format!("cannot write {}", path.display()))
 }

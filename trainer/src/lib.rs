@@ -11,9 +11,14 @@
 //! - [`replay`]: the bounded episode store, segments rebuilt by index.
 //! - [`rollout`]: many simulator episodes stepped together, the policy
 //!   acting through the service's own batched code path.
-//! - [`curriculum`]: rule tactics, then the adaptive attacker.
+//! - [`curriculum`]: rule tactics, then the learned attackers, then the
+//!   adaptive attacker.
+//! - [`cem`]: the cross-entropy method both searches below share.
 //! - [`doctrine`]: `trainer tune-doctrine`, the cross-entropy method over
 //!   the scripted escort's doctrine on win rate.
+//! - [`attackers`]: `trainer train-attackers`, the same search with the
+//!   roles swapped: an attack plan on the attackers' win rate against an
+//!   escort (the learned opponents).
 //! - [`ingest`]: MCAP episodes into replay episodes.
 //! - [`eval`]: fixed-seed evaluation tables with 95% intervals.
 //! - [`train`]: the run (`trainer train`): warm start, pretraining,
@@ -31,6 +36,8 @@
 //! with fused ones.
 
 pub mod adam;
+pub mod attackers;
+pub mod cem;
 pub mod config;
 pub mod critic;
 pub mod curriculum;

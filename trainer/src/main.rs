@@ -177,6 +177,19 @@ enum Command {
         #[command(flatten)]
         opts: trainer::doctrine::TuneOptions,
     },
+    /// Train a learned attacker: search an attack plan on the attackers' win
+    /// rate against an escort (the roles of `tune-doctrine` swapped) and
+    /// write it as an attacker file, with its evaluation beside the rule
+    /// tactics.
+    TrainAttackers {
+        /// Where to write the attacker file (JSON); bundle it by copying it to
+        /// `sim-client/sim/attackers/NAME.json`.
+        #[arg(long)]
+        out: PathBuf,
+        /// The search.
+        #[command(flatten)]
+        opts: trainer::attackers::TrainOptions,
+    },
     /// Validate the MCAP episodes in a directory and report what training would use.
     Ingest {
         /// Directory of `.mcap` files.
@@ -558,32 +571,18 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::TuneDoctrine { out, opts } => {
-            let bar = indicatif::ProgressBar::new(opts.iterations as u64);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} iterations {msg}",
-                )
-                .expect("a valid template"),
-            );
+            let bar = iteration_bar(opts.iterations);
             let file = trainer::doctrine::tune(&opts, |it| {
-                bar.inc(1);
-                bar.set_message(format!(
-                    "best {:.3} elites {:.3}",
-                    it.best_win_rate, it.elite_win_rate
-                ));
-                let line = format!(
-                    "iteration {:>2}: best {:.3}, elites {:.3}",
-                    it.iteration, it.best_win_rate, it.elite_win_rate
+                report_iteration(
+                    &bar,
+                    format!(
+                        "iteration {:>2}: best {:.3}, elites {:.3}",
+                        it.iteration, it.best_win_rate, it.elite_win_rate
+                    ),
                 );
-                // A hidden bar (no terminal: a log file) prints nothing itself.
-                if bar.is_hidden() {
-                    eprintln!("{line}");
-                } else {
-                    bar.println(line);
-                }
             })?;
             bar.finish_and_clear();
-            trainer::doctrine::write(&out, &file)?;
+            trainer::cem::write_result(&out, &file)?;
             println!("doctrine: {}", serde_json::to_string(&file.doctrine)?);
             for e in file.evaluation.iter().filter(|e| e.opponent == "overall") {
                 println!(
@@ -591,6 +590,24 @@ fn main() -> anyhow::Result<()> {
                     e.controller, e.metrics.win_rate, e.metrics.episodes
                 );
             }
+            println!("written to {}", out.display());
+            Ok(())
+        }
+        Command::TrainAttackers { out, opts } => {
+            let bar = iteration_bar(opts.iterations);
+            let file = trainer::attackers::train(&opts, |it| {
+                report_iteration(
+                    &bar,
+                    format!(
+                        "iteration {:>2}: attackers' win rate best {:.3}, elites {:.3}",
+                        it.iteration, it.best_win_rate, it.elite_win_rate
+                    ),
+                );
+            })?;
+            bar.finish_and_clear();
+            trainer::cem::write_result(&out, &file)?;
+            println!("plan: {}", serde_json::to_string(&file.plan)?);
+            print!("{}", trainer::eval::render(&file.evaluation));
             println!("written to {}", out.display());
             Ok(())
         }
@@ -646,5 +663,28 @@ fn main() -> anyhow::Result<()> {
             );
             Ok(())
         }
+    }
+}
+
+/// The progress bar of a search (`tune-doctrine`, `train-attackers`).
+fn iteration_bar(iterations: usize) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(iterations as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} iterations {msg}",
+        )
+        .expect("a valid template"),
+    );
+    bar
+}
+
+/// Reports one iteration of a search on its bar, or on stderr when the bar
+/// is hidden (no terminal: a log file), where a hidden bar prints nothing.
+fn report_iteration(bar: &indicatif::ProgressBar, line: String) {
+    bar.inc(1);
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
     }
 }

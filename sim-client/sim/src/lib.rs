@@ -1,7 +1,7 @@
 //! The Cooperative Escort and Defense simulator (paper 4.1): a 10 km x 10 km
 //! sea with parry2d obstacles, an HVU on a waypoint path, N escort USVs and M
 //! attacking USVs, radar and optical sensors, interception with double teams,
-//! rule, adaptive and policy-driven opponents, scripted baselines, vectorized
+//! rule, adaptive, learned (attack plans) and policy-driven opponents, scripted baselines, vectorized
 //! stepping and the paper's metrics. Deterministic for a seed; no async, no ML,
 //! no protobuf: the service, the trainer and the sim client all drive it
 //! through [`Env`]/[`VecEnv`] and the `domain` types.
@@ -21,6 +21,7 @@
 //! the attackers, for learned opponents), [`evaluate`] / [`MetricsSummary`]
 //! (the paper's metrics with 95% intervals).
 
+pub mod attack_plan;
 pub mod boat;
 pub mod config;
 pub mod controllers;
@@ -34,6 +35,7 @@ pub mod setup;
 pub mod vec_env;
 pub mod world;
 
+pub use attack_plan::{AttackPlan, LearnedAttacker};
 pub use boat::BoatConfig;
 pub use config::{Preset, ScenarioConfig};
 pub use controllers::{Baseline, EscortController, HoldStill, RandomEscort, ScriptedEscort};
@@ -43,7 +45,7 @@ pub use geometry::{LayoutConfig, Map, NamedLayout, ProceduralLayout};
 pub use metrics::{evaluate, run_episode, Interval, MetricsSummary};
 pub use opponents::{
     AdaptiveConfig, AdaptiveOpponent, AttackerObservation, AttackerPolicy, OpponentConfig,
-    RuleOpponent, Tactic,
+    PlannedAttack, RuleOpponent, Tactic,
 };
 pub use setup::{episode_seed, Opponent};
 pub use vec_env::VecEnv;

@@ -2,7 +2,9 @@
 //! ([`AttackerObservation`]), the trait every attacker controller implements
 //! ([`AttackerPolicy`], the hook for the trainer's learned opponents), the five
 //! rule tactics ([`Tactic`]) and the adaptive opponent that switches tactic
-//! within an episode when the current one stalls.
+//! within an episode when the current one stalls, and the controller that
+//! flies a learned attack plan ([`PlannedAttack`], the plan itself in
+//! [`crate::attack_plan`]).
 //!
 //! Rule tactics see ground truth (positions of every boat) and the chart: they
 //! model a capable, well-informed adversary, and the simulator's fairness
@@ -16,6 +18,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
+use crate::attack_plan::{learned, AttackPlan};
 use crate::boat::BoatConfig;
 use crate::geometry::Map;
 
@@ -29,6 +32,12 @@ pub enum OpponentConfig {
     RandomRule,
     /// Starts with a random tactic and switches when it stalls.
     Adaptive(AdaptiveConfig),
+    /// One attack plan flown every episode (a learned attacker, or a
+    /// candidate of `trainer train-attackers`).
+    Planned(AttackPlan),
+    /// A learned attacker of the bundled population
+    /// ([`crate::attack_plan::learned`]) drawn for each episode.
+    Learned,
 }
 
 /// When the adaptive opponent gives up on its current tactic.
@@ -285,14 +294,14 @@ impl RuleOpponent {
 }
 
 /// Heading and speed of a plain attack run on the HVU: lead pursuit from afar,
-/// then a slow orbit at stand-off range inside weapon range.
-fn attack_run(obs: &AttackerObservation, p: V2) -> (f32, f32) {
+/// then a slow orbit at stand-off range (`standoff` of weapon range).
+fn attack_run(obs: &AttackerObservation, p: V2, standoff: f32) -> (f32, f32) {
     let hvu = to_v(obs.hvu.position);
     let hv = V2::from_angle(obs.hvu.heading) * obs.hvu.speed;
     let rel = p - hvu;
     let d = rel.length();
     let vmax = obs.boat.max_speed_mps;
-    let standoff = 0.6 * obs.weapon_range_m;
+    let standoff = standoff * obs.weapon_range_m;
     if d > 1.3 * obs.weapon_range_m {
         let t = (d / vmax).min(60.0);
         let aim = hvu + hv * t - p;
@@ -304,6 +313,12 @@ fn attack_run(obs: &AttackerObservation, p: V2) -> (f32, f32) {
         (aim.y.atan2(aim.x), speed)
     }
 }
+
+/// The rule tactics' stand-off range, as a share of weapon range.
+const RULE_STANDOFF: f32 = 0.6;
+
+/// Escorts within this range set off an attacker's jink, m.
+const JINK_RANGE_M: f32 = 800.0;
 
 /// Adds dodging away from escorts closer than `radius` to a desired heading.
 fn dodge(obs: &AttackerObservation, p: V2, heading: f32, radius: f32, weight: f32) -> f32 {
@@ -377,7 +392,7 @@ impl AttackerPolicy for RuleOpponent {
                 continue;
             }
             let p = to_v(a.position);
-            let (mut heading, mut speed) = attack_run(obs, p);
+            let (mut heading, mut speed) = attack_run(obs, p, RULE_STANDOFF);
             match self.tactic {
                 Tactic::StraightCharge => {}
                 Tactic::Pack => {
@@ -436,7 +451,7 @@ impl AttackerPolicy for RuleOpponent {
                         .iter()
                         .map(|e| to_v(e.position).distance(p))
                         .fold(f32::INFINITY, f32::min);
-                    if near < 800.0 {
+                    if near < JINK_RANGE_M {
                         heading += 0.4 * (0.6 * obs.sim_time as f32 + self.phase[i]).sin();
                     }
                     let w = if p.distance(hvu) < obs.weapon_range_m {
@@ -573,6 +588,132 @@ impl AttackerPolicy for AdaptiveOpponent {
     }
 }
 
+/// Flies one [`AttackPlan`]: the decoys and the main group gather on their
+/// ring stations (moving along the ring to reach them, never across it) and
+/// strike at their times (or as soon as an escort comes
+/// within `commit_range_m`), then make the rule tactics' attack run at the
+/// plan's stand-off, jinking and dodging as the plan says.
+#[derive(Debug, Clone)]
+pub struct PlannedAttack {
+    plan: AttackPlan,
+    rng: StdRng,
+    /// Mission time of the first `act`, s.
+    started: Option<f64>,
+    /// The main group's bearing from the HVU in the world frame, rad.
+    axis: f32,
+    /// +1 or -1: the side the plan's bearings are taken to this episode.
+    side: f32,
+    /// Per attacker: has left its station to strike.
+    striking: Vec<bool>,
+    /// Per attacker jink phase.
+    phase: Vec<f32>,
+}
+
+impl PlannedAttack {
+    /// A controller flying `plan`.
+    pub fn new(plan: AttackPlan) -> PlannedAttack {
+        PlannedAttack {
+            plan,
+            rng: StdRng::seed_from_u64(0),
+            started: None,
+            axis: 0.0,
+            side: 1.0,
+            striking: Vec::new(),
+            phase: Vec::new(),
+        }
+    }
+
+    /// The plan it flies.
+    pub fn plan(&self) -> &AttackPlan {
+        &self.plan
+    }
+}
+
+impl AttackerPolicy for PlannedAttack {
+    fn reset(&mut self, _map: &Map, num_attackers: usize, seed: u64) {
+        self.rng = StdRng::seed_from_u64(seed ^ 0x91a4_77ac);
+        self.started = None;
+        self.side = if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
+        self.striking = vec![false; num_attackers];
+        self.phase = (0..num_attackers)
+            .map(|_| self.rng.random_range(0.0..TAU))
+            .collect();
+    }
+
+    fn act(&mut self, obs: &AttackerObservation, map: &Map, out: &mut [Action]) {
+        let plan = self.plan;
+        if self.started.is_none() {
+            self.started = Some(obs.sim_time);
+            self.axis = obs.hvu.heading + self.side * plan.axis_rad;
+        }
+        let n = obs.attackers.len();
+        self.striking.resize(n, false);
+        self.phase.resize(n, 0.0);
+        let t = (obs.sim_time - self.started.unwrap_or(obs.sim_time)) as f32;
+        let hvu = to_v(obs.hvu.position);
+        let vmax = obs.boat.max_speed_mps;
+        let decoys = plan.decoy_count(n);
+        for (i, a) in obs.attackers.iter().enumerate() {
+            if !a.alive {
+                out[i] = Action::default();
+                continue;
+            }
+            let p = to_v(a.position);
+            let near = obs
+                .escorts
+                .iter()
+                .map(|e| to_v(e.position).distance(p))
+                .fold(f32::INFINITY, f32::min);
+            let decoy = i < decoys;
+            let (bearing, strike_at, group, slot) = if decoy {
+                let bearing = self.axis + self.side * plan.decoy_axis_rad;
+                (bearing, plan.hold_s * plan.decoy_lead, decoys, i)
+            } else {
+                (self.axis, plan.hold_s, n - decoys, i - decoys)
+            };
+            if t >= strike_at || near < plan.commit_range_m {
+                self.striking[i] = true;
+            }
+            let (mut heading, speed) = if self.striking[i] {
+                attack_run(obs, p, plan.standoff)
+            } else {
+                let offset = if group > 1 {
+                    plan.spread_rad * (slot as f32 / (group - 1) as f32 - 0.5)
+                } else {
+                    0.0
+                };
+                // To the ring first, then along it toward the station, never
+                // across it: aim at ring radius around where the HVU will be
+                // in 10 s, at most half a radian of bearing ahead (a tenth
+                // while off the ring by more than 300 m).
+                let centre = hvu + V2::from_angle(obs.hvu.heading) * (obs.hvu.speed * 10.0);
+                let rel = p - centre;
+                let here = rel.y.atan2(rel.x);
+                let reach = if (rel.length() - plan.ring_m).abs() > 300.0 {
+                    0.1
+                } else {
+                    0.5
+                };
+                let turn = domain::wrap_angle(bearing + offset - here).clamp(-reach, reach);
+                let aim = centre + V2::from_angle(here + turn) * plan.ring_m - p;
+                let speed = (aim.length() * 0.05 + 4.0).clamp(4.0, vmax);
+                (aim.y.atan2(aim.x), speed)
+            };
+            if near < JINK_RANGE_M {
+                heading += plan.jink_rad * (0.6 * obs.sim_time as f32 + self.phase[i]).sin();
+            }
+            if plan.dodge_weight > 0.0 && plan.dodge_radius_m > 0.0 {
+                heading = dodge(obs, p, heading, plan.dodge_radius_m, plan.dodge_weight);
+            }
+            heading = avoid(map, p, a.heading, heading, 400.0, 40.0);
+            out[i] = obs
+                .boat
+                .helm(obs.dt_s)
+                .order(a.heading, a.speed, heading, speed);
+        }
+    }
+}
+
 /// Builds the opponent of a config for one episode (`RandomRule` draws from `rng`).
 pub(crate) fn build_opponent(cfg: &OpponentConfig, rng: &mut impl Rng) -> Box<dyn AttackerPolicy> {
     match cfg {
@@ -581,5 +722,15 @@ pub(crate) fn build_opponent(cfg: &OpponentConfig, rng: &mut impl Rng) -> Box<dy
             Tactic::ALL[rng.random_range(0..Tactic::ALL.len())],
         )),
         OpponentConfig::Adaptive(a) => Box::new(AdaptiveOpponent::new(*a)),
+        OpponentConfig::Planned(plan) => Box::new(PlannedAttack::new(*plan)),
+        OpponentConfig::Learned => {
+            let population = learned();
+            let plan = if population.is_empty() {
+                AttackPlan::default()
+            } else {
+                population[rng.random_range(0..population.len())].plan
+            };
+            Box::new(PlannedAttack::new(plan))
+        }
     }
 }

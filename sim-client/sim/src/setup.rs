@@ -4,6 +4,7 @@
 //! and [`crate::evaluate`]), so a seed set means the same episodes
 //! everywhere.
 
+use crate::attack_plan::learned;
 use crate::config::{Preset, ScenarioConfig};
 use crate::env::mix;
 use crate::error::ConfigError;
@@ -35,8 +36,22 @@ impl Opponent {
         v
     }
 
+    /// The bundled learned attackers, each by its name
+    /// (`learned-vs-scripted`, ...; [`crate::attack_plan::learned`]).
+    pub fn learned() -> Vec<Opponent> {
+        learned()
+            .iter()
+            .map(|a| Opponent {
+                name: a.name,
+                config: OpponentConfig::Planned(a.plan),
+            })
+            .collect()
+    }
+
     /// Parses `--opponent`: a tactic name, `adaptive`, `random-rule` (a tactic
-    /// drawn per episode) or `all`; several may be given comma-separated.
+    /// drawn per episode), `all` (the five tactics and `adaptive`), `learned`
+    /// (a bundled learned attacker drawn per episode) or one learned attacker
+    /// by name; several may be given comma-separated.
     pub fn parse_list(s: &str) -> Result<Vec<Opponent>, ConfigError> {
         let mut out = Vec::new();
         for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
@@ -46,9 +61,14 @@ impl Opponent {
                     name: "random-rule",
                     config: OpponentConfig::RandomRule,
                 }),
+                "learned" => out.push(Opponent {
+                    name: "learned",
+                    config: OpponentConfig::Learned,
+                }),
                 name => out.push(
                     Opponent::all()
                         .into_iter()
+                        .chain(Opponent::learned())
                         .find(|o| o.name == name)
                         .ok_or_else(|| ConfigError::UnknownOpponent(name.to_string()))?,
                 ),
@@ -91,6 +111,10 @@ mod tests {
         assert_eq!(two[0].name, "pack");
         assert!(two[0].is_rule() && !two[1].is_rule());
         assert!(Opponent::parse_list("kamikaze").is_err());
+        let learned = Opponent::parse_list("learned,learned-vs-policy").unwrap();
+        assert_eq!(learned[0].config, OpponentConfig::Learned);
+        assert!(matches!(learned[1].config, OpponentConfig::Planned(_)));
+        assert!(!learned[0].is_rule());
         assert!(Opponent::parse_list("").is_err());
     }
 

@@ -1,0 +1,236 @@
+//! `trainer train-attackers`: the learned opponents, the paper's middle
+//! curriculum stage, trained by this trainer with the roles swapped. The
+//! attackers' plan ([`sim::AttackPlan`], twelve numbers that say where they
+//! gather, when and from which bearings they strike, how many go in first as
+//! decoys and how they dodge) is searched with the cross-entropy method
+//! ([`crate::cem`]) on the attackers' win rate against one escort: the
+//! current escort policy (a checkpoint, acting through the service's own
+//! batched path) or a scripted escort. Every candidate plays the same fresh
+//! search episodes; search seeds never meet the evaluation seeds. The result
+//! is an attacker file (the plan, this search, and the plan beside the rule
+//! tactics against the escort it learned against and against the default
+//! scripted escort); bundled in `sim-client/sim/attackers/`, it is an
+//! `--opponent` of every binary.
+//!
+//! Why a plan and not a network: the escort side showed (BENCHMARKS.md
+//! section 7) that per-tick actor-critic learning cannot resolve one tick's
+//! action here, while a search over a few numbers that each change a whole
+//! engagement learns in minutes. The attackers learn what their side of the
+//! game depends on: the shape and timing of the raid.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use policy::Policy;
+use serde::{Deserialize, Serialize};
+use sim::opponents::OpponentConfig;
+use sim::{AttackPlan, Baseline, Opponent, Preset};
+
+use crate::cem::{Iteration, Search};
+use crate::eval::{evaluate, Cell, Plan};
+use crate::rollout::Controller;
+
+fn quarter() -> f32 {
+    0.25
+}
+
+/// What a search runs (also the `trainer train-attackers` options).
+#[derive(Debug, Clone, Serialize, Deserialize, clap::Args)]
+pub struct TrainOptions {
+    /// The learned attacker's name (its `--opponent` name once bundled).
+    #[arg(long)]
+    pub name: String,
+    /// The escort the attackers learn against: `policy` (the checkpoint),
+    /// `scripted` or `scripted-tuned`.
+    #[arg(long, default_value = "policy")]
+    pub escort: String,
+    /// The escort policy's checkpoint (with `--escort policy`).
+    #[arg(long, default_value = "checkpoints/default")]
+    pub checkpoint: PathBuf,
+    /// An attacker file (this command's output) whose plan the search starts
+    /// from, instead of the plain charge ([`AttackPlan::default`]); with
+    /// `--iterations 0` this evaluates that plan.
+    #[arg(long)]
+    #[serde(default)]
+    pub start: Option<PathBuf>,
+    /// The search's first spread, as a share of each parameter's range.
+    #[arg(long, default_value_t = 0.25)]
+    #[serde(default = "quarter")]
+    pub spread: f32,
+    /// Scenario preset the attackers train on.
+    #[arg(long, default_value = "4v3")]
+    pub scenario: String,
+    /// Candidates per iteration.
+    #[arg(long, default_value_t = 16)]
+    pub population: usize,
+    /// Candidates kept to refit the distribution.
+    #[arg(long, default_value_t = 4)]
+    pub elites: usize,
+    /// Iterations.
+    #[arg(long, default_value_t = 10)]
+    pub iterations: usize,
+    /// Search episodes for each candidate, per iteration.
+    #[arg(long, default_value_t = 48)]
+    pub episodes: u64,
+    /// Base of the search seeds (iteration `i` plays `episode_seed(search_seed + i, k)`),
+    /// disjoint from the evaluation's.
+    #[arg(long, default_value_t = 8_000_000)]
+    pub search_seed: u64,
+    /// Episodes per opponent of the final evaluation.
+    #[arg(long, default_value_t = 300)]
+    pub eval_episodes: u64,
+    /// Base seed of the final evaluation (`trainer eval`'s default, 2026).
+    #[arg(long, default_value_t = 2026)]
+    pub eval_seed: u64,
+    /// Seed of the sampler.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Episodes in flight at once.
+    #[arg(long, default_value_t = 64)]
+    pub concurrency: usize,
+}
+
+/// An attacker file: the plan, how it was found and how it plays (the
+/// simulator reads `plan`; the rest is the record).
+#[derive(Debug, Clone, Serialize)]
+pub struct AttackerFile {
+    /// The learned attacker's name.
+    pub name: String,
+    /// The plan.
+    pub plan: AttackPlan,
+    /// The search that found it.
+    pub options: TrainOptions,
+    /// The search's course.
+    pub iterations: Vec<Iteration<AttackPlan>>,
+    /// The escorts' side of the evaluation: the plan (opponent `plan`) and
+    /// the rule and adaptive attackers against the trained-against escort
+    /// and the default scripted escort, on the evaluation seeds.
+    pub evaluation: Vec<Cell>,
+}
+
+/// The escort controller a name means.
+fn escort(name: &str) -> anyhow::Result<Controller> {
+    match name {
+        "policy" => Ok(Controller::Policy),
+        other => Baseline::ALL
+            .into_iter()
+            .find(|b| b.name() == other)
+            .map(Controller::Baseline)
+            .ok_or_else(|| {
+                anyhow::anyhow!("unknown escort {other:?} (policy, scripted, scripted-tuned)")
+            }),
+    }
+}
+
+/// The opponent flying `plan`, named `plan` in tables.
+fn planned(plan: AttackPlan) -> Opponent {
+    Opponent {
+        name: "plan",
+        config: OpponentConfig::Planned(plan),
+    }
+}
+
+/// Runs the search, reporting each iteration to `on_iteration`.
+pub fn train(
+    opts: &TrainOptions,
+    on_iteration: impl FnMut(&Iteration<AttackPlan>),
+) -> anyhow::Result<AttackerFile> {
+    anyhow::ensure!(
+        !opts.name.is_empty()
+            && opts
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-'),
+        "the attacker's name must be letters, digits and '-', got {:?}",
+        opts.name
+    );
+    let preset = Preset::from_name(&opts.scenario)?;
+    let controller = escort(&opts.escort)?;
+    let policy = load_policy(&opts.checkpoint)?;
+    let search = Search {
+        bounds: &AttackPlan::BOUNDS,
+        population: opts.population,
+        elites: opts.elites,
+        iterations: opts.iterations,
+        seed: opts.seed,
+    };
+    let start = match &opts.start {
+        Some(path) => read_plan(path)?,
+        None => AttackPlan::default(),
+    };
+    anyhow::ensure!(
+        opts.spread > 0.0 && opts.spread <= 1.0,
+        "--spread must be in (0, 1], got {}",
+        opts.spread
+    );
+    let (found, iterations) = search.run(
+        start.to_array(),
+        opts.spread,
+        |it, x| {
+            let cells = evaluate(
+                &policy,
+                &Plan {
+                    preset,
+                    controllers: &[controller],
+                    opponents: &[planned(AttackPlan::from_array(*x))],
+                    episodes: opts.episodes,
+                    seed: opts.search_seed + it as u64,
+                    capacity: opts.concurrency,
+                },
+                || (),
+            )?;
+            Ok(1.0 - overall(&cells)?)
+        },
+        AttackPlan::from_array,
+        on_iteration,
+    )?;
+    let plan = found;
+    plan.validate().map_err(|e| anyhow::anyhow!(e))?;
+    let mut controllers = vec![controller];
+    if controller != Controller::Baseline(Baseline::Scripted) {
+        controllers.push(Controller::Baseline(Baseline::Scripted));
+    }
+    let mut opponents = vec![planned(plan)];
+    opponents.extend(Opponent::all());
+    let evaluation = evaluate(
+        &policy,
+        &Plan {
+            preset,
+            controllers: &controllers,
+            opponents: &opponents,
+            episodes: opts.eval_episodes,
+            seed: opts.eval_seed,
+            capacity: opts.concurrency,
+        },
+        || (),
+    )?;
+    Ok(AttackerFile {
+        name: opts.name.clone(),
+        plan,
+        options: opts.clone(),
+        iterations,
+        evaluation,
+    })
+}
+
+/// The escorts' pooled win rate of an evaluation of one controller.
+fn overall(cells: &[Cell]) -> anyhow::Result<f64> {
+    cells
+        .iter()
+        .find(|c| c.opponent == "overall")
+        .map(|c| c.metrics.win_rate.value)
+        .context("an evaluation without its overall cell")
+}
+
+/// The plan of an attacker file.
+fn read_plan(path: &Path) -> anyhow::Result<AttackPlan> {
+    let json =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    AttackPlan::from_attacker_file(&json).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+fn load_policy(dir: &Path) -> anyhow::Result<Policy> {
+    let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu)
+        .with_context(|| format!("cannot load the escort checkpoint {}", dir.display()))?;
+    Ok(ck.policy)
+}

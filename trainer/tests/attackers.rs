@@ -1,0 +1,114 @@
+//! The learned attackers the simulator ships are the ones `trainer
+//! train-attackers` wrote (each file's plan is the plan the simulator
+//! flies, and by the file's own evaluation it beats the rule and adaptive
+//! attackers against the escort it learned against), and a short search
+//! runs end to end and refuses bad options with a message.
+
+use std::path::PathBuf;
+
+use sim::{AttackPlan, Opponent};
+use trainer::attackers::{train, TrainOptions};
+
+fn options(escort: &str) -> TrainOptions {
+    TrainOptions {
+        name: "test-raid".into(),
+        escort: escort.into(),
+        checkpoint: PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../checkpoints/default"
+        )),
+        start: None,
+        spread: 0.25,
+        scenario: "2v2".into(),
+        population: 4,
+        elites: 1,
+        iterations: 2,
+        episodes: 2,
+        search_seed: 8_000_000,
+        eval_episodes: 2,
+        eval_seed: 2026,
+        seed: 3,
+        concurrency: 8,
+    }
+}
+
+#[test]
+fn the_bundled_attackers_are_the_trainers_files_and_beat_the_rule_attackers() {
+    let learned = Opponent::learned();
+    assert!(learned.len() >= 3);
+    for o in learned {
+        let path = format!(
+            "{}/../sim-client/sim/attackers/{}.json",
+            env!("CARGO_MANIFEST_DIR"),
+            o.name
+        );
+        let file: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        assert_eq!(file["name"], o.name, "{path}");
+        let plan: AttackPlan = serde_json::from_value(file["plan"].clone()).unwrap();
+        assert_eq!(
+            o.config,
+            sim::opponents::OpponentConfig::Planned(plan),
+            "{path}"
+        );
+        // The escorts' win rate against the plan, and against each rule or
+        // adaptive attacker, for the escort the plan learned against.
+        let escort = file["options"]["escort"].as_str().unwrap();
+        let win = |opponent: &str| {
+            file["evaluation"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|c| c["controller"] == escort && c["opponent"] == opponent)
+                .map(|c| c["metrics"]["win_rate"]["value"].as_f64().unwrap())
+                .unwrap_or_else(|| panic!("{path}: no cell {escort} / {opponent}"))
+        };
+        let rules: Vec<f64> = Opponent::all().iter().map(|r| win(r.name)).collect();
+        let pooled = rules.iter().sum::<f64>() / rules.len() as f64;
+        assert!(
+            win("plan") < pooled,
+            "{path}: the escort wins {} against the plan, {pooled} against the rule attackers",
+            win("plan")
+        );
+    }
+}
+
+#[test]
+fn a_short_search_runs_against_a_scripted_escort() {
+    let opts = options("scripted");
+    let mut seen = Vec::new();
+    let file = train(&opts, |it| {
+        assert!((0.0..=1.0).contains(&it.best_win_rate));
+        assert!(it.elite_win_rate <= it.best_win_rate);
+        seen.push(it.iteration);
+    })
+    .unwrap();
+    assert_eq!(seen, vec![1, 2]);
+    file.plan.validate().unwrap();
+    assert_ne!(file.plan, AttackPlan::default(), "the search moved");
+    // One escort (the default scripted one): the plan, the six rule and
+    // adaptive attackers, and the pooled row.
+    let opponents: Vec<&str> = file
+        .evaluation
+        .iter()
+        .map(|c| c.opponent.as_str())
+        .collect();
+    assert_eq!(opponents.first(), Some(&"plan"));
+    assert_eq!(opponents.last(), Some(&"overall"));
+    assert_eq!(file.evaluation.len(), 8);
+    assert!(file.evaluation.iter().all(|c| c.controller == "scripted"));
+}
+
+#[test]
+fn bad_options_are_refused_with_a_message() {
+    let err = train(&options("pirate"), |_| ()).unwrap_err().to_string();
+    assert!(err.contains("unknown escort \"pirate\""), "{err}");
+    let mut named = options("scripted");
+    named.name = "no spaces/please".into();
+    let err = train(&named, |_| ()).unwrap_err().to_string();
+    assert!(err.contains("letters, digits and '-'"), "{err}");
+    let mut missing = options("policy");
+    missing.checkpoint = PathBuf::from("/nonexistent/checkpoint");
+    let err = format!("{:#}", train(&missing, |_| ()).unwrap_err());
+    assert!(err.contains("cannot load the escort checkpoint"), "{err}");
+}
