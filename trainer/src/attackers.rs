@@ -100,6 +100,10 @@ pub struct AttackerFile {
     pub plan: AttackPlan,
     /// The search that found it.
     pub options: TrainOptions,
+    /// The escort checkpoint's version and weights hash, when the escort
+    /// was a checkpoint's policy (what `options.checkpoint` held then).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub escort_checkpoint: Option<String>,
     /// The search's course.
     pub iterations: Vec<Iteration<AttackPlan>>,
     /// The escorts' side of the evaluation: the plan (opponent `plan`) and
@@ -146,7 +150,8 @@ pub fn train(
     );
     let preset = Preset::from_name(&opts.scenario)?;
     let controller = escort(&opts.escort)?;
-    let policy = load_policy(&opts.checkpoint)?;
+    let (policy, version) = load_policy(&opts.checkpoint)?;
+    let escort_checkpoint = (controller == Controller::Policy).then_some(version);
     let search = Search {
         bounds: &AttackPlan::BOUNDS,
         population: opts.population,
@@ -208,6 +213,7 @@ pub fn train(
         name: opts.name.clone(),
         plan,
         options: opts.clone(),
+        escort_checkpoint,
         iterations,
         evaluation,
     })
@@ -229,8 +235,13 @@ fn read_plan(path: &Path) -> anyhow::Result<AttackPlan> {
     AttackPlan::from_attacker_file(&json).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
-fn load_policy(dir: &Path) -> anyhow::Result<Policy> {
+/// The checkpoint's policy, and `version (sha256 WEIGHTS)` to record it by.
+fn load_policy(dir: &Path) -> anyhow::Result<(Policy, String)> {
     let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot load the escort checkpoint {}", dir.display()))?;
-    Ok(ck.policy)
+    let id = format!(
+        "{} (sha256 {})",
+        ck.manifest.version, ck.manifest.weights_sha256
+    );
+    Ok((ck.policy, id))
 }

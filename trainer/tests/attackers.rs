@@ -97,6 +97,10 @@ fn a_short_search_runs_against_a_scripted_escort() {
     assert_eq!(opponents.last(), Some(&"overall"));
     assert_eq!(file.evaluation.len(), 8);
     assert!(file.evaluation.iter().all(|c| c.controller == "scripted"));
+    assert_eq!(
+        file.escort_checkpoint, None,
+        "a scripted escort has no checkpoint"
+    );
 }
 
 #[test]
