@@ -27,7 +27,7 @@ use sim::opponents::OpponentConfig;
 use sim::{AttackPlan, Baseline, Opponent, Preset};
 
 use crate::cem::{Iteration, Search};
-use crate::eval::{evaluate, Cell, Plan};
+use crate::eval::{controller_by_name, evaluate, Cell, Plan};
 use crate::rollout::Controller;
 
 fn quarter() -> f32 {
@@ -40,8 +40,9 @@ pub struct TrainOptions {
     /// The learned attacker's name (its `--opponent` name once bundled).
     #[arg(long)]
     pub name: String,
-    /// The escort the attackers learn against: `policy` (the checkpoint),
-    /// `scripted` or `scripted-tuned`.
+    /// The escort the attackers learn against: `policy` (the checkpoint)
+    /// or a baseline by its `trainer eval` name (`scripted`,
+    /// `scripted-tuned`, ...).
     #[arg(long, default_value = "policy")]
     pub escort: String,
     /// The escort policy's checkpoint (with `--escort policy`).
@@ -112,20 +113,6 @@ pub struct AttackerFile {
     pub evaluation: Vec<Cell>,
 }
 
-/// The escort controller a name means.
-fn escort(name: &str) -> anyhow::Result<Controller> {
-    match name {
-        "policy" => Ok(Controller::Policy),
-        other => Baseline::ALL
-            .into_iter()
-            .find(|b| b.name() == other)
-            .map(Controller::Baseline)
-            .ok_or_else(|| {
-                anyhow::anyhow!("unknown escort {other:?} (policy, scripted, scripted-tuned)")
-            }),
-    }
-}
-
 /// The opponent flying `plan`, named `plan` in tables.
 fn planned(plan: AttackPlan) -> Opponent {
     Opponent {
@@ -148,8 +135,13 @@ pub fn train(
         "the attacker's name must be letters, digits and '-', got {:?}",
         opts.name
     );
+    anyhow::ensure!(
+        opts.spread > 0.0 && opts.spread <= 1.0,
+        "--spread must be in (0, 1], got {}",
+        opts.spread
+    );
     let preset = Preset::from_name(&opts.scenario)?;
-    let controller = escort(&opts.escort)?;
+    let controller = controller_by_name(&opts.escort)?;
     let (policy, version) = load_policy(&opts.checkpoint)?;
     let escort_checkpoint = (controller == Controller::Policy).then_some(version);
     let search = Search {
@@ -163,12 +155,7 @@ pub fn train(
         Some(path) => read_plan(path)?,
         None => AttackPlan::default(),
     };
-    anyhow::ensure!(
-        opts.spread > 0.0 && opts.spread <= 1.0,
-        "--spread must be in (0, 1], got {}",
-        opts.spread
-    );
-    let (found, iterations) = search.run(
+    let (plan, iterations) = search.run(
         start.to_array(),
         opts.spread,
         |it, x| {
@@ -189,7 +176,6 @@ pub fn train(
         AttackPlan::from_array,
         on_iteration,
     )?;
-    let plan = found;
     plan.validate().map_err(|e| anyhow::anyhow!(e))?;
     let mut controllers = vec![controller];
     if controller != Controller::Baseline(Baseline::Scripted) {

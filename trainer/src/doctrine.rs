@@ -145,7 +145,7 @@ pub fn tune(
         iterations: opts.iterations,
         seed: opts.seed,
     };
-    let (found, iterations) = search.run(
+    let (doctrine, iterations) = search.run(
         start.to_array(),
         share,
         |it, x| {
@@ -162,7 +162,6 @@ pub fn tune(
         Doctrine::from_array,
         on_iteration,
     )?;
-    let doctrine = found;
     doctrine.validate().map_err(|e| anyhow::anyhow!(e))?;
     let mut evaluation = Vec::new();
     for (name, d) in [

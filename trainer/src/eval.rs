@@ -32,6 +32,23 @@ pub fn controller_name(c: Controller) -> String {
     }
 }
 
+/// The controller a table name means (the inverse of [`controller_name`]):
+/// `policy` or a baseline's name.
+pub fn controller_by_name(name: &str) -> anyhow::Result<Controller> {
+    match name {
+        "policy" => Ok(Controller::Policy),
+        other => sim::Baseline::ALL
+            .into_iter()
+            .find(|b| b.name() == other)
+            .map(Controller::Baseline)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "unknown controller {other:?} (policy, scripted, scripted-tuned, random, no-escorts)"
+                )
+            }),
+    }
+}
+
 /// What an evaluation runs: `episodes` episodes per opponent for each
 /// controller, `capacity` episodes at a time.
 #[derive(Debug, Clone, Copy)]

@@ -538,12 +538,7 @@ fn main() -> anyhow::Result<()> {
             let opponents = sim::Opponent::parse_list(&opponent)?;
             let controllers = controllers
                 .split(',')
-                .map(|c| match c.trim() {
-                    "policy" => Ok(trainer::rollout::Controller::Policy),
-                    other => sim::Baseline::ALL.into_iter().find(|b| b.name() == other)
-                        .map(trainer::rollout::Controller::Baseline)
-                        .ok_or_else(|| anyhow::anyhow!("unknown controller {other:?} (policy, scripted, scripted-tuned, random, no-escorts)")),
-                })
+                .map(|c| trainer::eval::controller_by_name(c.trim()))
                 .collect::<anyhow::Result<Vec<_>>>()?;
             let total = episodes * opponents.len() as u64 * controllers.len() as u64;
             let bar = indicatif::ProgressBar::new(total);

@@ -106,7 +106,7 @@ fn a_short_search_runs_against_a_scripted_escort() {
 #[test]
 fn bad_options_are_refused_with_a_message() {
     let err = train(&options("pirate"), |_| ()).unwrap_err().to_string();
-    assert!(err.contains("unknown escort \"pirate\""), "{err}");
+    assert!(err.contains("unknown controller \"pirate\""), "{err}");
     let mut named = options("scripted");
     named.name = "no spaces/please".into();
     let err = train(&named, |_| ()).unwrap_err().to_string();

@@ -622,11 +622,6 @@ impl PlannedAttack {
             phase: Vec::new(),
         }
     }
-
-    /// The plan it flies.
-    pub fn plan(&self) -> &AttackPlan {
-        &self.plan
-    }
 }
 
 impl AttackerPolicy for PlannedAttack {
