@@ -136,9 +136,27 @@ fn every_trainable_tensor_receives_a_gradient() {
     let critic = losses.critic.backward().unwrap();
 
     let policy_vars = vars(&learner.policy_vars);
+    // An attention pool's score bias shifts every element's score alike, and
+    // a softmax does not see a shift: its gradient is zero in exact
+    // arithmetic and only rounding noise here (sometimes exactly zero). It
+    // must stay at noise level; every other tensor must receive a gradient.
+    let shift_invariant = |name: &str| name.ends_with(".score.bias");
+    for (name, v) in policy_vars.iter().filter(|(n, _)| shift_invariant(n)) {
+        let bias = norm_of(&actor, v);
+        let weight_name = name.replace(".score.bias", ".score.weight");
+        let weight = policy_vars
+            .iter()
+            .find(|(n, _)| *n == weight_name)
+            .map(|(_, w)| norm_of(&actor, w))
+            .unwrap_or_else(|| panic!("{name} without {weight_name}"));
+        assert!(
+            bias <= 1e-3 * weight.max(f32::MIN_POSITIVE),
+            "{name}: gradient {bias} is not rounding noise beside the weight's {weight}"
+        );
+    }
     let dead: Vec<&String> = policy_vars
         .iter()
-        .filter(|(_, v)| norm_of(&actor, v) == 0.0)
+        .filter(|(n, v)| !shift_invariant(n) && norm_of(&actor, v) == 0.0)
         .map(|(n, _)| n)
         .collect();
     assert!(
