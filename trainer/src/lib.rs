@@ -27,6 +27,9 @@
 //! - [`serve`]: `trainer serve`, the long-running form: the
 //!   `picket.trainer.v1` API (episode uploads, status, checkpoints), a
 //!   watched episode directory, learning in cycles, restart without loss.
+//! - [`tables`]: `trainer tables`, the paper's Tables 2-6: every variant
+//!   (the full model, each ablation) trained under one budget and
+//!   evaluated with the scripted escorts on the same episodes, resumable.
 //! - [`push`]: each checkpoint streamed to the policy service's
 //!   `PolicyAdmin/LoadWeights`.
 //!
@@ -50,6 +53,7 @@ pub mod push;
 pub mod replay;
 pub mod rollout;
 pub mod serve;
+pub mod tables;
 pub mod train;
 
 pub use config::TrainConfig;

@@ -7,6 +7,7 @@
 //!   checkpoint against the baselines.
 //! - `trainer ingest DIR`: validates the MCAP episodes in a directory and
 //!   reports what training would take from them.
+//! - `trainer tables`: the paper's Tables 2-6 (see `trainer::tables`).
 //! - `trainer init`: a checkpoint of seeded-initialization (untrained) weights.
 //! - `trainer serve --out DIR --episodes-dir DIR --listen ADDR`: the
 //!   long-running trainer (see `trainer::serve`): learns in cycles from
@@ -115,6 +116,46 @@ enum Command {
         overrides: Overrides,
         #[command(flatten)]
         push: PushArgs,
+    },
+    /// The paper's Tables 2-6: trains the full model and each ablation
+    /// under one budget, evaluates them and the scripted escorts on the
+    /// same fixed-seed episodes, writes the tables (resumable: what is
+    /// done is skipped).
+    Tables {
+        /// Results directory (committed).
+        #[arg(long, default_value = "trainer/results/tables")]
+        out: PathBuf,
+        /// Training runs' directory (checkpoints with trainer state).
+        #[arg(long, default_value = "target/tables-runs")]
+        runs: PathBuf,
+        /// Episodes per (variant, scenario, opponent class).
+        #[arg(long, default_value_t = 1000)]
+        episodes: u64,
+        /// Evaluation seed (training never uses it).
+        #[arg(long, default_value_t = 2026)]
+        seed: u64,
+        /// Updates of every learned variant's training.
+        #[arg(long, default_value_t = trainer::tables::Budget::default().updates)]
+        updates: u64,
+        /// Seed of every training run.
+        #[arg(long, default_value_t = 1)]
+        train_seed: u64,
+        /// Only these variants (comma-separated; default all).
+        #[arg(long, value_delimiter = ',')]
+        variants: Vec<String>,
+        /// Only these cells, `SCENARIO:CLASS` (comma-separated, e.g.
+        /// `4v3:learned`; default all, 4v3 first).
+        #[arg(long, value_delimiter = ',')]
+        cells: Vec<String>,
+        /// Train the variants and stop.
+        #[arg(long)]
+        train_only: bool,
+        /// Episodes in flight at once.
+        #[arg(long, default_value_t = 64)]
+        concurrency: usize,
+        /// No progress bars.
+        #[arg(long)]
+        quiet: bool,
     },
     /// Upload MCAP episode files to a running `trainer serve`.
     Upload {
@@ -243,10 +284,12 @@ struct Overrides {
     #[arg(long)]
     dagger_lr_floor: Option<f64>,
     /// Switch a part of the architecture off (repeatable), to measure what
-    /// it earns: `entity-attention` (set encoders pool by the mean),
-    /// `tactics` (the tactical modality sees zeros).
-    #[arg(long, value_enum)]
-    ablate: Vec<Ablated>,
+    /// it earns (`policy::Ablation`): `fusion` (modalities concatenated),
+    /// `temporal` (the current tick only), `opponent-encoder` (no opponent
+    /// encoder or hypernetwork), `tactics` (the tactical modality sees
+    /// zeros), `entity-attention` (set encoders pool by the mean).
+    #[arg(long, value_parser = |s: &str| s.parse::<policy::Part>())]
+    ablate: Vec<policy::Part>,
     /// Override whether actor-critic rollouts get DAgger labels too.
     #[arg(long)]
     label_rollouts: Option<bool>,
@@ -256,15 +299,6 @@ struct Overrides {
     set: Vec<String>,
     #[command(flatten)]
     limits: LimitArgs,
-}
-
-/// A part of the architecture `--ablate` switches off.
-#[derive(clap::ValueEnum, Clone, Copy, Debug)]
-enum Ablated {
-    /// Attention pooling in the set encoders (they take the mean instead).
-    EntityAttention,
-    /// The tactical modality's picture (its features are zeros).
-    Tactics,
 }
 
 /// The request limits logged episodes are validated against, as the
@@ -315,12 +349,8 @@ impl Overrides {
         if let Some(f) = self.dagger_lr_floor {
             config.data.dagger_lr_floor = f;
         }
-        for part in &self.ablate {
-            let a = &mut config.model.ablation;
-            match part {
-                Ablated::EntityAttention => a.mean_pooling = true,
-                Ablated::Tactics => a.no_tactics = true,
-            }
+        for &part in &self.ablate {
+            config.model.ablation = config.model.ablation.without(part);
         }
         if let Some(l) = self.label_rollouts {
             config.data.label_rollouts = l;
@@ -563,6 +593,58 @@ fn main() -> anyhow::Result<()> {
             if let Some(path) = json {
                 std::fs::write(&path, serde_json::to_vec_pretty(&cells)?)?;
             }
+            Ok(())
+        }
+        Command::Tables {
+            out,
+            runs,
+            episodes,
+            seed,
+            updates,
+            train_seed,
+            variants,
+            cells,
+            train_only,
+            concurrency,
+            quiet,
+        } => {
+            let cells = cells
+                .iter()
+                .map(|c| {
+                    let (scenario, class) = c.split_once(':').ok_or_else(|| {
+                        anyhow::anyhow!("--cells {c:?}: expected SCENARIO:CLASS, e.g. 4v3:learned")
+                    })?;
+                    let class = trainer::tables::Class::ALL
+                        .into_iter()
+                        .find(|k| k.name() == class)
+                        .ok_or_else(|| {
+                            anyhow::anyhow!("--cells {c:?}: class is rule, learned or adaptive")
+                        })?;
+                    Ok((sim::Preset::from_name(scenario)?, class))
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let t0 = std::time::Instant::now();
+            let path = trainer::tables::run(&trainer::tables::Options {
+                out,
+                runs,
+                budget: trainer::tables::Budget {
+                    updates,
+                    seed: train_seed,
+                    ..trainer::tables::Budget::default()
+                },
+                episodes,
+                seed,
+                capacity: concurrency,
+                only: variants,
+                cells,
+                train_only,
+                progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            })?;
+            println!(
+                "tables written to {} ({:.0} s)",
+                path.display(),
+                t0.elapsed().as_secs_f64()
+            );
             Ok(())
         }
         Command::TuneDoctrine { out, opts } => {

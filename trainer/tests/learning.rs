@@ -423,13 +423,26 @@ fn a_restored_learner_takes_the_same_step() {
     }
 }
 
+/// For the full model and with each part switched off (an ablation must
+/// train the network it serves).
 #[test]
 fn the_training_forward_equals_the_acting_path_at_every_tick() {
-    let cfg = small_config();
+    let full = small_config();
+    let ablations = policy::Part::ALL.into_iter().map(|part| {
+        let mut cfg = small_config();
+        cfg.model.ablation = cfg.model.ablation.without(part);
+        cfg
+    });
+    for cfg in std::iter::once(full).chain(ablations) {
+        training_and_acting_agree(&cfg);
+    }
+}
+
+fn training_and_acting_agree(cfg: &TrainConfig) {
     let (ep, raw) = scripted_episode(5, 40);
     let mut replay = Replay::new(1 << 20, 1 << 30);
     replay.push(ep).unwrap();
-    let learner = learner(&cfg, &replay);
+    let learner = learner(cfg, &replay);
     let acting = learner.snapshot().unwrap();
     let training = learner.policy();
     let mut state = SwarmState::new(&acting, 4);
@@ -451,8 +464,12 @@ fn the_training_forward_equals_the_acting_path_at_every_tick() {
                 .max((m[1].tanh() - a.rudder).abs());
         }
     }
-    println!("{} ticks: worst action difference {worst:e}", raw.len());
-    assert!(worst < 1e-4, "worst difference {worst}");
+    let parts = cfg.model.ablation.parts();
+    println!(
+        "{parts:?}: {} ticks: worst action difference {worst:e}",
+        raw.len()
+    );
+    assert!(worst < 1e-4, "{parts:?}: worst difference {worst}");
 }
 
 /// DAgger labels are the scripted escort's answers on the states the policy

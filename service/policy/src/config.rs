@@ -77,12 +77,118 @@ pub struct Ablation {
     /// The tactical modality sees zeros instead of the doctrine's picture
     /// (its encoder keeps its weights, so only the information is gone).
     pub no_tactics: bool,
+    /// No multi-modal attention fusion: the six modality embeddings are
+    /// concatenated and projected to `d_model` by one linear layer (weights
+    /// `fusion.concat` in place of `fusion.attention`), the paper's
+    /// "feature stitching".
+    pub no_fusion: bool,
+    /// No temporal transformer: the action head reads the fused embedding
+    /// of the current tick, so the actor sees one tick and no history. The
+    /// actor's transformer weights stay in the checkpoint and its caches
+    /// are kept (both act paths stay one mechanism), but nothing reads its
+    /// output: they get no gradient and count as dead in
+    /// [`ModelConfig::is_dead_weight`].
+    pub no_temporal: bool,
+    /// No opponent encoder and hypernetwork: the action head keeps its own
+    /// weights (the hypernetwork's update is scaled by zero), so the policy
+    /// cannot adapt to the attackers' history. The opponent encoder and
+    /// hypernetwork weights stay, dead, as for `no_temporal`.
+    pub no_opponent: bool,
 }
 
 impl Ablation {
     /// Nothing switched off.
     pub fn is_full_model(&self) -> bool {
         *self == Self::default()
+    }
+
+    /// The same ablation with `part` switched off too.
+    pub fn without(mut self, part: Part) -> Self {
+        match part {
+            Part::EntityAttention => self.mean_pooling = true,
+            Part::Tactics => self.no_tactics = true,
+            Part::Fusion => self.no_fusion = true,
+            Part::Temporal => self.no_temporal = true,
+            Part::OpponentEncoder => self.no_opponent = true,
+        }
+        self
+    }
+
+    /// Whether `part` is switched off.
+    pub fn is_off(&self, part: Part) -> bool {
+        match part {
+            Part::EntityAttention => self.mean_pooling,
+            Part::Tactics => self.no_tactics,
+            Part::Fusion => self.no_fusion,
+            Part::Temporal => self.no_temporal,
+            Part::OpponentEncoder => self.no_opponent,
+        }
+    }
+
+    /// The parts switched off, in [`Part::ALL`]'s order.
+    pub fn parts(&self) -> Vec<Part> {
+        Part::ALL.into_iter().filter(|&p| self.is_off(p)).collect()
+    }
+}
+
+/// One part of the architecture an [`Ablation`] can switch off, by the
+/// name the command lines use (`--ablate temporal`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Part {
+    /// Attention pooling in the set encoders (`entity-attention`).
+    EntityAttention,
+    /// The tactical modality's picture (`tactics`).
+    Tactics,
+    /// The multi-modal attention fusion (`fusion`).
+    Fusion,
+    /// The actor's temporal transformer (`temporal`).
+    Temporal,
+    /// The opponent encoder and its hypernetwork (`opponent-encoder`).
+    OpponentEncoder,
+}
+
+impl Part {
+    /// Every part, in the order tables list them.
+    pub const ALL: [Part; 5] = [
+        Part::Fusion,
+        Part::Temporal,
+        Part::OpponentEncoder,
+        Part::Tactics,
+        Part::EntityAttention,
+    ];
+
+    /// The command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Part::EntityAttention => "entity-attention",
+            Part::Tactics => "tactics",
+            Part::Fusion => "fusion",
+            Part::Temporal => "temporal",
+            Part::OpponentEncoder => "opponent-encoder",
+        }
+    }
+}
+
+impl std::fmt::Display for Part {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Part {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        Part::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Part::ALL.iter().map(|p| p.name()).collect();
+                Error::Config(format!(
+                    "unknown part {s:?} (expected one of {})",
+                    names.join(", ")
+                ))
+            })
     }
 }
 
@@ -259,6 +365,29 @@ impl ModelConfig {
         self
     }
 
+    /// The scale the action head applies to the hypernetwork's deltas:
+    /// `hyper_scale`, or zero without the opponent encoder.
+    pub fn effective_hyper_scale(&self) -> f32 {
+        if self.ablation.no_opponent {
+            0.0
+        } else {
+            self.hyper_scale
+        }
+    }
+
+    /// Whether the weight `name` is built but never read by this
+    /// architecture (its ablation leaves it dead), so a count of the
+    /// parameters the policy uses leaves it out.
+    pub fn is_dead_weight(&self, name: &str) -> bool {
+        let a = &self.ablation;
+        (a.no_temporal && name.starts_with("actor."))
+            || (a.no_opponent
+                && ["opponent_tokens.", "opponent.", "hyper."]
+                    .iter()
+                    .any(|p| name.starts_with(p)))
+            || (a.mean_pooling && name.contains(".score."))
+    }
+
     /// Checks every size once; call before building a model.
     pub fn validate(&self) -> Result<()> {
         self.actor.validate("actor")?;
@@ -301,6 +430,24 @@ mod tests {
         ablated.ablation.mean_pooling = true;
         let json = serde_json::to_string(&ablated).unwrap();
         assert_eq!(serde_json::from_str::<ModelConfig>(&json).unwrap(), ablated);
+        // An ablation written before the later parts existed still loads.
+        let old: Ablation = serde_json::from_str(r#"{"mean_pooling":true}"#).unwrap();
+        assert_eq!(old, ablated.ablation);
+    }
+
+    #[test]
+    fn parts_parse_by_name_and_round_trip_through_an_ablation() {
+        for part in Part::ALL {
+            assert_eq!(part.name().parse::<Part>().unwrap(), part);
+            assert_eq!(Ablation::default().without(part).parts(), vec![part]);
+        }
+        let both = Ablation::default()
+            .without(Part::Temporal)
+            .without(Part::Fusion);
+        assert_eq!(both.parts(), vec![Part::Fusion, Part::Temporal]);
+        let err = "gat".parse::<Part>().unwrap_err().to_string();
+        assert!(err.contains("unknown part \"gat\""), "{err}");
+        assert!(err.contains("opponent-encoder"), "{err}");
     }
 
     #[test]

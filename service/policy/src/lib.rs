@@ -36,7 +36,7 @@ pub mod state;
 pub mod temporal;
 
 pub use cache::CachePrecision;
-pub use config::{Ablation, ModelConfig, TemporalMode};
+pub use config::{Ablation, ModelConfig, Part, TemporalMode};
 pub use model::Policy;
 
 /// Everything that can go wrong in the model crate.

@@ -98,7 +98,12 @@ pub struct FusionEncoder {
     pub(crate) friendly: SetEncoder,
     pub(crate) threats: SetEncoder,
     pub(crate) tactical: Mlp,
+    /// The modality attention `[M*d -> M]` (weights `attention`), or with
+    /// [`Ablation::no_fusion`](crate::Ablation) the concatenation's
+    /// projection `[M*d -> d]` (weights `concat`).
     pub(crate) attention: Linear,
+    /// [`Ablation::no_fusion`](crate::Ablation): `z = W [e_1..e_M] + b`.
+    pub(crate) concat: bool,
     /// [`Ablation::no_tactics`](crate::Ablation): the tactical encoder sees zeros.
     pub(crate) no_tactics: bool,
     pub(crate) kernels: Kernels,
@@ -125,13 +130,19 @@ impl FusionEncoder {
                 vb.pp("tactical"),
                 kernels,
             )?,
-            attention: Linear::new(MODALITIES * d, MODALITIES, vb.pp("attention"), kernels)?,
+            attention: if cfg.ablation.no_fusion {
+                Linear::new(MODALITIES * d, d, vb.pp("concat"), kernels)?
+            } else {
+                Linear::new(MODALITIES * d, MODALITIES, vb.pp("attention"), kernels)?
+            },
+            concat: cfg.ablation.no_fusion,
             no_tactics: cfg.ablation.no_tactics,
             kernels,
         })
     }
 
-    /// Fused embeddings `[N, d]` and modality weights `[N, MODALITIES]`.
+    /// Fused embeddings `[N, d]` and modality weights `[N, MODALITIES]`
+    /// (uniform when the modalities are concatenated).
     pub fn forward(&self, input: &FusionInput) -> Result<(Tensor, Tensor)> {
         let tactical = if self.no_tactics {
             input.tactical.zeros_like()?
@@ -150,6 +161,11 @@ impl FusionEncoder {
             1,
         )?; // [N, M, d]
         let (n, m, d) = e.dims3()?;
+        if self.concat {
+            let z = self.attention.forward(&e.reshape((n, m * d))?)?;
+            let alpha = Tensor::full(1.0 / m as f32, (n, m), e.device())?;
+            return Ok((z, alpha));
+        }
         let alpha = softmax(
             &self.attention.forward(&e.reshape((n, m * d))?)?,
             self.kernels,
@@ -241,7 +257,9 @@ impl HyperNet {
 
 pub use crate::config::ACTION_OUTPUTS;
 
-/// The actor's MLP head: `fc2(act(fc1(h)))`, each layer with its hypernetwork delta.
+/// The actor's MLP head: `fc2(act(fc1(h)))`, each layer with its
+/// hypernetwork delta (scaled by zero under
+/// [`Ablation::no_opponent`](crate::Ablation)).
 #[derive(Debug, Clone)]
 pub struct ActionHead {
     pub(crate) fc1: Linear,
@@ -255,7 +273,7 @@ impl ActionHead {
         Ok(Self {
             fc1: Linear::new(cfg.actor.d_model, cfg.head_hidden, vb.pp("fc1"), kernels)?,
             fc2: Linear::new(cfg.head_hidden, ACTION_OUTPUTS, vb.pp("fc2"), kernels)?,
-            scale: f64::from(cfg.hyper_scale),
+            scale: f64::from(cfg.effective_hyper_scale()),
             cfg: cfg.clone(),
         })
     }
@@ -324,6 +342,7 @@ impl Policy {
             threats: set(&f.threats),
             tactical: &f.tactical,
             no_tactics: f.no_tactics,
+            concat: f.concat,
             attention: &f.attention,
             actor: &self.actor,
             adversary_tokens: set(&self.adversary_tokens),
@@ -428,6 +447,17 @@ impl Policy {
     /// instance are never used by another.
     pub fn instance(&self) -> u64 {
         self.instance
+    }
+
+    /// What the action head reads for each row: the actor transformer's
+    /// output, or under [`Ablation::no_temporal`](crate::Ablation) the
+    /// current tick's fused embedding `z` (the same shape).
+    pub(crate) fn actor_hidden(&self, transformed: Tensor, z: &Tensor) -> Tensor {
+        if self.cfg.ablation.no_temporal {
+            z.clone()
+        } else {
+            transformed
+        }
     }
 
     /// The temporal mode of both transformers.

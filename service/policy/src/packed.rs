@@ -364,7 +364,10 @@ struct Fusion {
     threats: SetPool,
     tactical: Perceptron,
     no_tactics: bool,
+    /// The modality attention, or the concatenation's projection.
     attention: Dense,
+    /// The modalities are concatenated and projected (an ablation).
+    concat: bool,
 }
 
 impl Fusion {
@@ -378,6 +381,7 @@ impl Fusion {
             tactical: Perceptron::pack(p.tactical)?,
             no_tactics: p.no_tactics,
             attention: Dense::pack(p.attention)?,
+            concat: p.concat,
         })
     }
 
@@ -444,6 +448,12 @@ impl Fusion {
             for (row, src) in one.chunks_exact(d).enumerate() {
                 e[(row * M + m) * d..(row * M + m + 1) * d].copy_from_slice(src);
             }
+        }
+        if self.concat {
+            self.attention.forward(e, n, z);
+            s.modalities = modalities;
+            s.wide = wide;
+            return;
         }
         let logits = grown(&mut s.logits, n * M);
         self.attention.forward(e, n, logits);
@@ -631,7 +641,7 @@ impl Head {
             fc1: Dense::pack(p.head_fc1)?,
             fc2: Dense::pack(p.head_fc2)?,
             rank: cfg.hyper_rank,
-            scale: cfg.hyper_scale,
+            scale: cfg.effective_hyper_scale(),
             activation: cfg.activation,
         })
     }
@@ -675,6 +685,15 @@ impl Head {
     /// whose opponent embedding is row `owners[row]` of `z_adv`.
     fn forward(&self, h: &[f32], z_adv: &[f32], swarms: usize, owners: &[usize], s: &mut Scratch) {
         let rows = owners.len();
+        if self.scale == 0.0 {
+            // Without the opponent encoder the head is its own weights.
+            let y1 = grown(&mut s.head_hidden, rows * self.fc1.output);
+            self.fc1.forward(h, rows, y1);
+            activate(y1, self.activation);
+            let y2 = grown(&mut s.head_out, rows * ACTION_OUTPUTS);
+            self.fc2.forward(y1, rows, y2);
+            return;
+        }
         let deltas = grown(&mut s.deltas, swarms * self.hyper.fc2.output);
         self.hyper.forward(z_adv, swarms, &mut s.hidden, deltas);
         let first = self.rank * (self.fc1.input + self.fc1.output) + self.fc1.output;
@@ -709,7 +728,10 @@ pub(crate) struct Parts<'a> {
     pub(crate) tactical: &'a Mlp,
     /// The tactical encoder sees zeros (an ablation).
     pub(crate) no_tactics: bool,
+    /// The modality attention, or with `concat` the concatenation's projection.
     pub(crate) attention: &'a Linear,
+    /// The modalities are concatenated and projected (an ablation).
+    pub(crate) concat: bool,
     pub(crate) actor: &'a TemporalEncoder,
     pub(crate) adversary_tokens: SetParts<'a>,
     pub(crate) opponent: &'a TemporalEncoder,
@@ -746,6 +768,9 @@ pub struct PackedPolicy {
     actor_history: usize,
     /// Ticks a cold adversary row replays (receptive field plus the mean's window).
     opponent_history: usize,
+    /// The head reads the current tick's fused embedding, not the
+    /// actor's output (an ablation).
+    no_temporal: bool,
 }
 
 impl PackedPolicy {
@@ -770,6 +795,7 @@ impl PackedPolicy {
             head: Head::pack(parts, cfg)?,
             actor_history: cfg.actor.receptive_field(cfg.temporal),
             opponent_history: o.receptive_field(cfg.temporal) + o.window - 1,
+            no_temporal: cfg.ablation.no_temporal,
         }))
     }
 
@@ -813,12 +839,22 @@ impl PackedPolicy {
         let mut x = std::mem::take(&mut s.actor_x);
         let xa = grown(&mut x, step.actor_tokens.len() * d);
         self.fusion.forward(step.actor_tokens, norm, xa, s);
+        // Each row's newest token: the fused embedding itself without the
+        // temporal transformer (read before the actor overwrites `xa` with
+        // its residual stream), else the actor's output.
+        let newest = |h: &mut [f32], from: &[f32]| {
+            for (dst, span) in h.chunks_exact_mut(d).zip(step.actor_spans) {
+                let last = span.start + span.len - 1;
+                dst.copy_from_slice(&from[last * d..(last + 1) * d]);
+            }
+        };
+        if self.no_temporal {
+            newest(grown(&mut s.h, step.actor_spans.len() * d), xa);
+        }
         self.actor
             .forward(xa, step.actor_spans, step.actor_rows, s)?;
-        let h = grown(&mut s.h, step.actor_spans.len() * d);
-        for (dst, span) in h.chunks_exact_mut(d).zip(step.actor_spans) {
-            let last = span.start + span.len - 1;
-            dst.copy_from_slice(&s.outputs[last * d..(last + 1) * d]);
+        if !self.no_temporal {
+            newest(grown(&mut s.h, step.actor_spans.len() * d), &s.outputs);
         }
         s.actor_x = x;
 

@@ -110,6 +110,7 @@ impl Policy {
             .collect();
         let valid_rows = Tensor::from_vec(valid_rows, (b * e, t), &device)?;
         let (hidden, _) = self.actor.forward_banded(&z, &valid_rows, pass)?; // [B*E, T, d]
+        let hidden = self.actor_hidden(hidden, &z);
 
         let sets: Vec<&[[f32; ADVERSARY_FEATURES]]> = segments
             .iter()

@@ -582,7 +582,7 @@ impl Policy {
             let h = {
                 let mut refs: Vec<&mut RowCache> =
                     caches.iter_mut().flat_map(|(e, _)| e.iter_mut()).collect();
-                warm_step(&self.actor, &mut refs, &z, false)?
+                self.actor_hidden(warm_step(&self.actor, &mut refs, &z, false)?, &z)
             };
             let z_adv = {
                 let mut refs: Vec<&mut RowCache> = caches.iter_mut().map(|(_, a)| a).collect();
@@ -621,6 +621,7 @@ impl Policy {
             let tokens = adversary_tokens(self, &ticks)?.unsqueeze(0)?; // [1, t, d_opp]
             let precision = self.cache_precision();
             let (h, escorts) = cold_rebuild(&self.actor, &z, false, precision)?;
+            let h = self.actor_hidden(h, &z.narrow(1, ta - 1, 1)?.squeeze(1)?);
             let (z_adv, mut adversary) = cold_rebuild(&self.opponent, &tokens, true, precision)?;
             hidden[i] = Some((h, z_adv));
             s.cache = Some(Cache {

@@ -110,16 +110,7 @@ fn each_ablation_acts_the_same_on_both_paths_and_changes_the_actions() {
         run(p, &mut state, &episode(ticks, 21))
     };
     let full_actions = last(&full);
-    for ablation in [
-        Ablation {
-            mean_pooling: true,
-            ..Ablation::default()
-        },
-        Ablation {
-            no_tactics: true,
-            ..Ablation::default()
-        },
-    ] {
+    for ablation in policy::Part::ALL.map(|part| Ablation::default().without(part)) {
         let mut cfg = ModelConfig::cpu();
         cfg.ablation = ablation;
         // The same weights: only the switched-off part differs.
@@ -291,4 +282,35 @@ fn switching_the_cache_precision_rebuilds_the_cache() {
     assert!(state.approx_bytes() < before);
     let diff = max_diff(&a, &b);
     assert!(diff < 1e-3, "after the switch: {diff}");
+}
+
+/// Without the temporal transformer and the opponent encoder the policy
+/// sees the current tick only: two swarms whose histories differ in every
+/// tick but the last act the same at it, on both paths, while the full
+/// model tells them apart.
+#[test]
+fn without_temporal_and_opponent_the_policy_sees_only_the_current_tick() {
+    let ticks = 30;
+    let (a, b) = (episode(ticks, 21), episode(ticks, 22));
+    let mut spliced: Vec<SwarmTick> = b[..ticks - 1].to_vec();
+    let mut last = a[ticks - 1].clone();
+    last.tick = spliced.last().unwrap().tick + 1;
+    spliced.push(last);
+    let newest = |p: &Policy, ticks: &[SwarmTick]| {
+        let mut state = SwarmState::new(p, 4);
+        run(p, &mut state, ticks)
+    };
+    let mut cfg = ModelConfig::cpu();
+    cfg.ablation = cfg
+        .ablation
+        .without(policy::Part::Temporal)
+        .without(policy::Part::OpponentEncoder);
+    let ablated = policy(&cfg, 3);
+    for p in [ablated.clone(), ablated.unpacked()] {
+        let gap = max_diff(&newest(&p, &a), &newest(&p, &spliced));
+        assert!(gap < TOLERANCE, "history changed the action by {gap}");
+    }
+    let full = policy(&ModelConfig::cpu(), 3);
+    let gap = max_diff(&newest(&full, &a), &newest(&full, &spliced));
+    assert!(gap > 1e-4, "the full model ignored the history ({gap})");
 }
