@@ -43,21 +43,24 @@ pub struct Budget {
     pub preset: String,
     /// The run seed.
     pub seed: u64,
-    /// Total updates: pretraining plus the DAgger rounds that fit.
+    /// Total updates. The preset's pretraining and DAgger rounds always
+    /// run whole (2,500 + 10 x 400 = 6,500 for `cpu`); updates past them
+    /// are actor-critic learning.
     pub updates: u64,
     /// Wall-clock guard of one training invocation, seconds (0: none).
     pub time_limit_s: u64,
 }
 
 impl Default for Budget {
-    /// The `cpu` preset's cloning and four DAgger rounds: 2,500 updates on
-    /// 1,000 teacher episodes, then 4 x (64 policy episodes labelled by the
-    /// teacher, 400 updates): about 17 minutes on one core here.
+    /// The `cpu` preset as it is, the bundled checkpoint's recipe: 2,500
+    /// cloning updates on 1,000 teacher episodes, then ten DAgger rounds
+    /// (64 policy episodes labelled by the teacher, 400 updates each),
+    /// through the curriculum: about 25 minutes on one core here.
     fn default() -> Self {
         Self {
             preset: "cpu".into(),
             seed: 1,
-            updates: 4_100,
+            updates: 6_500,
             time_limit_s: 3_300,
         }
     }
@@ -696,15 +699,21 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
         .iter()
         .map(|(v, t)| {
             format!(
-                "| {v} | {} | {} | {} | {:.0} | {} |",
-                t.budget.preset, t.updates, t.env_steps, t.wall_s, t.version
+                "| {v} | {} | {} | {} | {:.0} | {} | {} | {} |",
+                t.budget.preset,
+                t.updates,
+                t.env_steps,
+                t.wall_s,
+                t.version,
+                &t.weights_sha256[..t.weights_sha256.len().min(12)],
+                t.live_parameters
             )
         })
         .collect();
     line("## Training (one budget for every learned variant)".into());
     line(String::new());
-    line("| variant | preset | updates | env-steps | train s | checkpoint |".into());
-    line("|---|---|---|---|---|---|".into());
+    line("| variant | preset | updates | env-steps | train s | checkpoint | weights sha256 | parameters read |".into());
+    line("|---|---|---|---|---|---|---|---|".into());
     budgets.into_iter().for_each(&mut line);
     line(String::new());
 
@@ -780,10 +789,7 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
     line("| variant | win % | change from the full model, points | HVU damage | destruction % | paper (win %, HVU damage) |".into());
     line("|---|---|---|---|---|---|".into());
     let full = cell("adv-transac", "4v3", Class::Learned);
-    for v in variants
-        .iter()
-        .filter(|v| matches!(v.escort, Escort::Learned(_)))
-    {
+    for v in variants {
         let mine = cell(&v.name, "4v3", Class::Learned);
         let change = match (mine, full) {
             (Some(a), Some(b)) if v.name != "adv-transac" => difference(a, b),
@@ -804,17 +810,21 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
             damage(mine)
         ));
     }
-    for (name, w, d) in paper::TABLE4.iter().filter(|r| {
-        [
+    for (name, why) in [
+        (
             "w/o GAT",
-            "w/o Adversarial Curriculum",
-            "w/o Parameter Sharing",
-        ]
-        .contains(&r.0)
-    }) {
-        line(format!(
-            "| {name}: not built | — | — | — | — | {w:.1}, {d:.1} |"
-        ));
+            "not run: under this budget (cloning and DAgger) no update reads the critic, \
+             so an MLP critic gives the same checkpoint",
+        ),
+        ("w/o Adversarial Curriculum", "not built"),
+        ("w/o Parameter Sharing", "not built"),
+    ] {
+        let paper = paper::TABLE4
+            .iter()
+            .find(|r| r.0 == name)
+            .map(|r| format!("{:.1}, {:.1}", r.1, r.2))
+            .unwrap_or_default();
+        line(format!("| {name}: {why} | — | — | — | — | {paper} |"));
     }
     line(String::new());
 
