@@ -716,6 +716,23 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
     line("|---|---|---|---|---|---|---|---|".into());
     budgets.into_iter().for_each(&mut line);
     line(String::new());
+    let train_s: f64 = c.training.values().map(|t| t.wall_s).sum();
+    let cells: Vec<&CellResult> = c
+        .cells
+        .values()
+        .flat_map(|s| s.values().flat_map(|k| k.values()))
+        .collect();
+    let eval_s: f64 = cells.iter().map(|x| x.wall_s).sum();
+    line(format!(
+        "Compute so far: {:.1} h of training ({} variants) and {:.1} h of evaluation ({} cells, {} episodes), \
+         each job on one core (`RAYON_NUM_THREADS=1`).",
+        train_s / 3600.0,
+        c.training.len(),
+        eval_s / 3600.0,
+        cells.len(),
+        cells.iter().map(|x| x.metrics.episodes).sum::<u64>()
+    ));
+    line(String::new());
 
     line("## Table 2: against rule-based, learned and adaptive attackers (4v3)".into());
     line(String::new());
