@@ -685,25 +685,25 @@ impl Head {
     /// whose opponent embedding is row `owners[row]` of `z_adv`.
     fn forward(&self, h: &[f32], z_adv: &[f32], swarms: usize, owners: &[usize], s: &mut Scratch) {
         let rows = owners.len();
-        if self.scale == 0.0 {
-            // Without the opponent encoder the head is its own weights.
-            let y1 = grown(&mut s.head_hidden, rows * self.fc1.output);
-            self.fc1.forward(h, rows, y1);
-            activate(y1, self.activation);
-            let y2 = grown(&mut s.head_out, rows * ACTION_OUTPUTS);
-            self.fc2.forward(y1, rows, y2);
-            return;
-        }
+        // A zero scale (no opponent encoder) leaves the head its own
+        // weights: the hypernetwork is not run.
+        let modulated = self.scale != 0.0;
         let deltas = grown(&mut s.deltas, swarms * self.hyper.fc2.output);
-        self.hyper.forward(z_adv, swarms, &mut s.hidden, deltas);
+        if modulated {
+            self.hyper.forward(z_adv, swarms, &mut s.hidden, deltas);
+        }
         let first = self.rank * (self.fc1.input + self.fc1.output) + self.fc1.output;
         let y1 = grown(&mut s.head_hidden, rows * self.fc1.output);
         self.fc1.forward(h, rows, y1);
-        self.add_delta(&self.fc1, h, y1, owners, deltas, 0);
+        if modulated {
+            self.add_delta(&self.fc1, h, y1, owners, deltas, 0);
+        }
         activate(y1, self.activation);
         let y2 = grown(&mut s.head_out, rows * ACTION_OUTPUTS);
         self.fc2.forward(y1, rows, y2);
-        self.add_delta(&self.fc2, y1, y2, owners, deltas, first);
+        if modulated {
+            self.add_delta(&self.fc2, y1, y2, owners, deltas, first);
+        }
     }
 }
 
