@@ -150,6 +150,58 @@ pub struct ScheduleConfig {
     pub updates: u64,
     /// Wall-clock limit of the run in seconds (0 for none).
     pub time_limit_s: u64,
+    /// Environment steps of the run's budget, the warm start included (0
+    /// for none).
+    #[serde(default)]
+    pub env_steps: u64,
+    /// Seconds of training of the run's budget, over every invocation, so a
+    /// resumed run stops where an uninterrupted one would (0 for none).
+    #[serde(default)]
+    pub train_s: f64,
+}
+
+impl ScheduleConfig {
+    /// Whether a run at these counters has spent its budget: its updates,
+    /// environment steps or seconds of training, whichever comes first.
+    pub fn spent(&self, updates: u64, env_steps: u64, train_s: f64) -> bool {
+        updates >= self.updates
+            || (self.env_steps > 0 && env_steps >= self.env_steps)
+            || (self.train_s > 0.0 && train_s >= self.train_s)
+    }
+}
+
+/// The on-policy learner of the MAPPO baseline (Yu et al. 2022, "The
+/// Surprising Effectiveness of PPO in Cooperative Multi-Agent Games"):
+/// rounds of `episodes_per_round` whole episodes of the current policy
+/// (sampled actions), then `epochs` passes of PPO's clipped surrogate
+/// (Schulman et al. 2017) over them in minibatches, advantages by GAE on the
+/// team reward shared by every escort, normalized per round; a centralized
+/// value head over every escort's hidden state at the tick, trained with
+/// the actor in one loss (`L_clip - c_v L_value + c_e H`, PPO's own form).
+/// With it, a run has no cloning, no DAgger and no demonstrations in its
+/// rollouts: the teacher's episodes only measure the feature normalization.
+/// Its length is the run's budget ([`ScheduleConfig::spent`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Policy episodes collected per round (all in flight at once).
+    pub episodes_per_round: usize,
+    /// Passes over a round's transitions.
+    pub epochs: usize,
+    /// Loss ticks per segment (a round's episodes are cut into segments).
+    pub segment: usize,
+    /// Segments per minibatch update.
+    pub minibatch_segments: usize,
+    /// PPO's clip on the probability ratio.
+    pub clip: f64,
+    /// GAE's lambda.
+    pub gae_lambda: f64,
+    /// Weight of the value loss.
+    pub value_coef: f64,
+    /// Weight of the policy's Gaussian entropy (per escort).
+    pub entropy_coef: f64,
+    /// Hidden width of the value head.
+    pub value_hidden: usize,
 }
 
 /// A whole training run.
@@ -175,6 +227,10 @@ pub struct TrainConfig {
     /// service's).
     #[serde(default)]
     pub limits: wire::Limits,
+    /// The on-policy learner (the MAPPO baseline) in place of cloning and
+    /// actor-critic learning; `None` for Adv-TransAC's recipe.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ppo: Option<PpoConfig>,
 }
 
 impl TrainConfig {
@@ -237,9 +293,12 @@ impl TrainConfig {
                 eval_episodes: 50,
                 updates: 1_000_000,
                 time_limit_s: 0,
+                env_steps: 0,
+                train_s: 0.0,
             },
             scenario: "4v3".into(),
             limits: wire::Limits::default(),
+            ppo: None,
         }
     }
 
@@ -312,9 +371,12 @@ impl TrainConfig {
                 eval_episodes: 50,
                 updates: 6_500,
                 time_limit_s: 3_300,
+                env_steps: 0,
+                train_s: 0.0,
             },
             scenario: "4v3".into(),
             limits: wire::Limits::default(),
+            ppo: None,
         }
     }
 
@@ -360,15 +422,121 @@ impl TrainConfig {
         cfg
     }
 
+    /// The MAPPO baseline (Yu et al. 2022) on the `cpu` preset's encoding
+    /// (the tactical modality with the tuned doctrine included) and
+    /// compute: its actor is the MAPPO paper's MLP over the current tick
+    /// (the modalities concatenated, no temporal transformer, no opponent
+    /// encoder: `Ablation` fusion, temporal and opponent encoder off), one
+    /// network shared by every escort, learning by [`PpoConfig`] from
+    /// seeded weights with the paper's settings for continuous control
+    /// (clip 0.2, GAE lambda 0.95, entropy 0.01, Adam 5e-4, gradient clip
+    /// 10), with what this repository's actor-critic phase (`cpu-rl`) found
+    /// 150-250 s episodes need: a per-tick discount of 0.995 and the
+    /// potential-based shaping on the attackers' distance to the HVU. It
+    /// runs 4 epochs per round where the paper runs 5-15 (the compute
+    /// budget), and the value head shares the actor's trunk (one backward
+    /// per minibatch) where the paper trains a separate network. The budget
+    /// is [`TrainConfig::baseline_budget`].
+    pub fn mappo() -> Self {
+        let mut cfg = Self::cpu();
+        cfg.name = "mappo".into();
+        cfg.model.ablation = policy::Ablation::default()
+            .without(policy::Part::Fusion)
+            .without(policy::Part::Temporal)
+            .without(policy::Part::OpponentEncoder);
+        cfg.baseline_budget();
+        let a = &mut cfg.algorithm;
+        a.gamma = 0.995;
+        a.threat_shaping = 0.5;
+        a.lr_actor = 5e-4;
+        a.lr_meta = 5e-4;
+        a.lr_critic = 5e-4;
+        a.grad_clip = 10.0;
+        a.bc_weight = 0.0;
+        a.bc_floor = 0.0;
+        let d = &mut cfg.data;
+        // Teacher episodes measure the normalization; PPO never learns from them.
+        d.warmup_episodes = 32;
+        d.demo_fraction = 0.0;
+        cfg.ppo = Some(PpoConfig {
+            episodes_per_round: 8,
+            epochs: 4,
+            segment: 32,
+            minibatch_segments: 16,
+            clip: 0.2,
+            gae_lambda: 0.95,
+            value_coef: 0.5,
+            entropy_coef: 0.01,
+            value_hidden: 128,
+        });
+        cfg
+    }
+
+    /// GNN-AC (graph-attention actor-critic without the temporal
+    /// transformer; the paper's baseline, after the GNN-based MARL of
+    /// Jiang et al. 2020, "Graph Convolutional Reinforcement Learning"), as
+    /// this trainer builds it: the actor reads the current tick through the
+    /// attention-pooling entity encoders and the fusion attention (temporal
+    /// transformer and opponent encoder off), the critic is the `cpu`
+    /// preset's GAT critic, and it learns by the entropy-regularized
+    /// off-policy actor-critic from seeded weights, with no cloning term:
+    /// the `cpu` preset's 1,000 teacher episodes and its share of
+    /// demonstration rollouts reach it only as off-policy experience. The
+    /// RL settings are `cpu-rl`'s (gamma 0.995, shaping 0.5, 1,000
+    /// critic-only updates first), the actor at 3e-4 and the entropy weight
+    /// at 1e-4: `cpu-rl`'s 1e-5 suits a clone, and from seeded weights it
+    /// let the deviations collapse to their floor within 1,800 updates
+    /// (joint log-probability +69 per tick, no exploration left); at 1e-4
+    /// the entropy term of a policy with unit deviations (-11 nats per
+    /// tick) is of the size of the shaped reward. The budget is
+    /// [`TrainConfig::baseline_budget`].
+    pub fn gnn_ac() -> Self {
+        let mut cfg = Self::cpu_rl();
+        cfg.name = "gnn-ac".into();
+        cfg.model.ablation = policy::Ablation::default()
+            .without(policy::Part::Temporal)
+            .without(policy::Part::OpponentEncoder);
+        cfg.baseline_budget();
+        let a = &mut cfg.algorithm;
+        a.lr_actor = 3e-4;
+        a.lr_meta = 3e-4;
+        a.entropy = 1e-4;
+        a.bc_weight = 0.0;
+        a.bc_floor = 0.0;
+        let d = &mut cfg.data;
+        d.warmup_episodes = 1_000;
+        d.label_rollouts = false;
+        cfg
+    }
+
+    /// The compute budget of a baseline learner: what the `cpu` preset's
+    /// full model took under `trainer tables` (1,983,718 env steps, 1,677 s
+    /// of training on one core), as 2.0 M env steps and 1,700 s, whichever
+    /// is spent first; no cloning, no DAgger; an evaluation every 1,000
+    /// updates.
+    pub fn baseline_budget(&mut self) {
+        let d = &mut self.data;
+        d.pretrain_updates = 0;
+        d.dagger_rounds = 0;
+        d.label_rollouts = false;
+        let s = &mut self.schedule;
+        s.updates = 1_000_000;
+        s.eval_every = 1_000;
+        s.env_steps = 2_000_000;
+        s.train_s = 1_700.0;
+    }
+
     /// A preset by name.
     pub fn preset(name: &str) -> anyhow::Result<Self> {
         match name {
             "paper" => Ok(Self::paper()),
             "cpu" => Ok(Self::cpu()),
             "cpu-rl" => Ok(Self::cpu_rl()),
+            "mappo" => Ok(Self::mappo()),
+            "gnn-ac" => Ok(Self::gnn_ac()),
             other => {
                 anyhow::bail!(
-                    "unknown training preset {other:?} (expected \"cpu\", \"cpu-rl\" or \"paper\")"
+                    "unknown training preset {other:?} (expected \"cpu\", \"cpu-rl\", \"mappo\", \"gnn-ac\" or \"paper\")"
                 )
             }
         }
@@ -437,6 +605,28 @@ impl TrainConfig {
             (0.0..=1.0).contains(&self.schedule.advance_threshold),
             "advance_threshold must be in [0, 1]"
         );
+        if let Some(p) = &self.ppo {
+            anyhow::ensure!(
+                p.episodes_per_round > 0
+                    && p.epochs > 0
+                    && p.segment > 0
+                    && p.minibatch_segments > 0
+                    && p.value_hidden > 0,
+                "ppo: episodes_per_round, epochs, segment, minibatch_segments and value_hidden must be positive"
+            );
+            anyhow::ensure!(
+                p.clip > 0.0 && (0.0..=1.0).contains(&p.gae_lambda),
+                "ppo: clip must be positive and gae_lambda in [0, 1]"
+            );
+            anyhow::ensure!(
+                p.value_coef >= 0.0 && p.entropy_coef >= 0.0,
+                "ppo: value_coef and entropy_coef must not be negative"
+            );
+        }
+        anyhow::ensure!(
+            self.schedule.train_s.is_finite() && self.schedule.train_s >= 0.0,
+            "schedule.train_s must be finite and not negative"
+        );
         let scenario = sim::Preset::from_name(&self.scenario)
             .map_err(|e| anyhow::anyhow!("scenario {:?}: {e}", self.scenario))?
             .config();
@@ -484,6 +674,12 @@ impl TrainConfig {
     /// mid-episode: the actor's and opponent encoder's receptive field.
     pub fn burn_in(&self) -> usize {
         let m = &self.model;
+        if m.ablation.is_off(policy::Part::Temporal)
+            && m.ablation.is_off(policy::Part::OpponentEncoder)
+        {
+            // The actor reads the current tick alone.
+            return 0;
+        }
         let actor = m.actor.receptive_field(m.temporal);
         let opp = m.opponent.receptive_field(m.temporal) + m.opponent.window - 1;
         actor.max(opp) - 1
@@ -504,6 +700,8 @@ mod tests {
         for cfg in [
             TrainConfig::cpu(),
             TrainConfig::cpu_rl(),
+            TrainConfig::mappo(),
+            TrainConfig::gnn_ac(),
             TrainConfig::paper(),
         ] {
             cfg.validate().unwrap();

@@ -43,6 +43,9 @@ use crate::config::TrainConfig;
 use crate::critic::Critic;
 use crate::replay::{Replay, Segment};
 
+mod ppo;
+pub use ppo::PpoStats;
+
 /// What one update measured.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
 pub struct UpdateStats {
@@ -87,7 +90,16 @@ pub struct Learner {
     critics: [Critic; 2],
     target_vars: [VarMap; 2],
     targets: [Critic; 2],
+    /// The centralized value head of an on-policy run (`TrainConfig::ppo`):
+    /// every escort's hidden state at a tick, joined, to `V(s)`.
+    value: Option<policy::nn::Mlp>,
+    value_vars: VarMap,
+    /// The value head's target normalization (MAPPO's value
+    /// normalization): the returns' running mean and mean square, averaged
+    /// over the rounds so far, and the rounds counted.
+    value_norm: [f64; 3],
     opt_actor: Adam,
+    /// The critics' optimizer (and the value head's, in an on-policy run).
     opt_critic: Adam,
     updates: u64,
     seed: u64,
@@ -123,6 +135,23 @@ pub fn is_meta(name: &str) -> bool {
     name.starts_with("opponent.")
         || name.starts_with("opponent_tokens.")
         || name.starts_with("hyper.")
+}
+
+/// Sets every variable of `vm` from `state`'s `{prefix}.{name}`, which must
+/// be there with its shape.
+fn restore_vars(state: &HashMap<String, Tensor>, prefix: &str, vm: &VarMap) -> anyhow::Result<()> {
+    for (n, v) in named_vars(vm) {
+        let key = format!("{prefix}.{n}");
+        let t = state
+            .get(&key)
+            .ok_or_else(|| anyhow::anyhow!("trainer state lacks {key}"))?;
+        anyhow::ensure!(
+            t.dims() == v.dims(),
+            "trainer state {key} has the wrong shape"
+        );
+        v.set(t)?;
+    }
+    Ok(())
 }
 
 fn copy_vars(from: &VarMap, to: &VarMap) -> candle_core::Result<()> {
@@ -364,12 +393,32 @@ impl Learner {
             (cfg.algorithm.lr_actor, actor),
             (cfg.algorithm.lr_meta, meta),
         ])?;
+        let value_vars = VarMap::new();
+        let value = cfg
+            .ppo
+            .as_ref()
+            .map(|p| {
+                policy::nn::Mlp::new(
+                    escorts * cfg.model.actor.d_model,
+                    p.value_hidden,
+                    1,
+                    cfg.activation(),
+                    VarBuilder::from_varmap(&value_vars, DType::F32, &device),
+                    Kernels::Composed,
+                )
+            })
+            .transpose()?;
         let critic_params: Vec<(String, Var)> = (0..2)
             .flat_map(|k| {
                 named_vars(&critic_vars[k])
                     .into_iter()
                     .map(move |(n, v)| (format!("critic{k}.{n}"), v))
             })
+            .chain(
+                named_vars(&value_vars)
+                    .into_iter()
+                    .map(|(n, v)| (format!("value.{n}"), v)),
+            )
             .collect();
         let opt_critic = Adam::new(vec![(cfg.algorithm.lr_critic, critic_params)])?;
         Ok(Self {
@@ -382,6 +431,9 @@ impl Learner {
             critics,
             target_vars,
             targets,
+            value,
+            value_vars,
+            value_norm: [0.0; 3],
             opt_actor,
             opt_critic,
             updates: 0,
@@ -616,9 +668,19 @@ impl Learner {
     }
 
     /// The trainer state that is not in the policy weights: critics, target
-    /// critics and both optimizers' moments, as named tensors.
+    /// critics, the value head (an on-policy run) and both optimizers'
+    /// moments, as named tensors.
     pub fn state_tensors(&self) -> HashMap<String, Tensor> {
         let mut out = HashMap::new();
+        for (n, v) in named_vars(&self.value_vars) {
+            out.insert(format!("value.{n}"), v.as_tensor().clone());
+        }
+        if self.value.is_some() {
+            let norm: Vec<f32> = self.value_norm.iter().map(|&x| x as f32).collect();
+            if let Ok(t) = Tensor::from_vec(norm, 3, &self.device) {
+                out.insert("value_norm".into(), t);
+            }
+        }
         for k in 0..2 {
             for (prefix, vm) in [
                 ("critic", &self.critic_vars[k]),
@@ -657,18 +719,17 @@ impl Learner {
                 ("critic", &self.critic_vars[k]),
                 ("target", &self.target_vars[k]),
             ] {
-                for (n, v) in named_vars(vm) {
-                    let key = format!("{prefix}{k}.{n}");
-                    let t = state
-                        .get(&key)
-                        .ok_or_else(|| anyhow::anyhow!("trainer state lacks {key}"))?;
-                    anyhow::ensure!(
-                        t.dims() == v.dims(),
-                        "trainer state {key} has the wrong shape"
-                    );
-                    v.set(t)?;
-                }
+                restore_vars(state, &format!("{prefix}{k}"), vm)?;
             }
+        }
+        restore_vars(state, "value", &self.value_vars)?;
+        if self.value.is_some() {
+            let t = state
+                .get("value_norm")
+                .ok_or_else(|| anyhow::anyhow!("trainer state lacks value_norm"))?;
+            let v = t.to_vec1::<f32>()?;
+            anyhow::ensure!(v.len() == 3, "trainer state value_norm has the wrong shape");
+            self.value_norm = [f64::from(v[0]), f64::from(v[1]), f64::from(v[2])];
         }
         let sub = |prefix: &str| -> HashMap<String, Tensor> {
             state

@@ -71,6 +71,10 @@ impl Default for Budget {
 pub enum Escort {
     /// A policy trained by this trainer with `ablation` switched off.
     Learned(Ablation),
+    /// A baseline learner: the training preset of that name
+    /// (`TrainConfig::preset`), its architecture and algorithm, under its
+    /// own budget ([`TrainConfig::baseline_budget`]).
+    Baseline(&'static str),
     /// A scripted escort, not trained.
     Scripted(Baseline),
 }
@@ -88,8 +92,8 @@ pub struct Variant {
     pub paper: Option<&'static str>,
 }
 
-/// Every row: the full model, each ablation, the two scripted escorts.
-/// The baselines (MADDPG, QMIX, GNN-AC, MAPPO) are not built.
+/// Every row: the full model, each ablation, the baseline learners
+/// (MAPPO, GNN-AC), the two scripted escorts. MADDPG and QMIX are not built.
 pub fn variants() -> Vec<Variant> {
     let mut v = vec![Variant {
         name: "adv-transac".into(),
@@ -111,6 +115,18 @@ pub fn variants() -> Vec<Variant> {
             paper,
         });
     }
+    v.push(Variant {
+        name: "mappo".into(),
+        label: "MAPPO (PPO, MLP actor, centralized value)".into(),
+        escort: Escort::Baseline("mappo"),
+        paper: None,
+    });
+    v.push(Variant {
+        name: "gnn-ac".into(),
+        label: "GNN-AC (graph attention, off-policy actor-critic)".into(),
+        escort: Escort::Baseline("gnn-ac"),
+        paper: Some("GNN-AC (Ablation)"),
+    });
     for b in [Baseline::Scripted, Baseline::ScriptedTuned] {
         v.push(Variant {
             name: b.name().into(),
@@ -275,8 +291,8 @@ pub fn run(opts: &Options) -> anyhow::Result<PathBuf> {
         .collect();
     std::fs::create_dir_all(&opts.out)?;
     for v in &chosen {
-        if let Escort::Learned(ablation) = v.escort {
-            trained(opts, v, ablation)?;
+        if !matches!(v.escort, Escort::Scripted(_)) {
+            trained(opts, v)?;
             write_tables(&opts.out, &all)?;
         }
     }
@@ -296,18 +312,52 @@ pub fn run(opts: &Options) -> anyhow::Result<PathBuf> {
     write_tables(&opts.out, &all)
 }
 
-/// The variant trained under the budget: its run resumed or started, its
+/// A learned variant's budget and configuration: the full model and its
+/// ablations under `base`, a baseline under its own preset's schedule
+/// (with `base`'s seed and time limit).
+fn training_plan(v: &Variant, base: &Budget) -> anyhow::Result<(Budget, TrainConfig)> {
+    match v.escort {
+        Escort::Learned(ablation) => {
+            let mut config = TrainConfig::preset(&base.preset)?;
+            config.model.ablation = ablation;
+            Ok((base.clone(), config))
+        }
+        Escort::Baseline(preset) => {
+            let config = TrainConfig::preset(preset)?;
+            let budget = Budget {
+                preset: preset.into(),
+                updates: config.schedule.updates,
+                ..base.clone()
+            };
+            Ok((budget, config))
+        }
+        Escort::Scripted(_) => anyhow::bail!("{} is not trained", v.name),
+    }
+}
+
+/// Whether the run that wrote checkpoint `ck` had spent its budget.
+fn run_finished(ck: &Path) -> anyhow::Result<bool> {
+    let path = ck.join(train::STATE_JSON);
+    let state: train::TrainerState = serde_json::from_slice(
+        &std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?,
+    )?;
+    Ok(state.finished())
+}
+
+/// The variant trained under its budget: its run resumed or started, its
 /// final checkpoint and files copied into the results.
-fn trained(opts: &Options, v: &Variant, ablation: Ablation) -> anyhow::Result<Training> {
+fn trained(opts: &Options, v: &Variant) -> anyhow::Result<Training> {
+    let (budget, mut config) = training_plan(v, &opts.budget)?;
+    let ablation = config.model.ablation;
     let results = opts.out.join(&v.name);
     let record = results.join("training.json");
     if let Ok(t) = read_json::<Training>(&record) {
         anyhow::ensure!(
-            t.budget == opts.budget,
+            t.budget == budget,
             "{} was trained under {:?}, not {:?}: move {} away to retrain",
             v.name,
             t.budget,
-            opts.budget,
+            budget,
             results.display()
         );
         return Ok(t);
@@ -315,15 +365,13 @@ fn trained(opts: &Options, v: &Variant, ablation: Ablation) -> anyhow::Result<Tr
     let dir = opts.runs.join(&v.name);
     let resume = train::latest_checkpoint(&dir)?;
     let done = match &resume {
-        Some(ck) => policy::checkpoint::read_manifest(ck)?.step >= opts.budget.updates,
+        Some(ck) => run_finished(ck)?,
         None => false,
     };
     if !done {
-        let mut config = TrainConfig::preset(&opts.budget.preset)?;
-        config.model.ablation = ablation;
         let length = RunLength {
-            updates: Some(opts.budget.updates),
-            time_limit_s: Some(opts.budget.time_limit_s),
+            updates: Some(budget.updates),
+            time_limit_s: Some(budget.time_limit_s),
         };
         length.apply(&mut config.schedule);
         let parts: Vec<String> = ablation.parts().iter().map(|p| p.to_string()).collect();
@@ -331,13 +379,14 @@ fn trained(opts: &Options, v: &Variant, ablation: Ablation) -> anyhow::Result<Tr
         train::run(RunOptions {
             config,
             out: dir.clone(),
-            seed: opts.budget.seed,
+            seed: budget.seed,
             resume: resume.clone(),
             init_from: None,
             episodes_dir: None,
             command: format!(
-                "trainer tables (variant {}, ablate [{}])",
+                "trainer tables (variant {}, preset {}, ablate [{}])",
                 v.name,
+                budget.preset,
                 parts.join(", ")
             ),
             progress: opts.progress,
@@ -357,11 +406,10 @@ fn trained(opts: &Options, v: &Variant, ablation: Ablation) -> anyhow::Result<Tr
         ablation.parts()
     );
     anyhow::ensure!(
-        manifest.step >= opts.budget.updates,
-        "{} stopped at update {} of {} (its time limit?); run again to resume",
+        run_finished(&last)?,
+        "{} stopped at update {} before its budget was spent (its time limit?); run again to resume",
         v.name,
-        manifest.step,
-        opts.budget.updates
+        manifest.step
     );
     std::fs::create_dir_all(results.join("training"))?;
     for file in [
@@ -370,6 +418,7 @@ fn trained(opts: &Options, v: &Variant, ablation: Ablation) -> anyhow::Result<Tr
         "eval.jsonl",
         "curriculum.jsonl",
         "episodes.csv",
+        "ppo.csv",
     ] {
         let from = dir.join(file);
         if from.is_file() {
@@ -384,7 +433,7 @@ fn trained(opts: &Options, v: &Variant, ablation: Ablation) -> anyhow::Result<Tr
     let (env_steps, wall_s) = last_evaluation(&dir.join("eval.jsonl"))?;
     let (parameters, live_parameters) = parameter_counts(&ck, &manifest.config)?;
     let t = Training {
-        budget: opts.budget.clone(),
+        budget,
         version: manifest.version.clone(),
         weights_sha256: manifest.weights_sha256.clone(),
         updates: manifest.step,
@@ -438,7 +487,7 @@ fn evaluated(opts: &Options, v: &Variant, preset: Preset, class: Class) -> anyho
         return Ok(());
     }
     let (policy, checkpoint, controller) = match v.escort {
-        Escort::Learned(_) => {
+        Escort::Learned(_) | Escort::Baseline(_) => {
             let dir = opts.out.join(&v.name).join("checkpoint");
             let ck = policy::checkpoint::load(&dir, &candle_core::Device::Cpu)
                 .with_context(|| format!("cannot load {} (train it first)", dir.display()))?;
@@ -689,8 +738,9 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
     line(
         "Escorts' win % [95% interval] over fixed-seed episodes (seed and episodes in each \
          cell's JSON), the final checkpoint of each variant's run. `—`: not run yet. \
-         The baselines MADDPG, QMIX, GNN-AC and MAPPO are not built; their paper numbers \
-         are listed beside ours."
+         The baselines MAPPO and GNN-AC are learners of this trainer (presets `mappo` and \
+         `gnn-ac`) under the full model's compute; MADDPG and QMIX are not built, their \
+         paper numbers are listed beside ours."
             .into(),
     );
     line(String::new());
@@ -710,7 +760,7 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
             )
         })
         .collect();
-    line("## Training (one budget for every learned variant)".into());
+    line("## Training (the `cpu` budget for the full model and its ablations; the baselines under the same env steps and seconds)".into());
     line(String::new());
     line("| variant | preset | updates | env-steps | train s | checkpoint | weights sha256 | parameters read |".into());
     line("|---|---|---|---|---|---|---|---|".into());
@@ -740,13 +790,20 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
     line("|---|---|---|---|---|---|".into());
     for v in variants
         .iter()
-        .filter(|v| v.name == "adv-transac" || matches!(v.escort, Escort::Scripted(_)))
+        .filter(|v| v.name == "adv-transac" || !matches!(v.escort, Escort::Learned(_)))
     {
-        let paper = if v.name == "adv-transac" {
-            "92.5 / 78.5".to_string()
-        } else {
-            "—".into()
-        };
+        let paper = paper::TABLE2
+            .iter()
+            .find(|r| {
+                let name = if v.name == "adv-transac" {
+                    Some("Adv-TransAC (Ours)")
+                } else {
+                    v.paper
+                };
+                Some(r.0) == name
+            })
+            .map(|r| format!("{:.1} / {:.1}", r.1, r.2))
+            .unwrap_or_else(|| "—".into());
         line(format!(
             "| {} | {} | {} | {} | {} / {} | {paper} |",
             v.label,
@@ -806,7 +863,10 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
     line("| variant | win % | change from the full model, points | HVU damage | destruction % | paper (win %, HVU damage) |".into());
     line("|---|---|---|---|---|---|".into());
     let full = cell("adv-transac", "4v3", Class::Learned);
-    for v in variants {
+    for v in variants
+        .iter()
+        .filter(|v| !matches!(v.escort, Escort::Baseline(_)))
+    {
         let mine = cell(&v.name, "4v3", Class::Learned);
         let change = match (mine, full) {
             (Some(a), Some(b)) if v.name != "adv-transac" => difference(a, b),

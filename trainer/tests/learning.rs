@@ -661,3 +661,87 @@ fn threat_shaping_adds_the_discounted_change_of_potential_to_the_targets() {
         }
     }
 }
+
+/// Two episodes over the same states: in one every escort holds thrust
+/// +0.5 and the team is rewarded at every tick, in the other -0.5 and it is
+/// punished. The value head cannot tell them apart (their states are the
+/// same), so the advantages have the reward's sign, and one PPO round must
+/// raise the first episode's actions' likelihood against the second's.
+#[test]
+fn a_ppo_round_raises_the_likelihood_of_advantaged_actions_against_the_rest() {
+    use rand::SeedableRng;
+    let mut cfg = TrainConfig::mappo();
+    let p = cfg.ppo.as_mut().unwrap();
+    p.segment = 16;
+    p.minibatch_segments = 4;
+    p.epochs = 8;
+    // No entropy bonus: it widens the policy and lowers every likelihood.
+    p.entropy_coef = 0.0;
+    cfg.algorithm.threat_shaping = 0.0;
+    let (base, _) = scripted_episode(21, 64);
+    let with = |thrust: f32, reward: f32| {
+        let mut ep = base.clone();
+        for pair in ep.actions.chunks_mut(2) {
+            pair[0] = thrust;
+        }
+        ep.rewards.iter_mut().for_each(|r| *r = reward);
+        ep.terminal = true;
+        ep.source = Source::Policy;
+        ep
+    };
+    let mut replay = Replay::new(1 << 20, 1 << 30);
+    replay.push(with(0.5, 1.0)).unwrap();
+    replay.push(with(-0.5, -1.0)).unwrap();
+    let mut l = learner(&cfg, &replay);
+    let whole = |i: usize| trainer::replay::Segment {
+        episode: i,
+        start: 0,
+        lo: 0,
+        end: replay.episode(i).transitions(),
+    };
+    let mean_log_prob = |l: &Learner, i: usize| -> f32 {
+        let batch = Batch::new(&replay, &[whole(i)], &Device::Cpu).unwrap();
+        l.action_log_probs(&batch)
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let before = [mean_log_prob(&l, 0), mean_log_prob(&l, 1)];
+    let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+    let stats = l.ppo_round(&replay, &mut rng).unwrap();
+    let after = [mean_log_prob(&l, 0), mean_log_prob(&l, 1)];
+    // Both can fall (a wider policy lowers the punished actions' likelihood
+    // more than the rewarded ones'); the gap between them is what the
+    // advantages' signs decide.
+    let gap = |x: [f32; 2]| x[0] - x[1];
+    assert!(
+        gap(after) > gap(before) + 0.03,
+        "rewarded minus punished: {before:?} -> {after:?}"
+    );
+    assert_eq!(stats.transitions, 128);
+    assert_eq!(stats.updates, 8 * 2, "{stats:?}");
+    assert!(
+        stats.value_loss.is_finite() && stats.entropy.is_finite(),
+        "{stats:?}"
+    );
+    assert!((0.0..=1.0).contains(&stats.clip_fraction), "{stats:?}");
+}
+
+/// A run's budget ends it at whichever of updates, env steps and seconds
+/// of training is spent first; unset parts do not end it.
+#[test]
+fn a_run_ends_at_the_first_part_of_its_budget_spent() {
+    let mut s = TrainConfig::mappo().schedule;
+    s.updates = 100;
+    s.env_steps = 1_000;
+    s.train_s = 60.0;
+    assert!(!s.spent(99, 999, 59.0));
+    assert!(s.spent(100, 0, 0.0));
+    assert!(s.spent(0, 1_000, 0.0));
+    assert!(s.spent(0, 0, 60.0));
+    s.env_steps = 0;
+    s.train_s = 0.0;
+    assert!(!s.spent(99, u64::MAX, f64::MAX));
+}

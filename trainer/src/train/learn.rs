@@ -48,6 +48,21 @@ impl Run {
         Ok(())
     }
 
+    /// Seconds of training over every invocation of the run.
+    pub(super) fn train_s(&self) -> f64 {
+        self.train_s_before + self.started.elapsed().as_secs_f64()
+    }
+
+    /// Whether the run's budget is spent ([`ScheduleConfig::spent`]).
+    ///
+    /// [`ScheduleConfig::spent`]: crate::config::ScheduleConfig::spent
+    pub(super) fn budget_spent(&self) -> bool {
+        self.cfg
+            .schedule
+            .spent(self.learner.updates(), self.env_steps, self.train_s())
+    }
+
+    /// Whether this invocation's wall-clock limit is reached.
     pub(super) fn out_of_time(&self) -> bool {
         let limit = self.cfg.schedule.time_limit_s;
         limit > 0 && self.started.elapsed().as_secs() >= limit
@@ -57,6 +72,9 @@ impl Run {
     /// then learning with a checkpoint every `eval_every` updates until the
     /// run's updates or time are spent, and a last checkpoint.
     pub(super) fn train(&mut self) -> anyhow::Result<()> {
+        if self.cfg.ppo.is_some() {
+            return self.train_on_policy();
+        }
         let total = self.cfg.schedule.updates;
         self.progress.set_length(total);
         self.progress.set_position(self.learner.updates());
@@ -92,9 +110,15 @@ impl Run {
         }
         self.evaluate_and_checkpoint()?;
         let every = self.cfg.schedule.eval_every;
-        while self.learner.updates() < total && !self.out_of_time() {
+        while !self.budget_spent() && !self.out_of_time() {
             let next = ((self.learner.updates() / every + 1) * every).min(total);
-            self.learn(next, in_time)?;
+            self.learn(next, |r: &Run| {
+                if r.out_of_time() || r.budget_spent() {
+                    Flow::Stop
+                } else {
+                    Flow::Continue
+                }
+            })?;
             if self.learner.updates().is_multiple_of(every) {
                 self.evaluate_and_checkpoint()?;
             }
@@ -261,6 +285,97 @@ impl Run {
             }
         }
         self.collect = Some(c);
+        Ok(())
+    }
+
+    /// An on-policy run (the MAPPO baseline, `TrainConfig::ppo`): rounds of
+    /// policy episodes and PPO updates until its budget is spent, evaluated
+    /// and checkpointed every `eval_every` updates and at the end.
+    fn train_on_policy(&mut self) -> anyhow::Result<()> {
+        let every = self.cfg.schedule.eval_every.max(1);
+        self.progress.set_length(self.cfg.schedule.env_steps);
+        if self.opts.resume.is_none() {
+            self.evaluate_and_checkpoint()?;
+        }
+        let mut next_eval = (self.learner.updates() / every + 1) * every;
+        while !self.budget_spent() && !self.out_of_time() {
+            self.ppo_round()?;
+            if self.learner.updates() >= next_eval {
+                self.evaluate_and_checkpoint()?;
+                next_eval = (self.learner.updates() / every + 1) * every;
+            }
+        }
+        self.evaluate_and_checkpoint()?;
+        Ok(())
+    }
+
+    /// One round: `episodes_per_round` policy episodes with sampled actions,
+    /// all at once, then PPO on them (and only them).
+    fn ppo_round(&mut self) -> anyhow::Result<()> {
+        let p = self.cfg.ppo.clone().expect("an on-policy run");
+        let policy = self.learner.snapshot()?;
+        let mut fleet = Fleet::new(self.preset, p.episodes_per_round);
+        for _ in 0..p.episodes_per_round {
+            let spec = EpisodeSpec {
+                opponent: self.curriculum.opponent(&mut self.rng),
+                seed: episode_seed(self.opts.seed, self.next_seed),
+                controller: Controller::Policy,
+                record: true,
+                label: false,
+            };
+            self.next_seed += 1;
+            fleet.start(spec, &policy)?;
+        }
+        // Seeded by the episodes so far, so a resumed run draws what an
+        // uninterrupted one would.
+        let mut explore = StdRng::seed_from_u64(self.opts.seed ^ 0xe4b1 ^ (self.episodes << 20));
+        let mut round = crate::replay::Replay::new(
+            self.cfg.data.replay_transitions,
+            self.cfg.data.replay_bytes,
+        );
+        let (mut wins, mut played) = (0u32, 0u32);
+        while fleet.running() > 0 {
+            let finished = fleet.step(&policy, Some(&mut explore))?;
+            self.env_steps += fleet.running() as u64 + finished.len() as u64;
+            for mut f in finished {
+                played += 1;
+                wins += u32::from(f.summary.outcome == Some(Outcome::Success));
+                if let Some(ep) = f.stored.take() {
+                    round.push(ep)?;
+                }
+                self.finish_episode(f)?;
+            }
+        }
+        let t0 = Instant::now();
+        let s = self.learner.ppo_round(&round, &mut self.rng)?;
+        let (updates, env_steps, train_s) =
+            (self.learner.updates(), self.env_steps, self.train_s());
+        writeln!(
+            self.files.ppo()?,
+            "{},{},{:.1},{},{:.5},{:.5},{:.4},{:.5},{:.4},{:.5},{:.3},{:.1}",
+            updates,
+            env_steps,
+            train_s,
+            s.transitions,
+            s.policy_loss,
+            s.value_loss,
+            s.entropy,
+            s.approx_kl,
+            s.clip_fraction,
+            s.advantage_std,
+            f64::from(wins) / f64::from(played.max(1)),
+            t0.elapsed().as_secs_f64()
+        )?;
+        self.progress.set_position(self.env_steps);
+        self.progress.set_message(format!(
+            "{} | round won {wins}/{played} | kl {:.4} clip {:.3} entropy {:.2} value {:.5} | {} updates",
+            self.curriculum.stage().name(),
+            s.approx_kl,
+            s.clip_fraction,
+            s.entropy,
+            s.value_loss,
+            self.learner.updates()
+        ));
         Ok(())
     }
 

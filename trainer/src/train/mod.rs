@@ -68,6 +68,19 @@ pub struct TrainerState {
     pub curriculum: Curriculum,
     /// The run's seed.
     pub seed: u64,
+    /// Seconds of training over every invocation of the run (the budget of
+    /// an on-policy run; 0 in states written before it was kept).
+    #[serde(default)]
+    pub train_s: f64,
+}
+
+impl TrainerState {
+    /// Whether the run this state was saved from has spent its budget.
+    pub fn finished(&self) -> bool {
+        self.config
+            .schedule
+            .spent(self.updates, self.env_steps, self.train_s)
+    }
 }
 
 /// File names of the trainer state inside a checkpoint directory.
@@ -212,6 +225,8 @@ pub struct Run {
     /// The evaluations so far, for the learning curves.
     curve: Vec<CurvePoint>,
     started: Instant,
+    /// Seconds of training before this invocation (a resumed run's).
+    train_s_before: f64,
     collect: Option<Collect>,
     pusher: Option<Pusher>,
     last_push: Option<PushReport>,

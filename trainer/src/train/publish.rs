@@ -26,6 +26,9 @@ pub(super) struct Files {
     pub(super) eval: File,
     /// `curriculum.jsonl`: every curriculum advance.
     pub(super) curriculum: File,
+    /// `ppo.csv`: every round of an on-policy run, opened on first use.
+    ppo: Option<File>,
+    out: PathBuf,
 }
 
 impl Files {
@@ -42,7 +45,20 @@ impl Files {
             )?,
             eval: append(&out.join("eval.jsonl"), None)?,
             curriculum: append(&out.join("curriculum.jsonl"), None)?,
+            ppo: None,
+            out: out.to_path_buf(),
         })
+    }
+
+    /// `ppo.csv`, created with its header by the first round.
+    pub(super) fn ppo(&mut self) -> anyhow::Result<&mut File> {
+        if self.ppo.is_none() {
+            self.ppo = Some(append(
+                &self.out.join("ppo.csv"),
+                Some("update,env_steps,train_s,transitions,policy_loss,value_loss,entropy,approx_kl,clip_fraction,advantage_std,round_win_rate,update_s"),
+            )?);
+        }
+        Ok(self.ppo.as_mut().expect("opened above"))
     }
 }
 
@@ -183,6 +199,7 @@ impl Run {
             episodes: self.episodes,
             curriculum: self.curriculum.clone(),
             seed: self.opts.seed,
+            train_s: self.train_s(),
         };
         let tensors_tmp = self.opts.out.join(format!(".{STATE_TENSORS}.tmp"));
         candle_core::safetensors::save(&self.learner.state_tensors(), &tensors_tmp)?;

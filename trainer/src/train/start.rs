@@ -129,6 +129,7 @@ impl Run {
             best: f64::NEG_INFINITY,
             curve: Vec::new(),
             started: Instant::now(),
+            train_s_before: resumed.as_ref().map_or(0.0, |s| s.train_s),
         })
     }
 }

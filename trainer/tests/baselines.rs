@@ -1,0 +1,113 @@
+//! The baseline learners of `trainer tables` as whole runs of `train::run`,
+//! shrunk: MAPPO (on-policy PPO rounds) and GNN-AC (off-policy actor-critic
+//! from seeded weights) each train, stop at their budget, leave a servable
+//! checkpoint of their architecture, and a finished run resumed trains no
+//! further.
+
+use trainer::train::{self, Rollouts, RunLength, RunOptions, TrainerState};
+use trainer::TrainConfig;
+
+fn options(config: TrainConfig, out: &std::path::Path) -> RunOptions {
+    RunOptions {
+        config,
+        out: out.to_path_buf(),
+        seed: 7,
+        resume: None,
+        init_from: None,
+        episodes_dir: None,
+        command: "trainer train (baselines test)".into(),
+        progress: false,
+        push: None,
+        rollouts: Rollouts::Simulator,
+        length: RunLength::default(),
+    }
+}
+
+fn state(ck: &std::path::Path) -> TrainerState {
+    serde_json::from_slice(&std::fs::read(ck.join(train::STATE_JSON)).unwrap()).unwrap()
+}
+
+#[test]
+fn mappo_runs_rounds_until_its_env_steps_are_spent_and_resumes_finished() {
+    let root = tempfile::tempdir().unwrap();
+    let mut cfg = TrainConfig::mappo();
+    cfg.data.warmup_episodes = 2;
+    cfg.schedule.eval_episodes = 1;
+    cfg.schedule.eval_every = 1_000_000;
+    let p = cfg.ppo.as_mut().unwrap();
+    p.episodes_per_round = 2;
+    p.epochs = 1;
+    p.minibatch_segments = 8;
+    // Past the warm start's two episodes: at least one round.
+    cfg.schedule.env_steps = 3_000;
+    let out = root.path().join("mappo");
+    let last = train::run(options(cfg.clone(), &out)).unwrap();
+    let s = state(&last);
+    assert!(s.finished(), "{s:?}");
+    assert!(s.env_steps >= 3_000 && s.updates > 0, "{s:?}");
+    assert!(s.train_s > 0.0);
+    let manifest = policy::checkpoint::read_manifest(&last).unwrap();
+    assert_eq!(manifest.config.ablation, cfg.model.ablation);
+    assert!(
+        manifest.version.starts_with("mappo-"),
+        "{}",
+        manifest.version
+    );
+    policy::checkpoint::load(&last, &candle_core::Device::Cpu).unwrap();
+
+    let rounds = std::fs::read_to_string(out.join("ppo.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = rounds
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+        .collect();
+    assert!(!rows.is_empty(), "{rounds}");
+    for r in &rows {
+        // policy loss, value loss, entropy, kl, clip fraction all finite;
+        // one epoch of PPO starts at ratio 1 and stays near it.
+        assert!(r[4..10].iter().all(|x| x.is_finite()), "{r:?}");
+        assert!(r[7].abs() < 0.05 && (0.0..=1.0).contains(&r[8]), "{r:?}");
+    }
+    // Every training episode is the policy's (no demonstrations, no labels).
+    let episodes = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+    assert!(
+        episodes
+            .lines()
+            .skip(1)
+            .all(|l| l.split(',').nth(3) == Some("policy")),
+        "{episodes}"
+    );
+
+    let mut again = options(cfg, &out);
+    again.resume = Some(last.clone());
+    let resumed = train::run(again).unwrap();
+    assert_eq!(
+        state(&resumed).updates,
+        s.updates,
+        "a finished run trained on"
+    );
+}
+
+#[test]
+fn gnn_ac_learns_off_policy_without_cloning_until_its_updates_are_spent() {
+    let root = tempfile::tempdir().unwrap();
+    let mut cfg = TrainConfig::gnn_ac();
+    cfg.data.warmup_episodes = 2;
+    cfg.data.envs = 2;
+    cfg.algorithm.batch = 32;
+    cfg.algorithm.segment = 8;
+    cfg.algorithm.critic_warmup_updates = 2;
+    cfg.schedule.eval_episodes = 1;
+    cfg.schedule.updates = 4;
+    let out = root.path().join("gnn-ac");
+    let last = train::run(options(cfg.clone(), &out)).unwrap();
+    let s = state(&last);
+    assert!(s.finished() && s.updates == 4, "{s:?}");
+    let manifest = policy::checkpoint::read_manifest(&last).unwrap();
+    assert_eq!(manifest.config.ablation, cfg.model.ablation);
+    policy::checkpoint::load(&last, &candle_core::Device::Cpu).unwrap();
+    // Actor-critic from the first update: no cloning phase before it.
+    let updates = std::fs::read_to_string(out.join("eval.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(updates.lines().next().unwrap()).unwrap();
+    assert_eq!(first["update"], 0, "{updates}");
+}
