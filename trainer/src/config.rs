@@ -428,9 +428,11 @@ impl TrainConfig {
     /// (the modalities concatenated, no temporal transformer, no opponent
     /// encoder: `Ablation` fusion, temporal and opponent encoder off), one
     /// network shared by every escort, learning by [`PpoConfig`] from
-    /// seeded weights with the paper's settings for continuous control
-    /// (clip 0.2, GAE lambda 0.95, entropy 0.01, Adam 5e-4, gradient clip
-    /// 10), with what this repository's actor-critic phase (`cpu-rl`) found
+    /// seeded weights with the paper's settings (clip 0.2, GAE lambda 0.95,
+    /// Adam 5e-4, gradient clip 10) and PPO's for continuous control
+    /// (no entropy bonus: a first run at MAPPO's 0.01 widened the
+    /// deviations, entropy 2.8 to 4.2 nats per escort, and won no training
+    /// episode in 3,400 updates), with what this repository's actor-critic phase (`cpu-rl`) found
     /// 150-250 s episodes need: a per-tick discount of 0.995 and the
     /// potential-based shaping on the attackers' distance to the HVU. It
     /// runs 4 epochs per round where the paper runs 5-15 (the compute
@@ -466,7 +468,7 @@ impl TrainConfig {
             clip: 0.2,
             gae_lambda: 0.95,
             value_coef: 0.5,
-            entropy_coef: 0.01,
+            entropy_coef: 0.0,
             value_hidden: 128,
         });
         cfg
