@@ -22,6 +22,23 @@ pub struct CriticConfig {
     pub temporal: TransformerConfig,
     /// Hidden width of the Q head (state summary joined with the joint action).
     pub q_hidden: usize,
+    /// How the critic summarizes a tick's state.
+    #[serde(default)]
+    pub kind: CriticKind,
+}
+
+/// The critic's state summary.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CriticKind {
+    /// Graph attention over escort and attacker nodes per tick, then a
+    /// causal transformer over the snapshots (3.4.2).
+    #[default]
+    Gat,
+    /// Every escort's hidden state at the tick, concatenated, through a
+    /// two-layer perceptron (MADDPG's critic on the joint observation; no
+    /// graph, no history).
+    Mlp,
 }
 
 /// The learning algorithm (3.4.2, Algorithm 1).
@@ -69,6 +86,18 @@ pub struct AlgorithmConfig {
     /// signal at every tick of an approach (0: none).
     #[serde(default)]
     pub threat_shaping: f64,
+    /// A deterministic actor (MADDPG): the actor loss and the targets read
+    /// `tanh(mean)`, with no entropy term (set `entropy` to 0), and rollouts
+    /// explore with this fixed pre-squash Gaussian noise around it. `None`:
+    /// the stochastic, entropy-regularized actor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deterministic_noise: Option<f64>,
+    /// Weight of the penalty on the squared pre-squash action means in the
+    /// actor loss (MADDPG's reference code has 1e-3 on its policy's
+    /// outputs): a deterministic actor pushed by `dQ/da` otherwise runs its
+    /// means into the squash's flat ends, where its gradient dies (0: none).
+    #[serde(default)]
+    pub action_l2: f64,
 }
 
 /// Replay bounds and data collection.
@@ -254,6 +283,7 @@ impl TrainConfig {
                     dropout: 0.1,
                 },
                 q_hidden: 512,
+                kind: CriticKind::Gat,
             },
             algorithm: AlgorithmConfig {
                 gamma: 0.99,
@@ -271,6 +301,8 @@ impl TrainConfig {
                 reward_scale: 1.0,
                 critic_warmup_updates: 0,
                 threat_shaping: 0.0,
+                deterministic_noise: None,
+                action_l2: 0.0,
             },
             data: DataConfig {
                 replay_transitions: 1_000_000,
@@ -329,6 +361,7 @@ impl TrainConfig {
                     dropout: 0.0,
                 },
                 q_hidden: 128,
+                kind: CriticKind::Gat,
             },
             algorithm: AlgorithmConfig {
                 gamma: 0.99,
@@ -346,6 +379,8 @@ impl TrainConfig {
                 reward_scale: 1.0,
                 critic_warmup_updates: 0,
                 threat_shaping: 0.0,
+                deterministic_noise: None,
+                action_l2: 0.0,
             },
             data: DataConfig {
                 replay_transitions: 1_000_000,
@@ -511,6 +546,45 @@ impl TrainConfig {
         cfg
     }
 
+    /// MADDPG (Lowe et al. 2017, "Multi-Agent Actor-Critic for Mixed
+    /// Cooperative-Competitive Environments") as this trainer builds it:
+    /// deterministic actors (one MLP over the current tick shared by every
+    /// escort, as MAPPO's: fusion, temporal and opponent encoder off),
+    /// exploring with a fixed Gaussian noise of 0.2 before the squash; twin
+    /// centralized critics on the joint observation and action (every
+    /// escort's hidden state concatenated through an MLP, no graph, no
+    /// history: [`CriticKind::Mlp`]); the actor ascends `Q(s, mu(s))`, no
+    /// entropy, no cloning term, and the reference code's 1e-3 penalty on the
+    /// squared action means. Lowe et al.'s Adam rate of 0.01 is for 64-unit
+    /// networks; here 1e-3 for the critics and 1e-4 for the actor (at 1e-3
+    /// its means ran into the squash's flat ends within 125 updates of the
+    /// critic warm-up's end, and its gradient died), their tau of 0.01; the
+    /// discount and shaping are `cpu-rl`'s (0.995, 0.5), and so are the
+    /// 1,000 critic-only updates first. Deviations: the next action of a
+    /// target comes from the current actor (no target actor, as in this
+    /// trainer's soft actor-critic), and the twin critics' minimum (TD3's)
+    /// where MADDPG has one. Data and budget as GNN-AC's: the `cpu`
+    /// preset's teacher episodes and demonstration share as off-policy
+    /// experience, [`TrainConfig::baseline_budget`].
+    pub fn maddpg() -> Self {
+        let mut cfg = Self::gnn_ac();
+        cfg.name = "maddpg".into();
+        cfg.model.ablation = policy::Ablation::default()
+            .without(policy::Part::Fusion)
+            .without(policy::Part::Temporal)
+            .without(policy::Part::OpponentEncoder);
+        cfg.critic.kind = CriticKind::Mlp;
+        let a = &mut cfg.algorithm;
+        a.entropy = 0.0;
+        a.deterministic_noise = Some(0.2);
+        a.action_l2 = 1e-3;
+        a.lr_actor = 1e-4;
+        a.lr_meta = 1e-4;
+        a.lr_critic = 1e-3;
+        a.tau = 0.01;
+        cfg
+    }
+
     /// The compute budget of a baseline learner: what the `cpu` preset's
     /// full model took under `trainer tables` (1,983,718 env steps, 1,677 s
     /// of training on one core), as 2.0 M env steps and 1,700 s, whichever
@@ -536,9 +610,10 @@ impl TrainConfig {
             "cpu-rl" => Ok(Self::cpu_rl()),
             "mappo" => Ok(Self::mappo()),
             "gnn-ac" => Ok(Self::gnn_ac()),
+            "maddpg" => Ok(Self::maddpg()),
             other => {
                 anyhow::bail!(
-                    "unknown training preset {other:?} (expected \"cpu\", \"cpu-rl\", \"mappo\", \"gnn-ac\" or \"paper\")"
+                    "unknown training preset {other:?} (expected \"cpu\", \"cpu-rl\", \"mappo\", \"gnn-ac\", \"maddpg\" or \"paper\")"
                 )
             }
         }
@@ -625,6 +700,16 @@ impl TrainConfig {
                 "ppo: value_coef and entropy_coef must not be negative"
             );
         }
+        if let Some(noise) = a.deterministic_noise {
+            anyhow::ensure!(
+                noise.is_finite() && noise > 0.0,
+                "algorithm.deterministic_noise must be positive, not {noise}"
+            );
+            anyhow::ensure!(
+                a.entropy == 0.0,
+                "a deterministic actor (algorithm.deterministic_noise) has no entropy term: set algorithm.entropy to 0"
+            );
+        }
         anyhow::ensure!(
             self.schedule.train_s.is_finite() && self.schedule.train_s >= 0.0,
             "schedule.train_s must be finite and not negative"
@@ -704,6 +789,7 @@ mod tests {
             TrainConfig::cpu_rl(),
             TrainConfig::mappo(),
             TrainConfig::gnn_ac(),
+            TrainConfig::maddpg(),
             TrainConfig::paper(),
         ] {
             cfg.validate().unwrap();

@@ -17,7 +17,7 @@ use policy::nn::{softmax, Kernels, Linear, Mlp, Pass};
 use policy::temporal::TemporalEncoder;
 use policy::TemporalMode;
 
-use crate::config::CriticConfig;
+use crate::config::{CriticConfig, CriticKind};
 
 /// Score bias for masked keys (as in the policy's attention).
 const MASKED: f64 = -1.0e9;
@@ -94,12 +94,22 @@ impl GatLayer {
 /// One critic: state encoder (nodes, GAT, transformer) and Q head.
 #[derive(Debug, Clone)]
 pub struct Critic {
-    escort_in: Linear,
-    attacker_in: Mlp,
-    gat: Vec<GatLayer>,
-    temporal: TemporalEncoder,
+    state: StateEncoder,
     q: Mlp,
     escorts: usize,
+}
+
+/// How a critic summarizes a tick ([`CriticKind`]).
+#[derive(Debug, Clone)]
+enum StateEncoder {
+    Gat {
+        escort_in: Linear,
+        attacker_in: Mlp,
+        gat: Vec<GatLayer>,
+        temporal: TemporalEncoder,
+    },
+    /// The escorts' hidden states concatenated, `[E * d_actor] -> d`.
+    Joint(Mlp),
 }
 
 fn err(e: policy::Error) -> candle_core::Error {
@@ -118,28 +128,36 @@ impl Critic {
     ) -> candle_core::Result<Self> {
         let d = cfg.d_model;
         let k = Kernels::Composed;
+        let state = match cfg.kind {
+            CriticKind::Mlp => StateEncoder::Joint(
+                Mlp::new(escorts * d_actor, d, d, activation, vb.pp("joint"), k).map_err(err)?,
+            ),
+            CriticKind::Gat => StateEncoder::Gat {
+                escort_in: Linear::new(d_actor, d, vb.pp("escort_in"), k).map_err(err)?,
+                attacker_in: Mlp::new(
+                    ADVERSARY_FEATURES,
+                    d,
+                    d,
+                    activation,
+                    vb.pp("attacker_in"),
+                    k,
+                )
+                .map_err(err)?,
+                gat: (0..cfg.gat_layers)
+                    .map(|i| GatLayer::new(d, cfg.gat_heads, vb.pp(format!("gat{i}"))))
+                    .collect::<candle_core::Result<_>>()?,
+                temporal: TemporalEncoder::new(
+                    &cfg.temporal,
+                    TemporalMode::Streaming,
+                    activation,
+                    vb.pp("temporal"),
+                    k,
+                )
+                .map_err(err)?,
+            },
+        };
         Ok(Self {
-            escort_in: Linear::new(d_actor, d, vb.pp("escort_in"), k).map_err(err)?,
-            attacker_in: Mlp::new(
-                ADVERSARY_FEATURES,
-                d,
-                d,
-                activation,
-                vb.pp("attacker_in"),
-                k,
-            )
-            .map_err(err)?,
-            gat: (0..cfg.gat_layers)
-                .map(|i| GatLayer::new(d, cfg.gat_heads, vb.pp(format!("gat{i}"))))
-                .collect::<candle_core::Result<_>>()?,
-            temporal: TemporalEncoder::new(
-                &cfg.temporal,
-                TemporalMode::Streaming,
-                activation,
-                vb.pp("temporal"),
-                k,
-            )
-            .map_err(err)?,
+            state,
             q: Mlp::new(d + 2 * escorts, cfg.q_hidden, 1, activation, vb.pp("q"), k)
                 .map_err(err)?,
             escorts,
@@ -156,13 +174,27 @@ impl Critic {
         attackers: &SetBatch,
         valid: &Tensor,
     ) -> candle_core::Result<Tensor> {
-        let (b, e, t, _) = hidden.dims4()?;
-        let escorts = self
-            .escort_in
+        let (b, e, t, d_actor) = hidden.dims4()?;
+        let (escort_in, attacker_in, gat, temporal) = match &self.state {
+            StateEncoder::Joint(mlp) => {
+                let joined = hidden
+                    .transpose(1, 2)?
+                    .contiguous()?
+                    .reshape((b, t, e * d_actor))?;
+                return mlp.forward(&joined).map_err(err);
+            }
+            StateEncoder::Gat {
+                escort_in,
+                attacker_in,
+                gat,
+                temporal,
+            } => (escort_in, attacker_in, gat, temporal),
+        };
+        let escorts = escort_in
             .forward(&hidden.transpose(1, 2)?.contiguous()?)
             .map_err(err)?
             .reshape((b * t, e, ()))?; // [B*T, E, d]
-        let attackers_h = self.attacker_in.forward(&attackers.features).map_err(err)?; // [B*T, S, d]
+        let attackers_h = attacker_in.forward(&attackers.features).map_err(err)?; // [B*T, S, d]
         let mut nodes = Tensor::cat(&[&escorts, &attackers_h], 1)?; // [B*T, E+S, d]
         let mask = Tensor::cat(
             &[
@@ -171,7 +203,7 @@ impl Critic {
             ],
             1,
         )?;
-        for layer in &self.gat {
+        for layer in gat {
             nodes = layer.forward(&nodes, &mask)?;
         }
         // Masked mean over the nodes as a batched matmul `[1, n] x [n, d]`:
@@ -183,8 +215,7 @@ impl Critic {
             .squeeze(1)?
             .broadcast_div(&mask.sum_keepdim(1)?)?; // [B*T, d]
         let snapshots = pooled.reshape((b, t, ()))?;
-        let (out, _) = self
-            .temporal
+        let (out, _) = temporal
             .forward_banded(&snapshots, valid, Pass::Training)
             .map_err(err)?;
         Ok(out)

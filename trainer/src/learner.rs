@@ -580,9 +580,14 @@ impl Learner {
         let log_std = out.head.narrow(D::Minus1, 2, 2)?.clamp(-5.0, 1.0)?;
         // Exploration noise from the learner's seeded generator (candle's
         // own is not seedable per run), so a run is reproducible.
-        let noise: Vec<f32> = (0..mean.elem_count())
-            .map(|_| rng.sample(rand_distr::StandardNormal))
-            .collect();
+        // A deterministic actor (MADDPG) acts at its mean: no noise.
+        let noise: Vec<f32> = if a.deterministic_noise.is_some() {
+            vec![0.0; mean.elem_count()]
+        } else {
+            (0..mean.elem_count())
+                .map(|_| rng.sample(rand_distr::StandardNormal))
+                .collect()
+        };
         let eps = Tensor::from_vec(noise, mean.shape(), &self.device)?;
         let u = (&mean + (log_std.exp()? * &eps)?)?;
         let act = u.tanh()?; // [B, E, T, 2]
@@ -638,10 +643,18 @@ impl Learner {
             batch.count,
         )?;
         let bc = cloning_loss(&mean, &log_std, batch, e)?;
-        let actor_loss = match &bc {
+        let mut actor_loss = match &bc {
             Some(bc) => (&sac + (bc * bc_weight)?)?,
             None => sac.clone(),
         };
+        if a.action_l2 > 0.0 {
+            let penalty = masked_mean(
+                &mean.sqr()?.sum(D::Minus1)?.mean(1)?,
+                &batch.loss_mask,
+                batch.count,
+            )?;
+            actor_loss = (actor_loss + (penalty * a.action_l2)?)?;
+        }
 
         Ok(Losses {
             critic: critic_loss,

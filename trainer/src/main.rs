@@ -40,7 +40,9 @@ enum Command {
     /// Train the escort policy (warm start, cloning, actor-critic, curriculum).
     Train {
         /// Training preset: `cpu` (trains here), `cpu-rl` (the actor-critic
-        /// phase, with `--init-from` a cloned checkpoint) or `paper` (Table 1 sizes).
+        /// phase, with `--init-from` a cloned checkpoint), the baseline
+        /// learners of `trainer tables` from seeded weights (`mappo`,
+        /// `gnn-ac`, `maddpg`) or `paper` (Table 1 sizes).
         #[arg(long, default_value = "cpu")]
         preset: String,
         /// Output directory (created; reused when resuming).

@@ -101,6 +101,10 @@ pub struct Fleet {
     preset: Preset,
     slots: Vec<Option<Slot>>,
     env_steps: u64,
+    /// With it, sampled actions are the deterministic policy's plus this
+    /// fixed noise before the squash (MADDPG), not draws from the head's
+    /// own deviations.
+    exploration_noise: Option<f32>,
 }
 
 impl Fleet {
@@ -110,7 +114,15 @@ impl Fleet {
             preset,
             slots: (0..capacity).map(|_| None).collect(),
             env_steps: 0,
+            exploration_noise: None,
         }
+    }
+
+    /// Explores with a fixed pre-squash Gaussian noise of this deviation
+    /// around the deterministic action (`None`: the policy's own sampling).
+    pub fn with_exploration_noise(mut self, noise: Option<f64>) -> Self {
+        self.exploration_noise = noise.map(|n| n as f32);
+        self
     }
 
     /// Slots with no episode.
@@ -189,9 +201,10 @@ impl Fleet {
         let answers = if states.is_empty() {
             Vec::new()
         } else {
-            let mode = match rng {
-                Some(r) => ActionMode::Sampled(r),
-                None => ActionMode::Deterministic,
+            let mode = match (rng, self.exploration_noise) {
+                (Some(r), Some(noise)) => ActionMode::Noisy(r, noise),
+                (Some(r), None) => ActionMode::Sampled(r),
+                (None, _) => ActionMode::Deterministic,
             };
             policy.act_batch(&mut states, mode)?
         };

@@ -93,7 +93,7 @@ pub struct Variant {
 }
 
 /// Every row: the full model, each ablation, the baseline learners
-/// (MAPPO, GNN-AC), the two scripted escorts. MADDPG and QMIX are not built.
+/// (MAPPO, MADDPG, GNN-AC), the two scripted escorts. QMIX is not built.
 pub fn variants() -> Vec<Variant> {
     let mut v = vec![Variant {
         name: "adv-transac".into(),
@@ -116,10 +116,27 @@ pub fn variants() -> Vec<Variant> {
         });
     }
     v.push(Variant {
+        name: "mlp-actor".into(),
+        label: "MLP actor (fusion, temporal and opponent encoder off)".into(),
+        escort: Escort::Learned(
+            Ablation::default()
+                .without(Part::Fusion)
+                .without(Part::Temporal)
+                .without(Part::OpponentEncoder),
+        ),
+        paper: None,
+    });
+    v.push(Variant {
         name: "mappo".into(),
         label: "MAPPO (PPO, MLP actor, centralized value)".into(),
         escort: Escort::Baseline("mappo"),
         paper: None,
+    });
+    v.push(Variant {
+        name: "maddpg".into(),
+        label: "MADDPG (deterministic actors, MLP joint critic)".into(),
+        escort: Escort::Baseline("maddpg"),
+        paper: Some("MADDPG"),
     });
     v.push(Variant {
         name: "gnn-ac".into(),
@@ -738,9 +755,9 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
     line(
         "Escorts' win % [95% interval] over fixed-seed episodes (seed and episodes in each \
          cell's JSON), the final checkpoint of each variant's run. `—`: not run yet. \
-         The baselines MAPPO and GNN-AC are learners of this trainer (presets `mappo` and \
-         `gnn-ac`) under the full model's compute; MADDPG and QMIX are not built, their \
-         paper numbers are listed beside ours."
+         The baselines MAPPO, MADDPG and GNN-AC are learners of this trainer (presets \
+         `mappo`, `maddpg`, `gnn-ac`) under the full model's compute; QMIX is not built, \
+         its paper numbers are listed beside ours."
             .into(),
     );
     line(String::new());
@@ -891,7 +908,7 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
         (
             "w/o GAT",
             "not run: under this budget (cloning and DAgger) no update reads the critic, \
-             so an MLP critic gives the same checkpoint",
+             so the MLP critic (`critic.kind = mlp`, MADDPG's) gives the same checkpoint",
         ),
         ("w/o Adversarial Curriculum", "not built"),
         ("w/o Parameter Sharing", "not built"),
@@ -1017,6 +1034,21 @@ mod tests {
             assert!(names.contains(format!("no-{part}").as_str()), "{part}");
         }
         assert!(names.contains("scripted") && names.contains("scripted-tuned"));
+        // Every baseline learner is a preset, trained under its own schedule.
+        let base = Budget::default();
+        for v in v.iter().filter(|v| matches!(v.escort, Escort::Baseline(_))) {
+            let (budget, config) = training_plan(v, &base).unwrap();
+            assert_eq!(budget.preset, config.name, "{}", v.name);
+            assert_eq!(budget.updates, config.schedule.updates);
+            assert!(config.schedule.env_steps > 0 && config.schedule.train_s > 0.0);
+            assert_eq!(
+                config.data.pretrain_updates + u64::from(config.data.dagger_rounds),
+                0
+            );
+        }
+        assert!(["mappo", "maddpg", "gnn-ac"]
+            .iter()
+            .all(|n| names.contains(n)));
     }
 
     #[test]

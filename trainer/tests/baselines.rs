@@ -88,26 +88,51 @@ fn mappo_runs_rounds_until_its_env_steps_are_spent_and_resumes_finished() {
     );
 }
 
+/// GNN-AC and MADDPG: the off-policy actor-critic from seeded weights
+/// (MADDPG's deterministic actor exploring with fixed noise, its critics
+/// MLPs on the joint observation), no cloning phase before it.
 #[test]
-fn gnn_ac_learns_off_policy_without_cloning_until_its_updates_are_spent() {
-    let root = tempfile::tempdir().unwrap();
-    let mut cfg = TrainConfig::gnn_ac();
-    cfg.data.warmup_episodes = 2;
-    cfg.data.envs = 2;
-    cfg.algorithm.batch = 32;
-    cfg.algorithm.segment = 8;
-    cfg.algorithm.critic_warmup_updates = 2;
-    cfg.schedule.eval_episodes = 1;
-    cfg.schedule.updates = 4;
-    let out = root.path().join("gnn-ac");
-    let last = train::run(options(cfg.clone(), &out)).unwrap();
-    let s = state(&last);
-    assert!(s.finished() && s.updates == 4, "{s:?}");
-    let manifest = policy::checkpoint::read_manifest(&last).unwrap();
-    assert_eq!(manifest.config.ablation, cfg.model.ablation);
-    policy::checkpoint::load(&last, &candle_core::Device::Cpu).unwrap();
-    // Actor-critic from the first update: no cloning phase before it.
-    let updates = std::fs::read_to_string(out.join("eval.jsonl")).unwrap();
-    let first: serde_json::Value = serde_json::from_str(updates.lines().next().unwrap()).unwrap();
-    assert_eq!(first["update"], 0, "{updates}");
+fn off_policy_baselines_learn_without_cloning_until_their_updates_are_spent() {
+    for preset in ["gnn-ac", "maddpg"] {
+        let root = tempfile::tempdir().unwrap();
+        let mut cfg = TrainConfig::preset(preset).unwrap();
+        cfg.data.warmup_episodes = 2;
+        cfg.data.envs = 2;
+        cfg.algorithm.batch = 32;
+        cfg.algorithm.segment = 8;
+        cfg.algorithm.critic_warmup_updates = 2;
+        cfg.schedule.eval_episodes = 1;
+        cfg.schedule.updates = 4;
+        let out = root.path().join(preset);
+        let last = train::run(options(cfg.clone(), &out)).unwrap();
+        let s = state(&last);
+        assert!(s.finished() && s.updates == 4, "{preset}: {s:?}");
+        let manifest = policy::checkpoint::read_manifest(&last).unwrap();
+        assert_eq!(manifest.config.ablation, cfg.model.ablation);
+        policy::checkpoint::load(&last, &candle_core::Device::Cpu).unwrap();
+        let evals = std::fs::read_to_string(out.join("eval.jsonl")).unwrap();
+        let first: serde_json::Value = serde_json::from_str(evals.lines().next().unwrap()).unwrap();
+        assert_eq!(first["update"], 0, "{preset}: {evals}");
+        // The actor moved after the critics' warm-up.
+        let weights = |dir: &std::path::Path| {
+            std::fs::read(dir.join(policy::checkpoint::WEIGHTS_FILE)).unwrap()
+        };
+        let first = out.join("checkpoints").join("step-0000000");
+        assert_ne!(
+            weights(&first),
+            weights(&last),
+            "{preset}: the actor never moved"
+        );
+        let critic = candle_core::safetensors::load(
+            last.join(train::STATE_TENSORS),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+        let joint = critic.keys().any(|k| k.starts_with("critic0.joint."));
+        assert_eq!(
+            joint,
+            preset == "maddpg",
+            "{preset}: the critic's state encoder"
+        );
+    }
 }

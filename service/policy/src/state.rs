@@ -38,6 +38,10 @@ pub enum ActionMode<'a> {
     Deterministic,
     /// `tanh(mean + std * eps)`, `eps` from the given generator.
     Sampled(&'a mut dyn rand::RngCore),
+    /// `tanh(mean + noise * eps)`: a deterministic policy exploring with a
+    /// fixed Gaussian noise before the squash (MADDPG's exploration; the
+    /// head's deviations are not read).
+    Noisy(&'a mut dyn rand::RngCore, f32),
 }
 
 /// The model-side state of one swarm episode.
@@ -686,6 +690,18 @@ pub fn sample_actions(out: &[f32], mode: ActionMode<'_>) -> Vec<Action> {
                 Action {
                     thrust: draw(r[0], r[2]),
                     rudder: draw(r[1], r[3]),
+                }
+            })
+            .collect(),
+        ActionMode::Noisy(rng, noise) => out
+            .map(|r| {
+                let mut draw = |mean: f32| {
+                    let eps: f32 = rng.sample(StandardNormal);
+                    (mean + noise * eps).tanh()
+                };
+                Action {
+                    thrust: draw(r[0]),
+                    rudder: draw(r[1]),
                 }
             })
             .collect(),

@@ -220,7 +220,8 @@ impl Run {
             Some(c) => c,
             None => Collect {
                 policy: self.learner.snapshot()?,
-                fleet: Fleet::new(self.preset, self.cfg.data.envs),
+                fleet: Fleet::new(self.preset, self.cfg.data.envs)
+                    .with_exploration_noise(self.cfg.algorithm.deterministic_noise),
                 explore: StdRng::seed_from_u64(self.opts.seed ^ 0xe4b1),
                 steps_since: 0,
                 t0: Instant::now(),
