@@ -9,7 +9,9 @@
 #
 #   service/benches/tables/run.sh [RESULTS]
 #
-# DURATION_S (default 40) seconds per round and variant.
+# DURATION_S (default 40) seconds per round and variant; VARIANTS (default
+# every one with a checkpoint) a space-separated list to measure, side by
+# side, e.g. VARIANTS="adv-transac mappo".
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)"
 results="${1:-$repo/trainer/results/tables}"
@@ -21,7 +23,11 @@ work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
 variants=()
 for ck in "$results"/*/checkpoint; do
-    [ -f "$ck/manifest.json" ] && variants+=("$(basename "$(dirname "$ck")")")
+    v="$(basename "$(dirname "$ck")")"
+    if [ -n "${VARIANTS:-}" ] && [[ " $VARIANTS " != *" $v "* ]]; then
+        continue
+    fi
+    [ -f "$ck/manifest.json" ] && variants+=("$v")
 done
 [ ${#variants[@]} -gt 0 ] || { echo "no checkpoints under $results/*/checkpoint" >&2; exit 1; }
 echo "machine: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores; load average $(cut -d' ' -f1-3 /proc/loadavg)"
