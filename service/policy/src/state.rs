@@ -707,3 +707,34 @@ pub fn sample_actions(out: &[f32], mode: ActionMode<'_>) -> Vec<Action> {
             .collect(),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// `Noisy` explores around the deterministic action with its own
+    /// deviation, whatever the head's; `Sampled` reads the head's.
+    #[test]
+    fn noisy_actions_spread_by_the_given_noise_not_the_heads_deviation() {
+        // Mean 0.3 for both outputs, log deviations of the floor (-5).
+        let row = [0.3f32, 0.3, -5.0, -5.0];
+        let out: Vec<f32> = row.iter().copied().cycle().take(4 * 2000).collect();
+        let spread = |actions: &[Action]| {
+            let u: Vec<f64> = actions
+                .iter()
+                .map(|a| f64::from(a.thrust).atanh() - 0.3)
+                .collect();
+            (u.iter().map(|x| x * x).sum::<f64>() / u.len() as f64).sqrt()
+        };
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let noisy = sample_actions(&out, ActionMode::Noisy(&mut rng, 0.2));
+        let sampled = sample_actions(&out, ActionMode::Sampled(&mut rng));
+        let fixed = sample_actions(&out, ActionMode::Deterministic);
+        assert!((spread(&noisy) - 0.2).abs() < 0.02, "{}", spread(&noisy));
+        assert!(spread(&sampled) < 0.02, "{}", spread(&sampled));
+        assert!(fixed
+            .iter()
+            .all(|a| (a.thrust - 0.3f32.tanh()).abs() < 1e-6));
+    }
+}
