@@ -260,12 +260,11 @@ impl<'a> Batch<'a> {
         for (row, s) in segments.iter().enumerate() {
             let ep = replay.episode(s.episode);
             anyhow::ensure!(ep.escorts == e, "a batch mixes escort counts");
-            let pad = t - s.len();
             ticks.push(&ep.ticks[s.start..=s.end]);
             let n = ep.transitions();
             let targets = ep.cloning_targets();
             for j in s.lo..s.end {
-                let p = row * t + pad + (j - s.start);
+                let p = row * t + s.position(t, j);
                 let (at, from) = (p * 2 * e..(p + 1) * 2 * e, j * 2 * e..(j + 1) * 2 * e);
                 actions[at.clone()].copy_from_slice(&ep.actions[from.clone()]);
                 if let Some(targets) = targets {
@@ -689,10 +688,10 @@ impl Learner {
             out.insert(format!("value.{n}"), v.as_tensor().clone());
         }
         if self.value.is_some() {
-            let norm: Vec<f32> = self.value_norm.iter().map(|&x| x as f32).collect();
-            if let Ok(t) = Tensor::from_vec(norm, 3, &self.device) {
-                out.insert("value_norm".into(), t);
-            }
+            // f64, so a resumed run normalizes as an uninterrupted one would.
+            let norm = Tensor::from_vec(self.value_norm.to_vec(), 3, &self.device)
+                .expect("three values make a tensor of shape 3");
+            out.insert("value_norm".into(), norm);
         }
         for k in 0..2 {
             for (prefix, vm) in [
@@ -740,9 +739,10 @@ impl Learner {
             let t = state
                 .get("value_norm")
                 .ok_or_else(|| anyhow::anyhow!("trainer state lacks value_norm"))?;
-            let v = t.to_vec1::<f32>()?;
-            anyhow::ensure!(v.len() == 3, "trainer state value_norm has the wrong shape");
-            self.value_norm = [f64::from(v[0]), f64::from(v[1]), f64::from(v[2])];
+            let v = t.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+            self.value_norm = v
+                .try_into()
+                .map_err(|_| anyhow::anyhow!("trainer state value_norm has the wrong shape"))?;
         }
         let sub = |prefix: &str| -> HashMap<String, Tensor> {
             state

@@ -147,6 +147,12 @@ impl Segment {
         self.end - self.start + 1
     }
 
+    /// Where tick `j` of the segment sits in its row of a batch whose
+    /// segments are left-padded to `t` ticks (`learner::Batch`).
+    pub fn position(&self, t: usize, j: usize) -> usize {
+        t - self.len() + (j - self.start)
+    }
+
     /// Whether it holds no tick (never, for a sampled segment).
     pub fn is_empty(&self) -> bool {
         self.end < self.start

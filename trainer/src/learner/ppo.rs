@@ -20,6 +20,7 @@
 use rand::seq::SliceRandom;
 
 use super::*;
+use crate::config::PpoConfig;
 
 /// Executed actions are clipped to this before `atanh` (a sampled action
 /// can round to the bound in `f32`).
@@ -54,11 +55,6 @@ struct Targets {
     advantage: Vec<Vec<f32>>,
     /// `[n]` value targets, standardized by the value normalization.
     returns: Vec<Vec<f32>>,
-}
-
-/// Where tick `j` of segment `s` sits in a batch padded to `t` ticks.
-fn position(t: usize, s: &Segment, j: usize) -> usize {
-    t - s.len() + (j - s.start)
 }
 
 /// Gaussian log-density per escort and tick, `[B, E, T]`, of the executed
@@ -170,7 +166,7 @@ impl Learner {
             .ppo
             .clone()
             .ok_or_else(|| anyhow::anyhow!("ppo_round in a run without a ppo configuration"))?;
-        let (gamma, clip, e) = (self.cfg.algorithm.gamma, p.clip, self.escorts);
+        let (gamma, e) = (self.cfg.algorithm.gamma, self.escorts);
         let burn_in = self.cfg.burn_in();
         let mut segments = Vec::new();
         for i in 0..replay.len() {
@@ -193,11 +189,11 @@ impl Learner {
         let mut values: Vec<Vec<f32>> = (0..replay.len())
             .map(|i| vec![0.0; replay.episode(i).transitions() + 1])
             .collect();
+        let (v_mean, v_std) = self.value_scale();
         for chunk in segments.chunks(p.minibatch_segments) {
             let batch = Batch::new(replay, chunk, &self.device)?;
             let (mean, log_std, v) = self.policy_and_value(&batch, Pass::Inference)?;
             let lp = action_log_prob(&mean, &log_std, &batch.actions, e)?.to_vec3::<f32>()?;
-            let (v_mean, v_std) = self.value_scale();
             let v: Vec<Vec<f32>> = v
                 .to_vec2::<f32>()?
                 .into_iter()
@@ -210,13 +206,13 @@ impl Learner {
             let t = v.first().map_or(0, Vec::len);
             for (row, s) in chunk.iter().enumerate() {
                 for j in s.lo..s.end {
-                    let at = position(t, s, j);
+                    let at = s.position(t, j);
                     for k in 0..e {
                         old_log_prob[s.episode][j * e + k] = lp[row][k][at];
                     }
                 }
                 for j in s.lo..=s.end {
-                    values[s.episode][j] = v[row][position(t, s, j)];
+                    values[s.episode][j] = v[row][s.position(t, j)];
                 }
             }
         }
@@ -273,7 +269,7 @@ impl Learner {
         for _ in 0..p.epochs {
             segments.shuffle(rng);
             for chunk in segments.chunks(p.minibatch_segments) {
-                let s = self.ppo_update(replay, chunk, &targets, clip)?;
+                let s = self.ppo_update(replay, chunk, &targets, &p)?;
                 stats.updates += 1;
                 stats.policy_loss += s[0];
                 stats.value_loss += s[1];
@@ -302,10 +298,9 @@ impl Learner {
         replay: &Replay,
         segments: &[Segment],
         targets: &Targets,
-        clip: f64,
+        p: &PpoConfig,
     ) -> anyhow::Result<[f64; 5]> {
-        let p = self.cfg.ppo.clone().expect("checked by ppo_round");
-        let e = self.escorts;
+        let (clip, e) = (p.clip, self.escorts);
         let batch = Batch::new(replay, segments, &self.device)?;
         let (b, t) = batch.loss_mask.dims2()?;
         let mut old = vec![0f32; b * e * t];
@@ -313,7 +308,7 @@ impl Learner {
         let mut ret = vec![0f32; b * t];
         for (row, s) in segments.iter().enumerate() {
             for j in s.lo..s.end {
-                let at = position(t, s, j);
+                let at = s.position(t, j);
                 for k in 0..e {
                     old[(row * e + k) * t + at] = targets.old_log_prob[s.episode][j * e + k];
                 }
