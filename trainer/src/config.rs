@@ -477,10 +477,7 @@ impl TrainConfig {
     pub fn mappo() -> Self {
         let mut cfg = Self::cpu();
         cfg.name = "mappo".into();
-        cfg.model.ablation = policy::Ablation::default()
-            .without(policy::Part::Fusion)
-            .without(policy::Part::Temporal)
-            .without(policy::Part::OpponentEncoder);
+        cfg.model.ablation = policy::Ablation::mlp_actor();
         cfg.baseline_budget();
         let a = &mut cfg.algorithm;
         a.gamma = 0.995;
@@ -569,10 +566,7 @@ impl TrainConfig {
     pub fn maddpg() -> Self {
         let mut cfg = Self::gnn_ac();
         cfg.name = "maddpg".into();
-        cfg.model.ablation = policy::Ablation::default()
-            .without(policy::Part::Fusion)
-            .without(policy::Part::Temporal)
-            .without(policy::Part::OpponentEncoder);
+        cfg.model.ablation = policy::Ablation::mlp_actor();
         cfg.critic.kind = CriticKind::Mlp;
         let a = &mut cfg.algorithm;
         a.entropy = 0.0;
@@ -761,10 +755,7 @@ impl TrainConfig {
     /// mid-episode: the actor's and opponent encoder's receptive field.
     pub fn burn_in(&self) -> usize {
         let m = &self.model;
-        if m.ablation.is_off(policy::Part::Temporal)
-            && m.ablation.is_off(policy::Part::OpponentEncoder)
-        {
-            // The actor reads the current tick alone.
+        if m.ablation.current_tick_only() {
             return 0;
         }
         let actor = m.actor.receptive_field(m.temporal);

@@ -118,12 +118,7 @@ pub fn variants() -> Vec<Variant> {
     v.push(Variant {
         name: "mlp-actor".into(),
         label: "MLP actor (fusion, temporal and opponent encoder off)".into(),
-        escort: Escort::Learned(
-            Ablation::default()
-                .without(Part::Fusion)
-                .without(Part::Temporal)
-                .without(Part::OpponentEncoder),
-        ),
+        escort: Escort::Learned(Ablation::mlp_actor()),
         paper: None,
     });
     v.push(Variant {

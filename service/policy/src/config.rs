@@ -97,6 +97,23 @@ pub struct Ablation {
 }
 
 impl Ablation {
+    /// Fusion, temporal transformer and opponent encoder off: the
+    /// modalities concatenated and projected, the head on the current tick
+    /// alone, its own weights; a perceptron over one tick's encoded
+    /// features (the MAPPO and MADDPG baselines' actor).
+    pub fn mlp_actor() -> Self {
+        Self::default()
+            .without(Part::Fusion)
+            .without(Part::Temporal)
+            .without(Part::OpponentEncoder)
+    }
+
+    /// Whether the head reads the current tick alone (temporal transformer
+    /// and opponent encoder both off): no history changes an action.
+    pub fn current_tick_only(&self) -> bool {
+        self.is_off(Part::Temporal) && self.is_off(Part::OpponentEncoder)
+    }
+
     /// Nothing switched off.
     pub fn is_full_model(&self) -> bool {
         *self == Self::default()

@@ -305,6 +305,9 @@ fn without_temporal_and_opponent_the_policy_sees_only_the_current_tick() {
         .ablation
         .without(policy::Part::Temporal)
         .without(policy::Part::OpponentEncoder);
+    // What `Ablation::current_tick_only` promises (the trainer's burn-in).
+    assert!(cfg.ablation.current_tick_only());
+    assert!(!ModelConfig::cpu().ablation.current_tick_only());
     let ablated = policy(&cfg, 3);
     for p in [ablated.clone(), ablated.unpacked()] {
         let gap = max_diff(&newest(&p, &a), &newest(&p, &spliced));

@@ -80,11 +80,7 @@ impl LearnLoop {
     fn observer(shared: &ServeState) -> impl FnMut(&Run) -> Flow + '_ {
         move |run: &Run| {
             shared.status().counters = run.counters();
-            if shared.stop.load(Ordering::Relaxed) {
-                Flow::Stop
-            } else {
-                Flow::Continue
-            }
+            Flow::stop_if(shared.stop.load(Ordering::Relaxed))
         }
     }
 

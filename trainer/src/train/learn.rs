@@ -78,13 +78,7 @@ impl Run {
         let total = self.cfg.schedule.updates;
         self.progress.set_length(total);
         self.progress.set_position(self.learner.updates());
-        let in_time = |r: &Run| {
-            if r.out_of_time() {
-                Flow::Stop
-            } else {
-                Flow::Continue
-            }
-        };
+        let in_time = |r: &Run| Flow::stop_if(r.out_of_time());
         // Behaviour cloning, then the DAgger rounds (fresh runs only).
         if self.opts.resume.is_none() {
             self.pretrain(self.cfg.data.pretrain_updates, in_time)?;
@@ -113,11 +107,7 @@ impl Run {
         while !self.budget_spent() && !self.out_of_time() {
             let next = ((self.learner.updates() / every + 1) * every).min(total);
             self.learn(next, |r: &Run| {
-                if r.out_of_time() || r.budget_spent() {
-                    Flow::Stop
-                } else {
-                    Flow::Continue
-                }
+                Flow::stop_if(r.out_of_time() || r.budget_spent())
             })?;
             if self.learner.updates().is_multiple_of(every) {
                 self.evaluate_and_checkpoint()?;

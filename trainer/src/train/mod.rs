@@ -191,6 +191,17 @@ pub enum Flow {
     Stop,
 }
 
+impl Flow {
+    /// `Stop` when `stop`, else `Continue`.
+    pub fn stop_if(stop: bool) -> Self {
+        if stop {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        }
+    }
+}
+
 /// Seed base of periodic evaluations (fixed, separate from training seeds).
 const EVAL_SEED: u64 = 0xE7A1;
 
