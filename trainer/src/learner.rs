@@ -43,8 +43,7 @@ use crate::config::TrainConfig;
 use crate::critic::Critic;
 use crate::replay::{Replay, Segment};
 
-mod ppo;
-pub use ppo::PpoStats;
+pub mod ppo;
 
 /// What one update measured.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
