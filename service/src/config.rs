@@ -47,6 +47,11 @@ pub struct ServiceConfig {
     /// `"f32"` (exact, the default) or `"f16"` (half the bytes per live
     /// swarm; BENCHMARKS.md section 1 gives its error and its win rate).
     pub cache_precision: policy::CachePrecision,
+    /// How the packed act step stores the model's weights: `"f32"` (exact,
+    /// the default), `"bf16"` or `"int8"` (half or a quarter of the bytes a
+    /// tick reads; BENCHMARKS.md section 1 gives their error, speed and
+    /// win rate). Every version a reload brings keeps it.
+    pub weight_precision: policy::WeightPrecision,
     /// Inference worker threads, each with its own queue and its own
     /// swarms (pinned by a hash of the swarm id); 0: one per core the
     /// process may use (its CPU affinity and cgroup quota).
@@ -116,6 +121,7 @@ impl Default for ServiceConfig {
             max_queued: 4096,
             max_in_flight_per_connection: 1024,
             cache_precision: policy::CachePrecision::F32,
+            weight_precision: policy::WeightPrecision::F32,
             inference_threads: 0,
             drain_timeout_s: 10,
             tls_cert: None,
@@ -253,6 +259,7 @@ mod tests {
         assert_eq!(cfg.defense, d.defense);
         assert_eq!(cfg.limits, d.limits);
         assert_eq!(cfg.cache_precision, d.cache_precision);
+        assert_eq!(cfg.weight_precision, d.weight_precision);
         assert_eq!(cfg.admin_tls(), None);
     }
 
@@ -264,6 +271,23 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("bf16") && err.contains("f16"), "{err}");
+    }
+
+    #[test]
+    fn the_weight_precision_is_f32_bf16_or_int8() {
+        for (name, p) in [
+            ("f32", policy::WeightPrecision::F32),
+            ("bf16", policy::WeightPrecision::Bf16),
+            ("int8", policy::WeightPrecision::Int8),
+        ] {
+            let cfg =
+                toml::from_str::<ServiceConfig>(&format!("weight_precision = \"{name}\"")).unwrap();
+            assert_eq!(cfg.weight_precision, p);
+        }
+        let err = toml::from_str::<ServiceConfig>("weight_precision = \"f16\"")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("f16") && err.contains("int8"), "{err}");
     }
 
     #[test]

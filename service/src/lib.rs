@@ -68,17 +68,23 @@ where
 }
 
 /// Loads the checkpoint at `dir` for serving (CPU), its swarm caches
-/// stored at `cache_precision` (every later version loaded by a reload
+/// stored at `cache_precision` and its packed weights at
+/// `weight_precision` (every later version loaded by a reload
 /// keeps the serving one's).
 pub fn load_model(
     dir: &std::path::Path,
     cache_precision: policy::CachePrecision,
+    weight_precision: policy::WeightPrecision,
 ) -> anyhow::Result<Loaded> {
     use anyhow::Context;
     let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot load checkpoint {}", dir.display()))?;
     Ok(Loaded {
         version: ck.manifest.version,
-        policy: ck.policy.with_cache_precision(cache_precision),
+        policy: ck
+            .policy
+            .with_cache_precision(cache_precision)
+            .with_weight_precision(weight_precision)
+            .with_context(|| format!("cannot pack {} at {weight_precision}", dir.display()))?,
     })
 }

@@ -87,6 +87,9 @@ struct ServeArgs {
     /// Wait for more swarms to batch, µs.
     #[arg(long, env = "PICKET_BATCH_WINDOW_US")]
     batch_window_us: Option<u64>,
+    /// How the act step stores the model's weights: f32, bf16 or int8.
+    #[arg(long, env = "PICKET_WEIGHT_PRECISION")]
+    weight_precision: Option<policy::WeightPrecision>,
     /// Listen address of the admin API (default 127.0.0.1:50052).
     #[arg(long, env = "PICKET_ADMIN_LISTEN")]
     admin_listen: Option<SocketAddr>,
@@ -139,6 +142,9 @@ impl ServeArgs {
         }
         if let Some(v) = self.batch_window_us {
             cfg.batch_window_us = v;
+        }
+        if let Some(v) = self.weight_precision {
+            cfg.weight_precision = v;
         }
         if let Some(v) = self.admin_listen {
             cfg.admin_listen = v;
@@ -423,7 +429,7 @@ async fn run() -> anyhow::Result<()> {
     };
     let cfg = args.config()?;
     let token = admin_token(cfg.admin_token_file.as_deref())?;
-    let model = service::load_model(&cfg.checkpoint, cfg.cache_precision)?;
+    let model = service::load_model(&cfg.checkpoint, cfg.cache_precision, cfg.weight_precision)?;
     tracing::info!(version = %model.version, checkpoint = %cfg.checkpoint.display(), "model loaded");
     if let Some(addr) = cfg.metrics_listen {
         install_metrics(addr)?;

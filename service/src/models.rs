@@ -309,8 +309,13 @@ struct Prepared {
 fn prepare(dir: &Path, serving: &Policy, budget: Duration) -> Result<Prepared, AdminError> {
     let t0 = Instant::now();
     let mut ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu).map_err(Refusal::from)?;
-    // A new version stores its swarm caches as the serving one does.
-    ck.policy = ck.policy.with_cache_precision(serving.cache_precision());
+    // A new version stores its swarm caches and its packed weights as the
+    // serving one does.
+    ck.policy = ck
+        .policy
+        .with_cache_precision(serving.cache_precision())
+        .with_weight_precision(serving.weight_precision())
+        .map_err(Refusal::from)?;
     compatible(&ck.policy, serving)?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
@@ -687,17 +692,20 @@ mod tests {
     }
 
     #[test]
-    fn a_reloaded_version_keeps_the_serving_cache_precision() {
+    fn a_reloaded_version_keeps_the_serving_precisions() {
+        use policy::{CachePrecision, WeightPrecision};
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/default");
-        let serving = crate::load_model(&dir, policy::CachePrecision::F16).unwrap();
-        assert_eq!(
-            serving.policy.cache_precision(),
-            policy::CachePrecision::F16
-        );
-        let new = prepare(&dir, &serving.policy, Duration::from_secs(60)).unwrap();
-        assert_eq!(new.policy.cache_precision(), policy::CachePrecision::F16);
-        let exact = crate::load_model(&dir, policy::CachePrecision::F32).unwrap();
-        let new = prepare(&dir, &exact.policy, Duration::from_secs(60)).unwrap();
-        assert_eq!(new.policy.cache_precision(), policy::CachePrecision::F32);
+        for (cache, weights) in [
+            (CachePrecision::F16, WeightPrecision::Bf16),
+            (CachePrecision::F32, WeightPrecision::Int8),
+            (CachePrecision::F32, WeightPrecision::F32),
+        ] {
+            let serving = crate::load_model(&dir, cache, weights).unwrap();
+            assert_eq!(serving.policy.cache_precision(), cache);
+            assert_eq!(serving.policy.weight_precision(), weights);
+            let new = prepare(&dir, &serving.policy, Duration::from_secs(60)).unwrap();
+            assert_eq!(new.policy.cache_precision(), cache);
+            assert_eq!(new.policy.weight_precision(), weights);
+        }
     }
 }

@@ -34,7 +34,7 @@ impl InProcess {
     /// listener accepting that token. Must be called inside a tokio runtime.
     pub async fn start(cfg: ServiceConfig, admin: Option<AdminToken>) -> anyhow::Result<Self> {
         cfg.validate()?;
-        let model = crate::load_model(&cfg.checkpoint, cfg.cache_precision)?;
+        let model = crate::load_model(&cfg.checkpoint, cfg.cache_precision, cfg.weight_precision)?;
         let app = App::new(cfg, model)?;
         let (stop, stopped) = watch::channel(false);
         let signal = |mut rx: watch::Receiver<bool>| async move {

@@ -8,11 +8,16 @@
 //! between its ticks), heap allocations per tick, and the cold rebuild of
 //! one swarm from its whole raw history (a reload or an eviction). The two
 //! paths alternate tick by tick, so noise from the shared machine lands on
-//! both. Then the full-window mode (the paper's recompute, candle only).
+//! both. Then the packed path with `f32`, `bf16` and `int8` weights
+//! (`Policy::with_weight_precision`) side by side, with the bytes a tick
+//! reads and the largest action change against `f32`; the `f32` and `f16`
+//! caches side by side; the full-window mode (the paper's recompute,
+//! candle only).
 //!
 //! `cargo bench -p tests --bench actor_forward` (set `RAYON_NUM_THREADS=1`,
 //! what the service's inference workers use; the table says what was used;
-//! `BENCH_ONLY=paper` or `BENCH_ONLY=cpu` runs one preset).
+//! `BENCH_ONLY=paper` or `BENCH_ONLY=cpu` runs one preset, `BENCH_SECTION=`
+//! `streaming`, `weights`, `cache` or `full-window` one table).
 
 use std::alloc::{GlobalAlloc, Layout};
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
@@ -172,6 +177,82 @@ fn cache_precisions(preset: &str, flush: &mut Flush) {
     }
 }
 
+/// The packed path with its weights in f32, bf16 and int8
+/// (`Policy::with_weight_precision`), the three alternating tick by tick,
+/// each on its own swarm states fed the same observations; the action
+/// error is against the f32 path's actions on the same tick.
+fn weight_precisions(preset: &str, flush: &mut Flush) {
+    use policy::WeightPrecision;
+    let cfg = ModelConfig::preset(preset).expect("preset");
+    let exact = policy(&cfg);
+    let policies: Vec<Policy> = [
+        WeightPrecision::F32,
+        WeightPrecision::Bf16,
+        WeightPrecision::Int8,
+    ]
+    .into_iter()
+    .map(|p| exact.clone().with_weight_precision(p).expect("pack"))
+    .collect();
+    let mb: Vec<f64> = policies
+        .iter()
+        .map(|p| p.packed().expect("packed").weight_bytes() as f64 / 1e6)
+        .collect();
+    let warmup = exact.history_needed() + 5;
+    let (reps, flushed_reps) = (120, 30);
+    for swarms in [1, 4, 16, 64] {
+        let eps = episodes(swarms, 4, warmup + reps + flushed_reps);
+        let mut states: Vec<Vec<SwarmState>> = policies
+            .iter()
+            .map(|p| (0..swarms).map(|_| SwarmState::new(p, 4)).collect())
+            .collect();
+        let mut figures: Vec<Figures> = policies.iter().map(|_| Figures::default()).collect();
+        let mut error = [0f32; 3];
+        for t in 0..warmup + reps + flushed_reps {
+            let mut actions = Vec::new();
+            for (k, p) in policies.iter().enumerate() {
+                for (s, ep) in states[k].iter_mut().zip(&eps) {
+                    s.observe(&ep[t]).expect("observe");
+                }
+                let flushed = t >= warmup + reps;
+                if flushed {
+                    std::hint::black_box(flush.run());
+                }
+                let mut refs: Vec<&mut SwarmState> = states[k].iter_mut().collect();
+                let start = Instant::now();
+                let a = p
+                    .act_batch(&mut refs, ActionMode::Deterministic)
+                    .expect("act");
+                let ms = start.elapsed().as_secs_f64() * 1e3;
+                if t >= warmup {
+                    let f = &mut figures[k];
+                    if flushed { &mut f.flushed } else { &mut f.warm }.push(ms);
+                }
+                actions.push(a);
+            }
+            for k in 1..policies.len() {
+                for (x, y) in actions[k].iter().flatten().zip(actions[0].iter().flatten()) {
+                    let e = (x.thrust - y.thrust).abs().max((x.rudder - y.rudder).abs());
+                    error[k] = error[k].max(e);
+                }
+            }
+        }
+        let warm: Vec<f64> = figures.iter_mut().map(|f| median(&mut f.warm)).collect();
+        let flushed: Vec<f64> = figures.iter_mut().map(|f| median(&mut f.flushed)).collect();
+        println!(
+            "| {preset} | {swarms} | {:.2} / {:.2} / {:.2} | {:.3} / {:.3} / {:.3} | {:.2}x / {:.2}x | {:.3} / {:.3} / {:.3} | {:.2}x / {:.2}x | {:.0} / {:.0} / {:.0} | {:.1e} / {:.1e} |",
+            mb[0], mb[1], mb[2],
+            warm[0], warm[1], warm[2],
+            warm[0] / warm[1], warm[0] / warm[2],
+            flushed[0], flushed[1], flushed[2],
+            flushed[0] / flushed[1], flushed[0] / flushed[2],
+            swarms as f64 / (warm[0] / 1e3),
+            swarms as f64 / (warm[1] / 1e3),
+            swarms as f64 / (warm[2] / 1e3),
+            error[1], error[2],
+        );
+    }
+}
+
 /// Times one `act_batch` of `states` on `p`, in ms, and counts its allocations.
 fn tick(p: &Policy, states: &mut [SwarmState]) -> (f64, f64) {
     let mut refs: Vec<&mut SwarmState> = states.iter_mut().collect();
@@ -299,33 +380,52 @@ fn main() {
         .into_iter()
         .filter(|p| only.as_deref().is_none_or(|o| o == *p))
         .collect();
+    let section = std::env::var("BENCH_SECTION").ok();
+    let run = |name: &str| section.as_deref().is_none_or(|s| s == name);
     println!("candle threads: {threads}; packed path: one thread");
-    println!("\nStreaming, packed / candle (ratio = candle time / packed time):\n");
-    println!(
-        "| preset | escort rows | swarms | warm median ms | ratio | warm p90 ms | caches flushed median ms | ratio | allocations per tick | swarm-ticks/s | cold rebuild of 1 swarm, ms |\n|---|---|---|---|---|---|---|---|---|---|---|"
-    );
     let mut flush = Flush::new();
-    let mut sessions = Vec::new();
-    for preset in &presets {
-        streaming(preset, &mut flush, &mut sessions);
+    if run("streaming") {
+        println!("\nStreaming, packed / candle (ratio = candle time / packed time):\n");
+        println!(
+            "| preset | escort rows | swarms | warm median ms | ratio | warm p90 ms | caches flushed median ms | ratio | allocations per tick | swarm-ticks/s | cold rebuild of 1 swarm, ms |\n|---|---|---|---|---|---|---|---|---|---|---|"
+        );
+        let mut sessions = Vec::new();
+        for preset in &presets {
+            streaming(preset, &mut flush, &mut sessions);
+        }
+        println!("\nA 4-escort swarm's model state with its history full (heap bytes, counted):\n");
+        println!("| preset | KiB |\n|---|---|");
+        for (preset, bytes) in sessions {
+            println!("| {preset} | {:.0} |", bytes as f64 / 1024.0);
+        }
     }
-    println!("\nA 4-escort swarm's model state with its history full (heap bytes, counted):\n");
-    println!("| preset | KiB |\n|---|---|");
-    for (preset, bytes) in sessions {
-        println!("| {preset} | {:.0} |", bytes as f64 / 1024.0);
+    if run("weights") {
+        println!(
+            "\nThe packed path with f32 / bf16 / int8 weights (`Policy::with_weight_precision`), alternating tick by tick (speed-up = f32 time / its time; action error = largest |thrust or rudder - f32's| over every tick):\n"
+        );
+        println!(
+            "| preset | swarms of 4 | weights MB | warm median ms | speed-up bf16 / int8 | caches flushed median ms | speed-up bf16 / int8 | swarm-ticks/s (warm) | action error bf16 / int8 |\n|---|---|---|---|---|---|---|---|---|"
+        );
+        for preset in &presets {
+            weight_precisions(preset, &mut flush);
+        }
     }
-    println!(
-        "\nThe packed path with an f32 cache / an f16 cache (`Policy::with_cache_precision`), alternating tick by tick:\n"
-    );
-    println!(
-        "| preset | swarms of 4 | warm median ms | caches flushed median ms | session KiB (history full) |\n|---|---|---|---|---|"
-    );
-    for preset in &presets {
-        cache_precisions(preset, &mut flush);
+    if run("cache") {
+        println!(
+            "\nThe packed path with an f32 cache / an f16 cache (`Policy::with_cache_precision`), alternating tick by tick:\n"
+        );
+        println!(
+            "| preset | swarms of 4 | warm median ms | caches flushed median ms | session KiB (history full) |\n|---|---|---|---|---|"
+        );
+        for preset in &presets {
+            cache_precisions(preset, &mut flush);
+        }
     }
-    println!("\nFull window (the paper's recompute; candle):\n");
-    println!("| preset | escort rows | swarms | median ms | p90 ms |\n|---|---|---|---|---|");
-    for preset in &presets {
-        full_window(preset);
+    if run("full-window") {
+        println!("\nFull window (the paper's recompute; candle):\n");
+        println!("| preset | escort rows | swarms | median ms | p90 ms |\n|---|---|---|---|---|");
+        for preset in &presets {
+            full_window(preset);
+        }
     }
 }

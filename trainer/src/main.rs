@@ -206,6 +206,10 @@ enum Command {
         /// `f16` (the service's `cache_precision`).
         #[arg(long, default_value = "f32")]
         cache_precision: policy::CachePrecision,
+        /// How the policy's act step stores its weights: `f32`, `bf16` or
+        /// `int8` (the service's `weight_precision`).
+        #[arg(long, default_value = "f32")]
+        weight_precision: policy::WeightPrecision,
         /// Write the cells as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -561,12 +565,16 @@ fn main() -> anyhow::Result<()> {
             seed,
             concurrency,
             cache_precision,
+            weight_precision,
             json,
         } => {
             let preset = sim::Preset::from_name(&scenario)?;
             let mut ck = policy::checkpoint::load(&checkpoint, &candle_core::Device::Cpu)
                 .with_context(|| format!("cannot load {}", checkpoint.display()))?;
-            ck.policy = ck.policy.with_cache_precision(cache_precision);
+            ck.policy = ck
+                .policy
+                .with_cache_precision(cache_precision)
+                .with_weight_precision(weight_precision)?;
             let opponents = sim::Opponent::parse_list(&opponent)?;
             let controllers = controllers
                 .split(',')

@@ -4,8 +4,10 @@
 # picket-service binary given, in turn, ROUNDS times alternating, all on
 # the same checkpoint:
 #
-#   service/benches/paced/run.sh CHECKPOINT LABEL=BINARY [LABEL=BINARY ...]
+#   service/benches/paced/run.sh CHECKPOINT LABEL=BINARY[,ARG...] [LABEL=BINARY[,ARG...] ...]
 #
+# where each ARG after the binary is passed to its `serve` (for example
+# `bf16=target/release/picket-service,--weight-precision,bf16`).
 # TICKS (default 500) calls per phase. The venv is the client test's
 # (target/py/grpc-client-venv, made by tests/python/grpc_client/run.sh).
 set -euo pipefail
@@ -28,9 +30,10 @@ echo "|---|---|---|---|---|---|---|---|---|---|"
 for _round in $(seq 1 "${ROUNDS:-2}"); do
     for pair in "$@"; do
         label="${pair%%=*}"
-        bin="${pair#*=}"
+        IFS=, read -r -a argv <<< "${pair#*=}"
+        bin="${argv[0]}"
         port=$(( 40000 + RANDOM % 20000 ))
-        env -u PICKET_CONFIG "$bin" serve --listen "127.0.0.1:$port" --checkpoint "$checkpoint" \
+        env -u PICKET_CONFIG "$bin" serve --listen "127.0.0.1:$port" --checkpoint "$checkpoint" "${argv[@]:1}" \
             > "$work/service.log" 2>&1 &
         pid=$!
         PICKET_TEST_CHECKPOINT="$checkpoint" PYTHONPATH="$work:$client" "$py" "$client/paced.py" \

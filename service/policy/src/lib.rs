@@ -5,8 +5,10 @@
 //! - [`encoding`]: the one observation-to-feature encoding of a [`domain::SwarmTick`].
 //! - [`nn`], [`temporal`], [`model`]: the networks (fusion encoder, actor,
 //!   opponent encoder, hypernetwork) built on candle.
-//! - [`packed`]: the act step on packed `f32` weights and in-place caches,
-//!   what [`Policy::act_batch`] runs for a streaming inference policy.
+//! - [`packed`]: the act step on packed weights and in-place caches, what
+//!   [`Policy::act_batch`] runs for a streaming inference policy; its
+//!   weights are `f32`, or `bf16` / `int8` as a load option
+//!   ([`WeightPrecision`], `matrix`).
 //! - [`state`]: per-swarm model state (raw history plus a version-bound
 //!   attention cache) and the batched act step.
 //! - [`checkpoint`]: checkpoint directories (manifest plus safetensors),
@@ -28,6 +30,7 @@ mod cache;
 pub mod checkpoint;
 pub mod config;
 pub mod encoding;
+mod matrix;
 pub mod model;
 pub mod nn;
 pub mod packed;
@@ -37,6 +40,7 @@ pub mod temporal;
 
 pub use cache::CachePrecision;
 pub use config::{Ablation, ModelConfig, Part, TemporalMode};
+pub use matrix::WeightPrecision;
 pub use model::Policy;
 
 /// Everything that can go wrong in the model crate.

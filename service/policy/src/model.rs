@@ -19,6 +19,7 @@ use crate::encoding::{
     FusionInput, Normalization, SetBatch, ADVERSARY_FEATURES, EGO_FEATURES, FRIENDLY_FEATURES,
     OPTICAL_FEATURES, RADAR_FEATURES, TACTICAL_FEATURES, THREAT_FEATURES,
 };
+use crate::matrix::WeightPrecision;
 use crate::nn::{softmax, Kernels, Linear, Mlp};
 use crate::packed::{PackedPolicy, Parts, SetParts};
 use crate::temporal::TemporalEncoder;
@@ -319,7 +320,8 @@ impl Policy {
     /// packed for the act step when it is a streaming policy.
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let mut policy = Self::with_kernels(cfg, vb, Kernels::Fused)?;
-        policy.packed = PackedPolicy::pack(cfg, &policy.parts())?.map(Arc::new);
+        policy.packed =
+            PackedPolicy::pack(cfg, &policy.parts(), WeightPrecision::F32)?.map(Arc::new);
         Ok(policy)
     }
 
@@ -414,6 +416,29 @@ impl Policy {
     /// How this policy's swarm caches store their vectors.
     pub fn cache_precision(&self) -> CachePrecision {
         self.cache_precision
+    }
+
+    /// The same weights with the packed act step's copy stored at
+    /// `precision` (the candle networks, the reference and the training
+    /// path, keep the checkpoint's `f32`). A new instance: caches made
+    /// before hold keys and values of the other rounding and are rebuilt
+    /// at their next tick. A full-window policy has no packed step and is
+    /// returned as it is.
+    pub fn with_weight_precision(mut self, precision: WeightPrecision) -> Result<Self> {
+        if precision != self.weight_precision() {
+            if let Some(packed) = PackedPolicy::pack(&self.cfg, &self.parts(), precision)? {
+                self.packed = Some(Arc::new(packed));
+                self.instance = NEXT_INSTANCE.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        Ok(self)
+    }
+
+    /// How the packed act step stores its weights (`F32` without one).
+    pub fn weight_precision(&self) -> WeightPrecision {
+        self.packed
+            .as_ref()
+            .map_or(WeightPrecision::F32, |p| p.precision())
     }
 
     /// The packed weights [`Policy::act_batch`] runs on, if any.

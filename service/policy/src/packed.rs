@@ -1,9 +1,10 @@
 //! The packed inference path: the streaming policy's act step on raw `f32`
 //! slices, the way the service and the trainer's rollouts run it.
 //!
-//! [`PackedPolicy`] copies a [`Policy`](crate::Policy)'s weights once, when the policy is
-//! built, into contiguous `[in, out]` matrices. A batch of swarms then goes
-//! through each layer as one matrix product over all of its rows (every
+//! [`PackedPolicy`] copies a [`Policy`](crate::Policy)'s weights once, when
+//! the policy is built, into contiguous `[in, out]` matrices
+//! ([`crate::matrix::Matrix`]). A batch of swarms then goes through each
+//! layer as one matrix product over all of its rows (every
 //! escort-tick of every swarm), with layer norm, softmax and the activation
 //! done in place on buffers that live with the worker thread and only grow.
 //! Attention reads each row's keys and values straight from its cache
@@ -25,9 +26,12 @@
 //! across a weight swap. Only [`TemporalMode::Streaming`] is packed; a
 //! full-window policy acts through candle.
 //!
-//! Products go through the `gemm` crate (what candle's CPU backend calls,
-//! here with its AVX-512 kernels on), one thread per call: the service runs
-//! one call per inference worker.
+//! Products go through [`crate::matrix`], one thread per call (the service
+//! runs one call per inference worker): `f32` weights through the `gemm`
+//! crate (what candle's CPU backend calls, here with its AVX-512 kernels
+//! on), or, as a load option ([`WeightPrecision`]), `bf16` or `int8`
+//! weights in column panels that a tick reads in half or a quarter of the
+//! bytes.
 
 use std::cell::RefCell;
 
@@ -39,6 +43,7 @@ use crate::encoding::{
     EscortFeatures, FeatureStats, Normalization, ADVERSARY_FEATURES, EGO_FEATURES,
     TACTICAL_FEATURES,
 };
+use crate::matrix::{Matrix, WeightPrecision};
 use crate::nn::{LayerNorm, Linear, Mlp};
 use crate::temporal::TemporalEncoder;
 use crate::{Error, Result};
@@ -47,72 +52,40 @@ fn values(t: &Tensor) -> Result<Vec<f32>> {
     Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
 }
 
-/// `c[m, n] += a[m, k] b[k, n]`, all row-major and contiguous.
-#[allow(unsafe_code)]
-fn matmul_add(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
-    if m == 0 || n == 0 {
-        return;
-    }
-    // SAFETY: the assert above bounds every element the product reads or
-    // writes (row strides k, n and n, column stride 1), and `c` is borrowed
-    // mutably, so it aliases neither `a` nor `b`.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            true,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            1,
-            n as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
-}
-
-/// A linear layer `y = x W + b` with `W: [in, out]` row-major.
+/// A linear layer `y = x W + b`, `W: [in, out]` stored at the policy's
+/// [`WeightPrecision`].
 #[derive(Clone)]
 struct Dense {
     input: usize,
     output: usize,
-    weight: Vec<f32>,
+    weight: Matrix,
     bias: Vec<f32>,
 }
 
 impl std::fmt::Debug for Dense {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Dense({} -> {})", self.input, self.output)
+        write!(f, "Dense({:?})", self.weight)
     }
 }
 
 impl Dense {
-    fn pack(l: &Linear) -> Result<Self> {
+    fn pack(l: &Linear, precision: WeightPrecision) -> Result<Self> {
         let (input, output) = l.weight_t.dims2()?;
         Ok(Self {
             input,
             output,
-            weight: values(&l.weight_t)?,
+            weight: Matrix::pack(values(&l.weight_t)?, input, output, precision),
             bias: values(&l.bias)?,
         })
     }
 
     /// Reads one value per cache line of the weights (see [`PackedPolicy::prefetch`]).
     fn touch(&self) -> f32 {
-        let line = 64 / std::mem::size_of::<f32>();
-        let w: f32 = self.weight.iter().step_by(line).sum();
-        w + self.bias.iter().step_by(line).sum::<f32>()
+        self.weight.touch() + self.bias.iter().step_by(64 / 4).sum::<f32>()
+    }
+
+    fn bytes(&self) -> usize {
+        self.weight.bytes() + 4 * self.bias.len()
     }
 
     /// `y[rows, out] = x[rows, in] W + b`.
@@ -120,7 +93,7 @@ impl Dense {
         for row in y[..rows * self.output].chunks_exact_mut(self.output) {
             row.copy_from_slice(&self.bias);
         }
-        matmul_add(rows, self.input, self.output, x, &self.weight, y);
+        self.weight.product_add(x, rows, y);
     }
 
     /// `y[rows, out] += x[rows, in] W + b` (a residual connection).
@@ -128,7 +101,7 @@ impl Dense {
         for row in y[..rows * self.output].chunks_exact_mut(self.output) {
             row.iter_mut().zip(&self.bias).for_each(|(v, b)| *v += b);
         }
-        matmul_add(rows, self.input, self.output, x, &self.weight, y);
+        self.weight.product_add(x, rows, y);
     }
 }
 
@@ -214,16 +187,17 @@ struct Perceptron {
 }
 
 impl Perceptron {
-    fn pack(m: &Mlp) -> Result<Self> {
+    fn pack(m: &Mlp, precision: WeightPrecision) -> Result<Self> {
         Ok(Self {
-            fc1: Dense::pack(&m.fc1)?,
-            fc2: Dense::pack(&m.fc2)?,
+            fc1: Dense::pack(&m.fc1, precision)?,
+            fc2: Dense::pack(&m.fc2, precision)?,
             activation: m.activation,
         })
     }
 
-    fn touch(&self) -> f32 {
-        self.fc1.touch() + self.fc2.touch()
+    fn each(&self, f: &mut dyn FnMut(&Dense)) {
+        f(&self.fc1);
+        f(&self.fc2);
     }
 
     fn forward(&self, x: &[f32], rows: usize, hidden: &mut Vec<f32>, y: &mut [f32]) {
@@ -281,17 +255,18 @@ impl std::fmt::Debug for SetPool {
 }
 
 impl SetPool {
-    fn pack(set: &SetParts<'_>) -> Result<Self> {
+    fn pack(set: &SetParts<'_>, precision: WeightPrecision) -> Result<Self> {
         Ok(Self {
-            element: Perceptron::pack(set.element)?,
-            score: Dense::pack(set.score)?,
+            element: Perceptron::pack(set.element, precision)?,
+            score: Dense::pack(set.score, precision)?,
             empty: values(set.empty)?,
             mean: set.mean,
         })
     }
 
-    fn touch(&self) -> f32 {
-        self.element.touch() + self.score.touch()
+    fn each(&self, f: &mut dyn FnMut(&Dense)) {
+        self.element.each(f);
+        f(&self.score);
     }
 
     /// One pooled `d`-wide row of `out` per set.
@@ -371,28 +346,27 @@ struct Fusion {
 }
 
 impl Fusion {
-    fn pack(p: &Parts<'_>) -> Result<Self> {
+    fn pack(p: &Parts<'_>, precision: WeightPrecision) -> Result<Self> {
         Ok(Self {
-            ego: Perceptron::pack(p.ego)?,
-            radar: SetPool::pack(&p.radar)?,
-            optical: SetPool::pack(&p.optical)?,
-            friendly: SetPool::pack(&p.friendly)?,
-            threats: SetPool::pack(&p.threats)?,
-            tactical: Perceptron::pack(p.tactical)?,
+            ego: Perceptron::pack(p.ego, precision)?,
+            radar: SetPool::pack(&p.radar, precision)?,
+            optical: SetPool::pack(&p.optical, precision)?,
+            friendly: SetPool::pack(&p.friendly, precision)?,
+            threats: SetPool::pack(&p.threats, precision)?,
+            tactical: Perceptron::pack(p.tactical, precision)?,
             no_tactics: p.no_tactics,
-            attention: Dense::pack(p.attention)?,
+            attention: Dense::pack(p.attention, precision)?,
             concat: p.concat,
         })
     }
 
-    fn touch(&self) -> f32 {
-        self.ego.touch()
-            + self.radar.touch()
-            + self.optical.touch()
-            + self.friendly.touch()
-            + self.threats.touch()
-            + self.tactical.touch()
-            + self.attention.touch()
+    fn each(&self, f: &mut dyn FnMut(&Dense)) {
+        self.ego.each(f);
+        for set in [&self.radar, &self.optical, &self.friendly, &self.threats] {
+            set.each(f);
+        }
+        self.tactical.each(f);
+        f(&self.attention);
     }
 
     /// Fused embeddings of `rows` into `z: [rows, d]`.
@@ -503,7 +477,7 @@ pub(crate) struct Span {
 }
 
 impl Encoder {
-    fn pack(enc: &TemporalEncoder) -> Result<Self> {
+    fn pack(enc: &TemporalEncoder, precision: WeightPrecision) -> Result<Self> {
         let cfg = enc.config();
         Ok(Self {
             layers: enc
@@ -512,10 +486,10 @@ impl Encoder {
                 .map(|l| {
                     Ok(Layer {
                         ln1: Norm::pack(&l.ln1)?,
-                        qkv: Dense::pack(&l.attn.qkv)?,
-                        out: Dense::pack(&l.attn.out)?,
+                        qkv: Dense::pack(&l.attn.qkv, precision)?,
+                        out: Dense::pack(&l.attn.out, precision)?,
                         ln2: Norm::pack(&l.ln2)?,
-                        ff: Perceptron::pack(&l.ff)?,
+                        ff: Perceptron::pack(&l.ff, precision)?,
                     })
                 })
                 .collect::<Result<_>>()?,
@@ -527,11 +501,12 @@ impl Encoder {
         })
     }
 
-    fn touch(&self) -> f32 {
-        self.layers
-            .iter()
-            .map(|l| l.qkv.touch() + l.out.touch() + l.ff.touch())
-            .sum()
+    fn each(&self, f: &mut dyn FnMut(&Dense)) {
+        for l in &self.layers {
+            f(&l.qkv);
+            f(&l.out);
+            l.ff.each(f);
+        }
     }
 
     /// The causal sliding-window model over new tokens `x: [tokens, d]`
@@ -635,19 +610,21 @@ struct Head {
 }
 
 impl Head {
-    fn pack(p: &Parts<'_>, cfg: &ModelConfig) -> Result<Self> {
+    fn pack(p: &Parts<'_>, cfg: &ModelConfig, precision: WeightPrecision) -> Result<Self> {
         Ok(Self {
-            hyper: Perceptron::pack(p.hyper)?,
-            fc1: Dense::pack(p.head_fc1)?,
-            fc2: Dense::pack(p.head_fc2)?,
+            hyper: Perceptron::pack(p.hyper, precision)?,
+            fc1: Dense::pack(p.head_fc1, precision)?,
+            fc2: Dense::pack(p.head_fc2, precision)?,
             rank: cfg.hyper_rank,
             scale: cfg.effective_hyper_scale(),
             activation: cfg.activation,
         })
     }
 
-    fn touch(&self) -> f32 {
-        self.hyper.touch() + self.fc1.touch() + self.fc2.touch()
+    fn each(&self, f: &mut dyn FnMut(&Dense)) {
+        self.hyper.each(f);
+        f(&self.fc1);
+        f(&self.fc2);
     }
 
     /// `y[row] += scale * ((x[row] B) A^T + b)` with row `row`'s swarm's
@@ -771,12 +748,17 @@ pub struct PackedPolicy {
     /// The head reads the current tick's fused embedding, not the
     /// actor's output (an ablation).
     no_temporal: bool,
+    precision: WeightPrecision,
 }
 
 impl PackedPolicy {
     /// Packs the networks of a policy of architecture `cfg`; `None` for a
     /// full-window one.
-    pub(crate) fn pack(cfg: &ModelConfig, parts: &Parts<'_>) -> Result<Option<Self>> {
+    pub(crate) fn pack(
+        cfg: &ModelConfig,
+        parts: &Parts<'_>,
+        precision: WeightPrecision,
+    ) -> Result<Option<Self>> {
         if cfg.temporal != TemporalMode::Streaming {
             return Ok(None);
         }
@@ -788,11 +770,12 @@ impl PackedPolicy {
         }
         let o = &cfg.opponent;
         Ok(Some(Self {
-            fusion: Fusion::pack(parts)?,
-            actor: Encoder::pack(parts.actor)?,
-            adversary_tokens: SetPool::pack(&parts.adversary_tokens)?,
-            opponent: Encoder::pack(parts.opponent)?,
-            head: Head::pack(parts, cfg)?,
+            fusion: Fusion::pack(parts, precision)?,
+            actor: Encoder::pack(parts.actor, precision)?,
+            adversary_tokens: SetPool::pack(&parts.adversary_tokens, precision)?,
+            opponent: Encoder::pack(parts.opponent, precision)?,
+            head: Head::pack(parts, cfg, precision)?,
+            precision,
             actor_history: cfg.actor.receptive_field(cfg.temporal),
             opponent_history: o.receptive_field(cfg.temporal) + o.window - 1,
             no_temporal: cfg.ablation.no_temporal,
@@ -815,11 +798,31 @@ impl PackedPolicy {
     /// when it has been idle (at 5 Hz the weights leave the caches between
     /// ticks). Returns a value only so the reads cannot be optimized away.
     pub fn prefetch(&self) -> f32 {
-        self.fusion.touch()
-            + self.actor.touch()
-            + self.adversary_tokens.touch()
-            + self.opponent.touch()
-            + self.head.touch()
+        let mut sum = 0.0;
+        self.each(&mut |l| sum += l.touch());
+        sum
+    }
+
+    /// Bytes of weights and biases one act step reads (at one swarm, what
+    /// bounds its time: the products read every weight once).
+    pub fn weight_bytes(&self) -> usize {
+        let mut bytes = 0;
+        self.each(&mut |l| bytes += l.bytes());
+        bytes
+    }
+
+    /// How the weights are stored.
+    pub fn precision(&self) -> WeightPrecision {
+        self.precision
+    }
+
+    /// Every linear layer.
+    fn each(&self, f: &mut dyn FnMut(&Dense)) {
+        self.fusion.each(f);
+        self.actor.each(f);
+        self.adversary_tokens.each(f);
+        self.opponent.each(f);
+        self.head.each(f);
     }
 
     /// The act step over `step`'s rows: fusion and the actor over the new

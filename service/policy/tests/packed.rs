@@ -284,6 +284,88 @@ fn switching_the_cache_precision_rebuilds_the_cache() {
     assert!(diff < 1e-3, "after the switch: {diff}");
 }
 
+/// bf16 and int8 weights (`Policy::with_weight_precision`) change the
+/// actions only by their rounding: against candle's `f32` at every tick of
+/// an episode, both action modes, the largest change is stated here and
+/// bounded. The products themselves equal `gemm` on the rounded weights
+/// (the unit tests of `policy::matrix`).
+#[test]
+fn narrow_weights_act_close_to_f32_at_every_tick() {
+    use policy::WeightPrecision;
+    for (cfg, seed) in [(ModelConfig::cpu(), 11), (ModelConfig::paper(), 12)] {
+        let exact = policy(&cfg, seed);
+        let full = exact.packed().unwrap().weight_bytes();
+        for (precision, bound, fraction) in [
+            (WeightPrecision::Bf16, 1e-2, 2),
+            (WeightPrecision::Int8, 2e-2, 4),
+        ] {
+            let narrow = exact.clone().with_weight_precision(precision).unwrap();
+            assert_eq!(narrow.weight_precision(), precision);
+            // The weights shrink to a half or a quarter; the biases and
+            // int8's scales stay f32.
+            let bytes = narrow.packed().unwrap().weight_bytes();
+            assert!(
+                bytes * fraction < full * 5 / 4,
+                "{} {precision}: {bytes} of {full} bytes",
+                cfg.name
+            );
+            let ticks = narrow.history_needed() + 20;
+            for sampled in [false, true] {
+                let worst = compare(&narrow, sampled, ticks);
+                eprintln!(
+                    "{} {precision} (sampled: {sampled}): worst action change {worst:.2e}",
+                    cfg.name
+                );
+                assert!(
+                    worst > 0.0,
+                    "{} {precision}: rounding changed nothing",
+                    cfg.name
+                );
+                assert!(
+                    worst < bound,
+                    "{} {precision} sampled={sampled}: an action moved by {worst}",
+                    cfg.name
+                );
+            }
+        }
+    }
+}
+
+/// A policy repacked at another precision is another instance (its caches
+/// hold other keys and values), and repacked back at `f32` it is exact again.
+#[test]
+fn switching_the_weight_precision_rebuilds_the_cache() {
+    use policy::WeightPrecision;
+    let exact = policy(&ModelConfig::cpu(), 13);
+    let same = exact
+        .clone()
+        .with_weight_precision(WeightPrecision::F32)
+        .unwrap();
+    assert_eq!(
+        same.instance(),
+        exact.instance(),
+        "f32 to f32 repacks nothing"
+    );
+    let narrow = exact
+        .clone()
+        .with_weight_precision(WeightPrecision::Int8)
+        .unwrap();
+    assert_ne!(narrow.instance(), exact.instance());
+    let back = narrow
+        .clone()
+        .with_weight_precision(WeightPrecision::F32)
+        .unwrap();
+    assert_eq!(back.weight_precision(), WeightPrecision::F32);
+    let ticks = episode(40, 28);
+    let mut state = SwarmState::new(&narrow, 4);
+    run(&narrow, &mut state, &ticks[..20]);
+    let a = run(&back, &mut state, &ticks[20..]);
+    let mut fresh = SwarmState::new(&exact, 4);
+    let b = run(&exact, &mut fresh, &ticks);
+    let diff = max_diff(&a, &b);
+    assert!(diff < TOLERANCE, "after switching back to f32: {diff}");
+}
+
 /// Without the temporal transformer and the opponent encoder the policy
 /// sees the current tick only: two swarms whose histories differ in every
 /// tick but the last act the same at it, on both paths, while the full
