@@ -430,7 +430,12 @@ async fn run() -> anyhow::Result<()> {
     let cfg = args.config()?;
     let token = admin_token(cfg.admin_token_file.as_deref())?;
     let model = service::load_model(&cfg.checkpoint, cfg.cache_precision, cfg.weight_precision)?;
-    tracing::info!(version = %model.version, checkpoint = %cfg.checkpoint.display(), "model loaded");
+    tracing::info!(
+        version = %model.version,
+        checkpoint = %cfg.checkpoint.display(),
+        weights = %cfg.weight_precision,
+        "model loaded"
+    );
     if let Some(addr) = cfg.metrics_listen {
         install_metrics(addr)?;
         tracing::info!(%addr, "metrics on http://{addr}/metrics");
