@@ -7,7 +7,7 @@
 //! bound by reading its weights (14.3 MB at paper size in `f32`, which a
 //! swarm paced at 5 Hz finds out of cache every tick), not by arithmetic.
 //! No product crate multiplies `f32` rows by narrower weights, so they go
-//! through [`panel_product`]: the weights stored in column panels of
+//! through `narrow_product`: the weights stored in column panels of
 //! [`PANEL`] outputs (each panel's `in x 32` block contiguous, read once
 //! front to back), widened to `f32` as they are read, the rows' products
 //! accumulated in `f32` in registers. It is compiled for AVX-512 and for
@@ -69,7 +69,7 @@ impl std::fmt::Display for WeightPrecision {
 /// `f32`, one 64-byte cache line of `bf16`. A matrix's last columns go in
 /// panels of 16 or 8 (zero-padded), so a narrow layer (a score of one
 /// output) is not padded to 32.
-pub(crate) const PANEL: usize = 32;
+const PANEL: usize = 32;
 
 /// The column panels of a matrix of `output` columns: `(first column, width)`.
 fn panel_widths(output: usize) -> impl Iterator<Item = (usize, usize)> {
@@ -205,6 +205,14 @@ impl Matrix {
         }
     }
 
+    pub(crate) fn input(&self) -> usize {
+        self.input
+    }
+
+    pub(crate) fn output(&self) -> usize {
+        self.output
+    }
+
     pub(crate) fn precision(&self) -> WeightPrecision {
         match self.store {
             Store::F32(_) => WeightPrecision::F32,
@@ -250,17 +258,30 @@ impl Matrix {
         assert!(x.len() >= rows * i && y.len() >= rows * o);
         match &self.store {
             Store::F32(w) => gemm_add(rows, i, o, x, w, y),
-            Store::Bf16(p) if rows >= WIDEN_ROWS => WIDE.with_borrow_mut(|w| {
-                bf16_widen(i, o, p, w);
-                gemm_add(rows, i, o, x, w, y);
-            }),
-            Store::Int8(p, s) if rows >= WIDEN_ROWS => WIDE.with_borrow_mut(|w| {
-                int8_widen(i, o, p, s, w);
-                gemm_add(rows, i, o, x, w, y);
-            }),
-            Store::Bf16(p) => bf16_product(&x[..rows * i], i, o, p, &mut y[..rows * o]),
-            Store::Int8(p, s) => int8_product(&x[..rows * i], i, o, p, s, &mut y[..rows * o]),
+            Store::Bf16(p) => narrow_add(x, rows, i, o, p, None, y),
+            Store::Int8(p, s) => narrow_add(x, rows, i, o, p, Some(s), y),
         }
+    }
+}
+
+/// `y[rows, o] += x[rows, i] W` for a narrow `W`: through the panel kernel,
+/// or from [`WIDEN_ROWS`] rows on widened and through `gemm`.
+fn narrow_add<T: Narrow>(
+    x: &[f32],
+    rows: usize,
+    i: usize,
+    o: usize,
+    panels: &[T],
+    scale: Option<&[f32]>,
+    y: &mut [f32],
+) {
+    if rows >= WIDEN_ROWS {
+        WIDE.with_borrow_mut(|w| {
+            widen(i, o, panels, scale, w);
+            gemm_add(rows, i, o, x, w, y);
+        })
+    } else {
+        narrow_product(&x[..rows * i], i, o, panels, scale, &mut y[..rows * o])
     }
 }
 
@@ -318,60 +339,36 @@ impl Narrow for i8 {
     }
 }
 
+/// `y += x W` for `W` in column panels of `T`, each output's sum times its
+/// `scale` (int8) or not (bf16).
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx2+fma", "x86_64+avx2+fma"))]
-fn bf16_product(x: &[f32], input: usize, output: usize, panels: &[u16], y: &mut [f32]) {
-    use multiversion::target::target_cfg_f;
-    // Constants in each version (what the version was compiled for).
-    let avx512 = target_cfg_f!(target_feature = "avx512f");
-    match (avx512, target_cfg_f!(target_feature = "fma")) {
-        (true, _) => panel_product::<u16, true, GROUP_AVX512>(x, input, output, panels, None, y),
-        (false, true) => panel_product::<u16, true, GROUP_AVX2>(x, input, output, panels, None, y),
-        (false, false) => {
-            panel_product::<u16, false, GROUP_AVX2>(x, input, output, panels, None, y)
-        }
-    }
-}
-
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx2+fma", "x86_64+avx2+fma"))]
-fn int8_product(
+fn narrow_product<T: Narrow>(
     x: &[f32],
     input: usize,
     output: usize,
-    panels: &[i8],
-    scale: &[f32],
+    panels: &[T],
+    scale: Option<&[f32]>,
     y: &mut [f32],
 ) {
     use multiversion::target::target_cfg_f;
-    let scale = Some(scale);
     // Constants in each version (what the version was compiled for).
     let avx512 = target_cfg_f!(target_feature = "avx512f");
     match (avx512, target_cfg_f!(target_feature = "fma")) {
-        (true, _) => panel_product::<i8, true, GROUP_AVX512>(x, input, output, panels, scale, y),
-        (false, true) => panel_product::<i8, true, GROUP_AVX2>(x, input, output, panels, scale, y),
-        (false, false) => {
-            panel_product::<i8, false, GROUP_AVX2>(x, input, output, panels, scale, y)
-        }
+        (true, _) => panel_product::<T, true, GROUP_AVX512>(x, input, output, panels, scale, y),
+        (false, true) => panel_product::<T, true, GROUP_AVX2>(x, input, output, panels, scale, y),
+        (false, false) => panel_product::<T, false, GROUP_AVX2>(x, input, output, panels, scale, y),
     }
 }
 
+/// The panels back into row-major `[input, output]` `f32`, each value times
+/// its output's `scale` if there is one: the rounded weights the panel
+/// kernel multiplies by.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx2+fma", "x86_64+avx2+fma"))]
-fn bf16_widen(input: usize, output: usize, panels: &[u16], wide: &mut Vec<f32>) {
-    widen(input, output, panels, |w, _| w.widen(), wide)
-}
-
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx2+fma", "x86_64+avx2+fma"))]
-fn int8_widen(input: usize, output: usize, panels: &[i8], scale: &[f32], wide: &mut Vec<f32>) {
-    widen(input, output, panels, |q, n| q.widen() * scale[n], wide)
-}
-
-/// The panels back into row-major `[input, output]` `f32`, each value
-/// `value(w, column)`: the rounded weights the panel kernel multiplies by.
-#[inline(always)]
 fn widen<T: Narrow>(
     input: usize,
     output: usize,
     panels: &[T],
-    value: impl Fn(T, usize) -> f32,
+    scale: Option<&[f32]>,
     wide: &mut Vec<f32>,
 ) {
     wide.resize(input * output, 0.0);
@@ -381,8 +378,13 @@ fn widen<T: Narrow>(
         for k in 0..input {
             let src = &panels[at + k * width..][..count];
             let dst = &mut wide[k * output + first..][..count];
-            for (j, (d, &v)) in dst.iter_mut().zip(src).enumerate() {
-                *d = value(v, first + j);
+            match scale {
+                Some(s) => {
+                    for ((d, &v), s) in dst.iter_mut().zip(src).zip(&s[first..]) {
+                        *d = v.widen() * s;
+                    }
+                }
+                None => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v.widen()),
             }
         }
         at += input * width;

@@ -56,8 +56,6 @@ fn values(t: &Tensor) -> Result<Vec<f32>> {
 /// [`WeightPrecision`].
 #[derive(Clone)]
 struct Dense {
-    input: usize,
-    output: usize,
     weight: Matrix,
     bias: Vec<f32>,
 }
@@ -72,11 +70,17 @@ impl Dense {
     fn pack(l: &Linear, precision: WeightPrecision) -> Result<Self> {
         let (input, output) = l.weight_t.dims2()?;
         Ok(Self {
-            input,
-            output,
             weight: Matrix::pack(values(&l.weight_t)?, input, output, precision),
             bias: values(&l.bias)?,
         })
+    }
+
+    fn input(&self) -> usize {
+        self.weight.input()
+    }
+
+    fn output(&self) -> usize {
+        self.weight.output()
     }
 
     /// Reads one value per cache line of the weights (see [`PackedPolicy::prefetch`]).
@@ -90,7 +94,7 @@ impl Dense {
 
     /// `y[rows, out] = x[rows, in] W + b`.
     fn forward(&self, x: &[f32], rows: usize, y: &mut [f32]) {
-        for row in y[..rows * self.output].chunks_exact_mut(self.output) {
+        for row in y[..rows * self.output()].chunks_exact_mut(self.output()) {
             row.copy_from_slice(&self.bias);
         }
         self.weight.product_add(x, rows, y);
@@ -98,7 +102,7 @@ impl Dense {
 
     /// `y[rows, out] += x[rows, in] W + b` (a residual connection).
     fn forward_add(&self, x: &[f32], rows: usize, y: &mut [f32]) {
-        for row in y[..rows * self.output].chunks_exact_mut(self.output) {
+        for row in y[..rows * self.output()].chunks_exact_mut(self.output()) {
             row.iter_mut().zip(&self.bias).for_each(|(v, b)| *v += b);
         }
         self.weight.product_add(x, rows, y);
@@ -201,7 +205,7 @@ impl Perceptron {
     }
 
     fn forward(&self, x: &[f32], rows: usize, hidden: &mut Vec<f32>, y: &mut [f32]) {
-        let hidden = grown(hidden, rows * self.fc1.output);
+        let hidden = grown(hidden, rows * self.fc1.output());
         self.fc1.forward(x, rows, hidden);
         activate(hidden, self.activation);
         self.fc2.forward(hidden, rows, y);
@@ -378,7 +382,7 @@ impl Fusion {
         s: &mut Scratch,
     ) {
         let n = rows.len();
-        let d = self.ego.fc2.output;
+        let d = self.ego.fc2.output();
         const M: usize = MODALITIES;
         // [n, M, d]: ego, radar, optical, friendly, threats, tactical.
         let mut modalities = std::mem::take(&mut s.modalities);
@@ -580,7 +584,7 @@ impl Encoder {
             }
             layer.out.forward_add(context, n, x);
             layer.ln2.forward(x, normed);
-            let hidden = grown(&mut s.hidden, n * layer.ff.fc1.output);
+            let hidden = grown(&mut s.hidden, n * layer.ff.fc1.output());
             layer.ff.fc1.forward(normed, n, hidden);
             activate(hidden, layer.ff.activation);
             layer.ff.fc2.forward_add(hidden, n, x);
@@ -638,8 +642,8 @@ impl Head {
         deltas: &[f32],
         offset: usize,
     ) {
-        let (i, o, r) = (layer.input, layer.output, self.rank);
-        let stride = self.hyper.fc2.output;
+        let (i, o, r) = (layer.input(), layer.output(), self.rank);
+        let stride = self.hyper.fc2.output();
         for ((x, y), &swarm) in x.chunks_exact(i).zip(y.chunks_exact_mut(o)).zip(owners) {
             let delta = &deltas[swarm * stride + offset..];
             let (a, rest) = delta.split_at(o * r);
@@ -665,12 +669,12 @@ impl Head {
         // A zero scale (no opponent encoder) leaves the head its own
         // weights: the hypernetwork is not run.
         let modulated = self.scale != 0.0;
-        let deltas = grown(&mut s.deltas, swarms * self.hyper.fc2.output);
+        let deltas = grown(&mut s.deltas, swarms * self.hyper.fc2.output());
         if modulated {
             self.hyper.forward(z_adv, swarms, &mut s.hidden, deltas);
         }
-        let first = self.rank * (self.fc1.input + self.fc1.output) + self.fc1.output;
-        let y1 = grown(&mut s.head_hidden, rows * self.fc1.output);
+        let first = self.rank * (self.fc1.input() + self.fc1.output()) + self.fc1.output();
+        let y1 = grown(&mut s.head_hidden, rows * self.fc1.output());
         self.fc1.forward(h, rows, y1);
         if modulated {
             self.add_delta(&self.fc1, h, y1, owners, deltas, 0);
