@@ -162,6 +162,22 @@ impl DataConfig {
     }
 }
 
+/// How the escorts' training opponents are ordered (3.4.2).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Progression {
+    /// Rule tactics, then the learned attackers, then the adaptive
+    /// attacker, each stage passed at `advance_threshold` (the paper's
+    /// adversarial curriculum).
+    #[default]
+    Staged,
+    /// The last stage's opponents from the first episode to the end (the
+    /// adaptive attacker, with the earlier stages' opponents mixed in as
+    /// that stage mixes them): the paper's "w/o Adversarial Curriculum",
+    /// which "always trains with the final, strongest learning opponent".
+    FinalStage,
+}
+
 /// Curriculum and evaluation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -171,6 +187,10 @@ pub struct ScheduleConfig {
     pub advance_threshold: f64,
     /// Episodes in the curriculum's evaluation window.
     pub advance_window: usize,
+    /// Whether the opponents progress through the curriculum's stages or
+    /// start at its last (the paper's "w/o Adversarial Curriculum").
+    #[serde(default)]
+    pub progression: Progression,
     /// Updates between periodic evaluations and checkpoints.
     pub eval_every: u64,
     /// Episodes per opponent in a periodic evaluation (fixed seeds).
@@ -321,6 +341,7 @@ impl TrainConfig {
             schedule: ScheduleConfig {
                 advance_threshold: 0.75,
                 advance_window: 100,
+                progression: Progression::Staged,
                 eval_every: 5_000,
                 eval_episodes: 50,
                 updates: 1_000_000,
@@ -402,6 +423,7 @@ impl TrainConfig {
             schedule: ScheduleConfig {
                 advance_threshold: 0.75,
                 advance_window: 40,
+                progression: Progression::Staged,
                 eval_every: 1_000,
                 eval_episodes: 50,
                 updates: 6_500,

@@ -6,7 +6,9 @@
 //! rate over the last `window` training episodes of that stage reaches the
 //! threshold; every advance is returned to the caller, which logs it. Later
 //! stages keep drawing a third of their episodes from the earlier ones so
-//! that what was learned is not forgotten.
+//! that what was learned is not forgotten. Under
+//! [`Progression::FinalStage`] (the paper's "w/o Adversarial Curriculum"
+//! ablation) a run starts in the last stage and stays there.
 
 use std::collections::VecDeque;
 
@@ -14,6 +16,8 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use sim::opponents::{AdaptiveConfig, OpponentConfig};
 use sim::Opponent;
+
+use crate::config::Progression;
 
 /// A curriculum stage.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -87,10 +91,15 @@ fn adaptive() -> Opponent {
 }
 
 impl Curriculum {
-    /// Starts at the first stage.
-    pub fn new(threshold: f64, window: usize) -> Self {
+    /// Starts at the first stage, or at the last under
+    /// [`Progression::FinalStage`] (where it stays: the last stage never
+    /// advances).
+    pub fn new(threshold: f64, window: usize, progression: Progression) -> Self {
         Self {
-            stage: 0,
+            stage: match progression {
+                Progression::Staged => 0,
+                Progression::FinalStage => Stage::ORDER.len() - 1,
+            },
             threshold,
             window: window.max(1),
             recent: VecDeque::new(),
@@ -162,7 +171,7 @@ mod tests {
 
     #[test]
     fn advances_only_on_a_full_window_over_the_threshold() {
-        let mut c = Curriculum::new(0.75, 4);
+        let mut c = Curriculum::new(0.75, 4, Progression::Staged);
         let r = rule();
         // Three wins: the window is not full yet.
         for _ in 0..3 {
@@ -199,7 +208,7 @@ mod tests {
     fn each_stage_draws_its_own_opponent_and_a_third_from_earlier_ones() {
         use rand::SeedableRng;
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-        let mut c = Curriculum::new(0.5, 1);
+        let mut c = Curriculum::new(0.5, 1, Progression::Staged);
         let draw = |c: &Curriculum, rng: &mut rand::rngs::StdRng| {
             let mut names = std::collections::BTreeMap::<&str, usize>::new();
             for _ in 0..3000 {
@@ -224,8 +233,28 @@ mod tests {
     }
 
     #[test]
+    fn without_progression_every_episode_is_drawn_from_the_last_stage() {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let mut c = Curriculum::new(0.75, 4, Progression::FinalStage);
+        assert_eq!(c.stage(), Stage::Adaptive);
+        let mut names = std::collections::BTreeMap::<&str, usize>::new();
+        for _ in 0..3000 {
+            *names.entry(c.opponent(&mut rng).name).or_default() += 1;
+        }
+        assert!((1850..2150).contains(&names["adaptive"]), "{names:?}");
+        assert!(names["learned"] > 350 && names["random-rule"] > 350);
+        // Winning every episode changes nothing: there is no stage to pass.
+        for _ in 0..10 {
+            assert_eq!(c.record(&adaptive(), true), None);
+        }
+        assert_eq!(c.stage(), Stage::Adaptive);
+        assert!(c.advances.is_empty());
+    }
+
+    #[test]
     fn a_window_below_the_threshold_keeps_the_stage() {
-        let mut c = Curriculum::new(0.75, 4);
+        let mut c = Curriculum::new(0.75, 4, Progression::Staged);
         for won in [true, false, true, false, true, false, true, false] {
             assert_eq!(c.record(&rule(), won), None);
         }

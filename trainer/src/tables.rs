@@ -30,6 +30,7 @@ use policy::{Ablation, Part};
 use serde::{Deserialize, Serialize};
 use sim::{Baseline, MetricsSummary, Opponent, Preset};
 
+use crate::config::Progression;
 use crate::eval::{evaluate, Plan};
 use crate::rollout::Controller;
 use crate::train::{self, Rollouts, RunLength, RunOptions};
@@ -69,8 +70,9 @@ impl Default for Budget {
 /// Who drives the escorts in a row.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Escort {
-    /// A policy trained by this trainer with `ablation` switched off.
-    Learned(Ablation),
+    /// A policy trained by this trainer with `ablation` switched off and
+    /// its opponents ordered by the `progression`.
+    Learned(Ablation, Progression),
     /// A baseline learner: the training preset of that name
     /// (`TrainConfig::preset`), its architecture and algorithm, under its
     /// own budget ([`TrainConfig::baseline_budget`]).
@@ -98,7 +100,7 @@ pub fn variants() -> Vec<Variant> {
     let mut v = vec![Variant {
         name: "adv-transac".into(),
         label: "Adv-TransAC (full model)".into(),
-        escort: Escort::Learned(Ablation::default()),
+        escort: Escort::Learned(Ablation::default(), Progression::Staged),
         paper: Some("Adv-TransAC (Full model)"),
     }];
     for part in Part::ALL {
@@ -111,14 +113,20 @@ pub fn variants() -> Vec<Variant> {
         v.push(Variant {
             name: format!("no-{part}"),
             label: format!("w/o {}", part_label(part)),
-            escort: Escort::Learned(Ablation::default().without(part)),
+            escort: Escort::Learned(Ablation::default().without(part), Progression::Staged),
             paper,
         });
     }
     v.push(Variant {
+        name: "no-curriculum".into(),
+        label: "w/o adversarial curriculum (the last stage's opponents throughout)".into(),
+        escort: Escort::Learned(Ablation::default(), Progression::FinalStage),
+        paper: Some("w/o Adversarial Curriculum"),
+    });
+    v.push(Variant {
         name: "mlp-actor".into(),
         label: "MLP actor (fusion, temporal and opponent encoder off)".into(),
-        escort: Escort::Learned(Ablation::mlp_actor()),
+        escort: Escort::Learned(Ablation::mlp_actor(), Progression::Staged),
         paper: None,
     });
     v.push(Variant {
@@ -329,9 +337,10 @@ pub fn run(opts: &Options) -> anyhow::Result<PathBuf> {
 /// (with `base`'s seed and time limit).
 fn training_plan(v: &Variant, base: &Budget) -> anyhow::Result<(Budget, TrainConfig)> {
     match v.escort {
-        Escort::Learned(ablation) => {
+        Escort::Learned(ablation, progression) => {
             let mut config = TrainConfig::preset(&base.preset)?;
             config.model.ablation = ablation;
+            config.schedule.progression = progression;
             Ok((base.clone(), config))
         }
         Escort::Baseline(preset) => {
@@ -361,6 +370,7 @@ fn run_finished(ck: &Path) -> anyhow::Result<bool> {
 fn trained(opts: &Options, v: &Variant) -> anyhow::Result<Training> {
     let (budget, mut config) = training_plan(v, &opts.budget)?;
     let ablation = config.model.ablation;
+    let progression = config.schedule.progression;
     let results = opts.out.join(&v.name);
     let record = results.join("training.json");
     if let Ok(t) = read_json::<Training>(&record) {
@@ -410,6 +420,14 @@ fn trained(opts: &Options, v: &Variant) -> anyhow::Result<Training> {
     let last = train::latest_checkpoint(&dir)?
         .with_context(|| format!("{} wrote no checkpoint", dir.display()))?;
     let manifest = policy::checkpoint::read_manifest(&last)?;
+    let run_config: TrainConfig = read_json(&dir.join("config.json"))?;
+    anyhow::ensure!(
+        run_config.schedule.progression == progression,
+        "{} holds a run with progression {:?}, not {:?}",
+        dir.display(),
+        run_config.schedule.progression,
+        progression
+    );
     anyhow::ensure!(
         manifest.config.ablation == ablation,
         "{} holds a run with {:?} switched off, not {:?}",
@@ -499,7 +517,7 @@ fn evaluated(opts: &Options, v: &Variant, preset: Preset, class: Class) -> anyho
         return Ok(());
     }
     let (policy, checkpoint, controller) = match v.escort {
-        Escort::Learned(_) | Escort::Baseline(_) => {
+        Escort::Learned(..) | Escort::Baseline(_) => {
             let dir = opts.out.join(&v.name).join("checkpoint");
             let ck = policy::checkpoint::load(&dir, &candle_core::Device::Cpu)
                 .with_context(|| format!("cannot load {} (train it first)", dir.display()))?;
@@ -802,7 +820,7 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
     line("|---|---|---|---|---|---|".into());
     for v in variants
         .iter()
-        .filter(|v| v.name == "adv-transac" || !matches!(v.escort, Escort::Learned(_)))
+        .filter(|v| v.name == "adv-transac" || !matches!(v.escort, Escort::Learned(..)))
     {
         let paper = paper::TABLE2
             .iter()
@@ -905,7 +923,6 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
             "not run: under this budget (cloning and DAgger) no update reads the critic, \
              so the MLP critic (`critic.kind = mlp`, MADDPG's) gives the same checkpoint",
         ),
-        ("w/o Adversarial Curriculum", "not built"),
         ("w/o Parameter Sharing", "not built"),
     ] {
         let paper = paper::TABLE4
@@ -1029,8 +1046,17 @@ mod tests {
             assert!(names.contains(format!("no-{part}").as_str()), "{part}");
         }
         assert!(names.contains("scripted") && names.contains("scripted-tuned"));
-        // Every baseline learner is a preset, trained under its own schedule.
+        // The curriculum's ablation trains the full model from the last stage.
         let base = Budget::default();
+        let no_curriculum = v.iter().find(|v| v.name == "no-curriculum").unwrap();
+        let (budget, config) = training_plan(no_curriculum, &base).unwrap();
+        assert_eq!(budget, base);
+        assert_eq!(config.schedule.progression, Progression::FinalStage);
+        assert_eq!(config.model.ablation, Ablation::default());
+        let full = v.iter().find(|v| v.name == "adv-transac").unwrap();
+        let (_, config) = training_plan(full, &base).unwrap();
+        assert_eq!(config.schedule.progression, Progression::Staged);
+        // Every baseline learner is a preset, trained under its own schedule.
         for v in v.iter().filter(|v| matches!(v.escort, Escort::Baseline(_))) {
             let (budget, config) = training_plan(v, &base).unwrap();
             assert_eq!(budget.preset, config.name, "{}", v.name);

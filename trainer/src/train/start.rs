@@ -50,7 +50,11 @@ impl Run {
             .as_ref()
             .map(|s| s.curriculum.clone())
             .unwrap_or_else(|| {
-                Curriculum::new(cfg.schedule.advance_threshold, cfg.schedule.advance_window)
+                Curriculum::new(
+                    cfg.schedule.advance_threshold,
+                    cfg.schedule.advance_window,
+                    cfg.schedule.progression,
+                )
             });
         let init = policy::checkpoint::seeded_weights(&cfg.model, seed)?;
         let bootstrap =
