@@ -823,6 +823,9 @@ mod tests {
         cfg.set("algorithm.lr_actor", "1e-4").unwrap();
         cfg.set("data.label_rollouts", "false").unwrap();
         cfg.set("scenario", "4v4").unwrap();
+        cfg.set("schedule.progression", "final-stage").unwrap();
+        assert_eq!(cfg.schedule.progression, Progression::FinalStage);
+        assert!(cfg.set("schedule.progression", "backwards").is_err());
         assert_eq!(cfg.algorithm.lr_actor, 1e-4);
         assert!(!cfg.data.label_rollouts);
         assert_eq!(cfg.scenario, "4v4");

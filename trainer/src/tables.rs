@@ -94,7 +94,8 @@ pub struct Variant {
     pub paper: Option<&'static str>,
 }
 
-/// Every row: the full model, each ablation, the baseline learners
+/// Every row: the full model, each architecture ablation, the curriculum's
+/// ablation (`no-curriculum`), the MLP actor, the baseline learners
 /// (MAPPO, MADDPG, GNN-AC), the two scripted escorts. QMIX is not built.
 pub fn variants() -> Vec<Variant> {
     let mut v = vec![Variant {
