@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # One swarm paced at 5 Hz (then flat out), measured by the independent
-# Python grpcio client (tests/python/grpc_client/paced.py), against each
+# Python grpcio client (tests/python/grpc_client/paced.py; after the `Act`
+# rows, `Check` rows: the same pacing with grpc.health.v1 Health/Check, the
+# floor this client and the transport put under every call), against each
 # picket-service binary given, in turn, ROUNDS times alternating, all on
 # the same checkpoint:
 #
