@@ -253,6 +253,45 @@ pub struct PpoConfig {
     pub value_hidden: usize,
 }
 
+/// The value-based learner of the QMIX baseline (Rashid et al. 2018,
+/// "QMIX: Monotonic Value Function Factorisation for Deep Multi-Agent
+/// Reinforcement Learning"), in place of the actor-critic update: the
+/// policy network, with a discrete head (`model.action_head`), gives each
+/// escort's utilities `Q_e(o_e, .)` over the grid of actions; a mixing
+/// network whose weights a hypernetwork makes non-negative from the joint
+/// state sums them into `Q_tot`, monotonic in every `Q_e`, so each escort's
+/// greedy action is the joint greedy action. Learned by one-step TD on
+/// `Q_tot` with target networks copied every `target_every` updates
+/// (double Q: the online utilities pick the next action, the targets value
+/// it) and epsilon-greedy rollouts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QmixConfig {
+    /// Width of the mixing network's hidden layer (QMIX: 32).
+    pub mixing_embed: usize,
+    /// Hidden width of the hypernetworks that make the mixer's weights (QMIX: 64).
+    pub hyper_hidden: usize,
+    /// Exploration: epsilon falls linearly from `epsilon_start` to
+    /// `epsilon_end` over the run's first `epsilon_env_steps` env steps
+    /// (QMIX: 1.0 to 0.05 over 50,000 steps).
+    pub epsilon_start: f64,
+    /// Epsilon after the fall.
+    pub epsilon_end: f64,
+    /// Env steps of the fall.
+    pub epsilon_env_steps: u64,
+    /// Updates between copies of the online utilities and mixer into
+    /// their targets (QMIX: every 200 episodes).
+    pub target_every: u64,
+}
+
+impl QmixConfig {
+    /// Epsilon after `env_steps` env steps.
+    pub fn epsilon(&self, env_steps: u64) -> f64 {
+        let f = (env_steps as f64 / self.epsilon_env_steps.max(1) as f64).min(1.0);
+        self.epsilon_start + (self.epsilon_end - self.epsilon_start) * f
+    }
+}
+
 /// A whole training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -280,6 +319,10 @@ pub struct TrainConfig {
     /// actor-critic learning; `None` for Adv-TransAC's recipe.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ppo: Option<PpoConfig>,
+    /// The value-based learner (the QMIX baseline) in place of the
+    /// actor-critic update; `None` for every actor-critic recipe.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub qmix: Option<QmixConfig>,
 }
 
 impl TrainConfig {
@@ -352,6 +395,7 @@ impl TrainConfig {
             scenario: "4v3".into(),
             limits: wire::Limits::default(),
             ppo: None,
+            qmix: None,
         }
     }
 
@@ -434,6 +478,7 @@ impl TrainConfig {
             scenario: "4v3".into(),
             limits: wire::Limits::default(),
             ppo: None,
+            qmix: None,
         }
     }
 
@@ -601,6 +646,65 @@ impl TrainConfig {
         cfg
     }
 
+    /// QMIX (Rashid et al. 2018) as this trainer builds it: the agent
+    /// network is MAPPO's and MADDPG's MLP over the current tick (fusion,
+    /// temporal and opponent encoder off; QMIX's agents are recurrent, a
+    /// GRU over the history), shared by every escort, with a discrete head
+    /// over 3 thrusts x 5 rudders (`{-1, 0, 1} x {-1, -0.5, 0, 0.5, 1}`,
+    /// 15 actions: the doctrine's helm mostly sits at full or no thrust);
+    /// the mixer's state is the joint observation (every escort's hidden
+    /// state concatenated, as MADDPG's critic reads it; this simulator has
+    /// no global state apart from what the escorts see). QMIX's settings:
+    /// mixing width 32, hypernetwork width 64, epsilon 1.0 to 0.05 over
+    /// 50,000 env steps, targets copied every 200 updates, learning rate
+    /// 5e-4 (Adam here, RMSprop there), gradient clip 10; the discount and
+    /// shaping are `cpu-rl`'s (0.995, 0.5). Data and budget as the other
+    /// off-policy baselines': the `cpu` preset's 1,000 teacher episodes and
+    /// its demonstration share as experience (a teacher's continuous action
+    /// counts as its nearest grid action), [`TrainConfig::baseline_budget`].
+    pub fn qmix() -> Self {
+        let mut cfg = Self::maddpg();
+        cfg.name = "qmix".into();
+        cfg.model.action_head = policy::config::ActionHead::Discrete {
+            thrust_levels: 3,
+            rudder_levels: 5,
+        };
+        let a = &mut cfg.algorithm;
+        a.deterministic_noise = None;
+        a.action_l2 = 0.0;
+        a.entropy = 0.0;
+        a.critic_warmup_updates = 0;
+        a.lr_actor = 5e-4;
+        a.lr_meta = 5e-4;
+        a.lr_critic = 5e-4;
+        a.grad_clip = 10.0;
+        cfg.qmix = Some(QmixConfig {
+            mixing_embed: 32,
+            hyper_hidden: 64,
+            epsilon_start: 1.0,
+            epsilon_end: 0.05,
+            epsilon_env_steps: 50_000,
+            target_every: 200,
+        });
+        cfg
+    }
+
+    /// How rollouts explore after `updates` learning updates: epsilon-greedy
+    /// (QMIX), a fixed noise around a deterministic actor (MADDPG), or the
+    /// policy's own distribution. Epsilon's env steps are the rollouts'
+    /// since learning began, `updates x envs x steps_per_update` (not the
+    /// warm start's teacher episodes), so a resumed run explores as an
+    /// uninterrupted one.
+    pub fn exploration(&self, updates: u64) -> crate::rollout::Exploration {
+        use crate::rollout::Exploration;
+        let env_steps = updates * (self.data.envs * self.data.steps_per_update) as u64;
+        match (&self.qmix, self.algorithm.deterministic_noise) {
+            (Some(q), _) => Exploration::Epsilon(q.epsilon(env_steps) as f32),
+            (None, Some(noise)) => Exploration::Noise(noise as f32),
+            (None, None) => Exploration::Policy,
+        }
+    }
+
     /// The compute budget of a baseline learner: what the `cpu` preset's
     /// full model took under `trainer tables` (1,983,718 env steps, 1,677 s
     /// of training on one core), as 2.0 M env steps and 1,700 s, whichever
@@ -627,9 +731,10 @@ impl TrainConfig {
             "mappo" => Ok(Self::mappo()),
             "gnn-ac" => Ok(Self::gnn_ac()),
             "maddpg" => Ok(Self::maddpg()),
+            "qmix" => Ok(Self::qmix()),
             other => {
                 anyhow::bail!(
-                    "unknown training preset {other:?} (expected \"cpu\", \"cpu-rl\", \"mappo\", \"gnn-ac\", \"maddpg\" or \"paper\")"
+                    "unknown training preset {other:?} (expected \"cpu\", \"cpu-rl\", \"mappo\", \"gnn-ac\", \"maddpg\", \"qmix\" or \"paper\")"
                 )
             }
         }
@@ -714,6 +819,30 @@ impl TrainConfig {
             anyhow::ensure!(
                 p.value_coef >= 0.0 && p.entropy_coef >= 0.0,
                 "ppo: value_coef and entropy_coef must not be negative"
+            );
+        }
+        let discrete = !self.model.action_head.is_gaussian();
+        anyhow::ensure!(
+            discrete == self.qmix.is_some(),
+            "a discrete action head (model.action_head) is learned by the value-based learner (qmix) and only by it"
+        );
+        if let Some(q) = &self.qmix {
+            anyhow::ensure!(self.ppo.is_none(), "qmix and ppo are two learners: set one");
+            anyhow::ensure!(
+                d.pretrain_updates == 0 && d.dagger_rounds == 0 && !d.label_rollouts,
+                "qmix does not clone: data.pretrain_updates, dagger_rounds and label_rollouts must be off"
+            );
+            anyhow::ensure!(
+                q.mixing_embed > 0 && q.hyper_hidden > 0 && q.target_every > 0,
+                "qmix: mixing_embed, hyper_hidden and target_every must be positive"
+            );
+            anyhow::ensure!(
+                (0.0..=1.0).contains(&q.epsilon_start) && (0.0..=1.0).contains(&q.epsilon_end),
+                "qmix: epsilon_start and epsilon_end must be in [0, 1]"
+            );
+            anyhow::ensure!(
+                a.deterministic_noise.is_none(),
+                "qmix explores by epsilon: algorithm.deterministic_noise must be unset"
             );
         }
         if let Some(noise) = a.deterministic_noise {
@@ -803,6 +932,7 @@ mod tests {
             TrainConfig::mappo(),
             TrainConfig::gnn_ac(),
             TrainConfig::maddpg(),
+            TrainConfig::qmix(),
             TrainConfig::paper(),
         ] {
             cfg.validate().unwrap();

@@ -44,6 +44,7 @@ use crate::critic::Critic;
 use crate::replay::{Replay, Segment};
 
 pub mod ppo;
+pub mod qmix;
 
 /// What one update measured.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
@@ -98,8 +99,11 @@ pub struct Learner {
     /// over the rounds so far, and the rounds counted.
     value_norm: [f64; 3],
     opt_actor: Adam,
-    /// The critics' optimizer (and the value head's, in an on-policy run).
+    /// The critics' optimizer (and the value head's, in an on-policy run;
+    /// the mixer's, in a QMIX run).
     opt_critic: Adam,
+    /// The mixer and target networks of a value-based run (`TrainConfig::qmix`).
+    qmix: Option<qmix::Qmix>,
     updates: u64,
     seed: u64,
 }
@@ -406,6 +410,11 @@ impl Learner {
                 )
             })
             .transpose()?;
+        let qmix = cfg
+            .qmix
+            .as_ref()
+            .map(|q| qmix::Qmix::new(cfg, q, escorts, &policy, &policy_vars))
+            .transpose()?;
         let critic_params: Vec<(String, Var)> = (0..2)
             .flat_map(|k| {
                 named_vars(&critic_vars[k])
@@ -417,6 +426,11 @@ impl Learner {
                     .into_iter()
                     .map(|(n, v)| (format!("value.{n}"), v)),
             )
+            .chain(qmix.iter().flat_map(|q| {
+                named_vars(&q.mixer_vars)
+                    .into_iter()
+                    .map(|(n, v)| (format!("mixer.{n}"), v))
+            }))
             .collect();
         let opt_critic = Adam::new(vec![(cfg.algorithm.lr_critic, critic_params)])?;
         Ok(Self {
@@ -434,6 +448,7 @@ impl Learner {
             value_norm: [0.0; 3],
             opt_actor,
             opt_critic,
+            qmix,
             updates: 0,
             seed,
         })
@@ -510,6 +525,10 @@ impl Learner {
 
     /// One update on `batch`, of the kind `step` says.
     pub fn update(&mut self, batch: &Batch<'_>, step: Step) -> anyhow::Result<UpdateStats> {
+        if self.qmix.is_some() {
+            anyhow::ensure!(step != Step::Clone, "a QMIX run does not clone");
+            return self.qmix_update(batch);
+        }
         let bc_weight = match step {
             Step::Clone => return self.clone_update(batch),
             Step::Critic => 0.0,
@@ -702,6 +721,11 @@ impl Learner {
                 }
             }
         }
+        for (prefix, vm) in self.qmix.iter().flat_map(qmix::Qmix::saved) {
+            for (n, v) in named_vars(vm) {
+                out.insert(format!("{prefix}.{n}"), v.as_tensor().clone());
+            }
+        }
         for (prefix, opt) in [
             ("adam_actor", &self.opt_actor),
             ("adam_critic", &self.opt_critic),
@@ -734,6 +758,9 @@ impl Learner {
             }
         }
         restore_vars(state, "value", &self.value_vars)?;
+        for (prefix, vm) in self.qmix.iter().flat_map(qmix::Qmix::saved) {
+            restore_vars(state, prefix, vm)?;
+        }
         if self.value.is_some() {
             let t = state
                 .get("value_norm")

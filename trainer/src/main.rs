@@ -42,7 +42,7 @@ enum Command {
         /// Training preset: `cpu` (trains here), `cpu-rl` (the actor-critic
         /// phase, with `--init-from` a cloned checkpoint), the baseline
         /// learners of `trainer tables` from seeded weights (`mappo`,
-        /// `gnn-ac`, `maddpg`) or `paper` (Table 1 sizes).
+        /// `gnn-ac`, `maddpg`, `qmix`) or `paper` (Table 1 sizes).
         #[arg(long, default_value = "cpu")]
         preset: String,
         /// Output directory (created; reused when resuming).

@@ -96,15 +96,24 @@ struct Slot {
     actions: Vec<Action>,
 }
 
+/// How a fleet's policy slots explore when it is stepped with a generator.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Exploration {
+    /// Draws from the policy head's own distribution.
+    Policy,
+    /// The deterministic action plus this fixed Gaussian noise before the
+    /// squash (MADDPG), not draws from the head's own deviations.
+    Noise(f32),
+    /// Epsilon-greedy (QMIX): a uniform action with this probability.
+    Epsilon(f32),
+}
+
 /// Episodes in flight, stepped together.
 pub struct Fleet {
     preset: Preset,
     slots: Vec<Option<Slot>>,
     env_steps: u64,
-    /// With it, sampled actions are the deterministic policy's plus this
-    /// fixed noise before the squash (MADDPG), not draws from the head's
-    /// own deviations.
-    exploration_noise: Option<f32>,
+    exploration: Exploration,
 }
 
 impl Fleet {
@@ -114,15 +123,14 @@ impl Fleet {
             preset,
             slots: (0..capacity).map(|_| None).collect(),
             env_steps: 0,
-            exploration_noise: None,
+            exploration: Exploration::Policy,
         }
     }
 
-    /// Explores with a fixed pre-squash Gaussian noise of this deviation
-    /// around the deterministic action (`None`: the policy's own sampling).
-    pub fn with_exploration_noise(mut self, noise: Option<f64>) -> Self {
-        self.exploration_noise = noise.map(|n| n as f32);
-        self
+    /// How the policy explores from the next step on (the policy's own
+    /// sampling until set).
+    pub fn set_exploration(&mut self, exploration: Exploration) {
+        self.exploration = exploration;
     }
 
     /// Slots with no episode.
@@ -201,9 +209,10 @@ impl Fleet {
         let answers = if states.is_empty() {
             Vec::new()
         } else {
-            let mode = match (rng, self.exploration_noise) {
-                (Some(r), Some(noise)) => ActionMode::Noisy(r, noise),
-                (Some(r), None) => ActionMode::Sampled(r),
+            let mode = match (rng, self.exploration) {
+                (Some(r), Exploration::Noise(noise)) => ActionMode::Noisy(r, noise),
+                (Some(r), Exploration::Epsilon(epsilon)) => ActionMode::EpsilonGreedy(r, epsilon),
+                (Some(r), Exploration::Policy) => ActionMode::Sampled(r),
                 (None, _) => ActionMode::Deterministic,
             };
             policy.act_batch(&mut states, mode)?

@@ -96,7 +96,7 @@ pub struct Variant {
 
 /// Every row: the full model, each architecture ablation, the curriculum's
 /// ablation (`no-curriculum`), the MLP actor, the baseline learners
-/// (MAPPO, MADDPG, GNN-AC), the two scripted escorts. QMIX is not built.
+/// (MAPPO, MADDPG, GNN-AC, QMIX), the two scripted escorts.
 pub fn variants() -> Vec<Variant> {
     let mut v = vec![Variant {
         name: "adv-transac".into(),
@@ -147,6 +147,12 @@ pub fn variants() -> Vec<Variant> {
         label: "GNN-AC (graph attention, off-policy actor-critic)".into(),
         escort: Escort::Baseline("gnn-ac"),
         paper: Some("GNN-AC (Ablation)"),
+    });
+    v.push(Variant {
+        name: "qmix".into(),
+        label: "QMIX (monotonic mixing, 3 x 5 discrete thrust x rudder)".into(),
+        escort: Escort::Baseline("qmix"),
+        paper: Some("QMIX"),
     });
     for b in [Baseline::Scripted, Baseline::ScriptedTuned] {
         v.push(Variant {
@@ -769,9 +775,9 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
     line(
         "Escorts' win % [95% interval] over fixed-seed episodes (seed and episodes in each \
          cell's JSON), the final checkpoint of each variant's run. `—`: not run yet. \
-         The baselines MAPPO, MADDPG and GNN-AC are learners of this trainer (presets \
-         `mappo`, `maddpg`, `gnn-ac`) under the full model's compute; QMIX is not built, \
-         its paper numbers are listed beside ours."
+         The baselines MAPPO, MADDPG, GNN-AC and QMIX are learners of this trainer (presets \
+         `mappo`, `maddpg`, `gnn-ac`, `qmix`) under the full model's compute; the paper's \
+         numbers are listed beside ours."
             .into(),
     );
     line(String::new());
@@ -1068,7 +1074,7 @@ mod tests {
                 0
             );
         }
-        assert!(["mappo", "maddpg", "gnn-ac"]
+        assert!(["mappo", "maddpg", "gnn-ac", "qmix"]
             .iter()
             .all(|n| names.contains(n)));
     }

@@ -1,8 +1,9 @@
 //! The baseline learners of `trainer tables` as whole runs of `train::run`,
-//! shrunk: MAPPO (on-policy PPO rounds) and GNN-AC (off-policy actor-critic
-//! from seeded weights) each train, stop at their budget, leave a servable
-//! checkpoint of their architecture, and a finished run resumed trains no
-//! further.
+//! shrunk: MAPPO (on-policy PPO rounds), GNN-AC and MADDPG (off-policy
+//! actor-critic from seeded weights) and QMIX (value-based, a discrete head)
+//! each train, stop at their budget, leave a servable checkpoint of their
+//! architecture, and a run resumed trains on from where it stopped (a
+//! finished one no further).
 
 use trainer::train::{self, Rollouts, RunLength, RunOptions, TrainerState};
 use trainer::TrainConfig;
@@ -21,6 +22,18 @@ fn options(config: TrainConfig, out: &std::path::Path) -> RunOptions {
         rollouts: Rollouts::Simulator,
         length: RunLength::default(),
     }
+}
+
+/// An off-policy preset shrunk to seconds: 2 warm-start episodes, 2 envs,
+/// batches of 4 segments of 8 ticks, 1 evaluation episode.
+fn shrunk(preset: &str) -> TrainConfig {
+    let mut cfg = TrainConfig::preset(preset).unwrap();
+    cfg.data.warmup_episodes = 2;
+    cfg.data.envs = 2;
+    cfg.algorithm.batch = 32;
+    cfg.algorithm.segment = 8;
+    cfg.schedule.eval_episodes = 1;
+    cfg
 }
 
 fn state(ck: &std::path::Path) -> TrainerState {
@@ -95,13 +108,8 @@ fn mappo_runs_rounds_until_its_env_steps_are_spent_and_resumes_finished() {
 fn off_policy_baselines_learn_without_cloning_until_their_updates_are_spent() {
     for preset in ["gnn-ac", "maddpg"] {
         let root = tempfile::tempdir().unwrap();
-        let mut cfg = TrainConfig::preset(preset).unwrap();
-        cfg.data.warmup_episodes = 2;
-        cfg.data.envs = 2;
-        cfg.algorithm.batch = 32;
-        cfg.algorithm.segment = 8;
+        let mut cfg = shrunk(preset);
         cfg.algorithm.critic_warmup_updates = 2;
-        cfg.schedule.eval_episodes = 1;
         cfg.schedule.updates = 4;
         let out = root.path().join(preset);
         let last = train::run(options(cfg.clone(), &out)).unwrap();
@@ -135,4 +143,93 @@ fn off_policy_baselines_learn_without_cloning_until_their_updates_are_spent() {
             "{preset}: the critic's state encoder"
         );
     }
+}
+
+/// QMIX: the policy's discrete head learned by TD on the mixed utilities,
+/// from seeded weights; the checkpoint acts at grid points, and the
+/// trainer state carries the mixer and both targets, which a resumed run
+/// reads back.
+#[test]
+fn qmix_learns_a_discrete_head_and_resumes_its_mixer_and_targets() {
+    let root = tempfile::tempdir().unwrap();
+    let mut cfg = shrunk("qmix");
+    cfg.schedule.updates = 6;
+    cfg.schedule.eval_every = 3;
+    cfg.qmix.as_mut().unwrap().target_every = 2;
+    let out = root.path().join("qmix");
+    let last = train::run(options(cfg.clone(), &out)).unwrap();
+    let s = state(&last);
+    assert!(s.finished() && s.updates == 6, "{s:?}");
+    let manifest = policy::checkpoint::read_manifest(&last).unwrap();
+    assert_eq!(manifest.config.action_head, cfg.model.action_head);
+    assert!(
+        manifest.version.starts_with("qmix-"),
+        "{}",
+        manifest.version
+    );
+
+    // The checkpoint serves: its deterministic actions are grid points.
+    let ck = policy::checkpoint::load(&last, &candle_core::Device::Cpu).unwrap();
+    let scenario = sim::Preset::from_name(&cfg.scenario).unwrap().config();
+    let env = sim::env::Env::new(scenario, 3).unwrap();
+    let mut swarm = policy::state::SwarmState::new(&ck.policy, env.observation().escorts.len());
+    swarm.observe(env.observation()).unwrap();
+    let actions = ck
+        .policy
+        .act_batch(&mut [&mut swarm], policy::state::ActionMode::Deterministic)
+        .unwrap()
+        .remove(0);
+    let head = cfg.model.action_head;
+    for a in &actions {
+        let i = head.grid_index(a.thrust, a.rudder).unwrap();
+        assert_eq!(head.grid_action(i), Some((a.thrust, a.rudder)), "{a:?}");
+    }
+
+    // The utilities moved; the targets were refreshed at update 6.
+    let weights = candle_core::safetensors::load(
+        last.join(policy::checkpoint::WEIGHTS_FILE),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let first = candle_core::safetensors::load(
+        out.join("checkpoints")
+            .join("step-0000000")
+            .join(policy::checkpoint::WEIGHTS_FILE),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let trainer_state =
+        candle_core::safetensors::load(last.join(train::STATE_TENSORS), &candle_core::Device::Cpu)
+            .unwrap();
+    let differ = |a: &candle_core::Tensor, b: &candle_core::Tensor| {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let moved = weights
+        .iter()
+        .map(|(k, w)| differ(w, &first[k]))
+        .fold(0f32, f32::max);
+    assert!(moved > 0.0, "the utilities never moved");
+    for (k, w) in &weights {
+        let target = &trainer_state[&format!("target_policy.{k}")];
+        assert_eq!(differ(w, target), 0.0, "target_policy.{k} is stale");
+    }
+    for prefix in ["mixer.", "target_mixer."] {
+        assert!(
+            trainer_state.keys().any(|k| k.starts_with(prefix)),
+            "the trainer state lacks {prefix}*"
+        );
+    }
+
+    // Resumed from the middle, it trains on to its budget.
+    let mut again = options(cfg, &out);
+    again.resume = Some(out.join("checkpoints").join("step-0000003"));
+    let resumed = train::run(again).unwrap();
+    assert_eq!(state(&resumed).updates, 6);
 }

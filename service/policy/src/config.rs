@@ -12,8 +12,89 @@ use crate::{Error, Result};
 /// tactical (the doctrine's picture for the escort).
 pub const MODALITIES: usize = 6;
 
-/// Outputs of the action head: mean thrust, mean rudder, and their log deviations.
+/// Outputs of the Gaussian action head: mean thrust, mean rudder, and their log deviations.
 pub const ACTION_OUTPUTS: usize = 4;
+
+/// What the action head's outputs are. A checkpoint carries it, so both
+/// act paths (candle and packed) and the trainer read the same outputs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum ActionHead {
+    /// A squashed Gaussian over thrust and rudder ([`ACTION_OUTPUTS`]
+    /// outputs: the two means before the tanh and their log deviations):
+    /// the actor of Adv-TransAC and of every actor-critic baseline.
+    #[default]
+    Gaussian,
+    /// One value per action of a discrete set, the grid of
+    /// `thrust_levels` evenly spaced thrusts times `rudder_levels` evenly
+    /// spaced rudders over `[-1, 1]` (both ends included), thrust major:
+    /// the per-agent utilities of a value-based learner (QMIX). The action
+    /// taken is the grid point of the largest value.
+    Discrete {
+        /// Thrust levels, at least 2 (`-1` and `1`).
+        thrust_levels: usize,
+        /// Rudder levels, at least 2.
+        rudder_levels: usize,
+    },
+}
+
+impl ActionHead {
+    /// Whether this is the Gaussian head (the default, not written to a manifest).
+    pub fn is_gaussian(&self) -> bool {
+        *self == Self::Gaussian
+    }
+
+    /// Outputs per escort row.
+    pub fn outputs(&self) -> usize {
+        self.levels().map_or(ACTION_OUTPUTS, |(t, r)| t * r)
+    }
+
+    /// `(thrust_levels, rudder_levels)` of a discrete head.
+    fn levels(&self) -> Option<(usize, usize)> {
+        match *self {
+            Self::Gaussian => None,
+            Self::Discrete {
+                thrust_levels,
+                rudder_levels,
+            } => Some((thrust_levels, rudder_levels)),
+        }
+    }
+
+    /// `(thrust, rudder)` of the discrete action `index` (`None` for the
+    /// Gaussian head or an index past the grid).
+    pub fn grid_action(&self, index: usize) -> Option<(f32, f32)> {
+        let (thrust, rudder) = self.levels()?;
+        (index < thrust * rudder)
+            .then(|| (level(index / rudder, thrust), level(index % rudder, rudder)))
+    }
+
+    /// The index of the grid point nearest `(thrust, rudder)` (`None` for
+    /// the Gaussian head): what a replayed action was, for a discrete head.
+    pub fn grid_index(&self, thrust: f32, rudder: f32) -> Option<usize> {
+        let (thrust_levels, rudder_levels) = self.levels()?;
+        let nearest = |x: f32, n: usize| {
+            let i = ((x.clamp(-1.0, 1.0) + 1.0) * 0.5 * (n - 1) as f32).round();
+            (i as usize).min(n - 1)
+        };
+        Some(nearest(thrust, thrust_levels) * rudder_levels + nearest(rudder, rudder_levels))
+    }
+
+    fn validate(&self) -> Result<()> {
+        if let Some((thrust_levels, rudder_levels)) = self.levels() {
+            if thrust_levels < 2 || rudder_levels < 2 || thrust_levels * rudder_levels > 1024 {
+                return Err(Error::Config(format!(
+                    "action_head: a discrete head needs at least 2 levels per output and at most 1024 actions, got {thrust_levels} x {rudder_levels}"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Level `i` of `n` evenly spaced over `[-1, 1]`.
+fn level(i: usize, n: usize) -> f32 {
+    -1.0 + 2.0 * i as f32 / (n - 1) as f32
+}
 
 /// The doctrine and platform the tactical modality computes its picture
 /// with ([`domain::tactics::picture`]). A checkpoint carries them, so the
@@ -298,6 +379,10 @@ pub struct ModelConfig {
     /// a service built before ablations existed.
     #[serde(default, skip_serializing_if = "Ablation::is_full_model")]
     pub ablation: Ablation,
+    /// What the action head outputs (the Gaussian by default; not written
+    /// then, so older manifests load and older services load this one's).
+    #[serde(default, skip_serializing_if = "ActionHead::is_gaussian")]
+    pub action_head: ActionHead,
 }
 
 impl ModelConfig {
@@ -331,6 +416,7 @@ impl ModelConfig {
             hyper_scale: 0.1,
             tactics: TacticsConfig::default(),
             ablation: Ablation::default(),
+            action_head: ActionHead::Gaussian,
         }
     }
 
@@ -362,6 +448,7 @@ impl ModelConfig {
             hyper_scale: 0.1,
             tactics: TacticsConfig::default(),
             ablation: Ablation::default(),
+            action_head: ActionHead::Gaussian,
         }
     }
 
@@ -417,6 +504,7 @@ impl ModelConfig {
         if !self.hyper_scale.is_finite() {
             return Err(Error::Config("hyper_scale must be finite".into()));
         }
+        self.action_head.validate()?;
         self.tactics.doctrine.validate().map_err(Error::Config)?;
         let p = &self.tactics.platform;
         let positive = |x: f32| x > 0.0 && x.is_finite();
@@ -440,8 +528,9 @@ mod tests {
             let json = serde_json::to_string(&cfg).unwrap();
             let back: ModelConfig = serde_json::from_str(&json).unwrap();
             assert_eq!(back, cfg);
-            // A full model's manifest has no `ablation` for older readers.
+            // A full model's manifest has no `ablation` (nor `action_head`) for older readers.
             assert!(!json.contains("ablation"), "{json}");
+            assert!(!json.contains("action_head"), "{json}");
         }
         let mut ablated = ModelConfig::cpu();
         ablated.ablation.mean_pooling = true;
@@ -473,6 +562,39 @@ mod tests {
         cfg.actor.heads = 3;
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("heads (3) must divide d_model (64)"), "{err}");
+    }
+
+    #[test]
+    fn a_discrete_head_maps_every_grid_index_to_its_action_and_back() {
+        let head = ActionHead::Discrete {
+            thrust_levels: 3,
+            rudder_levels: 5,
+        };
+        assert_eq!(head.outputs(), 15);
+        assert_eq!(head.grid_action(0), Some((-1.0, -1.0)));
+        assert_eq!(head.grid_action(7), Some((0.0, 0.0)));
+        assert_eq!(head.grid_action(14), Some((1.0, 1.0)));
+        assert_eq!(head.grid_action(15), None);
+        for i in 0..15 {
+            let (t, r) = head.grid_action(i).unwrap();
+            assert_eq!(head.grid_index(t, r), Some(i));
+        }
+        // Off-grid and out-of-range actions go to the nearest point.
+        assert_eq!(head.grid_index(0.9, -0.6), Some(2 * 5 + 1));
+        assert_eq!(head.grid_index(7.0, -7.0), Some(2 * 5));
+        assert_eq!(ActionHead::Gaussian.grid_index(0.0, 0.0), None);
+        // Written only when not the Gaussian, and read back.
+        let mut cfg = ModelConfig::cpu();
+        cfg.action_head = head;
+        let json = serde_json::to_string(&cfg).unwrap();
+        assert!(json.contains("\"discrete\""), "{json}");
+        assert_eq!(serde_json::from_str::<ModelConfig>(&json).unwrap(), cfg);
+        cfg.action_head = ActionHead::Discrete {
+            thrust_levels: 1,
+            rudder_levels: 5,
+        };
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("at least 2 levels"), "{err}");
     }
 
     #[test]

@@ -216,7 +216,7 @@ impl HyperNet {
     fn new(cfg: &ModelConfig, vb: VarBuilder, kernels: Kernels) -> Result<Self> {
         let shapes = [
             (cfg.actor.d_model, cfg.head_hidden),
-            (cfg.head_hidden, ACTION_OUTPUTS),
+            (cfg.head_hidden, cfg.action_head.outputs()),
         ];
         let r = cfg.hyper_rank;
         let outputs: usize = shapes.iter().map(|(i, o)| r * (i + o) + o).sum();
@@ -273,13 +273,19 @@ impl ActionHead {
     fn new(cfg: &ModelConfig, vb: VarBuilder, kernels: Kernels) -> Result<Self> {
         Ok(Self {
             fc1: Linear::new(cfg.actor.d_model, cfg.head_hidden, vb.pp("fc1"), kernels)?,
-            fc2: Linear::new(cfg.head_hidden, ACTION_OUTPUTS, vb.pp("fc2"), kernels)?,
+            fc2: Linear::new(
+                cfg.head_hidden,
+                cfg.action_head.outputs(),
+                vb.pp("fc2"),
+                kernels,
+            )?,
             scale: f64::from(cfg.effective_hyper_scale()),
             cfg: cfg.clone(),
         })
     }
 
-    /// `h: [N, d]` with per-row deltas -> `[N, ACTION_OUTPUTS]`.
+    /// `h: [N, d]` with per-row deltas -> `[N, outputs]` (the config's
+    /// [`ActionHead::outputs`](crate::config::ActionHead::outputs)).
     pub fn forward(&self, h: &Tensor, delta: &[LayerDelta; 2]) -> Result<Tensor> {
         let y1 = (self.fc1.forward(h)? + (delta[0].apply(h)? * self.scale)?)?;
         let y1 = crate::nn::activate(&y1, self.cfg.activation)?;

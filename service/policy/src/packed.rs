@@ -38,7 +38,7 @@ use std::cell::RefCell;
 use candle_core::{DType, Tensor};
 
 use crate::cache::RowCache;
-use crate::config::{Activation, ModelConfig, TemporalMode, ACTION_OUTPUTS, MODALITIES};
+use crate::config::{Activation, ModelConfig, TemporalMode, MODALITIES};
 use crate::encoding::{
     EscortFeatures, FeatureStats, Normalization, ADVERSARY_FEATURES, EGO_FEATURES,
     TACTICAL_FEATURES,
@@ -661,7 +661,7 @@ impl Head {
         }
     }
 
-    /// Head outputs `[rows, ACTION_OUTPUTS]` into `s.head_out` for hidden
+    /// Head outputs `[rows, outputs]` into `s.head_out` for hidden
     /// states `h: [rows, d]`, row `row` belonging to swarm `owners[row]`
     /// whose opponent embedding is row `owners[row]` of `z_adv`.
     fn forward(&self, h: &[f32], z_adv: &[f32], swarms: usize, owners: &[usize], s: &mut Scratch) {
@@ -680,7 +680,7 @@ impl Head {
             self.add_delta(&self.fc1, h, y1, owners, deltas, 0);
         }
         activate(y1, self.activation);
-        let y2 = grown(&mut s.head_out, rows * ACTION_OUTPUTS);
+        let y2 = grown(&mut s.head_out, rows * self.fc2.output());
         self.fc2.forward(y1, rows, y2);
         if modulated {
             self.add_delta(&self.fc2, y1, y2, owners, deltas, first);
@@ -833,7 +833,7 @@ impl PackedPolicy {
     /// escort-ticks, the opponent encoder over the new adversary ticks (every
     /// new token's keys, values and output appended to its cache row), the
     /// hypernetwork and the head. Returns the head's outputs,
-    /// `ACTION_OUTPUTS` per escort row, rows in `step`'s order.
+    /// the head's outputs per escort row, rows in `step`'s order.
     pub(crate) fn step(&self, step: Step<'_, '_>) -> Result<Vec<f32>> {
         SCRATCH.with_borrow_mut(|s| self.step_with(step, s))
     }
@@ -892,6 +892,6 @@ impl PackedPolicy {
         let (h, z_adv) = (std::mem::take(&mut s.h), std::mem::take(&mut s.z_adv));
         self.head.forward(&h, &z_adv, swarms, step.owners, s);
         (s.h, s.z_adv) = (h, z_adv);
-        Ok(s.head_out[..step.owners.len() * ACTION_OUTPUTS].to_vec())
+        Ok(s.head_out[..step.owners.len() * self.head.fc2.output()].to_vec())
     }
 }

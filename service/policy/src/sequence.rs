@@ -13,7 +13,7 @@ use candle_core::{DType, Tensor};
 
 use crate::config::TemporalMode;
 use crate::encoding::{EscortFeatures, FusionInput, SetBatch, TickFeatures, ADVERSARY_FEATURES};
-use crate::model::{Policy, ACTION_OUTPUTS};
+use crate::model::Policy;
 use crate::nn::Pass;
 use crate::{Error, Result};
 
@@ -21,8 +21,9 @@ use crate::{Error, Result};
 /// escorts, left-padded to `T` ticks.
 #[derive(Debug, Clone)]
 pub struct SequenceOutput {
-    /// Head outputs `[B, E, T, ACTION_OUTPUTS]`: mean thrust, mean rudder and
-    /// their log deviations.
+    /// Head outputs `[B, E, T, outputs]`: for the Gaussian head mean
+    /// thrust, mean rudder and their log deviations; for a discrete head
+    /// one value per grid action.
     pub head: Tensor,
     /// The actor's hidden states `[B, E, T, d_model]` (the critic's escort
     /// node features).
@@ -133,7 +134,7 @@ impl Policy {
         let flat = hidden.reshape((b * e * t, d))?;
         let head = self.head.forward(&flat, &deltas)?;
         Ok(SequenceOutput {
-            head: head.reshape((b, e, t, ACTION_OUTPUTS))?,
+            head: head.reshape((b, e, t, self.config().action_head.outputs()))?,
             hidden: flat.reshape((b, e, t, d))?,
             valid: valid_t.to_dtype(DType::F32)?,
         })

@@ -19,8 +19,8 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 
 use crate::cache::{Cache, CachePrecision, Ring, RowCache};
+use crate::config::ActionHead;
 use crate::config::TemporalMode;
-use crate::config::ACTION_OUTPUTS;
 use crate::encoding::{
     EscortFeatures, FusionInput, SetBatch, TickEncoder, TickFeatures, ADVERSARY_FEATURES,
     EGO_FEATURES, FRIENDLY_FEATURES, OPTICAL_FEATURES, RADAR_FEATURES, TACTICAL_FEATURES,
@@ -42,6 +42,10 @@ pub enum ActionMode<'a> {
     /// fixed Gaussian noise before the squash (MADDPG's exploration; the
     /// head's deviations are not read).
     Noisy(&'a mut dyn rand::RngCore, f32),
+    /// With probability `epsilon` an action drawn uniformly (over the
+    /// square `[-1, 1]^2`, or over a discrete head's grid), else the
+    /// deterministic one: a value-based learner's exploration (QMIX's).
+    EpsilonGreedy(&'a mut dyn rand::RngCore, f32),
 }
 
 /// The model-side state of one swarm episode.
@@ -538,7 +542,10 @@ impl Policy {
                 c.consumed = pushed;
             }
         }
-        Ok(per_swarm(sample_actions(&out, mode), swarms))
+        Ok(per_swarm(
+            sample_actions(&out, cfg.action_head, mode),
+            swarms,
+        ))
     }
 
     fn act_batch_inner(
@@ -654,8 +661,9 @@ impl Policy {
             .head
             .forward(&h, &deltas)?
             .flatten_all()?
-            .to_vec1::<f32>()?; // [R * 4]
-        Ok(per_swarm(sample_actions(&out, mode), swarms))
+            .to_vec1::<f32>()?; // [R * outputs]
+        let head = self.config().action_head;
+        Ok(per_swarm(sample_actions(&out, head, mode), swarms))
     }
 }
 
@@ -669,19 +677,66 @@ fn per_swarm(actions: Vec<Action>, swarms: &[&mut SwarmState]) -> Vec<Vec<Action
         .collect()
 }
 
-/// Turns head outputs, `[mean_thrust, mean_rudder, log_std_thrust,
-/// log_std_rudder]` per row and rows one after another, into actions in `[-1, 1]`.
-pub fn sample_actions(out: &[f32], mode: ActionMode<'_>) -> Vec<Action> {
-    debug_assert!(out.len().is_multiple_of(ACTION_OUTPUTS));
-    let out = out.chunks_exact(ACTION_OUTPUTS);
+/// Turns head outputs, rows one after another, into actions in `[-1, 1]`.
+/// A Gaussian head's row is `[mean_thrust, mean_rudder, log_std_thrust,
+/// log_std_rudder]` (means before the tanh); a discrete head's is one value
+/// per grid action, and the action is the grid point of the largest
+/// (`Sampled` draws from the softmax of the values, `Noisy` takes the
+/// largest after adding the noise to each).
+pub fn sample_actions(out: &[f32], head: ActionHead, mode: ActionMode<'_>) -> Vec<Action> {
+    let width = head.outputs();
+    debug_assert!(out.len().is_multiple_of(width));
+    let rows = out.chunks_exact(width);
+    if !head.is_gaussian() {
+        let grid = |i: usize| {
+            let (thrust, rudder) = head.grid_action(i).expect("an index inside the grid");
+            Action { thrust, rudder }
+        };
+        return match mode {
+            ActionMode::Deterministic => rows.map(|q| grid(argmax(q))).collect(),
+            ActionMode::Sampled(rng) => rows
+                .map(|q| {
+                    let top = q[argmax(q)];
+                    let w: Vec<f32> = q.iter().map(|v| (v - top).exp()).collect();
+                    let mut u = rng.random::<f32>() * w.iter().sum::<f32>();
+                    let pick = w
+                        .iter()
+                        .position(|wi| {
+                            u -= wi;
+                            u <= 0.0
+                        })
+                        .unwrap_or(width - 1);
+                    grid(pick)
+                })
+                .collect(),
+            ActionMode::Noisy(rng, noise) => rows
+                .map(|q| {
+                    let noisy: Vec<f32> = q
+                        .iter()
+                        .map(|v| v + noise * rng.sample::<f32, _>(StandardNormal))
+                        .collect();
+                    grid(argmax(&noisy))
+                })
+                .collect(),
+            ActionMode::EpsilonGreedy(rng, epsilon) => rows
+                .map(|q| {
+                    if rng.random::<f32>() < epsilon {
+                        grid(rng.random_range(0..width))
+                    } else {
+                        grid(argmax(q))
+                    }
+                })
+                .collect(),
+        };
+    }
     match mode {
-        ActionMode::Deterministic => out
+        ActionMode::Deterministic => rows
             .map(|r| Action {
                 thrust: r[0].tanh(),
                 rudder: r[1].tanh(),
             })
             .collect(),
-        ActionMode::Sampled(rng) => out
+        ActionMode::Sampled(rng) => rows
             .map(|r| {
                 let mut draw = |mean: f32, log_std: f32| {
                     let eps: f32 = rng.sample(StandardNormal);
@@ -693,7 +748,7 @@ pub fn sample_actions(out: &[f32], mode: ActionMode<'_>) -> Vec<Action> {
                 }
             })
             .collect(),
-        ActionMode::Noisy(rng, noise) => out
+        ActionMode::Noisy(rng, noise) => rows
             .map(|r| {
                 let mut draw = |mean: f32| {
                     let eps: f32 = rng.sample(StandardNormal);
@@ -705,7 +760,37 @@ pub fn sample_actions(out: &[f32], mode: ActionMode<'_>) -> Vec<Action> {
                 }
             })
             .collect(),
+        ActionMode::EpsilonGreedy(rng, epsilon) => rows
+            .map(|r| {
+                if rng.random::<f32>() < epsilon {
+                    Action {
+                        thrust: rng.random_range(-1.0..=1.0),
+                        rudder: rng.random_range(-1.0..=1.0),
+                    }
+                } else {
+                    Action {
+                        thrust: r[0].tanh(),
+                        rudder: r[1].tanh(),
+                    }
+                }
+            })
+            .collect(),
     }
+}
+
+/// The index of the largest value (the first of equals).
+fn argmax(values: &[f32]) -> usize {
+    values
+        .iter()
+        .enumerate()
+        .fold((0, f32::NEG_INFINITY), |best, (i, &v)| {
+            if v > best.1 {
+                (i, v)
+            } else {
+                best
+            }
+        })
+        .0
 }
 
 #[cfg(test)]
@@ -728,13 +813,44 @@ mod tests {
             (u.iter().map(|x| x * x).sum::<f64>() / u.len() as f64).sqrt()
         };
         let mut rng = rand::rngs::StdRng::seed_from_u64(1);
-        let noisy = sample_actions(&out, ActionMode::Noisy(&mut rng, 0.2));
-        let sampled = sample_actions(&out, ActionMode::Sampled(&mut rng));
-        let fixed = sample_actions(&out, ActionMode::Deterministic);
+        let g = ActionHead::Gaussian;
+        let noisy = sample_actions(&out, g, ActionMode::Noisy(&mut rng, 0.2));
+        let sampled = sample_actions(&out, g, ActionMode::Sampled(&mut rng));
+        let fixed = sample_actions(&out, g, ActionMode::Deterministic);
         assert!((spread(&noisy) - 0.2).abs() < 0.02, "{}", spread(&noisy));
         assert!(spread(&sampled) < 0.02, "{}", spread(&sampled));
         assert!(fixed
             .iter()
             .all(|a| (a.thrust - 0.3f32.tanh()).abs() < 1e-6));
+    }
+
+    /// A discrete head acts at its largest value; with `epsilon` it draws
+    /// uniformly over the grid that often, and only grid actions.
+    #[test]
+    fn a_discrete_head_acts_at_its_largest_value_or_explores_the_grid() {
+        let head = ActionHead::Discrete {
+            thrust_levels: 3,
+            rudder_levels: 3,
+        };
+        // The largest of 9 values is index 5: thrust 0, rudder 1.
+        let row = [0.0f32, 0.1, 0.2, 0.3, 0.4, 2.0, 0.5, 0.6, 0.7];
+        let out: Vec<f32> = row.iter().copied().cycle().take(9 * 4000).collect();
+        let fixed = sample_actions(&out, head, ActionMode::Deterministic);
+        assert!(fixed.iter().all(|a| a.thrust == 0.0 && a.rudder == 1.0));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(2);
+        let explored = sample_actions(&out, head, ActionMode::EpsilonGreedy(&mut rng, 0.3));
+        let off = explored
+            .iter()
+            .filter(|a| !(a.thrust == 0.0 && a.rudder == 1.0))
+            .count() as f64
+            / explored.len() as f64;
+        // 0.3 of draws are uniform, 8 in 9 of those land off the best.
+        assert!((off - 0.3 * 8.0 / 9.0).abs() < 0.03, "{off}");
+        assert!(explored.iter().all(|a| head
+            .grid_index(a.thrust, a.rudder)
+            .and_then(|i| head.grid_action(i))
+            == Some((a.thrust, a.rudder))));
+        let greedy = sample_actions(&out, head, ActionMode::EpsilonGreedy(&mut rng, 0.0));
+        assert_eq!(greedy, fixed);
     }
 }

@@ -75,7 +75,8 @@ fn compare(packed: &Policy, sampled: bool, ticks: usize) -> f32 {
             assert_eq!(x.len(), y.len());
             worst = worst.max(max_diff(x, y));
         }
-        if i == ticks - 1 {
+        // A discrete head's actions are grid points, saturated or not.
+        if i == ticks - 1 && packed.config().action_head.is_gaussian() {
             assert_informative(&b[0]);
         }
     }
@@ -127,6 +128,37 @@ fn each_ablation_acts_the_same_on_both_paths_and_changes_the_actions() {
             "{ablation:?} left the actions unchanged ({moved})"
         );
     }
+}
+
+/// A discrete head (QMIX's per-agent utilities) acts at the same grid
+/// points on both paths, greedy and sampled, and its actions vary.
+#[test]
+fn a_discrete_head_acts_the_same_on_both_paths() {
+    let mut cfg = ModelConfig::cpu();
+    cfg.action_head = policy::config::ActionHead::Discrete {
+        thrust_levels: 3,
+        rudder_levels: 5,
+    };
+    let p = policy(&cfg, 4);
+    let ticks = p.history_needed() + 20;
+    for sampled in [false, true] {
+        assert_eq!(compare(&p, sampled, ticks), 0.0, "sampled={sampled}");
+    }
+    let mut state = SwarmState::new(&p, 4);
+    let mut seen = std::collections::HashSet::new();
+    for tick in episode(ticks, 21) {
+        state.observe(&tick).unwrap();
+        for a in p
+            .act_batch(&mut [&mut state], ActionMode::Deterministic)
+            .unwrap()
+            .remove(0)
+        {
+            let i = cfg.action_head.grid_index(a.thrust, a.rudder).unwrap();
+            assert_eq!(cfg.action_head.grid_action(i), Some((a.thrust, a.rudder)));
+            seen.insert(i);
+        }
+    }
+    assert!(seen.len() > 1, "one action everywhere: {seen:?}");
 }
 
 #[test]

@@ -210,8 +210,7 @@ impl Run {
             Some(c) => c,
             None => Collect {
                 policy: self.learner.snapshot()?,
-                fleet: Fleet::new(self.preset, self.cfg.data.envs)
-                    .with_exploration_noise(self.cfg.algorithm.deterministic_noise),
+                fleet: Fleet::new(self.preset, self.cfg.data.envs),
                 explore: StdRng::seed_from_u64(self.opts.seed ^ 0xe4b1),
                 steps_since: 0,
                 t0: Instant::now(),
@@ -220,6 +219,8 @@ impl Run {
                 rl_start: self.learner.updates(),
             },
         };
+        c.fleet
+            .set_exploration(self.cfg.exploration(self.learner.updates()));
         while self.learner.updates() < until {
             if self.opts.rollouts == Rollouts::Simulator {
                 while c.fleet.free() > 0 {
@@ -270,6 +271,8 @@ impl Run {
                 && self.learner.updates().is_multiple_of(50)
             {
                 c.policy = self.learner.snapshot()?;
+                c.fleet
+                    .set_exploration(self.cfg.exploration(self.learner.updates()));
             }
             if observer(self) == Flow::Stop {
                 break;

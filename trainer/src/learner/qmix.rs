@@ -1,0 +1,331 @@
+//! The value-based update of the QMIX baseline ([`crate::config::QmixConfig`],
+//! Rashid et al. 2018): one [`Learner::update`] of a run whose policy has a
+//! discrete head.
+//!
+//! 1. The policy's sequence forward gives every escort's utilities
+//!    `Q_e(o_e, .)` over the action grid at every tick of the sampled
+//!    segments; `Q_e(o_e, a_e)` is read at the replayed action's grid index
+//!    (a teacher's continuous action at its nearest grid point).
+//! 2. The [`Mixer`] sums them into `Q_tot(s, a)`, its weights made
+//!    non-negative by `abs` from the joint state `s`, so `Q_tot` is
+//!    monotonic in every `Q_e` and each escort's greedy action is the joint
+//!    greedy action (what lets the escorts act alone when served).
+//! 3. Target `y = r + gamma (1 - done) Q_tot'(s', a*)`, `a*_e = argmax
+//!    Q_e(o'_e, .)` of the online utilities, valued by the target utilities
+//!    and target mixer (double Q); `r` carries the run's potential-based
+//!    shaping and reward scale, as every learner here.
+//! 4. One Adam step of `(Q_tot - y)^2` on the utilities (the actor's
+//!    groups) and the mixer (the critic's group); the targets are copies,
+//!    refreshed every `target_every` updates.
+
+use policy::nn::{Linear, Mlp};
+
+use super::*;
+use crate::config::QmixConfig;
+
+/// The mixing network: `Q_tot = elu(q W1(s) + b1(s)) W2(s) + V(s)`, with
+/// `W1 = |hyper_w1(s)|` and `W2 = |hyper_w2(s)|` (two-layer hypernetworks),
+/// `b1` linear in `s` and `V` a two-layer perceptron, as in QMIX.
+pub struct Mixer {
+    hyper_w1: Mlp,
+    hyper_b1: Linear,
+    hyper_w2: Mlp,
+    value: Mlp,
+    escorts: usize,
+    embed: usize,
+}
+
+impl Mixer {
+    /// A mixer over `escorts` utilities for a joint state of `state` features.
+    pub fn new(
+        cfg: &QmixConfig,
+        activation: policy::config::Activation,
+        state: usize,
+        escorts: usize,
+        vb: VarBuilder,
+    ) -> anyhow::Result<Self> {
+        let k = Kernels::Composed;
+        let mlp = |out: usize, hidden: usize, name: &str| {
+            Mlp::new(state, hidden, out, activation, vb.pp(name), k)
+        };
+        let m = cfg.mixing_embed;
+        Ok(Self {
+            hyper_w1: mlp(escorts * m, cfg.hyper_hidden, "hyper_w1")?,
+            hyper_b1: Linear::new(state, m, vb.pp("hyper_b1"), k)?,
+            hyper_w2: mlp(m, cfg.hyper_hidden, "hyper_w2")?,
+            value: mlp(1, m, "value")?,
+            escorts,
+            embed: m,
+        })
+    }
+
+    /// `q: [N, E]` utilities, `state: [N, S]` -> `Q_tot: [N]`.
+    pub fn forward(&self, q: &Tensor, state: &Tensor) -> anyhow::Result<Tensor> {
+        let n = q.dim(0)?;
+        let (e, m) = (self.escorts, self.embed);
+        let w1 = self.hyper_w1.forward(state)?.abs()?.reshape((n, e, m))?;
+        let b1 = self.hyper_b1.forward(state)?.reshape((n, 1, m))?;
+        let hidden = q
+            .reshape((n, 1, e))?
+            .matmul(&w1)?
+            .broadcast_add(&b1)?
+            .elu(1.0)?;
+        let w2 = self.hyper_w2.forward(state)?.abs()?.reshape((n, m, 1))?;
+        let v = self.value.forward(state)?.reshape((n, 1, 1))?;
+        Ok(hidden.matmul(&w2)?.broadcast_add(&v)?.reshape(n)?)
+    }
+}
+
+/// QMIX's networks besides the online utilities (the policy itself): the
+/// mixer and the targets of both.
+pub struct Qmix {
+    cfg: QmixConfig,
+    /// The mixer's variables (trained in the critic's Adam group).
+    pub mixer_vars: VarMap,
+    mixer: Mixer,
+    target_mixer_vars: VarMap,
+    target_mixer: Mixer,
+    target_policy_vars: VarMap,
+    target_policy: Policy,
+}
+
+impl Qmix {
+    /// Fresh mixers for `escorts` escorts of hidden width `d`, and a target
+    /// copy of `policy` (its variables `policy_vars`).
+    pub fn new(
+        cfg: &TrainConfig,
+        q: &QmixConfig,
+        escorts: usize,
+        policy: &Policy,
+        policy_vars: &VarMap,
+    ) -> anyhow::Result<Self> {
+        let device = Device::Cpu;
+        let state = escorts * cfg.model.actor.d_model;
+        let build = |vm: &VarMap| {
+            Mixer::new(
+                q,
+                cfg.activation(),
+                state,
+                escorts,
+                VarBuilder::from_varmap(vm, DType::F32, &device),
+            )
+        };
+        let (mixer_vars, target_mixer_vars) = (VarMap::new(), VarMap::new());
+        let (mixer, target_mixer) = (build(&mixer_vars)?, build(&target_mixer_vars)?);
+        copy_vars(&mixer_vars, &target_mixer_vars)?;
+        let target_policy_vars = VarMap::new();
+        let target_policy = Policy::with_kernels(
+            &cfg.model,
+            VarBuilder::from_varmap(&target_policy_vars, DType::F32, &device),
+            Kernels::Composed,
+        )?
+        .with_normalization(policy.normalization().clone())?;
+        copy_vars(policy_vars, &target_policy_vars)?;
+        Ok(Self {
+            cfg: q.clone(),
+            mixer_vars,
+            mixer,
+            target_mixer_vars,
+            target_mixer,
+            target_policy_vars,
+            target_policy,
+        })
+    }
+
+    /// The variable maps a checkpoint's trainer state keeps, by prefix.
+    pub(super) fn saved(&self) -> [(&'static str, &VarMap); 3] {
+        [
+            ("mixer", &self.mixer_vars),
+            ("target_mixer", &self.target_mixer_vars),
+            ("target_policy", &self.target_policy_vars),
+        ]
+    }
+
+    /// Copies the online utilities and mixer into the targets.
+    fn refresh_targets(&self, policy_vars: &VarMap) -> candle_core::Result<()> {
+        copy_vars(policy_vars, &self.target_policy_vars)?;
+        copy_vars(&self.mixer_vars, &self.target_mixer_vars)
+    }
+}
+
+/// The grid index of every escort's replayed action, `[B, E, T, 1]`, from
+/// `actions: [B, T, 2E]`.
+fn grid_indices(
+    actions: &Tensor,
+    head: policy::config::ActionHead,
+    escorts: usize,
+) -> anyhow::Result<Tensor> {
+    let (b, t, _) = actions.dims3()?;
+    let a = actions.to_vec3::<f32>()?;
+    let mut idx = Vec::with_capacity(b * escorts * t);
+    for row in &a {
+        for e in 0..escorts {
+            for tick in row {
+                let i = head
+                    .grid_index(tick[2 * e], tick[2 * e + 1])
+                    .ok_or_else(|| anyhow::anyhow!("QMIX needs a discrete action head"))?;
+                idx.push(i as u32);
+            }
+        }
+    }
+    Ok(Tensor::from_vec(idx, (b, escorts, t, 1), actions.device())?)
+}
+
+/// The joint state of every tick, `[B * T, E * d]`, from the escorts'
+/// hidden states `[B, E, T, d]` (detached: the state is the mixer's input,
+/// not a path for the utilities' gradient).
+fn joint_state(hidden: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, e, t, d) = hidden.dims4()?;
+    hidden
+        .detach()
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((b * t, e * d))
+}
+
+/// `[B, E, T]` -> `[B * T, E]`.
+fn per_tick(x: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, e, t) = x.dims3()?;
+    x.transpose(1, 2)?.contiguous()?.reshape((b * t, e))
+}
+
+impl Learner {
+    /// The QMIX TD loss of `batch` at the current weights and the mean
+    /// `Q_tot` of the replayed actions on its loss ticks.
+    pub fn qmix_loss(&self, batch: &Batch<'_>) -> anyhow::Result<(Tensor, Tensor)> {
+        let q = self
+            .qmix
+            .as_ref()
+            .ok_or_else(|| anyhow::anyhow!("not a QMIX run"))?;
+        let a = &self.cfg.algorithm;
+        let e = self.escorts;
+        let out = self
+            .policy
+            .forward_sequences(&batch.ticks, Pass::Training)?;
+        let (b, _, t, _) = out.head.dims4()?;
+        let idx = grid_indices(&batch.actions, self.cfg.model.action_head, e)?;
+        let taken = out.head.gather(&idx, D::Minus1)?.squeeze(D::Minus1)?; // [B, E, T]
+        let q_tot = q
+            .mixer
+            .forward(&per_tick(&taken)?, &joint_state(&out.hidden)?)?
+            .reshape((b, t))?;
+        let y = {
+            let target = q
+                .target_policy
+                .forward_sequences(&batch.ticks, Pass::Inference)?;
+            let greedy = out.head.detach().argmax_keepdim(D::Minus1)?; // [B, E, T, 1]
+            let next = target.head.gather(&greedy, D::Minus1)?.squeeze(D::Minus1)?;
+            let tot = q
+                .target_mixer
+                .forward(&per_tick(&next)?, &joint_state(&target.hidden)?)?
+                .reshape((b, t))?;
+            let v_next = next_tick(&tot)?;
+            let shaping =
+                (((&batch.potential_next * a.gamma)? - &batch.potential)? * a.threat_shaping)?;
+            let reward = ((&batch.rewards + shaping)? * a.reward_scale)?;
+            (reward + ((v_next * &batch.not_done)? * a.gamma)?)?.detach()
+        };
+        let loss = masked_mean(&(&q_tot - y)?.sqr()?, &batch.loss_mask, batch.count)?;
+        let mean_q = masked_mean(&q_tot, &batch.loss_mask, batch.count)?;
+        Ok((loss, mean_q))
+    }
+
+    /// One QMIX update on `batch` (the run's every update: no cloning, no
+    /// critic warm-up).
+    pub(super) fn qmix_update(&mut self, batch: &Batch<'_>) -> anyhow::Result<UpdateStats> {
+        let clip = self.cfg.algorithm.grad_clip;
+        let (loss, mean_q) = self.qmix_loss(batch)?;
+        let grads = loss.backward()?;
+        let norms_a = self.opt_actor.step(&grads, clip)?;
+        let norms_c = self.opt_critic.step(&grads, clip)?;
+        self.updates += 1;
+        let q = self.qmix.as_ref().expect("checked by qmix_loss");
+        if self.updates.is_multiple_of(q.cfg.target_every) {
+            q.refresh_targets(&self.policy_vars)?;
+        }
+        Ok(UpdateStats {
+            critic_loss: f64::from(loss.to_scalar::<f32>()?),
+            q_policy: f64::from(mean_q.to_scalar::<f32>()?),
+            grad_norms: [norms_a[0], norms_a[1], norms_c[0]],
+            ..UpdateStats::default()
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mixer(escorts: usize, state: usize) -> (VarMap, Mixer) {
+        let vm = VarMap::new();
+        let cfg = crate::config::TrainConfig::qmix();
+        let m = Mixer::new(
+            cfg.qmix.as_ref().unwrap(),
+            cfg.activation(),
+            state,
+            escorts,
+            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        (vm, m)
+    }
+
+    /// QMIX's one structural promise: `Q_tot` never falls when one
+    /// escort's utility rises, whatever the state.
+    #[test]
+    fn the_mixer_is_monotonic_in_every_escorts_utility() {
+        let (_vm, m) = mixer(4, 12);
+        let mut rng = StdRng::seed_from_u64(3);
+        let n = 256;
+        let draw = |rng: &mut StdRng, len: usize, scale: f32| -> Vec<f32> {
+            (0..len)
+                .map(|_| scale * rng.sample::<f32, _>(rand_distr::StandardNormal))
+                .collect()
+        };
+        let state = Tensor::from_vec(draw(&mut rng, n * 12, 3.0), (n, 12), &Device::Cpu).unwrap();
+        let q = draw(&mut rng, n * 4, 2.0);
+        let base = m
+            .forward(
+                &Tensor::from_vec(q.clone(), (n, 4), &Device::Cpu).unwrap(),
+                &state,
+            )
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let mut moved = 0f32;
+        for e in 0..4 {
+            let mut up = q.clone();
+            (0..n).for_each(|i| up[i * 4 + e] += 0.5);
+            let higher = m
+                .forward(&Tensor::from_vec(up, (n, 4), &Device::Cpu).unwrap(), &state)
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            for (h, b) in higher.iter().zip(&base) {
+                assert!(h >= b, "escort {e}: {h} < {b}");
+                moved = moved.max(h - b);
+            }
+        }
+        assert!(moved > 1e-3, "the mixer ignores the utilities ({moved})");
+    }
+
+    #[test]
+    fn replayed_actions_are_read_at_their_grid_index() {
+        let head = policy::config::ActionHead::Discrete {
+            thrust_levels: 3,
+            rudder_levels: 5,
+        };
+        // One segment, two ticks, two escorts: (thrust, rudder) per escort.
+        let actions = Tensor::from_vec(
+            vec![1.0f32, -1.0, 0.0, 0.5, -1.0, 1.0, 0.9, 0.2],
+            (1, 2, 4),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let idx = grid_indices(&actions, head, 2).unwrap();
+        assert_eq!(idx.dims(), &[1, 2, 2, 1]);
+        let got: Vec<u32> = idx.flatten_all().unwrap().to_vec1().unwrap();
+        // Escort 0 at ticks 0, 1; then escort 1 at ticks 0, 1.
+        assert_eq!(got, vec![10, 4, 8, 12]);
+    }
+}
