@@ -57,6 +57,54 @@ async fn an_episode_of_act_calls_gets_one_valid_action_per_escort() {
     svc.stop().await.unwrap();
 }
 
+/// A checkpoint with a discrete head (the QMIX baseline's) is served like
+/// any other: every escort's action is a point of its thrust x rudder grid.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_discrete_head_checkpoint_answers_with_grid_actions() {
+    let dir = tests::TempDir::new("discrete-head");
+    let mut model = tests::default_config();
+    model.action_head = policy::config::ActionHead::Discrete {
+        thrust_levels: 3,
+        rudder_levels: 5,
+    };
+    let vm = policy::checkpoint::seeded_weights(&model, 9).unwrap();
+    let ck = dir.join("qmix");
+    policy::checkpoint::save(
+        &ck,
+        policy::checkpoint::Manifest::new("qmix-seeded", model.clone()),
+        &vm,
+    )
+    .unwrap();
+    let svc = start(ServiceConfig {
+        checkpoint: ck,
+        ..ServiceConfig::default()
+    })
+    .await;
+    let mut client = svc.client().await;
+    let mut seen = std::collections::HashSet::new();
+    for t in &sim_ticks("grid", "ep-1", 30, 2) {
+        let resp = client
+            .act(with_header(request(t)))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(resp.model_version, "qmix-seeded");
+        assert_eq!(resp.mode, pb::SwarmMode::Normal as i32);
+        assert_eq!(resp.actions.len(), t.escorts.len());
+        for a in &resp.actions {
+            let i = model.action_head.grid_index(a.thrust, a.rudder).unwrap();
+            assert_eq!(
+                model.action_head.grid_action(i),
+                Some((a.thrust, a.rudder)),
+                "off the grid: {a:?}"
+            );
+            seen.insert(i);
+        }
+    }
+    assert!(seen.len() > 1, "one action throughout: {seen:?}");
+    svc.stop().await.unwrap();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_stream_answers_like_unary_calls_one_response_per_request_in_order() {
     let svc = start(ServiceConfig::default()).await;

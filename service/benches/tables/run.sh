@@ -42,7 +42,7 @@ echo "|---|---|---|---|---|---|"
 for v in "${variants[@]}"; do
     jq -s --arg machine "$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)" \
         --arg date "$(date -u +%F)" --argjson duration "$duration" '
-        def median: sort | .[(length - 1) / 2 | floor];
+        def median: sort | if length % 2 == 1 then .[(length - 1) / 2] else (.[length / 2 - 1] + .[length / 2]) / 2 end;
         {
           what: "one swarm at 5 Hz, sim-client load --spawn, end-to-end over loopback gRPC (corrected for coordinated omission)",
           machine: $machine, date: $date, duration_s_per_round: $duration,
@@ -51,7 +51,7 @@ for v in "${variants[@]}"; do
           server_compute_p50_ms: (map(.server_compute.p50_ms) | median),
           calls: (map(.answered) | add),
           modes: (map(.modes | to_entries) | add | group_by(.key) | map({key: .[0].key, value: (map(.value) | add)}) | from_entries),
-          rounds: map({p50_ms: .latency.p50_ms, p99_ms: .latency.p99_ms})
+          rounds: map({p50_ms: .latency.p50_ms, p99_ms: .latency.p99_ms, server_compute_p50_ms: .server_compute.p50_ms})
         }' "$work/$v"-*.json > "$results/$v/latency.json"
     jq -r --arg v "$v" '"| \($v) | \(.calls) | \(.p50_ms) | \(.p99_ms) | \(.server_compute_p50_ms) | \(.modes) |"' "$results/$v/latency.json"
 done
