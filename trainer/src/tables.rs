@@ -928,9 +928,14 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
         (
             "w/o GAT",
             "not run: under this budget (cloning and DAgger) no update reads the critic, \
-             so the MLP critic (`critic.kind = mlp`, MADDPG's) gives the same checkpoint",
+             so the MLP critic (`critic.kind = mlp`, MADDPG's) gives the same checkpoint, \
+             byte for byte (test `under_the_cloning_recipe_the_critic_kind_leaves_the_policy_unchanged`)",
         ),
-        ("w/o Parameter Sharing", "not built"),
+        (
+            "w/o Parameter Sharing",
+            "not built: one actor per escort changes the policy's structure (both act paths, \
+             the caches, the checkpoint) and needs a rule for escorts past the trained count",
+        ),
     ] {
         let paper = paper::TABLE4
             .iter()

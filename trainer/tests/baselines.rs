@@ -233,3 +233,33 @@ fn qmix_learns_a_discrete_head_and_resumes_its_mixer_and_targets() {
     let resumed = train::run(again).unwrap();
     assert_eq!(state(&resumed).updates, 6);
 }
+
+/// Why Table 4 has no "w/o GAT" row: under the `cpu` recipe (cloning, then
+/// DAgger rounds, its updates ending with the last round) no update reads
+/// the critic, so an MLP critic in place of the GAT one trains the same
+/// policy, byte for byte.
+#[test]
+fn under_the_cloning_recipe_the_critic_kind_leaves_the_policy_unchanged() {
+    let root = tempfile::tempdir().unwrap();
+    let mut weights = Vec::new();
+    for kind in [
+        trainer::config::CriticKind::Gat,
+        trainer::config::CriticKind::Mlp,
+    ] {
+        let mut cfg = shrunk("cpu");
+        cfg.critic.kind = kind;
+        cfg.data.pretrain_updates = 3;
+        cfg.data.dagger_rounds = 1;
+        cfg.data.dagger_episodes = 1;
+        cfg.data.dagger_updates = 2;
+        cfg.schedule.updates = 5;
+        let out = root.path().join(format!("{kind:?}"));
+        let last = train::run(options(cfg, &out)).unwrap();
+        assert_eq!(state(&last).updates, 5, "{kind:?}");
+        weights.push(std::fs::read(last.join(policy::checkpoint::WEIGHTS_FILE)).unwrap());
+    }
+    assert!(
+        weights[0] == weights[1],
+        "the critic's kind changed the policy"
+    );
+}

@@ -745,3 +745,37 @@ fn a_run_ends_at_the_first_part_of_its_budget_spent() {
     s.train_s = 0.0;
     assert!(!s.spent(99, u64::MAX, f64::MAX));
 }
+
+/// QMIX's TD error on `Q_tot` falls on a fixed batch (the targets held
+/// still between copies), and the utilities and the mixer both learn.
+#[test]
+fn qmix_td_error_falls_on_a_fixed_batch() {
+    let mut cfg = TrainConfig::qmix();
+    cfg.algorithm.batch = 32;
+    cfg.algorithm.segment = 8;
+    cfg.qmix.as_mut().unwrap().target_every = 1_000;
+    let replay = replay_of(2, 60);
+    let mut l = learner(&cfg, &replay);
+    let batch = fixed_batch(&cfg, &replay);
+    let (loss0, _) = l.qmix_loss(&batch).unwrap();
+    let loss0 = loss0.to_scalar::<f32>().unwrap();
+    let first = l.update(&batch, Step::Critic).unwrap();
+    let mut last = first;
+    for _ in 0..60 {
+        last = l.update(&batch, Step::Critic).unwrap();
+    }
+    println!("qmix TD {loss0:.5} -> {:.5}", last.critic_loss);
+    assert!((f64::from(loss0) - first.critic_loss).abs() < 1e-6);
+    assert!(
+        last.critic_loss < 0.5 * first.critic_loss,
+        "{first:?} -> {last:?}"
+    );
+    // Gradient norms: [utilities, meta (off here), mixer].
+    assert!(
+        first.grad_norms[0] > 0.0 && first.grad_norms[2] > 0.0,
+        "{first:?}"
+    );
+    // QMIX never clones.
+    let err = l.update(&batch, Step::Clone).unwrap_err().to_string();
+    assert!(err.contains("does not clone"), "{err}");
+}
