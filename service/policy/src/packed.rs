@@ -626,7 +626,10 @@ impl Head {
     }
 
     fn each(&self, f: &mut dyn FnMut(&Dense)) {
-        self.hyper.each(f);
+        // Without the opponent encoder the hypernetwork is never run.
+        if self.scale != 0.0 {
+            self.hyper.each(f);
+        }
         f(&self.fc1);
         f(&self.fc2);
     }
@@ -745,13 +748,17 @@ pub struct PackedPolicy {
     adversary_tokens: SetPool,
     opponent: Encoder,
     head: Head,
-    /// Ticks a cold actor row replays (its receptive field).
+    /// Ticks a cold actor row replays (its receptive field; the current
+    /// tick alone without the temporal transformer).
     actor_history: usize,
     /// Ticks a cold adversary row replays (receptive field plus the mean's window).
     opponent_history: usize,
     /// The head reads the current tick's fused embedding, not the
-    /// actor's output (an ablation).
+    /// actor's output (an ablation): the actor's transformer is not run.
     no_temporal: bool,
+    /// The head keeps its own weights (an ablation): the opponent encoder
+    /// and the hypernetwork are not run.
+    no_opponent: bool,
     precision: WeightPrecision,
 }
 
@@ -780,9 +787,14 @@ impl PackedPolicy {
             opponent: Encoder::pack(parts.opponent, precision)?,
             head: Head::pack(parts, cfg, precision)?,
             precision,
-            actor_history: cfg.actor.receptive_field(cfg.temporal),
+            actor_history: if cfg.ablation.no_temporal {
+                1
+            } else {
+                cfg.actor.receptive_field(cfg.temporal)
+            },
             opponent_history: o.receptive_field(cfg.temporal) + o.window - 1,
             no_temporal: cfg.ablation.no_temporal,
+            no_opponent: cfg.effective_hyper_scale() == 0.0,
         }))
     }
 
@@ -820,12 +832,17 @@ impl PackedPolicy {
         self.precision
     }
 
-    /// Every linear layer.
+    /// Every linear layer an act step reads (an ablation's dead parts
+    /// are neither run nor prefetched).
     fn each(&self, f: &mut dyn FnMut(&Dense)) {
         self.fusion.each(f);
-        self.actor.each(f);
-        self.adversary_tokens.each(f);
-        self.opponent.each(f);
+        if !self.no_temporal {
+            self.actor.each(f);
+        }
+        if !self.no_opponent {
+            self.adversary_tokens.each(f);
+            self.opponent.each(f);
+        }
         self.head.each(f);
     }
 
@@ -838,34 +855,11 @@ impl PackedPolicy {
         SCRATCH.with_borrow_mut(|s| self.step_with(step, s))
     }
 
-    fn step_with(&self, step: Step<'_, '_>, s: &mut Scratch) -> Result<Vec<f32>> {
-        let norm = step.normalization;
-        let swarms = step.adversary_spans.len();
-        // The actor over its new tokens; each row's newest output.
-        let d = self.actor.d;
-        let mut x = std::mem::take(&mut s.actor_x);
-        let xa = grown(&mut x, step.actor_tokens.len() * d);
-        self.fusion.forward(step.actor_tokens, norm, xa, s);
-        // Each row's newest token: the fused embedding itself without the
-        // temporal transformer (read before the actor overwrites `xa` with
-        // its residual stream), else the actor's output.
-        let newest = |h: &mut [f32], from: &[f32]| {
-            for (dst, span) in h.chunks_exact_mut(d).zip(step.actor_spans) {
-                let last = span.start + span.len - 1;
-                dst.copy_from_slice(&from[last * d..(last + 1) * d]);
-            }
-        };
-        if self.no_temporal {
-            newest(grown(&mut s.h, step.actor_spans.len() * d), xa);
-        }
-        self.actor
-            .forward(xa, step.actor_spans, step.actor_rows, s)?;
-        if !self.no_temporal {
-            newest(grown(&mut s.h, step.actor_spans.len() * d), &s.outputs);
-        }
-        s.actor_x = x;
-
-        // The opponent encoder; each swarm's mean over its window of outputs.
+    /// Each swarm's opponent embedding `z_adv` into `s.z_adv`: the opponent
+    /// encoder over its new adversary tokens, then the mean over the
+    /// window of its outputs.
+    fn opponent_embeddings(&self, step: &mut Step<'_, '_>, s: &mut Scratch) -> Result<()> {
+        let (norm, swarms) = (step.normalization, step.adversary_spans.len());
         let dz = self.opponent.d;
         let mut x = std::mem::take(&mut s.opponent_x);
         let xo = grown(&mut x, step.adversary_sets.len() * dz);
@@ -887,6 +881,40 @@ impl PackedPolicy {
             }
             let window = outputs.len().max(1) as f32;
             dst.iter_mut().for_each(|a| *a /= window);
+        }
+        Ok(())
+    }
+
+    fn step_with(&self, mut step: Step<'_, '_>, s: &mut Scratch) -> Result<Vec<f32>> {
+        let norm = step.normalization;
+        let swarms = step.adversary_spans.len();
+        // The actor over its new tokens; each row's newest output.
+        let d = self.actor.d;
+        let mut x = std::mem::take(&mut s.actor_x);
+        let xa = grown(&mut x, step.actor_tokens.len() * d);
+        self.fusion.forward(step.actor_tokens, norm, xa, s);
+        // Each row's newest token: the fused embedding itself without the
+        // temporal transformer (read before the actor overwrites `xa` with
+        // its residual stream), else the actor's output.
+        let newest = |h: &mut [f32], from: &[f32]| {
+            for (dst, span) in h.chunks_exact_mut(d).zip(step.actor_spans) {
+                let last = span.start + span.len - 1;
+                dst.copy_from_slice(&from[last * d..(last + 1) * d]);
+            }
+        };
+        if self.no_temporal {
+            newest(grown(&mut s.h, step.actor_spans.len() * d), xa);
+        } else {
+            self.actor
+                .forward(xa, step.actor_spans, step.actor_rows, s)?;
+            newest(grown(&mut s.h, step.actor_spans.len() * d), &s.outputs);
+        }
+        s.actor_x = x;
+
+        // The opponent encoder; each swarm's mean over its window of
+        // outputs (not run without it: the head then reads no z_adv).
+        if !self.no_opponent {
+            self.opponent_embeddings(&mut step, s)?;
         }
 
         let (h, z_adv) = (std::mem::take(&mut s.h), std::mem::take(&mut s.z_adv));

@@ -423,11 +423,21 @@ fn without_temporal_and_opponent_the_policy_sees_only_the_current_tick() {
     assert!(cfg.ablation.current_tick_only());
     assert!(!ModelConfig::cpu().ablation.current_tick_only());
     let ablated = policy(&cfg, 3);
-    for p in [ablated.clone(), ablated.unpacked()] {
+    for p in [ablated.clone(), ablated.clone().unpacked()] {
         let gap = max_diff(&newest(&p, &a), &newest(&p, &spliced));
         assert!(gap < TOLERANCE, "history changed the action by {gap}");
     }
     let full = policy(&ModelConfig::cpu(), 3);
     let gap = max_diff(&newest(&full, &a), &newest(&full, &spliced));
     assert!(gap > 1e-4, "the full model ignored the history ({gap})");
+    // The switched-off parts are not run: the packed step reads only the
+    // fusion encoder and the head (no transformer, no opponent encoder,
+    // no hypernetwork).
+    let bytes = |p: &Policy| p.packed().unwrap().weight_bytes();
+    assert!(
+        bytes(&ablated) * 2 < bytes(&full),
+        "{} of {} bytes read",
+        bytes(&ablated),
+        bytes(&full)
+    );
 }
