@@ -26,6 +26,12 @@
 //! transformer and head at `lr_actor`; the opponent encoder and
 //! hypernetwork at the meta-learning rate `lr_meta` (beta), trained end to
 //! end through the same loss.
+//!
+//! Two baselines learn otherwise, each in its own module: [`ppo`] (MAPPO's
+//! on-policy rounds, `Learner::ppo_round`) and [`qmix`] (QMIX's
+//! value-based update of a discrete head through a monotonic mixer, which
+//! [`Learner::update`] runs in place of every step of a run configured
+//! with it).
 
 use std::collections::HashMap;
 use std::path::Path;
