@@ -70,9 +70,13 @@ fn scripted_rows_are_evaluated_once_and_tabled() {
 fn an_unknown_variant_is_refused_by_name() {
     let dir = tempfile::tempdir().unwrap();
     let mut opts = options(dir.path());
-    // Not a row (QMIX is not built): refused before anything trains.
-    opts.only = vec!["qmix".into()];
+    // Not a row (the paper's w/o Parameter Sharing is not built): refused
+    // before anything trains.
+    opts.only = vec!["no-parameter-sharing".into()];
     let err = run(&opts).unwrap_err().to_string();
-    assert!(err.contains("unknown variant \"qmix\""), "{err}");
+    assert!(
+        err.contains("unknown variant \"no-parameter-sharing\""),
+        "{err}"
+    );
     assert!(err.contains("adv-transac"), "{err}");
 }
