@@ -34,7 +34,7 @@ use crate::config::ServiceConfig;
 use crate::engine::{BatchConfig, Engine, Outcome};
 use crate::error::{AdminError, ServiceError};
 use crate::models::{meta_of, LoadReport, Loaded, Models, ReloadConfig, VersionMeta};
-use crate::monitor::Transition;
+use crate::monitor::{Cause, Transition};
 use crate::operator::{Alert, AlertKind, Alerts, Order, Overrides, Target};
 use crate::sessions::{Eviction, Opened, Sessions};
 use wire::lock;
@@ -375,13 +375,26 @@ impl App {
 
     fn report_verdict(&self, tick: &SwarmTick, v: &crate::monitor::Verdict) {
         match v.transition {
-            Some(Transition::Engaged(rate)) => self.alert(
+            Some(Transition::Engaged(Cause::DamageRate(rate))) => self.alert(
                 AlertKind::MonitorEngaged,
                 &tick.swarm_id,
                 rate,
                 format!(
                     "HVU damage rate {rate:.2}/s above {:.2}/s at tick {}: defensive posture forced",
                     self.cfg.monitor.engage_rate, tick.tick
+                ),
+            ),
+            Some(Transition::Engaged(Cause::UnansweredThreat {
+                track_id,
+                distance_m,
+            })) => self.alert(
+                AlertKind::MonitorEngaged,
+                &tick.swarm_id,
+                v.rate.unwrap_or(0.0),
+                format!(
+                    "attacker track {track_id} {distance_m:.0} m from the HVU with no escort \
+                     within {:.0} m at tick {}: defensive posture forced",
+                    self.cfg.monitor.cover_radius_m, tick.tick
                 ),
             ),
             Some(Transition::Released(rate)) => self.alert(

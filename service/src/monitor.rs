@@ -2,7 +2,9 @@
 //! that every tick is validated against, the HVU-damage safety monitor
 //! (estimate d(damage)/dt from the damage the requests report; above a
 //! threshold, force the defensive posture until the rate has stayed below a
-//! lower threshold for a minimum hold), the optional attacker-behaviour
+//! lower threshold for a minimum hold; optionally also engaged, before any
+//! damage, by an attacker closing on the HVU with no escort on it: an
+//! *unanswered threat*), the optional attacker-behaviour
 //! anomaly flag, the defensive posture and the hold anchors of an operator
 //! hold; beside it the swarm's last answer ([`LastAnswer`], what `GetSwarm`
 //! reports).
@@ -39,7 +41,11 @@ pub struct MonitorConfig {
     pub window_s: f64,
     /// Above this damage rate (points per second of mission time) the
     /// swarm is forced into the defensive posture. The simulator's
-    /// attackers deal 3 points/s each while in weapon range.
+    /// attackers deal 3 points/s each while in weapon range, so the
+    /// default 4.5 is more than one attacker firing; a lone attacker is the
+    /// leading trigger's (`threat_radius_m`). 1.5 (one attacker firing for
+    /// half the window) also takes over from the tuned doctrine on 4% of
+    /// its ticks (BENCHMARKS.md section 5).
     pub engage_rate: f64,
     /// The rate must stay below this for `hold_s` to release the swarm.
     pub release_rate: f64,
@@ -49,6 +55,14 @@ pub struct MonitorConfig {
     pub min_samples: usize,
     /// Shortest time the window's samples must span for the rate to be known, s.
     pub min_span_s: f64,
+    /// The leading trigger: an attacker track closer than this to the HVU
+    /// with no escort within `cover_radius_m` of it is an unanswered
+    /// threat, which engages the monitor at once, before any damage, and
+    /// holds it like a damage rate above `release_rate`. The default 1,000
+    /// m is 400 m outside the simulator's weapon range. 0 turns it off, m.
+    pub threat_radius_m: f64,
+    /// An escort this close to an attacker counts as answering it, m.
+    pub cover_radius_m: f64,
 }
 
 impl Default for MonitorConfig {
@@ -56,11 +70,13 @@ impl Default for MonitorConfig {
         Self {
             enabled: true,
             window_s: 4.0,
-            engage_rate: 1.5,
+            engage_rate: 4.5,
             release_rate: 0.3,
             hold_s: 5.0,
             min_samples: 4,
             min_span_s: 1.0,
+            threat_radius_m: 1000.0,
+            cover_radius_m: 300.0,
         }
     }
 }
@@ -90,6 +106,14 @@ impl MonitorConfig {
                 && self.min_span_s > 0.0
                 && self.min_span_s <= self.window_s,
             "monitor.min_span_s must be in (0, window_s]"
+        );
+        anyhow::ensure!(
+            self.threat_radius_m.is_finite() && self.threat_radius_m >= 0.0,
+            "monitor.threat_radius_m must be >= 0 (0: no leading trigger)"
+        );
+        anyhow::ensure!(
+            self.cover_radius_m.is_finite() && self.cover_radius_m > 0.0,
+            "monitor.cover_radius_m must be positive"
         );
         Ok(())
     }
@@ -232,13 +256,49 @@ impl DamageRate {
     }
 }
 
+/// Why the monitor engaged.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Cause {
+    /// The damage rate rose above the engage threshold (the rate, points/s).
+    DamageRate(f64),
+    /// An attacker closed on the HVU with no escort on it.
+    UnansweredThreat {
+        /// The attacker's fused track id.
+        track_id: u32,
+        /// Its distance to the HVU, m.
+        distance_m: f64,
+    },
+}
+
 /// A change of the monitor's state.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Transition {
-    /// The rate rose above the engage threshold (the rate).
-    Engaged(f64),
-    /// The rate stayed below the release threshold for the hold (the rate).
+    /// The monitor engaged.
+    Engaged(Cause),
+    /// The rate stayed below the release threshold, with no unanswered
+    /// threat, for the hold (the rate).
     Released(f64),
+}
+
+/// The attacker nearest the HVU among those closer than `threat_radius_m`
+/// with no escort within `cover_radius_m`: `(track id, distance)`.
+pub fn unanswered_threat(
+    tick: &SwarmTick,
+    threat_radius_m: f64,
+    cover_radius_m: f64,
+) -> Option<(u32, f64)> {
+    let hvu = tick.hvu.position;
+    tick.attackers
+        .iter()
+        .filter_map(|a| {
+            let d = f64::from(a.position.sub(hvu).norm());
+            let covered = tick
+                .escorts
+                .iter()
+                .any(|e| f64::from(e.nav.position.sub(a.position).norm()) <= cover_radius_m);
+            (d < threat_radius_m && !covered).then_some((a.track_id, d))
+        })
+        .min_by(|x, y| x.1.total_cmp(&y.1))
 }
 
 /// The HVU-damage safety monitor of one swarm episode, with hysteresis.
@@ -261,23 +321,43 @@ impl Monitor {
         }
     }
 
-    /// Takes the damage reported at mission time `t`; returns the change of
-    /// state, if any.
+    /// Takes one tick (its time, the HVU's damage and, for the leading
+    /// trigger, the attackers and escorts); returns the change of state, if any.
+    pub fn observe_tick(&mut self, tick: &SwarmTick) -> Option<Transition> {
+        let threat = (self.cfg.threat_radius_m > 0.0)
+            .then(|| unanswered_threat(tick, self.cfg.threat_radius_m, self.cfg.cover_radius_m))
+            .flatten();
+        self.step(tick.sim_time, f64::from(tick.hvu.damage), threat)
+    }
+
+    /// Takes the damage reported at mission time `t` alone (no leading
+    /// trigger); returns the change of state, if any.
     pub fn observe(&mut self, t: f64, damage: f64) -> Option<Transition> {
+        self.step(t, damage, None)
+    }
+
+    fn step(&mut self, t: f64, damage: f64, threat: Option<(u32, f64)>) -> Option<Transition> {
         self.rate.push(t, damage);
         if !self.cfg.enabled {
             return None;
         }
-        let rate = self.rate.rate()?;
+        let rate = self.rate.rate();
         if !self.engaged {
-            if rate > self.cfg.engage_rate {
-                self.engaged = true;
-                self.below_since = None;
-                return Some(Transition::Engaged(rate));
-            }
-            return None;
+            let cause = match (rate, threat) {
+                (Some(r), _) if r > self.cfg.engage_rate => Cause::DamageRate(r),
+                (_, Some((track_id, distance_m))) => Cause::UnansweredThreat {
+                    track_id,
+                    distance_m,
+                },
+                _ => return None,
+            };
+            self.engaged = true;
+            self.below_since = None;
+            return Some(Transition::Engaged(cause));
         }
-        if rate < self.cfg.release_rate {
+        // An unknown rate does not count towards a release.
+        let rate = rate?;
+        if rate < self.cfg.release_rate && threat.is_none() {
             let since = *self.below_since.get_or_insert(t);
             if t - since >= self.cfg.hold_s {
                 self.engaged = false;
@@ -467,9 +547,7 @@ impl SwarmGuard {
         }
         self.last_tick = Some(tick.tick);
         self.hvu_damage = tick.hvu.damage;
-        let transition = self
-            .monitor
-            .observe(tick.sim_time, f64::from(tick.hvu.damage));
+        let transition = self.monitor.observe_tick(tick);
         let anomaly = self.anomaly.observe(tick, adversary);
         let verdict = Verdict {
             engaged: self.monitor.engaged(),
@@ -534,8 +612,14 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
+    /// The rate trigger alone, at one attacker firing for half the window
+    /// (what the rate estimator's and hysteresis' tests are written for).
     fn cfg() -> MonitorConfig {
-        MonitorConfig::default()
+        MonitorConfig {
+            engage_rate: 1.5,
+            threat_radius_m: 0.0,
+            ..MonitorConfig::default()
+        }
     }
 
     /// Irregular tick times: nominal 0.2 s, jittered by +-50%, with dropped
@@ -717,6 +801,7 @@ mod tests {
     #[test]
     fn the_default_configs_validate_and_inverted_thresholds_do_not() {
         cfg().validate().unwrap();
+        MonitorConfig::default().validate().unwrap();
         AnomalyConfig::default().validate().unwrap();
         let bad = MonitorConfig {
             release_rate: 2.0,
@@ -724,6 +809,94 @@ mod tests {
             ..cfg()
         };
         assert!(bad.validate().is_err());
+        for (threat_radius_m, cover_radius_m) in [(-1.0, 300.0), (1000.0, 0.0), (f64::NAN, 300.0)] {
+            let bad = MonitorConfig {
+                threat_radius_m,
+                cover_radius_m,
+                ..cfg()
+            };
+            assert!(
+                bad.validate().is_err(),
+                "{threat_radius_m} / {cover_radius_m}"
+            );
+        }
+    }
+
+    /// A tick at `i` x 0.2 s: the HVU at the origin with `damage`, one
+    /// attacker (track 7) at `attacker_x` m east, one escort at `escort_x`.
+    fn threat_tick(i: u64, damage: f32, attacker_x: f32, escort_x: f32) -> SwarmTick {
+        use domain::{EscortObservation, HvuState, Navigation};
+        SwarmTick {
+            tick: i,
+            sim_time: i as f64 * 0.2,
+            hvu: HvuState {
+                damage,
+                ..HvuState::default()
+            },
+            attackers: vec![AttackerKinematics {
+                track_id: 7,
+                position: Vec2::new(attacker_x, 0.0),
+                velocity: Vec2::new(-10.0, 0.0),
+            }],
+            escorts: vec![EscortObservation {
+                escort_id: 1,
+                nav: Navigation {
+                    position: Vec2::new(escort_x, 0.0),
+                    ..Navigation::default()
+                },
+                ..EscortObservation::default()
+            }],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn an_unanswered_attacker_engages_before_any_damage_and_an_escort_on_it_releases() {
+        let lead = MonitorConfig {
+            threat_radius_m: 1000.0,
+            cover_radius_m: 300.0,
+            ..cfg()
+        };
+        let mut m = Monitor::new(&lead);
+        // Outside the threat radius, uncovered: nothing.
+        for i in 0..10 {
+            assert_eq!(m.observe_tick(&threat_tick(i, 0.0, 1500.0, -500.0)), None);
+        }
+        // Inside it with the escort 400 m away: engaged at once, no damage.
+        let engaged = m.observe_tick(&threat_tick(10, 0.0, 900.0, 500.0));
+        assert_eq!(
+            engaged,
+            Some(Transition::Engaged(Cause::UnansweredThreat {
+                track_id: 7,
+                distance_m: 900.0
+            }))
+        );
+        // Held while the threat stays unanswered, though no damage comes.
+        for i in 11..60 {
+            assert_eq!(m.observe_tick(&threat_tick(i, 0.0, 900.0, 500.0)), None);
+        }
+        assert!(m.engaged());
+        // An escort 100 m from it answers it: released after the hold (5 s).
+        let released: Vec<(u64, Transition)> = (60..100)
+            .filter_map(|i| {
+                m.observe_tick(&threat_tick(i, 0.0, 800.0, 700.0))
+                    .map(|t| (i, t))
+            })
+            .collect();
+        assert_eq!(released.len(), 1, "{released:?}");
+        let (at, transition) = released[0];
+        assert!(matches!(transition, Transition::Released(_)));
+        assert!((60 + 25..=60 + 26).contains(&at), "released at tick {at}");
+        // The same ticks with the trigger off never engage.
+        let mut off = Monitor::new(&cfg());
+        assert!((0..60).all(|i| off
+            .observe_tick(&threat_tick(i, 0.0, 900.0, 500.0))
+            .is_none()));
+        // The damage rate still engages with the trigger on.
+        let mut both = Monitor::new(&lead);
+        let first = (0..40)
+            .find_map(|i| both.observe_tick(&threat_tick(i, 3.0 * 0.2 * i as f32, 3000.0, 0.0)));
+        assert!(matches!(first, Some(Transition::Engaged(Cause::DamageRate(r))) if r > 1.5));
     }
 
     #[test]

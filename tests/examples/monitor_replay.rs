@@ -12,16 +12,20 @@
 //! from the first engagement on, so its row counts the monitor observing,
 //! not acting.
 //!
-//! `cargo run --release -p tests --example monitor_replay -- [episodes per opponent] [seed]`
-//! (seed 2026 by default; `sim-client eval`'s default is 1)
+//! `SETTINGS="1.5 4.5/1500/300" cargo run --release -p tests --example monitor_replay -- [episodes per opponent] [seed] [NAME=DOCTRINE_FILE...]`
+//! (seed 2026 by default; `sim-client eval`'s default is 1). Each
+//! `NAME=DOCTRINE_FILE` (a `trainer tune-doctrine` output) adds the
+//! scripted escort with that doctrine as a row, observed like the default
+//! doctrine's.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
+use domain::tactics::Doctrine;
 use domain::{Action, SwarmTick};
 use service::monitor::{Monitor, MonitorConfig};
 use sim::Opponent;
-use sim::{Baseline, EscortController, MetricsSummary, Preset};
+use sim::{EscortController, MetricsSummary, Preset, ScriptedEscort};
 
 /// Ticks seen and ticks with the monitor engaged, over all episodes.
 #[derive(Default)]
@@ -40,14 +44,45 @@ struct Watched {
 
 impl EscortController for Watched {
     fn act_into(&mut self, obs: &SwarmTick, out: &mut Vec<Action>) {
-        self.monitor
-            .observe(obs.sim_time, f64::from(obs.hvu.damage));
+        self.monitor.observe_tick(obs);
         self.counts.ticks.fetch_add(1, Ordering::Relaxed);
         if self.monitor.engaged() {
             self.counts.engaged.fetch_add(1, Ordering::Relaxed);
         }
         self.inner.act_into(obs, out);
     }
+}
+
+/// The monitor settings to replay, from `SETTINGS` (space-separated; each
+/// `RATE`, the rate trigger alone at that engage rate in points/s, or
+/// `RATE/THREAT_RADIUS_M/COVER_RADIUS_M`, with the leading trigger's radii;
+/// default `1.5 4.5 4.5/1000/300`, the last the service's default).
+fn monitor_settings() -> anyhow::Result<Vec<(String, MonitorConfig)>> {
+    let spec = std::env::var("SETTINGS").unwrap_or_else(|_| "1.5 4.5 4.5/1000/300".into());
+    spec.split_whitespace()
+        .map(|item| {
+            let parts: Vec<f64> = item
+                .split('/')
+                .map(str::parse)
+                .collect::<Result<_, _>>()
+                .map_err(|e| anyhow::anyhow!("bad setting {item:?}: {e}"))?;
+            let mut cfg = MonitorConfig {
+                engage_rate: parts[0],
+                threat_radius_m: 0.0,
+                ..MonitorConfig::default()
+            };
+            match parts[1..] {
+                [] => {}
+                [threat, cover] => {
+                    cfg.threat_radius_m = threat;
+                    cfg.cover_radius_m = cover;
+                }
+                _ => anyhow::bail!("bad setting {item:?}: RATE or RATE/THREAT_M/COVER_M"),
+            }
+            cfg.validate()?;
+            Ok((item.to_string(), cfg))
+        })
+        .collect()
 }
 
 fn main() -> anyhow::Result<()> {
@@ -61,25 +96,33 @@ fn main() -> anyhow::Result<()> {
         .map(|s| s.parse())
         .transpose()?
         .unwrap_or(2026);
+    let mut controllers: Vec<(String, Doctrine)> = vec![
+        ("scripted-tuned".into(), Doctrine::tuned()),
+        ("scripted".into(), Doctrine::default()),
+    ];
+    for arg in std::env::args().skip(3) {
+        let (name, path) = arg
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("expected NAME=DOCTRINE_FILE, got {arg:?}"))?;
+        let file: serde_json::Value = serde_json::from_slice(&std::fs::read(path)?)?;
+        let doctrine: Doctrine = serde_json::from_value(file["doctrine"].clone())
+            .map_err(|e| anyhow::anyhow!("{path} holds no doctrine: {e}"))?;
+        controllers.push((name.into(), doctrine));
+    }
+    let settings = monitor_settings()?;
     let opponents = Opponent::parse_list("all")?;
-    println!("| controller | engage_rate, points/s | win % [95% CI] | HVU damage | ticks with the monitor engaged | episodes |");
+    println!("| controller | monitor setting | win % [95% CI] | HVU damage | ticks with the monitor engaged | episodes |");
     println!("|---|---|---|---|---|---|");
-    for (name, baseline) in [
-        ("scripted-tuned", Baseline::ScriptedTuned),
-        ("scripted", Baseline::Scripted),
-    ] {
-        for engage_rate in [1.5, 3.0, 4.5] {
-            let cfg = MonitorConfig {
-                engage_rate,
-                ..MonitorConfig::default()
-            };
+    for (name, doctrine) in &controllers {
+        for setting in &settings {
+            let cfg = setting.1.clone();
             let counts = Arc::new(Counts::default());
             let mut all = Vec::new();
             for o in &opponents {
                 let scenario = o.scenario(Preset::V4v3);
-                let (_, eps) = sim::evaluate(&scenario, episodes, seed, |episode| {
+                let (_, eps) = sim::evaluate(&scenario, episodes, seed, |_| {
                     Box::new(Watched {
-                        inner: baseline.build(&scenario, episode),
+                        inner: Box::new(ScriptedEscort::with_doctrine(&scenario, *doctrine)),
                         monitor: Monitor::new(&cfg),
                         counts: counts.clone(),
                     })
@@ -91,7 +134,8 @@ fn main() -> anyhow::Result<()> {
             let ticks = counts.ticks.load(Ordering::Relaxed);
             let engaged = counts.engaged.load(Ordering::Relaxed);
             println!(
-                "| {name} | {engage_rate} | {:.1} [{:.1}, {:.1}] | {:.1} | {:.1}% ({engaged} of {ticks}) | {} |",
+                "| {name} | {} | {:.1} [{:.1}, {:.1}] | {:.1} | {:.1}% ({engaged} of {ticks}) | {} |",
+                setting.0,
                 100.0 * w.value,
                 100.0 * w.lo,
                 100.0 * w.hi,

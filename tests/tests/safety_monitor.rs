@@ -1,6 +1,8 @@
 //! The HVU-damage safety monitor and operator overrides end to end: a
 //! rising damage rate forces DEFENSIVE_OVERRIDE (with an alert and the
-//! swarm's status), a calm spell longer than the hold releases it; operator
+//! swarm's status), a calm spell longer than the hold releases it; an
+//! attacker closing on the HVU with no escort on it forces it before any
+//! damage; operator
 //! overrides force DEFENSIVE_OVERRIDE or OPERATOR_HOLD and persist across
 //! reloads until released.
 
@@ -25,15 +27,31 @@ fn ticks(swarm: &str, n: usize, damage: impl Fn(f64) -> f32) -> Vec<SwarmTick> {
         .collect()
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_damage_surge_forces_the_defensive_posture_until_the_rate_falls_back() {
-    let svc = start_with_admin(ServiceConfig::default()).await;
+/// The service under `cfg`, an admin client and its alert stream.
+async fn watched(
+    cfg: ServiceConfig,
+) -> (
+    tests::Running,
+    admin::policy_admin_client::PolicyAdminClient<tonic::transport::Channel>,
+    tonic::Streaming<admin::Alert>,
+) {
+    let svc = start_with_admin(cfg).await;
     let mut a = svc.admin().await;
-    let mut alerts = a
+    let alerts = a
         .watch_alerts(admin_request(admin::WatchAlertsRequest {}))
         .await
         .unwrap()
         .into_inner();
+    (svc, a, alerts)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_damage_surge_forces_the_defensive_posture_until_the_rate_falls_back() {
+    // The paper-style threshold, one attacker firing for half the window
+    // (the default, 4.5, engages on the same surge about a second later).
+    let mut cfg = ServiceConfig::default();
+    cfg.monitor.engage_rate = 1.5;
+    let (svc, mut a, mut alerts) = watched(cfg).await;
     let mut c = svc.client().await;
     // Calm for 4 s, 6 points/s from 4 s to 10 s, then calm again.
     let damage = |t: f64| (6.0 * (t.clamp(4.0, 10.0) - 4.0)) as f32;
@@ -91,6 +109,49 @@ async fn a_damage_surge_forces_the_defensive_posture_until_the_rate_falls_back()
     assert_eq!(a1.swarm_id, "m");
     let a2 = alerts.message().await.unwrap().unwrap();
     assert_eq!(a2.kind, admin::AlertKind::MonitorReleased as i32);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_attacker_closing_with_no_escort_on_it_forces_the_defensive_posture_before_damage() {
+    let (svc, _admin, mut alerts) = watched(ServiceConfig::default()).await;
+    let mut c = svc.client().await;
+    // No damage at all; from 4 s on, one attacker 900 m east of the HVU,
+    // every escort more than 300 m from it (the defaults: 1,000 m and 300 m).
+    let mut modes = Vec::new();
+    for mut t in ticks("lead", 40, |_| 0.0) {
+        t.attackers.clear();
+        if t.sim_time >= 4.0 {
+            let hvu = t.hvu.position;
+            t.attackers.push(domain::AttackerKinematics {
+                track_id: 1,
+                position: domain::Vec2::new(hvu.x + 900.0, hvu.y),
+                velocity: domain::Vec2::new(-8.0, 0.0),
+            });
+            for e in &mut t.escorts {
+                e.nav.position = domain::Vec2::new(hvu.x - 100.0, hvu.y);
+            }
+        }
+        let r = c.act(request(&t)).await.unwrap().into_inner();
+        modes.push((t.sim_time, r.mode));
+    }
+    let defensive = |m: i32| m == pb::SwarmMode::DefensiveOverride as i32;
+    assert!(modes
+        .iter()
+        .filter(|(t, _)| *t < 4.0)
+        .all(|(_, m)| !defensive(*m)));
+    assert!(modes
+        .iter()
+        .filter(|(t, _)| *t >= 4.0)
+        .all(|(_, m)| defensive(*m)));
+    let alert = alerts.message().await.unwrap().unwrap();
+    assert_eq!(alert.kind, admin::AlertKind::MonitorEngaged as i32);
+    assert!(
+        alert
+            .message
+            .contains("900 m from the HVU with no escort within 300 m"),
+        "{}",
+        alert.message
+    );
 }
 
 async fn set(

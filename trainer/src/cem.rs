@@ -38,10 +38,11 @@ pub struct Search<'a, const N: usize> {
 pub struct Iteration<T> {
     /// 1-based.
     pub iteration: usize,
-    /// The best candidate's win rate (of the side searched) on this
-    /// iteration's episodes.
+    /// The best candidate's score on this iteration's episodes: the win
+    /// rate of the side searched (less the damage term of
+    /// `tune-doctrine --damage-weight`, when set).
     pub best_win_rate: f64,
-    /// The elites' mean win rate.
+    /// The elites' mean score.
     pub elite_win_rate: f64,
     /// The refitted mean.
     pub mean: T,

@@ -1,6 +1,7 @@
 //! `trainer tune-doctrine`: the cross-entropy method ([`crate::cem`]) over
 //! the scripted escort's ten doctrine constants
-//! ([`domain::tactics::Doctrine`]) on win rate. Each iteration plays every
+//! ([`domain::tactics::Doctrine`]) on win rate, optionally less a weight
+//! times the HVU's mean damage ([`TuneOptions::damage_weight`]). Each iteration plays every
 //! candidate on the same fresh search episodes (common random numbers, so
 //! candidates are compared on equal footing). Search seeds come from `search_seed` and never meet the
 //! evaluation seeds; the result is then evaluated beside the default doctrine
@@ -73,6 +74,14 @@ pub struct TuneOptions {
     /// Seed of the sampler.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Weight of the HVU's mean damage in a candidate's score, per 100
+    /// points: the score is `win rate - damage_weight * mean damage / 100`.
+    /// 0 tunes on win rate alone; above 0 the search also prefers the
+    /// doctrine that lets fewer attackers fire on the HVU in the episodes
+    /// it wins (the damage rate the safety monitor engages on).
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(default)]
+    pub damage_weight: f64,
 }
 
 fn all_opponents() -> String {
@@ -130,6 +139,11 @@ pub fn tune(
     opts: &TuneOptions,
     on_iteration: impl FnMut(&Iteration<Doctrine>),
 ) -> anyhow::Result<DoctrineFile> {
+    anyhow::ensure!(
+        opts.damage_weight.is_finite() && opts.damage_weight >= 0.0,
+        "damage_weight must be a finite number >= 0, not {}",
+        opts.damage_weight
+    );
     let preset = Preset::from_name(&opts.scenario)?;
     let opponents = Opponent::parse_list(&opts.opponent)?;
     // From the default doctrine with a spread of a quarter of each
@@ -157,7 +171,7 @@ pub fn tune(
                 opts.episodes_per_opponent,
                 search_seed,
             )?;
-            Ok(m.win_rate.value)
+            Ok(m.win_rate.value - opts.damage_weight * m.avg_hvu_damage.value / 100.0)
         },
         Doctrine::from_array,
         on_iteration,

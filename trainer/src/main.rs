@@ -673,8 +673,8 @@ fn main() -> anyhow::Result<()> {
             println!("doctrine: {}", serde_json::to_string(&file.doctrine)?);
             for e in file.evaluation.iter().filter(|e| e.opponent == "overall") {
                 println!(
-                    "{:<15} win rate {} over {} episodes",
-                    e.controller, e.metrics.win_rate, e.metrics.episodes
+                    "{:<15} win rate {}, HVU damage {} over {} episodes",
+                    e.controller, e.metrics.win_rate, e.metrics.avg_hvu_damage, e.metrics.episodes
                 );
             }
             println!("written to {}", out.display());

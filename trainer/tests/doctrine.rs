@@ -40,6 +40,7 @@ fn a_short_search_runs_and_evaluates_beside_the_default() {
         eval_episodes: 2,
         eval_seed: 2026,
         seed: 3,
+        damage_weight: 0.0,
     };
     let mut seen = Vec::new();
     let file = tune(&opts, |it| seen.push(it.iteration)).unwrap();
@@ -69,6 +70,7 @@ fn a_search_for_one_opponent_starts_from_a_doctrine_file() {
         eval_episodes: 1,
         eval_seed: 2026,
         seed: 4,
+        damage_weight: 0.5,
     };
     let file = tune(&opts, |_| {}).unwrap();
     file.doctrine.validate().unwrap();
@@ -90,4 +92,42 @@ fn a_search_for_one_opponent_starts_from_a_doctrine_file() {
     };
     let err = format!("{:#}", tune(&missing, |_| {}).unwrap_err());
     assert!(err.contains("no/such/doctrine.json"), "{err}");
+}
+
+#[test]
+fn a_damage_weight_scores_a_candidate_below_its_win_rate_and_a_bad_one_is_refused() {
+    let opts = TuneOptions {
+        scenario: "2v2".into(),
+        opponent: "straight-charge".into(),
+        start: None,
+        population: 3,
+        elites: 1,
+        iterations: 1,
+        episodes_per_opponent: 2,
+        search_seed: 7_000_000,
+        eval_episodes: 1,
+        eval_seed: 2026,
+        seed: 5,
+        damage_weight: 0.0,
+    };
+    let by_win = tune(&opts, |_| {}).unwrap();
+    let weighted = TuneOptions {
+        damage_weight: 1.0,
+        ..opts.clone()
+    };
+    let by_both = tune(&weighted, |_| {}).unwrap();
+    // The same candidates on the same episodes (same sampler seed): each
+    // score is its win rate less its mean damage / 100, and every 2v2
+    // episode leaves the HVU with some damage.
+    let (w, b) = (&by_win.iterations[0], &by_both.iterations[0]);
+    assert!(b.best_win_rate < w.best_win_rate, "{b:?} vs {w:?}");
+    assert!(b.best_win_rate >= w.best_win_rate - 1.01, "{b:?} vs {w:?}");
+    for bad in [-0.5, f64::NAN] {
+        let refused = TuneOptions {
+            damage_weight: bad,
+            ..opts.clone()
+        };
+        let err = tune(&refused, |_| {}).unwrap_err().to_string();
+        assert!(err.contains("damage_weight"), "{err}");
+    }
 }

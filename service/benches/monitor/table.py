@@ -5,13 +5,13 @@ import json
 import sys
 
 out, checkpoints, rates = sys.argv[1], sys.argv[2].split(), sys.argv[3].split()
-print("| checkpoint | engage_rate | episodes | win rate [95% CI] | avg HVU damage [95% CI] | "
+print("| checkpoint | monitor setting | episodes | win rate [95% CI] | avg HVU damage [95% CI] | "
       "time in DEFENSIVE_OVERRIDE | FALLBACK answers | errors |")
 print("|---|---|---|---|---|---|---|---|")
 for pair in checkpoints:
     name = pair.split("=", 1)[0]
     for rate in rates:
-        r = json.load(open(f"{out}/eval-{name}-{rate}.json"))
+        r = json.load(open(f"{out}/eval-{name}-{rate.replace('/', '_')}.json"))
         row = r["pooled"]
         w, d = row["win_rate"], row["avg_hvu_damage"]
         modes = r["modes"]
