@@ -402,8 +402,15 @@ impl App {
                 &tick.swarm_id,
                 rate,
                 format!(
-                    "HVU damage rate {rate:.2}/s below {:.2}/s for {:.1} s at tick {}: released",
-                    self.cfg.monitor.release_rate, self.cfg.monitor.hold_s, tick.tick
+                    "HVU damage rate {rate:.2}/s below {:.2}/s{} for {:.1} s at tick {}: released",
+                    self.cfg.monitor.release_rate,
+                    if self.cfg.monitor.threat_radius_m > 0.0 {
+                        ", with no unanswered attacker,"
+                    } else {
+                        ""
+                    },
+                    self.cfg.monitor.hold_s,
+                    tick.tick
                 ),
             ),
             None => {}

@@ -306,6 +306,8 @@ pub fn unanswered_threat(
 pub struct Monitor {
     cfg: MonitorConfig,
     rate: DamageRate,
+    /// The rate estimate after the last tick (estimated once per tick).
+    last_rate: Option<f64>,
     engaged: bool,
     below_since: Option<f64>,
 }
@@ -316,6 +318,7 @@ impl Monitor {
         Self {
             cfg: cfg.clone(),
             rate: DamageRate::new(cfg),
+            last_rate: None,
             engaged: false,
             below_since: None,
         }
@@ -324,24 +327,16 @@ impl Monitor {
     /// Takes one tick (its time, the HVU's damage and, for the leading
     /// trigger, the attackers and escorts); returns the change of state, if any.
     pub fn observe_tick(&mut self, tick: &SwarmTick) -> Option<Transition> {
-        let threat = (self.cfg.threat_radius_m > 0.0)
-            .then(|| unanswered_threat(tick, self.cfg.threat_radius_m, self.cfg.cover_radius_m))
-            .flatten();
-        self.step(tick.sim_time, f64::from(tick.hvu.damage), threat)
-    }
-
-    /// Takes the damage reported at mission time `t` alone (no leading
-    /// trigger); returns the change of state, if any.
-    pub fn observe(&mut self, t: f64, damage: f64) -> Option<Transition> {
-        self.step(t, damage, None)
-    }
-
-    fn step(&mut self, t: f64, damage: f64, threat: Option<(u32, f64)>) -> Option<Transition> {
-        self.rate.push(t, damage);
+        self.rate.push(tick.sim_time, f64::from(tick.hvu.damage));
+        self.last_rate = self.rate.rate();
         if !self.cfg.enabled {
             return None;
         }
-        let rate = self.rate.rate();
+        let t = tick.sim_time;
+        let rate = self.last_rate;
+        let threat = (self.cfg.threat_radius_m > 0.0)
+            .then(|| unanswered_threat(tick, self.cfg.threat_radius_m, self.cfg.cover_radius_m))
+            .flatten();
         if !self.engaged {
             let cause = match (rate, threat) {
                 (Some(r), _) if r > self.cfg.engage_rate => Cause::DamageRate(r),
@@ -375,9 +370,9 @@ impl Monitor {
         self.engaged
     }
 
-    /// The current rate estimate.
+    /// The rate estimate after the last tick.
     pub fn rate(&self) -> Option<f64> {
-        self.rate.rate()
+        self.last_rate
     }
 }
 
@@ -612,6 +607,19 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
+    /// Feeds `m` a tick at mission time `t` reporting `damage` and nothing
+    /// else (no attackers, no escorts).
+    fn feed(m: &mut Monitor, t: f64, damage: f64) -> Option<Transition> {
+        m.observe_tick(&SwarmTick {
+            sim_time: t,
+            hvu: domain::HvuState {
+                damage: damage as f32,
+                ..Default::default()
+            },
+            ..Default::default()
+        })
+    }
+
     /// The rate trigger alone, at one attacker firing for half the window
     /// (what the rate estimator's and hysteresis' tests are written for).
     fn cfg() -> MonitorConfig {
@@ -691,7 +699,7 @@ mod tests {
             damage += rate(t) * (t - last);
             last = t;
             let reported = damage + rng.random_range(-noise..=noise);
-            m.observe(t, reported);
+            feed(&mut m, t, reported);
             out.push((t, m.engaged()));
         }
         out
@@ -792,7 +800,7 @@ mod tests {
         });
         for i in 0..100 {
             let t = i as f64 * 0.2;
-            assert_eq!(m.observe(t, 10.0 * t), None);
+            assert_eq!(feed(&mut m, t, 10.0 * t), None);
         }
         assert!(!m.engaged());
         assert!((m.rate().unwrap() - 10.0).abs() < 1e-6);

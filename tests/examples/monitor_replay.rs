@@ -104,10 +104,8 @@ fn main() -> anyhow::Result<()> {
         let (name, path) = arg
             .split_once('=')
             .ok_or_else(|| anyhow::anyhow!("expected NAME=DOCTRINE_FILE, got {arg:?}"))?;
-        let file: serde_json::Value = serde_json::from_slice(&std::fs::read(path)?)?;
-        let doctrine: Doctrine = serde_json::from_value(file["doctrine"].clone())
-            .map_err(|e| anyhow::anyhow!("{path} holds no doctrine: {e}"))?;
-        controllers.push((name.into(), doctrine));
+        let file = trainer::doctrine::read(std::path::Path::new(path))?;
+        controllers.push((name.into(), file.doctrine));
     }
     let settings = monitor_settings()?;
     let opponents = Opponent::parse_list("all")?;
