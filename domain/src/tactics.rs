@@ -229,6 +229,161 @@ fn bearing(a: Vec2) -> f32 {
     a.y.atan2(a.x)
 }
 
+/// How the picture's discrete decision, which escort takes which threat,
+/// is made: the doctrine's greedy rule, or a plan a planner chose (and
+/// holds for some ticks, re-applied at every tick).
+///
+/// Threats are the tracks within the engage radius, ranked by distance to
+/// the HVU (rank 0 closest). Whatever the tasking, an escort left without a
+/// task takes a screen station.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum Tasking {
+    /// The doctrine's rule: each threat in rank order gets the closest free
+    /// escort (biased toward the one that pursued it last tick); while
+    /// escorts outnumber threats, a second pass gives the threats in rank
+    /// order a second escort.
+    #[default]
+    Doctrine,
+    /// Primaries on the first `engage` threats (in rank order, by the
+    /// doctrine's closest-free rule), then a second escort on each rank of
+    /// `seconds` in that order while free escorts remain and the rank has
+    /// a primary. `engage` below the threat count leaves the farthest
+    /// threats to the screen.
+    Ranks {
+        /// How many threats, closest first, get a primary.
+        engage: usize,
+        /// The ranks that get a second escort, in order of preference.
+        seconds: Vec<usize>,
+    },
+    /// Escort-by-escort tasks held as given (an escort keeps its track
+    /// while that track is still a threat); the escorts whose task is gone,
+    /// or who have none, are assigned by the doctrine's rule among the
+    /// threats left: primaries for the threats nobody takes, then seconds.
+    Held(Vec<Task>),
+}
+
+/// One escort's task in a [`Tasking::Held`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Task {
+    /// The escort, by `escort_id`.
+    pub escort_id: u32,
+    /// The threat it takes, by track id.
+    pub track_id: u32,
+    /// Whether it is the second of a double team.
+    pub second: bool,
+}
+
+/// The tasks of a picture: one per escort that pursues a threat (screens
+/// have none), in the order of `tick.escorts`.
+pub fn tasks_of(tick: &SwarmTick, intents: &[Intent]) -> Vec<Task> {
+    tick.escorts
+        .iter()
+        .zip(intents)
+        .filter(|(_, i)| i.role != Role::Screen)
+        .map(|(e, i)| Task {
+            escort_id: e.escort_id,
+            track_id: i.track_id,
+            second: i.role == Role::Second,
+        })
+        .collect()
+}
+
+/// The escort of `tick` the doctrine's rule gives `t`: the closest free one,
+/// less the stickiness bias for the one that pursued it, ties to the lower
+/// `escort_id`.
+fn closest_free(
+    tick: &SwarmTick,
+    doctrine: &Doctrine,
+    memory: &Pursuits,
+    role: &[Option<(usize, bool)>],
+    t: &Threat,
+) -> Option<usize> {
+    (0..tick.escorts.len())
+        .filter(|&e| role[e].is_none())
+        .map(|e| {
+            let eo = &tick.escorts[e];
+            let d = eo.nav.position.sub(t.position).norm();
+            let bias = if memory.of(eo.escort_id) == t.track_id {
+                doctrine.stickiness_m
+            } else {
+                0.0
+            };
+            (e, d - bias)
+        })
+        .min_by(|a, b| {
+            a.1.total_cmp(&b.1).then(
+                tick.escorts[a.0]
+                    .escort_id
+                    .cmp(&tick.escorts[b.0].escort_id),
+            )
+        })
+        .map(|(e, _)| e)
+}
+
+/// Per escort: the rank of the threat it takes and whether as second.
+fn assign(
+    tick: &SwarmTick,
+    doctrine: &Doctrine,
+    threats: &[Threat],
+    memory: &Pursuits,
+    tasking: &Tasking,
+) -> Vec<Option<(usize, bool)>> {
+    let n = tick.escorts.len();
+    let mut role: Vec<Option<(usize, bool)>> = vec![None; n];
+    // The doctrine's rule over the threats that `open` admits: a primary
+    // for each, then, while escorts outnumber the threats, seconds.
+    let greedy = |role: &mut Vec<Option<(usize, bool)>>, open: &dyn Fn(usize, bool) -> bool| {
+        let passes = if n > threats.len() { 2 } else { 1 };
+        for pass in 0..passes {
+            for (ti, t) in threats.iter().enumerate() {
+                if !open(ti, pass == 1) {
+                    continue;
+                }
+                if let Some(e) = closest_free(tick, doctrine, memory, role, t) {
+                    role[e] = Some((ti, pass == 1));
+                }
+            }
+        }
+    };
+    match tasking {
+        Tasking::Doctrine => greedy(&mut role, &|_, _| true),
+        Tasking::Ranks { engage, seconds } => {
+            for (ti, t) in threats.iter().enumerate().take(*engage) {
+                if let Some(e) = closest_free(tick, doctrine, memory, &role, t) {
+                    role[e] = Some((ti, false));
+                }
+            }
+            for &r in seconds {
+                let has_primary = role.contains(&Some((r, false)));
+                let has_second = role.contains(&Some((r, true)));
+                if let (Some(t), true, false) = (threats.get(r), has_primary, has_second) {
+                    if let Some(e) = closest_free(tick, doctrine, memory, &role, t) {
+                        role[e] = Some((r, true));
+                    }
+                }
+            }
+        }
+        Tasking::Held(tasks) => {
+            for task in tasks {
+                let e = tick
+                    .escorts
+                    .iter()
+                    .position(|x| x.escort_id == task.escort_id);
+                let ti = threats.iter().position(|t| t.track_id == task.track_id);
+                if let (Some(e), Some(ti)) = (e, ti) {
+                    let taken = role.contains(&Some((ti, task.second)));
+                    if role[e].is_none() && !taken {
+                        role[e] = Some((ti, task.second));
+                    }
+                }
+            }
+            let held = role.clone();
+            greedy(&mut role, &|ti, second| !held.contains(&Some((ti, second))));
+        }
+    }
+    role
+}
+
 /// One threat in engagement range.
 #[derive(Debug, Clone, Copy)]
 struct Threat {
@@ -245,6 +400,19 @@ pub fn picture(
     doctrine: &Doctrine,
     platform: &Platform,
     memory: &mut Pursuits,
+) -> Vec<Intent> {
+    picture_tasked(tick, doctrine, platform, memory, &Tasking::Doctrine)
+}
+
+/// [`picture`] with the escorts tasked by `tasking` instead of the
+/// doctrine's own assignment; everything after the assignment (guidance,
+/// screen stations, separation) is the doctrine's.
+pub fn picture_tasked(
+    tick: &SwarmTick,
+    doctrine: &Doctrine,
+    platform: &Platform,
+    memory: &mut Pursuits,
+    tasking: &Tasking,
 ) -> Vec<Intent> {
     let n = tick.escorts.len();
     let hvu = tick.hvu.position;
@@ -269,35 +437,7 @@ pub fn picture(
             .then(x.track_id.cmp(&y.track_id))
     });
 
-    // Assignment: a primary per threat, then second escorts while any are free.
-    let mut role: Vec<Option<(usize, bool)>> = vec![None; n];
-    let passes = if n > threats.len() { 2 } else { 1 };
-    for pass in 0..passes {
-        for (ti, t) in threats.iter().enumerate() {
-            let best = (0..n)
-                .filter(|&e| role[e].is_none())
-                .map(|e| {
-                    let eo = &tick.escorts[e];
-                    let d = eo.nav.position.sub(t.position).norm();
-                    let bias = if memory.of(eo.escort_id) == t.track_id {
-                        doctrine.stickiness_m
-                    } else {
-                        0.0
-                    };
-                    (e, d - bias)
-                })
-                .min_by(|a, b| {
-                    a.1.total_cmp(&b.1).then(
-                        tick.escorts[a.0]
-                            .escort_id
-                            .cmp(&tick.escorts[b.0].escort_id),
-                    )
-                });
-            if let Some((e, _)) = best {
-                role[e] = Some((ti, pass == 1));
-            }
-        }
-    }
+    let role = assign(tick, doctrine, &threats, memory, tasking);
 
     // Screen stations for the rest, centred on the threat axis (or ahead),
     // taken in the order of the free escorts' bearings around the HVU.
@@ -484,7 +624,9 @@ impl Helm {
 
 /// The doctrine as a controller: each tick's [`picture`], steered by the
 /// [`Helm`], with the pursuit memory of the episode (forgotten when the
-/// tick's `episode_id` changes). This is the scripted escort.
+/// tick's `episode_id` changes). This is the scripted escort. Its
+/// [`Tasking`] is the doctrine's own unless a planner sets another
+/// ([`DoctrineController::set_tasking`]), which holds until it is set again.
 #[derive(Debug, Clone)]
 pub struct DoctrineController {
     doctrine: Doctrine,
@@ -492,6 +634,7 @@ pub struct DoctrineController {
     helm: Helm,
     episode: String,
     memory: Pursuits,
+    tasking: Tasking,
 }
 
 impl DoctrineController {
@@ -503,6 +646,7 @@ impl DoctrineController {
             helm,
             episode: String::new(),
             memory: Pursuits::default(),
+            tasking: Tasking::Doctrine,
         }
     }
 
@@ -511,13 +655,40 @@ impl DoctrineController {
         &self.doctrine
     }
 
+    /// How it tasks the escorts from the next tick on.
+    pub fn set_tasking(&mut self, tasking: Tasking) {
+        self.tasking = tasking;
+    }
+
+    /// How it tasks the escorts now.
+    pub fn tasking(&self) -> &Tasking {
+        &self.tasking
+    }
+
+    /// The picture it would act on for `tick` under `tasking`, leaving its
+    /// memory as it is (what a planner compares candidates by).
+    pub fn preview(&self, tick: &SwarmTick, tasking: &Tasking) -> Vec<Intent> {
+        let mut memory = if self.episode == tick.episode_id {
+            self.memory.clone()
+        } else {
+            Pursuits::default()
+        };
+        picture_tasked(tick, &self.doctrine, &self.platform, &mut memory, tasking)
+    }
+
     /// One action per escort of `tick`, in its order, written into `out`.
     pub fn act_into(&mut self, tick: &SwarmTick, out: &mut Vec<Action>) {
         if self.episode != tick.episode_id {
             self.episode.clone_from(&tick.episode_id);
             self.memory = Pursuits::default();
         }
-        let intents = picture(tick, &self.doctrine, &self.platform, &mut self.memory);
+        let intents = picture_tasked(
+            tick,
+            &self.doctrine,
+            &self.platform,
+            &mut self.memory,
+            &self.tasking,
+        );
         out.clear();
         out.extend(tick.escorts.iter().zip(&intents).map(|(e, intent)| {
             self.helm
@@ -567,5 +738,167 @@ mod tests {
         assert!(h.validate().is_ok());
         let bad = Helm { period_s: 0.0, ..h };
         assert!(bad.validate().unwrap_err().contains("period_s"));
+    }
+
+    fn platform() -> Platform {
+        Platform {
+            max_speed_mps: 17.0,
+            intercept_radius_m: 100.0,
+        }
+    }
+
+    /// A tick with the HVU at the origin, escorts at `escorts` (ids 1..)
+    /// and attackers at `attackers` (track ids 11..), all at rest.
+    fn tick(escorts: &[(f32, f32)], attackers: &[(f32, f32)]) -> SwarmTick {
+        SwarmTick {
+            episode_id: "e".into(),
+            escorts: escorts
+                .iter()
+                .enumerate()
+                .map(|(i, &(x, y))| crate::EscortObservation {
+                    escort_id: i as u32 + 1,
+                    nav: crate::Navigation {
+                        position: Vec2::new(x, y),
+                        heading: 0.0,
+                        speed: 5.0,
+                    },
+                    ..Default::default()
+                })
+                .collect(),
+            attackers: attackers
+                .iter()
+                .enumerate()
+                .map(|(i, &(x, y))| crate::AttackerKinematics {
+                    track_id: i as u32 + 11,
+                    position: Vec2::new(x, y),
+                    velocity: Vec2::default(),
+                })
+                .collect(),
+            ..Default::default()
+        }
+    }
+
+    /// (escort id, track id, second) of every pursuer, sorted.
+    fn tasked(t: &SwarmTick, tasking: &Tasking) -> Vec<(u32, u32, bool)> {
+        let mut memory = Pursuits::default();
+        let intents = picture_tasked(t, &Doctrine::tuned(), &platform(), &mut memory, tasking);
+        let mut v: Vec<_> = tasks_of(t, &intents)
+            .into_iter()
+            .map(|k| (k.escort_id, k.track_id, k.second))
+            .collect();
+        v.sort();
+        v
+    }
+
+    /// Four escorts near the HVU, three threats at 500, 1,000 and 1,500 m
+    /// (ranks 0, 1, 2; tracks 11, 12, 13).
+    fn four_v_three() -> SwarmTick {
+        tick(
+            &[(100.0, 0.0), (0.0, 100.0), (-100.0, 0.0), (0.0, -100.0)],
+            &[(500.0, 0.0), (0.0, 1000.0), (-1500.0, 0.0)],
+        )
+    }
+
+    #[test]
+    fn the_doctrine_doubles_the_closest_threat_and_ranks_can_say_so_too() {
+        let t = four_v_three();
+        let doctrine = tasked(&t, &Tasking::Doctrine);
+        // Primaries to the nearest escorts, the free one doubles rank 0.
+        assert_eq!(
+            doctrine,
+            vec![
+                (1, 11, false),
+                (2, 12, false),
+                (3, 13, false),
+                (4, 11, true)
+            ]
+        );
+        let same = Tasking::Ranks {
+            engage: 3,
+            seconds: vec![0, 1, 2],
+        };
+        assert_eq!(tasked(&t, &same), doctrine);
+        let mut memory = Pursuits::default();
+        let d = picture(&t, &Doctrine::tuned(), &platform(), &mut memory);
+        let mut memory = Pursuits::default();
+        let r = picture_tasked(&t, &Doctrine::tuned(), &platform(), &mut memory, &same);
+        assert_eq!(d, r, "same tasks, same intents");
+    }
+
+    #[test]
+    fn ranks_move_the_second_or_leave_a_threat_to_the_screen() {
+        let t = four_v_three();
+        let on_rank_2 = Tasking::Ranks {
+            engage: 3,
+            seconds: vec![2],
+        };
+        let v = tasked(&t, &on_rank_2);
+        assert!(v.contains(&(4, 13, true)), "{v:?}");
+        assert_eq!(v.iter().filter(|x| x.2).count(), 1);
+        let none = Tasking::Ranks {
+            engage: 3,
+            seconds: vec![],
+        };
+        assert_eq!(tasked(&t, &none).len(), 3, "the free escort screens");
+        let two_teams = Tasking::Ranks {
+            engage: 2,
+            seconds: vec![0, 1],
+        };
+        let v = tasked(&t, &two_teams);
+        assert_eq!(v.len(), 4);
+        assert!(
+            v.iter().all(|x| x.1 != 13),
+            "rank 2 left to the screen: {v:?}"
+        );
+        // A second on a rank with no primary is not given.
+        let orphan = Tasking::Ranks {
+            engage: 1,
+            seconds: vec![2],
+        };
+        assert_eq!(tasked(&t, &orphan), vec![(1, 11, false)]);
+    }
+
+    #[test]
+    fn held_tasks_stay_and_the_rest_fall_back_to_the_doctrine() {
+        let t = four_v_three();
+        // Escorts 1 and 2 swap their primaries; 3 and 4 are not held.
+        let swap = Tasking::Held(vec![
+            Task {
+                escort_id: 1,
+                track_id: 12,
+                second: false,
+            },
+            Task {
+                escort_id: 2,
+                track_id: 11,
+                second: false,
+            },
+        ]);
+        assert_eq!(
+            tasked(&t, &swap),
+            vec![
+                (1, 12, false),
+                (2, 11, false),
+                (3, 13, false),
+                (4, 11, true)
+            ]
+        );
+        // Track 12 is gone: escort 1's task lapses and the doctrine gives
+        // it what is left (the second on rank 0, track 11).
+        let gone = tick(
+            &[(100.0, 0.0), (0.0, 100.0), (-100.0, 0.0), (0.0, -100.0)],
+            &[(500.0, 0.0)],
+        );
+        let v = tasked(&gone, &swap);
+        assert_eq!(v.len(), 2, "{v:?}");
+        assert!(v.contains(&(2, 11, false)), "{v:?}");
+        assert!(v.iter().any(|x| x.1 == 11 && x.2), "{v:?}");
+        // Holding the doctrine's own tasks is the doctrine.
+        let own = {
+            let mut memory = Pursuits::default();
+            let intents = picture(&t, &Doctrine::tuned(), &platform(), &mut memory);
+            Tasking::Held(tasks_of(&t, &intents))
+        };
+        assert_eq!(tasked(&t, &own), tasked(&t, &Tasking::Doctrine));
     }
 }

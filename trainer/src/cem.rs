@@ -126,8 +126,15 @@ pub fn write_result(path: &Path, file: &impl serde::Serialize) -> anyhow::Result
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    std::fs::write(path, serde_json::to_vec_pretty(file)?)
-        .with_context(|| format!("cannot write {}", path.display()))
+    // Written beside, then renamed: a run stopped mid-write leaves the old
+    // file or none, never half of one (resumable commands skip what exists).
+    let name = path
+        .file_name()
+        .with_context(|| format!("{} names no file", path.display()))?;
+    let tmp = path.with_file_name(format!(".{}.tmp", name.to_string_lossy()));
+    std::fs::write(&tmp, serde_json::to_vec_pretty(file)?)
+        .with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 #[cfg(test)]

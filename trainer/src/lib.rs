@@ -19,6 +19,9 @@
 //! - [`attackers`]: `trainer train-attackers`, the same search with the
 //!   roles swapped: an attack plan on the attackers' win rate against an
 //!   escort (the learned opponents).
+//! - [`planner`]: `trainer plan-eval`, the rollout planner over the
+//!   doctrine's discrete decisions on branched simulator states, played
+//!   beside the doctrine episode for episode (the ceiling probe).
 //! - [`ingest`]: MCAP episodes into replay episodes.
 //! - [`eval`]: fixed-seed evaluation tables with 95% intervals.
 //! - [`train`]: the run (`trainer train`): warm start, pretraining,
@@ -49,6 +52,7 @@ pub mod eval;
 pub mod ingest;
 pub mod learner;
 pub mod normalize;
+pub mod planner;
 pub mod push;
 pub mod replay;
 pub mod rollout;

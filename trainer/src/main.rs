@@ -237,6 +237,56 @@ enum Command {
         #[command(flatten)]
         opts: trainer::attackers::TrainOptions,
     },
+    /// The rollout planner over the tuned doctrine's decisions (which
+    /// escort takes which threat, double teams), played beside the
+    /// doctrine on the same episodes: how many of the doctrine's losses
+    /// better decisions could rescue. The planner branches the true
+    /// simulator state, so this is a ceiling, not a policy. Resumable:
+    /// finished (scenario, opponent) files are skipped.
+    PlanEval {
+        /// Scenario preset (`2v2`, `4v3`, `4v4`, `6v5`, `4v3-noise`).
+        #[arg(long, default_value = "4v3")]
+        scenario: String,
+        /// Opponents (`all`, or names as `--opponent` takes them).
+        #[arg(long, default_value = "all")]
+        opponent: String,
+        /// Episodes per opponent.
+        #[arg(long, default_value_t = 100)]
+        episodes: u64,
+        /// Base seed of the episodes (4242: the choice seeds, never the
+        /// evaluation's 2026).
+        #[arg(long, default_value_t = 4242)]
+        seed: u64,
+        /// Ticks between decisions, D.
+        #[arg(long, default_value_t = 25)]
+        period: u64,
+        /// Futures each candidate is rolled over, M.
+        #[arg(long, default_value_t = 3)]
+        reseeds: usize,
+        /// Candidate plans: `all`, or comma-separated of `hold`,
+        /// `second-rank1`, `second-rank2`, `no-second`, `two-teams`,
+        /// `drop-farthest`, `swap`.
+        #[arg(long, default_value = "all")]
+        candidates: String,
+        /// A candidate replaces the doctrine only when its mean score beats
+        /// the doctrine's by more than this.
+        #[arg(long, default_value_t = 0.05)]
+        margin: f64,
+        /// Ticks a rollout runs past its decision at most (default: to the
+        /// end of the episode).
+        #[arg(long)]
+        horizon: Option<u64>,
+        /// A rollout scores `win - W * damage / threshold`.
+        #[arg(long, default_value_t = 0.5)]
+        damage_weight: f64,
+        /// Episodes played at once (default: the machine's cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Results directory: one JSON file per (scenario, opponent) and
+        /// `ceiling.md`.
+        #[arg(long, default_value = "trainer/results/planner")]
+        out: PathBuf,
+    },
     /// Validate the MCAP episodes in a directory and report what training would use.
     Ingest {
         /// Directory of `.mcap` files.
@@ -678,6 +728,73 @@ fn main() -> anyhow::Result<()> {
                 );
             }
             println!("written to {}", out.display());
+            Ok(())
+        }
+        Command::PlanEval {
+            scenario,
+            opponent,
+            episodes,
+            seed,
+            period,
+            reseeds,
+            candidates,
+            margin,
+            horizon,
+            damage_weight,
+            threads,
+            out,
+        } => {
+            let opts = trainer::planner::PlanEval {
+                scenario,
+                opponents: opponent,
+                episodes,
+                seed,
+                planner: trainer::planner::PlannerConfig {
+                    period_ticks: period,
+                    reseeds,
+                    candidates: trainer::planner::Candidate::parse_list(&candidates)?,
+                    margin,
+                    horizon_ticks: horizon,
+                    damage_weight,
+                },
+                threads: threads
+                    .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+                out,
+            };
+            let cells = trainer::planner::run(&opts, |cell| {
+                let recs: Vec<_> = cell.episodes.iter().collect();
+                let r = trainer::planner::ceiling_row(&cell.opponent, &recs);
+                println!(
+                    "{} {}: doctrine {}, planner {}, rescued {} of {} losses, broken {}, {:.0} s",
+                    cell.scenario,
+                    cell.opponent,
+                    r.doctrine,
+                    r.planner,
+                    r.rescued,
+                    r.doctrine_losses,
+                    r.broken,
+                    cell.wall_s
+                );
+            })?;
+            // The table covers every cell in the directory, this run's and
+            // earlier ones (other scenarios).
+            let mut all = Vec::new();
+            for entry in std::fs::read_dir(&opts.out)? {
+                let path = entry?.path();
+                let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+                if path.extension().is_some_and(|e| e == "json")
+                    && !name.is_some_and(|n| n.starts_with('.'))
+                {
+                    all.push(trainer::planner::read_cell(&path)?);
+                }
+            }
+            all.sort_by(|a, b| (&a.scenario, &a.opponent).cmp(&(&b.scenario, &b.opponent)));
+            let table = trainer::planner::render(&all);
+            let md = opts.out.join("ceiling.md");
+            std::fs::write(&md, format!("# The planner's ceiling\n\nWritten by `trainer plan-eval`; every cell file in this directory.\n\n{table}"))
+                .with_context(|| format!("cannot write {}", md.display()))?;
+            print!("{}", trainer::planner::render(&cells));
+            println!("written to {}", md.display());
             Ok(())
         }
         Command::TrainAttackers { out, opts } => {

@@ -148,6 +148,16 @@ impl ScriptedEscort {
     pub fn doctrine(&self) -> &Doctrine {
         self.0.doctrine()
     }
+
+    /// Its doctrine controller (a planner sets its tasking through this).
+    pub fn controller_mut(&mut self) -> &mut DoctrineController {
+        &mut self.0
+    }
+
+    /// Its doctrine controller.
+    pub fn controller(&self) -> &DoctrineController {
+        &self.0
+    }
 }
 
 /// What the doctrine knows of a scenario's escorts.

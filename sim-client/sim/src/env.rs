@@ -7,6 +7,13 @@
 //! Determinism: every random draw comes from two `StdRng` streams (world and
 //! sensors) seeded from the episode seed; nothing iterates a hash map; so the
 //! same seed and the same actions give the same episode, bit for bit.
+//!
+//! Branching: an `Env` is `Clone` (the attacker policy through
+//! [`AttackerPolicy::box_clone`]), so a planner can try several decisions
+//! from one state; [`Env::reseed`] gives a branch its own future noise
+//! (ocean, sensors, the opponent's draws) while keeping the state, so a
+//! branch does not replay the original episode's future, and branches
+//! given the same reseed share their random numbers.
 
 use domain::{Action, SwarmTick};
 use parry2d::math::Vector as V2;
@@ -122,7 +129,10 @@ struct Tally {
     reward: f32,
 }
 
-/// One simulated episode at a time; `reset` starts the next.
+/// One simulated episode at a time; `reset` starts the next. A clone is an
+/// independent copy of the episode at this tick (see the module's
+/// "Branching").
+#[derive(Clone)]
 pub struct Env {
     cfg: ScenarioConfig,
     world: World,
@@ -208,6 +218,17 @@ impl Env {
         self.external_opponent = true;
         self.opponent
             .reset(&self.world.map, self.cfg.num_attackers, mix(self.seed, 4));
+    }
+
+    /// Replaces the random streams of the episode's future (ocean noise,
+    /// sensor noise and detections, the opponent's draws) with streams
+    /// derived from `seed`, keeping the state of the world, the tracks and
+    /// the opponent: the same tick, another draw of what comes next. The
+    /// episode's seed (and so its id) is unchanged.
+    pub fn reseed(&mut self, seed: u64) {
+        self.world_rng = StdRng::seed_from_u64(mix(seed, 3));
+        self.opponent.reseed(mix(seed, 4));
+        self.sensors.reseed(mix(seed, 5));
     }
 
     /// The scenario.

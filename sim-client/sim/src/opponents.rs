@@ -170,6 +170,20 @@ pub trait AttackerPolicy: Send {
     fn switches(&self) -> u32 {
         0
     }
+    /// A copy of this policy in its current state (what [`crate::Env`]'s
+    /// `Clone` uses to branch an episode).
+    fn box_clone(&self) -> Box<dyn AttackerPolicy>;
+    /// Replaces the random stream of its future draws with one seeded by
+    /// `seed`, keeping every other part of its state: a branched episode
+    /// then draws its own future (wait times, tactic switches, jinks)
+    /// instead of replaying the original's.
+    fn reseed(&mut self, seed: u64);
+}
+
+impl Clone for Box<dyn AttackerPolicy> {
+    fn clone(&self) -> Self {
+        self.box_clone()
+    }
 }
 
 fn to_v(p: domain::Vec2) -> V2 {
@@ -334,6 +348,14 @@ fn dodge(obs: &AttackerObservation, p: V2, heading: f32, radius: f32, weight: f3
 }
 
 impl AttackerPolicy for RuleOpponent {
+    fn box_clone(&self) -> Box<dyn AttackerPolicy> {
+        Box::new(self.clone())
+    }
+
+    fn reseed(&mut self, seed: u64) {
+        self.rng = StdRng::seed_from_u64(seed);
+    }
+
     fn reset(&mut self, _map: &Map, num_attackers: usize, seed: u64) {
         self.rng = StdRng::seed_from_u64(seed);
         self.started = None;
@@ -511,6 +533,15 @@ impl AdaptiveOpponent {
 }
 
 impl AttackerPolicy for AdaptiveOpponent {
+    fn box_clone(&self) -> Box<dyn AttackerPolicy> {
+        Box::new(self.clone())
+    }
+
+    fn reseed(&mut self, seed: u64) {
+        self.rng = StdRng::seed_from_u64(seed ^ 0xada9_71fe);
+        self.inner.reseed(seed);
+    }
+
     fn reset(&mut self, map: &Map, num_attackers: usize, seed: u64) {
         self.rng = StdRng::seed_from_u64(seed ^ 0xada9_71fe);
         let first = Tactic::ALL[self.rng.random_range(0..Tactic::ALL.len())];
@@ -625,6 +656,14 @@ impl PlannedAttack {
 }
 
 impl AttackerPolicy for PlannedAttack {
+    fn box_clone(&self) -> Box<dyn AttackerPolicy> {
+        Box::new(self.clone())
+    }
+
+    fn reseed(&mut self, seed: u64) {
+        self.rng = StdRng::seed_from_u64(seed ^ 0x91a4_77ac);
+    }
+
     fn reset(&mut self, _map: &Map, num_attackers: usize, seed: u64) {
         self.rng = StdRng::seed_from_u64(seed ^ 0x91a4_77ac);
         self.started = None;

@@ -70,6 +70,12 @@ impl Sensors {
         };
     }
 
+    /// A new random stream for the noise and detections still to come;
+    /// tracks and their ids are kept.
+    pub(crate) fn reseed(&mut self, seed: u64) {
+        self.rng = StdRng::seed_from_u64(seed);
+    }
+
     fn gauss(&mut self) -> f32 {
         self.rng.sample(StandardNormal)
     }

@@ -57,6 +57,10 @@ struct Anchored {
 }
 
 impl AttackerPolicy for Anchored {
+    fn box_clone(&self) -> Box<dyn AttackerPolicy> {
+        Box::new(Anchored { calls: self.calls })
+    }
+    fn reseed(&mut self, _seed: u64) {}
     fn reset(&mut self, _map: &Map, _num_attackers: usize, _seed: u64) {}
     fn act(&mut self, obs: &AttackerObservation, _map: &Map, out: &mut [Action]) {
         assert_eq!(out.len(), obs.attackers.len());

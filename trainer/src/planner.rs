@@ -1,0 +1,930 @@
+//! `trainer plan-eval`: the rollout planner over the doctrine's discrete
+//! decisions, and the ceiling probe it measures (issue 28, step 1).
+//!
+//! The base policy is the scripted escort with the tuned doctrine. Every
+//! `period_ticks` ticks of a real episode the planner lists candidate
+//! plans ([`Candidate`]: each a [`domain::tactics::Tasking`] held for the
+//! next period, the doctrine's guidance, screen and separation unchanged),
+//! and scores each by rollouts on branched copies of the simulator
+//! ([`sim::Env`]'s `Clone` and [`sim::Env::reseed`]): the plan for one
+//! period, then the doctrine to the end of the episode (or to a horizon),
+//! over `reseeds` futures shared by every candidate (common random
+//! numbers). It keeps the doctrine unless the best candidate's mean score
+//! beats the doctrine's by more than `margin` on those same futures.
+//!
+//! The planner sees the simulator's hidden state (it branches the true
+//! world), so what it wins is an upper bound on what a policy can learn
+//! from these choices, not a policy. Each episode is played twice on the
+//! same seed, by the doctrine alone and by the planner, so the two are
+//! compared episode for episode (McNemar's exact test on the discordant
+//! pairs). Each play also records its leak: the first attacker to come
+//! within weapon range of the HVU, from where, with what around it, and
+//! what every escort was tasked with at that tick (the loss taxonomy).
+//!
+//! Results are one JSON file per (scenario, opponent) under the output
+//! directory, skipped when present with the same options (so a stopped run
+//! resumes), and a `ceiling.md` rendered from what is there.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use anyhow::{bail, ensure, Context};
+use domain::tactics::{tasks_of, Doctrine, Role, Task, Tasking};
+use serde::{Deserialize, Serialize};
+use sim::metrics::{mean_interval, wilson};
+use sim::{
+    episode_seed, Env, EpisodeSummary, EscortController, Opponent, Outcome, Preset, ScenarioConfig,
+    ScriptedEscort,
+};
+
+/// A kind of plan the planner may put against the doctrine's own tasking.
+/// At a decision each kind gives zero or more concrete taskings for the
+/// tick's threats (a second on rank 2 needs three threats).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Candidate {
+    /// Freeze the doctrine's current tasks for the period (no reassignment
+    /// as the threats move).
+    Hold,
+    /// The second escort of the double team on the threat of this rank
+    /// (1 or 2) instead of rank 0.
+    SecondOn(usize),
+    /// No double team: the free escort screens.
+    NoSecond,
+    /// Two double teams on ranks 0 and 1, the farther threats left to the
+    /// screen (needs three threats).
+    TwoTeams,
+    /// Primaries on all but the farthest threat, seconds in rank order with
+    /// the escort that frees (needs two threats).
+    DropFarthest,
+    /// Every swap of two primaries' threats, each held for the period.
+    Swaps,
+}
+
+impl Candidate {
+    /// Every kind, in the order `all` means.
+    pub const ALL: [Candidate; 7] = [
+        Candidate::Hold,
+        Candidate::SecondOn(1),
+        Candidate::SecondOn(2),
+        Candidate::NoSecond,
+        Candidate::TwoTeams,
+        Candidate::DropFarthest,
+        Candidate::Swaps,
+    ];
+
+    /// Its name on the command line and in results.
+    pub fn name(self) -> String {
+        match self {
+            Candidate::Hold => "hold".into(),
+            Candidate::SecondOn(r) => format!("second-rank{r}"),
+            Candidate::NoSecond => "no-second".into(),
+            Candidate::TwoTeams => "two-teams".into(),
+            Candidate::DropFarthest => "drop-farthest".into(),
+            Candidate::Swaps => "swap".into(),
+        }
+    }
+
+    /// Parses `--candidates`: `all`, or comma-separated names.
+    pub fn parse_list(s: &str) -> anyhow::Result<Vec<Candidate>> {
+        let mut out = Vec::new();
+        for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+            if part == "all" {
+                out.extend(Candidate::ALL);
+                continue;
+            }
+            match Candidate::ALL.iter().find(|c| c.name() == part) {
+                Some(c) => out.push(*c),
+                None => bail!(
+                    "unknown candidate {part:?}: expected all or some of {}",
+                    Candidate::ALL.map(Candidate::name).join(", ")
+                ),
+            }
+        }
+        ensure!(
+            !out.is_empty(),
+            "no candidates: give at least one of {} (or all)",
+            Candidate::ALL.map(Candidate::name).join(", ")
+        );
+        out.dedup();
+        Ok(out)
+    }
+
+    /// The concrete taskings of this kind for a tick with `threats` engaged
+    /// threats, whose doctrine tasks are `current`.
+    fn taskings(self, current: &[Task], threats: usize) -> Vec<Tasking> {
+        match self {
+            Candidate::Hold if !current.is_empty() => vec![Tasking::Held(current.to_vec())],
+            Candidate::Hold => vec![],
+            Candidate::SecondOn(r) if r < threats => vec![Tasking::Ranks {
+                engage: threats,
+                seconds: vec![r],
+            }],
+            Candidate::SecondOn(_) => vec![],
+            Candidate::NoSecond => vec![Tasking::Ranks {
+                engage: threats,
+                seconds: vec![],
+            }],
+            Candidate::TwoTeams if threats >= 3 => vec![Tasking::Ranks {
+                engage: 2,
+                seconds: vec![0, 1],
+            }],
+            Candidate::TwoTeams => vec![],
+            Candidate::DropFarthest if threats >= 2 => vec![Tasking::Ranks {
+                engage: threats - 1,
+                seconds: (0..threats - 1).collect(),
+            }],
+            Candidate::DropFarthest => vec![],
+            Candidate::Swaps => {
+                let primaries: Vec<usize> =
+                    (0..current.len()).filter(|&i| !current[i].second).collect();
+                let mut out = Vec::new();
+                for (a, &i) in primaries.iter().enumerate() {
+                    for &j in &primaries[a + 1..] {
+                        let mut swapped = current.to_vec();
+                        swapped[i].track_id = current[j].track_id;
+                        swapped[j].track_id = current[i].track_id;
+                        out.push(Tasking::Held(swapped));
+                    }
+                }
+                out
+            }
+        }
+    }
+}
+
+/// How the planner decides (also the `trainer plan-eval` options).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlannerConfig {
+    /// Ticks between decisions, D (25 ticks = 5 s at 5 Hz).
+    pub period_ticks: u64,
+    /// Futures each candidate is rolled over, M (shared by all candidates).
+    pub reseeds: usize,
+    /// The kinds of plan put against the doctrine.
+    pub candidates: Vec<Candidate>,
+    /// A candidate replaces the doctrine only when its mean score beats the
+    /// doctrine's by more than this.
+    pub margin: f64,
+    /// Ticks a rollout runs past its decision at most (`None`: to the end).
+    pub horizon_ticks: Option<u64>,
+    /// A rollout's score is `win - damage_weight * damage / threshold`.
+    pub damage_weight: f64,
+}
+
+impl PlannerConfig {
+    /// Refuses settings that cannot plan.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        ensure!(
+            self.period_ticks > 0,
+            "period must be at least 1 tick (D = 0 would never let a plan act)"
+        );
+        ensure!(
+            self.reseeds > 0,
+            "reseeds must be at least 1 (M = 0 rolls no future to score a plan by)"
+        );
+        ensure!(
+            !self.candidates.is_empty(),
+            "no candidates (K = 0): give at least one of {}",
+            Candidate::ALL.map(Candidate::name).join(", ")
+        );
+        ensure!(
+            self.margin.is_finite() && self.margin >= 0.0,
+            "margin must be a finite number >= 0, not {}",
+            self.margin
+        );
+        ensure!(
+            self.damage_weight.is_finite() && self.damage_weight >= 0.0,
+            "damage weight must be a finite number >= 0, not {}",
+            self.damage_weight
+        );
+        if let Some(h) = self.horizon_ticks {
+            ensure!(
+                h >= self.period_ticks,
+                "horizon ({h} ticks) must be at least the period ({} ticks)",
+                self.period_ticks
+            );
+        }
+        Ok(())
+    }
+}
+
+/// The first attacker to reach weapon range of the HVU in a play.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Leak {
+    /// Its index among the scenario's attackers.
+    pub attacker: usize,
+    /// The tick it came within weapon range.
+    pub tick: u64,
+    /// Its bearing from the HVU relative to the HVU's heading, degrees
+    /// (0 ahead, 90 to port, -90 to starboard, 180 astern).
+    pub bearing_deg: f32,
+    /// Attackers alive at that tick (itself included).
+    pub alive: usize,
+    /// Escorts tasked on its track at that tick (0, 1, or 2 for a double team).
+    pub pursuers: usize,
+    /// Distance from it to the nearest escort, m.
+    pub nearest_escort_m: f32,
+    /// What each escort was doing: `primary`/`second` with the rank of its
+    /// threat (`primary:r0`), or `screen`.
+    pub escorts: Vec<String>,
+}
+
+/// One play of an episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Play {
+    /// The episode's outcome and counts.
+    pub summary: EpisodeSummary,
+    /// Decisions at which more than the doctrine was on the table.
+    pub decisions: u32,
+    /// Of those, how many chose a plan other than the doctrine, by kind.
+    pub chosen: BTreeMap<String, u32>,
+    /// The first attacker within weapon range, if any came.
+    pub leak: Option<Leak>,
+}
+
+impl Play {
+    fn won(&self) -> bool {
+        self.summary.outcome == Some(Outcome::Success)
+    }
+}
+
+/// One episode, played by the doctrine alone and by the planner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// The episode's seed.
+    pub seed: u64,
+    /// The tuned doctrine alone.
+    pub doctrine: Play,
+    /// The planner over the tuned doctrine.
+    pub planner: Play,
+}
+
+/// The result file of one (scenario, opponent).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CellFile {
+    /// Scenario preset.
+    pub scenario: String,
+    /// Opponent name.
+    pub opponent: String,
+    /// Base seed of the episodes (`episode_seed(seed, k)`).
+    pub seed: u64,
+    /// The planner's settings.
+    pub planner: PlannerConfig,
+    /// Wall-clock seconds it took.
+    pub wall_s: f64,
+    /// The episodes.
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+/// The planner's rollout score of an ended (or cut) branch.
+fn score(summary: &EpisodeSummary, cfg: &ScenarioConfig, damage_weight: f64) -> f64 {
+    let win = f64::from(u8::from(summary.outcome == Some(Outcome::Success)));
+    win - damage_weight * f64::from(summary.damage / cfg.engagement.damage_threshold)
+}
+
+/// The engaged threats of a tick: tracks within the doctrine's engage radius.
+fn engaged(obs: &domain::SwarmTick, doctrine: &Doctrine) -> usize {
+    obs.attackers
+        .iter()
+        .filter(|a| a.position.sub(obs.hvu.position).norm() <= doctrine.engage_radius_m)
+        .count()
+}
+
+/// Sorted tasks, so two taskings are compared by what they do at a tick.
+fn sorted_tasks(obs: &domain::SwarmTick, escort: &ScriptedEscort, t: &Tasking) -> Vec<Task> {
+    let mut v = tasks_of(obs, &escort.controller().preview(obs, t));
+    v.sort_by_key(|k| (k.escort_id, k.track_id, k.second));
+    v
+}
+
+/// Rolls `tasking` for one period on a branch of `env`, then the doctrine,
+/// and scores the end.
+fn rollout(
+    env: &Env,
+    escort: &ScriptedEscort,
+    tasking: &Tasking,
+    future: u64,
+    planner: &PlannerConfig,
+) -> f64 {
+    let mut branch = env.clone();
+    branch.reseed(future);
+    let mut ctrl = escort.clone();
+    ctrl.controller_mut().set_tasking(tasking.clone());
+    let start = branch.world().tick;
+    let stop = planner.horizon_ticks.map_or(u64::MAX, |h| start + h);
+    let mut actions = Vec::new();
+    while branch.outcome().is_none() && branch.world().tick < stop {
+        if branch.world().tick == start + planner.period_ticks {
+            ctrl.controller_mut().set_tasking(Tasking::Doctrine);
+        }
+        ctrl.act_into(branch.observation(), &mut actions);
+        branch.step(&actions);
+    }
+    score(&branch.summary(), env.config(), planner.damage_weight)
+}
+
+/// One decision: the tasking for the next period, and the kind that won
+/// (`None`: the doctrine's own), or `None` overall when nothing but the
+/// doctrine was on the table.
+fn decide(
+    env: &Env,
+    escort: &ScriptedEscort,
+    planner: &PlannerConfig,
+) -> Option<(Tasking, Option<Candidate>)> {
+    let obs = env.observation();
+    let doctrine = escort.doctrine();
+    let threats = engaged(obs, doctrine);
+    if threats == 0 {
+        return None;
+    }
+    let current = sorted_tasks(obs, escort, &Tasking::Doctrine);
+    // The options, each with what it does at this tick: a tasking that
+    // does the same as an earlier one now is dropped (a Hold does the
+    // doctrine's tasks now by construction, and differs only later).
+    let mut options: Vec<(Tasking, Option<Candidate>)> = vec![(Tasking::Doctrine, None)];
+    let mut seen = vec![current.clone()];
+    for &kind in &planner.candidates {
+        for t in kind.taskings(&current, threats) {
+            if kind != Candidate::Hold {
+                let now = sorted_tasks(obs, escort, &t);
+                if seen.contains(&now) {
+                    continue;
+                }
+                seen.push(now);
+            }
+            options.push((t, Some(kind)));
+        }
+    }
+    if options.len() == 1 {
+        return None;
+    }
+    let tick = env.world().tick;
+    let futures: Vec<u64> = (0..planner.reseeds as u64)
+        .map(|m| episode_seed(env.seed() ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15), m))
+        .collect();
+    let means: Vec<f64> = options
+        .iter()
+        .map(|(t, _)| {
+            futures
+                .iter()
+                .map(|&f| rollout(env, escort, t, f, planner))
+                .sum::<f64>()
+                / futures.len() as f64
+        })
+        .collect();
+    let (best, best_mean) = means
+        .iter()
+        .copied()
+        .enumerate()
+        .skip(1)
+        .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
+        .expect("more than one option");
+    if best_mean - means[0] > planner.margin {
+        Some(options.swap_remove(best))
+    } else {
+        Some(options.swap_remove(0))
+    }
+}
+
+/// The leak of this tick, if an attacker is within weapon range now.
+fn leak_now(env: &Env, escort: &ScriptedEscort) -> Option<Leak> {
+    let w = env.world();
+    let cfg = env.config();
+    let hvu = w.hvu.boat.position;
+    let wr = cfg.engagement.weapon_range_m;
+    let (attacker, a) = w
+        .attackers
+        .iter()
+        .enumerate()
+        .find(|(_, a)| a.alive && a.boat.position.distance(hvu) <= wr)?;
+    let obs = env.observation();
+    let intents = escort
+        .controller()
+        .preview(obs, escort.controller().tasking());
+    // The fused track nearest the attacker's true position stands for it.
+    let track = obs
+        .attackers
+        .iter()
+        .min_by(|x, y| {
+            let dx = (x.position.x - a.boat.position.x).hypot(x.position.y - a.boat.position.y);
+            let dy = (y.position.x - a.boat.position.x).hypot(y.position.y - a.boat.position.y);
+            dx.total_cmp(&dy)
+        })
+        .map(|t| t.track_id);
+    let rel = a.boat.position - hvu;
+    let bearing = domain::wrap_angle(rel.y.atan2(rel.x) - w.hvu.boat.heading);
+    Some(Leak {
+        attacker,
+        tick: w.tick,
+        bearing_deg: bearing.to_degrees(),
+        alive: w.attackers.iter().filter(|x| x.alive).count(),
+        pursuers: intents
+            .iter()
+            .filter(|i| i.role != Role::Screen && Some(i.track_id) == track)
+            .count(),
+        nearest_escort_m: w
+            .escorts
+            .iter()
+            .map(|e| e.position.distance(a.boat.position))
+            .fold(f32::INFINITY, f32::min),
+        escorts: intents
+            .iter()
+            .map(|i| match i.role {
+                Role::Primary => format!("primary:r{}", i.rank),
+                Role::Second => format!("second:r{}", i.rank),
+                Role::Screen => "screen".into(),
+            })
+            .collect(),
+    })
+}
+
+/// Plays the episode of `seed`: the tuned doctrine, with the planner when given.
+pub fn play(
+    cfg: &ScenarioConfig,
+    seed: u64,
+    planner: Option<&PlannerConfig>,
+) -> anyhow::Result<Play> {
+    let mut env = Env::new(cfg.clone(), seed)?;
+    let mut escort = ScriptedEscort::with_doctrine(cfg, Doctrine::tuned());
+    let mut actions = Vec::new();
+    let mut next_decision = 0;
+    let mut decisions = 0;
+    let mut chosen = BTreeMap::new();
+    let mut leak = None;
+    while env.outcome().is_none() {
+        let tick = env.world().tick;
+        if let Some(p) = planner.filter(|_| tick >= next_decision) {
+            next_decision = tick + p.period_ticks;
+            let decision = decide(&env, &escort, p);
+            if decision.is_some() {
+                decisions += 1;
+            }
+            let (tasking, kind) = decision.unwrap_or((Tasking::Doctrine, None));
+            if let Some(kind) = kind {
+                *chosen.entry(kind.name()).or_insert(0) += 1;
+            }
+            escort.controller_mut().set_tasking(tasking);
+        }
+        if leak.is_none() {
+            leak = leak_now(&env, &escort);
+        }
+        escort.act_into(env.observation(), &mut actions);
+        env.step(&actions);
+    }
+    Ok(Play {
+        summary: env.summary(),
+        decisions,
+        chosen,
+        leak,
+    })
+}
+
+/// What `trainer plan-eval` runs.
+#[derive(Debug, Clone)]
+pub struct PlanEval {
+    /// Scenario preset.
+    pub scenario: String,
+    /// Opponents (`--opponent` names).
+    pub opponents: String,
+    /// Episodes per opponent.
+    pub episodes: u64,
+    /// Base seed of the episodes.
+    pub seed: u64,
+    /// The planner.
+    pub planner: PlannerConfig,
+    /// Episodes played at once.
+    pub threads: usize,
+    /// Results directory.
+    pub out: PathBuf,
+}
+
+fn cell_path(out: &Path, scenario: &str, opponent: &str) -> PathBuf {
+    out.join(format!("{scenario}-{opponent}.json"))
+}
+
+/// Runs every (scenario, opponent) cell not yet on disk, reporting each
+/// finished one to `on_cell`, and returns every cell of the run.
+pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Result<Vec<CellFile>> {
+    opts.planner.validate()?;
+    ensure!(opts.episodes > 0, "episodes must be at least 1");
+    ensure!(opts.threads > 0, "threads must be at least 1");
+    let preset = Preset::from_name(&opts.scenario)?;
+    let opponents = Opponent::parse_list(&opts.opponents)?;
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("cannot create {}", opts.out.display()))?;
+    let mut cells = Vec::new();
+    for o in &opponents {
+        let path = cell_path(&opts.out, &opts.scenario, o.name);
+        if path.exists() {
+            let cell = read_cell(&path)?;
+            ensure!(
+                cell.planner == opts.planner
+                    && cell.seed == opts.seed
+                    && cell.episodes.len() as u64 == opts.episodes,
+                "{} was run with other settings (planner, seed or episodes): \
+                 move it away or give the same options",
+                path.display()
+            );
+            cells.push(cell);
+            continue;
+        }
+        let cfg = o.scenario(preset);
+        let started = std::time::Instant::now();
+        let next = AtomicUsize::new(0);
+        let done: Mutex<Vec<Option<EpisodeRecord>>> =
+            Mutex::new(vec![None; opts.episodes as usize]);
+        let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+        std::thread::scope(|s| {
+            for _ in 0..opts.threads {
+                s.spawn(|| loop {
+                    let k = next.fetch_add(1, Ordering::Relaxed);
+                    if k >= opts.episodes as usize {
+                        return;
+                    }
+                    let seed = episode_seed(opts.seed, k as u64);
+                    let record = play(&cfg, seed, None).and_then(|doctrine| {
+                        Ok(EpisodeRecord {
+                            seed,
+                            doctrine,
+                            planner: play(&cfg, seed, Some(&opts.planner))?,
+                        })
+                    });
+                    match record {
+                        Ok(r) => wire::lock(&done)[k] = Some(r),
+                        Err(e) => {
+                            *wire::lock(&failure) = Some(e);
+                            return;
+                        }
+                    }
+                });
+            }
+        });
+        if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+            return Err(e);
+        }
+        let episodes = done
+            .into_inner()
+            .unwrap_or_else(|p| p.into_inner())
+            .into_iter()
+            .map(|r| r.expect("every episode played"))
+            .collect();
+        let cell = CellFile {
+            scenario: opts.scenario.clone(),
+            opponent: o.name.to_string(),
+            seed: opts.seed,
+            planner: opts.planner.clone(),
+            wall_s: started.elapsed().as_secs_f64(),
+            episodes,
+        };
+        crate::cem::write_result(&path, &cell)?;
+        on_cell(&cell);
+        cells.push(cell);
+    }
+    Ok(cells)
+}
+
+/// Reads a cell file written by [`run`].
+pub fn read_cell(path: &Path) -> anyhow::Result<CellFile> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_slice(&bytes)
+        .with_context(|| format!("{} is not a plan-eval result", path.display()))
+}
+
+/// McNemar's exact two-sided p-value for `b` and `c` discordant pairs.
+pub fn mcnemar_exact(b: u64, c: u64) -> f64 {
+    let n = b + c;
+    if n == 0 {
+        return 1.0;
+    }
+    let k = b.min(c);
+    // 2 * P(X <= k), X ~ Binomial(n, 1/2), summed in log space.
+    let ln_half_n = -(n as f64) * std::f64::consts::LN_2;
+    let mut ln_choose = 0.0f64;
+    let mut tail = 0.0f64;
+    for i in 0..=k {
+        if i > 0 {
+            ln_choose += ((n - i + 1) as f64).ln() - (i as f64).ln();
+        }
+        tail += (ln_choose + ln_half_n).exp();
+    }
+    (2.0 * tail).min(1.0)
+}
+
+/// One row of the ceiling table.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CeilingRow {
+    /// Opponent, or `pooled`.
+    pub opponent: String,
+    /// Episodes.
+    pub episodes: u64,
+    /// The tuned doctrine's wins, Wilson 95%.
+    pub doctrine: sim::Interval,
+    /// The planner's wins, Wilson 95%.
+    pub planner: sim::Interval,
+    /// Episodes the doctrine lost and the planner won.
+    pub rescued: u64,
+    /// Episodes the doctrine won and the planner lost.
+    pub broken: u64,
+    /// The doctrine's losses.
+    pub doctrine_losses: u64,
+    /// McNemar's exact p on (rescued, broken).
+    pub p_value: f64,
+    /// Obstacle contacts per episode: doctrine, planner.
+    pub obstacle_contacts: (f64, f64),
+    /// Decisions with candidates on the table, and departures from the
+    /// doctrine, per episode.
+    pub decisions_per_episode: f64,
+    /// Departures from the doctrine per episode.
+    pub departures_per_episode: f64,
+}
+
+/// The ceiling table over `records` (one opponent, or pooled).
+pub fn ceiling_row(opponent: &str, records: &[&EpisodeRecord]) -> CeilingRow {
+    let n = records.len() as u64;
+    let dw = records.iter().filter(|r| r.doctrine.won()).count() as u64;
+    let pw = records.iter().filter(|r| r.planner.won()).count() as u64;
+    let rescued = records
+        .iter()
+        .filter(|r| !r.doctrine.won() && r.planner.won())
+        .count() as u64;
+    let broken = records
+        .iter()
+        .filter(|r| r.doctrine.won() && !r.planner.won())
+        .count() as u64;
+    let per = |f: &dyn Fn(&EpisodeRecord) -> f64| mean_interval(records.iter().map(|r| f(r))).value;
+    CeilingRow {
+        opponent: opponent.into(),
+        episodes: n,
+        doctrine: wilson(dw, n),
+        planner: wilson(pw, n),
+        rescued,
+        broken,
+        doctrine_losses: n - dw,
+        p_value: mcnemar_exact(rescued, broken),
+        obstacle_contacts: (
+            per(&|r| f64::from(r.doctrine.summary.obstacle_contacts)),
+            per(&|r| f64::from(r.planner.summary.obstacle_contacts)),
+        ),
+        decisions_per_episode: per(&|r| f64::from(r.planner.decisions)),
+        departures_per_episode: per(&|r| f64::from(r.planner.chosen.values().sum::<u32>())),
+    }
+}
+
+/// The loss taxonomy of the losses of one side: counts by how many escorts
+/// were on the leaking attacker, and by how many attackers were alive.
+fn taxonomy(plays: &[&Play]) -> String {
+    let losses: Vec<&&Play> = plays.iter().filter(|p| !p.won()).collect();
+    let mut by_pursuers = BTreeMap::<String, u32>::new();
+    let mut by_alive = BTreeMap::<usize, u32>::new();
+    let mut by_sector = BTreeMap::<&str, u32>::new();
+    let mut outcome = BTreeMap::<String, u32>::new();
+    let mut first_tick = Vec::new();
+    for p in &losses {
+        *outcome
+            .entry(format!("{:?}", p.summary.outcome))
+            .or_insert(0) += 1;
+        match &p.leak {
+            Some(l) => {
+                let key = match l.pursuers {
+                    0 => "unpursued".to_string(),
+                    1 => "one escort".to_string(),
+                    k => format!("{k} escorts"),
+                };
+                *by_pursuers.entry(key).or_insert(0) += 1;
+                *by_alive.entry(l.alive).or_insert(0) += 1;
+                let b = l.bearing_deg.abs();
+                let sector = if b < 45.0 {
+                    "ahead"
+                } else if b < 135.0 {
+                    "abeam"
+                } else {
+                    "astern"
+                };
+                *by_sector.entry(sector).or_insert(0) += 1;
+                first_tick.push(l.tick as f64 / 5.0);
+            }
+            None => *by_pursuers.entry("no leak".into()).or_insert(0) += 1,
+        }
+    }
+    let fmt = |m: &dyn Fn() -> Vec<(String, u32)>| {
+        m().iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    format!(
+        "{} losses ({}); the leaker was {}; attackers alive at the leak: {}; leak from {}; first leak at {:.0} s mean",
+        losses.len(),
+        fmt(&|| outcome.iter().map(|(k, v)| (k.clone(), *v)).collect()),
+        fmt(&|| by_pursuers.iter().map(|(k, v)| (k.clone(), *v)).collect()),
+        fmt(&|| by_alive.iter().map(|(k, v)| (k.to_string(), *v)).collect()),
+        fmt(&|| by_sector.iter().map(|(k, v)| (k.to_string(), *v)).collect()),
+        mean_interval(first_tick.iter().copied()).value,
+    )
+}
+
+/// The ceiling tables and loss taxonomies of `cells`, as markdown.
+pub fn render(cells: &[CellFile]) -> String {
+    let mut by_scenario: BTreeMap<&str, Vec<&CellFile>> = BTreeMap::new();
+    for c in cells {
+        by_scenario.entry(&c.scenario).or_default().push(c);
+    }
+    let mut s = String::new();
+    for (scenario, cells) in by_scenario {
+        let p = &cells[0].planner;
+        s += &format!(
+            "## {scenario}: the planner over the tuned doctrine (D = {} ticks, M = {} futures, margin {}, {}, candidates {})\n\n",
+            p.period_ticks,
+            p.reseeds,
+            p.margin,
+            p.horizon_ticks
+                .map_or("rollouts to the end".into(), |h| format!("horizon {h} ticks")),
+            p.candidates
+                .iter()
+                .map(|c| c.name())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        s += "| opponent | episodes | tuned doctrine | planner | rescued / doctrine's losses | broken | McNemar p | obstacle contacts (doctrine, planner) | decisions / departures per episode | wall s |\n";
+        s += "|---|---|---|---|---|---|---|---|---|---|\n";
+        let mut all: Vec<&EpisodeRecord> = Vec::new();
+        let mut wall = 0.0;
+        let row = |r: &CeilingRow, wall: f64| {
+            format!(
+                "| {} | {} | {:.1}% [{:.1}, {:.1}] | {:.1}% [{:.1}, {:.1}] | {} / {} ({:.0}%) | {} | {:.2e} | {:.2}, {:.2} | {:.1} / {:.1} | {:.0} |\n",
+                r.opponent,
+                r.episodes,
+                100.0 * r.doctrine.value,
+                100.0 * r.doctrine.lo,
+                100.0 * r.doctrine.hi,
+                100.0 * r.planner.value,
+                100.0 * r.planner.lo,
+                100.0 * r.planner.hi,
+                r.rescued,
+                r.doctrine_losses,
+                100.0 * r.rescued as f64 / r.doctrine_losses.max(1) as f64,
+                r.broken,
+                r.p_value,
+                r.obstacle_contacts.0,
+                r.obstacle_contacts.1,
+                r.decisions_per_episode,
+                r.departures_per_episode,
+                wall,
+            )
+        };
+        for c in &cells {
+            let recs: Vec<&EpisodeRecord> = c.episodes.iter().collect();
+            s += &row(&ceiling_row(&c.opponent, &recs), c.wall_s);
+            all.extend(recs);
+            wall += c.wall_s;
+        }
+        s += &row(&ceiling_row("pooled", &all), wall);
+        let mut kinds = BTreeMap::<&str, u32>::new();
+        for r in &all {
+            for (k, v) in &r.planner.chosen {
+                *kinds.entry(k).or_insert(0) += v;
+            }
+        }
+        s += &format!(
+            "\nPlans chosen over the doctrine, all episodes: {}.\n\n",
+            kinds
+                .iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        let doctrine: Vec<&Play> = all.iter().map(|r| &r.doctrine).collect();
+        let planner: Vec<&Play> = all.iter().map(|r| &r.planner).collect();
+        s += &format!(
+            "Loss taxonomy, tuned doctrine: {}.\n\n",
+            taxonomy(&doctrine)
+        );
+        s += &format!("Loss taxonomy, planner: {}.\n\n", taxonomy(&planner));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mcnemar_matches_known_values() {
+        // 10 vs 2 discordant pairs: 2 * P(X <= 2 | n 12) = 2 * 79 / 4096.
+        assert!((mcnemar_exact(10, 2) - 158.0 / 4096.0).abs() < 1e-12);
+        assert_eq!(mcnemar_exact(0, 0), 1.0);
+        assert_eq!(mcnemar_exact(3, 3), 1.0);
+        assert!(mcnemar_exact(0, 30) < 2e-8);
+    }
+
+    #[test]
+    fn candidate_lists_parse_and_refuse_unknown_names() {
+        assert_eq!(Candidate::parse_list("all").unwrap().len(), 7);
+        assert_eq!(
+            Candidate::parse_list("swap, second-rank1").unwrap(),
+            vec![Candidate::Swaps, Candidate::SecondOn(1)]
+        );
+        let e = Candidate::parse_list("hold,flank").unwrap_err().to_string();
+        assert!(e.contains("unknown candidate \"flank\""), "{e}");
+        let e = Candidate::parse_list(" , ").unwrap_err().to_string();
+        assert!(e.contains("no candidates"), "{e}");
+    }
+
+    fn config() -> PlannerConfig {
+        PlannerConfig {
+            period_ticks: 25,
+            reseeds: 2,
+            candidates: Candidate::ALL.to_vec(),
+            margin: 0.05,
+            horizon_ticks: None,
+            damage_weight: 0.5,
+        }
+    }
+
+    #[test]
+    fn settings_that_cannot_plan_are_refused() {
+        assert!(config().validate().is_ok());
+        let zero_d = PlannerConfig {
+            period_ticks: 0,
+            ..config()
+        };
+        assert!(zero_d
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("period"));
+        let zero_k = PlannerConfig {
+            candidates: vec![],
+            ..config()
+        };
+        assert!(zero_k.validate().unwrap_err().to_string().contains("K = 0"));
+        let zero_m = PlannerConfig {
+            reseeds: 0,
+            ..config()
+        };
+        assert!(zero_m
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("reseeds"));
+        let short = PlannerConfig {
+            horizon_ticks: Some(10),
+            ..config()
+        };
+        assert!(short
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("horizon"));
+    }
+
+    #[test]
+    fn swaps_exchange_two_primaries_and_keep_the_second() {
+        let t = |e, k, s| Task {
+            escort_id: e,
+            track_id: k,
+            second: s,
+        };
+        let current = vec![
+            t(1, 11, false),
+            t(2, 12, false),
+            t(3, 13, false),
+            t(4, 11, true),
+        ];
+        let swaps = Candidate::Swaps.taskings(&current, 3);
+        assert_eq!(swaps.len(), 3);
+        assert_eq!(
+            swaps[0],
+            Tasking::Held(vec![
+                t(1, 12, false),
+                t(2, 11, false),
+                t(3, 13, false),
+                t(4, 11, true)
+            ])
+        );
+        assert!(Candidate::TwoTeams.taskings(&current, 2).is_empty());
+        assert!(Candidate::SecondOn(2).taskings(&current, 2).is_empty());
+    }
+
+    #[test]
+    fn with_no_candidate_that_wins_the_planner_plays_the_doctrine() {
+        // An infinite margin never departs: the planner's play is the
+        // doctrine's, tick for tick, whatever it considered.
+        let mut cfg = Preset::V4v3.config();
+        cfg.opponent = sim::OpponentConfig::Rule(sim::Tactic::ALL[0]);
+        let never = PlannerConfig {
+            margin: f64::MAX,
+            reseeds: 1,
+            ..config()
+        };
+        for seed in [3, 4] {
+            let doctrine = play(&cfg, seed, None).unwrap();
+            let planner = play(&cfg, seed, Some(&never)).unwrap();
+            assert_eq!(planner.summary, doctrine.summary);
+            assert!(planner.chosen.is_empty());
+            assert!(planner.decisions > 0, "nothing was ever considered");
+        }
+    }
+}
