@@ -155,6 +155,44 @@ pub struct EscortObservation {
     pub optical_detections: Vec<OpticalDetection>,
     /// Other escorts of the swarm, as shared over the datalink.
     pub friendlies: Vec<FriendlyState>,
+    /// The electronic chart around the escort (`None`: the fleet sends no
+    /// chart, and everything that reads it acts as without one).
+    #[serde(default)]
+    pub clearance: Option<Clearance>,
+}
+
+/// The electronic chart around one escort as a polar clearance scan: the
+/// distance to the nearest charted obstacle (island, rock, coastline) along
+/// rays at equal bearings, the first along the escort's heading, then
+/// counter-clockwise (ray `i` at `heading + i * 2 pi / rays`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Clearance {
+    /// How far each ray looks, m; a ray that meets nothing reads this.
+    pub range_m: f32,
+    /// Distance along each ray, m, in `[0, range_m]`.
+    pub distances_m: Vec<f32>,
+}
+
+impl Clearance {
+    /// The most rays a scan may have (one a degree).
+    pub const MAX_RAYS: usize = 360;
+
+    /// The clear distance toward `bearing` (radians from the escort's
+    /// heading, counter-clockwise): the least of the ray nearest that
+    /// bearing and its two neighbours, so a gap narrower than two rays'
+    /// spacing does not read as open water. `range_m` without rays.
+    pub fn toward(&self, bearing: f32) -> f32 {
+        let n = self.distances_m.len();
+        if n == 0 {
+            return self.range_m;
+        }
+        let step = std::f32::consts::TAU / n as f32;
+        let i = (bearing.rem_euclid(std::f32::consts::TAU) / step).round() as usize % n;
+        [n - 1, 0, 1]
+            .iter()
+            .map(|k| self.distances_m[(i + k) % n])
+            .fold(f32::INFINITY, f32::min)
+    }
 }
 
 /// The high-value unit being escorted.

@@ -47,6 +47,15 @@ pub struct Doctrine {
     pub spread_rad: f32,
     /// Screen stations lead the HVU by its velocity times this, s.
     pub hvu_lead_s: f32,
+    /// Clear water the ordered heading must have ahead on the escort's
+    /// chart ([`crate::Clearance`]), m: a heading with less is turned to
+    /// the nearest bearing with this much, the side nearer the boat's own
+    /// heading first ([`steer_clear`]). 0 (the default, and what every
+    /// doctrine before the chart had) ignores the chart. Not one of the ten
+    /// constants `trainer tune-doctrine` searches: it keeps the start
+    /// doctrine's.
+    #[serde(default)]
+    pub chart_lookahead_m: f32,
 }
 
 impl Default for Doctrine {
@@ -62,6 +71,7 @@ impl Default for Doctrine {
             separation_m: 60.0,
             spread_rad: std::f32::consts::PI * 1.2,
             hvu_lead_s: 8.0,
+            chart_lookahead_m: 0.0,
         }
     }
 }
@@ -86,6 +96,18 @@ impl Doctrine {
             separation_m: 62.478046,
             spread_rad: 2.9052796,
             hvu_lead_s: 9.701948,
+            chart_lookahead_m: 0.0,
+        }
+    }
+
+    /// The tuned doctrine steering clear of charted obstacles: its ordered
+    /// headings keep [`CHART_LOOKAHEAD_M`] of clear water ahead where the
+    /// escort has a chart (`BENCHMARKS.md` 7: obstacle contacts fall from
+    /// about six per episode to almost none, wins unchanged).
+    pub fn tuned_charted() -> Doctrine {
+        Doctrine {
+            chart_lookahead_m: CHART_LOOKAHEAD_M,
+            ..Doctrine::tuned()
         }
     }
 
@@ -119,7 +141,8 @@ impl Doctrine {
         ]
     }
 
-    /// The doctrine with the parameters of `v` (order of [`Doctrine::NAMES`]).
+    /// The doctrine with the parameters of `v` (order of [`Doctrine::NAMES`]),
+    /// the chart ignored.
     pub fn from_array(v: [f32; 10]) -> Doctrine {
         Doctrine {
             engage_radius_m: v[0],
@@ -132,6 +155,7 @@ impl Doctrine {
             separation_m: v[7],
             spread_rad: v[8],
             hvu_lead_s: v[9],
+            chart_lookahead_m: 0.0,
         }
     }
 
@@ -145,6 +169,12 @@ impl Doctrine {
                 v[i]
             ));
         }
+        if !(self.chart_lookahead_m.is_finite() && self.chart_lookahead_m >= 0.0) {
+            return Err(format!(
+                "doctrine chart_lookahead_m must be finite and non-negative, got {}",
+                self.chart_lookahead_m
+            ));
+        }
         if self.spread_rad > std::f32::consts::TAU {
             return Err(format!(
                 "doctrine spread_rad must be at most 2 pi, got {}",
@@ -153,6 +183,49 @@ impl Doctrine {
         }
         Ok(())
     }
+}
+
+/// The clear water [`Doctrine::tuned_charted`] keeps ahead, m (picked on
+/// the choice seeds among 150-400 m: `BENCHMARKS.md` 7).
+pub const CHART_LOOKAHEAD_M: f32 = 300.0;
+
+/// The heading nearest `want` (absolute, rad) with at least `lookahead`
+/// of clear water on `chart` for a boat heading `own` (rad): `want` itself
+/// when it has; else the nearest ray bearing that has, trying both sides
+/// at each step, the side nearer `own` first (so a boat turning away does
+/// not dither); else the clearest ray. A chart shorter than `lookahead`
+/// asks for its whole range.
+pub fn steer_clear(chart: &crate::Clearance, own: f32, want: f32, lookahead: f32) -> f32 {
+    let n = chart.distances_m.len();
+    if n == 0 || lookahead <= 0.0 {
+        return want;
+    }
+    let need = lookahead.min(chart.range_m);
+    let rel = wrap_angle(want - own);
+    if chart.toward(rel) >= need {
+        return want;
+    }
+    let step = std::f32::consts::TAU / n as f32;
+    let base = (rel / step).round();
+    // Which way is nearer the own heading (relative bearing 0).
+    let toward_own = if rel > 0.0 { -1.0 } else { 1.0 };
+    for k in 1..=n / 2 {
+        for side in [toward_own, -toward_own] {
+            let b = (base + side * k as f32) * step;
+            if chart.toward(b) >= need {
+                return wrap_angle(own + b);
+            }
+        }
+    }
+    let best = (0..n)
+        .max_by(|&a, &b| {
+            chart
+                .toward(a as f32 * step)
+                .total_cmp(&chart.toward(b as f32 * step))
+                .then(b.cmp(&a))
+        })
+        .unwrap_or(0);
+    wrap_angle(own + best as f32 * step)
 }
 
 /// What the doctrine needs to know of the escorts' platform.
@@ -554,6 +627,18 @@ pub fn picture_tasked(
         }
         let dir = unit_or(want_dir, Vec2::from_heading(me.heading, 1.0)).add(push);
         intent.heading = bearing(dir);
+        if let Some(chart) = eo
+            .clearance
+            .as_ref()
+            .filter(|_| doctrine.chart_lookahead_m > 0.0)
+        {
+            intent.heading = steer_clear(
+                chart,
+                me.heading,
+                intent.heading,
+                doctrine.chart_lookahead_m,
+            );
+        }
         out.push(intent);
     }
     out
@@ -676,19 +761,30 @@ impl DoctrineController {
         picture_tasked(tick, &self.doctrine, &self.platform, &mut memory, tasking)
     }
 
-    /// One action per escort of `tick`, in its order, written into `out`.
-    pub fn act_into(&mut self, tick: &SwarmTick, out: &mut Vec<Action>) {
+    /// The boat's steering law it orders by.
+    pub fn helm(&self) -> &Helm {
+        &self.helm
+    }
+
+    /// This tick's picture under its tasking, its memory updated: what
+    /// [`DoctrineController::act_into`] steers by.
+    pub fn intents(&mut self, tick: &SwarmTick) -> Vec<Intent> {
         if self.episode != tick.episode_id {
             self.episode.clone_from(&tick.episode_id);
             self.memory = Pursuits::default();
         }
-        let intents = picture_tasked(
+        picture_tasked(
             tick,
             &self.doctrine,
             &self.platform,
             &mut self.memory,
             &self.tasking,
-        );
+        )
+    }
+
+    /// One action per escort of `tick`, in its order, written into `out`.
+    pub fn act_into(&mut self, tick: &SwarmTick, out: &mut Vec<Action>) {
+        let intents = self.intents(tick);
         out.clear();
         out.extend(tick.escorts.iter().zip(&intents).map(|(e, intent)| {
             self.helm
@@ -900,5 +996,102 @@ mod tests {
             Tasking::Held(tasks_of(&t, &intents))
         };
         assert_eq!(tasked(&t, &own), tasked(&t, &Tasking::Doctrine));
+    }
+
+    /// A 16-ray chart with a wall `wall_m` ahead spanning rays -2..=2
+    /// (about +-45 degrees), open water elsewhere.
+    fn walled(wall_m: f32) -> crate::Clearance {
+        let mut d = vec![500.0; 16];
+        for k in [14, 15, 0, 1, 2] {
+            d[k] = wall_m;
+        }
+        crate::Clearance {
+            range_m: 500.0,
+            distances_m: d,
+        }
+    }
+
+    #[test]
+    fn a_chart_reads_the_least_of_a_ray_and_its_neighbours() {
+        let c = walled(100.0);
+        assert_eq!(c.toward(0.0), 100.0);
+        let step = std::f32::consts::TAU / 16.0;
+        // Ray 3 is open but its neighbour 2 is the wall; ray 4 is open water.
+        assert_eq!(c.toward(3.0 * step), 100.0);
+        assert_eq!(c.toward(4.0 * step), 500.0);
+        assert_eq!(c.toward(-4.0 * step), 500.0);
+        assert_eq!(c.toward(std::f32::consts::PI), 500.0);
+        let empty = crate::Clearance {
+            range_m: 300.0,
+            distances_m: vec![],
+        };
+        assert_eq!(empty.toward(1.0), 300.0);
+    }
+
+    #[test]
+    fn steering_clear_keeps_an_open_heading_and_turns_off_a_wall() {
+        let step = std::f32::consts::TAU / 16.0;
+        let own = 0.5;
+        // Open water ahead of the wanted heading: unchanged, bit for bit.
+        let open = walled(500.0);
+        assert_eq!(steer_clear(&open, own, own + 0.1, 300.0), own + 0.1);
+        // A wall 100 m ahead: the nearest open bearing is 4 rays off; the
+        // wanted heading is a little to port, so port (the side the boat
+        // is not turning from) is tried second: starboard first because
+        // the own heading is to starboard of the wanted one.
+        let wall = walled(100.0);
+        let h = steer_clear(&wall, own, own + 0.1, 300.0);
+        assert!((wrap_angle(h - own) + 4.0 * step).abs() < 1e-5, "{h}");
+        let h = steer_clear(&wall, own, own - 0.1, 300.0);
+        assert!((wrap_angle(h - own) - 4.0 * step).abs() < 1e-5, "{h}");
+        // Boxed in: the clearest ray.
+        let mut boxed = walled(100.0);
+        boxed.distances_m.iter_mut().for_each(|d| *d = 50.0);
+        boxed.distances_m[8] = 120.0;
+        boxed.distances_m[7] = 120.0;
+        boxed.distances_m[9] = 120.0;
+        let h = steer_clear(&boxed, own, own, 300.0);
+        assert!(
+            (wrap_angle(h - own - std::f32::consts::PI)).abs() < 1e-5,
+            "{h}"
+        );
+        // Lookahead 0 ignores the chart.
+        assert_eq!(steer_clear(&wall, own, own, 0.0), own);
+    }
+
+    #[test]
+    fn the_doctrine_reads_the_chart_only_with_a_lookahead() {
+        let mut t = four_v_three();
+        for e in &mut t.escorts {
+            e.clearance = Some(walled(50.0));
+        }
+        let plain = {
+            let mut m = Pursuits::default();
+            picture(&t, &Doctrine::tuned(), &platform(), &mut m)
+        };
+        let mut bare = t.clone();
+        bare.escorts.iter_mut().for_each(|e| e.clearance = None);
+        let mut m = Pursuits::default();
+        assert_eq!(
+            plain,
+            picture(&bare, &Doctrine::tuned(), &platform(), &mut m),
+            "without a lookahead the chart changes nothing"
+        );
+        let mut m = Pursuits::default();
+        let charted = picture(&t, &Doctrine::tuned_charted(), &platform(), &mut m);
+        for (p, c) in plain.iter().zip(&charted) {
+            assert_eq!((p.role, p.track_id, p.speed), (c.role, c.track_id, c.speed));
+        }
+        // Escort 1 heads along +x (its own heading 0) at the threat ahead,
+        // into the wall: the charted doctrine turns it off the wall.
+        let step = std::f32::consts::TAU / 16.0;
+        assert!(plain[0].heading.abs() < 0.2);
+        assert!(charted[0].heading.abs() >= 4.0 * step - 1e-5, "{charted:?}");
+        assert!(Doctrine::tuned_charted().validate().is_ok());
+        let bad = Doctrine {
+            chart_lookahead_m: f32::NAN,
+            ..Doctrine::tuned()
+        };
+        assert!(bad.validate().unwrap_err().contains("chart_lookahead_m"));
     }
 }

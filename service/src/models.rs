@@ -401,6 +401,8 @@ pub fn warmup_tick(i: u64) -> SwarmTick {
                         velocity: Vec2::new(6.0, 0.0),
                     })
                     .collect(),
+                // The policy does not read the chart; a request may carry one.
+                clearance: None,
             }
         })
         .collect();

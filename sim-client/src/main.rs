@@ -56,6 +56,8 @@ enum ControllerArg {
     Scripted,
     /// The scripted escort with the tuned doctrine.
     ScriptedTuned,
+    /// The tuned doctrine steering clear of charted obstacles.
+    ScriptedTunedChart,
     /// Uniform random actions.
     Random,
     /// Escorts stop where they start.
@@ -158,6 +160,9 @@ impl EpisodeArgs {
         let kind = match c {
             ControllerArg::Scripted => ControllerKind::Baseline(Baseline::Scripted),
             ControllerArg::ScriptedTuned => ControllerKind::Baseline(Baseline::ScriptedTuned),
+            ControllerArg::ScriptedTunedChart => {
+                ControllerKind::Baseline(Baseline::ScriptedTunedChart)
+            }
             ControllerArg::Random => ControllerKind::Baseline(Baseline::Random),
             ControllerArg::None => ControllerKind::Baseline(Baseline::NoEscorts),
             ControllerArg::Policy => ControllerKind::Policy,

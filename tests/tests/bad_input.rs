@@ -119,6 +119,59 @@ async fn malformed_requests_name_the_field() {
     r.escorts[3].nav.as_mut().unwrap().speed = -1.0;
     refused(&mut c, tonic::Request::new(r), bad, "escorts[3].nav.speed").await;
 
+    // The chart: the simulator sends one (32 rays out to 500 m); a broken
+    // one is refused by the field, ray by ray.
+    let r = base("s13");
+    assert_eq!(
+        r.escorts[0].clearance.as_ref().map(|c| c.distances_m.len()),
+        Some(32)
+    );
+    let mut r = base("s14");
+    r.escorts[1].clearance.as_mut().unwrap().distances_m[5] = f32::NAN;
+    refused(
+        &mut c,
+        tonic::Request::new(r),
+        bad,
+        "escorts[1].clearance.distances_m[5]: must be finite",
+    )
+    .await;
+    let mut r = base("s15");
+    r.escorts[0].clearance.as_mut().unwrap().distances_m = vec![100.0; 361];
+    refused(
+        &mut c,
+        tonic::Request::new(r),
+        bad,
+        "escorts[0].clearance.distances_m: has 361 entries, at most 360",
+    )
+    .await;
+    let mut r = base("s16");
+    r.escorts[2].clearance.as_mut().unwrap().distances_m[0] = 501.0;
+    refused(
+        &mut c,
+        tonic::Request::new(r),
+        bad,
+        "escorts[2].clearance.distances_m[0]: must be finite and in [0, range_m = 500]",
+    )
+    .await;
+    let mut r = base("s17");
+    r.escorts[3].clearance.as_mut().unwrap().range_m = 0.0;
+    refused(
+        &mut c,
+        tonic::Request::new(r),
+        bad,
+        "escorts[3].clearance.range_m",
+    )
+    .await;
+    let mut r = base("s18");
+    r.escorts[0].clearance.as_mut().unwrap().distances_m.clear();
+    refused(
+        &mut c,
+        tonic::Request::new(r),
+        bad,
+        "escorts[0].clearance.distances_m: must have at least one ray",
+    )
+    .await;
+
     // The routing header must agree with the body.
     let mut req = with_header(base("s11"));
     req.get_mut().swarm_id = "s12".into();

@@ -43,7 +43,7 @@ pub fn controller_by_name(name: &str) -> anyhow::Result<Controller> {
             .map(Controller::Baseline)
             .ok_or_else(|| {
                 anyhow::anyhow!(
-                    "unknown controller {other:?} (policy, scripted, scripted-tuned, random, no-escorts)"
+                    "unknown controller {other:?} (policy, scripted, scripted-tuned, scripted-tuned-chart, random, no-escorts)"
                 )
             }),
     }

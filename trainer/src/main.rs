@@ -189,6 +189,7 @@ enum Command {
         #[arg(long, default_value = "all")]
         opponent: String,
         /// Controllers, comma-separated: `policy`, `scripted`, `scripted-tuned`,
+        /// `scripted-tuned-chart` (the tuned doctrine steering clear of charted obstacles),
         /// `random`, `no-escorts`.
         #[arg(long, default_value = "policy,scripted,scripted-tuned,random")]
         controllers: String,

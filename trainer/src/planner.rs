@@ -210,6 +210,11 @@ impl PlannerConfig {
     }
 }
 
+/// How far before a leak the taxonomy looks at the tasks, ticks (10 s):
+/// at the leak itself the leaker is the closest threat, so the doctrine
+/// has just put its double team on it.
+pub const LOOKBACK_TICKS: usize = 50;
+
 /// The first attacker to reach weapon range of the HVU in a play.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Leak {
@@ -229,6 +234,118 @@ pub struct Leak {
     /// What each escort was doing: `primary`/`second` with the rank of its
     /// threat (`primary:r0`), or `screen`.
     pub escorts: Vec<String>,
+    /// Escorts tasked on it [`LOOKBACK_TICKS`] earlier (or at the first
+    /// tick, if the leak came sooner).
+    pub pursuers_before: usize,
+    /// Its distance to the HVU then, m.
+    pub distance_before_m: f32,
+    /// Its rank among the threats then (`None`: not yet within the engage
+    /// radius, or not tracked).
+    pub rank_before: Option<usize>,
+    /// What each escort was doing then.
+    pub escorts_before: Vec<String>,
+}
+
+/// One tick of a play as the taxonomy needs it: the picture acted on, the
+/// fused tracks, and where each attacker truly was.
+#[derive(Debug, Clone)]
+struct Snapshot {
+    intents: Vec<domain::tactics::Intent>,
+    tracks: Vec<domain::AttackerKinematics>,
+    truth: Vec<(bool, domain::Vec2)>,
+    hvu: domain::Vec2,
+}
+
+impl Snapshot {
+    fn of(env: &Env, intents: Vec<domain::tactics::Intent>) -> Snapshot {
+        let w = env.world();
+        Snapshot {
+            intents,
+            tracks: env.observation().attackers.clone(),
+            truth: w
+                .attackers
+                .iter()
+                .map(|a| {
+                    (
+                        a.alive,
+                        domain::Vec2::new(a.boat.position.x, a.boat.position.y),
+                    )
+                })
+                .collect(),
+            hvu: domain::Vec2::new(w.hvu.boat.position.x, w.hvu.boat.position.y),
+        }
+    }
+
+    /// The track standing for attacker `j`: the fused track nearest its
+    /// true position.
+    fn track_of(&self, j: usize) -> Option<u32> {
+        let p = self.truth[j].1;
+        self.tracks
+            .iter()
+            .min_by(|x, y| {
+                x.position
+                    .sub(p)
+                    .norm()
+                    .total_cmp(&y.position.sub(p).norm())
+            })
+            .map(|t| t.track_id)
+    }
+
+    /// Escorts tasked on attacker `j`, the rank of its threat (if any
+    /// escort has it), and every escort's task.
+    fn tasks_on(&self, j: usize) -> (usize, Option<usize>, Vec<String>) {
+        let track = self.track_of(j);
+        let on: Vec<&domain::tactics::Intent> = self
+            .intents
+            .iter()
+            .filter(|i| i.role != Role::Screen && Some(i.track_id) == track)
+            .collect();
+        let roles = self
+            .intents
+            .iter()
+            .map(|i| match i.role {
+                Role::Primary => format!("primary:r{}", i.rank),
+                Role::Second => format!("second:r{}", i.rank),
+                Role::Screen => "screen".into(),
+            })
+            .collect();
+        (on.len(), on.first().map(|i| i.rank), roles)
+    }
+}
+
+/// The leak of this tick, if an attacker is within weapon range now;
+/// `before` is the snapshot [`LOOKBACK_TICKS`] earlier.
+fn leak_now(env: &Env, now: &Snapshot, before: &Snapshot) -> Option<Leak> {
+    let w = env.world();
+    let cfg = env.config();
+    let hvu = w.hvu.boat.position;
+    let wr = cfg.engagement.weapon_range_m;
+    let (attacker, a) = w
+        .attackers
+        .iter()
+        .enumerate()
+        .find(|(_, a)| a.alive && a.boat.position.distance(hvu) <= wr)?;
+    let rel = a.boat.position - hvu;
+    let bearing = domain::wrap_angle(rel.y.atan2(rel.x) - w.hvu.boat.heading);
+    let (pursuers, _, escorts) = now.tasks_on(attacker);
+    let (pursuers_before, rank_before, escorts_before) = before.tasks_on(attacker);
+    Some(Leak {
+        attacker,
+        tick: w.tick,
+        bearing_deg: bearing.to_degrees(),
+        alive: w.attackers.iter().filter(|x| x.alive).count(),
+        pursuers,
+        nearest_escort_m: w
+            .escorts
+            .iter()
+            .map(|e| e.position.distance(a.boat.position))
+            .fold(f32::INFINITY, f32::min),
+        escorts,
+        pursuers_before,
+        distance_before_m: before.truth[attacker].1.sub(before.hvu).norm(),
+        rank_before,
+        escorts_before,
+    })
 }
 
 /// One play of an episode.
@@ -388,58 +505,6 @@ fn decide(
     }
 }
 
-/// The leak of this tick, if an attacker is within weapon range now.
-fn leak_now(env: &Env, escort: &ScriptedEscort) -> Option<Leak> {
-    let w = env.world();
-    let cfg = env.config();
-    let hvu = w.hvu.boat.position;
-    let wr = cfg.engagement.weapon_range_m;
-    let (attacker, a) = w
-        .attackers
-        .iter()
-        .enumerate()
-        .find(|(_, a)| a.alive && a.boat.position.distance(hvu) <= wr)?;
-    let obs = env.observation();
-    let intents = escort
-        .controller()
-        .preview(obs, escort.controller().tasking());
-    // The fused track nearest the attacker's true position stands for it.
-    let track = obs
-        .attackers
-        .iter()
-        .min_by(|x, y| {
-            let dx = (x.position.x - a.boat.position.x).hypot(x.position.y - a.boat.position.y);
-            let dy = (y.position.x - a.boat.position.x).hypot(y.position.y - a.boat.position.y);
-            dx.total_cmp(&dy)
-        })
-        .map(|t| t.track_id);
-    let rel = a.boat.position - hvu;
-    let bearing = domain::wrap_angle(rel.y.atan2(rel.x) - w.hvu.boat.heading);
-    Some(Leak {
-        attacker,
-        tick: w.tick,
-        bearing_deg: bearing.to_degrees(),
-        alive: w.attackers.iter().filter(|x| x.alive).count(),
-        pursuers: intents
-            .iter()
-            .filter(|i| i.role != Role::Screen && Some(i.track_id) == track)
-            .count(),
-        nearest_escort_m: w
-            .escorts
-            .iter()
-            .map(|e| e.position.distance(a.boat.position))
-            .fold(f32::INFINITY, f32::min),
-        escorts: intents
-            .iter()
-            .map(|i| match i.role {
-                Role::Primary => format!("primary:r{}", i.rank),
-                Role::Second => format!("second:r{}", i.rank),
-                Role::Screen => "screen".into(),
-            })
-            .collect(),
-    })
-}
-
 /// Plays the episode of `seed`: the tuned doctrine, with the planner when given.
 pub fn play(
     cfg: &ScenarioConfig,
@@ -453,6 +518,7 @@ pub fn play(
     let mut decisions = 0;
     let mut chosen = BTreeMap::new();
     let mut leak = None;
+    let mut lookback = std::collections::VecDeque::with_capacity(LOOKBACK_TICKS);
     while env.outcome().is_none() {
         let tick = env.world().tick;
         if let Some(p) = planner.filter(|_| tick >= next_decision) {
@@ -467,10 +533,26 @@ pub fn play(
             }
             escort.controller_mut().set_tasking(tasking);
         }
+        // The picture acted on, kept for the taxonomy's look back.
+        let intents = escort.controller_mut().intents(env.observation());
         if leak.is_none() {
-            leak = leak_now(&env, &escort);
+            if lookback.len() == LOOKBACK_TICKS {
+                lookback.pop_front();
+            }
+            lookback.push_back(Snapshot::of(&env, intents.clone()));
+            let now = lookback.back().expect("just pushed");
+            let before = lookback.front().expect("not empty");
+            leak = leak_now(&env, now, before);
         }
-        escort.act_into(env.observation(), &mut actions);
+        let helm = escort.controller().helm();
+        actions.clear();
+        actions.extend(
+            env.observation()
+                .escorts
+                .iter()
+                .zip(&intents)
+                .map(|(e, i)| helm.order(e.nav.heading, e.nav.speed, i.heading, i.speed)),
+        );
         env.step(&actions);
     }
     Ok(Play {
@@ -672,56 +754,63 @@ pub fn ceiling_row(opponent: &str, records: &[&EpisodeRecord]) -> CeilingRow {
     }
 }
 
-/// The loss taxonomy of the losses of one side: counts by how many escorts
-/// were on the leaking attacker, and by how many attackers were alive.
+/// The loss taxonomy of the losses of one side: counts by what the escorts
+/// were doing about the leaker 10 s before it reached weapon range, by how
+/// many attackers were alive, and where it came from.
 fn taxonomy(plays: &[&Play]) -> String {
     let losses: Vec<&&Play> = plays.iter().filter(|p| !p.won()).collect();
-    let mut by_pursuers = BTreeMap::<String, u32>::new();
-    let mut by_alive = BTreeMap::<usize, u32>::new();
-    let mut by_sector = BTreeMap::<&str, u32>::new();
+    let mut before = BTreeMap::<String, u32>::new();
+    let mut by_alive = BTreeMap::<String, u32>::new();
+    let mut by_sector = BTreeMap::<String, u32>::new();
     let mut outcome = BTreeMap::<String, u32>::new();
-    let mut first_tick = Vec::new();
+    let mut first_s = Vec::new();
+    let mut distance_before = Vec::new();
+    let count = |m: &mut BTreeMap<String, u32>, k: String| *m.entry(k).or_insert(0) += 1;
     for p in &losses {
-        *outcome
-            .entry(format!("{:?}", p.summary.outcome))
-            .or_insert(0) += 1;
-        match &p.leak {
-            Some(l) => {
-                let key = match l.pursuers {
-                    0 => "unpursued".to_string(),
-                    1 => "one escort".to_string(),
-                    k => format!("{k} escorts"),
-                };
-                *by_pursuers.entry(key).or_insert(0) += 1;
-                *by_alive.entry(l.alive).or_insert(0) += 1;
-                let b = l.bearing_deg.abs();
-                let sector = if b < 45.0 {
-                    "ahead"
-                } else if b < 135.0 {
-                    "abeam"
-                } else {
-                    "astern"
-                };
-                *by_sector.entry(sector).or_insert(0) += 1;
-                first_tick.push(l.tick as f64 / 5.0);
-            }
-            None => *by_pursuers.entry("no leak".into()).or_insert(0) += 1,
-        }
+        count(
+            &mut outcome,
+            format!("{:?}", p.summary.outcome.expect("ended")),
+        );
+        let Some(l) = &p.leak else {
+            count(&mut before, "no leak".into());
+            continue;
+        };
+        let key = match (l.pursuers_before, l.rank_before) {
+            (0, _) => "unpursued".to_string(),
+            (1, Some(r)) => format!("chased alone (rank {r})"),
+            (k, Some(r)) => format!("{k} escorts (rank {r})"),
+            (k, None) => format!("{k} escorts"),
+        };
+        count(&mut before, key);
+        count(&mut by_alive, l.alive.to_string());
+        let b = l.bearing_deg.abs();
+        let sector = if b < 45.0 {
+            "ahead"
+        } else if b < 135.0 {
+            "abeam"
+        } else {
+            "astern"
+        };
+        count(&mut by_sector, sector.into());
+        first_s.push(l.tick as f64 / 5.0);
+        distance_before.push(f64::from(l.distance_before_m));
     }
-    let fmt = |m: &dyn Fn() -> Vec<(String, u32)>| {
-        m().iter()
+    let fmt = |m: &BTreeMap<String, u32>| {
+        m.iter()
             .map(|(k, v)| format!("{k} {v}"))
             .collect::<Vec<_>>()
             .join(", ")
     };
     format!(
-        "{} losses ({}); the leaker was {}; attackers alive at the leak: {}; leak from {}; first leak at {:.0} s mean",
+        "{} losses ({}); {} s before the leak the leaker was {} (at {:.0} m from the HVU, mean); attackers alive at the leak: {}; leak from {}; first leak at {:.0} s, mean",
         losses.len(),
-        fmt(&|| outcome.iter().map(|(k, v)| (k.clone(), *v)).collect()),
-        fmt(&|| by_pursuers.iter().map(|(k, v)| (k.clone(), *v)).collect()),
-        fmt(&|| by_alive.iter().map(|(k, v)| (k.to_string(), *v)).collect()),
-        fmt(&|| by_sector.iter().map(|(k, v)| (k.to_string(), *v)).collect()),
-        mean_interval(first_tick.iter().copied()).value,
+        fmt(&outcome),
+        LOOKBACK_TICKS / 5,
+        fmt(&before),
+        mean_interval(distance_before.iter().copied()).value,
+        fmt(&by_alive),
+        fmt(&by_sector),
+        mean_interval(first_s.iter().copied()).value,
     )
 }
 

@@ -6,7 +6,7 @@
 use std::collections::HashSet;
 
 use domain::{
-    Action, AttackerKinematics, ContactKind, EscortObservation, FriendlyState, HvuState,
+    Action, AttackerKinematics, Clearance, ContactKind, EscortObservation, FriendlyState, HvuState,
     Navigation, OpticalDetection, RadarTrack, SwarmMode, SwarmTick, Vec2,
 };
 use proto::policy::v1 as pb;
@@ -202,6 +202,45 @@ fn escort(i: usize, e: &pb::EscortObservation, limits: &Limits) -> Result<Escort
                 })
             })
             .collect::<Result<_>>()?,
+        clearance: e.clearance.as_ref().map(|c| clearance(i, c)).transpose()?,
+    })
+}
+
+/// Longest accepted chart ray, m.
+pub const MAX_CLEARANCE_RANGE_M: f32 = 10_000.0;
+
+/// One escort's chart: 1 to `domain::Clearance::MAX_RAYS` rays, a finite
+/// range in (0, 10 km], every distance finite and in `[0, range_m]`.
+fn clearance(i: usize, c: &pb::Clearance) -> Result<Clearance> {
+    let range = c.range_m;
+    if !(range.is_finite() && range > 0.0 && range <= MAX_CLEARANCE_RANGE_M) {
+        return Err(Invalid::new(
+            format!("escorts[{i}].clearance.range_m"),
+            format!("must be finite and in (0, {MAX_CLEARANCE_RANGE_M}], got {range}"),
+        ));
+    }
+    if c.distances_m.is_empty() {
+        return Err(Invalid::new(
+            format!("escorts[{i}].clearance.distances_m"),
+            "must have at least one ray (send no clearance for no chart)",
+        ));
+    }
+    at_most(
+        &|| format!("escorts[{i}].clearance.distances_m"),
+        c.distances_m.len(),
+        Clearance::MAX_RAYS,
+    )?;
+    for (j, &d) in c.distances_m.iter().enumerate() {
+        if !(d.is_finite() && (0.0..=range).contains(&d)) {
+            return Err(Invalid::new(
+                format!("escorts[{i}].clearance.distances_m[{j}]"),
+                format!("must be finite and in [0, range_m = {range}], got {d}"),
+            ));
+        }
+    }
+    Ok(Clearance {
+        range_m: range,
+        distances_m: c.distances_m.clone(),
     })
 }
 
@@ -363,6 +402,10 @@ pub fn request_from_tick(t: &SwarmTick) -> pb::ActRequest {
                         velocity: v(f.velocity),
                     })
                     .collect(),
+                clearance: e.clearance.as_ref().map(|c| pb::Clearance {
+                    range_m: c.range_m,
+                    distances_m: c.distances_m.clone(),
+                }),
             })
             .collect(),
         hvu: Some(pb::HvuState {

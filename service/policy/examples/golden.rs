@@ -189,6 +189,7 @@ fn episode() -> Vec<SwarmTick> {
                     radar_tracks,
                     optical_detections,
                     friendlies,
+                    clearance: None,
                 });
             }
             SwarmTick {

@@ -92,6 +92,32 @@ pub struct SensorConfig {
     pub optical: OpticalConfig,
     /// Multiplies every noise sigma (1 = nominal; Table 5's condition uses 3).
     pub noise_multiplier: f32,
+    /// The electronic chart each escort carries (`domain::Clearance`);
+    /// absent from scenario files written before it: no chart.
+    #[serde(default)]
+    pub chart: ChartConfig,
+}
+
+/// The escorts' electronic chart, read as a polar clearance scan around
+/// each escort (`domain::Clearance`): exact (a chart is surveyed, not
+/// sensed), no noise and no random draw, so it changes no episode's
+/// random stream.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChartConfig {
+    /// Rays of the scan, at equal bearings from the escort's heading (0:
+    /// no chart).
+    pub rays: u32,
+    /// How far each ray looks, m.
+    pub range_m: f32,
+}
+
+impl ChartConfig {
+    /// The presets' chart: 32 rays (11.25 degrees apart) out to 500 m.
+    pub const STANDARD: ChartConfig = ChartConfig {
+        rays: 32,
+        range_m: 500.0,
+    };
 }
 
 /// Weapons and interception.
@@ -313,6 +339,7 @@ impl ScenarioConfig {
                     speed_sigma_mps: 0.3,
                 },
                 noise_multiplier: 1.0,
+                chart: ChartConfig::STANDARD,
             },
             engagement: EngagementConfig {
                 weapon_range_m: 600.0,
@@ -403,6 +430,16 @@ impl ScenarioConfig {
         }
         nonneg("ocean.max_current_mps", self.ocean.max_current_mps)?;
         nonneg("ocean.noise_mps", self.ocean.noise_mps)?;
+        let chart = &self.sensors.chart;
+        if chart.rays as usize > domain::Clearance::MAX_RAYS {
+            return Err(ConfigError::Invalid {
+                field: "sensors.chart.rays",
+                reason: "must be at most domain::Clearance::MAX_RAYS (360)",
+            });
+        }
+        if chart.rays > 0 {
+            pos("sensors.chart.range_m", chart.range_m)?;
+        }
         let r = &self.sensors.radar;
         pos("sensors.radar.range_m", r.range_m)?;
         if !(r.detection_probability > 0.0 && r.detection_probability <= 1.0) {

@@ -37,15 +37,20 @@ pub enum Baseline {
     Random,
     /// [`HoldStill`]: the "no escorts" baseline.
     NoEscorts,
+    /// [`ScriptedEscort`] with the tuned doctrine steering clear of charted
+    /// obstacles ([`Doctrine::tuned_charted`]; the scenario's
+    /// `sensors.chart` gives the chart).
+    ScriptedTunedChart,
 }
 
 impl Baseline {
     /// All baselines.
-    pub const ALL: [Baseline; 4] = [
+    pub const ALL: [Baseline; 5] = [
         Baseline::NoEscorts,
         Baseline::Random,
         Baseline::Scripted,
         Baseline::ScriptedTuned,
+        Baseline::ScriptedTunedChart,
     ];
 
     /// Short name.
@@ -55,6 +60,7 @@ impl Baseline {
             Baseline::ScriptedTuned => "scripted-tuned",
             Baseline::Random => "random",
             Baseline::NoEscorts => "no-escorts",
+            Baseline::ScriptedTunedChart => "scripted-tuned-chart",
         }
     }
 
@@ -65,6 +71,10 @@ impl Baseline {
             Baseline::ScriptedTuned => {
                 Box::new(ScriptedEscort::with_doctrine(cfg, Doctrine::tuned()))
             }
+            Baseline::ScriptedTunedChart => Box::new(ScriptedEscort::with_doctrine(
+                cfg,
+                Doctrine::tuned_charted(),
+            )),
             Baseline::Random => Box::new(RandomEscort::new(seed)),
             Baseline::NoEscorts => Box::new(HoldStill),
         }

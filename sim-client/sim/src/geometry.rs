@@ -218,6 +218,17 @@ impl Obstacle {
         }
     }
 
+    /// Distance from `a` along the unit direction `dir` to the obstacle's
+    /// surface, if it is met within `max` (0 from inside).
+    fn ray_distance(&self, a: V2, dir: V2, max: f32) -> Option<f32> {
+        match &self.shape {
+            ObstacleShape::Ball(ball) => {
+                ball.cast_local_ray(&Ray::new(a - self.center, dir), max, true)
+            }
+            ObstacleShape::Polygon(poly) => poly.cast_local_ray(&Ray::new(a, dir), max, true),
+        }
+    }
+
     /// Pushes a disc of `radius` at `p` out of the obstacle; returns the outward
     /// normal when it was in contact.
     fn push_out(&self, p: &mut V2, radius: f32) -> Option<V2> {
@@ -367,6 +378,31 @@ impl Map {
             }
         }
         hit
+    }
+
+    /// The chart's polar clearance scan from `p` for a boat heading
+    /// `heading`: per ray (ray `i` at `heading + i * 2 pi / rays`) the
+    /// distance to the first obstacle, `range` where there is none within
+    /// it, written into `out`.
+    pub fn clearance_scan(&self, p: V2, heading: f32, rays: usize, range: f32, out: &mut Vec<f32>) {
+        out.clear();
+        out.resize(rays, range);
+        let near = self
+            .obstacles
+            .iter()
+            .filter(|o| p.distance_squared(o.center) <= (o.bound_radius + range).powi(2));
+        for o in near {
+            for (i, d) in out.iter_mut().enumerate() {
+                let dir = V2::from_angle(heading + i as f32 * std::f32::consts::TAU / rays as f32);
+                let far = p + dir * range;
+                if point_segment_distance(o.center, p, far) > o.bound_radius {
+                    continue;
+                }
+                if let Some(t) = o.ray_distance(p, dir, *d) {
+                    *d = d.min(t);
+                }
+            }
+        }
     }
 
     /// Smallest signed distance from a disc of `radius` at `p` to any obstacle

@@ -124,6 +124,22 @@ impl Sensors {
                     }),
             );
 
+            // The chart: exact, no random draw.
+            let chart = cfg.sensors.chart;
+            if chart.rays > 0 {
+                let c = eo.clearance.get_or_insert_with(Default::default);
+                c.range_m = chart.range_m;
+                map.clearance_scan(
+                    me.position,
+                    me.heading,
+                    chart.rays as usize,
+                    chart.range_m,
+                    &mut c.distances_m,
+                );
+            } else {
+                eo.clearance = None;
+            }
+
             // Radar.
             eo.radar_tracks.clear();
             for (j, at) in world.attackers.iter().enumerate() {

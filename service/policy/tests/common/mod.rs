@@ -81,6 +81,7 @@ pub fn episode(ticks: usize, seed: u64) -> Vec<SwarmTick> {
                             velocity: Vec2::new(1.0, 0.0),
                         })
                         .collect(),
+                    clearance: None,
                 }
             })
             .collect();
