@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 cargo test --workspace
-cargo build -p service --bin picket-service -p sim-client --bin sim-client
+cargo build -p service --bin picket-service -p sim-client --bin sim-client -p trainer --bin trainer
 bash tests/python/grpc_client/run.sh target/debug/picket-service
 if [ -f tests/python/mcap/run.sh ]; then
     bash tests/python/mcap/run.sh target/debug/sim-client
@@ -18,4 +18,10 @@ fi
 # service.toml served by the real binary; then the Python client example.
 bash tests/deploy/run.sh target/debug/picket-service
 bash tests/deploy/python_example.sh target/debug/picket-service
+# The learning loop, short: record, upload, learn, push into the running
+# service, and fail unless new episodes are answered by the pushed version.
+loop_dir=$(mktemp -d /tmp/picket-loop.XXXXXX)
+BIN=target/debug RECORD_EPISODES=2 EVAL_EPISODES=1 OPPONENTS=straight-charge \
+    PRETRAIN=20 UPDATES=4 PORT_BASE=50190 bash trainer/examples/loop.sh "$loop_dir"
+rm -rf "$loop_dir"
 echo "tests/run.sh: all tests passed"

@@ -135,6 +135,7 @@ fn kind_to_proto(k: AlertKind) -> pb::AlertKind {
         AlertKind::Override => pb::AlertKind::Override,
         AlertKind::VersionChanged => pb::AlertKind::VersionChanged,
         AlertKind::LoadFailed => pb::AlertKind::LoadFailed,
+        AlertKind::VersionDrained => pb::AlertKind::VersionDrained,
     }
 }
 
@@ -286,20 +287,24 @@ impl PolicyAdmin for AdminApi {
         &self,
         _req: Request<pb::ListVersionsRequest>,
     ) -> Result<Response<pb::ListVersionsResponse>, Status> {
+        let live = self.app.sessions().per_version();
         let versions = self
             .app
             .models()
             .list()
             .into_iter()
-            .map(|(m, serving)| pb::VersionInfo {
-                version: m.version,
-                parent: m.parent.unwrap_or_default(),
-                step: m.step,
-                weights_sha256: m.weights_sha256,
-                source: m.source,
-                loaded_unix_ms: m.loaded_unix_ms,
-                serving,
-                architecture: m.architecture,
+            .map(|l| pb::VersionInfo {
+                live_sessions: live.get(&l.meta.version).copied().unwrap_or(0) as u64,
+                version: l.meta.version,
+                parent: l.meta.parent.unwrap_or_default(),
+                step: l.meta.step,
+                weights_sha256: l.meta.weights_sha256,
+                source: l.meta.source,
+                loaded_unix_ms: l.meta.loaded_unix_ms,
+                serving: l.serving,
+                architecture: l.meta.architecture,
+                kept: l.kept,
+                weights_bytes: l.meta.weights_bytes,
             })
             .collect();
         Ok(Response::new(pb::ListVersionsResponse { versions }))

@@ -5,7 +5,9 @@
 //!
 //! [`App::act`] runs one tick in this order, one step after the other:
 //!
-//! 1. the swarm's session is found or opened (`Sessions::open`);
+//! 1. the swarm's session is found or opened (`Sessions::open`), pinned to
+//!    the version that served when its episode began: every later step of
+//!    the tick uses that version, whatever was loaded since;
 //! 2. under one lock of the swarm's guard ([`SwarmGuard::step`]): the tick
 //!    is validated against the episode (a refused tick stops here and moves
 //!    nothing), then the safety monitor and anomaly flag take it, then the
@@ -101,12 +103,12 @@ impl App {
                 keep: cfg.keep_versions,
                 warmup_budget: Duration::from_millis(cfg.warmup_budget_ms),
                 nice: cfg.reload_nice,
-                rebuilds_per_s: cfg.reload_rebuilds_per_s,
             },
         );
         Ok(Arc::new(Self {
             sessions: Sessions::new(
                 cfg.max_sessions,
+                Duration::from_secs_f64(cfg.version_drain_s),
                 cfg.monitor.clone(),
                 cfg.anomaly.clone(),
                 cfg.defense.clone(),
@@ -125,7 +127,7 @@ impl App {
         self.sessions.len()
     }
 
-    /// The version being served.
+    /// The version new episodes start on.
     pub fn version(&self) -> String {
         self.models.current().version.clone()
     }
@@ -262,12 +264,28 @@ impl App {
     /// Errors only for a tick its episode refuses, or overlapping calls
     /// for one swarm; everything else is an answer.
     pub async fn act(&self, tick: &SwarmTick, deadline: Instant) -> Result<Answer, ServiceError> {
-        // One snapshot for the whole call: the forward runs on it even if a
-        // new version is swapped in meanwhile.
-        let model = self.models.current();
-        let opened = self.sessions.open(tick, &model.policy);
+        // The episode's version for the whole call: a new episode takes the
+        // serving one, a live episode keeps the one it began on.
+        let opened = self.sessions.open(tick, &self.models.current());
+        let model = opened.model.clone();
         if opened.evicted == Some(Eviction::Bound) {
             metrics::counter!("picket_sessions_evicted_total", "reason" => "bound").increment(1);
+        }
+        if let Some(from) = &opened.moved_from {
+            metrics::counter!("picket_sessions_moved_total").increment(1);
+            if from.announce_drain() {
+                self.alert(
+                    AlertKind::VersionDrained,
+                    "",
+                    0.0,
+                    format!(
+                        "version {} has served no new episode for more than {:.0} s: its live \
+                         episodes move to {} at their next tick, their windows restarting \
+                         (first: swarm {})",
+                        from.version, self.cfg.version_drain_s, model.version, tick.swarm_id
+                    ),
+                );
+            }
         }
         metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
         let order = self.overrides.get(&tick.swarm_id);
@@ -290,7 +308,7 @@ impl App {
                 }
             }
             None => {
-                let (outcome, window_fill) = self.infer(tick, &opened, &model, deadline).await?;
+                let (outcome, window_fill) = self.infer(tick, &opened, deadline).await?;
                 if let Outcome::Failed(why) = &outcome {
                     tracing::error!(swarm = %tick.swarm_id, %why, "model failed; answering with the fallback");
                 }
@@ -321,7 +339,7 @@ impl App {
         Ok(answer)
     }
 
-    /// The model's part of a tick: admission (is there time for it?),
+    /// The model's part of a tick, on the episode's version: admission (is there time for it?),
     /// recording in the window, the engine, the wait until `deadline`.
     /// `Skipped` when there is no time; the window fill either way (0 when
     /// the tick could not be recorded).
@@ -329,7 +347,6 @@ impl App {
         &self,
         tick: &SwarmTick,
         opened: &Opened,
-        model: &Arc<Loaded>,
         deadline: Instant,
     ) -> Result<(Outcome, u32), ServiceError> {
         let left = deadline.saturating_duration_since(Instant::now());
@@ -349,11 +366,10 @@ impl App {
             tracing::debug!(swarm = %tick.swarm_id, "session busy past the deadline; fallback, tick not recorded");
             return Ok((Outcome::Skipped, 0));
         };
-        let model = self.models.for_swarm(model, r.served_by.as_ref());
         let outcome = match self.engine.submit(
             admitted,
             opened.session.clone(),
-            model,
+            opened.model.clone(),
             r.seq,
             deadline,
         ) {

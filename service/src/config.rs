@@ -86,11 +86,17 @@ pub struct ServiceConfig {
     pub warmup_budget_ms: u64,
     /// Nice value of the thread that loads and validates a checkpoint (0-19).
     pub reload_nice: i32,
-    /// After a swap, swarms per second whose attention caches move to the
-    /// new version (each move is one cold rebuild from the raw window; the
-    /// others keep answering on the version their cache belongs to until
-    /// their turn). 0: every swarm moves on its next tick.
-    pub reload_rebuilds_per_s: f64,
+    /// Longest a superseded version keeps serving the live episodes that
+    /// began on it, s: versions are pinned per episode (a swap decides what
+    /// new episodes start on), and an episode still on a version this long
+    /// after it stopped taking new episodes moves to the serving one at its
+    /// next tick, its window restarting, with a `VERSION_DRAINED` alert.
+    /// 0: never (such episodes keep their version until they end or idle out).
+    pub version_drain_s: f64,
+    /// Gone: the paced moves of swarms onto a new version it set are
+    /// replaced by versions pinned per episode (`version_drain_s`). Kept
+    /// only so that a file naming it is refused with that explanation.
+    pub reload_rebuilds_per_s: Option<f64>,
     /// A directory watched for new checkpoint directories (`None`: no watching).
     pub watch_dir: Option<PathBuf>,
     /// How often the watched directory is polled, ms.
@@ -136,7 +142,8 @@ impl Default for ServiceConfig {
             keep_versions: 5,
             warmup_budget_ms: 2_000,
             reload_nice: 10,
-            reload_rebuilds_per_s: 5.0,
+            version_drain_s: 3600.0,
+            reload_rebuilds_per_s: None,
             watch_dir: None,
             watch_interval_ms: 1_000,
             alert_buffer: 1024,
@@ -189,8 +196,14 @@ impl ServiceConfig {
             "reload_nice must be in 0..=19"
         );
         anyhow::ensure!(
-            self.reload_rebuilds_per_s.is_finite() && self.reload_rebuilds_per_s >= 0.0,
-            "reload_rebuilds_per_s must be >= 0"
+            self.reload_rebuilds_per_s.is_none(),
+            "reload_rebuilds_per_s is no longer a setting: versions are pinned per episode \
+             (live episodes finish on the version they began on, new ones start on the \
+             serving one); delete the line, and see version_drain_s"
+        );
+        anyhow::ensure!(
+            self.version_drain_s.is_finite() && self.version_drain_s >= 0.0,
+            "version_drain_s must be >= 0 (0: never move an episode off its version)"
         );
         anyhow::ensure!(
             self.watch_interval_ms > 0,
@@ -251,7 +264,7 @@ mod tests {
         assert_eq!(cfg.admin_max_message_bytes, d.admin_max_message_bytes);
         assert_eq!(cfg.warmup_budget_ms, d.warmup_budget_ms);
         assert_eq!(cfg.reload_nice, d.reload_nice);
-        assert_eq!(cfg.reload_rebuilds_per_s, d.reload_rebuilds_per_s);
+        assert_eq!(cfg.version_drain_s, d.version_drain_s);
         assert_eq!(cfg.watch_interval_ms, d.watch_interval_ms);
         assert_eq!(cfg.alert_buffer, d.alert_buffer);
         assert_eq!(cfg.monitor, d.monitor);
@@ -309,5 +322,17 @@ mod tests {
     fn unknown_fields_are_refused() {
         let err = toml::from_str::<ServiceConfig>("budget = 3").unwrap_err();
         assert!(err.to_string().contains("unknown field"), "{err}");
+    }
+
+    #[test]
+    fn the_retired_rebuild_rate_is_refused_with_what_replaced_it() {
+        let cfg = toml::from_str::<ServiceConfig>("reload_rebuilds_per_s = 5.0").unwrap();
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("pinned per episode") && err.contains("version_drain_s"),
+            "{err}"
+        );
+        let cfg = toml::from_str::<ServiceConfig>("version_drain_s = -1.0").unwrap();
+        assert!(cfg.validate().is_err());
     }
 }

@@ -538,13 +538,6 @@ fn run_group(live: Vec<Job>) {
             .act_batch(&mut states, ActionMode::Deterministic)
     };
     drop(states);
-    if result.is_ok() {
-        for (g, fresh) in guards.iter_mut().zip(&current) {
-            if *fresh {
-                g.served_by = Some(loaded.clone());
-            }
-        }
-    }
     drop(guards);
     match result {
         Ok(actions) => {

@@ -47,44 +47,6 @@ pub enum Refusal {
     /// (format, hash, dtype, finiteness, names and shapes).
     #[error(transparent)]
     Checkpoint(#[from] policy::Error),
-    /// It needs another history length than the live sessions keep.
-    #[error(
-        "needs {new} ticks of history, the live sessions keep {serving} (a different window or \
-         temporal mode; restart the service to change it)"
-    )]
-    History {
-        /// Ticks the new version needs.
-        new: usize,
-        /// Ticks the live sessions keep.
-        serving: usize,
-    },
-    /// Its actor reaches further back than the live sessions keep escort
-    /// features for.
-    #[error(
-        "its actor reaches {new} ticks back, the live sessions keep escort features for \
-         {serving} (more actor layers or a longer window; restart the service to change it)"
-    )]
-    EscortHistory {
-        /// Ticks the new version's actor reaches.
-        new: usize,
-        /// Ticks of escort features the live sessions keep.
-        serving: usize,
-    },
-    /// Its actor window differs from the serving version's.
-    #[error("actor window {new} differs from the serving {serving}")]
-    Window {
-        /// The new version's window.
-        new: usize,
-        /// The serving version's window.
-        serving: usize,
-    },
-    /// Its doctrine or platform differs from the serving version's.
-    #[error(
-        "its tactics (doctrine and platform) differ from the serving version's: the live \
-         sessions' history is encoded with the serving doctrine (restart the service to \
-         change it)"
-    )]
-    Tactics,
     /// The warm-up forward failed.
     #[error("warm-up {step} failed: {source}")]
     WarmUp {
@@ -112,7 +74,7 @@ pub enum AdminError {
     /// The checkpoint failed validation; the serving version is unchanged.
     #[error("checkpoint refused: {0}")]
     Refused(#[from] Refusal),
-    /// That version is kept already.
+    /// That version is in memory already (kept, or held by live episodes).
     #[error("version {0} is already loaded; use Rollback to serve it again")]
     Exists(String),
     /// The request is malformed.

@@ -79,12 +79,11 @@ pub fn load_model(
     use anyhow::Context;
     let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot load checkpoint {}", dir.display()))?;
-    Ok(Loaded {
-        version: ck.manifest.version,
-        policy: ck
-            .policy
+    Ok(Loaded::new(
+        ck.manifest.version,
+        ck.policy
             .with_cache_precision(cache_precision)
             .with_weight_precision(weight_precision)
             .with_context(|| format!("cannot pack {} at {weight_precision}", dir.display()))?,
-    })
+    ))
 }

@@ -295,12 +295,16 @@ async fn admin(a: AdminArgs) -> anyhow::Result<()> {
                 .into_inner();
             for v in r.versions {
                 println!(
-                    "{} {} parent={} step={} sha256={} source={} loaded_unix_ms={} architecture={}",
+                    "{} {} live_sessions={} kept={} parent={} step={} sha256={} weights_bytes={} \
+                     source={} loaded_unix_ms={} architecture={}",
                     if v.serving { "*" } else { " " },
                     v.version,
+                    v.live_sessions,
+                    v.kept,
                     v.parent,
                     v.step,
                     v.weights_sha256,
+                    v.weights_bytes,
                     v.source,
                     v.loaded_unix_ms,
                     v.architecture

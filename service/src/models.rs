@@ -1,17 +1,25 @@
 //! The model registry and hot reload: the serving model (an `ArcSwap` every
-//! call takes one snapshot of), the last `keep_versions` versions for
-//! rollback, and the load path: read and check the checkpoint
+//! new episode takes its version from), the last `keep_versions` versions
+//! for rollback, and the load path: read and check the checkpoint
 //! (`policy::checkpoint::load`: manifest schema, sha256 over the mapped
-//! bytes, dtype, finiteness, exact tensor names and shapes), check it is
-//! compatible with the live sessions, run a warm-up forward within a time
-//! budget, and only then swap. A refused checkpoint changes nothing.
+//! bytes, dtype, finiteness, exact tensor names and shapes), run a warm-up
+//! forward within a time budget, and only then swap. A refused checkpoint
+//! changes nothing.
+//!
+//! Versions are pinned per episode: a session keeps the [`Loaded`] its
+//! episode started on (see `sessions`), so a swap decides only which
+//! version *new* episodes get, and a checkpoint with another window,
+//! temporal mode, doctrine or depth loads like any other: no live session
+//! ever runs on weights its history was not kept for. A version leaves
+//! memory when nothing holds it: neither the kept list nor a live session
+//! (its `Drop` logs it and `picket_versions_loaded` counts what is left).
+//! A superseded version that still has live episodes after
+//! `version_drain_s` gives them up: they move to the serving version at
+//! their next tick, their windows restarting (`Loaded::overdue`).
 //!
 //! Loads are serialized and run on a thread of their own at a lower CPU
 //! priority (`reload_nice`), so hashing and the warm-up compete as little
-//! as possible with the inference workers. The swap is one pointer store;
-//! calls already in flight hold the snapshot they started with and finish
-//! on it (see `engine`), and a swarm's attention cache, bound to one
-//! `Policy` instance, is rebuilt from its raw window on its next tick.
+//! as possible with the inference workers. The swap is one pointer store.
 //!
 //! The watcher (`server::serve` runs it) polls a directory for new checkpoints, as an alternative to
 //! `LoadWeights`: it ignores hidden entries (where `checkpoint::save`
@@ -20,7 +28,8 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant, SystemTime};
 
 use arc_swap::ArcSwap;
@@ -36,13 +45,70 @@ use crate::error::{AdminError, Refusal};
 use wire::lock;
 use wire::unix_ms;
 
-/// A servable model: the weights and their version.
+/// Versions in memory now (every [`Loaded`] not yet dropped).
+static IN_MEMORY: AtomicUsize = AtomicUsize::new(0);
+
+/// A servable model: the weights and their version. The episodes that
+/// started on it hold it (`Arc`) until they end.
 #[derive(Debug)]
 pub struct Loaded {
     /// The checkpoint version.
     pub version: String,
     /// The policy.
     pub policy: Policy,
+    /// When another version took over new episodes (`None`: serving).
+    retired: Mutex<Option<Instant>>,
+    /// Whether its drain bound has been announced.
+    drain_announced: AtomicBool,
+}
+
+impl Loaded {
+    /// `policy` as version `version`.
+    pub fn new(version: String, policy: Policy) -> Self {
+        let n = IN_MEMORY.fetch_add(1, Ordering::AcqRel) + 1;
+        metrics::gauge!("picket_versions_loaded").set(n as f64);
+        Self {
+            version,
+            policy,
+            retired: Mutex::new(None),
+            drain_announced: AtomicBool::new(false),
+        }
+    }
+
+    /// Whether this version has served no new episode for longer than
+    /// `bound` (so its remaining episodes should move); `bound` zero: never.
+    pub fn overdue(&self, bound: Duration) -> bool {
+        !bound.is_zero() && lock(&self.retired).is_some_and(|at| at.elapsed() > bound)
+    }
+
+    /// True the first time it is called: the caller announces the drain.
+    pub fn announce_drain(&self) -> bool {
+        !self.drain_announced.swap(true, Ordering::AcqRel)
+    }
+
+    fn set_serving(&self, serving: bool) {
+        let mut r = lock(&self.retired);
+        if serving {
+            *r = None;
+            self.drain_announced.store(false, Ordering::Release);
+        } else if r.is_none() {
+            *r = Some(Instant::now());
+        }
+    }
+}
+
+impl Drop for Loaded {
+    fn drop(&mut self) {
+        let n = IN_MEMORY.fetch_sub(1, Ordering::AcqRel) - 1;
+        metrics::gauge!("picket_versions_loaded").set(n as f64);
+        tracing::info!(version = %self.version, in_memory = n, "version unloaded: no kept slot and no live episode holds it");
+    }
+}
+
+/// Versions in memory in this process now: kept for rollback, serving, or
+/// held by live episodes (`picket_versions_loaded`).
+pub fn versions_in_memory() -> usize {
+    IN_MEMORY.load(Ordering::Acquire)
 }
 
 /// What is known about a kept version.
@@ -93,26 +159,30 @@ pub struct ReloadConfig {
     pub warmup_budget: Duration,
     /// Nice value of the loading thread (0: as the service).
     pub nice: i32,
-    /// Swarms per second whose caches may move to a new version (each move
-    /// is a cold rebuild); 0: no limit.
-    pub rebuilds_per_s: f64,
 }
 
-/// A token bucket: how many swarms may move to the new version now.
-#[derive(Debug)]
-struct Bucket {
-    tokens: f64,
-    at: Instant,
+/// One row of [`Models::list`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Listed {
+    /// What is known about the version.
+    pub meta: VersionMeta,
+    /// Whether new episodes start on it.
+    pub serving: bool,
+    /// Whether it is kept for `Rollback` (false: in memory only until its
+    /// last episode ends).
+    pub kept: bool,
 }
 
-/// The serving model and the versions kept for rollback.
+/// The serving model, the versions kept for rollback, and the versions
+/// that fell out of the kept list while episodes still hold them.
 pub struct Models {
     current: Arc<ArcSwap<Loaded>>,
     /// Newest first.
     kept: Mutex<Vec<Kept>>,
+    /// Dropped from `kept`, alive while some episode holds them.
+    draining: Mutex<Vec<(Weak<Loaded>, VersionMeta)>>,
     loading: tokio::sync::Mutex<()>,
     cfg: ReloadConfig,
-    moves: Mutex<Bucket>,
 }
 
 impl std::fmt::Debug for Models {
@@ -144,56 +214,37 @@ impl Models {
         Self {
             current: Arc::new(ArcSwap::new(loaded.clone())),
             kept: Mutex::new(vec![Kept { loaded, meta }]),
+            draining: Mutex::new(Vec::new()),
             loading: tokio::sync::Mutex::new(()),
             cfg,
-            moves: Mutex::new(Bucket {
-                tokens: 0.0,
-                at: Instant::now(),
-            }),
         }
     }
 
-    /// The model to compute a swarm's tick with: the serving one, unless
-    /// the swarm's cache belongs to another version and the rebuild budget
-    /// is spent, in which case the swarm stays on that version a little
-    /// longer. So after a swap the swarms' cold rebuilds are spread out at
-    /// `rebuilds_per_s` instead of all landing on the next tick; each swarm
-    /// moves once, and never mixes versions in a forward.
-    pub fn for_swarm(&self, current: &Arc<Loaded>, served_by: Option<&Arc<Loaded>>) -> Arc<Loaded> {
-        let Some(prev) = served_by else {
-            return current.clone();
-        };
-        if Arc::ptr_eq(prev, current) || self.cfg.rebuilds_per_s <= 0.0 {
-            return current.clone();
-        }
-        let mut b = lock(&self.moves);
-        let now = Instant::now();
-        let rate = self.cfg.rebuilds_per_s;
-        // A burst of a fifth of a second's worth, at least one.
-        let burst = (rate / 5.0).max(1.0);
-        b.tokens = (b.tokens + now.duration_since(b.at).as_secs_f64() * rate).min(burst);
-        b.at = now;
-        if b.tokens >= 1.0 {
-            b.tokens -= 1.0;
-            metrics::counter!("picket_reload_moves_total").increment(1);
-            current.clone()
-        } else {
-            prev.clone()
-        }
-    }
-
-    /// The serving model: one snapshot, to be used to the end of a call.
+    /// The serving model: the version a new episode starts on.
     pub fn current(&self) -> Arc<Loaded> {
         self.current.load_full()
     }
 
-    /// The kept versions, newest first, with whether each is serving.
-    pub fn list(&self) -> Vec<(VersionMeta, bool)> {
+    /// The versions in memory: the kept ones newest first, then those only
+    /// live episodes still hold, newest first.
+    pub fn list(&self) -> Vec<Listed> {
         let serving = self.current();
-        lock(&self.kept)
+        let mut rows: Vec<Listed> = lock(&self.kept)
             .iter()
-            .map(|k| (k.meta.clone(), Arc::ptr_eq(&k.loaded, &serving)))
-            .collect()
+            .map(|k| Listed {
+                meta: k.meta.clone(),
+                serving: Arc::ptr_eq(&k.loaded, &serving),
+                kept: true,
+            })
+            .collect();
+        let mut draining = lock(&self.draining);
+        draining.retain(|(w, _)| w.strong_count() > 0);
+        rows.extend(draining.iter().map(|(_, meta)| Listed {
+            meta: meta.clone(),
+            serving: false,
+            kept: false,
+        }));
+        rows
     }
 
     /// Loads, validates and swaps in the checkpoint at `dir`.
@@ -201,10 +252,7 @@ impl Models {
         let _one_at_a_time = self.loading.lock().await;
         let serving = self.current();
         let manifest = policy::checkpoint::read_manifest(dir).map_err(Refusal::from)?;
-        if lock(&self.kept)
-            .iter()
-            .any(|k| k.meta.version == manifest.version)
-        {
+        if self.holds(&manifest.version) {
             return Err(AdminError::Exists(manifest.version));
         }
         let (tx, rx) = tokio::sync::oneshot::channel();
@@ -221,10 +269,10 @@ impl Models {
             .await
             .map_err(|_| AdminError::Internal("the load thread died".into()))??;
         let meta = meta_of(&prepared.manifest, dir, source);
-        let loaded = Arc::new(Loaded {
-            version: prepared.manifest.version.clone(),
-            policy: prepared.policy,
-        });
+        let loaded = Arc::new(Loaded::new(
+            prepared.manifest.version.clone(),
+            prepared.policy,
+        ));
         let previous = self.install(loaded, meta.clone());
         Ok(LoadReport {
             meta,
@@ -234,8 +282,17 @@ impl Models {
         })
     }
 
+    /// Whether `version` is in memory: kept, or held by a live episode.
+    fn holds(&self, version: &str) -> bool {
+        lock(&self.kept).iter().any(|k| k.meta.version == version)
+            || lock(&self.draining)
+                .iter()
+                .any(|(w, m)| m.version == version && w.strong_count() > 0)
+    }
+
     /// Swaps in a validated model, keeps it, drops the oldest kept versions
-    /// beyond the bound; returns the version that served before.
+    /// beyond the bound (each stays in memory while an episode holds it);
+    /// returns the version that served before.
     fn install(&self, loaded: Arc<Loaded>, meta: VersionMeta) -> String {
         let mut kept = lock(&self.kept);
         kept.insert(
@@ -245,15 +302,31 @@ impl Models {
                 meta,
             },
         );
-        let old = self.current.swap(loaded);
+        let old = self.serve(loaded);
+        let mut draining = lock(&self.draining);
         while kept.len() > self.cfg.keep.max(1) {
-            kept.pop();
+            if let Some(k) = kept.pop() {
+                draining.insert(0, (Arc::downgrade(&k.loaded), k.meta));
+            }
         }
+        draining.retain(|(w, _)| w.strong_count() > 0);
         old.version.clone()
     }
 
+    /// Makes `loaded` the version new episodes start on; returns the one
+    /// before, its retirement clock started.
+    fn serve(&self, loaded: Arc<Loaded>) -> Arc<Loaded> {
+        loaded.set_serving(true);
+        let old = self.current.swap(loaded.clone());
+        if !Arc::ptr_eq(&old, &loaded) {
+            old.set_serving(false);
+        }
+        old
+    }
+
     /// Serves a kept version again (`None`: the next older than the serving
-    /// one); returns (now serving, served before).
+    /// one) to new episodes; live episodes finish on theirs. Returns (now
+    /// serving, served before).
     pub async fn rollback(&self, version: Option<&str>) -> Result<(String, String), AdminError> {
         let _one_at_a_time = self.loading.lock().await;
         let kept = lock(&self.kept);
@@ -268,7 +341,7 @@ impl Models {
                 .and_then(|i| kept.get(i + 1))
                 .ok_or_else(|| AdminError::NotFound("no older version is kept".into()))?,
         };
-        let old = self.current.swap(target.loaded.clone());
+        let old = self.serve(target.loaded.clone());
         Ok((target.meta.version.clone(), old.version.clone()))
     }
 }
@@ -305,7 +378,9 @@ struct Prepared {
     warmup_ms: f64,
 }
 
-/// Reads, checks and warms up the checkpoint at `dir` against the serving policy.
+/// Reads, checks and warms up the checkpoint at `dir`, stored at the
+/// serving policy's precisions. Nothing else of the serving version binds
+/// it: its episodes keep their own version.
 fn prepare(dir: &Path, serving: &Policy, budget: Duration) -> Result<Prepared, AdminError> {
     let t0 = Instant::now();
     let mut ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu).map_err(Refusal::from)?;
@@ -316,7 +391,6 @@ fn prepare(dir: &Path, serving: &Policy, budget: Duration) -> Result<Prepared, A
         .with_cache_precision(serving.cache_precision())
         .with_weight_precision(serving.weight_precision())
         .map_err(Refusal::from)?;
-    compatible(&ck.policy, serving)?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
     warm_up(&ck.policy)?;
@@ -334,36 +408,6 @@ fn prepare(dir: &Path, serving: &Policy, budget: Duration) -> Result<Prepared, A
         load_ms,
         warmup_ms: warm.as_secs_f64() * 1e3,
     })
-}
-
-/// Whether `new` can take over the live sessions of `serving`: their raw
-/// history is kept for `history_needed` ticks and their window fill is
-/// counted against the actor window, both fixed when a session opens.
-/// (The observation encoding is the one `policy::encoding`, the same for
-/// every version; the tensor shapes were checked against it on load.)
-pub fn compatible(new: &Policy, serving: &Policy) -> Result<(), Refusal> {
-    if new.history_needed() != serving.history_needed() {
-        return Err(Refusal::History {
-            new: new.history_needed(),
-            serving: serving.history_needed(),
-        });
-    }
-    if new.escort_history_needed() > serving.escort_history_needed() {
-        return Err(Refusal::EscortHistory {
-            new: new.escort_history_needed(),
-            serving: serving.escort_history_needed(),
-        });
-    }
-    if new.config().actor.window != serving.config().actor.window {
-        return Err(Refusal::Window {
-            new: new.config().actor.window,
-            serving: serving.config().actor.window,
-        });
-    }
-    if new.config().tactics != serving.config().tactics {
-        return Err(Refusal::Tactics);
-    }
-    Ok(())
 }
 
 /// A fixed 4-escort tick with tracks, detections, friendlies and attackers:
@@ -584,10 +628,7 @@ mod tests {
             candle_core::DType::F32,
             &candle_core::Device::Cpu,
         );
-        Loaded {
-            version: version.into(),
-            policy: Policy::new(&cfg, vb).unwrap(),
-        }
+        Loaded::new(version.into(), Policy::new(&cfg, vb).unwrap())
     }
 
     fn meta(version: &str) -> VersionMeta {
@@ -603,7 +644,7 @@ mod tests {
         }
     }
 
-    fn models(rebuilds_per_s: f64) -> Models {
+    fn models() -> Models {
         Models::new(
             loaded("a", 1),
             meta("a"),
@@ -611,37 +652,27 @@ mod tests {
                 keep: 2,
                 warmup_budget: Duration::from_secs(60),
                 nice: 0,
-                rebuilds_per_s,
             },
         )
     }
 
     #[test]
-    fn swarms_move_to_a_new_version_within_the_rebuild_budget() {
-        let old = Arc::new(loaded("old", 2));
-        // No budget to speak of: a swarm whose cache is on another version
-        // stays there; new swarms and swarms already on the current one
-        // take the current one.
-        let m = models(1e-9);
-        let cur = m.current();
-        assert!(Arc::ptr_eq(&m.for_swarm(&cur, Some(&old)), &old));
-        assert!(Arc::ptr_eq(&m.for_swarm(&cur, None), &cur));
-        assert!(Arc::ptr_eq(&m.for_swarm(&cur, Some(&cur)), &cur));
-        // No limit: everyone moves at once.
-        let m = models(0.0);
-        let cur = m.current();
-        assert!(Arc::ptr_eq(&m.for_swarm(&cur, Some(&old)), &cur));
-    }
-
-    #[test]
     fn the_kept_versions_are_bounded_and_rollback_serves_an_older_one() {
-        let m = models(0.0);
+        let m = models();
         m.install(Arc::new(loaded("b", 3)), meta("b"));
         m.install(Arc::new(loaded("c", 4)), meta("c"));
-        let names: Vec<_> = m.list().into_iter().map(|(v, s)| (v.version, s)).collect();
+        let names: Vec<_> = m
+            .list()
+            .into_iter()
+            .map(|l| (l.meta.version, l.serving, l.kept))
+            .collect();
         assert_eq!(
             names,
-            vec![("c".to_string(), true), ("b".to_string(), false)]
+            vec![
+                ("c".to_string(), true, true),
+                ("b".to_string(), false, true)
+            ],
+            "a fell out of the kept list and nothing holds it"
         );
         let rt = tokio::runtime::Builder::new_current_thread()
             .build()
@@ -649,6 +680,53 @@ mod tests {
         let (now, before) = rt.block_on(m.rollback(None)).unwrap();
         assert_eq!((now.as_str(), before.as_str()), ("b", "c"));
         assert!(rt.block_on(m.rollback(Some("a"))).is_err(), "a was dropped");
+    }
+
+    #[test]
+    fn a_version_an_episode_holds_stays_in_memory_until_it_lets_go() {
+        let m = models();
+        // An episode started on "a" holds it while two newer versions load.
+        let episode = m.current();
+        let weak = Arc::downgrade(&episode);
+        m.install(Arc::new(loaded("b", 3)), meta("b"));
+        m.install(Arc::new(loaded("c", 4)), meta("c"));
+        let rows: Vec<_> = m
+            .list()
+            .into_iter()
+            .map(|l| (l.meta.version, l.serving, l.kept))
+            .collect();
+        assert_eq!(
+            rows,
+            vec![
+                ("c".to_string(), true, true),
+                ("b".to_string(), false, true),
+                ("a".to_string(), false, false),
+            ]
+        );
+        drop(episode);
+        assert!(weak.upgrade().is_none(), "unloaded with its last episode");
+        assert_eq!(m.list().len(), 2);
+    }
+
+    #[test]
+    fn a_superseded_version_is_overdue_only_after_the_drain_bound() {
+        let m = models();
+        let a = m.current();
+        let bound = Duration::from_millis(30);
+        assert!(!a.overdue(bound), "serving");
+        m.install(Arc::new(loaded("b", 3)), meta("b"));
+        assert!(!a.overdue(bound), "just superseded");
+        assert!(!a.overdue(Duration::ZERO), "no bound: never");
+        std::thread::sleep(bound * 2);
+        assert!(a.overdue(bound));
+        assert!(a.announce_drain() && !a.announce_drain(), "announced once");
+        // Serving again (a rollback) stops the clock.
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .unwrap();
+        rt.block_on(m.rollback(Some("a"))).unwrap();
+        assert!(!a.overdue(bound));
+        assert!(!m.current().overdue(bound));
     }
 
     #[test]
@@ -662,35 +740,6 @@ mod tests {
         );
         let p = Policy::new(&cfg, vb).unwrap();
         warm_up(&p).unwrap();
-        compatible(&p, &p).unwrap();
-    }
-
-    #[test]
-    fn a_deeper_actor_is_refused_where_sessions_keep_too_little_escort_history() {
-        let policy = |cfg: &policy::ModelConfig| {
-            let vm = policy::checkpoint::seeded_weights(cfg, 4).unwrap();
-            let vb = candle_nn::VarBuilder::from_varmap(
-                &vm,
-                candle_core::DType::F32,
-                &candle_core::Device::Cpu,
-            );
-            Policy::new(cfg, vb).unwrap()
-        };
-        // Paper size: the opponent encoder sets the history (94 ticks), the
-        // actor reaches 46; a fourth actor layer reaches 61 within the same
-        // history, further back than the sessions keep escort features.
-        let serving = policy(&policy::ModelConfig::paper());
-        let mut deeper = policy::ModelConfig::paper();
-        deeper.actor.layers = 4;
-        let new = policy(&deeper);
-        assert_eq!(new.history_needed(), serving.history_needed());
-        let err = compatible(&new, &serving).unwrap_err().to_string();
-        assert!(
-            err.contains("reaches 61 ticks back") && err.contains("46"),
-            "{err}"
-        );
-        // The other way round is fine: a shallower actor needs less.
-        compatible(&serving, &new).unwrap();
     }
 
     #[test]

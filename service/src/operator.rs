@@ -92,6 +92,9 @@ pub enum AlertKind {
     VersionChanged,
     /// A checkpoint was refused.
     LoadFailed,
+    /// A superseded version's live episodes passed the drain bound and move
+    /// to the serving version.
+    VersionDrained,
 }
 
 impl AlertKind {
@@ -104,6 +107,7 @@ impl AlertKind {
             Self::Override => "override",
             Self::VersionChanged => "version_changed",
             Self::LoadFailed => "load_failed",
+            Self::VersionDrained => "version_drained",
         }
     }
 }
@@ -143,7 +147,10 @@ impl Alerts {
     pub fn raise(&self, alert: Alert) {
         metrics::counter!("picket_alerts_total", "kind" => alert.kind.label()).increment(1);
         match alert.kind {
-            AlertKind::MonitorEngaged | AlertKind::Anomaly | AlertKind::LoadFailed => {
+            AlertKind::MonitorEngaged
+            | AlertKind::Anomaly
+            | AlertKind::LoadFailed
+            | AlertKind::VersionDrained => {
                 tracing::warn!(kind = alert.kind.label(), swarm = %alert.swarm_id, version = %alert.model_version, rate = alert.damage_rate, "{}", alert.message)
             }
             _ => {

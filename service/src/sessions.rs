@@ -6,6 +6,15 @@
 //! Rules, in one place:
 //! - the first tick of a `(swarm_id, episode_id)` opens a session; a tick with
 //!   a new `episode_id` for the same swarm ends the old episode and opens a new one;
+//! - a session is pinned to the model version serving when it opened: every
+//!   tick of the episode is validated, recorded and computed with that
+//!   [`Loaded`], whatever is loaded meanwhile, so a swarm never mixes two
+//!   versions within an episode and a version with another window or
+//!   doctrine can load while episodes are live; the one exception is a
+//!   version superseded for longer than `version_drain_s`
+//!   ([`Loaded::overdue`]): its sessions move to the serving version at
+//!   their next tick, model state restarting from an empty window, the
+//!   guard (episode validation, safety monitor) kept;
 //! - within an episode the tick number strictly increases and the escorts
 //!   are the same ids in the same order as in the first tick;
 //! - a session not ticked for `idle_timeout` is freed by the sweeper;
@@ -23,7 +32,6 @@ use std::time::{Duration, Instant};
 
 use domain::SwarmTick;
 use policy::state::SwarmState;
-use policy::Policy;
 
 use crate::defense::DefenseConfig;
 use crate::error::ServiceError;
@@ -36,11 +44,17 @@ use wire::lock;
 pub struct Session {
     /// The last tick recorded.
     pub last_tick: u64,
-    /// The model-side state.
+    /// The model-side state, shaped for the episode's version.
     pub state: SwarmState,
-    /// The model whose weights the state's cache was last computed with
-    /// (set by the inference worker).
-    pub served_by: Option<Arc<Loaded>>,
+}
+
+impl Session {
+    fn new(model: &Loaded, escorts: usize) -> SessionRef {
+        Arc::new(tokio::sync::Mutex::new(Self {
+            last_tick: 0,
+            state: SwarmState::new(&model.policy, escorts),
+        }))
+    }
 }
 
 /// A session shared between a call and the inference worker. An async
@@ -61,6 +75,8 @@ pub type AnswerRef = Arc<Mutex<LastAnswer>>;
 struct Entry {
     episode_id: String,
     last_seen: Instant,
+    /// The version the episode is pinned to.
+    model: Arc<Loaded>,
     session: SessionRef,
     guard: GuardRef,
     answer: AnswerRef,
@@ -71,6 +87,8 @@ struct Entry {
 pub struct Status {
     /// The episode being served.
     pub episode_id: String,
+    /// The version it is pinned to.
+    pub version: String,
     /// Its safety state.
     pub guard: GuardRef,
     /// Its last answer.
@@ -82,6 +100,7 @@ pub struct Status {
 pub struct Sessions {
     table: Mutex<HashMap<String, Entry>>,
     max_sessions: usize,
+    drain: Duration,
     monitor: MonitorConfig,
     anomaly: AnomalyConfig,
     defense: DefenseConfig,
@@ -99,6 +118,8 @@ pub enum Eviction {
 /// The session a tick belongs to, opened if new.
 #[derive(Debug)]
 pub struct Opened {
+    /// The version the episode is pinned to: the one to compute with.
+    pub model: Arc<Loaded>,
     /// The session.
     pub session: SessionRef,
     /// Its safety state.
@@ -107,6 +128,9 @@ pub struct Opened {
     pub answer: AnswerRef,
     /// Whether opening the session evicted another.
     pub evicted: Option<Eviction>,
+    /// The overdue version the episode was just moved off (its drain bound
+    /// passed), if it was.
+    pub moved_from: Option<Arc<Loaded>>,
 }
 
 /// What recording a tick gave.
@@ -117,15 +141,15 @@ pub struct Recorded {
     pub seq: u64,
     /// Ticks of context in the actor's window now.
     pub window_fill: usize,
-    /// The model the session's cache belongs to, if any.
-    pub served_by: Option<Arc<Loaded>>,
 }
 
 impl Sessions {
     /// An empty table bounded to `max_sessions`; new episodes get a guard
-    /// with these monitor, anomaly and defensive-posture settings.
+    /// with these monitor, anomaly and defensive-posture settings; episodes
+    /// on a version superseded for longer than `drain` move (zero: never).
     pub fn new(
         max_sessions: usize,
+        drain: Duration,
         monitor: MonitorConfig,
         anomaly: AnomalyConfig,
         defense: DefenseConfig,
@@ -133,6 +157,7 @@ impl Sessions {
         Self {
             table: Mutex::new(HashMap::new()),
             max_sessions,
+            drain,
             monitor,
             anomaly,
             defense,
@@ -143,6 +168,7 @@ impl Sessions {
     pub fn status(&self, swarm_id: &str) -> Option<Status> {
         lock(&self.table).get(swarm_id).map(|e| Status {
             episode_id: e.episode_id.clone(),
+            version: e.model.version.clone(),
             guard: e.guard.clone(),
             answer: e.answer.clone(),
         })
@@ -158,19 +184,39 @@ impl Sessions {
         self.len() == 0
     }
 
-    /// The session of `tick`'s episode, opened if new (ending the swarm's
-    /// previous episode, or evicting the longest idle session at the bound).
-    pub fn open(&self, tick: &SwarmTick, policy: &Policy) -> Opened {
+    /// Live sessions per version, by version name.
+    pub fn per_version(&self) -> HashMap<String, usize> {
+        let mut n = HashMap::new();
+        for e in lock(&self.table).values() {
+            *n.entry(e.model.version.clone()).or_default() += 1;
+        }
+        n
+    }
+
+    /// The session of `tick`'s episode, opened if new on `serving` (ending
+    /// the swarm's previous episode, or evicting the longest idle session at
+    /// the bound); an episode on an overdue version moves to `serving`.
+    pub fn open(&self, tick: &SwarmTick, serving: &Arc<Loaded>) -> Opened {
         let now = Instant::now();
+        // Ended entries are dropped after the table's lock is released (the
+        // last episode of a version frees its weights).
+        let mut ended = Vec::new();
         let mut table = lock(&self.table);
         if let Some(e) = table.get_mut(&tick.swarm_id) {
             if e.episode_id == tick.episode_id {
                 e.last_seen = now;
+                let mut moved_from = None;
+                if !Arc::ptr_eq(&e.model, serving) && e.model.overdue(self.drain) {
+                    e.session = Session::new(serving, tick.escorts.len());
+                    moved_from = Some(std::mem::replace(&mut e.model, serving.clone()));
+                }
                 return Opened {
+                    model: e.model.clone(),
                     session: e.session.clone(),
                     guard: e.guard.clone(),
                     answer: e.answer.clone(),
                     evicted: None,
+                    moved_from,
                 };
             }
         }
@@ -181,15 +227,11 @@ impl Sessions {
                 .min_by_key(|(_, e)| e.last_seen)
                 .map(|(k, _)| k.clone());
             if let Some(k) = oldest {
-                table.remove(&k);
+                ended.extend(table.remove(&k));
                 evicted = Some(Eviction::Bound);
             }
         }
-        let session = Arc::new(tokio::sync::Mutex::new(Session {
-            last_tick: 0,
-            state: SwarmState::new(policy, tick.escorts.len()),
-            served_by: None,
-        }));
+        let session = Session::new(serving, tick.escorts.len());
         let guard = Arc::new(Mutex::new(SwarmGuard::new(
             &self.monitor,
             &self.anomaly,
@@ -197,21 +239,26 @@ impl Sessions {
             tick.escorts.iter().map(|e| e.escort_id).collect(),
         )));
         let answer = AnswerRef::default();
-        table.insert(
+        let previous = table.insert(
             tick.swarm_id.clone(),
             Entry {
                 episode_id: tick.episode_id.clone(),
                 last_seen: now,
+                model: serving.clone(),
                 session: session.clone(),
                 guard: guard.clone(),
                 answer: answer.clone(),
             },
         );
+        drop(table);
+        drop((ended, previous));
         Opened {
+            model: serving.clone(),
             session,
             guard,
             answer,
             evicted,
+            moved_from: None,
         }
     }
 
@@ -241,11 +288,7 @@ impl Sessions {
         s.last_tick = tick.tick;
         let seq = s.state.ticks();
         let window_fill = s.state.window_fill();
-        Ok(Some(Recorded {
-            seq,
-            window_fill,
-            served_by: s.served_by.clone(),
-        }))
+        Ok(Some(Recorded { seq, window_fill }))
     }
 
     /// Ends `episode_id` of `swarm_id`; returns the ticks it served, or
@@ -271,8 +314,13 @@ impl Sessions {
     pub fn sweep(&self, timeout: Duration) -> usize {
         let now = Instant::now();
         let mut table = lock(&self.table);
-        let before = table.len();
-        table.retain(|_, e| now.duration_since(e.last_seen) < timeout);
-        before - table.len()
+        let idle: Vec<String> = table
+            .iter()
+            .filter(|(_, e)| now.duration_since(e.last_seen) >= timeout)
+            .map(|(k, _)| k.clone())
+            .collect();
+        let freed: Vec<Entry> = idle.iter().filter_map(|k| table.remove(k)).collect();
+        drop(table);
+        freed.len()
     }
 }

@@ -111,6 +111,12 @@ pub struct LoadReport {
     pub modes: BTreeMap<String, u64>,
     /// Answers per model version.
     pub model_versions: BTreeMap<String, u64>,
+    /// Episodes begun during the run, by the version that answered their
+    /// first tick.
+    pub episodes_by_version: BTreeMap<String, u64>,
+    /// Episodes answered by more than one version (the service pins each
+    /// episode to one; nonzero only past its `version_drain_s`).
+    pub episodes_with_two_versions: u64,
     /// End-to-end latency, corrected for coordinated omission (equal to `latency_raw` when flat out).
     pub latency: Percentiles,
     /// End-to-end latency as measured.
@@ -198,6 +204,8 @@ struct SwarmResult {
     modes: BTreeMap<String, u64>,
     versions: BTreeMap<String, u64>,
     episodes: u64,
+    episodes_by_version: BTreeMap<String, u64>,
+    mixed: u64,
     /// Answers by the model (not `FALLBACK`), and changes between a model
     /// answer and `FALLBACK` from one answer to the next.
     model: u64,
@@ -240,10 +248,16 @@ async fn swarm(
         modes: BTreeMap::new(),
         versions: BTreeMap::new(),
         episodes: 0,
+        episodes_by_version: BTreeMap::new(),
+        mixed: 0,
         model: 0,
         flips: 0,
     };
     let mut last_by_model: Option<bool> = None;
+    // The version of this episode's first answer, and whether another one
+    // answered it since.
+    let mut episode_version: Option<String> = None;
+    let mut episode_mixed = false;
     let cap = r.h.raw.high();
     loop {
         if interval.is_some() {
@@ -290,6 +304,19 @@ async fn swarm(
                 }
                 last_by_model = Some(by_model);
                 *r.versions.entry(resp.model_version.clone()).or_default() += 1;
+                match &episode_version {
+                    None => {
+                        *r.episodes_by_version
+                            .entry(resp.model_version.clone())
+                            .or_default() += 1;
+                        episode_version = Some(resp.model_version.clone());
+                    }
+                    Some(v) if *v != resp.model_version && !episode_mixed => {
+                        episode_mixed = true;
+                        r.mixed += 1;
+                    }
+                    Some(_) => {}
+                }
                 convert::actions_from_response(&resp, env.observation()).unwrap_or_else(|e| {
                     *r.errors.entry(format!("BadResponse: {e}")).or_default() += 1;
                     vec![Action::default(); n]
@@ -307,6 +334,8 @@ async fn swarm(
             k += 1;
             env.reset(seed_of(k));
             episode_id = format!("load-{i}-{k}");
+            episode_version = None;
+            episode_mixed = false;
         }
         if let Some(iv) = interval {
             // The next tick slot still ahead: missed slots are skipped (the
@@ -354,6 +383,8 @@ pub async fn run(
     let mut errors = BTreeMap::new();
     let mut modes = BTreeMap::new();
     let mut versions = BTreeMap::new();
+    let mut episodes_by_version = BTreeMap::new();
+    let mut mixed = 0;
     let samples_path = std::env::var_os("SIM_CLIENT_LOAD_SAMPLES");
     let mut samples = Vec::new();
     let mut per_swarm = Vec::with_capacity(cfg.swarms);
@@ -377,6 +408,10 @@ pub async fn run(
         for (k, v) in r.versions {
             *versions.entry(k).or_insert(0) += v;
         }
+        for (k, v) in r.episodes_by_version {
+            *episodes_by_version.entry(k).or_insert(0) += v;
+        }
+        mixed += r.mixed;
     }
     let wall = start.elapsed().as_secs_f64();
     if let Some(path) = samples_path {
@@ -400,6 +435,8 @@ pub async fn run(
         errors,
         modes,
         model_versions: versions,
+        episodes_by_version,
+        episodes_with_two_versions: mixed,
         latency: Percentiles::of(&total.corrected),
         latency_raw: Percentiles::of(&total.raw),
         server_compute: Percentiles::of(&total.server),
@@ -486,5 +523,11 @@ pub fn render(r: &LoadReport) -> String {
         m.swarms_all, m.swarms_none, m.swarms_mixed, m.flips_median, m.flips_max
     );
     let _ = writeln!(s, "model versions: {}", fmt(&r.model_versions));
+    let _ = writeln!(
+        s,
+        "episodes begun, by version: {}; episodes answered by two versions: {}",
+        fmt(&r.episodes_by_version),
+        r.episodes_with_two_versions
+    );
     s
 }

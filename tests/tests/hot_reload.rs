@@ -1,7 +1,11 @@
 //! Hot reload through the admin API: broken checkpoints are refused while
 //! the old version serves, good ones swap in without failing a call, calls
 //! in flight finish on the weights they started with, every answer names
-//! its version, and versions can be listed and rolled back.
+//! its version, and versions can be listed and rolled back. Versions are
+//! pinned per episode: a checkpoint with another window and doctrine loads
+//! while episodes are live, they finish on their version, new episodes
+//! start on the new one, and the old one leaves memory with its last
+//! episode (or, past `version_drain_s`, its episodes move).
 
 use std::time::Duration;
 
@@ -108,13 +112,6 @@ async fn broken_checkpoints_are_refused_while_the_old_version_serves() {
     let hash = tmp.join("hash");
     write_checkpoint(&hash, "hash", 4);
     set_manifest_hash(&hash, &"0".repeat(64));
-    // Incompatible: a valid checkpoint whose window differs from the
-    // live sessions'.
-    let other = tmp.join("other-window");
-    let mut cfg = default_config();
-    cfg.actor.window /= 2;
-    let vm = policy::checkpoint::seeded_weights(&cfg, 5).unwrap();
-    policy::checkpoint::save(&other, Manifest::new("other-window", cfg), &vm).unwrap();
 
     let cases = [
         (&d, "hash mismatch"),
@@ -123,7 +120,6 @@ async fn broken_checkpoints_are_refused_while_the_old_version_serves() {
         (&nan, "NaN"),
         (&shape, "shape"),
         (&hash, "hash mismatch"),
-        (&other, "window"),
     ];
     let mut alerts = svc
         .admin()
@@ -244,14 +240,18 @@ async fn calls_in_flight_during_a_swap_finish_on_the_old_weights() {
         assert_eq!(resp.mode, pb::SwarmMode::Normal as i32);
         assert_eq!(resp.model_version, serving(), "started before the swap");
     }
-    // The swarms' next ticks run on the new weights, their caches rebuilt
-    // from the raw window (both ticks in it).
+    // The episode goes on on the version it began on; the swarm's next
+    // episode starts on the new one.
     let mut c = svc.client().await;
     let t = &sim_ticks("f0", "e", 2, 0)[1];
     let resp = c.act(request(t)).await.unwrap().into_inner();
-    assert_eq!(resp.model_version, "v2");
+    assert_eq!(resp.model_version, serving(), "pinned to its episode");
     assert_eq!(resp.mode, pb::SwarmMode::Normal as i32);
     assert_eq!(resp.window_fill, 2);
+    let t = &sim_ticks("f0", "e2", 1, 0)[0];
+    let resp = c.act(request(t)).await.unwrap().into_inner();
+    assert_eq!(resp.model_version, "v2");
+    assert_eq!(resp.window_fill, 1);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -268,7 +268,15 @@ async fn every_answer_names_its_version_across_reloads_and_none_fails() {
         })
         .collect();
     let mut c = svc.client().await;
-    let ticks = sim_ticks("every", "e", 3000, 9);
+    // Short episodes, so new ones keep starting on whatever serves.
+    let ticks: Vec<_> = sim_ticks("every", "e", 3000, 9)
+        .into_iter()
+        .map(|mut t| {
+            t.episode_id = format!("e{}", t.tick / 20);
+            t.tick %= 20;
+            t
+        })
+        .collect();
     // The driver calls back to back until the loads are done (and twice
     // more); `loading` is up while a load is in progress, and the calls
     // that start while it is up are counted, so overlap is measured, not
@@ -331,4 +339,174 @@ async fn every_answer_names_its_version_across_reloads_and_none_fails() {
         seen.len()
     );
     assert_eq!(svc.app.version(), "r2");
+}
+
+/// The bundled architecture with half its window and the default doctrine
+/// in place of the tuned one: a new encoding for the live sessions.
+fn other_encoding(dir: &std::path::Path, version: &str) {
+    let mut cfg = default_config();
+    cfg.actor.window /= 2;
+    assert_ne!(cfg.tactics.doctrine, domain::tactics::Doctrine::default());
+    cfg.tactics.doctrine = domain::tactics::Doctrine::default();
+    let vm = policy::checkpoint::seeded_weights(&cfg, 5).unwrap();
+    policy::checkpoint::save(dir, Manifest::new(version, cfg), &vm).unwrap();
+}
+
+/// A service with `cfg` and, beside it, a checkpoint of another encoding
+/// ("half-window") ready to load.
+async fn with_another_encoding(
+    cfg: ServiceConfig,
+    tag: &str,
+) -> (tests::Running, TempDir, std::path::PathBuf) {
+    let svc = start_with_admin(cfg).await;
+    let tmp = TempDir::new(tag);
+    let dir = tmp.join("half");
+    other_encoding(&dir, "half-window");
+    (svc, tmp, dir)
+}
+
+async fn versions(svc: &tests::Running) -> Vec<(String, bool, bool, u64)> {
+    svc.admin()
+        .await
+        .list_versions(admin_request(admin::ListVersionsRequest {}))
+        .await
+        .unwrap()
+        .into_inner()
+        .versions
+        .into_iter()
+        .map(|v| (v.version, v.serving, v.kept, v.live_sessions))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn another_window_and_doctrine_load_while_episodes_run_on_their_own_version() {
+    // One version kept: the old one stays in memory only for its episodes.
+    let cfg = ServiceConfig {
+        keep_versions: 1,
+        ..ServiceConfig::default()
+    };
+    let (svc, _tmp, dir) = with_another_encoding(cfg, "encoding").await;
+    let (old, window) = (serving(), default_config().actor.window);
+    let mut c = svc.client().await;
+    let episodes: Vec<_> = (0..6)
+        .map(|s| sim_ticks(&format!("live{s}"), "e", 3 * window, s))
+        .collect();
+    for ticks in &episodes {
+        for t in &ticks[..window] {
+            let r = c.act(request(t)).await.unwrap().into_inner();
+            assert_eq!(r.mode, pb::SwarmMode::Normal as i32);
+        }
+    }
+    let r = load_path(&svc, &dir).await.expect("a new encoding loads");
+    assert_eq!(
+        (r.version.as_str(), r.previous_version.as_str()),
+        ("half-window", old.as_str())
+    );
+    assert_eq!(
+        versions(&svc).await,
+        vec![
+            ("half-window".into(), true, true, 0),
+            (old.clone(), false, false, 6)
+        ]
+    );
+    // The live episodes finish on their version, the window full; a new
+    // episode starts on the new one, within its window.
+    for ticks in &episodes {
+        for t in &ticks[window..] {
+            let r = c.act(request(t)).await.expect("no call fails").into_inner();
+            assert_eq!(r.mode, pb::SwarmMode::Normal as i32);
+            assert_eq!(r.model_version, old, "pinned to its episode");
+            assert_eq!(r.window_fill as usize, window);
+        }
+    }
+    let fresh = sim_ticks("new", "e", window, 9);
+    for t in &fresh {
+        let r = c.act(request(t)).await.unwrap().into_inner();
+        assert_eq!(r.model_version, "half-window");
+        assert!(r.window_fill as usize <= window / 2, "{}", r.window_fill);
+    }
+    // A swarm's next episode takes the new version.
+    let next = &sim_ticks("live0", "e2", 1, 0)[0];
+    let r = c.act(request(next)).await.unwrap().into_inner();
+    assert_eq!(r.model_version, "half-window");
+    // The old version leaves memory with its last episode.
+    for s in 1..6 {
+        let r = c
+            .end_episode(pb::EndEpisodeRequest {
+                swarm_id: format!("live{s}"),
+                episode_id: "e".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(r.ticks as usize, 3 * window);
+        let left = versions(&svc).await;
+        if s < 5 {
+            assert_eq!(left[1], (old.clone(), false, false, 5 - s as u64));
+        } else {
+            assert_eq!(left, vec![("half-window".into(), true, true, 2)]);
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn past_the_drain_bound_episodes_move_to_the_serving_version_with_an_alert() {
+    let cfg = ServiceConfig {
+        version_drain_s: 0.3,
+        ..ServiceConfig::default()
+    };
+    let (svc, _tmp, dir) = with_another_encoding(cfg, "drain").await;
+    let (old, window) = (serving(), default_config().actor.window);
+    let mut alerts = svc
+        .admin()
+        .await
+        .watch_alerts(admin_request(admin::WatchAlertsRequest {}))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut c = svc.client().await;
+    let ticks = sim_ticks("slow", "e", 2 * window, 4);
+    for t in &ticks[..window] {
+        c.act(request(t)).await.unwrap();
+    }
+    load_path(&svc, &dir).await.unwrap();
+    let a = alerts.message().await.unwrap().unwrap();
+    assert_eq!(a.kind, admin::AlertKind::VersionChanged as i32);
+    let r = c.act(request(&ticks[window])).await.unwrap().into_inner();
+    assert_eq!(r.model_version, old, "within the bound");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let r = c
+        .act(request(&ticks[window + 1]))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (r.model_version.as_str(), r.mode, r.window_fill),
+        ("half-window", pb::SwarmMode::Normal as i32, 1),
+        "moved, its window restarted"
+    );
+    let a = alerts.message().await.unwrap().unwrap();
+    assert_eq!(a.kind, admin::AlertKind::VersionDrained as i32);
+    assert!(
+        a.message.contains(&old) && a.message.contains("half-window"),
+        "{}",
+        a.message
+    );
+    // The episode's guard was kept: its tick numbers must still increase.
+    let err = c.act(request(&ticks[0])).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+    let r = c
+        .act(request(&ticks[window + 2]))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (r.model_version.as_str(), r.window_fill),
+        ("half-window", 2)
+    );
+    assert_eq!(
+        versions(&svc).await[1],
+        (old, false, true, 0),
+        "kept for rollback, no episode on it"
+    );
 }

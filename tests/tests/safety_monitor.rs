@@ -189,13 +189,14 @@ async fn operator_overrides_persist_across_reloads_until_released() {
     assert_eq!(mode(&r), pb::SwarmMode::DefensiveOverride);
     let r = c.act(request(&other[0])).await.unwrap().into_inner();
     assert_eq!(mode(&r), pb::SwarmMode::Normal, "other swarms unaffected");
-    // A reload changes the version, not the override.
+    // A reload changes the version new episodes start on, not the override
+    // (the episode keeps its version).
     let d = tmp.join("v2");
     write_checkpoint(&d, "v2", 2);
     load_path(&svc, &d).await.unwrap();
     let r = c.act(request(&ts[1])).await.unwrap().into_inner();
     assert_eq!(mode(&r), pb::SwarmMode::DefensiveOverride);
-    assert_eq!(r.model_version, "v2");
+    assert_eq!(r.model_version, tests::default_version());
     // Hold for everyone: station keeping at where the escorts were.
     set(&svc, Target::All(true), admin::OverrideAction::Hold).await;
     let r = c.act(request(&other[1])).await.unwrap().into_inner();
@@ -216,7 +217,10 @@ async fn operator_overrides_persist_across_reloads_until_released() {
     let r = c.act(request(&other[3])).await.unwrap().into_inner();
     assert_eq!(
         (mode(&r), r.model_version.as_str()),
-        (pb::SwarmMode::OperatorHold, "v3")
+        (
+            pb::SwarmMode::OperatorHold,
+            tests::default_version().as_str()
+        )
     );
     // Releasing all clears both; the model answers again, with the ticks
     // recorded during the overrides in its window.

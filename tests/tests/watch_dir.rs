@@ -56,7 +56,7 @@ async fn only_completely_written_checkpoints_are_loaded() {
         .models()
         .list()
         .into_iter()
-        .map(|(m, _)| m.version)
+        .map(|l| l.meta.version)
         .collect();
     assert_eq!(versions, vec![tests::default_version()]);
 

@@ -9,7 +9,10 @@
 #      (cloning pretraining, then one actor-critic cycle on the logged
 #      data), evaluates, writes a checkpoint and pushes it into the service;
 #   5. `sim-client eval` again: the version the service answers with has
-#      changed, and the metrics are the new weights'.
+#      changed, and the metrics are the new weights'. The trainer's
+#      checkpoint has another doctrine than the untrained one (versions are
+#      pinned per episode, so that needs no restart); the script fails when
+#      the push did not land or the new episodes are not on the new version.
 #
 # Usage: trainer/examples/loop.sh [WORKDIR]
 # Settings (environment): RECORD_EPISODES (16), EVAL_EPISODES per opponent
@@ -95,9 +98,23 @@ grep -E "resum|fresh|stored|new logged|evaluation|pushed|push refused|cycle done
 ls "$WORK/trainer/checkpoints"
 
 echo "== 5. the service now serves the pushed version"
-"$BIN/picket-service" admin --server "http://$ADMIN" --admin-token-file "$WORK/admin.token" list
+"$BIN/picket-service" admin --server "http://$ADMIN" --admin-token-file "$WORK/admin.token" list \
+  | tee "$WORK/versions.txt"
+pushed=$(sed -E 's/\x1b\[[0-9;]*m//g' "$WORK/trainer.log" | grep "pushed checkpoint" \
+  | sed -nE 's/.* version=([^ ]+).*/\1/p' | tail -1)
+served=$(awk '$1 == "*" { print $2 }' "$WORK/versions.txt")
+if [ -z "$pushed" ] || [ "$served" = loop-initial ] || [ "$served" != "$pushed" ]; then
+  echo "FAILED: the service serves '$served' and the trainer pushed '${pushed:-nothing}':" \
+    "the new weights did not reach the service (see $WORK/trainer.log)" >&2
+  exit 1
+fi
 "$BIN/sim-client" eval --server "http://$POLICY" --episodes "$EVAL_EPISODES" \
   --opponent "$OPPONENTS" --no-progress --json "$WORK/eval-after.json"
+if grep -q '"loop-initial"' "$WORK/eval-after.json" || ! grep -q "\"$served\"" "$WORK/eval-after.json"; then
+  echo "FAILED: the episodes after the push were not all answered by $served ($WORK/eval-after.json)" >&2
+  exit 1
+fi
+echo "the service answers new episodes with $served (was loop-initial)"
 
 echo "== before -> after"
 python3 - "$WORK/eval-before.json" "$WORK/eval-after.json" <<'PY' || echo "(python3 not available: compare $WORK/eval-*.json)"

@@ -306,6 +306,13 @@ enum Command {
         /// Random seed of the initialization.
         #[arg(long, default_value_t = 7)]
         seed: u64,
+        /// The actor's window, ticks (default: the preset's).
+        #[arg(long)]
+        window: Option<usize>,
+        /// The doctrine the tactical modality encodes: `default`, `tuned`
+        /// or `tuned-charted` (default: the preset's).
+        #[arg(long)]
+        doctrine: Option<String>,
         /// Version string for the manifest.
         #[arg(long)]
         version: Option<String>,
@@ -840,6 +847,8 @@ fn main() -> anyhow::Result<()> {
             preset,
             temporal,
             seed,
+            window,
+            doctrine,
             version,
             out,
         } => {
@@ -848,7 +857,21 @@ fn main() -> anyhow::Result<()> {
                 "full-window" => TemporalMode::FullWindow,
                 other => anyhow::bail!("unknown --temporal {other:?} (streaming or full-window)"),
             };
-            let cfg = ModelConfig::preset(&preset)?.with_temporal(temporal);
+            let mut cfg = ModelConfig::preset(&preset)?.with_temporal(temporal);
+            if let Some(w) = window {
+                cfg.actor.window = w;
+            }
+            if let Some(d) = doctrine {
+                cfg.tactics.doctrine = match d.as_str() {
+                    "default" => domain::tactics::Doctrine::default(),
+                    "tuned" => domain::tactics::Doctrine::tuned(),
+                    "tuned-charted" => domain::tactics::Doctrine::tuned_charted(),
+                    other => anyhow::bail!(
+                        "unknown --doctrine {other:?} (default, tuned or tuned-charted)"
+                    ),
+                };
+            }
+            cfg.validate()?;
             let weights = seeded_weights(&cfg, seed)?;
             let mut manifest = Manifest::new(
                 version.unwrap_or_else(|| format!("{preset}-init-s{seed}")),

@@ -344,8 +344,7 @@ fn token_file(dir: &Path, token: &str) -> PathBuf {
 }
 
 /// A real policy service with its admin API, serving seeded weights of the
-/// trainer's architecture (a service keeps its window for its lifetime, so
-/// the trainer's checkpoints must match it).
+/// trainer's architecture.
 async fn policy_service(root: &Path) -> tests::Running {
     let dir = root.join("initial");
     let model = tiny_config().model;
@@ -491,7 +490,7 @@ fn trainer_train_pushes_its_checkpoints() {
         .models()
         .list()
         .into_iter()
-        .map(|(m, serving)| (m.version, serving))
+        .map(|l| (l.meta.version, l.serving))
         .collect();
     // After cloning and DAgger (2 updates) and at the end (3): both pushed,
     // the last serving.
