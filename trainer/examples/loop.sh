@@ -101,7 +101,7 @@ echo "== 5. the service now serves the pushed version"
 "$BIN/picket-service" admin --server "http://$ADMIN" --admin-token-file "$WORK/admin.token" list \
   | tee "$WORK/versions.txt"
 pushed=$(sed -E 's/\x1b\[[0-9;]*m//g' "$WORK/trainer.log" | grep "pushed checkpoint" \
-  | sed -nE 's/.* version=([^ ]+).*/\1/p' | tail -1)
+  | sed -nE 's/.* version="?([^" ]+)"?.*/\1/p' | tail -1)
 served=$(awk '$1 == "*" { print $2 }' "$WORK/versions.txt")
 if [ -z "$pushed" ] || [ "$served" = loop-initial ] || [ "$served" != "$pushed" ]; then
   echo "FAILED: the service serves '$served' and the trainer pushed '${pushed:-nothing}':" \
