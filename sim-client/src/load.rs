@@ -10,7 +10,7 @@
 //! With the environment variable `SIM_CLIENT_LOAD_SAMPLES=FILE`, every call
 //! is also written to FILE as CSV (`start_unix_us,latency_us,outcome`, the
 //! outcome a mode label or `error:<code>`), so latency can be lined up with
-//! events on the server such as hot reloads (`service/benches/reload/`).
+//! events on the server such as hot reloads (`tests/benches/reload/`).
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};

@@ -616,7 +616,7 @@ pub struct Collected {
     /// Per variant, scenario and class: the evaluated cell.
     pub cells: BTreeMap<String, BTreeMap<String, BTreeMap<String, CellResult>>>,
     /// Per variant: Act latency through the service, if measured
-    /// (`<variant>/latency.json`, written by `service/benches/tables/run.sh`).
+    /// (`<variant>/latency.json`, written by `tests/benches/tables/run.sh`).
     pub latency: BTreeMap<String, serde_json::Value>,
 }
 

@@ -7,7 +7,7 @@
 # median over rounds of each round's p50 and p99, and every round) and
 # prints a table; `trainer tables --train-only` then puts it in Table 3.
 #
-#   service/benches/tables/run.sh [RESULTS]
+#   tests/benches/tables/run.sh [RESULTS]
 #
 # DURATION_S (default 40) seconds per round and variant; VARIANTS (default
 # every one with a checkpoint) a space-separated list to measure, side by

@@ -11,7 +11,7 @@
 #
 # CONFIG names a service configuration file (`cache_precision = "f16"`, say).
 #
-#   service/benches/sessions/run.sh CHECKPOINT [SWARMS [RATE_HZ [DURATION_S]]]
+#   tests/benches/sessions/run.sh CHECKPOINT [SWARMS [RATE_HZ [DURATION_S]]]
 set -euo pipefail
 root="$(cd "$(dirname "$0")/../../.." && pwd)"
 bin="${BIN:-$root/target/release}"
