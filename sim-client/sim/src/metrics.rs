@@ -1,6 +1,8 @@
 //! The paper's evaluation metrics (4.3) over many episodes, each with a 95%
-//! interval: Wilson score intervals for rates, normal/Student-t intervals for
-//! means. [`EpisodeSummary`] is one episode's tally; [`MetricsSummary`] the
+//! interval: Wilson score intervals for rates, bootstrap percentile intervals
+//! for means (episodes resampled, so an interval stays inside what the
+//! quantity can be: a mean of damages or contacts is never below zero, where
+//! a t interval over a skewed sample near zero went negative). [`EpisodeSummary`] is one episode's tally; [`MetricsSummary`] the
 //! serializable table row; [`evaluate`] runs a controller for E episodes.
 
 use serde::{Deserialize, Serialize};
@@ -56,22 +58,17 @@ pub fn wilson(k: u64, n: u64) -> Interval {
     }
 }
 
-/// Two-sided 97.5% Student-t quantile for `df` degrees of freedom (normal beyond 30).
-fn t975(df: u64) -> f64 {
-    const T: [f64; 30] = [
-        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
-        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
-        2.052, 2.048, 2.045, 2.042,
-    ];
-    match df {
-        0 => f64::INFINITY,
-        1..=30 => T[df as usize - 1],
-        _ => Z95,
-    }
-}
+/// Resamples behind a bootstrap interval.
+pub const BOOTSTRAP_RESAMPLES: usize = 2000;
 
-/// Mean with a 95% t interval.
+/// Mean with a 95% bootstrap percentile interval: the 2.5th and 97.5th
+/// percentiles of the means of [`BOOTSTRAP_RESAMPLES`] resamples of the
+/// observations with replacement, drawn from a fixed seed (the same
+/// observations always give the same interval). It lies within the
+/// observations' range, so a quantity that cannot be negative never gets a
+/// negative bound.
 pub fn mean_interval(xs: impl IntoIterator<Item = f64>) -> Interval {
+    use rand::{Rng, SeedableRng};
     let xs: Vec<f64> = xs.into_iter().collect();
     let n = xs.len() as u64;
     if n == 0 {
@@ -83,7 +80,7 @@ pub fn mean_interval(xs: impl IntoIterator<Item = f64>) -> Interval {
         };
     }
     let mean = xs.iter().sum::<f64>() / n as f64;
-    if n == 1 {
+    if xs.iter().all(|x| *x == xs[0]) {
         return Interval {
             value: mean,
             lo: mean,
@@ -91,12 +88,21 @@ pub fn mean_interval(xs: impl IntoIterator<Item = f64>) -> Interval {
             n,
         };
     }
-    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-    let half = t975(n - 1) * (var / n as f64).sqrt();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0xB007_5712 ^ n);
+    let mut means: Vec<f64> = (0..BOOTSTRAP_RESAMPLES)
+        .map(|_| {
+            (0..xs.len())
+                .map(|_| xs[rng.random_range(0..xs.len())])
+                .sum::<f64>()
+                / n as f64
+        })
+        .collect();
+    means.sort_by(f64::total_cmp);
+    let at = |q: f64| means[(q * (BOOTSTRAP_RESAMPLES - 1) as f64).round() as usize];
     Interval {
         value: mean,
-        lo: mean - half,
-        hi: mean + half,
+        lo: at(0.025).min(mean),
+        hi: at(0.975).max(mean),
         n,
     }
 }
@@ -108,21 +114,21 @@ pub struct MetricsSummary {
     pub episodes: u64,
     /// Share of episodes won (Wilson).
     pub win_rate: Interval,
-    /// Mean final HVU damage, points (t).
+    /// Mean final HVU damage, points (bootstrap).
     pub avg_hvu_damage: Interval,
-    /// Friendly collision events per 100 steps, mean over episodes (t).
+    /// Friendly collision events per 100 steps, mean over episodes (bootstrap).
     pub friendly_collisions_per_100_steps: Interval,
     /// Share of all attackers neutralized (Wilson over attackers).
     pub opponent_destruction_rate: Interval,
     /// Share of neutralizations made by a double team (Wilson over neutralizations).
     pub double_team_rate: Interval,
-    /// Double-team engagements begun per episode (t).
+    /// Double-team engagements begun per episode (bootstrap).
     pub double_team_events_per_episode: Interval,
-    /// Escort-obstacle contacts per episode (t).
+    /// Escort-obstacle contacts per episode (bootstrap).
     pub obstacle_contacts_per_episode: Interval,
-    /// Episode length, ticks (t).
+    /// Episode length, ticks (bootstrap).
     pub steps_per_episode: Interval,
-    /// Weighted episode return (t).
+    /// Weighted episode return (bootstrap).
     pub episode_return: Interval,
     /// Episodes ended by the HVU's destruction.
     pub hvu_destroyed: u64,
@@ -216,10 +222,28 @@ mod tests {
     }
 
     #[test]
-    fn mean_interval_uses_t_for_small_samples() {
-        let m = mean_interval([1.0, 2.0, 3.0]);
-        assert!((m.value - 2.0).abs() < 1e-12);
-        // sd = 1, se = 1/sqrt(3), t(2) = 4.303.
-        assert!((m.hi - (2.0 + 4.303 / 3f64.sqrt())).abs() < 1e-3);
+    fn the_bootstrap_interval_covers_like_t_on_a_symmetric_sample() {
+        // 200 draws of a symmetric sample: the bootstrap and the normal
+        // interval nearly agree (se = sd / sqrt(n)).
+        let xs: Vec<f64> = (0..200).map(|i| (i % 10) as f64).collect();
+        let m = mean_interval(xs.iter().copied());
+        let sd = (xs.iter().map(|x| (x - 4.5f64).powi(2)).sum::<f64>() / 199.0).sqrt();
+        let half = 1.96 * sd / 200f64.sqrt();
+        assert!((m.value - 4.5).abs() < 1e-12);
+        assert!((m.lo - (4.5 - half)).abs() < 0.1 * half, "{m:?} vs ±{half}");
+        assert!((m.hi - (4.5 + half)).abs() < 0.1 * half, "{m:?} vs ±{half}");
+        assert_eq!(m, mean_interval(xs.iter().copied()), "reproducible");
+    }
+
+    #[test]
+    fn a_skewed_non_negative_sample_gets_no_negative_bound() {
+        // 97 episodes without a contact and 3 with many: the t interval
+        // (0.36 ± 0.43) went below zero.
+        let xs = (0..100).map(|i| if i < 97 { 0.0 } else { 12.0 });
+        let m = mean_interval(xs);
+        assert!((m.value - 0.36).abs() < 1e-12);
+        assert!(m.lo >= 0.0 && m.lo < m.value && m.hi > m.value, "{m:?}");
+        let one = mean_interval([5.0]);
+        assert_eq!((one.lo, one.hi), (5.0, 5.0));
     }
 }
