@@ -14,6 +14,7 @@ use std::future::Future;
 use std::path::Path;
 use std::pin::Pin;
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::Context;
 use policy::checkpoint::{MANIFEST_FILE, WEIGHTS_FILE};
@@ -25,7 +26,8 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::app::App;
+use crate::app::{App, CanaryOrder};
+use crate::canary::{CanaryPolicy, Guard, Metric, Phase, Report};
 use crate::error::AdminError;
 use crate::operator::{Alert, AlertKind, Order, Target};
 use crate::server::with_tls;
@@ -136,6 +138,7 @@ fn kind_to_proto(k: AlertKind) -> pb::AlertKind {
         AlertKind::VersionChanged => pb::AlertKind::VersionChanged,
         AlertKind::LoadFailed => pb::AlertKind::LoadFailed,
         AlertKind::VersionDrained => pb::AlertKind::VersionDrained,
+        AlertKind::Canary => pb::AlertKind::Canary,
     }
 }
 
@@ -153,6 +156,103 @@ fn alert_to_proto(a: Alert) -> pb::Alert {
 
 fn bad(why: impl Into<String>) -> AdminError {
     AdminError::BadRequest(why.into())
+}
+
+/// A request's canary policy, its zeros given their documented defaults,
+/// validated (the error names the field).
+fn canary_policy(p: pb::CanaryPolicy) -> Result<CanaryPolicy, AdminError> {
+    let or = |v: f64, d: f64| if v == 0.0 { d } else { v };
+    let guards = if p.guards.is_empty() {
+        CanaryPolicy::default_guards()
+    } else {
+        p.guards
+            .iter()
+            .enumerate()
+            .map(|(i, g)| {
+                Ok(Guard {
+                    metric: Metric::parse(&g.metric)
+                        .map_err(|e| bad(format!("canary.guards[{i}].metric: {e}")))?,
+                    max_degradation: g.max_degradation,
+                })
+            })
+            .collect::<Result<_, AdminError>>()?
+    };
+    let max_s = or(p.max_duration_s, 3600.0);
+    if !(max_s > 0.0 && max_s.is_finite()) {
+        return Err(bad(format!(
+            "canary.max_duration_s: {max_s} is not positive"
+        )));
+    }
+    let policy = CanaryPolicy {
+        share: p.share,
+        min_episodes: if p.min_episodes == 0 {
+            30
+        } else {
+            p.min_episodes
+        },
+        min_ticks: p.min_ticks,
+        guards,
+        max_duration: Duration::from_secs_f64(max_s),
+        alpha: or(p.alpha, 0.05),
+        beta: or(p.beta, 0.05),
+    };
+    policy.validate().map_err(AdminError::BadRequest)?;
+    Ok(policy)
+}
+
+/// A canary's state as `GetCanary` and `ControlCanary` return it.
+fn canary_status(r: Report) -> pb::CanaryStatus {
+    let finite = |x: f64| if x.is_finite() { x } else { 0.0 };
+    pb::CanaryStatus {
+        candidate_version: r.candidate,
+        incumbent_version: r.incumbent,
+        phase: match r.phase {
+            Phase::Running => pb::CanaryPhase::Running,
+            Phase::Promoted => pb::CanaryPhase::Promoted,
+            Phase::RolledBack => pb::CanaryPhase::RolledBack,
+            Phase::Aborted => pb::CanaryPhase::Aborted,
+        } as i32,
+        reason: r.reason,
+        policy: Some(pb::CanaryPolicy {
+            share: r.policy.share,
+            min_episodes: r.policy.min_episodes,
+            min_ticks: r.policy.min_ticks,
+            guards: r
+                .policy
+                .guards
+                .iter()
+                .map(|g| pb::CanaryGuard {
+                    metric: g.metric.name().into(),
+                    max_degradation: g.max_degradation,
+                })
+                .collect(),
+            max_duration_s: r.policy.max_duration.as_secs_f64(),
+            alpha: r.policy.alpha,
+            beta: r.policy.beta,
+        }),
+        elapsed_s: r.elapsed.as_secs_f64(),
+        left_s: r.left.as_secs_f64(),
+        incumbent_episodes: r.episodes[0],
+        candidate_episodes: r.episodes[1],
+        incumbent_ticks: r.ticks[0],
+        candidate_ticks: r.ticks[1],
+        guards: r
+            .guards
+            .into_iter()
+            .map(|g| pb::CanaryGuardStatus {
+                metric: g.guard.metric.name().into(),
+                max_degradation: g.guard.max_degradation,
+                incumbent_episodes: g.n[0],
+                candidate_episodes: g.n[1],
+                incumbent_mean: g.mean[0],
+                candidate_mean: g.mean[1],
+                difference: g.difference,
+                // No value yet: an unbounded interval, sent as 0 with no episodes.
+                lower: finite(g.lower),
+                upper: finite(g.upper),
+            })
+            .collect(),
+    }
 }
 
 impl From<SpoolError> for AdminError {
@@ -225,7 +325,11 @@ impl AdminApi {
                 None => None,
                 Some(pb::LoadWeightsRequest {
                     item: Some(pb::load_weights_request::Item::Chunk(c)),
+                    canary: None,
                 }) => Some(c),
+                Some(pb::LoadWeightsRequest {
+                    canary: Some(_), ..
+                }) => return Err(bad("canary: only on the stream's first message").into()),
                 Some(_) => return Err(bad("a streamed checkpoint is chunks only").into()),
             };
         }
@@ -254,8 +358,13 @@ impl PolicyAdmin for AdminApi {
         let first = stream
             .message()
             .await?
-            .and_then(|m| m.item)
             .ok_or_else(|| bad("an empty LoadWeights stream"))?;
+        // Checked before any byte is staged or loaded.
+        let canary = first.canary.map(canary_policy).transpose()?;
+        let is_canary = canary.is_some();
+        let first = first
+            .item
+            .ok_or_else(|| bad("item: the first message holds a path or a chunk"))?;
         let report = match first {
             pb::load_weights_request::Item::Path(p) => {
                 if stream.message().await?.is_some() {
@@ -264,11 +373,14 @@ impl PolicyAdmin for AdminApi {
                 if p.is_empty() {
                     return Err(bad("path: must not be empty").into());
                 }
-                self.app.load_dir(Path::new(&p), p.clone()).await?
+                self.app.load_dir(Path::new(&p), p.clone(), canary).await?
             }
             pb::load_weights_request::Item::Chunk(c) => {
                 let staging = self.receive(c, &mut stream).await?;
-                let r = self.app.load_dir(staging.path(), "upload".into()).await?;
+                let r = self
+                    .app
+                    .load_dir(staging.path(), "upload".into(), canary)
+                    .await?;
                 drop(staging);
                 r
             }
@@ -280,7 +392,44 @@ impl PolicyAdmin for AdminApi {
             weights_bytes: report.meta.weights_bytes,
             load_ms: report.load_ms,
             warmup_ms: report.warmup_ms,
+            canary: is_canary,
         }))
+    }
+
+    async fn get_canary(
+        &self,
+        _req: Request<pb::GetCanaryRequest>,
+    ) -> Result<Response<pb::CanaryStatus>, Status> {
+        let r = self.app.canary().ok_or_else(|| {
+            AdminError::NotFound("no canary has run since the service started".into())
+        })?;
+        Ok(Response::new(canary_status(r)))
+    }
+
+    async fn control_canary(
+        &self,
+        req: Request<pb::ControlCanaryRequest>,
+    ) -> Result<Response<pb::CanaryStatus>, Status> {
+        let req = req.into_inner();
+        let order = match pb::CanaryAction::try_from(req.action) {
+            Ok(pb::CanaryAction::Promote) => CanaryOrder::Promote,
+            Ok(pb::CanaryAction::Abort) => CanaryOrder::Abort,
+            Ok(pb::CanaryAction::Extend) => {
+                if !(req.extend_s > 0.0 && req.extend_s.is_finite()) {
+                    return Err(bad(format!("extend_s: {} is not positive", req.extend_s)).into());
+                }
+                CanaryOrder::Extend(Duration::from_secs_f64(req.extend_s))
+            }
+            _ => {
+                return Err(bad(format!(
+                    "action: {} is not PROMOTE, ABORT or EXTEND",
+                    req.action
+                ))
+                .into())
+            }
+        };
+        let r = self.app.control_canary(order, &req.reason).await?;
+        Ok(Response::new(canary_status(r)))
     }
 
     async fn list_versions(

@@ -32,13 +32,14 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use domain::{Action, SwarmMode, SwarmTick};
 
+use crate::canary::{Canary, CanaryPolicy, Outcome as EpisodeOutcome, Phase, Report};
 use crate::config::ServiceConfig;
 use crate::engine::{BatchConfig, Engine, Outcome};
 use crate::error::{AdminError, ServiceError};
 use crate::models::{meta_of, LoadReport, Loaded, Models, ReloadConfig, VersionMeta};
 use crate::monitor::{Cause, Transition};
 use crate::operator::{Alert, AlertKind, Alerts, Order, Overrides, Target};
-use crate::sessions::{Eviction, Opened, Sessions};
+use crate::sessions::{Ended, Eviction, Opened, Sessions};
 use wire::lock;
 use wire::unix_ms;
 
@@ -53,6 +54,21 @@ pub struct App {
     overrides: Overrides,
     alerts: Alerts,
     watch_polls: AtomicU64,
+    /// The running canary, or the last one (its report).
+    canary: std::sync::Mutex<Option<Canary>>,
+    /// Loads, rollbacks and canary starts, one at a time.
+    version_changes: tokio::sync::Mutex<()>,
+}
+
+/// What an operator orders a running canary to do.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CanaryOrder {
+    /// Serve the candidate to every new episode now.
+    Promote,
+    /// Withdraw the candidate now.
+    Abort,
+    /// Add this much to the time limit.
+    Extend(Duration),
 }
 
 /// The answer to one tick.
@@ -96,6 +112,8 @@ impl App {
             },
         };
         metrics::gauge!("picket_model_info", "version" => model.version.clone()).set(1.0);
+        // The start-up version was loaded before the metrics recorder existed.
+        metrics::gauge!("picket_versions_loaded").set(crate::models::versions_in_memory() as f64);
         let models = Models::new(
             model,
             meta,
@@ -119,6 +137,8 @@ impl App {
             engine,
             models,
             watch_polls: AtomicU64::new(0),
+            canary: std::sync::Mutex::new(None),
+            version_changes: tokio::sync::Mutex::new(()),
         }))
     }
 
@@ -180,31 +200,71 @@ impl App {
         });
     }
 
-    /// Loads, validates and swaps in the checkpoint at `dir`, with alerts
-    /// and metrics either way.
+    /// Loads, validates and swaps in the checkpoint at `dir` (with a
+    /// canary policy: loads it as the candidate of a canary instead), with
+    /// alerts and metrics either way.
     pub async fn load_dir(
         &self,
         dir: &std::path::Path,
         source: String,
+        canary: Option<CanaryPolicy>,
     ) -> Result<LoadReport, AdminError> {
+        let _one = self.version_changes.lock().await;
+        self.no_canary_running()?;
+        if let Some(p) = &canary {
+            p.validate().map_err(AdminError::BadRequest)?;
+        }
         let started = Instant::now();
-        let result = self.models.load_dir(dir, source.clone()).await;
+        let result = self
+            .models
+            .load_dir(dir, source.clone(), canary.is_none())
+            .await;
         match &result {
-            Ok(r) => {
+            Ok((r, loaded)) => {
                 metrics::counter!("picket_reloads_total", "result" => "ok").increment(1);
                 metrics::histogram!("picket_reload_seconds")
                     .record(started.elapsed().as_secs_f64());
-                metrics::gauge!("picket_model_info", "version" => r.previous.clone()).set(0.0);
-                metrics::gauge!("picket_model_info", "version" => r.meta.version.clone()).set(1.0);
-                self.alert(
-                    AlertKind::VersionChanged,
-                    "",
-                    0.0,
-                    format!(
-                        "serving {} (was {}) from {source}: load {:.0} ms, warm-up {:.0} ms",
-                        r.meta.version, r.previous, r.load_ms, r.warmup_ms
-                    ),
-                );
+                match canary {
+                    None => {
+                        metrics::gauge!("picket_model_info", "version" => r.previous.clone())
+                            .set(0.0);
+                        metrics::gauge!("picket_model_info", "version" => r.meta.version.clone())
+                            .set(1.0);
+                        self.alert(
+                            AlertKind::VersionChanged,
+                            "",
+                            0.0,
+                            format!(
+                                "serving {} (was {}) from {source}: load {:.0} ms, warm-up {:.0} ms",
+                                r.meta.version, r.previous, r.load_ms, r.warmup_ms
+                            ),
+                        );
+                    }
+                    Some(policy) => {
+                        let c = Canary::new(loaded.clone(), self.models.current(), policy);
+                        let p = &c.report().policy;
+                        let message = format!(
+                            "canary started: {} serves the new episodes of {:.1}% of the swarms, {} \
+                             the rest, from {source}; guards {}; at least {} episodes an arm, at \
+                             most {:.0} s, alpha {}, beta {}",
+                            r.meta.version,
+                            100.0 * p.share,
+                            r.previous,
+                            p.guards
+                                .iter()
+                                .map(|g| format!("{} +{}", g.metric.name(), g.max_degradation))
+                                .collect::<Vec<_>>()
+                                .join(", "),
+                            p.min_episodes,
+                            p.max_duration.as_secs_f64(),
+                            p.alpha,
+                            p.beta
+                        );
+                        *lock(&self.canary) = Some(c);
+                        metrics::gauge!("picket_canary_running").set(1.0);
+                        self.alert(AlertKind::Canary, "", 0.0, message);
+                    }
+                }
             }
             Err(e) => {
                 metrics::counter!("picket_reloads_total", "result" => "refused").increment(1);
@@ -216,11 +276,25 @@ impl App {
                 );
             }
         }
-        result
+        result.map(|(r, _)| r)
+    }
+
+    /// Refuses a version change while a canary runs.
+    fn no_canary_running(&self) -> Result<(), AdminError> {
+        match lock(&self.canary).as_ref() {
+            Some(c) if c.phase() == Phase::Running => Err(AdminError::Conflict(format!(
+                "a canary of {} against {} is running: promote or abort it first (ControlCanary)",
+                c.candidate().version,
+                c.incumbent().version
+            ))),
+            _ => Ok(()),
+        }
     }
 
     /// Serves a kept version again.
     pub async fn rollback(&self, version: Option<&str>) -> Result<(String, String), AdminError> {
+        let _one = self.version_changes.lock().await;
+        self.no_canary_running()?;
         let (now, before) = self.models.rollback(version).await?;
         metrics::counter!("picket_rollbacks_total").increment(1);
         metrics::gauge!("picket_model_info", "version" => before.clone()).set(0.0);
@@ -232,6 +306,118 @@ impl App {
             format!("rolled back: serving {now} (was {before})"),
         );
         Ok((now, before))
+    }
+
+    /// The version a new episode of `swarm_id` starts on: the canary's
+    /// pick while one runs, else the serving one.
+    fn version_for(&self, swarm_id: &str) -> Arc<Loaded> {
+        match lock(&self.canary).as_ref() {
+            Some(c) if c.phase() == Phase::Running => c.pick(swarm_id).clone(),
+            _ => self.models.current(),
+        }
+    }
+
+    /// The running canary's state, or the last one's.
+    pub fn canary(&self) -> Option<Report> {
+        lock(&self.canary).as_ref().map(Canary::report)
+    }
+
+    /// An operator's order to the running canary.
+    pub async fn control_canary(
+        &self,
+        order: CanaryOrder,
+        reason: &str,
+    ) -> Result<Report, AdminError> {
+        let _one = self.version_changes.lock().await;
+        let mut slot = lock(&self.canary);
+        let Some(c) = slot.as_mut().filter(|c| c.phase() == Phase::Running) else {
+            return Err(AdminError::Conflict("no canary is running".into()));
+        };
+        let why = if reason.is_empty() {
+            "no reason given".to_string()
+        } else {
+            reason.to_string()
+        };
+        match order {
+            CanaryOrder::Promote => {
+                c.decide_by_hand(Phase::Promoted, format!("promoted by an operator: {why}"));
+                self.apply(c);
+            }
+            CanaryOrder::Abort => {
+                c.decide_by_hand(Phase::Aborted, format!("aborted by an operator: {why}"));
+                self.apply(c);
+            }
+            CanaryOrder::Extend(by) => {
+                c.extend(by);
+                self.alert(
+                    AlertKind::Canary,
+                    "",
+                    0.0,
+                    format!(
+                        "canary of {} extended by {:.0} s by an operator: {why}",
+                        c.candidate().version,
+                        by.as_secs_f64()
+                    ),
+                );
+            }
+        }
+        Ok(c.report())
+    }
+
+    /// Carries out a canary's decision: the candidate serves everyone, or
+    /// it is withdrawn (its live episodes finish on it); alert and metrics.
+    fn apply(&self, c: &Canary) {
+        let r = c.report();
+        match r.phase {
+            Phase::Promoted => {
+                self.models.promote(c.candidate());
+                metrics::gauge!("picket_model_info", "version" => r.incumbent.clone()).set(0.0);
+                metrics::gauge!("picket_model_info", "version" => r.candidate.clone()).set(1.0);
+            }
+            Phase::RolledBack | Phase::Aborted => self.models.withdraw(c.candidate()),
+            Phase::Running => return,
+        }
+        metrics::counter!("picket_canary_decisions_total", "outcome" => r.phase.label())
+            .increment(1);
+        metrics::gauge!("picket_canary_running").set(0.0);
+        let serving = if r.phase == Phase::Promoted {
+            &r.candidate
+        } else {
+            &r.incumbent
+        };
+        self.alert(
+            AlertKind::Canary,
+            "",
+            0.0,
+            format!(
+                "canary of {} against {} {} after {:.0} s ({} and {} episodes): {}; new episodes \
+                 start on {serving}",
+                r.candidate,
+                r.incumbent,
+                r.phase.label().replace('_', " "),
+                r.elapsed.as_secs_f64(),
+                r.episodes[1],
+                r.episodes[0],
+                r.reason
+            ),
+        );
+    }
+
+    /// Hands ended episodes to the running canary and lets it judge; drops
+    /// them after every lock is released (the last episode of a version
+    /// frees its weights).
+    fn episodes_ended(&self, ended: Vec<Ended>) {
+        let mut slot = lock(&self.canary);
+        if let Some(c) = slot.as_mut().filter(|c| c.phase() == Phase::Running) {
+            for e in &ended {
+                c.observe(&e.model, &e.tally);
+            }
+            if c.judge(Instant::now()).is_some() {
+                self.apply(c);
+            }
+        }
+        drop(slot);
+        drop(ended);
     }
 
     /// Sets or releases an operator override.
@@ -266,7 +452,11 @@ impl App {
     pub async fn act(&self, tick: &SwarmTick, deadline: Instant) -> Result<Answer, ServiceError> {
         // The episode's version for the whole call: a new episode takes the
         // serving one, a live episode keeps the one it began on.
-        let opened = self.sessions.open(tick, &self.models.current());
+        let started = Instant::now();
+        let mut opened = self
+            .sessions
+            .open(tick, || self.version_for(&tick.swarm_id));
+        self.episodes_ended(std::mem::take(&mut opened.ended));
         let model = opened.model.clone();
         if opened.evicted == Some(Eviction::Bound) {
             metrics::counter!("picket_sessions_evicted_total", "reason" => "bound").increment(1);
@@ -329,12 +519,15 @@ impl App {
             }
         };
         {
+            let slow = started.elapsed() > Duration::from_millis(self.cfg.budget_ms) / 2;
             let mut last = lock(&opened.answer);
             last.mode = Some(answer.mode);
             last.version.clone_from(&answer.version);
             if answer.window_fill > 0 {
                 last.window_fill = answer.window_fill;
             }
+            last.tally
+                .record(answer.mode, order.is_none(), tick.hvu.damage, slow);
         }
         Ok(answer)
     }
@@ -448,23 +641,34 @@ impl App {
         }
     }
 
-    /// Ends `episode_id` of `swarm_id`: the ticks it served, or `None`
-    /// when that episode has no session.
-    pub async fn end_episode(&self, swarm_id: &str, episode_id: &str) -> Option<u64> {
-        let ended = self.sessions.end(swarm_id, episode_id).await;
+    /// Ends `episode_id` of `swarm_id` (with the outcome its client
+    /// reported, if it did): the ticks it served, or `None` when that
+    /// episode has no session.
+    pub async fn end_episode(
+        &self,
+        swarm_id: &str,
+        episode_id: &str,
+        outcome: Option<EpisodeOutcome>,
+    ) -> Option<u64> {
+        let (ticks, mut ended) = self.sessions.end(swarm_id, episode_id).await?;
         metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
-        ended
+        ended.tally.outcome = outcome;
+        self.episodes_ended(vec![ended]);
+        Some(ticks)
     }
 
-    /// Frees idle sessions.
+    /// Frees idle sessions (a canary takes their episodes) and lets a
+    /// running canary check its time limit; returns how many were freed.
     pub fn sweep(&self) -> usize {
-        let n = self.sessions.sweep(self.cfg.idle_timeout());
+        let ended = self.sessions.sweep(self.cfg.idle_timeout());
+        let n = ended.len();
         if n > 0 {
             metrics::counter!("picket_sessions_evicted_total", "reason" => "idle")
                 .increment(n as u64);
             tracing::info!(freed = n, "idle sessions freed");
         }
         metrics::gauge!("picket_sessions_live").set(self.sessions.len() as f64);
+        self.episodes_ended(ended);
         n
     }
 }

@@ -89,6 +89,9 @@ pub enum AdminError {
     /// No such version or swarm.
     #[error("{0}")]
     NotFound(String),
+    /// Not now: a canary runs (or none does, for a canary order).
+    #[error("{0}")]
+    Conflict(String),
     /// The service could not do it (disk, threads).
     #[error("{0}")]
     Internal(String),
@@ -104,6 +107,7 @@ impl AdminError {
             Self::Unauthenticated(_) => tonic::Code::Unauthenticated,
             Self::TooLarge(_) => tonic::Code::ResourceExhausted,
             Self::NotFound(_) => tonic::Code::NotFound,
+            Self::Conflict(_) => tonic::Code::FailedPrecondition,
             Self::Internal(_) => tonic::Code::Internal,
         }
     }

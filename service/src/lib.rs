@@ -12,7 +12,9 @@
 //! typed configuration.
 //!
 //! Around the call path: [`models`] (the serving model, kept versions, hot
-//! reload with validation and warm-up, the checkpoint watcher), [`monitor`]
+//! reload with validation and warm-up, the checkpoint watcher), [`canary`]
+//! (a candidate version on a share of the swarms, judged on the episodes it
+//! serves and promoted or rolled back by itself), [`monitor`]
 //! (the per-swarm HVU-damage safety monitor and anomaly flag), [`operator`]
 //! (operator overrides and the alert hub) and [`admin`] (the authenticated
 //! `PolicyAdmin` API on its own listener).
@@ -31,6 +33,7 @@
 
 pub mod admin;
 pub mod app;
+pub mod canary;
 pub mod config;
 pub mod defense;
 pub mod engine;

@@ -198,16 +198,98 @@ struct AdminArgs {
     call: AdminCall,
 }
 
+/// A canary policy for `load` and `upload` (see `picket.admin.v1.CanaryPolicy`;
+/// zeros take its defaults).
+#[derive(clap::Args)]
+struct CanaryArgs {
+    /// Load the checkpoint as a canary serving this share of the swarms'
+    /// new episodes, in (0, 1] (default: serve it to every new episode).
+    #[arg(long)]
+    canary_share: Option<f64>,
+    /// A guard, `METRIC=MAX_DEGRADATION` (repeatable; default: the service's).
+    #[arg(long = "guard", value_name = "METRIC=MAX")]
+    guards: Vec<String>,
+    /// Finished episodes each arm needs before a promotion (0: 30).
+    #[arg(long, default_value_t = 0)]
+    min_episodes: u64,
+    /// Answered ticks each arm needs before a promotion.
+    #[arg(long, default_value_t = 0)]
+    min_ticks: u64,
+    /// Time limit, s (0: 3600).
+    #[arg(long, default_value_t = 0.0)]
+    max_duration_s: f64,
+    /// Bound on a false rollback (0: 0.05).
+    #[arg(long, default_value_t = 0.0)]
+    alpha: f64,
+    /// Bound on a false promotion (0: 0.05).
+    #[arg(long, default_value_t = 0.0)]
+    beta: f64,
+}
+
+impl CanaryArgs {
+    fn policy(&self) -> anyhow::Result<Option<proto::admin::v1::CanaryPolicy>> {
+        let Some(share) = self.canary_share else {
+            anyhow::ensure!(
+                self.guards.is_empty(),
+                "--guard needs --canary-share (it judges a canary)"
+            );
+            return Ok(None);
+        };
+        let guards = self
+            .guards
+            .iter()
+            .map(|g| {
+                let (metric, max) = g
+                    .split_once('=')
+                    .with_context(|| format!("--guard {g:?}: METRIC=MAX_DEGRADATION"))?;
+                Ok(proto::admin::v1::CanaryGuard {
+                    metric: metric.to_string(),
+                    max_degradation: max
+                        .parse()
+                        .with_context(|| format!("--guard {g:?}: {max:?} is not a number"))?,
+                })
+            })
+            .collect::<anyhow::Result<_>>()?;
+        Ok(Some(proto::admin::v1::CanaryPolicy {
+            share,
+            min_episodes: self.min_episodes,
+            min_ticks: self.min_ticks,
+            guards,
+            max_duration_s: self.max_duration_s,
+            alpha: self.alpha,
+            beta: self.beta,
+        }))
+    }
+}
+
 #[derive(Subcommand)]
 enum AdminCall {
     /// LoadWeights from a checkpoint directory on the server's filesystem.
-    Load { dir: PathBuf },
+    Load {
+        dir: PathBuf,
+        #[command(flatten)]
+        canary: CanaryArgs,
+    },
     /// LoadWeights streaming a local checkpoint directory.
     Upload {
         dir: PathBuf,
         /// Bytes per chunk.
         #[arg(long, default_value_t = 1 << 20)]
         chunk_bytes: usize,
+        #[command(flatten)]
+        canary: CanaryArgs,
+    },
+    /// GetCanary, or with an action ControlCanary: promote, abort, extend.
+    Canary {
+        /// status (default), promote, abort or extend.
+        #[arg(default_value = "status")]
+        action: String,
+        /// For extend: seconds to add.
+        #[arg(long, default_value_t = 0.0)]
+        by_s: f64,
+        /// Why (for the alert).
+        #[arg(long, default_value = "")]
+        reason: String,
     },
     /// ListVersions.
     List,
@@ -268,11 +350,12 @@ async fn admin(a: AdminArgs) -> anyhow::Result<()> {
         .max_decoding_message_size(16 << 20);
     let started = unix_us();
     match a.call {
-        AdminCall::Load { dir } => {
+        AdminCall::Load { dir, canary } => {
             let req = pb::LoadWeightsRequest {
                 item: Some(pb::load_weights_request::Item::Path(
                     dir.display().to_string(),
                 )),
+                canary: canary.policy()?,
             };
             let r = c
                 .load_weights(authorized(tokio_stream::iter(vec![req]), &token)?)
@@ -280,8 +363,15 @@ async fn admin(a: AdminArgs) -> anyhow::Result<()> {
                 .into_inner();
             println!("{}", load_line(&r, started));
         }
-        AdminCall::Upload { dir, chunk_bytes } => {
-            let reqs = checkpoint_requests(&dir, &[MANIFEST_FILE, WEIGHTS_FILE], chunk_bytes)?;
+        AdminCall::Upload {
+            dir,
+            chunk_bytes,
+            canary,
+        } => {
+            let mut reqs = checkpoint_requests(&dir, &[MANIFEST_FILE, WEIGHTS_FILE], chunk_bytes)?;
+            if let Some(first) = reqs.first_mut() {
+                first.canary = canary.policy()?;
+            }
             let r = c
                 .load_weights(authorized(tokio_stream::iter(reqs), &token)?)
                 .await?
@@ -310,6 +400,40 @@ async fn admin(a: AdminArgs) -> anyhow::Result<()> {
                     v.architecture
                 );
             }
+        }
+        AdminCall::Canary {
+            action,
+            by_s,
+            reason,
+        } => {
+            let action = match action.as_str() {
+                "status" => None,
+                "promote" => Some(pb::CanaryAction::Promote),
+                "abort" => Some(pb::CanaryAction::Abort),
+                "extend" => Some(pb::CanaryAction::Extend),
+                other => anyhow::bail!(
+                    "unknown canary action {other:?}: status, promote, abort or extend"
+                ),
+            };
+            let r = match action {
+                None => {
+                    c.get_canary(authorized(pb::GetCanaryRequest {}, &token)?)
+                        .await?
+                }
+                Some(a) => {
+                    c.control_canary(authorized(
+                        pb::ControlCanaryRequest {
+                            action: a as i32,
+                            extend_s: by_s,
+                            reason,
+                        },
+                        &token,
+                    )?)
+                    .await?
+                }
+            }
+            .into_inner();
+            println!("{}", canary_lines(&r));
         }
         AdminCall::Rollback { version } => {
             let r = c
@@ -386,11 +510,45 @@ async fn admin(a: AdminArgs) -> anyhow::Result<()> {
 
 /// One line per load, with the call's start and end (µs since the epoch),
 /// for people and for the reload benchmark's script.
+/// A canary's state, one line and one line per guard.
+fn canary_lines(r: &proto::admin::v1::CanaryStatus) -> String {
+    let phase =
+        proto::admin::v1::CanaryPhase::try_from(r.phase).map_or("unknown", |p| p.as_str_name());
+    let mut s = format!(
+        "canary {} against {}: {phase} after {:.0} s ({:.0} s left), episodes {} / {} (candidate / incumbent), ticks {} / {}: {}",
+        r.candidate_version,
+        r.incumbent_version,
+        r.elapsed_s,
+        r.left_s,
+        r.candidate_episodes,
+        r.incumbent_episodes,
+        r.candidate_ticks,
+        r.incumbent_ticks,
+        r.reason
+    );
+    for g in &r.guards {
+        s.push_str(&format!(
+            "\n  {} allowed +{}: candidate {:.4} ({} episodes), incumbent {:.4} ({}), difference {:+.4} in [{:+.4}, {:+.4}]",
+            g.metric,
+            g.max_degradation,
+            g.candidate_mean,
+            g.candidate_episodes,
+            g.incumbent_mean,
+            g.incumbent_episodes,
+            g.difference,
+            g.lower,
+            g.upper
+        ));
+    }
+    s
+}
+
 fn load_line(r: &proto::admin::v1::LoadWeightsResponse, started: u128) -> String {
     format!(
-        "loaded version={} previous={} sha256={} bytes={} load_ms={:.1} warmup_ms={:.1} start_unix_us={} end_unix_us={}",
+        "loaded version={} previous={} canary={} sha256={} bytes={} load_ms={:.1} warmup_ms={:.1} start_unix_us={} end_unix_us={}",
         r.version,
         r.previous_version,
+        r.canary,
         r.weights_sha256,
         r.weights_bytes,
         r.load_ms,

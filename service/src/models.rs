@@ -247,8 +247,16 @@ impl Models {
         rows
     }
 
-    /// Loads, validates and swaps in the checkpoint at `dir`.
-    pub async fn load_dir(&self, dir: &Path, source: String) -> Result<LoadReport, AdminError> {
+    /// Loads and validates the checkpoint at `dir` and keeps it; with
+    /// `serve`, swaps it in for new episodes, else it is a canary's
+    /// candidate, kept beside the serving one. Returns the report and the
+    /// loaded version.
+    pub async fn load_dir(
+        &self,
+        dir: &Path,
+        source: String,
+        serve: bool,
+    ) -> Result<(LoadReport, Arc<Loaded>), AdminError> {
         let _one_at_a_time = self.loading.lock().await;
         let serving = self.current();
         let manifest = policy::checkpoint::read_manifest(dir).map_err(Refusal::from)?;
@@ -273,13 +281,33 @@ impl Models {
             prepared.manifest.version.clone(),
             prepared.policy,
         ));
-        let previous = self.install(loaded, meta.clone());
-        Ok(LoadReport {
-            meta,
-            previous,
-            load_ms: prepared.load_ms,
-            warmup_ms: prepared.warmup_ms,
-        })
+        let previous = self.install(loaded.clone(), meta.clone(), serve);
+        Ok((
+            LoadReport {
+                meta,
+                previous,
+                load_ms: prepared.load_ms,
+                warmup_ms: prepared.warmup_ms,
+            },
+            loaded,
+        ))
+    }
+
+    /// Serves `loaded` (a kept version: a promoted canary) to new episodes;
+    /// returns the version that served before.
+    pub fn promote(&self, loaded: &Arc<Loaded>) -> String {
+        self.serve(loaded.clone()).version.clone()
+    }
+
+    /// Withdraws `loaded` (a rolled-back canary) from the kept versions: it
+    /// stays in memory only while its live episodes hold it.
+    pub fn withdraw(&self, loaded: &Arc<Loaded>) {
+        let mut kept = lock(&self.kept);
+        if let Some(i) = kept.iter().position(|k| Arc::ptr_eq(&k.loaded, loaded)) {
+            let k = kept.remove(i);
+            k.loaded.set_serving(false);
+            lock(&self.draining).insert(0, (Arc::downgrade(&k.loaded), k.meta));
+        }
     }
 
     /// Whether `version` is in memory: kept, or held by a live episode.
@@ -290,10 +318,11 @@ impl Models {
                 .any(|(w, m)| m.version == version && w.strong_count() > 0)
     }
 
-    /// Swaps in a validated model, keeps it, drops the oldest kept versions
-    /// beyond the bound (each stays in memory while an episode holds it);
-    /// returns the version that served before.
-    fn install(&self, loaded: Arc<Loaded>, meta: VersionMeta) -> String {
+    /// Keeps a validated model (and with `serve` swaps it in), drops the
+    /// oldest kept versions beyond the bound (each stays in memory while an
+    /// episode holds it; the serving one is never dropped); returns the
+    /// version that served before.
+    fn install(&self, loaded: Arc<Loaded>, meta: VersionMeta, serve: bool) -> String {
         let mut kept = lock(&self.kept);
         kept.insert(
             0,
@@ -302,12 +331,23 @@ impl Models {
                 meta,
             },
         );
-        let old = self.serve(loaded);
+        let old = if serve {
+            self.serve(loaded)
+        } else {
+            self.current()
+        };
         let mut draining = lock(&self.draining);
+        let serving = self.current();
         while kept.len() > self.cfg.keep.max(1) {
-            if let Some(k) = kept.pop() {
-                draining.insert(0, (Arc::downgrade(&k.loaded), k.meta));
-            }
+            // The oldest that is neither the one just kept nor the serving one.
+            let Some(i) = (1..kept.len())
+                .rev()
+                .find(|&i| !Arc::ptr_eq(&kept[i].loaded, &serving))
+            else {
+                break;
+            };
+            let k = kept.remove(i);
+            draining.insert(0, (Arc::downgrade(&k.loaded), k.meta));
         }
         draining.retain(|(w, _)| w.strong_count() > 0);
         old.version.clone()
@@ -659,8 +699,8 @@ mod tests {
     #[test]
     fn the_kept_versions_are_bounded_and_rollback_serves_an_older_one() {
         let m = models();
-        m.install(Arc::new(loaded("b", 3)), meta("b"));
-        m.install(Arc::new(loaded("c", 4)), meta("c"));
+        m.install(Arc::new(loaded("b", 3)), meta("b"), true);
+        m.install(Arc::new(loaded("c", 4)), meta("c"), true);
         let names: Vec<_> = m
             .list()
             .into_iter()
@@ -688,8 +728,8 @@ mod tests {
         // An episode started on "a" holds it while two newer versions load.
         let episode = m.current();
         let weak = Arc::downgrade(&episode);
-        m.install(Arc::new(loaded("b", 3)), meta("b"));
-        m.install(Arc::new(loaded("c", 4)), meta("c"));
+        m.install(Arc::new(loaded("b", 3)), meta("b"), true);
+        m.install(Arc::new(loaded("c", 4)), meta("c"), true);
         let rows: Vec<_> = m
             .list()
             .into_iter()
@@ -714,7 +754,7 @@ mod tests {
         let a = m.current();
         let bound = Duration::from_millis(30);
         assert!(!a.overdue(bound), "serving");
-        m.install(Arc::new(loaded("b", 3)), meta("b"));
+        m.install(Arc::new(loaded("b", 3)), meta("b"), true);
         assert!(!a.overdue(bound), "just superseded");
         assert!(!a.overdue(Duration::ZERO), "no bound: never");
         std::thread::sleep(bound * 2);

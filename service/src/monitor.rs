@@ -591,7 +591,9 @@ impl SwarmGuard {
     }
 }
 
-/// A swarm's last answer (what `GetSwarm` reports), beside its guard.
+/// A swarm episode's answers, beside its guard: the last one (what
+/// `GetSwarm` reports) and the tally of all of them (what a canary judges
+/// the episode by when it ends).
 #[derive(Debug, Clone, Default)]
 pub struct LastAnswer {
     /// Mode of the last answer.
@@ -600,6 +602,8 @@ pub struct LastAnswer {
     pub version: String,
     /// Window fill of the last answer (0 until the model's window holds a tick).
     pub window_fill: u32,
+    /// Every answer of the episode so far.
+    pub tally: crate::canary::EpisodeTally,
 }
 
 #[cfg(test)]

@@ -95,6 +95,8 @@ pub enum AlertKind {
     /// A superseded version's live episodes passed the drain bound and move
     /// to the serving version.
     VersionDrained,
+    /// A canary started, was decided or extended.
+    Canary,
 }
 
 impl AlertKind {
@@ -108,6 +110,7 @@ impl AlertKind {
             Self::VersionChanged => "version_changed",
             Self::LoadFailed => "load_failed",
             Self::VersionDrained => "version_drained",
+            Self::Canary => "canary",
         }
     }
 }

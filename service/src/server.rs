@@ -196,7 +196,7 @@ impl PolicyService for PolicyApi {
                 }
             }
             for (swarm, episode) in served {
-                if api.app.end_episode(&swarm, &episode).await.is_some() {
+                if api.app.end_episode(&swarm, &episode, None).await.is_some() {
                     metrics::counter!("picket_sessions_evicted_total", "reason" => "stream_closed")
                         .increment(1);
                 }
@@ -214,7 +214,24 @@ impl PolicyService for PolicyApi {
         if req.swarm_id.is_empty() {
             return Err(ServiceError::invalid("swarm_id", "must not be empty").into());
         }
-        let ended = self.app.end_episode(&req.swarm_id, &req.episode_id).await;
+        use crate::canary::Outcome;
+        let outcome = match pb::EpisodeOutcome::try_from(req.outcome) {
+            Ok(pb::EpisodeOutcome::Unspecified) => None,
+            Ok(pb::EpisodeOutcome::Won) => Some(Outcome::Won),
+            Ok(pb::EpisodeOutcome::HvuDestroyed) => Some(Outcome::HvuDestroyed),
+            Ok(pb::EpisodeOutcome::Timeout) => Some(Outcome::Timeout),
+            Err(_) => {
+                return Err(ServiceError::invalid(
+                    "outcome",
+                    format!("{} is not an EpisodeOutcome", req.outcome),
+                )
+                .into())
+            }
+        };
+        let ended = self
+            .app
+            .end_episode(&req.swarm_id, &req.episode_id, outcome)
+            .await;
         Ok(Response::new(pb::EndEpisodeResponse {
             ended: ended.is_some(),
             ticks: ended.unwrap_or(0),
@@ -354,7 +371,7 @@ async fn watch(app: Arc<App>, dir: std::path::PathBuf) {
         state = s;
         if let Some(newest) = ready.first() {
             let source = format!("watch:{}", newest.display());
-            if let Err(e) = app.load_dir(newest, source).await {
+            if let Err(e) = app.load_dir(newest, source, None).await {
                 tracing::warn!(dir = %newest.display(), error = %e, "watched checkpoint not loaded");
             }
             for older in &ready[1..] {

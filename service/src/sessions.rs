@@ -33,6 +33,7 @@ use std::time::{Duration, Instant};
 use domain::SwarmTick;
 use policy::state::SwarmState;
 
+use crate::canary::EpisodeTally;
 use crate::defense::DefenseConfig;
 use crate::error::ServiceError;
 use crate::models::Loaded;
@@ -115,6 +116,27 @@ pub enum Eviction {
     Bound,
 }
 
+/// An episode that ended: its version and how it was answered (what a
+/// canary takes). Dropping it may free its version's weights, so it is
+/// handed out of the table's lock.
+#[derive(Debug)]
+pub struct Ended {
+    /// The version it was pinned to.
+    pub model: Arc<Loaded>,
+    /// Its answers.
+    pub tally: EpisodeTally,
+}
+
+impl Ended {
+    fn of(e: Entry) -> Self {
+        let tally = std::mem::take(&mut lock(&e.answer).tally);
+        Self {
+            model: e.model,
+            tally,
+        }
+    }
+}
+
 /// The session a tick belongs to, opened if new.
 #[derive(Debug)]
 pub struct Opened {
@@ -131,6 +153,9 @@ pub struct Opened {
     /// The overdue version the episode was just moved off (its drain bound
     /// passed), if it was.
     pub moved_from: Option<Arc<Loaded>>,
+    /// The episodes opening this one ended: the swarm's previous one, or
+    /// the one evicted at the bound.
+    pub ended: Vec<Ended>,
 }
 
 /// What recording a tick gave.
@@ -193,22 +218,24 @@ impl Sessions {
         n
     }
 
-    /// The session of `tick`'s episode, opened if new on `serving` (ending
-    /// the swarm's previous episode, or evicting the longest idle session at
-    /// the bound); an episode on an overdue version moves to `serving`.
-    pub fn open(&self, tick: &SwarmTick, serving: &Arc<Loaded>) -> Opened {
+    /// The session of `tick`'s episode, opened if new on the version
+    /// `version_for_new` gives (ending the swarm's previous episode, or
+    /// evicting the longest idle session at the bound); an episode on an
+    /// overdue version moves to that version too (asked only then).
+    pub fn open(&self, tick: &SwarmTick, version_for_new: impl FnOnce() -> Arc<Loaded>) -> Opened {
         let now = Instant::now();
-        // Ended entries are dropped after the table's lock is released (the
-        // last episode of a version frees its weights).
-        let mut ended = Vec::new();
         let mut table = lock(&self.table);
         if let Some(e) = table.get_mut(&tick.swarm_id) {
             if e.episode_id == tick.episode_id {
                 e.last_seen = now;
                 let mut moved_from = None;
-                if !Arc::ptr_eq(&e.model, serving) && e.model.overdue(self.drain) {
-                    e.session = Session::new(serving, tick.escorts.len());
-                    moved_from = Some(std::mem::replace(&mut e.model, serving.clone()));
+                if e.model.overdue(self.drain) {
+                    let to = version_for_new();
+                    if !Arc::ptr_eq(&e.model, &to) {
+                        e.session = Session::new(&to, tick.escorts.len());
+                        lock(&e.answer).tally = EpisodeTally::default();
+                        moved_from = Some(std::mem::replace(&mut e.model, to));
+                    }
                 }
                 return Opened {
                     model: e.model.clone(),
@@ -217,9 +244,11 @@ impl Sessions {
                     answer: e.answer.clone(),
                     evicted: None,
                     moved_from,
+                    ended: Vec::new(),
                 };
             }
         }
+        let mut ended = Vec::new();
         let mut evicted = None;
         if !table.contains_key(&tick.swarm_id) && table.len() >= self.max_sessions {
             let oldest = table
@@ -227,11 +256,12 @@ impl Sessions {
                 .min_by_key(|(_, e)| e.last_seen)
                 .map(|(k, _)| k.clone());
             if let Some(k) = oldest {
-                ended.extend(table.remove(&k));
+                ended.extend(table.remove(&k).map(Ended::of));
                 evicted = Some(Eviction::Bound);
             }
         }
-        let session = Session::new(serving, tick.escorts.len());
+        let model = version_for_new();
+        let session = Session::new(&model, tick.escorts.len());
         let guard = Arc::new(Mutex::new(SwarmGuard::new(
             &self.monitor,
             &self.anomaly,
@@ -244,21 +274,22 @@ impl Sessions {
             Entry {
                 episode_id: tick.episode_id.clone(),
                 last_seen: now,
-                model: serving.clone(),
+                model: model.clone(),
                 session: session.clone(),
                 guard: guard.clone(),
                 answer: answer.clone(),
             },
         );
         drop(table);
-        drop((ended, previous));
+        ended.extend(previous.map(Ended::of));
         Opened {
-            model: serving.clone(),
+            model,
             session,
             guard,
             answer,
             evicted,
             moved_from: None,
+            ended,
         }
     }
 
@@ -291,9 +322,9 @@ impl Sessions {
         Ok(Some(Recorded { seq, window_fill }))
     }
 
-    /// Ends `episode_id` of `swarm_id`; returns the ticks it served, or
-    /// `None` when that episode has no session.
-    pub async fn end(&self, swarm_id: &str, episode_id: &str) -> Option<u64> {
+    /// Ends `episode_id` of `swarm_id`; returns the ticks it served and the
+    /// ended episode, or `None` when that episode has no session.
+    pub async fn end(&self, swarm_id: &str, episode_id: &str) -> Option<(u64, Ended)> {
         let removed = {
             let mut table = lock(&self.table);
             let matches = table
@@ -303,15 +334,13 @@ impl Sessions {
                 return None;
             }
             table.remove(swarm_id)
-        };
-        match removed {
-            Some(e) => Some(e.session.lock().await.state.ticks()),
-            None => None,
-        }
+        }?;
+        let ticks = removed.session.lock().await.state.ticks();
+        Some((ticks, Ended::of(removed)))
     }
 
-    /// Frees every session idle for longer than `timeout`; returns how many.
-    pub fn sweep(&self, timeout: Duration) -> usize {
+    /// Frees every session idle for longer than `timeout`; returns them.
+    pub fn sweep(&self, timeout: Duration) -> Vec<Ended> {
         let now = Instant::now();
         let mut table = lock(&self.table);
         let idle: Vec<String> = table
@@ -321,6 +350,6 @@ impl Sessions {
             .collect();
         let freed: Vec<Entry> = idle.iter().filter_map(|k| table.remove(k)).collect();
         drop(table);
-        freed.len()
+        freed.into_iter().map(Ended::of).collect()
     }
 }

@@ -55,10 +55,12 @@ impl PolicyClient {
         &mut self,
         swarm_id: &str,
         episode_id: &str,
+        outcome: pb::EpisodeOutcome,
     ) -> Result<pb::EndEpisodeResponse, tonic::Status> {
         let mut r = tonic::Request::new(pb::EndEpisodeRequest {
             swarm_id: swarm_id.to_string(),
             episode_id: episode_id.to_string(),
+            outcome: outcome as i32,
         });
         if let Ok(v) = tonic::metadata::MetadataValue::try_from(swarm_id) {
             r.metadata_mut().insert(SWARM_HEADER, v);

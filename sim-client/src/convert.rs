@@ -34,6 +34,17 @@ pub fn outcome_to_proto(outcome: Option<Outcome>, truncated: bool) -> rec::Outco
     }
 }
 
+/// The outcome an `EndEpisode` reports (unspecified while the episode has none).
+pub fn end_outcome(outcome: Option<Outcome>) -> proto::policy::v1::EpisodeOutcome {
+    use proto::policy::v1::EpisodeOutcome as E;
+    match outcome {
+        Some(Outcome::Success) => E::Won,
+        Some(Outcome::HvuDestroyed) => E::HvuDestroyed,
+        Some(Outcome::Timeout) => E::Timeout,
+        None => E::Unspecified,
+    }
+}
+
 /// Identity and provenance of one episode.
 #[derive(Debug, Clone)]
 pub struct EpisodeInfo {

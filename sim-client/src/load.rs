@@ -329,7 +329,8 @@ async fn swarm(
             }
         };
         if env.step(&actions).done {
-            let _ = client.end_episode(&swarm_id, &episode_id).await;
+            let outcome = crate::convert::end_outcome(env.summary().outcome);
+            let _ = client.end_episode(&swarm_id, &episode_id, outcome).await;
             r.episodes += 1;
             k += 1;
             env.reset(seed_of(k));
@@ -347,7 +348,13 @@ async fn swarm(
             }
         }
     }
-    let _ = client.end_episode(&swarm_id, &episode_id).await;
+    let _ = client
+        .end_episode(
+            &swarm_id,
+            &episode_id,
+            proto::policy::v1::EpisodeOutcome::Unspecified,
+        )
+        .await;
     Ok(r)
 }
 

@@ -112,10 +112,17 @@ impl Driver {
         }
     }
 
-    /// Frees the episode's server session (no-op for a local controller).
-    pub async fn end_episode(&mut self, swarm_id: &str, episode_id: &str) -> Result<(), ActError> {
+    /// Frees the episode's server session, reporting how it ended (no-op
+    /// for a local controller).
+    pub async fn end_episode(
+        &mut self,
+        swarm_id: &str,
+        episode_id: &str,
+        outcome: Option<sim::Outcome>,
+    ) -> Result<(), ActError> {
         if let Driver::Remote(c) = self {
-            c.end_episode(swarm_id, episode_id).await?;
+            c.end_episode(swarm_id, episode_id, crate::convert::end_outcome(outcome))
+                .await?;
         }
         Ok(())
     }
@@ -300,7 +307,10 @@ pub async fn run_episode<O: Observer + ?Sized>(
     // The terminal observation, so that every transition has its next state.
     let last = convert::act_request(env.observation(), &info.swarm_id, &info.episode_id);
     observer.observation(env, &last)?;
-    if let Err(e) = driver.end_episode(&info.swarm_id, &info.episode_id).await {
+    if let Err(e) = driver
+        .end_episode(&info.swarm_id, &info.episode_id, env.summary().outcome)
+        .await
+    {
         tally.error(&e);
     }
     let done = Finished {

@@ -151,10 +151,20 @@ pub async fn load_path(
     svc: &Running,
     dir: &std::path::Path,
 ) -> Result<proto::admin::v1::LoadWeightsResponse, tonic::Status> {
+    load_canary(svc, dir, None).await
+}
+
+/// LoadWeights of the server-side directory `dir`, as a canary with `canary`.
+pub async fn load_canary(
+    svc: &Running,
+    dir: &std::path::Path,
+    canary: Option<proto::admin::v1::CanaryPolicy>,
+) -> Result<proto::admin::v1::LoadWeightsResponse, tonic::Status> {
     let req = proto::admin::v1::LoadWeightsRequest {
         item: Some(proto::admin::v1::load_weights_request::Item::Path(
             dir.display().to_string(),
         )),
+        canary,
     };
     svc.admin()
         .await

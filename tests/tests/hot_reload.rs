@@ -435,6 +435,7 @@ async fn another_window_and_doctrine_load_while_episodes_run_on_their_own_versio
             .end_episode(pb::EndEpisodeRequest {
                 swarm_id: format!("live{s}"),
                 episode_id: "e".into(),
+                ..Default::default()
             })
             .await
             .unwrap()

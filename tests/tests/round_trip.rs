@@ -38,6 +38,7 @@ async fn an_episode_of_act_calls_gets_one_valid_action_per_escort() {
         .end_episode(pb::EndEpisodeRequest {
             swarm_id: "alpha".into(),
             episode_id: "ep-1".into(),
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -49,6 +50,7 @@ async fn an_episode_of_act_calls_gets_one_valid_action_per_escort() {
         .end_episode(pb::EndEpisodeRequest {
             swarm_id: "alpha".into(),
             episode_id: "ep-1".into(),
+            ..Default::default()
         })
         .await
         .unwrap()

@@ -56,6 +56,7 @@ pub fn checkpoint_requests(
                     offset,
                     data: piece.to_vec(),
                 })),
+                canary: None,
             }),
         );
     }

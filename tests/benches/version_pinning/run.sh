@@ -50,17 +50,20 @@ echo "service pid $svc up; load average: $(cut -d' ' -f1-3 /proc/loadavg)"
 "$bin/sim-client" load --server "http://127.0.0.1:$port" --swarms "$swarms" \
     --rate-hz "$rate" --duration-s "$dur" --json "$out/load.json" > "$out/load.txt" 2>&1 &
 load=$!
-t=0
+SECONDS=0
 pushed=0
+next=0
 while kill -0 "$load" 2>/dev/null; do
-    if [ "$pushed" = 0 ] && [ "$t" -ge "$push_at" ]; then
-        snapshot "$t" | tee -a "$out/timeline.txt"
-        echo "t=${t}s push:" "$(admin load "$out/half")" | tee -a "$out/timeline.txt"
+    if [ "$pushed" = 0 ] && [ "$SECONDS" -ge "$push_at" ]; then
+        snapshot "$SECONDS" | tee -a "$out/timeline.txt"
+        echo "t=${SECONDS}s push:" "$(admin load "$out/half")" | tee -a "$out/timeline.txt"
         pushed=1
     fi
-    if [ $((t % every)) = 0 ]; then snapshot "$t" | tee -a "$out/timeline.txt"; fi
+    if [ "$SECONDS" -ge "$next" ]; then
+        snapshot "$SECONDS" | tee -a "$out/timeline.txt"
+        next=$((next + every))
+    fi
     sleep 1
-    t=$((t + 1))
 done
 wait "$load"
 snapshot "end" | tee -a "$out/timeline.txt"
