@@ -427,15 +427,17 @@ impl Canary {
             return;
         };
         let arm = &mut self.arms[i];
+        let label = if i == 1 { "candidate" } else { "incumbent" };
         arm.episodes += 1;
         arm.ticks += tally.ticks;
         for (g, m) in self.policy.guards.iter().zip(arm.guards.iter_mut()) {
             if let Some(x) = g.metric.value(tally) {
                 m.push(x);
+                metrics::gauge!("picket_canary_guard_mean", "arm" => label, "metric" => g.metric.name())
+                    .set(m.mean);
             }
         }
-        metrics::counter!("picket_canary_episodes_total", "arm" => if i == 1 { "candidate" } else { "incumbent" })
-            .increment(1);
+        metrics::counter!("picket_canary_episodes_total", "arm" => label).increment(1);
     }
 
     /// The evidence per guard now.

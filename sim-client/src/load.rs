@@ -117,6 +117,10 @@ pub struct LoadReport {
     /// Episodes answered by more than one version (the service pins each
     /// episode to one; nonzero only past its `version_drain_s`).
     pub episodes_with_two_versions: u64,
+    /// Answers per mode, per model version.
+    pub modes_by_version: BTreeMap<String, BTreeMap<String, u64>>,
+    /// Swarms each model version answered at least once.
+    pub swarms_by_version: BTreeMap<String, u64>,
     /// End-to-end latency, corrected for coordinated omission (equal to `latency_raw` when flat out).
     pub latency: Percentiles,
     /// End-to-end latency as measured.
@@ -206,6 +210,7 @@ struct SwarmResult {
     episodes: u64,
     episodes_by_version: BTreeMap<String, u64>,
     mixed: u64,
+    modes_by_version: BTreeMap<String, BTreeMap<String, u64>>,
     /// Answers by the model (not `FALLBACK`), and changes between a model
     /// answer and `FALLBACK` from one answer to the next.
     model: u64,
@@ -250,6 +255,7 @@ async fn swarm(
         episodes: 0,
         episodes_by_version: BTreeMap::new(),
         mixed: 0,
+        modes_by_version: BTreeMap::new(),
         model: 0,
         flips: 0,
     };
@@ -304,6 +310,11 @@ async fn swarm(
                 }
                 last_by_model = Some(by_model);
                 *r.versions.entry(resp.model_version.clone()).or_default() += 1;
+                *r.modes_by_version
+                    .entry(resp.model_version.clone())
+                    .or_default()
+                    .entry(convert::mode_label(resp.mode))
+                    .or_default() += 1;
                 match &episode_version {
                     None => {
                         *r.episodes_by_version
@@ -392,6 +403,8 @@ pub async fn run(
     let mut versions = BTreeMap::new();
     let mut episodes_by_version = BTreeMap::new();
     let mut mixed = 0;
+    let mut modes_by_version: BTreeMap<String, BTreeMap<String, u64>> = BTreeMap::new();
+    let mut swarms_by_version = BTreeMap::new();
     let samples_path = std::env::var_os("SIM_CLIENT_LOAD_SAMPLES");
     let mut samples = Vec::new();
     let mut per_swarm = Vec::with_capacity(cfg.swarms);
@@ -419,6 +432,13 @@ pub async fn run(
             *episodes_by_version.entry(k).or_insert(0) += v;
         }
         mixed += r.mixed;
+        for (v, modes) in r.modes_by_version {
+            *swarms_by_version.entry(v.clone()).or_insert(0) += 1;
+            let into = modes_by_version.entry(v).or_default();
+            for (m, n) in modes {
+                *into.entry(m).or_insert(0) += n;
+            }
+        }
     }
     let wall = start.elapsed().as_secs_f64();
     if let Some(path) = samples_path {
@@ -444,6 +464,8 @@ pub async fn run(
         model_versions: versions,
         episodes_by_version,
         episodes_with_two_versions: mixed,
+        modes_by_version,
+        swarms_by_version,
         latency: Percentiles::of(&total.corrected),
         latency_raw: Percentiles::of(&total.raw),
         server_compute: Percentiles::of(&total.server),
@@ -536,5 +558,13 @@ pub fn render(r: &LoadReport) -> String {
         fmt(&r.episodes_by_version),
         r.episodes_with_two_versions
     );
+    for (v, modes) in &r.modes_by_version {
+        let _ = writeln!(
+            s,
+            "version {v}: {} swarms; modes {}",
+            r.swarms_by_version.get(v).copied().unwrap_or(0),
+            fmt(modes)
+        );
+    }
     s
 }

@@ -392,3 +392,36 @@ async fn bad_policies_and_changes_during_a_canary_are_refused_and_a_restart_drop
     assert!(aborted.reason.contains("by hand"));
     assert_eq!(svc.app.version(), tests::default_version());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_trainers_push_can_go_in_as_a_canary() {
+    let svc = start_with_admin(ServiceConfig::default()).await;
+    let tmp = TempDir::new("canary-push");
+    let dir = tmp.join("pushed");
+    write_checkpoint(&dir, "pushed", 6);
+    let mut target = trainer::push::PushTarget::new(
+        &format!("http://{}", svc.admin_addr.unwrap()),
+        tests::ADMIN_TOKEN,
+        None,
+    )
+    .unwrap();
+    target.canary = Some(admin::CanaryPolicy {
+        share: 0.25,
+        ..Default::default()
+    });
+    let mut pusher = trainer::push::Pusher::new(target);
+    let report = tokio::task::spawn_blocking(move || pusher.push(&dir, "pushed"))
+        .await
+        .unwrap();
+    assert!(report.ok(), "{report:?}");
+    let status = canary_status(&svc).await.unwrap();
+    assert_eq!(
+        (
+            status.candidate_version.as_str(),
+            status.phase,
+            status.policy.unwrap().share
+        ),
+        ("pushed", admin::CanaryPhase::Running as i32, 0.25)
+    );
+    assert_eq!(svc.app.version(), tests::default_version());
+}

@@ -443,16 +443,31 @@ struct PushArgs {
     /// CA certificate (PEM) to trust for an https:// push URL.
     #[arg(long, requires = "push")]
     push_ca_cert: Option<PathBuf>,
+    /// Push each checkpoint as a canary serving this share of the swarms'
+    /// new episodes, in (0, 1], judged on the service's default guards and
+    /// promoted or rolled back by the service (see `picket-service admin
+    /// canary`).
+    #[arg(long, requires = "push")]
+    push_canary_share: Option<f64>,
 }
 
 impl PushArgs {
     fn target(self) -> anyhow::Result<Option<trainer::push::PushTarget>> {
         match (self.push, self.push_token_file) {
-            (Some(url), Some(file)) => Ok(Some(trainer::push::PushTarget::from_file(
-                &url,
-                &file,
-                self.push_ca_cert,
-            )?)),
+            (Some(url), Some(file)) => {
+                let mut t = trainer::push::PushTarget::from_file(&url, &file, self.push_ca_cert)?;
+                if let Some(share) = self.push_canary_share {
+                    anyhow::ensure!(
+                        share > 0.0 && share <= 1.0,
+                        "--push-canary-share: {share} is not in (0, 1]"
+                    );
+                    t.canary = Some(proto::admin::v1::CanaryPolicy {
+                        share,
+                        ..Default::default()
+                    });
+                }
+                Ok(Some(t))
+            }
             _ => Ok(None),
         }
     }

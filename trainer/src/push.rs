@@ -3,7 +3,11 @@
 //! admin bearer token (`--push URL --push-token-file PATH`), the outcome
 //! logged and kept as a [`PushReport`]. A push that fails (refused by the
 //! service's validation, a wrong token, the service down) is reported and
-//! never stops training.
+//! never stops training. With [`PushTarget::canary`] (`--push-canary-share`)
+//! each checkpoint goes in as a canary the service promotes or rolls back by
+//! itself; a push while the previous canary still runs is refused
+//! (FAILED_PRECONDITION) and the next checkpoint is pushed at the next
+//! publication.
 //!
 //! A push blocks its caller until the service answered (it validates and
 //! warms the checkpoint up before answering) or [`PushTarget::timeout`]
@@ -31,6 +35,9 @@ pub struct PushTarget {
     pub ca_cert: Option<PathBuf>,
     /// Longest wait for one push, connection included.
     pub timeout: Duration,
+    /// Push each checkpoint as a canary with this policy (`None`: serve it
+    /// to every new episode).
+    pub canary: Option<pb::CanaryPolicy>,
     token: String,
 }
 
@@ -40,6 +47,7 @@ impl std::fmt::Debug for PushTarget {
             .field("url", &self.url)
             .field("ca_cert", &self.ca_cert)
             .field("timeout", &self.timeout)
+            .field("canary", &self.canary)
             .field("token", &"..")
             .finish()
     }
@@ -58,6 +66,7 @@ impl PushTarget {
             url: url.to_string(),
             ca_cert,
             timeout: Duration::from_secs(120),
+            canary: None,
             token,
         })
     }
@@ -226,9 +235,12 @@ fn refused(code: tonic::Code, message: impl Into<String>) -> Refused {
 
 /// One `LoadWeights` call streaming `dir`.
 async fn load_weights(target: &PushTarget, dir: &Path) -> Result<pb::LoadWeightsResponse, Refused> {
-    let requests =
+    let mut requests =
         wire::upload::checkpoint_requests(dir, &[MANIFEST_FILE, WEIGHTS_FILE], CHUNK_BYTES)
             .map_err(|e| refused(tonic::Code::Internal, format!("{e:#}")))?;
+    if let Some(first) = requests.first_mut() {
+        first.canary.clone_from(&target.canary);
+    }
     let mut endpoint = tonic::transport::Endpoint::from_shared(target.url.clone())
         .map_err(|e| refused(tonic::Code::InvalidArgument, format!("bad URL: {e}")))?
         .connect_timeout(Duration::from_secs(10));
