@@ -177,7 +177,7 @@ fn canary_policy(p: pb::CanaryPolicy) -> Result<CanaryPolicy, AdminError> {
             })
             .collect::<Result<_, AdminError>>()?
     };
-    let max_s = or(p.max_duration_s, 3600.0);
+    let max_s = or(p.max_duration_s, 7200.0);
     if !(max_s > 0.0 && max_s.is_finite()) {
         return Err(bad(format!(
             "canary.max_duration_s: {max_s} is not positive"

@@ -185,13 +185,18 @@ pub struct CanaryPolicy {
 }
 
 impl CanaryPolicy {
-    /// The guards a canary gets when its request names none.
+    /// The guards a canary gets when its request names none. The
+    /// allowance sets how long a promotion takes: showing a difference
+    /// below `d` on a metric whose per-episode standard deviation is `s`
+    /// takes about `25 s^2 / d^2` episodes per arm (HVU damage varies by
+    /// about 0.3 an episode, so +0.1 takes about 200); a much worse
+    /// candidate is rolled back after a handful whatever the allowance.
     pub fn default_guards() -> Vec<Guard> {
         [
-            (Metric::MonitorEngaged, 0.02),
-            (Metric::Fallback, 0.01),
-            (Metric::HvuDamage, 0.05),
-            (Metric::EpisodeLost, 0.05),
+            (Metric::MonitorEngaged, 0.05),
+            (Metric::Fallback, 0.02),
+            (Metric::HvuDamage, 0.1),
+            (Metric::EpisodeLost, 0.1),
         ]
         .into_iter()
         .map(|(metric, max_degradation)| Guard {

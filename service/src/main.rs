@@ -215,7 +215,7 @@ struct CanaryArgs {
     /// Answered ticks each arm needs before a promotion.
     #[arg(long, default_value_t = 0)]
     min_ticks: u64,
-    /// Time limit, s (0: 3600).
+    /// Time limit, s (0: 7200).
     #[arg(long, default_value_t = 0.0)]
     max_duration_s: f64,
     /// Bound on a false rollback (0: 0.05).
