@@ -504,3 +504,19 @@ fn trainer_train_pushes_its_checkpoints() {
     );
     assert_eq!(rt.block_on(served_version(&svc, "train")), last.version);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_on_policy_preset_is_refused_with_what_to_run_instead() {
+    let root = tempfile::tempdir().unwrap();
+    let mut opts = options(root.path(), None);
+    opts.run.config = trainer::TrainConfig::mappo();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let err = trainer::serve::serve(opts, listener, std::future::pending())
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("on-policy") && err.contains("trainer train --preset mappo"),
+        "{err}"
+    );
+}

@@ -248,6 +248,15 @@ pub async fn serve(
         opts.updates_per_cycle > 0,
         "--updates-per-cycle must be positive"
     );
+    anyhow::ensure!(
+        opts.run.config.ppo.is_none(),
+        "trainer serve runs the off-policy learning loop (cloning, then actor-critic or QMIX \
+         updates on its replay of uploaded and simulated episodes); the on-policy preset {:?} \
+         (PPO, MAPPO's) needs whole rounds of the current policy's own episodes, which uploaded \
+         logs are not: train it with `trainer train --preset {}`",
+        opts.run.config.name,
+        opts.run.config.name
+    );
     std::fs::create_dir_all(&opts.episodes_dir)
         .with_context(|| format!("cannot create {}", opts.episodes_dir.display()))?;
     std::fs::create_dir_all(opts.run.out.join("checkpoints"))
