@@ -437,6 +437,11 @@ impl PolicyAdmin for AdminApi {
         _req: Request<pb::ListVersionsRequest>,
     ) -> Result<Response<pb::ListVersionsResponse>, Status> {
         let live = self.app.sessions().per_version();
+        let candidate = self
+            .app
+            .canary()
+            .filter(|r| r.phase == Phase::Running)
+            .map(|r| r.candidate);
         let versions = self
             .app
             .models()
@@ -444,6 +449,7 @@ impl PolicyAdmin for AdminApi {
             .into_iter()
             .map(|l| pb::VersionInfo {
                 live_sessions: live.get(&l.meta.version).copied().unwrap_or(0) as u64,
+                canary_candidate: candidate.as_deref() == Some(l.meta.version.as_str()),
                 version: l.meta.version,
                 parent: l.meta.parent.unwrap_or_default(),
                 step: l.meta.step,

@@ -387,7 +387,13 @@ async fn admin(a: AdminArgs) -> anyhow::Result<()> {
                 println!(
                     "{} {} live_sessions={} kept={} parent={} step={} sha256={} weights_bytes={} \
                      source={} loaded_unix_ms={} architecture={}",
-                    if v.serving { "*" } else { " " },
+                    if v.serving {
+                        "*"
+                    } else if v.canary_candidate {
+                        "c"
+                    } else {
+                        " "
+                    },
                     v.version,
                     v.live_sessions,
                     v.kept,

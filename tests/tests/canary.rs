@@ -317,6 +317,22 @@ async fn bad_policies_and_changes_during_a_canary_are_refused_and_a_restart_drop
     );
 
     load_canary(&svc, &cand, Some(good.clone())).await.unwrap();
+    let listed: Vec<_> = a
+        .list_versions(admin_request(admin::ListVersionsRequest {}))
+        .await
+        .unwrap()
+        .into_inner()
+        .versions
+        .into_iter()
+        .map(|v| (v.version, v.serving, v.canary_candidate))
+        .collect();
+    assert_eq!(
+        listed,
+        vec![
+            ("cand".to_string(), false, true),
+            (tests::default_version(), true, false)
+        ]
+    );
     for (what, err) in [
         (
             "a second canary",
