@@ -242,7 +242,7 @@ impl App {
                     }
                     Some(policy) => {
                         let c = Canary::new(loaded.clone(), self.models.current(), policy);
-                        let p = &c.report().policy;
+                        let p = c.policy();
                         let message = format!(
                             "canary started: {} serves the new episodes of {:.1}% of the swarms, {} \
                              the rest, from {source}; guards {}; at least {} episodes an arm, at \
@@ -407,6 +407,10 @@ impl App {
     /// them after every lock is released (the last episode of a version
     /// frees its weights).
     fn episodes_ended(&self, ended: Vec<Ended>) {
+        // Most calls end no episode: no lock for them.
+        if ended.is_empty() {
+            return;
+        }
         let mut slot = lock(&self.canary);
         if let Some(c) = slot.as_mut().filter(|c| c.phase() == Phase::Running) {
             for e in &ended {

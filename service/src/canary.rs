@@ -404,6 +404,11 @@ impl Canary {
         &self.incumbent
     }
 
+    /// Its settings.
+    pub fn policy(&self) -> &CanaryPolicy {
+        &self.policy
+    }
+
     /// Where it is.
     pub fn phase(&self) -> Phase {
         self.phase

@@ -58,6 +58,9 @@ pub struct Loaded {
     pub policy: Policy,
     /// When another version took over new episodes (`None`: serving).
     retired: Mutex<Option<Instant>>,
+    /// Whether `retired` is set: read on every tick of every episode, so
+    /// that a serving version's ticks take no lock.
+    is_retired: AtomicBool,
     /// Whether its drain bound has been announced.
     drain_announced: AtomicBool,
 }
@@ -71,6 +74,7 @@ impl Loaded {
             version,
             policy,
             retired: Mutex::new(None),
+            is_retired: AtomicBool::new(false),
             drain_announced: AtomicBool::new(false),
         }
     }
@@ -78,7 +82,9 @@ impl Loaded {
     /// Whether this version has served no new episode for longer than
     /// `bound` (so its remaining episodes should move); `bound` zero: never.
     pub fn overdue(&self, bound: Duration) -> bool {
-        !bound.is_zero() && lock(&self.retired).is_some_and(|at| at.elapsed() > bound)
+        !bound.is_zero()
+            && self.is_retired.load(Ordering::Acquire)
+            && lock(&self.retired).is_some_and(|at| at.elapsed() > bound)
     }
 
     /// True the first time it is called: the caller announces the drain.
@@ -94,6 +100,7 @@ impl Loaded {
         } else if r.is_none() {
             *r = Some(Instant::now());
         }
+        self.is_retired.store(r.is_some(), Ordering::Release);
     }
 }
 
