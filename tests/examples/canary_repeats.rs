@@ -19,7 +19,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use proto::admin::v1 as admin;
-use proto::policy::v1 as pb;
 use service::canary::Phase;
 use service::config::ServiceConfig;
 use tests::{load_canary, start_with_admin, write_checkpoint, TempDir};
@@ -59,35 +58,7 @@ async fn play_until_decided(svc: &tests::Running, swarms: usize, round: usize) {
             let mut e = 0u64;
             while !stop.load(Ordering::Acquire) {
                 let seed = sim::episode_seed(round as u64, (s as u64) << 32 | e);
-                let mut env = sim::Env::new(sim::Preset::V4v3.config(), seed).expect("preset");
-                let episode = format!("r{round}-e{e}");
-                loop {
-                    let mut tick = env.observation().clone();
-                    tick.swarm_id.clone_from(&swarm);
-                    tick.episode_id.clone_from(&episode);
-                    let r = c
-                        .act(wire::convert::request_from_tick(&tick))
-                        .await
-                        .expect("Act")
-                        .into_inner();
-                    let actions = wire::convert::actions_from_response(&r, &tick).expect("actions");
-                    if env.step(&actions).done {
-                        break;
-                    }
-                }
-                let outcome = match env.summary().outcome {
-                    Some(sim::Outcome::Success) => pb::EpisodeOutcome::Won,
-                    Some(sim::Outcome::HvuDestroyed) => pb::EpisodeOutcome::HvuDestroyed,
-                    Some(sim::Outcome::Timeout) => pb::EpisodeOutcome::Timeout,
-                    None => pb::EpisodeOutcome::Unspecified,
-                };
-                c.end_episode(pb::EndEpisodeRequest {
-                    swarm_id: swarm.clone(),
-                    episode_id: episode,
-                    outcome: outcome as i32,
-                })
-                .await
-                .expect("EndEpisode");
+                tests::play_episode(&mut c, &swarm, &format!("r{round}-e{e}"), seed, |_| {}).await;
                 e += 1;
             }
         }));
@@ -99,27 +70,6 @@ async fn play_until_decided(svc: &tests::Running, swarms: usize, round: usize) {
     for t in tasks {
         t.await.expect("swarm task");
     }
-}
-
-/// The bundled weights under version `version`, at `dir`.
-fn same_weights(dir: &std::path::Path, version: &str) {
-    let src = tests::default_checkpoint();
-    std::fs::create_dir_all(dir).unwrap();
-    std::fs::copy(
-        src.join(policy::checkpoint::WEIGHTS_FILE),
-        dir.join(policy::checkpoint::WEIGHTS_FILE),
-    )
-    .unwrap();
-    let mut m: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(src.join(policy::checkpoint::MANIFEST_FILE)).unwrap(),
-    )
-    .unwrap();
-    m["version"] = version.into();
-    std::fs::write(
-        dir.join(policy::checkpoint::MANIFEST_FILE),
-        serde_json::to_string_pretty(&m).unwrap(),
-    )
-    .unwrap();
 }
 
 /// Runs one canary of `candidate` and prints its row; returns its phase.
@@ -160,7 +110,7 @@ async fn main() {
     let mut rolled_back = 0;
     for k in 0..repeats {
         let dir = tmp.join(&format!("same-{k}"));
-        same_weights(&dir, &format!("same-{k}"));
+        tests::copy_bundled_as(&dir, &format!("same-{k}"));
         match one(&svc, "equal", &dir, swarms, k).await {
             Phase::Promoted => promoted += 1,
             Phase::RolledBack => rolled_back += 1,
@@ -177,7 +127,7 @@ async fn main() {
     })
     .await;
     let better = tmp.join("bundled");
-    same_weights(&better, "bundled");
+    tests::copy_bundled_as(&better, "bundled");
     let b = one(&svc, "better", &better, swarms, 1000).await;
     svc.stop().await.expect("stop");
     let svc = start_with_admin(ServiceConfig::default()).await;

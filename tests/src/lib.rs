@@ -220,3 +220,64 @@ pub async fn eventually(within: Duration, mut cond: impl FnMut() -> bool) -> boo
     }
     cond()
 }
+
+/// The bundled checkpoint's weights under version `version`, written at
+/// `dir` (a candidate exactly as good as the serving one).
+pub fn copy_bundled_as(dir: &std::path::Path, version: &str) {
+    use policy::checkpoint::{MANIFEST_FILE, WEIGHTS_FILE};
+    let src = default_checkpoint();
+    std::fs::create_dir_all(dir).expect("checkpoint directory");
+    std::fs::copy(src.join(WEIGHTS_FILE), dir.join(WEIGHTS_FILE)).expect("copy the weights");
+    let text = std::fs::read_to_string(src.join(MANIFEST_FILE)).expect("bundled manifest");
+    let mut manifest: serde_json::Value = serde_json::from_str(&text).expect("manifest JSON");
+    manifest["version"] = version.into();
+    std::fs::write(
+        dir.join(MANIFEST_FILE),
+        serde_json::to_string_pretty(&manifest).expect("manifest JSON"),
+    )
+    .expect("write the manifest");
+}
+
+/// Plays one real 4v3 episode (seed `seed`) as `swarm`/`episode`, the
+/// simulator's escorts steered by the service's answers (every call must
+/// succeed; `on_answer` sees each), then ends it with its outcome.
+pub async fn play_episode(
+    c: &mut PolicyServiceClient<Channel>,
+    swarm: &str,
+    episode: &str,
+    seed: u64,
+    mut on_answer: impl FnMut(&pb::ActResponse),
+) {
+    let mut env = sim::Env::new(sim::Preset::V4v3.config(), seed).expect("preset");
+    loop {
+        let mut tick = env.observation().clone();
+        tick.swarm_id = swarm.into();
+        tick.episode_id = episode.into();
+        let r = c
+            .act(request(&tick))
+            .await
+            .expect("no call fails")
+            .into_inner();
+        on_answer(&r);
+        let actions = wire::convert::actions_from_response(&r, &tick).expect("actions");
+        if env.step(&actions).done {
+            break;
+        }
+    }
+    let outcome = match env.summary().outcome {
+        Some(sim::Outcome::Success) => pb::EpisodeOutcome::Won,
+        Some(sim::Outcome::HvuDestroyed) => pb::EpisodeOutcome::HvuDestroyed,
+        Some(sim::Outcome::Timeout) => pb::EpisodeOutcome::Timeout,
+        None => pb::EpisodeOutcome::Unspecified,
+    };
+    let ended = c
+        .end_episode(pb::EndEpisodeRequest {
+            swarm_id: swarm.into(),
+            episode_id: episode.into(),
+            outcome: outcome as i32,
+        })
+        .await
+        .expect("EndEpisode")
+        .into_inner();
+    assert!(ended.ended, "{swarm} {episode} had a session");
+}

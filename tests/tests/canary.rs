@@ -52,46 +52,16 @@ async fn play(
                 if stop.load(Ordering::Acquire) {
                     break;
                 }
-                let cfg = sim::Preset::V4v3.config();
                 let seed = sim::episode_seed(77, (s * 1000 + e) as u64);
-                let mut env = sim::Env::new(cfg, seed).expect("preset");
-                let episode = format!("e{e}");
                 let mut seen = BTreeSet::new();
                 let mut during = canary_running(&app);
-                loop {
-                    let mut tick = env.observation().clone();
-                    tick.swarm_id.clone_from(&swarm);
-                    tick.episode_id.clone_from(&episode);
-                    let r = c
-                        .act(wire::convert::request_from_tick(&tick))
-                        .await
-                        .expect("no call fails")
-                        .into_inner();
+                tests::play_episode(&mut c, &swarm, &format!("e{e}"), seed, |r| {
                     if seen.is_empty() {
                         during &= canary_running(&app);
                     }
                     seen.insert(r.model_version.clone());
-                    let actions = wire::convert::actions_from_response(&r, &tick).unwrap();
-                    if env.step(&actions).done {
-                        break;
-                    }
-                }
-                let outcome = match env.summary().outcome {
-                    Some(sim::Outcome::Success) => pb::EpisodeOutcome::Won,
-                    Some(sim::Outcome::HvuDestroyed) => pb::EpisodeOutcome::HvuDestroyed,
-                    Some(sim::Outcome::Timeout) => pb::EpisodeOutcome::Timeout,
-                    None => pb::EpisodeOutcome::Unspecified,
-                };
-                let ended = c
-                    .end_episode(pb::EndEpisodeRequest {
-                        swarm_id: swarm.clone(),
-                        episode_id: episode,
-                        outcome: outcome as i32,
-                    })
-                    .await
-                    .unwrap()
-                    .into_inner();
-                assert!(ended.ended);
+                })
+                .await;
                 episodes.push((seen, during));
             }
             (swarm, episodes)
@@ -218,23 +188,7 @@ async fn the_serving_weights_under_a_new_version_are_promoted() {
     let incumbent = tests::default_version();
     let tmp = TempDir::new("canary-equal");
     let same = tmp.join("same");
-    std::fs::create_dir_all(&same).unwrap();
-    let src = tests::default_checkpoint();
-    std::fs::copy(
-        src.join(policy::checkpoint::WEIGHTS_FILE),
-        same.join(policy::checkpoint::WEIGHTS_FILE),
-    )
-    .unwrap();
-    let mut manifest: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(src.join(policy::checkpoint::MANIFEST_FILE)).unwrap(),
-    )
-    .unwrap();
-    manifest["version"] = "same-weights".into();
-    std::fs::write(
-        same.join(policy::checkpoint::MANIFEST_FILE),
-        serde_json::to_string_pretty(&manifest).unwrap(),
-    )
-    .unwrap();
+    tests::copy_bundled_as(&same, "same-weights");
     load_canary(
         &svc,
         &same,
