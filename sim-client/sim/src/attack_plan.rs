@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 /// at its own time; an attacker that meets an escort while gathering strikes
 /// at once. Bearings are relative to the HVU's heading when the raid starts,
 /// mirrored to either side at random per episode.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AttackPlan {
     /// When the main group leaves the ring and strikes, s after the start.

@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Kinematic limits of one kind of boat (escort or attacker USV).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct BoatConfig {
     /// Top speed through the water, m/s.

@@ -12,7 +12,7 @@ use crate::geometry::LayoutConfig;
 use crate::opponents::OpponentConfig;
 
 /// The high-value unit and its route.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct HvuConfig {
     /// Cruise speed along the path, m/s.
@@ -23,10 +23,22 @@ pub struct HvuConfig {
     pub accel_mps2: f32,
     /// Time limit as a multiple of the nominal path time (length / speed).
     pub time_limit_factor: f32,
+    /// A time limit in seconds instead (a convoy's schedule); when set,
+    /// `time_limit_factor` is not used.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_limit_s: Option<f32>,
+}
+
+impl HvuConfig {
+    /// Seconds the HVU has to run a route of `length_m`.
+    pub fn time_limit(&self, length_m: f32) -> f32 {
+        self.time_limit_s
+            .unwrap_or(length_m / self.speed_mps * self.time_limit_factor)
+    }
 }
 
 /// Ocean disturbance: a per-episode current plus per-boat noise.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct OceanConfig {
     /// The current's speed is drawn uniformly in `[0, max_current_mps]`, direction uniform.
@@ -36,7 +48,7 @@ pub struct OceanConfig {
 }
 
 /// Radar: long range, 360 degrees, coarse, untyped, detection probability below 1.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RadarConfig {
     /// Instrumented range, m.
@@ -54,7 +66,7 @@ pub struct RadarConfig {
 }
 
 /// Optical (EO/IR): short range, limited field of view, line of sight, precise and typed.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct OpticalConfig {
     /// Range, m.
@@ -83,7 +95,7 @@ impl OpticalConfig {
 }
 
 /// Both sensors plus the noise multiplier of the "increased sensor noise" condition.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SensorConfig {
     /// Radar parameters.
@@ -102,7 +114,7 @@ pub struct SensorConfig {
 /// each escort (`domain::Clearance`): exact (a chart is surveyed, not
 /// sensed), no noise and no random draw, so it changes no episode's
 /// random stream.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ChartConfig {
     /// Rays of the scan, at equal bearings from the escort's heading (0:
@@ -121,7 +133,7 @@ impl ChartConfig {
 }
 
 /// Weapons and interception.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EngagementConfig {
     /// An attacker within this distance of the HVU damages it, m.
@@ -143,7 +155,7 @@ pub struct EngagementConfig {
 }
 
 /// Reward weights: `R = alpha R_task + beta R_safe + gamma R_energy` (shared by the team).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RewardConfig {
     /// Weight of the task term (damage taken, attackers neutralized, outcome).
@@ -161,7 +173,7 @@ pub struct RewardConfig {
 }
 
 /// Where the attackers appear, relative to the HVU's start.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SpawnConfig {
     /// Minimum spawn distance from the HVU, m.
@@ -170,12 +182,17 @@ pub struct SpawnConfig {
     pub attacker_max_range_m: f32,
     /// Attackers spawn within +- this of a random main bearing, deg.
     pub attacker_sector_deg: f32,
+    /// Where the main bearing is drawn: `[min, max]` compass degrees
+    /// (clockwise from north) from the HVU's start, uniformly; absent:
+    /// within 90 degrees of the HVU's overall direction of travel.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub attacker_bearing_deg: Option<[f32; 2]>,
     /// Radius of the escorts' formation around the HVU at start, m.
     pub escort_formation_m: f32,
 }
 
 /// Everything needed to build an [`crate::Env`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ScenarioConfig {
     /// Human-readable scenario name (e.g. `4v3`).
@@ -221,7 +238,7 @@ impl Default for ScenarioConfig {
 }
 
 /// The scenario presets of the paper's experiments.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum Preset {
     /// 2 escorts vs 2 attackers.
     V2v2,
@@ -317,6 +334,7 @@ impl ScenarioConfig {
                 radius_m: 25.0,
                 accel_mps2: 0.3,
                 time_limit_factor: 1.2,
+                time_limit_s: None,
             },
             ocean: OceanConfig {
                 max_current_mps: 0.6,
@@ -363,6 +381,7 @@ impl ScenarioConfig {
                 attacker_min_range_m: 2_200.0,
                 attacker_max_range_m: 3_200.0,
                 attacker_sector_deg: 70.0,
+                attacker_bearing_deg: None,
                 escort_formation_m: 350.0,
             },
         }
@@ -410,14 +429,41 @@ impl ScenarioConfig {
         }
         pos("sea_size_m", self.sea_size_m)?;
         pos("dt_s", self.dt_s)?;
-        for (name, b) in [("escort", &self.escort), ("attacker", &self.attacker)] {
-            let _ = name;
-            pos("boat.max_speed_mps", b.max_speed_mps)?;
-            pos("boat.accel_mps2", b.accel_mps2)?;
-            pos("boat.brake_mps2", b.brake_mps2)?;
-            pos("boat.max_turn_rate_dps", b.max_turn_rate_dps)?;
-            pos("boat.full_turn_speed_mps", b.full_turn_speed_mps)?;
-            pos("boat.radius_m", b.radius_m)?;
+        for (fields, b) in [
+            (
+                [
+                    "escort.max_speed_mps",
+                    "escort.accel_mps2",
+                    "escort.brake_mps2",
+                    "escort.max_turn_rate_dps",
+                    "escort.full_turn_speed_mps",
+                    "escort.radius_m",
+                ],
+                &self.escort,
+            ),
+            (
+                [
+                    "attacker.max_speed_mps",
+                    "attacker.accel_mps2",
+                    "attacker.brake_mps2",
+                    "attacker.max_turn_rate_dps",
+                    "attacker.full_turn_speed_mps",
+                    "attacker.radius_m",
+                ],
+                &self.attacker,
+            ),
+        ] {
+            let values = [
+                b.max_speed_mps,
+                b.accel_mps2,
+                b.brake_mps2,
+                b.max_turn_rate_dps,
+                b.full_turn_speed_mps,
+                b.radius_m,
+            ];
+            for (field, v) in fields.into_iter().zip(values) {
+                pos(field, v)?;
+            }
         }
         pos("hvu.speed_mps", self.hvu.speed_mps)?;
         pos("hvu.radius_m", self.hvu.radius_m)?;
@@ -427,6 +473,17 @@ impl ScenarioConfig {
                 field: "hvu.time_limit_factor",
                 reason: "must be >= 1",
             });
+        }
+        if let Some(t) = self.hvu.time_limit_s {
+            pos("hvu.time_limit_s", t)?;
+        }
+        if let Some([lo, hi]) = self.spawn.attacker_bearing_deg {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi && hi - lo <= 360.0) {
+                return Err(ConfigError::Invalid {
+                    field: "spawn.attacker_bearing_deg",
+                    reason: "must be [min, max] with min <= max <= min + 360",
+                });
+            }
         }
         nonneg("ocean.max_current_mps", self.ocean.max_current_mps)?;
         nonneg("ocean.noise_mps", self.ocean.noise_mps)?;
@@ -498,6 +555,9 @@ impl ScenarioConfig {
                     reason: "must be finite",
                 });
             }
+        }
+        if let crate::opponents::OpponentConfig::Mix(mix) = &self.opponent {
+            mix.validate()?;
         }
         self.layout.validate()?;
         Ok(())

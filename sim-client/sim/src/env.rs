@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use crate::boat::BoatConfig;
 use crate::config::ScenarioConfig;
 use crate::error::ConfigError;
-use crate::geometry::Map;
+use crate::geometry::{LayoutConfig, Map};
 use crate::opponents::{
     build_opponent, AttackerObservation, AttackerPolicy, AttackerSelf, BoatTruth, Tactic,
 };
@@ -284,8 +284,12 @@ impl Env {
         self.seed = seed;
         let cfg = &self.cfg;
         let n = cfg.num_escorts;
-        let mut map_rng = StdRng::seed_from_u64(mix(seed, 1));
-        self.world.map = Map::generate(&cfg.layout, cfg.sea_size_m, &mut map_rng);
+        // A fixed layout's map (perhaps a 10,000-vertex coastline) is built
+        // once, in `new`; the others are drawn (or rebuilt) per episode.
+        if !matches!(cfg.layout, LayoutConfig::Fixed(_)) {
+            let mut map_rng = StdRng::seed_from_u64(mix(seed, 1));
+            self.world.map = Map::generate(&cfg.layout, cfg.sea_size_m, &mut map_rng);
+        }
         let mut opp_rng = StdRng::seed_from_u64(mix(seed, 2));
         if !self.external_opponent {
             self.opponent = build_opponent(&cfg.opponent, &mut opp_rng);
@@ -311,8 +315,7 @@ impl Env {
             path_s: 0.0,
             damage: 0.0,
         };
-        let nominal = map.path_length() / cfg.hvu.speed_mps;
-        self.world.max_ticks = (nominal * cfg.hvu.time_limit_factor / cfg.dt_s).ceil() as u64;
+        self.world.max_ticks = (cfg.hvu.time_limit(map.path_length()) / cfg.dt_s).ceil() as u64;
 
         // Escorts on a ring around the HVU, heading with it.
         for (i, e) in self.world.escorts.iter_mut().enumerate() {
@@ -331,7 +334,10 @@ impl Env {
         let end = *map.path.last().expect("path");
         let travel = end - p0;
         let travel_dir = travel.y.atan2(travel.x);
-        let main = travel_dir + rng.random_range(-90.0f32..=90.0).to_radians();
+        let main = match cfg.spawn.attacker_bearing_deg {
+            Some([lo, hi]) => (90.0 - rng.random_range(lo..=hi)).to_radians(),
+            None => travel_dir + rng.random_range(-90.0f32..=90.0).to_radians(),
+        };
         let sector = cfg.spawn.attacker_sector_deg.to_radians();
         let sea = cfg.sea_size_m;
         let margin = 100.0;

@@ -12,6 +12,14 @@ pub enum ConfigError {
         /// What is wrong with it.
         reason: &'static str,
     },
+    /// A part of a fixed layout that cannot run (its place named).
+    #[error("invalid scenario config: {field} {reason}")]
+    Layout {
+        /// The offending field, dotted path with indices.
+        field: String,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// No preset by that name.
     #[error("unknown scenario preset {0:?} (known: 2v2, 4v3, 6v5, 4v4, 4v3-noise)")]
     UnknownPreset(String),

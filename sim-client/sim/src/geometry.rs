@@ -10,7 +10,9 @@
 
 use parry2d::math::Vector as V2;
 use parry2d::query::{PointQuery, Ray, RayCast};
-use parry2d::shape::{Ball, ConvexPolygon};
+use std::sync::Arc;
+
+use parry2d::shape::{Ball, ConvexPolygon, Polyline};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -20,12 +22,15 @@ use crate::error::ConfigError;
 const PUSH_OUT_SLACK_M: f32 = 0.05;
 
 /// Which obstacles and HVU path an episode uses.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum LayoutConfig {
     /// One of the fixed benchmark layouts (same map every episode).
     Named(NamedLayout),
     /// A new map every episode, drawn from the episode seed.
     Procedural(ProceduralLayout),
+    /// A user's own waters, written in a scenario file: the same obstacles
+    /// and route every episode.
+    Fixed(FixedLayout),
 }
 
 impl Default for LayoutConfig {
@@ -39,12 +44,255 @@ impl LayoutConfig {
         match self {
             LayoutConfig::Named(_) => Ok(()),
             LayoutConfig::Procedural(p) => p.validate(),
+            LayoutConfig::Fixed(f) => f.validate(),
+        }
+    }
+}
+
+/// A fixed layout in local metres: x east, y north, the sea spanning
+/// `[0, sea_size_m]` on both axes. Islands may be any simple polygon
+/// (convex or not, either winding); GeoJSON coastlines are read into
+/// `islands` by [`crate::scenario`] when the file is loaded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FixedLayout {
+    /// The HVU's waypoints, start first, m; at least two.
+    pub route: Vec<[f32; 2]>,
+    /// Islands and coastline: polygons, m.
+    #[serde(default)]
+    pub islands: Vec<IslandConfig>,
+    /// Rocks: circles, m.
+    #[serde(default)]
+    pub rocks: Vec<RockConfig>,
+    /// Coastlines to read from GeoJSON files (resolved when the scenario
+    /// file is loaded; a config that still holds one cannot run).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub geojson: Vec<GeoJsonImport>,
+}
+
+/// One island or stretch of coast: a simple polygon (no edge crosses
+/// another), given once around without repeating the first vertex.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct IslandConfig {
+    /// What the user calls it (shown in errors), may be empty.
+    #[serde(default)]
+    pub name: String,
+    /// Vertices, m.
+    pub points: Vec<[f32; 2]>,
+}
+
+/// One rock: a circle.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RockConfig {
+    /// Centre, m.
+    pub center: [f32; 2],
+    /// Radius, m.
+    pub radius_m: f32,
+}
+
+/// A GeoJSON file of Polygon and MultiPolygon features (WGS84 longitude,
+/// latitude) read as islands: each polygon's outer ring becomes one island
+/// (holes, lakes inside land, are ignored). Projection: a local tangent
+/// plane at the origin, `x = R (lon - lon0) cos(lat0)`, `y = R (lat - lat0)`
+/// with R = 6,371,008.8 m (the mean Earth radius), placed so the origin sits
+/// at `origin_m` in the sea; within 10 km of the origin its distances are
+/// off by under 0.1% below 60 degrees of latitude.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct GeoJsonImport {
+    /// The file, relative to the scenario file.
+    pub path: String,
+    /// Latitude of the origin, deg (north positive).
+    pub origin_lat_deg: f64,
+    /// Longitude of the origin, deg (east positive).
+    pub origin_lon_deg: f64,
+    /// Where the origin lies in the sea, m.
+    pub origin_m: [f32; 2],
+}
+
+/// The signed area of a polygon (positive when counter-clockwise), m^2.
+pub fn signed_area(points: &[V2]) -> f32 {
+    let n = points.len();
+    (0..n)
+        .map(|i| points[i].perp_dot(points[(i + 1) % n]))
+        .sum::<f32>()
+        / 2.0
+}
+
+/// Whether a polygon (either winding) is convex, collinear vertices allowed.
+pub fn is_convex(points: &[V2]) -> bool {
+    let n = points.len();
+    let mut sign = 0.0f32;
+    for i in 0..n {
+        let (a, b, c) = (points[i], points[(i + 1) % n], points[(i + 2) % n]);
+        let cross = (b - a).perp_dot(c - b);
+        if cross.abs() <= 1e-6 * (b - a).length() * (c - b).length() {
+            continue;
+        }
+        if sign == 0.0 {
+            sign = cross.signum();
+        } else if cross.signum() != sign {
+            return false;
+        }
+    }
+    true
+}
+
+/// Whether the segments `a0 -> a1` and `b0 -> b1` cross or touch.
+pub fn segments_intersect(a0: V2, a1: V2, b0: V2, b1: V2) -> bool {
+    let orient = |p: V2, q: V2, r: V2| (q - p).perp_dot(r - p);
+    let on = |p: V2, q: V2, r: V2| {
+        r.x >= p.x.min(q.x) && r.x <= p.x.max(q.x) && r.y >= p.y.min(q.y) && r.y <= p.y.max(q.y)
+    };
+    let (d1, d2) = (orient(b0, b1, a0), orient(b0, b1, a1));
+    let (d3, d4) = (orient(a0, a1, b0), orient(a0, a1, b1));
+    if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0))
+        && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0))
+    {
+        return true;
+    }
+    (d1 == 0.0 && on(b0, b1, a0))
+        || (d2 == 0.0 && on(b0, b1, a1))
+        || (d3 == 0.0 && on(a0, a1, b0))
+        || (d4 == 0.0 && on(a0, a1, b1))
+}
+
+/// The first pair of edges of a closed polygon that cross (edge `i` runs
+/// from vertex `i` to `i + 1`), edges that share a vertex excepted; found
+/// through the edges' bounding-volume tree, so a 10,000-vertex coastline
+/// takes milliseconds.
+pub fn self_intersection(points: &[V2]) -> Option<(usize, usize)> {
+    let n = points.len();
+    if n < 4 {
+        return None;
+    }
+    let line = closed_polyline(points.to_vec());
+    let mut found: Option<(usize, usize)> = None;
+    let mut workspace = parry2d::partitioning::BvhWorkspace::default();
+    line.bvh()
+        .traverse_bvtt_single_tree::<false>(&mut workspace, &mut |i, j| {
+            let (i, j) = (i.min(j) as usize, i.max(j) as usize);
+            if found.is_some() || i == j || j == i + 1 || (i == 0 && j == n - 1) {
+                return;
+            }
+            let (a, b) = (line.segment(i as u32), line.segment(j as u32));
+            if segments_intersect(a.a, a.b, b.a, b.b) {
+                found = Some((i, j));
+            }
+        });
+    found
+}
+
+fn closed_polyline(points: Vec<V2>) -> Polyline {
+    let n = points.len() as u32;
+    let indices = (0..n).map(|i| [i, (i + 1) % n]).collect();
+    Polyline::new(points, Some(indices))
+}
+
+impl FixedLayout {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |field: String, reason: String| Err(ConfigError::Layout { field, reason });
+        if !self.geojson.is_empty() {
+            return bad(
+                "layout.Fixed.geojson".into(),
+                "is read when a scenario file is loaded (sim::scenario); load the file with it"
+                    .into(),
+            );
+        }
+        if self.route.len() < 2 {
+            return bad(
+                "layout.Fixed.route".into(),
+                format!("needs at least two waypoints, has {}", self.route.len()),
+            );
+        }
+        let finite = |p: &[f32; 2]| p[0].is_finite() && p[1].is_finite();
+        for (i, w) in self.route.iter().enumerate() {
+            if !finite(w) {
+                return bad(format!("layout.Fixed.route[{i}]"), "must be finite".into());
+            }
+            if i > 0 && v(w[0], w[1]).distance(v(self.route[i - 1][0], self.route[i - 1][1])) < 1.0
+            {
+                return bad(
+                    format!("layout.Fixed.route[{i}]"),
+                    "repeats the waypoint before it (legs must be at least 1 m long)".into(),
+                );
+            }
+        }
+        for (i, island) in self.islands.iter().enumerate() {
+            let field = || format!("layout.Fixed.islands[{i}]{}", island.label());
+            if island.points.len() < 3 {
+                return bad(
+                    field(),
+                    format!("needs at least 3 points, has {}", island.points.len()),
+                );
+            }
+            if let Some(k) = island.points.iter().position(|p| !finite(p)) {
+                return bad(field(), format!("point {k} is not finite"));
+            }
+            let pts = island.vertices();
+            if signed_area(&pts).abs() < 1.0 {
+                return bad(field(), "has no area (its points are on one line)".into());
+            }
+            if let Some((a, b)) = self_intersection(&pts) {
+                return bad(
+                    field(),
+                    format!(
+                        "crosses itself: edge {a} ({:?} -> {:?}) crosses edge {b} ({:?} -> {:?})",
+                        island.points[a],
+                        island.points[(a + 1) % pts.len()],
+                        island.points[b],
+                        island.points[(b + 1) % pts.len()]
+                    ),
+                );
+            }
+        }
+        for (i, r) in self.rocks.iter().enumerate() {
+            if !(finite(&r.center) && r.radius_m.is_finite() && r.radius_m > 0.0) {
+                return bad(
+                    format!("layout.Fixed.rocks[{i}]"),
+                    "needs a finite centre and a radius_m > 0".into(),
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// The map of this layout (validated first).
+    pub fn map(&self, sea_size: f32) -> Map {
+        let mut obstacles: Vec<Obstacle> = self
+            .islands
+            .iter()
+            .filter_map(|i| Obstacle::polygon_of(&i.vertices()))
+            .collect();
+        obstacles.extend(
+            self.rocks
+                .iter()
+                .map(|r| Obstacle::rock(v(r.center[0], r.center[1]), r.radius_m)),
+        );
+        let path = self.route.iter().map(|w| v(w[0], w[1])).collect();
+        Map::new(sea_size, obstacles, path)
+    }
+}
+
+impl IslandConfig {
+    /// The vertices as the simulator's vectors.
+    pub fn vertices(&self) -> Vec<V2> {
+        self.points.iter().map(|p| v(p[0], p[1])).collect()
+    }
+
+    fn label(&self) -> String {
+        if self.name.is_empty() {
+            String::new()
+        } else {
+            format!(" ({:?})", self.name)
         }
     }
 }
 
 /// The fixed benchmark layouts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum NamedLayout {
     /// No obstacles: a straight 1.5 km run east through the middle of the sea.
     OpenSea,
@@ -55,7 +303,7 @@ pub enum NamedLayout {
 }
 
 /// Parameters of the seeded procedural layouts.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ProceduralLayout {
     /// Number of islands (convex polygons).
@@ -135,6 +383,10 @@ pub enum ObstacleShape {
     Polygon(ConvexPolygon),
     /// A ball centred on the obstacle's `center`.
     Ball(Ball),
+    /// Any simple polygon (a coastline, an island that is not convex): its
+    /// closed outline, wound counter-clockwise, shared between the clones
+    /// of a map (a branched simulator copies no vertices).
+    Outline(Arc<Polyline>),
 }
 
 /// One static obstacle: its shape plus a bounding circle for cheap rejection.
@@ -179,11 +431,48 @@ impl Obstacle {
         })
     }
 
+    /// An island of any simple polygon (either winding): convex ones as a
+    /// [`ConvexPolygon`], the others as their outline; `None` if degenerate.
+    pub fn polygon_of(points: &[V2]) -> Option<Obstacle> {
+        if is_convex(points) {
+            return Obstacle::island(points);
+        }
+        let mut pts = points.to_vec();
+        if signed_area(&pts) < 0.0 {
+            pts.reverse();
+        }
+        let n = pts.len() as f32;
+        let center = pts.iter().fold(V2::ZERO, |a, p| a + *p) / n;
+        let bound_radius = pts.iter().map(|p| p.distance(center)).fold(0.0, f32::max);
+        Some(Obstacle {
+            kind: ObstacleKind::Island,
+            shape: ObstacleShape::Outline(Arc::new(closed_polyline(pts))),
+            center,
+            bound_radius,
+        })
+    }
+
     /// The island's vertices (counter-clockwise) or, for a rock, `None`.
     pub fn polygon(&self) -> Option<&[V2]> {
         match &self.shape {
             ObstacleShape::Polygon(p) => Some(p.points()),
+            ObstacleShape::Outline(l) => Some(l.vertices()),
             ObstacleShape::Ball(_) => None,
+        }
+    }
+
+    /// The nearest surface point to `p` and whether `p` is inside (polygons).
+    fn project(&self, p: V2) -> Option<(V2, bool)> {
+        match &self.shape {
+            ObstacleShape::Ball(_) => None,
+            ObstacleShape::Polygon(poly) => {
+                let proj = poly.project_local_point(p, false);
+                Some((proj.point, proj.is_inside))
+            }
+            ObstacleShape::Outline(line) => {
+                let (proj, _) = line.project_local_point_assuming_solid_interior_ccw(p);
+                Some((proj.point, proj.is_inside))
+            }
         }
     }
 
@@ -191,10 +480,10 @@ impl Obstacle {
     pub fn signed_distance(&self, p: V2) -> f32 {
         match &self.shape {
             ObstacleShape::Ball(b) => p.distance(self.center) - b.radius,
-            ObstacleShape::Polygon(poly) => {
-                let proj = poly.project_local_point(p, false);
-                let d = p.distance(proj.point);
-                if proj.is_inside {
+            ObstacleShape::Polygon(_) | ObstacleShape::Outline(_) => {
+                let (point, inside) = self.project(p).expect("a polygon projects");
+                let d = p.distance(point);
+                if inside {
                     -d
                 } else {
                     d
@@ -212,8 +501,10 @@ impl Obstacle {
                 ball.cast_local_ray(&ray, 1.0, true).is_some()
             }
             ObstacleShape::Polygon(poly) => {
-                let ray = Ray::new(a, d);
-                poly.cast_local_ray(&ray, 1.0, true).is_some()
+                poly.cast_local_ray(&Ray::new(a, d), 1.0, true).is_some()
+            }
+            ObstacleShape::Outline(line) => {
+                line.cast_local_ray(&Ray::new(a, d), 1.0, true).is_some()
             }
         }
     }
@@ -226,6 +517,7 @@ impl Obstacle {
                 ball.cast_local_ray(&Ray::new(a - self.center, dir), max, true)
             }
             ObstacleShape::Polygon(poly) => poly.cast_local_ray(&Ray::new(a, dir), max, true),
+            ObstacleShape::Outline(line) => line.cast_local_ray(&Ray::new(a, dir), max, true),
         }
     }
 
@@ -244,15 +536,15 @@ impl Obstacle {
                 *p = self.center + n * (min + PUSH_OUT_SLACK_M);
                 Some(n)
             }
-            ObstacleShape::Polygon(poly) => {
-                let proj = poly.project_local_point(*p, false);
-                let d = *p - proj.point;
+            ObstacleShape::Polygon(_) | ObstacleShape::Outline(_) => {
+                let (point, inside) = self.project(*p).expect("a polygon projects");
+                let d = *p - point;
                 let dist = d.length();
-                if !proj.is_inside && dist >= radius {
+                if !inside && dist >= radius {
                     return None;
                 }
                 let n = if dist > 1e-6 {
-                    if proj.is_inside {
+                    if inside {
                         -d / dist
                     } else {
                         d / dist
@@ -260,7 +552,7 @@ impl Obstacle {
                 } else {
                     (*p - self.center).normalize_or(V2::X)
                 };
-                *p = proj.point + n * (radius + PUSH_OUT_SLACK_M);
+                *p = point + n * (radius + PUSH_OUT_SLACK_M);
                 Some(n)
             }
         }
@@ -316,6 +608,7 @@ impl Map {
         match layout {
             LayoutConfig::Named(n) => named(*n, sea_size),
             LayoutConfig::Procedural(p) => procedural(p, sea_size, rng),
+            LayoutConfig::Fixed(f) => f.map(sea_size),
         }
     }
 

@@ -30,6 +30,7 @@ pub mod error;
 pub mod geometry;
 pub mod metrics;
 pub mod opponents;
+pub mod scenario;
 mod sensors;
 pub mod setup;
 pub mod vec_env;
@@ -41,12 +42,13 @@ pub use config::{Preset, ScenarioConfig};
 pub use controllers::{Baseline, EscortController, HoldStill, RandomEscort, ScriptedEscort};
 pub use env::{Env, EpisodeSummary, Outcome, RewardComponents, StepEvents, StepResult};
 pub use error::ConfigError;
-pub use geometry::{LayoutConfig, Map, NamedLayout, ProceduralLayout};
+pub use geometry::{FixedLayout, LayoutConfig, Map, NamedLayout, ProceduralLayout};
 pub use metrics::{evaluate, run_episode, Interval, MetricsSummary};
 pub use opponents::{
     AdaptiveConfig, AdaptiveOpponent, AttackerObservation, AttackerPolicy, OpponentConfig,
-    PlannedAttack, RuleOpponent, Tactic,
+    PlannedAttack, RuleOpponent, Tactic, TacticMix,
 };
+pub use scenario::{Scenario, ScenarioError, ScenarioId};
 pub use setup::{episode_seed, Opponent};
 pub use vec_env::VecEnv;
 pub use world::{AttackerState, BoatState, HvuTruth, World};

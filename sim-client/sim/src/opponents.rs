@@ -23,7 +23,7 @@ use crate::boat::BoatConfig;
 use crate::geometry::Map;
 
 /// Who drives the attackers in a scenario.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum OpponentConfig {
     /// One rule tactic for every episode.
     Rule(Tactic),
@@ -38,10 +38,59 @@ pub enum OpponentConfig {
     /// A learned attacker of the bundled population
     /// ([`crate::attack_plan::learned`]) drawn for each episode.
     Learned,
+    /// An opponent drawn for each episode by weight: a scenario's expected
+    /// threat.
+    Mix(TacticMix),
+}
+
+/// Weights over the opponents an episode's is drawn from; the ones not
+/// named weigh 0, and at least one must weigh more.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct TacticMix {
+    /// [`Tactic::StraightCharge`].
+    pub straight_charge: f32,
+    /// [`Tactic::Pack`].
+    pub pack: f32,
+    /// [`Tactic::CirclePatrol`].
+    pub circle_patrol: f32,
+    /// [`Tactic::DecoyFlank`].
+    pub decoy_flank: f32,
+    /// [`Tactic::EvasiveCharge`].
+    pub evasive_charge: f32,
+    /// The adaptive opponent with its default settings.
+    pub adaptive: f32,
+    /// A bundled learned attacker, itself drawn uniformly.
+    pub learned: f32,
+}
+
+impl TacticMix {
+    fn weights(&self) -> [f32; 7] {
+        [
+            self.straight_charge,
+            self.pack,
+            self.circle_patrol,
+            self.decoy_flank,
+            self.evasive_charge,
+            self.adaptive,
+            self.learned,
+        ]
+    }
+
+    pub(crate) fn validate(&self) -> Result<(), crate::ConfigError> {
+        let w = self.weights();
+        if w.iter().any(|x| !(x.is_finite() && *x >= 0.0)) || w.iter().sum::<f32>() <= 0.0 {
+            return Err(crate::ConfigError::Invalid {
+                field: "opponent.Mix",
+                reason: "weights must be finite, >= 0, and not all 0",
+            });
+        }
+        Ok(())
+    }
 }
 
 /// When the adaptive opponent gives up on its current tactic.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AdaptiveConfig {
     /// Never switch sooner than this after the last switch, s.
@@ -64,7 +113,7 @@ impl Default for AdaptiveConfig {
 }
 
 /// The five rule tactics.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum Tactic {
     /// Every attacker runs straight at the HVU (lead pursuit) and holds at stand-off range.
     StraightCharge,
@@ -765,6 +814,23 @@ pub(crate) fn build_opponent(cfg: &OpponentConfig, rng: &mut impl Rng) -> Box<dy
                 population[rng.random_range(0..population.len())].plan
             };
             Box::new(PlannedAttack::new(plan))
+        }
+        OpponentConfig::Mix(mix) => {
+            let w = mix.weights();
+            let mut u = rng.random_range(0.0..w.iter().sum::<f32>());
+            let k = w
+                .iter()
+                .position(|x| {
+                    u -= x;
+                    u < 0.0
+                })
+                .unwrap_or_else(|| w.iter().rposition(|x| *x > 0.0).unwrap_or(0));
+            let drawn = match k {
+                0..=4 => OpponentConfig::Rule(Tactic::ALL[k]),
+                5 => OpponentConfig::Adaptive(AdaptiveConfig::default()),
+                _ => OpponentConfig::Learned,
+            };
+            build_opponent(&drawn, rng)
         }
     }
 }

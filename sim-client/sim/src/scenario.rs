@@ -1,0 +1,580 @@
+//! Scenario files: a user's own waters as a TOML file, read into a checked
+//! [`ScenarioConfig`].
+//!
+//! A scenario file is the [`ScenarioConfig`] written out (every field, with
+//! `deny_unknown_fields` throughout), so anything the simulator can run a
+//! file can say: boats, sensors, engagement rules, rewards, opponents (a
+//! [`crate::opponents::TacticMix`] weighs the expected threats), spawn
+//! geometry, and the layout. Real waters are a
+//! [`crate::geometry::FixedLayout`]: the HVU's route, islands (any simple
+//! polygon), rocks and GeoJSON coastlines, in local metres (x east, y north,
+//! the sea `[0, sea_size_m]` on both axes). `sim-client/scenarios/` holds
+//! the built-in presets as files (the names `2v2`, `4v3`, ... resolve to
+//! them; a test keeps each equal to its [`crate::Preset`]) and
+//! `scenario.schema.json`, the JSON Schema editors complete and check with
+//! ([`schema`]; a test keeps it current).
+//!
+//! Loading refuses a file that cannot run with a [`ScenarioError`] naming
+//! the file, the field, its line and column: a TOML mistake (syntax, an
+//! unknown key, a wrong type), a value out of range, and what only the map
+//! shows (a route that crosses an obstacle or leaves the sea, a polygon that
+//! crosses itself or lies outside the sea, a spawn area that is all land, a
+//! time limit the HVU cannot make). [`Scenario::check_limits`] adds the
+//! service's limits on boats per swarm.
+//!
+//! A loaded [`Scenario`] carries its name and the SHA-256 of its text
+//! (GeoJSON files included), which every result file and checkpoint that
+//! names a scenario records.
+
+use std::path::{Path, PathBuf};
+
+use parry2d::math::Vector as V2;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::config::ScenarioConfig;
+use crate::error::ConfigError;
+use crate::geometry::{IslandConfig, LayoutConfig, Map};
+use crate::setup::Opponent;
+
+/// The built-in scenarios, by name: the presets' files.
+const BUILT_IN: [(&str, &str); 5] = [
+    ("2v2", include_str!("../../scenarios/2v2.toml")),
+    ("4v3", include_str!("../../scenarios/4v3.toml")),
+    ("6v5", include_str!("../../scenarios/6v5.toml")),
+    ("4v4", include_str!("../../scenarios/4v4.toml")),
+    ("4v3-noise", include_str!("../../scenarios/4v3-noise.toml")),
+];
+
+/// A scenario read from a file (or a built-in one), checked and ready to run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scenario {
+    /// Where it came from: `built-in 4v3` or the file's path.
+    pub source: String,
+    /// SHA-256 of the file's text and of every GeoJSON file it reads, hex.
+    pub sha256: String,
+    /// What to simulate (its `name` is the scenario's name).
+    pub config: ScenarioConfig,
+}
+
+/// What a result file or checkpoint records of the scenario it ran on.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ScenarioId {
+    /// The scenario's name.
+    pub name: String,
+    /// Where it came from.
+    pub source: String,
+    /// SHA-256 of its text, hex.
+    pub sha256: String,
+}
+
+/// A scenario that cannot run, and where the mistake is.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}", self.render())]
+pub struct ScenarioError {
+    /// The file (or `built-in NAME`).
+    pub file: String,
+    /// The field, dotted with indices (`layout.Fixed.islands[2]`), when known.
+    pub field: Option<String>,
+    /// Line and column (1-based) in `file`, when known.
+    pub place: Option<(usize, usize)>,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl ScenarioError {
+    fn render(&self) -> String {
+        let mut s = self.file.clone();
+        if let Some((line, col)) = self.place {
+            s += &format!(":{line}:{col}");
+        }
+        s += ": ";
+        if let Some(f) = &self.field {
+            s += &format!("{f}: ");
+        }
+        s + &self.message
+    }
+}
+
+impl Scenario {
+    /// The built-in scenarios' names.
+    pub fn built_in_names() -> Vec<&'static str> {
+        BUILT_IN.iter().map(|(n, _)| *n).collect()
+    }
+
+    /// `--scenario NAME|PATH`: a built-in name (`4v3`, ...) or the path of
+    /// a scenario file.
+    pub fn resolve(name_or_path: &str) -> Result<Scenario, ScenarioError> {
+        if let Some((name, text)) = BUILT_IN.iter().find(|(n, _)| *n == name_or_path) {
+            return Scenario::parse(text, &format!("built-in {name}"), Path::new("."));
+        }
+        let path = Path::new(name_or_path);
+        if !path.exists() && !name_or_path.ends_with(".toml") {
+            return Err(ScenarioError {
+                file: name_or_path.to_string(),
+                field: None,
+                place: None,
+                message: format!(
+                    "neither a built-in scenario ({}) nor a scenario file",
+                    Scenario::built_in_names().join(", ")
+                ),
+            });
+        }
+        Scenario::load(path)
+    }
+
+    /// Reads and checks the scenario file at `path`.
+    pub fn load(path: &Path) -> Result<Scenario, ScenarioError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError {
+            file: file.clone(),
+            field: None,
+            place: None,
+            message: format!("cannot read it: {e}"),
+        })?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        Scenario::parse(&text, &file, dir)
+    }
+
+    /// Checks a scenario file's `text` (named `file` in errors; GeoJSON
+    /// paths are relative to `dir`).
+    pub fn parse(text: &str, file: &str, dir: &Path) -> Result<Scenario, ScenarioError> {
+        let doc = Document { text, file };
+        let mut config: ScenarioConfig = toml::from_str(text).map_err(|e| {
+            let span = e.span();
+            ScenarioError {
+                file: file.to_string(),
+                field: span.as_ref().and_then(|s| doc.field_at(s.start)),
+                place: span.map(|s| doc.line_col(s.start)),
+                message: e.message().trim().to_string(),
+            }
+        })?;
+        let mut hash = Sha256::new();
+        hash.update(text.as_bytes());
+        let mut from_file = 0;
+        if let LayoutConfig::Fixed(fixed) = &mut config.layout {
+            from_file = fixed.islands.len();
+            for (i, import) in std::mem::take(&mut fixed.geojson).into_iter().enumerate() {
+                let field = format!("layout.Fixed.geojson[{i}]");
+                let path = dir.join(&import.path);
+                let (islands, bytes) =
+                    read_geojson(&path, &import).map_err(|message| doc.error(&field, message))?;
+                hash.update(&bytes);
+                fixed.islands.extend(islands);
+            }
+        }
+        config.validate().map_err(|e| match e {
+            ConfigError::Invalid { field, reason } => doc.error(field, reason.to_string()),
+            ConfigError::Layout { field, reason } => {
+                doc.error(&island_field(&field, from_file, &config), reason)
+            }
+            other => doc.error("", other.to_string()),
+        })?;
+        check_map(&config).map_err(|(field, message)| {
+            doc.error(&island_field(&field, from_file, &config), message)
+        })?;
+        Ok(Scenario {
+            source: file.to_string(),
+            sha256: format!("{:x}", hash.finalize()),
+            config,
+        })
+    }
+
+    /// The scenario's name.
+    pub fn name(&self) -> &str {
+        &self.config.name
+    }
+
+    /// What a result file records of it.
+    pub fn id(&self) -> ScenarioId {
+        ScenarioId {
+            name: self.config.name.clone(),
+            source: self.source.clone(),
+            sha256: self.sha256.clone(),
+        }
+    }
+
+    /// The scenario against `opponent` instead of its own.
+    pub fn against(&self, opponent: &Opponent) -> ScenarioConfig {
+        let mut cfg = self.config.clone();
+        cfg.opponent = opponent.config;
+        cfg
+    }
+
+    /// Refuses more boats than a service configured for `max_escorts`
+    /// escorts and `max_tracks` tracks per swarm takes.
+    pub fn check_limits(&self, max_escorts: usize, max_tracks: usize) -> Result<(), ScenarioError> {
+        let c = &self.config;
+        let refuse = |field: &str, message: String| ScenarioError {
+            file: self.source.clone(),
+            field: Some(field.to_string()),
+            place: None,
+            message,
+        };
+        if c.num_escorts > max_escorts {
+            return Err(refuse(
+                "num_escorts",
+                format!(
+                    "{} escorts, but the service takes at most {max_escorts} per swarm \
+                     (its limits.max_escorts)",
+                    c.num_escorts
+                ),
+            ));
+        }
+        if c.num_attackers > max_tracks {
+            return Err(refuse(
+                "num_attackers",
+                format!(
+                    "{} attackers, but the service takes at most {max_tracks} tracks per escort \
+                     (its limits.max_tracks)",
+                    c.num_attackers
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The JSON Schema of a scenario file, pretty-printed (committed as
+/// `sim-client/scenarios/scenario.schema.json`).
+pub fn schema() -> String {
+    let schema = schemars::schema_for!(ScenarioConfig);
+    serde_json::to_string_pretty(&schema).expect("a schema serializes") + "\n"
+}
+
+/// Where the built-in scenario files live in the source tree.
+pub fn built_in_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios")
+}
+
+/// Islands past the file's own were read from GeoJSON: name the import
+/// and, through the island's name, the file, feature and polygon.
+fn island_field(field: &str, from_file: usize, config: &ScenarioConfig) -> String {
+    let (Some(rest), LayoutConfig::Fixed(fixed)) =
+        (field.strip_prefix("layout.Fixed.islands["), &config.layout)
+    else {
+        return field.to_string();
+    };
+    let index: Option<usize> = rest.split(']').next().and_then(|n| n.parse().ok());
+    match index.and_then(|i| fixed.islands.get(i).map(|island| (i, island))) {
+        Some((i, island)) if i >= from_file => {
+            format!("layout.Fixed.geojson ({})", island.name)
+        }
+        _ => field.to_string(),
+    }
+}
+
+/// A scenario file's text, for turning fields into places.
+struct Document<'a> {
+    text: &'a str,
+    file: &'a str,
+}
+
+impl Document<'_> {
+    fn error(&self, field: &str, message: String) -> ScenarioError {
+        let field = (!field.is_empty()).then(|| field.to_string());
+        let place = field
+            .as_deref()
+            .and_then(|f| self.span_of(f))
+            .map(|start| self.line_col(start));
+        ScenarioError {
+            file: self.file.to_string(),
+            field,
+            place,
+            message,
+        }
+    }
+
+    /// 1-based line and column of a byte offset.
+    fn line_col(&self, offset: usize) -> (usize, usize) {
+        let before = &self.text[..offset.min(self.text.len())];
+        let line = before.matches('\n').count() + 1;
+        let col = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+        (line, col)
+    }
+
+    /// Where the value of a dotted field (`a.b[2].c`) starts, as far down
+    /// the path as the file goes.
+    fn span_of(&self, field: &str) -> Option<usize> {
+        let doc = toml::de::DeTable::parse(self.text).ok()?;
+        let mut at: Option<usize> = None;
+        let mut table = Some(doc.get_ref());
+        for part in field.split(" (").next()?.split('.') {
+            let (key, index) = match part.split_once('[') {
+                Some((k, i)) => (k, i.trim_end_matches(']').parse::<usize>().ok()),
+                None => (part, None),
+            };
+            let t = table?;
+            let (k, mut v) = t.iter().find(|(k, _)| k.get_ref() == key)?;
+            at = Some(k.span().start);
+            if let (Some(i), toml::de::DeValue::Array(items)) = (index, v.get_ref()) {
+                if let Some(item) = items.get(i) {
+                    at = Some(item.span().start);
+                    v = item;
+                }
+            }
+            table = match v.get_ref() {
+                toml::de::DeValue::Table(t) => Some(t),
+                _ => None,
+            };
+        }
+        at
+    }
+
+    /// The dotted field whose key or value holds byte `offset` (searched
+    /// through every table: one written as `[a.b]` spans only its header).
+    fn field_at(&self, offset: usize) -> Option<String> {
+        /// The path below `v` to what holds `offset`, innermost part last.
+        fn find(v: &toml::Spanned<toml::de::DeValue>, offset: usize) -> Option<Vec<String>> {
+            match v.get_ref() {
+                toml::de::DeValue::Table(t) => t.iter().find_map(|(k, v)| {
+                    if k.span().contains(&offset) {
+                        return Some(vec![k.get_ref().to_string()]);
+                    }
+                    let mut below = find(v, offset)?;
+                    below.insert(0, k.get_ref().to_string());
+                    Some(below)
+                }),
+                toml::de::DeValue::Array(items) => {
+                    items.iter().enumerate().find_map(|(i, item)| {
+                        let mut below = find(item, offset)?;
+                        below.insert(0, format!("[{i}]"));
+                        Some(below)
+                    })
+                }
+                _ => v.span().contains(&offset).then(Vec::new),
+            }
+        }
+        let doc = toml::de::DeTable::parse(self.text).ok()?;
+        let root = toml::Spanned::new(
+            0..self.text.len(),
+            toml::de::DeValue::Table(doc.into_inner()),
+        );
+        let parts = find(&root, offset)?;
+        let mut field = String::new();
+        for p in parts {
+            if !field.is_empty() && !p.starts_with('[') {
+                field.push('.');
+            }
+            field += &p;
+        }
+        (!field.is_empty()).then_some(field)
+    }
+}
+
+/// The mean Earth radius, m (IUGG).
+const EARTH_RADIUS_M: f64 = 6_371_008.8;
+
+/// Reads a GeoJSON file's polygons as islands (outer rings only) and its bytes.
+fn read_geojson(
+    path: &Path,
+    import: &crate::geometry::GeoJsonImport,
+) -> Result<(Vec<IslandConfig>, Vec<u8>), String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let text =
+        std::str::from_utf8(&bytes).map_err(|_| format!("{} is not UTF-8 text", path.display()))?;
+    let geojson: geojson::GeoJson = text
+        .parse()
+        .map_err(|e| format!("{} is not GeoJSON: {e}", path.display()))?;
+    let features: Vec<(usize, geojson::Geometry)> = match geojson {
+        geojson::GeoJson::FeatureCollection(fc) => fc
+            .features
+            .into_iter()
+            .enumerate()
+            .filter_map(|(i, f)| f.geometry.map(|g| (i, g)))
+            .collect(),
+        geojson::GeoJson::Feature(f) => f.geometry.into_iter().map(|g| (0, g)).collect(),
+        geojson::GeoJson::Geometry(g) => vec![(0, g)],
+    };
+    if !(import.origin_lat_deg.abs() < 85.0 && import.origin_lon_deg.abs() <= 180.0) {
+        return Err(format!(
+            "origin ({}, {}) is not a latitude within 85 degrees and a longitude within 180",
+            import.origin_lat_deg, import.origin_lon_deg
+        ));
+    }
+    let (lat0, lon0) = (import.origin_lat_deg, import.origin_lon_deg);
+    let cos0 = lat0.to_radians().cos();
+    let name = path
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    let mut islands = Vec::new();
+    for (k, geometry) in features {
+        let polygons = match geometry.value {
+            geojson::GeometryValue::Polygon { coordinates } => vec![coordinates],
+            geojson::GeometryValue::MultiPolygon { coordinates } => coordinates,
+            other => {
+                return Err(format!(
+                    "{name} feature {k} is a {}; only Polygon and MultiPolygon features are \
+                     read as land",
+                    other.type_name()
+                ))
+            }
+        };
+        for (j, rings) in polygons.into_iter().enumerate() {
+            let Some(outer) = rings.into_iter().next() else {
+                continue;
+            };
+            let mut points: Vec<[f32; 2]> = Vec::with_capacity(outer.len());
+            for (m, position) in outer.iter().enumerate() {
+                let c = position.as_slice();
+                if c.len() < 2 || !(c[0].abs() <= 180.0 && c[1].abs() <= 90.0) {
+                    return Err(format!(
+                        "{name} feature {k} polygon {j} position {m} is {c:?}, not \
+                         [longitude, latitude] in degrees"
+                    ));
+                }
+                let x = EARTH_RADIUS_M * (c[0] - lon0).to_radians() * cos0;
+                let y = EARTH_RADIUS_M * (c[1] - lat0).to_radians();
+                points.push([import.origin_m[0] + x as f32, import.origin_m[1] + y as f32]);
+            }
+            // GeoJSON rings repeat their first position at the end.
+            if points.len() > 1 && points.first() == points.last() {
+                points.pop();
+            }
+            islands.push(IslandConfig {
+                name: format!("{name} feature {k} polygon {j}"),
+                points,
+            });
+        }
+    }
+    if islands.is_empty() {
+        return Err(format!("{name} holds no Polygon or MultiPolygon"));
+    }
+    Ok((islands, bytes))
+}
+
+/// What only the map shows; errors are (field, message).
+fn check_map(config: &ScenarioConfig) -> Result<(), (String, String)> {
+    let LayoutConfig::Fixed(fixed) = &config.layout else {
+        return Ok(());
+    };
+    let sea = config.sea_size_m;
+    let inside = |p: [f32; 2]| p[0] >= 0.0 && p[1] >= 0.0 && p[0] <= sea && p[1] <= sea;
+    for (i, w) in fixed.route.iter().enumerate() {
+        if !inside(*w) {
+            return Err((
+                format!("layout.Fixed.route[{i}]"),
+                format!("waypoint {w:?} lies outside the sea [0, {sea}] x [0, {sea}]"),
+            ));
+        }
+    }
+    // Land may run past the sea's edge (a chart's coast does); land wholly
+    // outside it is a mistake (a wrong origin, metres for degrees).
+    for (i, island) in fixed.islands.iter().enumerate() {
+        if !island.points.iter().any(|p| inside(*p)) {
+            return Err((
+                format!("layout.Fixed.islands[{i}]{}", label(&island.name)),
+                format!(
+                    "lies wholly outside the sea [0, {sea}] x [0, {sea}] (its first point is \
+                     {:?}): check its coordinates or the GeoJSON origin_m",
+                    island.points[0]
+                ),
+            ));
+        }
+    }
+    let map = fixed.map(sea);
+    let hull = config.hvu.radius_m;
+    // The route, sampled every 5 m, keeps the HVU's hull off every obstacle.
+    for (leg, w) in map.path.windows(2).enumerate() {
+        let steps = (w[0].distance(w[1]) / 5.0).ceil().max(1.0) as usize;
+        for s in 0..=steps {
+            let p = w[0].lerp(w[1], s as f32 / steps as f32);
+            if let Some(o) = map
+                .obstacles
+                .iter()
+                .position(|o| o.signed_distance(p) < hull)
+            {
+                return Err((
+                    format!("layout.Fixed.route[{}]", leg + 1),
+                    format!(
+                        "the leg from waypoint {leg} to {} runs within the HVU's radius \
+                         ({hull} m) of {} at ({:.0}, {:.0})",
+                        leg + 1,
+                        obstacle_name(fixed, o),
+                        p.x,
+                        p.y
+                    ),
+                ));
+            }
+        }
+    }
+    // The time limit the HVU has, at its cruise speed.
+    let length = map.path_length();
+    let needs = length / config.hvu.speed_mps;
+    let limit = config.hvu.time_limit(length);
+    if limit < needs {
+        return Err((
+            "hvu.time_limit_s".into(),
+            format!(
+                "the HVU needs {needs:.0} s for its {length:.0} m route at {} m/s, more than \
+                 its time limit of {limit:.0} s",
+                config.hvu.speed_mps
+            ),
+        ));
+    }
+    // The spawn area: where the attackers may appear must not be all land.
+    let water = spawn_water_share(config, &map);
+    if water < 0.05 {
+        return Err((
+            "spawn".into(),
+            format!(
+                "{:.0}% of the attackers' spawn area ({}-{} m from the HVU's start{}) is land \
+                 or outside the sea: move it or widen it",
+                100.0 * (1.0 - water),
+                config.spawn.attacker_min_range_m,
+                config.spawn.attacker_max_range_m,
+                config
+                    .spawn
+                    .attacker_bearing_deg
+                    .map_or(String::new(), |[a, b]| format!(", bearing {a}-{b} deg"))
+            ),
+        ));
+    }
+    Ok(())
+}
+
+fn label(name: &str) -> String {
+    if name.is_empty() {
+        String::new()
+    } else {
+        format!(" ({name:?})")
+    }
+}
+
+fn obstacle_name(fixed: &crate::geometry::FixedLayout, index: usize) -> String {
+    // `FixedLayout::map` keeps the islands first, then the rocks, in order.
+    match fixed.islands.get(index) {
+        Some(island) => format!("islands[{index}]{}", label(&island.name)),
+        None => format!("rocks[{}]", index - fixed.islands.len()),
+    }
+}
+
+/// The share of the attackers' spawn area that is open water (sampled on
+/// a grid of bearings and ranges around the HVU's start).
+fn spawn_water_share(config: &ScenarioConfig, map: &Map) -> f32 {
+    let s = &config.spawn;
+    let start = map.path[0];
+    let (lo, hi) = match s.attacker_bearing_deg {
+        Some([a, b]) => (
+            (90.0 - b - s.attacker_sector_deg).to_radians(),
+            (90.0 - a + s.attacker_sector_deg).to_radians(),
+        ),
+        None => (0.0, std::f32::consts::TAU),
+    };
+    let sea = config.sea_size_m;
+    let (mut water, mut all) = (0, 0);
+    for i in 0..=36 {
+        let bearing = lo + (hi - lo) * i as f32 / 36.0;
+        for j in 0..=8 {
+            let range = s.attacker_min_range_m
+                + (s.attacker_max_range_m - s.attacker_min_range_m) * j as f32 / 8.0;
+            let p = start + V2::from_angle(bearing) * range;
+            all += 1;
+            let in_sea = p.x > 0.0 && p.y > 0.0 && p.x < sea && p.y < sea;
+            if in_sea && map.clearance(p, config.attacker.radius_m) > 0.0 {
+                water += 1;
+            }
+        }
+    }
+    water as f32 / all as f32
+}
