@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use serde::Serialize;
-use sim::{Env, EpisodeSummary, MetricsSummary, Preset};
+use sim::{Env, EpisodeSummary, MetricsSummary, Scenario};
 
 use crate::client::PolicyClient;
 use crate::convert::EpisodeInfo;
@@ -21,8 +21,8 @@ use sim::Opponent;
 /// What an evaluation runs.
 #[derive(Debug, Clone)]
 pub struct EvalConfig {
-    /// Scenario preset.
-    pub preset: Preset,
+    /// The scenario (a built-in one or a file).
+    pub scenario: Scenario,
     /// Opponents, each evaluated for `episodes` episodes.
     pub opponents: Vec<Opponent>,
     /// Episodes per opponent.
@@ -80,8 +80,10 @@ impl LatencySummary {
 /// The result of an evaluation (also its JSON form).
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
-    /// Scenario preset name.
+    /// Scenario name.
     pub scenario: String,
+    /// SHA-256 of the scenario's file (with its GeoJSON), hex.
+    pub scenario_sha256: String,
     /// Controller name.
     pub controller: String,
     /// Base seed.
@@ -148,7 +150,7 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
                 let j = next.fetch_add(1, Ordering::Relaxed) as usize;
                 let Some(job) = jobs.get(j) else { break };
                 let opp = cfg.opponents[job.opponent];
-                let mut scenario = opp.scenario(cfg.preset);
+                let mut scenario = cfg.scenario.against(&opp);
                 scenario.swarm_id.clone_from(&swarm_id);
                 let seed = sim::episode_seed(cfg.seed, job.k);
                 let env = match envs.entry(job.opponent) {
@@ -163,7 +165,12 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
                     index: j as u64,
                     seed,
                     swarm_id: swarm_id.clone(),
-                    episode_id: format!("{}-{}-{}-{seed:016x}", cfg.preset.name(), opp.name, job.k),
+                    episode_id: format!(
+                        "{}-{}-{}-{seed:016x}",
+                        cfg.scenario.name(),
+                        opp.name,
+                        job.k
+                    ),
                     opponent: opp.name.to_string(),
                     controller: cfg.controller.name().to_string(),
                 };
@@ -206,7 +213,8 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
         .map(|(r, _)| r.metrics.win_rate.value)
         .collect();
     Ok(EvalReport {
-        scenario: cfg.preset.name().to_string(),
+        scenario: cfg.scenario.name().to_string(),
+        scenario_sha256: cfg.scenario.sha256.clone(),
         controller: cfg.controller.name().to_string(),
         seed: cfg.seed,
         episodes_per_opponent: cfg.episodes,

@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use domain::Action;
 use hdrhistogram::Histogram;
 use serde::Serialize;
-use sim::{Env, Preset};
+use sim::{Env, Scenario};
 
 use crate::client::PolicyClient;
 use crate::setup;
@@ -28,8 +28,8 @@ use wire::convert;
 /// What a load test runs.
 #[derive(Debug, Clone)]
 pub struct LoadConfig {
-    /// Scenario preset of every swarm's world.
-    pub preset: Preset,
+    /// The scenario of every swarm's world.
+    pub scenario: Scenario,
     /// Opponent of every swarm's world.
     pub opponent: Opponent,
     /// Concurrent swarms.
@@ -82,8 +82,10 @@ impl Percentiles {
 /// The result of a load test (also its JSON form).
 #[derive(Debug, Clone, Serialize)]
 pub struct LoadReport {
-    /// Scenario preset name.
+    /// Scenario name.
     pub scenario: String,
+    /// SHA-256 of the scenario's file (with its GeoJSON), hex.
+    pub scenario_sha256: String,
     /// Concurrent swarms.
     pub swarms: usize,
     /// Target rate per swarm (0: flat out).
@@ -225,7 +227,7 @@ async fn swarm(
     start: Instant,
 ) -> anyhow::Result<SwarmResult> {
     let swarm_id = format!("load-{run_id}-{i}");
-    let mut scenario = cfg.opponent.scenario(cfg.preset);
+    let mut scenario = cfg.scenario.against(&cfg.opponent);
     scenario.swarm_id.clone_from(&swarm_id);
     let mut k = 0u64;
     let seed_of = |k: u64| sim::episode_seed(cfg.seed, (i as u64) << 32 | k);
@@ -448,7 +450,8 @@ pub async fn run(
     let corrected_misses = total.corrected.len() - total.corrected.count_between(0, deadline_us);
     let failed: u64 = errors.values().sum();
     let report = LoadReport {
-        scenario: cfg.preset.name().to_string(),
+        scenario: cfg.scenario.name().to_string(),
+        scenario_sha256: cfg.scenario.sha256.clone(),
         swarms: cfg.swarms,
         rate_hz: cfg.rate_hz,
         duration_s: cfg.duration.as_secs_f64(),

@@ -17,8 +17,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use service::spawn::InProcess;
-use sim::Opponent;
-use sim::{Baseline, Preset};
+use sim::{Baseline, Scenario};
 use sim_client::client::{default_checkpoint, PolicyClient};
 use sim_client::runner::ControllerKind;
 use sim_client::{eval, load, plot, record};
@@ -127,7 +126,8 @@ impl ServerArgs {
 
 #[derive(Args, Clone)]
 struct EpisodeArgs {
-    /// Scenario preset: 2v2, 4v3, 6v5, 4v4, 4v3-noise.
+    /// Scenario: a built-in name (2v2, 4v3, 6v5, 4v4, 4v3-noise) or the
+    /// path of a scenario file (sim-client/scenarios/, README "Your own waters").
     #[arg(long, default_value = "4v3")]
     scenario: String,
     /// Base seed.
@@ -147,8 +147,8 @@ struct EpisodeArgs {
 }
 
 impl EpisodeArgs {
-    fn preset(&self) -> anyhow::Result<Preset> {
-        Ok(Preset::from_name(&self.scenario)?)
+    fn scenario(&self) -> anyhow::Result<Scenario> {
+        load_scenario(&self.scenario, &self.server)
     }
 
     fn controller(&self) -> anyhow::Result<ControllerKind> {
@@ -192,7 +192,8 @@ struct EvalArgs {
     /// evasive-charge, adaptive, random-rule, all (the five tactics and
     /// adaptive), learned (a learned attacker drawn per episode) or one
     /// learned attacker by name (learned-vs-scripted,
-    /// learned-decoy-vs-scripted, learned-vs-tuned, learned-vs-policy); a
+    /// learned-decoy-vs-scripted, learned-vs-tuned, learned-vs-policy) or
+    /// scenario (the scenario file's own opponent, e.g. its tactic mix); a
     /// comma-separated list is allowed.
     #[arg(long, default_value = "all")]
     opponent: String,
@@ -250,7 +251,7 @@ struct LoadArgs {
     /// HTTP/2 connections shared by the swarms (default: one per 64 swarms).
     #[arg(long)]
     connections: Option<usize>,
-    /// Scenario preset of the swarms' worlds.
+    /// Scenario of the swarms' worlds: a built-in name or a scenario file.
     #[arg(long, default_value = "4v3")]
     scenario: String,
     /// Opponent of the swarms' worlds.
@@ -269,6 +270,21 @@ struct LoadArgs {
     server: ServerArgs,
 }
 
+/// Reads `--scenario` and, where a service answers the swarms, refuses
+/// more boats than its limits take (the spawned service's configured
+/// limits; a remote service's are taken to be the defaults).
+fn load_scenario(name_or_path: &str, server: &ServerArgs) -> anyhow::Result<Scenario> {
+    let scenario = Scenario::resolve(name_or_path)?;
+    if server.wanted() {
+        let limits = match &server.service_config {
+            Some(p) => service::config::ServiceConfig::from_file(p)?.limits,
+            None => wire::Limits::default(),
+        };
+        scenario.check_limits(limits.max_escorts, limits.max_tracks)?;
+    }
+    Ok(scenario)
+}
+
 fn write_json(path: &std::path::Path, v: &impl serde::Serialize) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(v)?;
     std::fs::write(path, text + "\n").with_context(|| format!("cannot write {}", path.display()))
@@ -282,9 +298,10 @@ async fn cmd_eval(a: EvalArgs) -> anyhow::Result<()> {
     } else {
         (Vec::new(), None)
     };
+    let scenario = a.ep.scenario()?;
     let cfg = eval::EvalConfig {
-        preset: a.ep.preset()?,
-        opponents: Opponent::parse_list(&a.opponent)?,
+        opponents: scenario.opponents(&a.opponent)?,
+        scenario,
         episodes: a.episodes,
         seed: a.ep.seed,
         controller,
@@ -317,9 +334,10 @@ async fn cmd_record(a: RecordArgs) -> anyhow::Result<()> {
     } else {
         (Vec::new(), None)
     };
+    let scenario = a.ep.scenario()?;
     let cfg = record::RecordConfig {
-        preset: a.ep.preset()?,
-        opponents: Opponent::parse_list(&a.opponent)?,
+        opponents: scenario.opponents(&a.opponent)?,
+        scenario,
         episodes: a.episodes,
         seed: a.ep.seed,
         controller,
@@ -377,13 +395,14 @@ fn cmd_plot(a: PlotArgs) -> anyhow::Result<()> {
 }
 
 async fn cmd_load(a: LoadArgs) -> anyhow::Result<()> {
-    let opponents = Opponent::parse_list(&a.opponent)?;
+    let scenario = load_scenario(&a.scenario, &a.server)?;
+    let opponents = scenario.opponents(&a.opponent)?;
     anyhow::ensure!(opponents.len() == 1, "load takes one --opponent");
     anyhow::ensure!(a.duration_s > 0.0, "--duration-s must be positive");
     let connections = a.connections.unwrap_or(a.swarms.div_ceil(64)).max(1);
     let (clients, spawned) = a.server.connect(connections).await?;
     let cfg = load::LoadConfig {
-        preset: Preset::from_name(&a.scenario)?,
+        scenario,
         opponent: opponents[0],
         swarms: a.swarms,
         rate_hz: a.rate_hz,

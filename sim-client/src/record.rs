@@ -196,8 +196,8 @@ impl<W: Write + Seek> Observer for McapRecorder<W> {
 /// What a `record` run records.
 #[derive(Debug, Clone)]
 pub struct RecordConfig {
-    /// Scenario preset.
-    pub preset: sim::Preset,
+    /// The scenario (a built-in one or a file).
+    pub scenario: sim::Scenario,
     /// Opponents, cycled over the episodes.
     pub opponents: Vec<sim::Opponent>,
     /// Episodes to record.
@@ -222,7 +222,8 @@ pub async fn run(
     anyhow::ensure!(!cfg.opponents.is_empty(), "no opponent");
     let mut rec = McapRecorder::create(path)?;
     let mut meta = BTreeMap::new();
-    meta.insert("scenario".to_string(), cfg.preset.name().to_string());
+    meta.insert("scenario".to_string(), cfg.scenario.name().to_string());
+    meta.insert("scenario_sha256".to_string(), cfg.scenario.sha256.clone());
     meta.insert("controller".to_string(), cfg.controller.name().to_string());
     meta.insert("seed".to_string(), cfg.seed.to_string());
     meta.insert("episodes".to_string(), cfg.episodes.to_string());
@@ -234,7 +235,7 @@ pub async fn run(
     let mut out = Vec::new();
     for k in 0..cfg.episodes {
         let opp = cfg.opponents[(k as usize) % cfg.opponents.len()];
-        let mut scenario = opp.scenario(cfg.preset);
+        let mut scenario = cfg.scenario.against(&opp);
         scenario.swarm_id.clone_from(&swarm_id);
         let seed = sim::episode_seed(cfg.seed, k);
         let mut env = Env::new(scenario.clone(), seed)?;
@@ -244,7 +245,7 @@ pub async fn run(
             index: k,
             seed,
             swarm_id: swarm_id.clone(),
-            episode_id: format!("{}-{}-{k}-{seed:016x}", cfg.preset.name(), opp.name),
+            episode_id: format!("{}-{}-{k}-{seed:016x}", cfg.scenario.name(), opp.name),
             opponent: opp.name.to_string(),
             controller: cfg.controller.name().to_string(),
         };

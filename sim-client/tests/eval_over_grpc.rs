@@ -37,7 +37,7 @@ async fn eval_drives_episodes_through_the_service() {
     let (svc, client) = service().await;
     let version = svc.app.version();
     let cfg = EvalConfig {
-        preset: sim::Preset::V4v3,
+        scenario: sim::Scenario::resolve(sim::Preset::V4v3.name()).unwrap(),
         opponents: Opponent::parse_list("straight-charge,adaptive").unwrap(),
         episodes: 3,
         seed: 5,
@@ -91,7 +91,7 @@ async fn a_recording_carries_the_served_actions() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("policy.mcap");
     let cfg = sim_client::record::RecordConfig {
-        preset: sim::Preset::V2v2,
+        scenario: sim::Scenario::resolve(sim::Preset::V2v2.name()).unwrap(),
         opponents: Opponent::parse_list("pack").unwrap(),
         episodes: 1,
         seed: 3,
@@ -125,7 +125,7 @@ async fn a_recording_carries_the_served_actions() {
 async fn load_reports_latency_modes_and_no_errors() {
     let (svc, client) = service().await;
     let cfg = sim_client::load::LoadConfig {
-        preset: sim::Preset::V4v3,
+        scenario: sim::Scenario::resolve(sim::Preset::V4v3.name()).unwrap(),
         opponent: Opponent::parse_list("random-rule").unwrap()[0],
         swarms: 3,
         rate_hz: 0.0,

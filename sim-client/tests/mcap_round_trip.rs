@@ -24,7 +24,7 @@ const TICKS: u64 = 60;
 
 fn config(episodes: u64) -> RecordConfig {
     RecordConfig {
-        preset: sim::Preset::V4v3,
+        scenario: sim::Scenario::resolve(sim::Preset::V4v3.name()).unwrap(),
         opponents: Opponent::parse_list("straight-charge,pack").unwrap(),
         episodes,
         seed: 11,

@@ -19,7 +19,7 @@ async fn a_full_episode_plots_with_its_interceptions() {
     let dir = tempfile::tempdir().unwrap();
     let mcap = dir.path().join("one.mcap");
     let cfg = RecordConfig {
-        preset: sim::Preset::V4v3,
+        scenario: sim::Scenario::resolve(sim::Preset::V4v3.name()).unwrap(),
         opponents: Opponent::parse_list("pack").unwrap(),
         episodes: 1,
         seed: 1,

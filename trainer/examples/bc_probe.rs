@@ -28,7 +28,7 @@ fn main() -> anyhow::Result<()> {
         })
         .collect();
     let mut eps = Vec::new();
-    Fleet::new(Preset::V4v3, 8).run_all(specs, &ck.policy, |f| eps.extend(f.stored))?;
+    Fleet::new(&Preset::V4v3.config(), 8).run_all(specs, &ck.policy, |f| eps.extend(f.stored))?;
     let (mut n, mut sum, mut sq, mut err) = (0f64, [0f64; 2], [0f64; 2], [0f64; 2]);
     for ep in &eps {
         let t = ep.transitions().min(400);

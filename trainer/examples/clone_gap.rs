@@ -59,7 +59,7 @@ fn main() -> anyhow::Result<()> {
             label: true,
         })
         .collect();
-    let mut fleet = Fleet::new(Preset::V4v3, 16);
+    let mut fleet = Fleet::new(&Preset::V4v3.config(), 16);
     // [dimension][saturated, linear zone]
     let mut cells: [[Cell; 2]; 2] = Default::default();
     let (mut wins, mut eps) = (0, 0);

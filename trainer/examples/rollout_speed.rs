@@ -14,7 +14,7 @@ use trainer::rollout::{Controller, EpisodeSpec, Fleet};
 /// Env steps per second of `envs` policy episodes (DAgger-labelled when
 /// `label`) run for `seconds` on `policy`.
 fn throughput(policy: &policy::Policy, envs: usize, label: bool, seconds: f64) -> f64 {
-    let mut fleet = Fleet::new(Preset::V4v3, envs);
+    let mut fleet = Fleet::new(&Preset::V4v3.config(), envs);
     let opponents = Opponent::all();
     let mut k = 0u64;
     let t0 = Instant::now();

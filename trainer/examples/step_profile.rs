@@ -49,7 +49,7 @@ fn main() -> anyhow::Result<()> {
         })
         .collect();
     let mut eps = Vec::new();
-    Fleet::new(Preset::V4v3, 4).run_all(specs, &snapshot, |f| eps.extend(f.stored))?;
+    Fleet::new(&Preset::V4v3.config(), 4).run_all(specs, &snapshot, |f| eps.extend(f.stored))?;
     for e in eps {
         replay.push(e)?;
     }

@@ -162,7 +162,7 @@ pub fn train(
             let cells = evaluate(
                 &policy,
                 &Plan {
-                    preset,
+                    scenario: &preset.config(),
                     controllers: &[controller],
                     opponents: &[planned(AttackPlan::from_array(*x))],
                     episodes: opts.episodes,
@@ -186,7 +186,7 @@ pub fn train(
     let evaluation = evaluate(
         &policy,
         &Plan {
-            preset,
+            scenario: &preset.config(),
             controllers: &controllers,
             opponents: &opponents,
             episodes: opts.eval_episodes,

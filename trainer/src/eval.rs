@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use policy::Policy;
 use serde::Serialize;
 use sim::{episode_seed, Opponent};
-use sim::{EpisodeSummary, MetricsSummary, Preset};
+use sim::{EpisodeSummary, MetricsSummary, ScenarioConfig};
 
 use crate::rollout::{Controller, EpisodeSpec, Fleet};
 
@@ -21,6 +21,21 @@ pub struct Cell {
     pub opponent: String,
     /// The metrics.
     pub metrics: MetricsSummary,
+}
+
+/// What `trainer eval --json` writes: the cells and what they were run on.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    /// The scenario's name, source and hash.
+    pub scenario: sim::ScenarioId,
+    /// The checkpoint's version.
+    pub checkpoint_version: String,
+    /// Base seed of the episodes.
+    pub seed: u64,
+    /// Episodes per cell.
+    pub episodes: u64,
+    /// One cell per (controller, opponent), plus `overall` per controller.
+    pub cells: Vec<Cell>,
 }
 
 /// The name of a controller in tables.
@@ -53,8 +68,8 @@ pub fn controller_by_name(name: &str) -> anyhow::Result<Controller> {
 /// controller, `capacity` episodes at a time.
 #[derive(Debug, Clone, Copy)]
 pub struct Plan<'a> {
-    /// The scenario.
-    pub preset: Preset,
+    /// The scenario (its opponent is replaced by each of `opponents`).
+    pub scenario: &'a ScenarioConfig,
     /// Who drives the escorts.
     pub controllers: &'a [Controller],
     /// The attackers.
@@ -76,7 +91,7 @@ pub fn evaluate(
     mut on_episode: impl FnMut(),
 ) -> anyhow::Result<Vec<Cell>> {
     let Plan {
-        preset,
+        scenario,
         controllers,
         opponents,
         episodes,
@@ -98,7 +113,7 @@ pub fn evaluate(
             })
             .collect();
         let mut by_opponent: BTreeMap<&str, Vec<EpisodeSummary>> = BTreeMap::new();
-        let mut fleet = Fleet::new(preset, capacity);
+        let mut fleet = Fleet::new(scenario, capacity);
         fleet.run_all(specs, policy, |f| {
             by_opponent
                 .entry(f.spec.opponent.name)

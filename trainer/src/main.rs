@@ -185,7 +185,8 @@ enum Command {
         /// Episodes per opponent and controller.
         #[arg(long, default_value_t = 100)]
         episodes: u64,
-        /// Opponents (`all`, or names as `sim-client eval --opponent` takes them).
+        /// Opponents (`all`, `scenario` for a scenario file's own, or names
+        /// as `sim-client eval --opponent` takes them).
         #[arg(long, default_value = "all")]
         opponent: String,
         /// Controllers, comma-separated: `policy`, `scripted`, `scripted-tuned`,
@@ -193,8 +194,9 @@ enum Command {
         /// `random`, `no-escorts`.
         #[arg(long, default_value = "policy,scripted,scripted-tuned,random")]
         controllers: String,
-        /// Scenario preset (`2v2`, `4v3`, `4v4`, `6v5`, `4v3-noise`); a policy
-        /// trained at one size serves any swarm size.
+        /// Scenario: a built-in name (`2v2`, `4v3`, `4v4`, `6v5`,
+        /// `4v3-noise`) or a scenario file's path; a policy trained at one
+        /// size serves any swarm size.
         #[arg(long, default_value = "4v3")]
         scenario: String,
         /// Base seed of the episodes.
@@ -641,14 +643,14 @@ fn main() -> anyhow::Result<()> {
             weight_precision,
             json,
         } => {
-            let preset = sim::Preset::from_name(&scenario)?;
+            let scenario = sim::Scenario::resolve(&scenario)?;
             let mut ck = policy::checkpoint::load(&checkpoint, &candle_core::Device::Cpu)
                 .with_context(|| format!("cannot load {}", checkpoint.display()))?;
             ck.policy = ck
                 .policy
                 .with_cache_precision(cache_precision)
                 .with_weight_precision(weight_precision)?;
-            let opponents = sim::Opponent::parse_list(&opponent)?;
+            let opponents = scenario.opponents(&opponent)?;
             let controllers = controllers
                 .split(',')
                 .map(|c| trainer::eval::controller_by_name(c.trim()))
@@ -657,7 +659,7 @@ fn main() -> anyhow::Result<()> {
             let bar = indicatif::ProgressBar::new(total);
             let t0 = std::time::Instant::now();
             let plan = trainer::eval::Plan {
-                preset,
+                scenario: &scenario.config,
                 controllers: &controllers,
                 opponents: &opponents,
                 episodes,
@@ -667,14 +669,25 @@ fn main() -> anyhow::Result<()> {
             let cells = trainer::eval::evaluate(&ck.policy, &plan, || bar.inc(1))?;
             bar.finish_and_clear();
             println!(
-                "checkpoint {} (version {}), {episodes} episodes per cell, seed {seed}, {:.0} s\n",
+                "checkpoint {} (version {}), scenario {} ({}, sha256 {}), {episodes} episodes \
+                 per cell, seed {seed}, {:.0} s\n",
                 checkpoint.display(),
                 ck.manifest.version,
+                scenario.name(),
+                scenario.source,
+                &scenario.sha256[..12],
                 t0.elapsed().as_secs_f64()
             );
             print!("{}", trainer::eval::render(&cells));
             if let Some(path) = json {
-                std::fs::write(&path, serde_json::to_vec_pretty(&cells)?)?;
+                let report = trainer::eval::Report {
+                    scenario: scenario.id(),
+                    checkpoint_version: ck.manifest.version.clone(),
+                    seed,
+                    episodes,
+                    cells,
+                };
+                std::fs::write(&path, serde_json::to_vec_pretty(&report)?)?;
             }
             Ok(())
         }

@@ -18,9 +18,7 @@ use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
 use rand::rngs::StdRng;
 use sim::Opponent;
-use sim::{
-    Baseline, Env, EpisodeSummary, EscortController, Preset, ScenarioConfig, ScriptedEscort,
-};
+use sim::{Baseline, Env, EpisodeSummary, EscortController, ScenarioConfig, ScriptedEscort};
 
 use crate::replay::{Source, StoredEpisode};
 
@@ -110,17 +108,17 @@ pub enum Exploration {
 
 /// Episodes in flight, stepped together.
 pub struct Fleet {
-    preset: Preset,
+    scenario: ScenarioConfig,
     slots: Vec<Option<Slot>>,
     env_steps: u64,
     exploration: Exploration,
 }
 
 impl Fleet {
-    /// `capacity` slots of scenario `preset`.
-    pub fn new(preset: Preset, capacity: usize) -> Self {
+    /// `capacity` slots of `scenario` (each episode against its spec's opponent).
+    pub fn new(scenario: &ScenarioConfig, capacity: usize) -> Self {
         Self {
-            preset,
+            scenario: scenario.clone(),
             slots: (0..capacity).map(|_| None).collect(),
             env_steps: 0,
             exploration: Exploration::Policy,
@@ -155,7 +153,8 @@ impl Fleet {
             .iter()
             .position(Option::is_none)
             .ok_or_else(|| anyhow::anyhow!("no free slot"))?;
-        let cfg = spec.opponent.scenario(self.preset);
+        let mut cfg = self.scenario.clone();
+        cfg.opponent = spec.opponent.config;
         let env = Env::new(cfg.clone(), spec.seed)?;
         let escorts = cfg.num_escorts;
         let (baseline, state) = match spec.controller {

@@ -557,7 +557,7 @@ fn evaluated(opts: &Options, v: &Variant, preset: Preset, class: Class) -> anyho
     let cells = evaluate(
         &policy,
         &Plan {
-            preset,
+            scenario: &preset.config(),
             controllers: &[controller],
             opponents: &opponents,
             episodes: each,

@@ -496,7 +496,7 @@ fn dagger_labels_are_the_scripted_answers_on_the_policys_own_states() {
         label,
     };
     let mut eps = Vec::new();
-    Fleet::new(Preset::V4v3, 2)
+    Fleet::new(&Preset::V4v3.config(), 2)
         .run_all(vec![spec(true), spec(false)], &policy, |f| {
             eps.push(f.stored.unwrap())
         })

@@ -26,7 +26,7 @@ pub enum ConfigError {
     /// No opponent by that name.
     #[error(
         "unknown opponent {0:?} (known: straight-charge, pack, circle-patrol, decoy-flank, \
-         evasive-charge, adaptive, random-rule, all)"
+         evasive-charge, adaptive, random-rule, all, learned, scenario)"
     )]
     UnknownOpponent(String),
     /// An opponent list that names none.

@@ -194,6 +194,26 @@ impl Scenario {
         }
     }
 
+    /// Parses `--opponent` for this scenario: what [`Opponent::parse_list`]
+    /// takes, plus `scenario`, the file's own opponent (its tactic mix).
+    pub fn opponents(&self, list: &str) -> Result<Vec<Opponent>, ConfigError> {
+        let mut out = Vec::new();
+        for part in list.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+            if part == "scenario" {
+                out.push(Opponent {
+                    name: "scenario",
+                    config: self.config.opponent,
+                });
+            } else {
+                out.extend(Opponent::parse_list(part)?);
+            }
+        }
+        if out.is_empty() {
+            return Err(ConfigError::NoOpponent);
+        }
+        Ok(out)
+    }
+
     /// The scenario against `opponent` instead of its own.
     pub fn against(&self, opponent: &Opponent) -> ScenarioConfig {
         let mut cfg = self.config.clone();

@@ -271,13 +271,13 @@ fn a_spawn_area_on_land_an_island_outside_the_sea_and_a_bad_geojson_are_refused(
     // The spawn area pointed north, into the mainland.
     refused(
         harbour_with(
-            "attacker_bearing_deg = [120.0, 160.0]",
-            "attacker_bearing_deg = [-10.0, 10.0]",
+            "attacker_bearing_deg = [75.0, 105.0]",
+            "attacker_bearing_deg = [-5.0, 5.0]",
         ),
         "spawn",
         Some((
-            "attacker_bearing_deg = [120.0, 160.0]",
-            "attacker_bearing_deg = [-10.0, 10.0]",
+            "attacker_bearing_deg = [75.0, 105.0]",
+            "attacker_bearing_deg = [-5.0, 5.0]",
             "[spawn]",
         )),
         "is land or outside the sea",

@@ -90,7 +90,7 @@ impl Run {
             let policy = self.learner.snapshot()?;
             let opponents = Opponent::all();
             let plan = eval::Plan {
-                preset: self.preset,
+                scenario: &self.preset.config(),
                 controllers: &[Controller::Policy],
                 opponents: &opponents,
                 episodes,

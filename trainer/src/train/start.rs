@@ -59,7 +59,7 @@ impl Run {
         let init = policy::checkpoint::seeded_weights(&cfg.model, seed)?;
         let bootstrap =
             Learner::new(&cfg, escorts, &init, Normalization::default(), seed)?.snapshot()?;
-        let mut fleet = Fleet::new(preset, cfg.data.envs.max(8));
+        let mut fleet = Fleet::new(&preset.config(), cfg.data.envs.max(8));
         let warm: Vec<EpisodeSpec> = (0..cfg.data.warmup_episodes as u64)
             .map(|k| EpisodeSpec {
                 opponent: curriculum.opponent(&mut rng),
