@@ -47,6 +47,16 @@ enum Command {
     Plot(PlotArgs),
     /// Many concurrent swarms at the control rate: latency, deadline misses, errors.
     Load(LoadArgs),
+    /// Checks scenario files (or built-in names) and says what each holds,
+    /// or exactly what is wrong and where.
+    Scenario(ScenarioArgs),
+}
+
+#[derive(Args)]
+struct ScenarioArgs {
+    /// Scenario files or built-in names.
+    #[arg(required = true)]
+    scenarios: Vec<String>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -270,6 +280,25 @@ struct LoadArgs {
     server: ServerArgs,
 }
 
+fn cmd_scenario(a: ScenarioArgs) -> anyhow::Result<()> {
+    let mut failed = 0;
+    for name in &a.scenarios {
+        match Scenario::resolve(name) {
+            Ok(s) => println!("{}", s.describe()),
+            Err(e) => {
+                eprintln!("{e}");
+                failed += 1;
+            }
+        }
+    }
+    anyhow::ensure!(
+        failed == 0,
+        "{failed} of {} scenarios refused",
+        a.scenarios.len()
+    );
+    Ok(())
+}
+
 /// Reads `--scenario` and, where a service answers the swarms, refuses
 /// more boats than its limits take (the spawned service's configured
 /// limits; a remote service's are taken to be the defaults).
@@ -468,5 +497,6 @@ async fn run() -> anyhow::Result<()> {
         Command::Record(a) => cmd_record(a).await,
         Command::Plot(a) => cmd_plot(a),
         Command::Load(a) => cmd_load(a).await,
+        Command::Scenario(a) => cmd_scenario(a),
     }
 }

@@ -180,6 +180,55 @@ impl Scenario {
         })
     }
 
+    /// A few lines on what the scenario holds (`sim-client scenario`).
+    pub fn describe(&self) -> String {
+        let c = &self.config;
+        let mut s = format!(
+            "{} ({}, sha256 {}): {} escorts vs {} attackers, {} m sea, opponent {:?}\n",
+            c.name,
+            self.source,
+            &self.sha256[..12],
+            c.num_escorts,
+            c.num_attackers,
+            c.sea_size_m,
+            c.opponent
+        );
+        match &c.layout {
+            LayoutConfig::Fixed(f) => {
+                let map = f.map(c.sea_size_m);
+                let vertices: usize = f.islands.iter().map(|i| i.points.len()).sum();
+                s += &format!(
+                    "  fixed layout: {} islands ({vertices} vertices), {} rocks; route {} \
+                     waypoints, {:.0} m, time limit {:.0} s at {} m/s\n",
+                    f.islands.len(),
+                    f.rocks.len(),
+                    f.route.len(),
+                    map.path_length(),
+                    c.hvu.time_limit(map.path_length()),
+                    c.hvu.speed_mps
+                );
+            }
+            LayoutConfig::Procedural(_) => s += "  procedural layout: a new map every episode\n",
+            LayoutConfig::Named(n) => s += &format!("  named layout {n:?}\n"),
+        }
+        s += &format!(
+            "  attackers spawn {}-{} m from the HVU's start, {}",
+            c.spawn.attacker_min_range_m,
+            c.spawn.attacker_max_range_m,
+            match c.spawn.attacker_bearing_deg {
+                Some([a, b]) => format!(
+                    "main bearing {a}-{b} deg (compass) +- {} deg",
+                    c.spawn.attacker_sector_deg
+                ),
+                None => format!(
+                    "within 90 deg of the route's direction +- {} deg",
+                    c.spawn.attacker_sector_deg
+                ),
+            }
+        );
+        s
+    }
+
     /// The scenario's name.
     pub fn name(&self) -> &str {
         &self.config.name

@@ -324,3 +324,20 @@ fn a_scenario_with_more_boats_than_the_service_takes_is_refused() {
     assert!(e.to_string().contains("at most 4"), "{e}");
     assert!(s.check_limits(16, 16).is_ok());
 }
+
+#[test]
+fn every_committed_scenario_file_loads() {
+    let mut seen = 0;
+    for dir in ["", "examples", "validation"] {
+        for entry in std::fs::read_dir(scenarios_dir().join(dir)).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let s = Scenario::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                Env::new(s.config, 1).unwrap();
+                seen += 1;
+            }
+        }
+    }
+    // Five presets, the harbour example, six validation layouts.
+    assert_eq!(seen, 12);
+}
