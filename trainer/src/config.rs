@@ -308,7 +308,9 @@ pub struct TrainConfig {
     pub data: DataConfig,
     /// Curriculum, evaluation and length.
     pub schedule: ScheduleConfig,
-    /// Simulator preset name (`4v3`, ...).
+    /// What the episodes play: a built-in scenario (`4v3`, ...), a
+    /// scenario file, or a mix `NAME|PATH:WEIGHT,...` drawn per episode
+    /// ([`sim::ScenarioMix`]; the run's own evaluations play the first).
     pub scenario: String,
     /// The size limits logged episodes are validated against on ingest,
     /// as the service validates a call (`[limits]`; keep them equal to the
@@ -859,17 +861,18 @@ impl TrainConfig {
             self.schedule.train_s.is_finite() && self.schedule.train_s >= 0.0,
             "schedule.train_s must be finite and not negative"
         );
-        let scenario = sim::Preset::from_name(&self.scenario)
-            .map_err(|e| anyhow::anyhow!("scenario {:?}: {e}", self.scenario))?
-            .config();
+        let scenarios = sim::ScenarioMix::parse(&self.scenario)
+            .map_err(|e| anyhow::anyhow!("scenario {:?}: {e}", self.scenario))?;
         // The tactical modality must see the platform the teacher steers.
-        let platform = sim::controllers::platform(&scenario);
-        anyhow::ensure!(
-            self.model.tactics.platform == platform,
-            "model.tactics.platform {:?} is not the {} scenario's escorts {platform:?}",
-            self.model.tactics.platform,
-            self.scenario
-        );
+        for (scenario, _) in &scenarios.parts {
+            let platform = sim::controllers::platform(&scenario.config);
+            anyhow::ensure!(
+                self.model.tactics.platform == platform,
+                "model.tactics.platform {:?} is not the {} scenario's escorts {platform:?}",
+                self.model.tactics.platform,
+                scenario.name()
+            );
+        }
         Ok(())
     }
 

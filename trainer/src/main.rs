@@ -359,6 +359,12 @@ struct Overrides {
     /// Override whether actor-critic rollouts get DAgger labels too.
     #[arg(long)]
     label_rollouts: Option<bool>,
+    /// What the episodes play: a built-in scenario (`4v3`), a scenario file,
+    /// or a mix drawn per episode by weight, repeatable or comma-separated
+    /// (`--scenario 4v3:3 --scenario waters.toml:1`); the run's own
+    /// evaluations play the first.
+    #[arg(long, value_name = "NAME|PATH[:WEIGHT]")]
+    scenario: Vec<String>,
     /// Set any field of the training configuration by its dotted path
     /// (repeatable, applied last), e.g. `--set algorithm.lr_actor=1e-4`.
     #[arg(long = "set", value_name = "FIELD=VALUE")]
@@ -422,6 +428,9 @@ impl Overrides {
             config.data.label_rollouts = l;
         }
         self.limits.apply(&mut config.limits)?;
+        if !self.scenario.is_empty() {
+            config.scenario = self.scenario.join(",");
+        }
         for field in &self.set {
             let (path, value) = field
                 .split_once('=')
@@ -908,6 +917,7 @@ fn main() -> anyhow::Result<()> {
             manifest.provenance = Provenance {
                 command: std::env::args().collect::<Vec<_>>().join(" "),
                 seed,
+                scenarios: Vec::new(),
             };
             let m = save(&out, manifest, &weights)
                 .with_context(|| format!("cannot write checkpoint {}", out.display()))?;

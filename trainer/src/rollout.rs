@@ -18,7 +18,9 @@ use policy::state::{ActionMode, SwarmState};
 use policy::Policy;
 use rand::rngs::StdRng;
 use sim::Opponent;
-use sim::{Baseline, Env, EpisodeSummary, EscortController, ScenarioConfig, ScriptedEscort};
+use sim::{
+    Baseline, Env, EpisodeSummary, EscortController, ScenarioConfig, ScenarioMix, ScriptedEscort,
+};
 
 use crate::replay::{Source, StoredEpisode};
 
@@ -108,7 +110,7 @@ pub enum Exploration {
 
 /// Episodes in flight, stepped together.
 pub struct Fleet {
-    scenario: ScenarioConfig,
+    scenarios: ScenarioMix,
     slots: Vec<Option<Slot>>,
     env_steps: u64,
     exploration: Exploration,
@@ -117,8 +119,14 @@ pub struct Fleet {
 impl Fleet {
     /// `capacity` slots of `scenario` (each episode against its spec's opponent).
     pub fn new(scenario: &ScenarioConfig, capacity: usize) -> Self {
+        Self::over(ScenarioMix::one(scenario.clone()), capacity)
+    }
+
+    /// `capacity` slots, each episode in the scenario of `scenarios` its
+    /// seed draws ([`ScenarioMix::pick`]).
+    pub fn over(scenarios: ScenarioMix, capacity: usize) -> Self {
         Self {
-            scenario: scenario.clone(),
+            scenarios,
             slots: (0..capacity).map(|_| None).collect(),
             env_steps: 0,
             exploration: Exploration::Policy,
@@ -153,7 +161,7 @@ impl Fleet {
             .iter()
             .position(Option::is_none)
             .ok_or_else(|| anyhow::anyhow!("no free slot"))?;
-        let mut cfg = self.scenario.clone();
+        let mut cfg = self.scenarios.pick(spec.seed).clone();
         cfg.opponent = spec.opponent.config;
         let env = Env::new(cfg.clone(), spec.seed)?;
         let escorts = cfg.num_escorts;

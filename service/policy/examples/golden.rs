@@ -98,6 +98,7 @@ fn make_checkpoint(dir: &Path, mode: TemporalMode) -> Result<()> {
     manifest.provenance = Provenance {
         command: "cargo run --release -p policy --example golden".into(),
         seed: SEED,
+        scenarios: Vec::new(),
     };
     checkpoint::save(dir, manifest, &vm)?;
     Ok(())

@@ -40,6 +40,24 @@ pub struct Provenance {
     pub command: String,
     /// The random seed.
     pub seed: u64,
+    /// The scenarios its episodes played, with their weights (absent from
+    /// checkpoints written before scenario files).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub scenarios: Vec<TrainedOn>,
+}
+
+/// One scenario a checkpoint was trained on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainedOn {
+    /// The scenario's name.
+    pub name: String,
+    /// Where it came from (`built-in 4v3`, a file's path).
+    pub source: String,
+    /// SHA-256 of its file, hex.
+    pub sha256: String,
+    /// Its weight in the mix.
+    pub weight: f64,
 }
 
 /// The checkpoint manifest.

@@ -48,7 +48,7 @@ pub use opponents::{
     AdaptiveConfig, AdaptiveOpponent, AttackerObservation, AttackerPolicy, OpponentConfig,
     PlannedAttack, RuleOpponent, Tactic, TacticMix,
 };
-pub use scenario::{Scenario, ScenarioError, ScenarioId};
+pub use scenario::{Scenario, ScenarioError, ScenarioId, ScenarioMix};
 pub use setup::{episode_seed, Opponent};
 pub use vec_env::VecEnv;
 pub use world::{AttackerState, BoatState, HvuTruth, World};

@@ -304,6 +304,98 @@ impl Scenario {
     }
 }
 
+/// Scenarios to train on, each drawn for an episode with its weight:
+/// `--scenario 4v3:3,waters.toml:1` (a single name or path is a mix of one).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScenarioMix {
+    /// The scenarios and their weights (> 0), in the order given.
+    pub parts: Vec<(Scenario, f64)>,
+}
+
+impl ScenarioMix {
+    /// Parses `NAME|PATH[:WEIGHT]` items separated by commas (weight 1
+    /// when not given); every scenario must have the first one's escorts
+    /// (one policy and one critic are trained for them).
+    pub fn parse(spec: &str) -> Result<ScenarioMix, ScenarioError> {
+        let mut parts = Vec::new();
+        for item in spec.split(',').map(str::trim).filter(|i| !i.is_empty()) {
+            let (name, weight) = match item.rsplit_once(':') {
+                Some((name, w)) if w.parse::<f64>().is_ok() => {
+                    (name, w.parse::<f64>().unwrap_or(1.0))
+                }
+                _ => (item, 1.0),
+            };
+            if !(weight.is_finite() && weight > 0.0) {
+                return Err(ScenarioError {
+                    file: name.to_string(),
+                    field: None,
+                    place: None,
+                    message: format!("weight {weight} in --scenario must be positive"),
+                });
+            }
+            parts.push((Scenario::resolve(name)?, weight));
+        }
+        let Some((first, _)) = parts.first() else {
+            return Err(ScenarioError {
+                file: spec.to_string(),
+                field: None,
+                place: None,
+                message: "names no scenario".into(),
+            });
+        };
+        let escorts = first.config.num_escorts;
+        if let Some((other, _)) = parts.iter().find(|(s, _)| s.config.num_escorts != escorts) {
+            return Err(ScenarioError {
+                file: other.source.clone(),
+                field: Some("num_escorts".into()),
+                place: None,
+                message: format!(
+                    "{} escorts, where {} has {escorts}: a run trains one swarm size",
+                    other.config.num_escorts,
+                    first.name()
+                ),
+            });
+        }
+        Ok(ScenarioMix { parts })
+    }
+
+    /// A mix of one.
+    pub fn one(config: ScenarioConfig) -> ScenarioMix {
+        ScenarioMix {
+            parts: vec![(
+                Scenario {
+                    source: "in code".into(),
+                    sha256: String::new(),
+                    config,
+                },
+                1.0,
+            )],
+        }
+    }
+
+    /// The first scenario (what a run's own evaluations play).
+    pub fn first(&self) -> &Scenario {
+        &self.parts[0].0
+    }
+
+    /// The scenario of the episode with `seed`: drawn by weight from the
+    /// seed alone, so the same seeds play the same scenarios.
+    pub fn pick(&self, seed: u64) -> &ScenarioConfig {
+        if self.parts.len() == 1 {
+            return &self.parts[0].0.config;
+        }
+        let total: f64 = self.parts.iter().map(|(_, w)| w).sum();
+        let mut u = (crate::env::mix(seed, 7) >> 11) as f64 / (1u64 << 53) as f64 * total;
+        for (s, w) in &self.parts {
+            if u < *w {
+                return &s.config;
+            }
+            u -= w;
+        }
+        &self.parts[self.parts.len() - 1].0.config
+    }
+}
+
 /// The JSON Schema of a scenario file, pretty-printed (committed as
 /// `sim-client/scenarios/scenario.schema.json`).
 pub fn schema() -> String {

@@ -328,7 +328,7 @@ fn a_scenario_with_more_boats_than_the_service_takes_is_refused() {
 #[test]
 fn every_committed_scenario_file_loads() {
     let mut seen = 0;
-    for dir in ["", "examples", "validation"] {
+    for dir in ["", "examples", "validation", "training"] {
         for entry in std::fs::read_dir(scenarios_dir().join(dir)).unwrap() {
             let path = entry.unwrap().path();
             if path.extension().is_some_and(|e| e == "toml") {
@@ -338,6 +338,30 @@ fn every_committed_scenario_file_loads() {
             }
         }
     }
-    // Five presets, the harbour example, six validation layouts.
-    assert_eq!(seen, 12);
+    // Five presets, the harbour example, six validation and twelve training layouts.
+    assert_eq!(seen, 24);
+}
+
+#[test]
+fn a_mix_draws_each_episode_s_scenario_by_weight_from_its_seed() {
+    let harbour = harbour().display().to_string();
+    let mix = sim::ScenarioMix::parse(&format!("4v3:3, {harbour}")).unwrap();
+    assert_eq!(mix.parts.len(), 2);
+    assert_eq!(mix.parts[1].1, 1.0);
+    assert_eq!(mix.first().name(), "4v3");
+    let mut harbours = 0;
+    for seed in 0..4_000u64 {
+        let picked = mix.pick(seed);
+        assert_eq!(picked, mix.pick(seed), "the same seed, the same scenario");
+        if picked.name == "harbour-approach" {
+            harbours += 1;
+        }
+    }
+    // Weight 1 of 4: about 1,000 of 4,000 (binomial sd 27).
+    assert!((900..1100).contains(&harbours), "{harbours}");
+    // One swarm size per run; a weight must be positive.
+    let e = sim::ScenarioMix::parse("4v3,6v5").unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("num_escorts"), "{e}");
+    assert!(sim::ScenarioMix::parse("4v3:0").is_err());
+    assert!(sim::ScenarioMix::parse("").is_err());
 }

@@ -182,7 +182,10 @@ pub(super) fn intake_of(opts: &ServeOptions) -> anyhow::Result<Intake> {
     };
     cfg.validate()?;
     Ok(Intake {
-        escorts: sim::Preset::from_name(&cfg.scenario)?.config().num_escorts,
+        escorts: sim::ScenarioMix::parse(&cfg.scenario)?
+            .first()
+            .config
+            .num_escorts,
         tactics: cfg.model.tactics,
         limits: cfg.limits,
     })

@@ -174,7 +174,7 @@ impl Run {
             })
             .collect();
         let policy = self.learner.snapshot()?;
-        let mut fleet = Fleet::new(&self.preset.config(), self.cfg.data.envs.max(8));
+        let mut fleet = Fleet::over(self.scenarios.clone(), self.cfg.data.envs.max(8));
         let mut finished = Vec::with_capacity(n);
         fleet.run_all(specs, &policy, |f| finished.push(f))?;
         self.env_steps += fleet.env_steps();
@@ -210,7 +210,7 @@ impl Run {
             Some(c) => c,
             None => Collect {
                 policy: self.learner.snapshot()?,
-                fleet: Fleet::new(&self.preset.config(), self.cfg.data.envs),
+                fleet: Fleet::over(self.scenarios.clone(), self.cfg.data.envs),
                 explore: StdRng::seed_from_u64(self.opts.seed ^ 0xe4b1),
                 steps_since: 0,
                 t0: Instant::now(),
@@ -308,7 +308,7 @@ impl Run {
     fn ppo_round(&mut self) -> anyhow::Result<()> {
         let p = self.cfg.ppo.clone().expect("an on-policy run");
         let policy = self.learner.snapshot()?;
-        let mut fleet = Fleet::new(&self.preset.config(), p.episodes_per_round);
+        let mut fleet = Fleet::over(self.scenarios.clone(), p.episodes_per_round);
         for _ in 0..p.episodes_per_round {
             let spec = EpisodeSpec {
                 opponent: self.curriculum.opponent(&mut self.rng),

@@ -42,7 +42,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use policy::checkpoint::{self, Manifest};
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
-use sim::Preset;
+use sim::ScenarioMix;
 
 use crate::config::{ScheduleConfig, TrainConfig};
 use crate::curriculum::Curriculum;
@@ -222,7 +222,8 @@ pub struct Run {
     opts: RunOptions,
     progress: ProgressBar,
     cfg: TrainConfig,
-    preset: Preset,
+    /// What the run's episodes play (`TrainConfig::scenario`).
+    scenarios: ScenarioMix,
     learner: Learner,
     replay: Replay,
     curriculum: Curriculum,

@@ -90,7 +90,7 @@ impl Run {
             let policy = self.learner.snapshot()?;
             let opponents = Opponent::all();
             let plan = eval::Plan {
-                scenario: &self.preset.config(),
+                scenario: &self.scenarios.first().config,
                 controllers: &[Controller::Policy],
                 opponents: &opponents,
                 episodes,
@@ -190,6 +190,17 @@ impl Run {
         manifest.provenance = Provenance {
             command: self.opts.command.clone(),
             seed: self.opts.seed,
+            scenarios: self
+                .scenarios
+                .parts
+                .iter()
+                .map(|(s, weight)| policy::checkpoint::TrainedOn {
+                    name: s.name().to_string(),
+                    source: s.source.clone(),
+                    sha256: s.sha256.clone(),
+                    weight: *weight,
+                })
+                .collect(),
         };
         let state = TrainerState {
             config: self.cfg.clone(),

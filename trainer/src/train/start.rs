@@ -12,7 +12,7 @@ use policy::encoding::Normalization;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use sim::episode_seed;
-use sim::Preset;
+use sim::ScenarioMix;
 
 use crate::curriculum::Curriculum;
 use crate::learner::Learner;
@@ -38,8 +38,8 @@ impl Run {
         let (cfg, resumed) = opts.resolve()?;
         let config_path = opts.out.join("config.json");
         std::fs::write(&config_path, serde_json::to_vec_pretty(&cfg)?)?;
-        let preset = Preset::from_name(&cfg.scenario)?;
-        let escorts = preset.config().num_escorts;
+        let scenarios = ScenarioMix::parse(&cfg.scenario)?;
+        let escorts = scenarios.first().config.num_escorts;
         let seed = resumed.as_ref().map_or(opts.seed, |s| s.seed);
         let mut rng = StdRng::seed_from_u64(seed ^ resumed.as_ref().map_or(0, |s| s.updates));
         let mut replay = Replay::new(cfg.data.replay_transitions, cfg.data.replay_bytes);
@@ -59,7 +59,7 @@ impl Run {
         let init = policy::checkpoint::seeded_weights(&cfg.model, seed)?;
         let bootstrap =
             Learner::new(&cfg, escorts, &init, Normalization::default(), seed)?.snapshot()?;
-        let mut fleet = Fleet::new(&preset.config(), cfg.data.envs.max(8));
+        let mut fleet = Fleet::over(scenarios.clone(), cfg.data.envs.max(8));
         let warm: Vec<EpisodeSpec> = (0..cfg.data.warmup_episodes as u64)
             .map(|k| EpisodeSpec {
                 opponent: curriculum.opponent(&mut rng),
@@ -124,7 +124,7 @@ impl Run {
             curriculum,
             opts,
             cfg,
-            preset,
+            scenarios,
             learner,
             replay,
             rng,
