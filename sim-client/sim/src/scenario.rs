@@ -140,17 +140,35 @@ impl Scenario {
     /// paths are relative to `dir`).
     pub fn parse(text: &str, file: &str, dir: &Path) -> Result<Scenario, ScenarioError> {
         let doc = Document { text, file };
-        let mut config: ScenarioConfig = toml::from_str(text).map_err(|e| {
-            let span = e.span();
-            ScenarioError {
-                file: file.to_string(),
-                field: span.as_ref().and_then(|s| doc.field_at(s.start)),
-                place: span.map(|s| doc.line_col(s.start)),
-                message: e.message().trim().to_string(),
-            }
-        })?;
         let mut hash = Sha256::new();
         hash.update(text.as_bytes());
+        // `extends = "4v3"` (or a file): the base's fields, the file's over them.
+        let merged = extends(text, file, dir, &mut hash, 0)?;
+        let mut config: ScenarioConfig = match &merged {
+            None => toml::from_str(text).map_err(|e| {
+                let span = e.span();
+                ScenarioError {
+                    file: file.to_string(),
+                    field: span.as_ref().and_then(|s| doc.field_at(s.start)),
+                    place: span.map(|s| doc.line_col(s.start)),
+                    message: e.message().trim().to_string(),
+                }
+            })?,
+            Some((merged, base)) => {
+                let merged_doc = Document { text: merged, file };
+                toml::from_str(merged).map_err(|e| {
+                    let field = e.span().and_then(|s| merged_doc.field_at(s.start));
+                    let mut refused = doc.error(
+                        field.as_deref().unwrap_or(""),
+                        e.message().trim().to_string(),
+                    );
+                    if refused.place.is_none() && field.is_some() {
+                        refused.message += &format!(" (inherited from {base})");
+                    }
+                    refused
+                })?
+            }
+        };
         let mut from_file = 0;
         if let LayoutConfig::Fixed(fixed) = &mut config.layout {
             from_file = fixed.islands.len();
@@ -399,13 +417,122 @@ impl ScenarioMix {
 /// The JSON Schema of a scenario file, pretty-printed (committed as
 /// `sim-client/scenarios/scenario.schema.json`).
 pub fn schema() -> String {
-    let schema = schemars::schema_for!(ScenarioConfig);
+    /// A file that `extends` another may leave out any field, so the
+    /// schema checks names and types and the loader the rest.
+    fn optional(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(map) => {
+                map.remove("required");
+                map.values_mut().for_each(optional);
+            }
+            serde_json::Value::Array(items) => items.iter_mut().for_each(optional),
+            _ => {}
+        }
+    }
+    let mut schema =
+        serde_json::to_value(schemars::schema_for!(ScenarioConfig)).expect("a schema serializes");
+    optional(&mut schema);
+    schema["properties"]["extends"] = serde_json::json!({
+        "description": "The scenario this file starts from: a built-in name (`4v3`, ...) or a \
+                        file's path relative to this one; the file's keys replace the base's.",
+        "type": "string"
+    });
     serde_json::to_string_pretty(&schema).expect("a schema serializes") + "\n"
 }
 
 /// Where the built-in scenario files live in the source tree.
 pub fn built_in_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios")
+}
+
+/// A file that `extends` another scenario: the merged TOML text (the
+/// base's tables with the file's keys over them) and the base's name, or
+/// `None` for a file that extends nothing. Tables merge key by key; any
+/// other value, and an enum's choice (a table of one capitalized key, such
+/// as `[layout.Fixed]` or `[opponent.Mix]`), replaces the base's.
+fn extends(
+    text: &str,
+    file: &str,
+    dir: &Path,
+    hash: &mut Sha256,
+    depth: usize,
+) -> Result<Option<(String, String)>, ScenarioError> {
+    let doc = Document { text, file };
+    let mut table: toml::Table = toml::from_str(text).map_err(|e| ScenarioError {
+        file: file.to_string(),
+        field: e.span().and_then(|s| doc.field_at(s.start)),
+        place: e.span().map(|s| doc.line_col(s.start)),
+        message: e.message().trim().to_string(),
+    })?;
+    let Some(base) = table.remove("extends") else {
+        return Ok(None);
+    };
+    let toml::Value::String(base) = base else {
+        return Err(doc.error(
+            "extends",
+            "must be a scenario's name or a file's path".into(),
+        ));
+    };
+    if depth >= 8 {
+        return Err(doc.error(
+            "extends",
+            "extends more than 8 scenarios deep (a cycle?)".into(),
+        ));
+    }
+    let (base_text, base_file, base_dir) = match BUILT_IN.iter().find(|(n, _)| *n == base) {
+        Some((name, text)) => (
+            text.to_string(),
+            format!("built-in {name}"),
+            dir.to_path_buf(),
+        ),
+        None => {
+            let path = dir.join(&base);
+            let text = std::fs::read_to_string(&path).map_err(|e| {
+                doc.error(
+                    "extends",
+                    format!(
+                        "{base:?} is neither a built-in scenario ({}) nor a readable file: {e}",
+                        Scenario::built_in_names().join(", ")
+                    ),
+                )
+            })?;
+            let base_dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
+            (text, path.display().to_string(), base_dir)
+        }
+    };
+    hash.update(base_text.as_bytes());
+    let base_merged = extends(&base_text, &base_file, &base_dir, hash, depth + 1)?;
+    let base_text = base_merged.map_or(base_text, |(t, _)| t);
+    let mut merged: toml::Table = toml::from_str(&base_text).map_err(|e| {
+        doc.error(
+            "extends",
+            format!("its base {base_file} does not parse: {}", e.message()),
+        )
+    })?;
+    merge(&mut merged, table);
+    let text = toml::to_string(&merged).map_err(|e| doc.error("", e.to_string()))?;
+    Ok(Some((text, base)))
+}
+
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    let is_choice = |t: &toml::Table| {
+        t.len() == 1
+            && t.keys()
+                .next()
+                .is_some_and(|k| k.starts_with(char::is_uppercase))
+    };
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o))
+                if !is_choice(&o) && !is_choice(b) =>
+            {
+                merge(b, o)
+            }
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
 }
 
 /// Islands past the file's own were read from GeoJSON: name the import

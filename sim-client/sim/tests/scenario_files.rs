@@ -338,8 +338,8 @@ fn every_committed_scenario_file_loads() {
             }
         }
     }
-    // Five presets, the harbour example, six validation and twelve training layouts.
-    assert_eq!(seen, 24);
+    // Five presets, two examples, six validation and twelve training layouts.
+    assert_eq!(seen, 25);
 }
 
 #[test]
@@ -364,4 +364,52 @@ fn a_mix_draws_each_episode_s_scenario_by_weight_from_its_seed() {
     assert_eq!(e.field.as_deref(), Some("num_escorts"), "{e}");
     assert!(sim::ScenarioMix::parse("4v3:0").is_err());
     assert!(sim::ScenarioMix::parse("").is_err());
+}
+
+#[test]
+fn a_file_that_extends_a_built_in_scenario_changes_only_what_it_says() {
+    let path = scenarios_dir().join("examples/island-pass.toml");
+    let s = Scenario::load(&path).unwrap();
+    let mut expected = Preset::V4v3.config();
+    expected.name = "island-pass".into();
+    expected.hvu.speed_mps = 5.0;
+    expected.spawn.attacker_bearing_deg = Some([20.0, 70.0]);
+    expected.layout = s.config.layout.clone();
+    expected.opponent = s.config.opponent;
+    assert_eq!(s.config, expected);
+    assert!(matches!(s.config.layout, sim::LayoutConfig::Fixed(_)));
+    assert!(
+        matches!(s.config.opponent, sim::OpponentConfig::Mix(m) if m.pack == 1.0 && m.straight_charge == 0.0)
+    );
+    Env::new(s.config, 3).unwrap();
+    // A mistake in such a file is placed in it; a base that is not there is named.
+    let text = std::fs::read_to_string(&path).unwrap();
+    let dir = path.parent().unwrap();
+    let e = Scenario::parse(
+        &text.replace("speed_mps = 5.0", "speed_mps = -5.0"),
+        "pass.toml",
+        dir,
+    )
+    .unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("hvu.speed_mps"), "{e}");
+    assert_eq!(
+        e.place.map(|p| p.0),
+        Some(line_of(&text, "speed_mps = 5.0")),
+        "{e}"
+    );
+    let e = Scenario::parse(
+        &text.replace("speed_mps = 5.0", "sped_mps = 5.0"),
+        "pass.toml",
+        dir,
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("unknown field `sped_mps`"), "{e}");
+    assert_eq!(
+        e.place.map(|p| p.0),
+        Some(line_of(&text, "speed_mps = 5.0")),
+        "{e}"
+    );
+    let e = Scenario::parse(&text.replace("\"4v3\"", "\"9v9\""), "pass.toml", dir).unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("extends"), "{e}");
+    assert!(e.to_string().contains("neither a built-in scenario"), "{e}");
 }
