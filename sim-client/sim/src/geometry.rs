@@ -452,6 +452,13 @@ impl Obstacle {
         })
     }
 
+    /// Whether its bounding circle stands for it well enough to steer
+    /// around (a rock, a convex island); an outline (a coast, a bay) is
+    /// steered around by its shape.
+    pub fn is_compact(&self) -> bool {
+        !matches!(self.shape, ObstacleShape::Outline(_))
+    }
+
     /// The island's vertices (counter-clockwise) or, for a rock, `None`.
     pub fn polygon(&self) -> Option<&[V2]> {
         match &self.shape {
@@ -511,7 +518,7 @@ impl Obstacle {
 
     /// Distance from `a` along the unit direction `dir` to the obstacle's
     /// surface, if it is met within `max` (0 from inside).
-    fn ray_distance(&self, a: V2, dir: V2, max: f32) -> Option<f32> {
+    pub(crate) fn ray_distance(&self, a: V2, dir: V2, max: f32) -> Option<f32> {
         match &self.shape {
             ObstacleShape::Ball(ball) => {
                 ball.cast_local_ray(&Ray::new(a - self.center, dir), max, true)

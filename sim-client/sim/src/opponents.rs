@@ -239,8 +239,11 @@ fn to_v(p: domain::Vec2) -> V2 {
     V2::new(p.x, p.y)
 }
 
-/// Deflects a desired heading around obstacles on the chart (tangent to the
-/// obstacle's inflated bounding circle).
+/// Deflects a desired heading around obstacles on the chart: a compact
+/// obstacle (a rock, a convex island) by the tangent to its inflated
+/// bounding circle, then an outline (a coast, a bay, an island that is not
+/// convex, whose bounding circle may span the sea) by the nearest heading
+/// its shape leaves clear.
 pub(crate) fn avoid(
     map: &Map,
     pos: V2,
@@ -253,7 +256,7 @@ pub(crate) fn avoid(
     for _ in 0..2 {
         let d = V2::from_angle(h);
         let mut best: Option<(f32, V2, f32)> = None;
-        for o in &map.obstacles {
+        for o in map.obstacles.iter().filter(|o| o.is_compact()) {
             let rel = o.center - pos;
             let r = o.bound_radius + margin;
             let t = rel.dot(d);
@@ -284,7 +287,57 @@ pub(crate) fn avoid(
             right
         };
     }
-    h
+    clear_of_outlines(map, pos, cur, h, lookahead, margin)
+}
+
+/// The heading nearest `heading` (in 10 degree steps, the side nearer the
+/// current heading `cur` first) along which no outline lies within
+/// `lookahead` of a boat `margin` wide each side; `heading` itself when
+/// none is clear.
+fn clear_of_outlines(
+    map: &Map,
+    pos: V2,
+    cur: f32,
+    heading: f32,
+    lookahead: f32,
+    margin: f32,
+) -> f32 {
+    let near: Vec<&crate::geometry::Obstacle> = map
+        .obstacles
+        .iter()
+        .filter(|o| {
+            !o.is_compact()
+                && pos.distance_squared(o.center) <= (o.bound_radius + lookahead + margin).powi(2)
+        })
+        .collect();
+    if near.is_empty() {
+        return heading;
+    }
+    let blocked = |h: f32| {
+        let d = V2::from_angle(h);
+        let side = d.perp() * margin;
+        [V2::ZERO, side, -side].iter().any(|off| {
+            near.iter()
+                .any(|o| o.ray_distance(pos + *off, d, lookahead).is_some())
+        })
+    };
+    if !blocked(heading) {
+        return heading;
+    }
+    let step = 10f32.to_radians();
+    for k in 1..=18 {
+        let (left, right) = (heading + k as f32 * step, heading - k as f32 * step);
+        let pair = if domain::wrap_angle(left - cur).abs() <= domain::wrap_angle(right - cur).abs()
+        {
+            [left, right]
+        } else {
+            [right, left]
+        };
+        if let Some(h) = pair.into_iter().find(|h| !blocked(*h)) {
+            return h;
+        }
+    }
+    heading
 }
 
 /// The rule tactics (one per episode or swapped in by [`AdaptiveOpponent`]).

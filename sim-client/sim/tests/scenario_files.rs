@@ -413,3 +413,27 @@ fn a_file_that_extends_a_built_in_scenario_changes_only_what_it_says() {
     assert_eq!(e.field.as_deref(), Some("extends"), "{e}");
     assert!(e.to_string().contains("neither a built-in scenario"), "{e}");
 }
+
+#[test]
+fn attackers_find_their_way_around_a_coast_to_an_undefended_hvu() {
+    // A coast's bounding circle spans the sea; steering around it (as around
+    // a rock) would take the raid away from the HVU for good.
+    let s = Scenario::load(&scenarios_dir().join("validation/coastal-transit.toml")).unwrap();
+    for tactic in [sim::Tactic::StraightCharge, sim::Tactic::Pack] {
+        let mut cfg = s.config.clone();
+        cfg.opponent = sim::OpponentConfig::Rule(tactic);
+        let mut destroyed = 0;
+        for seed in 0..10u64 {
+            let mut env = Env::new(cfg.clone(), seed).unwrap();
+            let mut ctrl = Baseline::NoEscorts.build(&cfg, seed);
+            if sim::run_episode(&mut env, ctrl.as_mut()).outcome == Some(sim::Outcome::HvuDestroyed)
+            {
+                destroyed += 1;
+            }
+        }
+        assert!(
+            destroyed >= 9,
+            "{tactic:?}: the HVU destroyed in only {destroyed} of 10"
+        );
+    }
+}
