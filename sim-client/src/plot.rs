@@ -257,6 +257,24 @@ pub fn trajectories(ep: &Episode, out: &Path, size: u32) -> anyhow::Result<()> {
             });
     }
 
+    // Where the attackers could spawn.
+    for (k, ring) in crate::scene::spawn_area(s).into_iter().enumerate() {
+        let mut pts: Vec<(f64, f64)> = ring
+            .iter()
+            .map(|p| (p[0] as f64 / 1000.0, p[1] as f64 / 1000.0))
+            .collect();
+        pts.push(pts[0]);
+        let spawn = RGBColor(200, 60, 60);
+        let series = chart
+            .draw_series(DashedLineSeries::new(pts, 4, 4, spawn.stroke_width(1)))
+            .map_err(err)?;
+        if k == 0 && text {
+            series.label("attackers' spawn area").legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], spawn.stroke_width(1))
+            });
+        }
+    }
+
     // HVU route and track.
     let route: Vec<(f64, f64)> = s.hvu_path.iter().map(|p| km(&Some(*p))).collect();
     let series = chart

@@ -46,6 +46,20 @@ fn pose(x: f32, y: f32, z: f64, heading: f32) -> Option<fg::Pose> {
     })
 }
 
+/// Where the episode's attackers could spawn (`sim::scenario::spawn_area`),
+/// from the scenario recorded with it; nothing for a file written before
+/// the scenario was recorded.
+pub(crate) fn spawn_area(s: &rec::EpisodeStart) -> Vec<Vec<[f32; 2]>> {
+    let Ok(cfg) = serde_json::from_str::<sim::ScenarioConfig>(&s.scenario_config_json) else {
+        return Vec::new();
+    };
+    let (Some(first), Some(last)) = (s.hvu_path.first(), s.hvu_path.last()) else {
+        return Vec::new();
+    };
+    let travel = (last.y - first.y).atan2(last.x - first.x);
+    sim::scenario::spawn_area(&cfg, [first.x, first.y], travel)
+}
+
 fn p3(x: f32, y: f32, z: f64) -> fg::Point3 {
     fg::Point3 {
         x: x as f64,
@@ -191,6 +205,15 @@ impl SceneBuilder {
                     .lines
                     .push(line(fg::line_primitive::Type::LineLoop, pts, 3.0, land));
             }
+        }
+        for ring in spawn_area(s) {
+            let pts = ring.iter().map(|p| p3(p[0], p[1], 0.0)).collect();
+            chart.lines.push(line(
+                fg::line_primitive::Type::LineLoop,
+                pts,
+                1.0,
+                color(0.85, 0.2, 0.2, 0.6),
+            ));
         }
         let route = s.hvu_path.iter().map(|p| p3(p.x, p.y, 0.0)).collect();
         chart.lines.push(line(

@@ -313,3 +313,43 @@ async fn a_crash_loses_only_the_episode_in_progress() {
     assert_eq!(ep.observations.len(), 41);
     assert!(ep.end.is_some());
 }
+
+#[tokio::test]
+async fn a_scenario_file_s_waters_are_in_the_recorded_scene_and_the_plot() {
+    let harbour = sim::scenario::built_in_dir().join("examples/harbour.toml");
+    let scenario = sim::Scenario::load(&harbour).unwrap();
+    let mut cfg = config(1);
+    cfg.opponents = scenario.opponents("scenario").unwrap();
+    cfg.scenario = scenario;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("harbour.mcap");
+    record::run(&cfg, &path, None).await.unwrap();
+    let r = replay::read_file(&path, Decode::All).unwrap();
+    let ep = &r.episodes[0];
+    // The start record carries the scenario: its obstacles, the mainland
+    // from the GeoJSON among them, and its route.
+    let start = &ep.start;
+    assert_eq!(start.obstacles.len(), 4 + 2, "four islands and two rocks");
+    assert!(start.obstacles.iter().any(|o| o.polygon.len() > 200));
+    assert_eq!(start.hvu_path.len(), 3);
+    let recorded: sim::ScenarioConfig = serde_json::from_str(&start.scenario_config_json).unwrap();
+    assert_eq!(recorded.name, "harbour-approach");
+    // The chart drawn in the Foxglove scene: the coast, the islands and the
+    // breakwater as line loops, the rocks as cylinders, the spawn area's
+    // ring and the route.
+    let chart = &ep.scenes[0].entities[0];
+    assert_eq!(chart.id, "chart");
+    assert_eq!(chart.cylinders.len(), 2);
+    assert_eq!(chart.lines.len(), 4 + 1 + 1);
+    assert!(chart.lines.iter().any(|l| l.points.len() > 200));
+    // The metadata names the scenario and its hash.
+    let bytes = std::fs::read(&path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let meta = mcap::read::metadata(&bytes, &summary.metadata_indexes[0]).unwrap();
+    assert_eq!(meta.metadata["scenario"], "harbour-approach");
+    assert_eq!(meta.metadata["scenario_sha256"], cfg.scenario.sha256);
+    // And the plot draws it.
+    let png = dir.path().join("harbour.png");
+    sim_client::plot::trajectories(ep, &png, 600).unwrap();
+    assert!(std::fs::metadata(&png).unwrap().len() > 10_000);
+}

@@ -837,6 +837,40 @@ fn obstacle_name(fixed: &crate::geometry::FixedLayout, index: usize) -> String {
     }
 }
 
+/// The outline of where a scenario's attackers may spawn around the HVU's
+/// route start `start` (local metres), for drawing: one closed ring for a
+/// sector, two (outer, inner) when it goes all round. The main bearing's
+/// range plus the sector either side; without a bearing range, within 90
+/// degrees of the route's overall direction `travel` (rad) plus the sector.
+pub fn spawn_area(config: &ScenarioConfig, start: [f32; 2], travel: f32) -> Vec<Vec<[f32; 2]>> {
+    let s = &config.spawn;
+    let sector = s.attacker_sector_deg.to_radians();
+    let (lo, hi) = match s.attacker_bearing_deg {
+        Some([a, b]) => (
+            (90.0 - b).to_radians() - sector,
+            (90.0 - a).to_radians() + sector,
+        ),
+        None => (
+            travel - std::f32::consts::FRAC_PI_2 - sector,
+            travel + std::f32::consts::FRAC_PI_2 + sector,
+        ),
+    };
+    let at = |r: f32, a: f32| [start[0] + r * a.cos(), start[1] + r * a.sin()];
+    let arc = |r: f32, from: f32, to: f32| -> Vec<[f32; 2]> {
+        (0..=48)
+            .map(|i| at(r, from + (to - from) * i as f32 / 48.0))
+            .collect()
+    };
+    let (near, far) = (s.attacker_min_range_m, s.attacker_max_range_m);
+    if hi - lo >= std::f32::consts::TAU {
+        let tau = std::f32::consts::TAU;
+        return vec![arc(far, 0.0, tau), arc(near, 0.0, tau)];
+    }
+    let mut ring = arc(far, lo, hi);
+    ring.extend(arc(near, hi, lo));
+    vec![ring]
+}
+
 /// The share of the attackers' spawn area that is open water (sampled on
 /// a grid of bearings and ranges around the HVU's start).
 fn spawn_water_share(config: &ScenarioConfig, map: &Map) -> f32 {
