@@ -24,7 +24,7 @@ use anyhow::Context;
 use policy::Policy;
 use serde::{Deserialize, Serialize};
 use sim::opponents::OpponentConfig;
-use sim::{AttackPlan, Baseline, Opponent, Preset};
+use sim::{AttackPlan, Baseline, Opponent, Scenario};
 
 use crate::cem::{Iteration, Search};
 use crate::eval::{controller_by_name, evaluate, Cell, Plan};
@@ -58,7 +58,7 @@ pub struct TrainOptions {
     #[arg(long, default_value_t = 0.25)]
     #[serde(default = "quarter")]
     pub spread: f32,
-    /// Scenario preset the attackers train on.
+    /// Scenario the attackers train on: a built-in name or a scenario file.
     #[arg(long, default_value = "4v3")]
     pub scenario: String,
     /// Candidates per iteration.
@@ -101,6 +101,10 @@ pub struct AttackerFile {
     pub plan: AttackPlan,
     /// The search that found it.
     pub options: TrainOptions,
+    /// The scenario it was trained on, with its file's hash (absent from
+    /// files written before scenario files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scenario: Option<sim::ScenarioId>,
     /// The escort checkpoint's version and weights hash, when the escort
     /// was a checkpoint's policy (what `options.checkpoint` held then).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -140,7 +144,7 @@ pub fn train(
         "--spread must be in (0, 1], got {}",
         opts.spread
     );
-    let preset = Preset::from_name(&opts.scenario)?;
+    let scenario = Scenario::resolve(&opts.scenario)?;
     let controller = controller_by_name(&opts.escort)?;
     let (policy, version) = load_policy(&opts.checkpoint)?;
     let escort_checkpoint = (controller == Controller::Policy).then_some(version);
@@ -162,7 +166,7 @@ pub fn train(
             let cells = evaluate(
                 &policy,
                 &Plan {
-                    scenario: &preset.config(),
+                    scenario: &scenario.config,
                     controllers: &[controller],
                     opponents: &[planned(AttackPlan::from_array(*x))],
                     episodes: opts.episodes,
@@ -186,7 +190,7 @@ pub fn train(
     let evaluation = evaluate(
         &policy,
         &Plan {
-            scenario: &preset.config(),
+            scenario: &scenario.config,
             controllers: &controllers,
             opponents: &opponents,
             episodes: opts.eval_episodes,
@@ -199,6 +203,7 @@ pub fn train(
         name: opts.name.clone(),
         plan,
         options: opts.clone(),
+        scenario: Some(scenario.id()),
         escort_checkpoint,
         iterations,
         evaluation,

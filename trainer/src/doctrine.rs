@@ -13,7 +13,7 @@ use anyhow::Context;
 use domain::tactics::Doctrine;
 use serde::{Deserialize, Serialize};
 use sim::Opponent;
-use sim::{EscortController, MetricsSummary, Preset, ScriptedEscort};
+use sim::{EscortController, MetricsSummary, Scenario, ScriptedEscort};
 
 use crate::cem::{Iteration, Search};
 
@@ -34,7 +34,8 @@ const BOUNDS: [(f32, f32); 10] = [
 /// What a search runs (also the `trainer tune-doctrine` options).
 #[derive(Debug, Clone, Serialize, Deserialize, clap::Args)]
 pub struct TuneOptions {
-    /// Scenario preset the doctrine is tuned on.
+    /// Scenario the doctrine is tuned on: a built-in name or a scenario
+    /// file (`--opponent scenario` plays the file's own opponent).
     #[arg(long, default_value = "4v3")]
     pub scenario: String,
     /// Opponents the doctrine is tuned and evaluated against (`all`, or a
@@ -106,6 +107,10 @@ pub struct DoctrineFile {
     pub doctrine: Doctrine,
     /// The search that found it.
     pub options: TuneOptions,
+    /// The scenario it was tuned on, with its file's hash (absent from
+    /// files written before scenario files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scenario: Option<sim::ScenarioId>,
     /// The search's course.
     pub iterations: Vec<Iteration<Doctrine>>,
     /// Tuned and default doctrines on the evaluation seeds.
@@ -114,7 +119,7 @@ pub struct DoctrineFile {
 
 /// Episodes of `doctrine` against each opponent, pooled and per opponent.
 fn play(
-    preset: Preset,
+    scenario: &Scenario,
     doctrine: Doctrine,
     opponents: &[Opponent],
     episodes: u64,
@@ -123,7 +128,7 @@ fn play(
     let mut all = Vec::new();
     let mut per = Vec::new();
     for o in opponents {
-        let cfg = o.scenario(preset);
+        let cfg = scenario.against(o);
         let (m, eps) = sim::evaluate(&cfg, episodes, base_seed, |_| {
             Box::new(ScriptedEscort::with_doctrine(&cfg, doctrine))
                 as Box<dyn EscortController + Send>
@@ -144,8 +149,8 @@ pub fn tune(
         "damage_weight must be a finite number >= 0, not {}",
         opts.damage_weight
     );
-    let preset = Preset::from_name(&opts.scenario)?;
-    let opponents = Opponent::parse_list(&opts.opponent)?;
+    let scenario = Scenario::resolve(&opts.scenario)?;
+    let opponents = scenario.opponents(&opts.opponent)?;
     // From the default doctrine with a spread of a quarter of each
     // parameter's range, or from a tuned one with a tenth.
     let (start, share) = match &opts.start {
@@ -165,7 +170,7 @@ pub fn tune(
         |it, x| {
             let search_seed = opts.search_seed + it as u64;
             let (m, _) = play(
-                preset,
+                &scenario,
                 Doctrine::from_array(*x),
                 &opponents,
                 opts.episodes_per_opponent,
@@ -182,7 +187,7 @@ pub fn tune(
         ("scripted-tuned", doctrine),
         ("scripted", Doctrine::default()),
     ] {
-        let (overall, per) = play(preset, d, &opponents, opts.eval_episodes, opts.eval_seed)?;
+        let (overall, per) = play(&scenario, d, &opponents, opts.eval_episodes, opts.eval_seed)?;
         for (opponent, metrics) in per {
             evaluation.push(Evaluated {
                 controller: name.into(),
@@ -199,6 +204,7 @@ pub fn tune(
     Ok(DoctrineFile {
         doctrine,
         options: opts.clone(),
+        scenario: Some(scenario.id()),
         iterations,
         evaluation,
     })
