@@ -191,6 +191,96 @@ pub struct SpawnConfig {
     pub escort_formation_m: f32,
 }
 
+/// Values drawn anew for each episode (domain randomization), each
+/// uniformly from its `[min, max]`; what is not given keeps the scenario's
+/// own value. Drawn from a stream of their own, so a scenario without them
+/// plays exactly as before.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RandomizeConfig {
+    /// How many attackers (in place of `num_attackers`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub num_attackers: Option<[usize; 2]>,
+    /// The attackers' top speed, m/s (in place of `attacker.max_speed_mps`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub attacker_max_speed_mps: Option<[f32; 2]>,
+    /// The HVU's cruise speed, m/s (in place of `hvu.speed_mps`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hvu_speed_mps: Option<[f32; 2]>,
+    /// The current's speed, m/s (in place of `[0, ocean.max_current_mps]`;
+    /// its direction stays uniform).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub current_mps: Option<[f32; 2]>,
+}
+
+impl RandomizeConfig {
+    /// Whether nothing is drawn.
+    pub fn is_none(&self) -> bool {
+        *self == RandomizeConfig::default()
+    }
+
+    /// The scenario of one episode: `base` with this block's values drawn
+    /// from `rng`, and the current's speed range.
+    pub(crate) fn draw(
+        &self,
+        base: &ScenarioConfig,
+        rng: &mut impl rand::Rng,
+    ) -> (ScenarioConfig, Option<[f32; 2]>) {
+        let mut cfg = base.clone();
+        if let Some([lo, hi]) = self.num_attackers {
+            cfg.num_attackers = rng.random_range(lo..=hi);
+        }
+        let mut uniform = |r: [f32; 2]| {
+            if r[1] > r[0] {
+                rng.random_range(r[0]..=r[1])
+            } else {
+                r[0]
+            }
+        };
+        if let Some(r) = self.attacker_max_speed_mps {
+            cfg.attacker.max_speed_mps = uniform(r);
+        }
+        if let Some(r) = self.hvu_speed_mps {
+            cfg.hvu.speed_mps = uniform(r);
+        }
+        (cfg, self.current_mps)
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |field, reason| Err(ConfigError::Invalid { field, reason });
+        if let Some([lo, hi]) = self.num_attackers {
+            if !(1 <= lo && lo <= hi && hi <= 32) {
+                return bad(
+                    "randomize.num_attackers",
+                    "must be [min, max] with 1 <= min <= max <= 32",
+                );
+            }
+        }
+        for (field, r) in [
+            (
+                "randomize.attacker_max_speed_mps",
+                self.attacker_max_speed_mps,
+            ),
+            ("randomize.hvu_speed_mps", self.hvu_speed_mps),
+        ] {
+            if let Some([lo, hi]) = r {
+                if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi) {
+                    return bad(field, "must be [min, max] with 0 < min <= max");
+                }
+            }
+        }
+        if let Some([lo, hi]) = self.current_mps {
+            if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && lo <= hi) {
+                return bad(
+                    "randomize.current_mps",
+                    "must be [min, max] with 0 <= min <= max",
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Everything needed to build an [`crate::Env`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -229,6 +319,9 @@ pub struct ScenarioConfig {
     pub reward: RewardConfig,
     /// Spawn geometry.
     pub spawn: SpawnConfig,
+    /// Values drawn per episode (absent: none).
+    #[serde(default, skip_serializing_if = "RandomizeConfig::is_none")]
+    pub randomize: RandomizeConfig,
 }
 
 impl Default for ScenarioConfig {
@@ -384,6 +477,7 @@ impl ScenarioConfig {
                 attacker_bearing_deg: None,
                 escort_formation_m: 350.0,
             },
+            randomize: RandomizeConfig::default(),
         }
     }
 
@@ -559,6 +653,7 @@ impl ScenarioConfig {
         if let crate::opponents::OpponentConfig::Mix(mix) = &self.opponent {
             mix.validate()?;
         }
+        self.randomize.validate()?;
         self.layout.validate()?;
         Ok(())
     }

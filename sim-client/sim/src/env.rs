@@ -134,7 +134,13 @@ struct Tally {
 /// "Branching").
 #[derive(Clone)]
 pub struct Env {
+    /// The scenario of the current episode: the scenario itself, or, where
+    /// it draws values per episode, this episode's draw of `base`.
     cfg: ScenarioConfig,
+    /// The scenario as given, where it draws values per episode.
+    base: Option<Box<ScenarioConfig>>,
+    /// This episode's range of current speeds, where the scenario draws it.
+    current_range: Option<[f32; 2]>,
     world: World,
     seed: u64,
     world_rng: StdRng,
@@ -206,6 +212,8 @@ impl Env {
             obstacle_contact: vec![false; n],
             done: None,
             tally: Tally::default(),
+            base: (!cfg.randomize.is_none()).then(|| Box::new(cfg.clone())),
+            current_range: None,
             cfg,
         };
         env.reset(seed);
@@ -282,6 +290,18 @@ impl Env {
     /// Starts the episode of `seed` (same seed, same episode) and returns its first observation.
     pub fn reset(&mut self, seed: u64) -> &SwarmTick {
         self.seed = seed;
+        if let Some(base) = &self.base {
+            let mut rng = StdRng::seed_from_u64(mix(seed, 6));
+            let (cfg, current) = base.randomize.draw(base, &mut rng);
+            let m = cfg.num_attackers;
+            if m != self.world.attackers.len() {
+                self.world.attackers = vec![AttackerState::default(); m];
+                self.att_actions = vec![Action::default(); m];
+                self.sensors = Sensors::new(cfg.num_escorts, m);
+            }
+            self.cfg = cfg;
+            self.current_range = current;
+        }
         let cfg = &self.cfg;
         let n = cfg.num_escorts;
         // A fixed layout's map (perhaps a 10,000-vertex coastline) is built
@@ -299,7 +319,11 @@ impl Env {
         let map = &self.world.map;
 
         // Ocean current.
-        let cur_speed = rng.random_range(0.0..=1.0f32) * cfg.ocean.max_current_mps;
+        let u = rng.random_range(0.0..=1.0f32);
+        let cur_speed = match self.current_range {
+            Some([lo, hi]) => lo + u * (hi - lo),
+            None => u * cfg.ocean.max_current_mps,
+        };
         let cur_dir: f32 = rng.random_range(0.0..std::f32::consts::TAU);
         self.world.current = V2::from_angle(cur_dir) * cur_speed;
 

@@ -437,3 +437,44 @@ fn attackers_find_their_way_around_a_coast_to_an_undefended_hvu() {
         );
     }
 }
+
+#[test]
+fn ranges_draw_attackers_speeds_and_current_per_episode() {
+    let path = scenarios_dir().join("examples/island-pass.toml");
+    let text = std::fs::read_to_string(&path).unwrap()
+        + "\n[randomize]\nnum_attackers = [2, 4]\nattacker_max_speed_mps = [14.0, 18.0]\n\
+           hvu_speed_mps = [4.0, 6.0]\ncurrent_mps = [0.2, 1.0]\n";
+    let s = Scenario::parse(&text, "ranges.toml", path.parent().unwrap()).unwrap();
+    let mut counts = std::collections::BTreeSet::new();
+    let mut speeds = Vec::new();
+    for seed in 0..40u64 {
+        let mut env = Env::new(s.config.clone(), seed).unwrap();
+        let cfg = env.config().clone();
+        assert_eq!(env.world().attackers.len(), cfg.num_attackers);
+        assert!((2..=4).contains(&cfg.num_attackers));
+        assert!((14.0..=18.0).contains(&cfg.attacker.max_speed_mps));
+        assert!((4.0..=6.0).contains(&cfg.hvu.speed_mps));
+        let current = env.world().current.length();
+        assert!((0.2..=1.0001).contains(&current), "current {current}");
+        counts.insert(cfg.num_attackers);
+        speeds.push(cfg.attacker.max_speed_mps);
+        // The same seed draws the same episode, after another one too.
+        env.reset(seed + 1000);
+        env.reset(seed);
+        assert_eq!(env.config(), &cfg);
+        let mut ctrl = Baseline::Scripted.build(&cfg, seed);
+        let summary = sim::run_episode(&mut env, ctrl.as_mut());
+        assert_eq!(summary.attackers as usize, cfg.num_attackers);
+    }
+    assert_eq!(counts.len(), 3, "{counts:?}");
+    assert!(speeds.iter().any(|v| *v < 15.0) && speeds.iter().any(|v| *v > 17.0));
+    // A range the wrong way round is refused with its field.
+    let e = Scenario::parse(
+        &text.replace("num_attackers = [2, 4]", "num_attackers = [4, 2]"),
+        "ranges.toml",
+        path.parent().unwrap(),
+    )
+    .unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("randomize.num_attackers"), "{e}");
+    assert!(e.place.is_some(), "{e}");
+}
