@@ -3,35 +3,12 @@
 //! the 4v3 benchmark's procedural layout and the harbour example, the
 //! three interleaved round by round so the machine's noise falls on all.
 //!
-//! `cargo run --release -p sim --example scenario_cost [ROUNDS]`
+//! `cargo run --release -p sim --example scenario_cost [ROUNDS]` (the coast:
+//! `tests/data/long-coast.toml`, which the `scenario_files` test loads too)
 
 use std::time::{Duration, Instant};
 
 use sim::{Baseline, Env, Scenario, ScenarioConfig};
-
-/// The harbour example with a wavy 10,000-vertex coast added along the
-/// north of the sea (what the `scenario_files` test loads).
-fn big_coast_text() -> String {
-    let harbour = sim::scenario::built_in_dir().join("examples/harbour.toml");
-    let mut points = Vec::new();
-    for i in 0..9_998 {
-        let x = 200.0 + 9_600.0 * i as f32 / 9_997.0;
-        let y = 8_000.0 + 150.0 * (x / 97.0).sin() + 60.0 * (x / 13.0).cos();
-        points.push(format!("[{x:.2}, {y:.2}]"));
-    }
-    points.push("[9800.0, 9800.0]".into());
-    points.push("[200.0, 9800.0]".into());
-    std::fs::read_to_string(harbour)
-        .expect("the harbour example")
-        .replace(
-            "[[layout.Fixed.geojson]]",
-            &format!(
-                "[[layout.Fixed.islands]]\nname = \"long coast\"\npoints = [{}]\n\n\
-                 [[layout.Fixed.geojson]]",
-                points.join(", ")
-            ),
-        )
-}
 
 /// Seconds of `Env::step` per tick over `episodes` scripted episodes.
 fn step_cost(cfg: &ScenarioConfig, episodes: u64, seed: u64) -> (Duration, u64) {
@@ -64,12 +41,14 @@ fn main() {
         .and_then(|a| a.parse().ok())
         .unwrap_or(5);
     let dir = sim::scenario::built_in_dir().join("examples");
-    let text = big_coast_text();
+    let coast = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/long-coast.toml");
+    let text = std::fs::read_to_string(&coast).expect("tests/data/long-coast.toml");
     let mut load_ms = Vec::new();
     let mut big = None;
     for _ in 0..rounds.max(5) * 4 {
         let t = Instant::now();
-        let s = Scenario::parse(&text, "big-coast.toml", &dir).expect("the big coast loads");
+        let s = Scenario::parse(&text, "long-coast.toml", coast.parent().expect("a folder"))
+            .expect("the long coast loads");
         load_ms.push(t.elapsed().as_secs_f64() * 1e3);
         big = Some(s);
     }
@@ -83,7 +62,10 @@ fn main() {
     let cases = [
         ("4v3 benchmark (procedural)", &benchmark.config),
         ("harbour example (393 vertices)", &harbour.config),
-        ("harbour + 10,000-vertex coast", &big.config),
+        (
+            "harbour + 10,000-vertex coast (tests/data/long-coast.toml)",
+            &big.config,
+        ),
     ];
     let mut per_tick: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
     for round in 0..rounds {

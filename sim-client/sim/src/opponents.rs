@@ -280,14 +280,18 @@ pub(crate) fn avoid(
             PI / 2.0
         } + 0.05;
         // Of the two tangents, take the one nearer the current heading (no dithering).
-        let (left, right) = (to_c + off, to_c - off);
-        h = if domain::wrap_angle(left - cur).abs() <= domain::wrap_angle(right - cur).abs() {
-            left
-        } else {
-            right
-        };
+        h = nearer_first(cur, to_c + off, to_c - off)[0];
     }
     clear_of_outlines(map, pos, cur, h, lookahead, margin)
+}
+
+/// `left` and `right`, the one nearer the current heading `cur` first.
+fn nearer_first(cur: f32, left: f32, right: f32) -> [f32; 2] {
+    if domain::wrap_angle(left - cur).abs() <= domain::wrap_angle(right - cur).abs() {
+        [left, right]
+    } else {
+        [right, left]
+    }
 }
 
 /// The heading nearest `heading` (in 10 degree steps, the side nearer the
@@ -326,13 +330,7 @@ fn clear_of_outlines(
     }
     let step = 10f32.to_radians();
     for k in 1..=18 {
-        let (left, right) = (heading + k as f32 * step, heading - k as f32 * step);
-        let pair = if domain::wrap_angle(left - cur).abs() <= domain::wrap_angle(right - cur).abs()
-        {
-            [left, right]
-        } else {
-            [right, left]
-        };
+        let pair = nearer_first(cur, heading + k as f32 * step, heading - k as f32 * step);
         if let Some(h) = pair.into_iter().find(|h| !blocked(*h)) {
             return h;
         }

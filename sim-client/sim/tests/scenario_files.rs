@@ -130,40 +130,20 @@ fn a_harbour_with_a_geojson_coast_loads_and_plays() {
 
 #[test]
 fn a_ten_thousand_vertex_coast_loads_validates_and_steps() {
-    let dir = tempfile_dir("big-coast");
-    // A wavy coastline of 10,000 vertices along the north of the sea.
-    let mut points = Vec::new();
-    for i in 0..9_998 {
-        let x = 200.0 + 9_600.0 * i as f32 / 9_997.0;
-        let y = 8_000.0 + 150.0 * (x / 97.0).sin() + 60.0 * (x / 13.0).cos();
-        points.push(format!("[{x:.2}, {y:.2}]"));
-    }
-    points.push("[9800.0, 9800.0]".into());
-    points.push("[200.0, 9800.0]".into());
-    let coast = harbour().with_file_name("coast.geojson");
-    let text = std::fs::read_to_string(harbour())
-        .unwrap()
-        .replace(
-            "[[layout.Fixed.geojson]]",
-            &format!(
-                "[[layout.Fixed.islands]]\nname = \"long coast\"\npoints = [{}]\n\n\
-                 [[layout.Fixed.geojson]]",
-                points.join(", ")
-            ),
-        )
-        .replace(
-            "\"coast.geojson\"",
-            &format!("{:?}", coast.display().to_string()),
-        );
-    let path = dir.join("big.toml");
-    std::fs::write(&path, &text).unwrap();
+    // tests/data/long-coast.toml: the harbour with a wavy 10,000-vertex coast.
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/long-coast.toml");
     let started = std::time::Instant::now();
     let s = Scenario::load(&path).unwrap();
+    eprintln!("loaded and validated in {:?}", started.elapsed());
     let sim::LayoutConfig::Fixed(fixed) = &s.config.layout else {
         panic!("fixed")
     };
-    eprintln!("loaded and validated in {:?}", started.elapsed());
-    assert_eq!(fixed.islands[1].points.len(), 10_000);
+    assert_eq!(fixed.islands[0].points.len(), 10_000);
+    assert_eq!(
+        fixed.islands.len(),
+        1 + 3,
+        "the long coast and the GeoJSON's three"
+    );
     let mut env = Env::new(s.config.clone(), 1).unwrap();
     let mut ctrl = Baseline::Scripted.build(&s.config, 1);
     let mut actions = Vec::new();
@@ -171,7 +151,6 @@ fn a_ten_thousand_vertex_coast_loads_validates_and_steps() {
         ctrl.act_into(env.observation(), &mut actions);
         env.step(&actions);
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 fn tempfile_dir(name: &str) -> PathBuf {
