@@ -172,8 +172,9 @@ pub struct RewardConfig {
     pub obstacle_contact_penalty: f32,
 }
 
-/// Where the attackers appear, relative to the HVU's start.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+/// Where the attackers appear, relative to the HVU's start, and where the
+/// escorts start.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SpawnConfig {
     /// Minimum spawn distance from the HVU, m.
@@ -187,6 +188,16 @@ pub struct SpawnConfig {
     /// within 90 degrees of the HVU's overall direction of travel.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub attacker_bearing_deg: Option<[f32; 2]>,
+    /// A polygon (local metres, as a fixed layout's) the attackers spawn
+    /// in, uniformly over its water, in place of the ranges and bearings
+    /// above; empty: those.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub attacker_area: Vec<[f32; 2]>,
+    /// Where each escort starts relative to the HVU, m, in the HVU's frame
+    /// (x ahead, y to port), in escort order; escorts past the list start
+    /// on the formation ring.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub escort_offsets_m: Vec<[f32; 2]>,
     /// Radius of the escorts' formation around the HVU at start, m.
     pub escort_formation_m: f32,
 }
@@ -475,6 +486,8 @@ impl ScenarioConfig {
                 attacker_max_range_m: 3_200.0,
                 attacker_sector_deg: 70.0,
                 attacker_bearing_deg: None,
+                attacker_area: Vec::new(),
+                escort_offsets_m: Vec::new(),
                 escort_formation_m: 350.0,
             },
             randomize: RandomizeConfig::default(),

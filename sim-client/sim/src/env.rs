@@ -344,7 +344,10 @@ impl Env {
         // Escorts on a ring around the HVU, heading with it.
         for (i, e) in self.world.escorts.iter_mut().enumerate() {
             let ang = h0 + (i as f32 + 0.5) * std::f32::consts::TAU / n as f32;
-            let mut p = p0 + V2::from_angle(ang) * cfg.spawn.escort_formation_m;
+            let mut p = match cfg.spawn.escort_offsets_m.get(i) {
+                Some(&[ahead, port]) => p0 + V2::from_angle(h0).rotate(V2::new(ahead, port)),
+                None => p0 + V2::from_angle(ang) * cfg.spawn.escort_formation_m,
+            };
             map.push_out(&mut p, cfg.escort.radius_m + 1.0);
             *e = BoatState {
                 position: p,
@@ -358,7 +361,14 @@ impl Env {
         let end = *map.path.last().expect("path");
         let travel = end - p0;
         let travel_dir = travel.y.atan2(travel.x);
+        let area: Vec<V2> = cfg
+            .spawn
+            .attacker_area
+            .iter()
+            .map(|p| V2::new(p[0], p[1]))
+            .collect();
         let main = match cfg.spawn.attacker_bearing_deg {
+            _ if !area.is_empty() => 0.0,
             Some([lo, hi]) => (90.0 - rng.random_range(lo..=hi)).to_radians(),
             None => travel_dir + rng.random_range(-90.0f32..=90.0).to_radians(),
         };
@@ -367,11 +377,26 @@ impl Env {
         let margin = 100.0;
         for a in self.world.attackers.iter_mut() {
             let mut pos = p0;
-            for _ in 0..50 {
-                let b = main + rng.random_range(-sector..=sector);
-                let d = rng
-                    .random_range(cfg.spawn.attacker_min_range_m..=cfg.spawn.attacker_max_range_m);
-                pos = p0 + V2::from_angle(b) * d;
+            for _ in 0..if area.is_empty() { 50 } else { 500 } {
+                pos = if area.is_empty() {
+                    let b = main + rng.random_range(-sector..=sector);
+                    let d = rng.random_range(
+                        cfg.spawn.attacker_min_range_m..=cfg.spawn.attacker_max_range_m,
+                    );
+                    p0 + V2::from_angle(b) * d
+                } else {
+                    // Uniform over the area: a point of its bounding box, kept if inside.
+                    let (lo, hi) = area
+                        .iter()
+                        .fold((V2::splat(f32::MAX), V2::splat(f32::MIN)), |(l, h), p| {
+                            (l.min(*p), h.max(*p))
+                        });
+                    let p = V2::new(rng.random_range(lo.x..=hi.x), rng.random_range(lo.y..=hi.y));
+                    if !crate::geometry::point_in_polygon(p, &area) {
+                        continue;
+                    }
+                    p
+                };
                 pos = pos.clamp(V2::splat(margin), V2::splat(sea - margin));
                 if map.clearance(pos, cfg.attacker.radius_m) > 30.0 {
                     break;

@@ -121,6 +121,20 @@ pub fn signed_area(points: &[V2]) -> f32 {
         / 2.0
 }
 
+/// Whether `p` lies inside the polygon `points` (either winding; even-odd
+/// rule).
+pub fn point_in_polygon(p: V2, points: &[V2]) -> bool {
+    let n = points.len();
+    let mut inside = false;
+    for i in 0..n {
+        let (a, b) = (points[i], points[(i + 1) % n]);
+        if (a.y > p.y) != (b.y > p.y) && p.x < a.x + (p.y - a.y) / (b.y - a.y) * (b.x - a.x) {
+            inside = !inside;
+        }
+    }
+    inside
+}
+
 /// Whether a polygon (either winding) is convex, collinear vertices allowed.
 pub fn is_convex(points: &[V2]) -> bool {
     let n = points.len();

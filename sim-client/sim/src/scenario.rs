@@ -800,21 +800,57 @@ fn check_map(config: &ScenarioConfig) -> Result<(), (String, String)> {
             ),
         ));
     }
+    let spawn = &config.spawn;
+    if !spawn.attacker_area.is_empty() {
+        let pts: Vec<V2> = spawn
+            .attacker_area
+            .iter()
+            .map(|p| V2::new(p[0], p[1]))
+            .collect();
+        if pts.len() < 3 || pts.iter().any(|p| !p.is_finite()) {
+            return Err((
+                "spawn.attacker_area".into(),
+                format!("needs at least 3 finite points, has {}", pts.len()),
+            ));
+        }
+        if let Some((a, b)) = crate::geometry::self_intersection(&pts) {
+            return Err((
+                "spawn.attacker_area".into(),
+                format!("crosses itself: edge {a} crosses edge {b}"),
+            ));
+        }
+    }
+    if let Some(k) = spawn
+        .escort_offsets_m
+        .iter()
+        .position(|p| !(p[0].is_finite() && p[1].is_finite()))
+    {
+        return Err((
+            "spawn.escort_offsets_m".into(),
+            format!("offset {k} is not finite"),
+        ));
+    }
     // The spawn area: where the attackers may appear must not be all land.
     let water = spawn_water_share(config, &map);
     if water < 0.05 {
         return Err((
             "spawn".into(),
             format!(
-                "{:.0}% of the attackers' spawn area ({}-{} m from the HVU's start{}) is land \
-                 or outside the sea: move it or widen it",
+                "{:.0}% of the attackers' spawn area ({}) is land or outside the sea: move it \
+                 or widen it",
                 100.0 * (1.0 - water),
-                config.spawn.attacker_min_range_m,
-                config.spawn.attacker_max_range_m,
-                config
-                    .spawn
-                    .attacker_bearing_deg
-                    .map_or(String::new(), |[a, b]| format!(", bearing {a}-{b} deg"))
+                if spawn.attacker_area.is_empty() {
+                    format!(
+                        "{}-{} m from the HVU's start{}",
+                        spawn.attacker_min_range_m,
+                        spawn.attacker_max_range_m,
+                        spawn
+                            .attacker_bearing_deg
+                            .map_or(String::new(), |[a, b]| format!(", bearing {a}-{b} deg"))
+                    )
+                } else {
+                    "the polygon attacker_area".to_string()
+                }
             ),
         ));
     }
@@ -844,6 +880,9 @@ fn obstacle_name(fixed: &crate::geometry::FixedLayout, index: usize) -> String {
 /// degrees of the route's overall direction `travel` (rad) plus the sector.
 pub fn spawn_area(config: &ScenarioConfig, start: [f32; 2], travel: f32) -> Vec<Vec<[f32; 2]>> {
     let s = &config.spawn;
+    if !s.attacker_area.is_empty() {
+        return vec![s.attacker_area.clone()];
+    }
     let sector = s.attacker_sector_deg.to_radians();
     let (lo, hi) = match s.attacker_bearing_deg {
         Some([a, b]) => (
@@ -885,17 +924,46 @@ fn spawn_water_share(config: &ScenarioConfig, map: &Map) -> f32 {
     };
     let sea = config.sea_size_m;
     let (mut water, mut all) = (0, 0);
+    let open = |p: V2| {
+        p.x > 0.0
+            && p.y > 0.0
+            && p.x < sea
+            && p.y < sea
+            && map.clearance(p, config.attacker.radius_m) > 0.0
+    };
+    if !s.attacker_area.is_empty() {
+        let area: Vec<V2> = s
+            .attacker_area
+            .iter()
+            .map(|p| V2::new(p[0], p[1]))
+            .collect();
+        let (lo, hi) = area
+            .iter()
+            .fold((V2::splat(f32::MAX), V2::splat(f32::MIN)), |(l, h), p| {
+                (l.min(*p), h.max(*p))
+            });
+        for i in 0..=40 {
+            for j in 0..=40 {
+                let p = lo + (hi - lo) * V2::new(i as f32 / 40.0, j as f32 / 40.0);
+                if crate::geometry::point_in_polygon(p, &area) {
+                    all += 1;
+                    water += open(p) as usize;
+                }
+            }
+        }
+        return if all == 0 {
+            0.0
+        } else {
+            water as f32 / all as f32
+        };
+    }
     for i in 0..=36 {
         let bearing = lo + (hi - lo) * i as f32 / 36.0;
         for j in 0..=8 {
             let range = s.attacker_min_range_m
                 + (s.attacker_max_range_m - s.attacker_min_range_m) * j as f32 / 8.0;
-            let p = start + V2::from_angle(bearing) * range;
             all += 1;
-            let in_sea = p.x > 0.0 && p.y > 0.0 && p.x < sea && p.y < sea;
-            if in_sea && map.clearance(p, config.attacker.radius_m) > 0.0 {
-                water += 1;
-            }
+            water += open(start + V2::from_angle(bearing) * range) as usize;
         }
     }
     water as f32 / all as f32

@@ -457,3 +457,44 @@ fn ranges_draw_attackers_speeds_and_current_per_episode() {
     assert_eq!(e.field.as_deref(), Some("randomize.num_attackers"), "{e}");
     assert!(e.place.is_some(), "{e}");
 }
+
+#[test]
+fn attackers_spawn_in_a_polygon_and_escorts_start_where_the_file_says() {
+    let path = scenarios_dir().join("examples/island-pass.toml");
+    let dir = path.parent().unwrap();
+    let base = std::fs::read_to_string(&path).unwrap();
+    let area = "[[6500.0, 6500.0], [8500.0, 6500.0], [8500.0, 8000.0], [6500.0, 8000.0]]";
+    let text = base.replace(
+        "attacker_bearing_deg = [20.0, 70.0]",
+        &format!(
+            "attacker_area = {area}\nescort_offsets_m = [[400.0, 0.0], [-300.0, 200.0], [-300.0, -200.0]]"
+        ),
+    );
+    let s = Scenario::parse(&text, "area.toml", dir).unwrap();
+    for seed in 0..20u64 {
+        let env = Env::new(s.config.clone(), seed).unwrap();
+        let w = env.world();
+        for a in &w.attackers {
+            let p = a.boat.position;
+            assert!(
+                (6500.0..=8500.0).contains(&p.x) && (6500.0..=8000.0).contains(&p.y),
+                "{p:?}"
+            );
+        }
+        // The route's first leg heads east-north-east: 400 m ahead of the
+        // HVU is escort 0; escort 3 is on the ring.
+        let (hvu, heading) = (w.hvu.boat.position, w.hvu.boat.heading);
+        let ahead = hvu + parry2d::math::Vector::from_angle(heading) * 400.0;
+        assert!(w.escorts[0].position.distance(ahead) < 1.0);
+        assert!((w.escorts[3].position.distance(hvu) - 350.0).abs() < 1.0);
+    }
+    // An area that crosses itself, or one that is all land, is refused.
+    let crossed = "[[6500.0, 6500.0], [8500.0, 8000.0], [8500.0, 6500.0], [6500.0, 8000.0]]";
+    let e = Scenario::parse(&text.replace(area, crossed), "area.toml", dir).unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("spawn.attacker_area"), "{e}");
+    assert!(e.to_string().contains("crosses itself"), "{e}");
+    let on_land = "[[4700.0, 5500.0], [5300.0, 5500.0], [5300.0, 5700.0], [4700.0, 5700.0]]";
+    let e = Scenario::parse(&text.replace(area, on_land), "area.toml", dir).unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("spawn"), "{e}");
+    assert!(e.to_string().contains("the polygon attacker_area"), "{e}");
+}
