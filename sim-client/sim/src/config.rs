@@ -230,14 +230,11 @@ impl RandomizeConfig {
         *self == RandomizeConfig::default()
     }
 
-    /// The scenario of one episode: `base` with this block's values drawn
-    /// from `rng`, and the current's speed range.
-    pub(crate) fn draw(
-        &self,
-        base: &ScenarioConfig,
-        rng: &mut impl rand::Rng,
-    ) -> (ScenarioConfig, Option<[f32; 2]>) {
-        let mut cfg = base.clone();
+    /// Draws this block's values into `cfg` (the current's speed is
+    /// drawn by the episode's reset from `current_mps`). Every value it sets
+    /// is redrawn each time, so drawing into the last episode's scenario
+    /// is drawing into the scenario as given.
+    pub(crate) fn draw_into(&self, cfg: &mut ScenarioConfig, rng: &mut impl rand::Rng) {
         if let Some([lo, hi]) = self.num_attackers {
             cfg.num_attackers = rng.random_range(lo..=hi);
         }
@@ -254,7 +251,6 @@ impl RandomizeConfig {
         if let Some(r) = self.hvu_speed_mps {
             cfg.hvu.speed_mps = uniform(r);
         }
-        (cfg, self.current_mps)
     }
 
     fn validate(&self) -> Result<(), ConfigError> {

@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use crate::boat::BoatConfig;
 use crate::config::ScenarioConfig;
 use crate::error::ConfigError;
-use crate::geometry::{LayoutConfig, Map};
+use crate::geometry::{bounds, point_in_polygon, points, LayoutConfig, Map};
 use crate::opponents::{
     build_opponent, AttackerObservation, AttackerPolicy, AttackerSelf, BoatTruth, Tactic,
 };
@@ -134,13 +134,9 @@ struct Tally {
 /// "Branching").
 #[derive(Clone)]
 pub struct Env {
-    /// The scenario of the current episode: the scenario itself, or, where
-    /// it draws values per episode, this episode's draw of `base`.
+    /// The scenario of the current episode: the scenario as given, with
+    /// its `randomize` values drawn for this episode.
     cfg: ScenarioConfig,
-    /// The scenario as given, where it draws values per episode.
-    base: Option<Box<ScenarioConfig>>,
-    /// This episode's range of current speeds, where the scenario draws it.
-    current_range: Option<[f32; 2]>,
     world: World,
     seed: u64,
     world_rng: StdRng,
@@ -212,8 +208,6 @@ impl Env {
             obstacle_contact: vec![false; n],
             done: None,
             tally: Tally::default(),
-            base: (!cfg.randomize.is_none()).then(|| Box::new(cfg.clone())),
-            current_range: None,
             cfg,
         };
         env.reset(seed);
@@ -290,17 +284,16 @@ impl Env {
     /// Starts the episode of `seed` (same seed, same episode) and returns its first observation.
     pub fn reset(&mut self, seed: u64) -> &SwarmTick {
         self.seed = seed;
-        if let Some(base) = &self.base {
+        let randomize = self.cfg.randomize;
+        if !randomize.is_none() {
             let mut rng = StdRng::seed_from_u64(mix(seed, 6));
-            let (cfg, current) = base.randomize.draw(base, &mut rng);
-            let m = cfg.num_attackers;
+            randomize.draw_into(&mut self.cfg, &mut rng);
+            let (n, m) = (self.cfg.num_escorts, self.cfg.num_attackers);
             if m != self.world.attackers.len() {
                 self.world.attackers = vec![AttackerState::default(); m];
                 self.att_actions = vec![Action::default(); m];
-                self.sensors = Sensors::new(cfg.num_escorts, m);
+                self.sensors = Sensors::new(n, m);
             }
-            self.cfg = cfg;
-            self.current_range = current;
         }
         let cfg = &self.cfg;
         let n = cfg.num_escorts;
@@ -320,7 +313,7 @@ impl Env {
 
         // Ocean current.
         let u = rng.random_range(0.0..=1.0f32);
-        let cur_speed = match self.current_range {
+        let cur_speed = match cfg.randomize.current_mps {
             Some([lo, hi]) => lo + u * (hi - lo),
             None => u * cfg.ocean.max_current_mps,
         };
@@ -361,12 +354,8 @@ impl Env {
         let end = *map.path.last().expect("path");
         let travel = end - p0;
         let travel_dir = travel.y.atan2(travel.x);
-        let area: Vec<V2> = cfg
-            .spawn
-            .attacker_area
-            .iter()
-            .map(|p| V2::new(p[0], p[1]))
-            .collect();
+        let area = points(&cfg.spawn.attacker_area);
+        let (area_lo, area_hi) = bounds(&area);
         let main = match cfg.spawn.attacker_bearing_deg {
             _ if !area.is_empty() => 0.0,
             Some([lo, hi]) => (90.0 - rng.random_range(lo..=hi)).to_radians(),
@@ -386,13 +375,11 @@ impl Env {
                     p0 + V2::from_angle(b) * d
                 } else {
                     // Uniform over the area: a point of its bounding box, kept if inside.
-                    let (lo, hi) = area
-                        .iter()
-                        .fold((V2::splat(f32::MAX), V2::splat(f32::MIN)), |(l, h), p| {
-                            (l.min(*p), h.max(*p))
-                        });
-                    let p = V2::new(rng.random_range(lo.x..=hi.x), rng.random_range(lo.y..=hi.y));
-                    if !crate::geometry::point_in_polygon(p, &area) {
+                    let p = V2::new(
+                        rng.random_range(area_lo.x..=area_hi.x),
+                        rng.random_range(area_lo.y..=area_hi.y),
+                    );
+                    if !point_in_polygon(p, &area) {
                         continue;
                     }
                     p

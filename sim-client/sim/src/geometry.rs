@@ -121,6 +121,21 @@ pub fn signed_area(points: &[V2]) -> f32 {
         / 2.0
 }
 
+/// A file's `[x, y]` pairs as the simulator's vectors.
+pub fn points(pairs: &[[f32; 2]]) -> Vec<V2> {
+    pairs.iter().map(|p| v(p[0], p[1])).collect()
+}
+
+/// The corners (lowest, highest) of the box around `points`; an empty
+/// slice gives an empty box (lowest above highest).
+pub fn bounds(points: &[V2]) -> (V2, V2) {
+    points
+        .iter()
+        .fold((V2::splat(f32::MAX), V2::splat(f32::MIN)), |(lo, hi), p| {
+            (lo.min(*p), hi.max(*p))
+        })
+}
+
 /// Whether `p` lies inside the polygon `points` (either winding; even-odd
 /// rule).
 pub fn point_in_polygon(p: V2, points: &[V2]) -> bool {
@@ -285,7 +300,7 @@ impl FixedLayout {
                 .iter()
                 .map(|r| Obstacle::rock(v(r.center[0], r.center[1]), r.radius_m)),
         );
-        let path = self.route.iter().map(|w| v(w[0], w[1])).collect();
+        let path = points(&self.route);
         Map::new(sea_size, obstacles, path)
     }
 }
@@ -293,7 +308,7 @@ impl FixedLayout {
 impl IslandConfig {
     /// The vertices as the simulator's vectors.
     pub fn vertices(&self) -> Vec<V2> {
-        self.points.iter().map(|p| v(p[0], p[1])).collect()
+        points(&self.points)
     }
 
     fn label(&self) -> String {

@@ -306,22 +306,21 @@ fn clear_of_outlines(
     lookahead: f32,
     margin: f32,
 ) -> f32 {
-    let near: Vec<&crate::geometry::Obstacle> = map
-        .obstacles
-        .iter()
-        .filter(|o| {
-            !o.is_compact()
-                && pos.distance_squared(o.center) <= (o.bound_radius + lookahead + margin).powi(2)
-        })
-        .collect();
-    if near.is_empty() {
+    // No allocation: this runs for every attacker on every tick.
+    let near = |o: &&crate::geometry::Obstacle| {
+        !o.is_compact()
+            && pos.distance_squared(o.center) <= (o.bound_radius + lookahead + margin).powi(2)
+    };
+    if !map.obstacles.iter().any(|o| near(&o)) {
         return heading;
     }
     let blocked = |h: f32| {
         let d = V2::from_angle(h);
         let side = d.perp() * margin;
         [V2::ZERO, side, -side].iter().any(|off| {
-            near.iter()
+            map.obstacles
+                .iter()
+                .filter(near)
                 .any(|o| o.ray_distance(pos + *off, d, lookahead).is_some())
         })
     };

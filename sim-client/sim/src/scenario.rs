@@ -34,7 +34,7 @@ use sha2::{Digest, Sha256};
 
 use crate::config::ScenarioConfig;
 use crate::error::ConfigError;
-use crate::geometry::{IslandConfig, LayoutConfig, Map};
+use crate::geometry::{bounds, point_in_polygon, points, IslandConfig, LayoutConfig, Map};
 use crate::setup::Opponent;
 
 /// The built-in scenarios, by name: the presets' files.
@@ -229,21 +229,7 @@ impl Scenario {
             LayoutConfig::Procedural(_) => s += "  procedural layout: a new map every episode\n",
             LayoutConfig::Named(n) => s += &format!("  named layout {n:?}\n"),
         }
-        s += &format!(
-            "  attackers spawn {}-{} m from the HVU's start, {}",
-            c.spawn.attacker_min_range_m,
-            c.spawn.attacker_max_range_m,
-            match c.spawn.attacker_bearing_deg {
-                Some([a, b]) => format!(
-                    "main bearing {a}-{b} deg (compass) +- {} deg",
-                    c.spawn.attacker_sector_deg
-                ),
-                None => format!(
-                    "within 90 deg of the route's direction +- {} deg",
-                    c.spawn.attacker_sector_deg
-                ),
-            }
-        );
+        s += &format!("  attackers spawn {}", spawn_description(&c.spawn));
         s
     }
 
@@ -337,12 +323,10 @@ impl ScenarioMix {
     pub fn parse(spec: &str) -> Result<ScenarioMix, ScenarioError> {
         let mut parts = Vec::new();
         for item in spec.split(',').map(str::trim).filter(|i| !i.is_empty()) {
-            let (name, weight) = match item.rsplit_once(':') {
-                Some((name, w)) if w.parse::<f64>().is_ok() => {
-                    (name, w.parse::<f64>().unwrap_or(1.0))
-                }
-                _ => (item, 1.0),
-            };
+            let (name, weight) = item
+                .rsplit_once(':')
+                .and_then(|(name, w)| Some((name, w.parse::<f64>().ok()?)))
+                .unwrap_or((item, 1.0));
             if !(weight.is_finite() && weight > 0.0) {
                 return Err(ScenarioError {
                     file: name.to_string(),
@@ -802,11 +786,7 @@ fn check_map(config: &ScenarioConfig) -> Result<(), (String, String)> {
     }
     let spawn = &config.spawn;
     if !spawn.attacker_area.is_empty() {
-        let pts: Vec<V2> = spawn
-            .attacker_area
-            .iter()
-            .map(|p| V2::new(p[0], p[1]))
-            .collect();
+        let pts = points(&spawn.attacker_area);
         if pts.len() < 3 || pts.iter().any(|p| !p.is_finite()) {
             return Err((
                 "spawn.attacker_area".into(),
@@ -836,25 +816,32 @@ fn check_map(config: &ScenarioConfig) -> Result<(), (String, String)> {
         return Err((
             "spawn".into(),
             format!(
-                "{:.0}% of the attackers' spawn area ({}) is land or outside the sea: move it \
+                "{:.0}% of where the attackers spawn ({}) is land or outside the sea: move it \
                  or widen it",
                 100.0 * (1.0 - water),
-                if spawn.attacker_area.is_empty() {
-                    format!(
-                        "{}-{} m from the HVU's start{}",
-                        spawn.attacker_min_range_m,
-                        spawn.attacker_max_range_m,
-                        spawn
-                            .attacker_bearing_deg
-                            .map_or(String::new(), |[a, b]| format!(", bearing {a}-{b} deg"))
-                    )
-                } else {
-                    "the polygon attacker_area".to_string()
-                }
+                spawn_description(spawn)
             ),
         ));
     }
     Ok(())
+}
+
+/// Where the attackers spawn, in words (for `describe` and refusals).
+fn spawn_description(s: &crate::config::SpawnConfig) -> String {
+    if !s.attacker_area.is_empty() {
+        return format!(
+            "in the polygon attacker_area ({} points)",
+            s.attacker_area.len()
+        );
+    }
+    let bearing = match s.attacker_bearing_deg {
+        Some([a, b]) => format!("main bearing {a}-{b} deg (compass)"),
+        None => "within 90 deg of the route's direction".to_string(),
+    };
+    format!(
+        "{}-{} m from the HVU's start, {bearing} +- {} deg",
+        s.attacker_min_range_m, s.attacker_max_range_m, s.attacker_sector_deg
+    )
 }
 
 fn label(name: &str) -> String {
@@ -883,17 +870,7 @@ pub fn spawn_area(config: &ScenarioConfig, start: [f32; 2], travel: f32) -> Vec<
     if !s.attacker_area.is_empty() {
         return vec![s.attacker_area.clone()];
     }
-    let sector = s.attacker_sector_deg.to_radians();
-    let (lo, hi) = match s.attacker_bearing_deg {
-        Some([a, b]) => (
-            (90.0 - b).to_radians() - sector,
-            (90.0 - a).to_radians() + sector,
-        ),
-        None => (
-            travel - std::f32::consts::FRAC_PI_2 - sector,
-            travel + std::f32::consts::FRAC_PI_2 + sector,
-        ),
-    };
+    let (lo, hi) = spawn_bearings(s, travel);
     let at = |r: f32, a: f32| [start[0] + r * a.cos(), start[1] + r * a.sin()];
     let arc = |r: f32, from: f32, to: f32| -> Vec<[f32; 2]> {
         (0..=48)
@@ -910,18 +887,31 @@ pub fn spawn_area(config: &ScenarioConfig, start: [f32; 2], travel: f32) -> Vec<
     vec![ring]
 }
 
+/// The bearings (math radians, low to high) the attackers may spawn at
+/// from the HVU's start, the sector either side included, for a route
+/// whose overall direction is `travel` (rad): what `Env::reset` draws from.
+fn spawn_bearings(s: &crate::config::SpawnConfig, travel: f32) -> (f32, f32) {
+    let sector = s.attacker_sector_deg.to_radians();
+    match s.attacker_bearing_deg {
+        Some([a, b]) => (
+            (90.0 - b).to_radians() - sector,
+            (90.0 - a).to_radians() + sector,
+        ),
+        None => (
+            travel - std::f32::consts::FRAC_PI_2 - sector,
+            travel + std::f32::consts::FRAC_PI_2 + sector,
+        ),
+    }
+}
+
 /// The share of the attackers' spawn area that is open water (sampled on
-/// a grid of bearings and ranges around the HVU's start).
+/// a grid of bearings and ranges around the HVU's start, or inside the
+/// polygon).
 fn spawn_water_share(config: &ScenarioConfig, map: &Map) -> f32 {
     let s = &config.spawn;
     let start = map.path[0];
-    let (lo, hi) = match s.attacker_bearing_deg {
-        Some([a, b]) => (
-            (90.0 - b - s.attacker_sector_deg).to_radians(),
-            (90.0 - a + s.attacker_sector_deg).to_radians(),
-        ),
-        None => (0.0, std::f32::consts::TAU),
-    };
+    let end = map.path[map.path.len() - 1];
+    let (lo, hi) = spawn_bearings(s, (end.y - start.y).atan2(end.x - start.x));
     let sea = config.sea_size_m;
     let (mut water, mut all) = (0, 0);
     let open = |p: V2| {
@@ -932,20 +922,12 @@ fn spawn_water_share(config: &ScenarioConfig, map: &Map) -> f32 {
             && map.clearance(p, config.attacker.radius_m) > 0.0
     };
     if !s.attacker_area.is_empty() {
-        let area: Vec<V2> = s
-            .attacker_area
-            .iter()
-            .map(|p| V2::new(p[0], p[1]))
-            .collect();
-        let (lo, hi) = area
-            .iter()
-            .fold((V2::splat(f32::MAX), V2::splat(f32::MIN)), |(l, h), p| {
-                (l.min(*p), h.max(*p))
-            });
+        let area = points(&s.attacker_area);
+        let (lo, hi) = bounds(&area);
         for i in 0..=40 {
             for j in 0..=40 {
                 let p = lo + (hi - lo) * V2::new(i as f32 / 40.0, j as f32 / 40.0);
-                if crate::geometry::point_in_polygon(p, &area) {
+                if point_in_polygon(p, &area) {
                     all += 1;
                     water += open(p) as usize;
                 }
