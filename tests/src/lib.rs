@@ -47,6 +47,17 @@ impl Running {
             .expect("connect to the admin API")
     }
 
+    /// What `ListVersions` lists now.
+    pub async fn versions(&self) -> Vec<proto::admin::v1::VersionInfo> {
+        self.admin()
+            .await
+            .list_versions(admin_request(proto::admin::v1::ListVersionsRequest {}))
+            .await
+            .expect("ListVersions answers")
+            .into_inner()
+            .versions
+    }
+
     /// A client with the default settings.
     pub async fn client(&self) -> PolicyServiceClient<Channel> {
         PolicyServiceClient::connect(format!("http://{}", self.addr))

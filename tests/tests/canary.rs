@@ -271,12 +271,9 @@ async fn bad_policies_and_changes_during_a_canary_are_refused_and_a_restart_drop
     );
 
     load_canary(&svc, &cand, Some(good.clone())).await.unwrap();
-    let listed: Vec<_> = a
-        .list_versions(admin_request(admin::ListVersionsRequest {}))
+    let listed: Vec<_> = svc
+        .versions()
         .await
-        .unwrap()
-        .into_inner()
-        .versions
         .into_iter()
         .map(|v| (v.version, v.serving, v.canary_candidate))
         .collect();

@@ -167,12 +167,7 @@ async fn a_streamed_checkpoint_swaps_in_and_versions_list_and_roll_back() {
     // The same version again is refused; the old one is a rollback away.
     let again = load_path(&svc, &dir).await.unwrap_err();
     assert_eq!(again.code(), Code::AlreadyExists);
-    let list = a
-        .list_versions(admin_request(admin::ListVersionsRequest {}))
-        .await
-        .unwrap()
-        .into_inner()
-        .versions;
+    let list = svc.versions().await;
     let names: Vec<_> = list
         .iter()
         .map(|v| (v.version.as_str(), v.serving))
@@ -366,13 +361,8 @@ async fn with_another_encoding(
 }
 
 async fn versions(svc: &tests::Running) -> Vec<(String, bool, bool, u64)> {
-    svc.admin()
+    svc.versions()
         .await
-        .list_versions(admin_request(admin::ListVersionsRequest {}))
-        .await
-        .unwrap()
-        .into_inner()
-        .versions
         .into_iter()
         .map(|v| (v.version, v.serving, v.kept, v.live_sessions))
         .collect()
