@@ -56,6 +56,7 @@ pub mod planner;
 pub mod push;
 pub mod replay;
 pub mod rollout;
+pub mod selector;
 pub mod serve;
 pub mod tables;
 pub mod train;

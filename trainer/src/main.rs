@@ -282,12 +282,86 @@ enum Command {
         /// A rollout scores `win - W * damage / threshold`.
         #[arg(long, default_value_t = 0.5)]
         damage_weight: f64,
+        /// Each branch starts with the attackers perturbed by this many radar
+        /// sigmas (0: the true state, the clairvoyant ceiling; 1: about
+        /// what one radar return tells the fleet).
+        #[arg(long, default_value_t = 0.0)]
+        state_noise: f64,
+        /// The branches' attackers fly this rule tactic (`straight-charge`,
+        /// `pack`, `circle-patrol`, `decoy-flank`, `evasive-charge`) instead
+        /// of the episode's own opponent with its hidden state.
+        #[arg(long)]
+        attacker_model: Option<String>,
         /// Episodes played at once (default: the machine's cores).
         #[arg(long)]
         threads: Option<usize>,
         /// Results directory: one JSON file per (scenario, opponent) and
         /// `ceiling.md`.
         #[arg(long, default_value = "trainer/results/planner")]
+        out: PathBuf,
+        /// Also write every decision of the planner, with each option's
+        /// features and rollout mean, as `{scenario}-{opponent}.labels.jsonl`
+        /// (what `trainer plan-fit` learns from). With `--selector`, the
+        /// selector plays and the planner labels its decisions (a DAgger
+        /// round).
+        #[arg(long)]
+        labels: bool,
+        /// Play the learned plan selector of this directory (written by
+        /// `trainer plan-fit`) instead of the planner: no rollouts, the
+        /// escorts' observation only.
+        #[arg(long)]
+        selector: Option<PathBuf>,
+        /// The selector's margin (logits) instead of the one it was trained
+        /// with.
+        #[arg(long, requires = "selector")]
+        selector_margin: Option<f32>,
+    },
+    /// Train the plan selector on the planner's decisions (`plan-eval --labels`).
+    PlanFit {
+        /// Label files (`*.labels.jsonl`), or directories holding them.
+        #[arg(long = "labels", required = true, num_args = 1..)]
+        labels: Vec<PathBuf>,
+        /// What it minimises: `regret` (the expected regret of its softmax
+        /// over the options' rollout means) or `soft` (cross-entropy to
+        /// soft targets at temperature `--tau`).
+        #[arg(long, value_enum, default_value_t = trainer::selector::FitLoss::Regret)]
+        loss: trainer::selector::FitLoss,
+        /// Hidden layer widths, comma-separated.
+        #[arg(long, default_value = "64,64", value_delimiter = ',')]
+        hidden: Vec<usize>,
+        /// Temperature of the soft targets over the options' rollout means.
+        #[arg(long, default_value_t = 0.1)]
+        tau: f64,
+        /// Passes over the decisions.
+        #[arg(long, default_value_t = 40)]
+        epochs: usize,
+        /// Decisions per step.
+        #[arg(long, default_value_t = 128)]
+        batch: usize,
+        /// Learning rate.
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Weight decay.
+        #[arg(long, default_value_t = 1e-4)]
+        weight_decay: f64,
+        /// Share of the episodes held out to pick the epoch.
+        #[arg(long, default_value_t = 0.15)]
+        holdout: f64,
+        /// Seed of the weights and the shuffling.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Ticks between decisions (the planner's D).
+        #[arg(long, default_value_t = 25)]
+        period: u64,
+        /// Candidate plans it chooses among (as `plan-eval --candidates`).
+        #[arg(long, default_value = "all")]
+        candidates: String,
+        /// A plan replaces the doctrine's own only when its score beats the
+        /// doctrine's by more than this (logits).
+        #[arg(long, default_value_t = 0.0)]
+        margin: f32,
+        /// Output directory (`selector.safetensors`, `selector.json`).
+        #[arg(long)]
         out: PathBuf,
     },
     /// Validate the MCAP episodes in a directory and report what training would use.
@@ -786,9 +860,24 @@ fn main() -> anyhow::Result<()> {
             margin,
             horizon,
             damage_weight,
+            state_noise,
+            attacker_model,
             threads,
             out,
+            labels,
+            selector,
+            selector_margin,
         } => {
+            let selector = match selector {
+                Some(dir) => {
+                    let s = trainer::selector::Selector::load(&dir)?;
+                    Some(match selector_margin {
+                        Some(m) => s.with_margin(m),
+                        None => s,
+                    })
+                }
+                None => None,
+            };
             let opts = trainer::planner::PlanEval {
                 scenario,
                 opponents: opponent,
@@ -801,10 +890,26 @@ fn main() -> anyhow::Result<()> {
                     margin,
                     horizon_ticks: horizon,
                     damage_weight,
+                    state_noise,
+                    attacker_model: attacker_model
+                        .map(|name| {
+                            sim::Tactic::ALL
+                                .into_iter()
+                                .find(|t| t.name() == name)
+                                .with_context(|| {
+                                    format!(
+                                        "unknown attacker model {name:?}: expected one of {}",
+                                        sim::Tactic::ALL.map(sim::Tactic::name).join(", ")
+                                    )
+                                })
+                        })
+                        .transpose()?,
                 },
                 threads: threads
                     .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
                 out,
+                labels,
+                selector,
             };
             let cells = trainer::planner::run(&opts, |cell| {
                 let recs: Vec<_> = cell.episodes.iter().collect();
@@ -835,11 +940,81 @@ fn main() -> anyhow::Result<()> {
             }
             all.sort_by(|a, b| (&a.scenario, &a.opponent).cmp(&(&b.scenario, &b.opponent)));
             let table = trainer::planner::render(&all);
-            let md = opts.out.join("ceiling.md");
-            std::fs::write(&md, format!("# The planner's ceiling\n\nWritten by `trainer plan-eval`; every cell file in this directory.\n\n{table}"))
+            let (md, title) = if opts.selector.is_some() {
+                (
+                    opts.out.join("selector.md"),
+                    "The learned plan selector against the tuned doctrine",
+                )
+            } else {
+                (opts.out.join("ceiling.md"), "The planner's ceiling")
+            };
+            std::fs::write(&md, format!("# {title}\n\nWritten by `trainer plan-eval`; every cell file in this directory.\n\n{table}"))
                 .with_context(|| format!("cannot write {}", md.display()))?;
             print!("{}", trainer::planner::render(&cells));
             println!("written to {}", md.display());
+            Ok(())
+        }
+        Command::PlanFit {
+            labels,
+            loss,
+            hidden,
+            tau,
+            epochs,
+            batch,
+            lr,
+            weight_decay,
+            holdout,
+            seed,
+            period,
+            candidates,
+            margin,
+            out,
+        } => {
+            let mut files = Vec::new();
+            for p in labels {
+                if p.is_dir() {
+                    let mut inside: Vec<PathBuf> = std::fs::read_dir(&p)
+                        .with_context(|| format!("cannot read {}", p.display()))?
+                        .filter_map(|e| e.ok().map(|e| e.path()))
+                        .filter(|f| f.to_string_lossy().ends_with(".labels.jsonl"))
+                        .collect();
+                    inside.sort();
+                    files.extend(inside);
+                } else {
+                    files.push(p);
+                }
+            }
+            let config = trainer::selector::FitConfig {
+                loss,
+                hidden,
+                tau,
+                epochs,
+                batch,
+                lr,
+                weight_decay,
+                holdout,
+                seed,
+                period_ticks: period,
+                candidates: trainer::planner::Candidate::parse_list(&candidates)?,
+                margin,
+            };
+            let r = trainer::selector::fit(&files, config, &out)?;
+            println!(
+                "{} decisions, {} with a preference ({} train, {} held out); best epoch {} of {}: \
+                 held-out loss {:.4}; held-out top-1 {:.1}%, value over the doctrine's own {:.4} \
+                 (the planner's pick {:.4})",
+                r.decisions,
+                r.train + r.holdout,
+                r.train,
+                r.holdout,
+                r.best_epoch + 1,
+                r.loss.len(),
+                r.loss[r.best_epoch].1,
+                100.0 * r.holdout_top1,
+                r.holdout_gain,
+                r.holdout_oracle_gain
+            );
+            println!("written to {}", out.display());
             Ok(())
         }
         Command::TrainAttackers { out, opts } => {

@@ -171,6 +171,20 @@ pub struct PlannerConfig {
     pub horizon_ticks: Option<u64>,
     /// A rollout's score is `win - damage_weight * damage / threshold`.
     pub damage_weight: f64,
+    /// How well the planner knows the attackers: each branch starts with
+    /// every live attacker's position, heading and speed perturbed by this
+    /// many of the radar's 1-sigma errors (at the attacker's range from the
+    /// nearest escort, times the scenario's noise multiplier), drawn per
+    /// future. 0: the true state, the clairvoyant ceiling; 1: about what
+    /// one radar return tells the fleet.
+    #[serde(default)]
+    pub state_noise: f64,
+    /// What the branches' attackers do: `None`, the episode's own opponent
+    /// with its hidden state (its tactic, timers and roles); or a rule
+    /// tactic the planner assumes, knowing nothing of the real one (what a
+    /// planner on board, with only the observation, could roll).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub attacker_model: Option<sim::Tactic>,
 }
 
 impl PlannerConfig {
@@ -193,6 +207,11 @@ impl PlannerConfig {
             self.margin.is_finite() && self.margin >= 0.0,
             "margin must be a finite number >= 0, not {}",
             self.margin
+        );
+        ensure!(
+            self.state_noise.is_finite() && self.state_noise >= 0.0,
+            "state noise must be a finite number >= 0, not {}",
+            self.state_noise
         );
         ensure!(
             self.damage_weight.is_finite() && self.damage_weight >= 0.0,
@@ -387,6 +406,10 @@ pub struct CellFile {
     pub opponent: String,
     /// Base seed of the episodes (`episode_seed(seed, k)`).
     pub seed: u64,
+    /// The learned plan selector that played instead of the planner, if
+    /// one did (its file and hash).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selector: Option<String>,
     /// The planner's settings.
     pub planner: PlannerConfig,
     /// Wall-clock seconds it took.
@@ -402,18 +425,45 @@ fn score(summary: &EpisodeSummary, cfg: &ScenarioConfig, damage_weight: f64) -> 
 }
 
 /// The engaged threats of a tick: tracks within the doctrine's engage radius.
-fn engaged(obs: &domain::SwarmTick, doctrine: &Doctrine) -> usize {
+pub fn engaged(obs: &domain::SwarmTick, doctrine: &Doctrine) -> usize {
     obs.attackers
         .iter()
         .filter(|a| a.position.sub(obs.hvu.position).norm() <= doctrine.engage_radius_m)
         .count()
 }
 
-/// Sorted tasks, so two taskings are compared by what they do at a tick.
-fn sorted_tasks(obs: &domain::SwarmTick, escort: &ScriptedEscort, t: &Tasking) -> Vec<Task> {
-    let mut v = tasks_of(obs, &escort.controller().preview(obs, t));
+/// Tasks sorted, so two taskings are compared by what they do at a tick.
+fn sorted(mut v: Vec<Task>) -> Vec<Task> {
     v.sort_by_key(|k| (k.escort_id, k.track_id, k.second));
     v
+}
+
+/// Perturbs every live attacker of `env` by `k` radar sigmas (position at
+/// its range from the nearest escort; heading and speed by the radar's
+/// velocity sigma), drawn from `seed`, and rebuilds the observations.
+fn blur_attackers(env: &mut Env, k: f32, seed: u64) {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    let sensors = &env.config().sensors;
+    let radar = sensors.radar;
+    let k = k * sensors.noise_multiplier;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0x5eed_b1a7);
+    let mut n = move || -> f32 { StandardNormal.sample(&mut rng) };
+    let w = env.world_mut();
+    let escorts: Vec<_> = w.escorts.iter().map(|e| e.position).collect();
+    for a in w.attackers.iter_mut().filter(|a| a.alive) {
+        let range = escorts
+            .iter()
+            .map(|e| e.distance(a.boat.position))
+            .fold(f32::INFINITY, f32::min);
+        let sp = k * (radar.position_sigma_m + radar.position_sigma_per_m * range);
+        let sv = k * radar.velocity_sigma_mps;
+        a.boat.position.x += sp * n();
+        a.boat.position.y += sp * n();
+        a.boat.speed = (a.boat.speed + sv * n()).max(0.0);
+        a.boat.heading += sv * n() / a.boat.speed.max(1.0);
+    }
+    env.refresh_observation();
 }
 
 /// Rolls `tasking` for one period on a branch of `env`, then the doctrine,
@@ -427,6 +477,12 @@ fn rollout(
 ) -> f64 {
     let mut branch = env.clone();
     branch.reseed(future);
+    if let Some(t) = planner.attacker_model {
+        branch.set_attacker_policy(Box::new(sim::RuleOpponent::new(t)));
+    }
+    if planner.state_noise > 0.0 {
+        blur_attackers(&mut branch, planner.state_noise as f32, future);
+    }
     let mut ctrl = escort.clone();
     ctrl.controller_mut().set_tasking(tasking.clone());
     let start = branch.world().tick;
@@ -442,39 +498,147 @@ fn rollout(
     score(&branch.summary(), env.config(), planner.damage_weight)
 }
 
-/// One decision: the tasking for the next period, and the kind that won
-/// (`None`: the doctrine's own), or `None` overall when nothing but the
-/// doctrine was on the table.
-fn decide(
-    env: &Env,
+/// The plans on the table at a tick: the doctrine's own first, then each
+/// candidate kind's taskings, a tasking that does the same as an earlier
+/// one at this tick dropped (a Hold does the doctrine's tasks now by
+/// construction, and differs only later). Each comes with the picture it
+/// gives now. Empty when no threat is engaged.
+pub fn options(
+    obs: &domain::SwarmTick,
     escort: &ScriptedEscort,
-    planner: &PlannerConfig,
-) -> Option<(Tasking, Option<Candidate>)> {
-    let obs = env.observation();
+    candidates: &[Candidate],
+) -> Vec<PlanOption> {
     let doctrine = escort.doctrine();
     let threats = engaged(obs, doctrine);
     if threats == 0 {
-        return None;
+        return Vec::new();
     }
-    let current = sorted_tasks(obs, escort, &Tasking::Doctrine);
-    // The options, each with what it does at this tick: a tasking that
-    // does the same as an earlier one now is dropped (a Hold does the
-    // doctrine's tasks now by construction, and differs only later).
-    let mut options: Vec<(Tasking, Option<Candidate>)> = vec![(Tasking::Doctrine, None)];
+    let picture = escort.controller().preview(obs, &Tasking::Doctrine);
+    let current = sorted(tasks_of(obs, &picture));
+    let mut out = vec![PlanOption {
+        tasking: Tasking::Doctrine,
+        kind: None,
+        picture,
+    }];
     let mut seen = vec![current.clone()];
-    for &kind in &planner.candidates {
+    for &kind in candidates {
         for t in kind.taskings(&current, threats) {
+            let picture = escort.controller().preview(obs, &t);
             if kind != Candidate::Hold {
-                let now = sorted_tasks(obs, escort, &t);
+                let now = sorted(tasks_of(obs, &picture));
                 if seen.contains(&now) {
                     continue;
                 }
                 seen.push(now);
             }
-            options.push((t, Some(kind)));
+            out.push(PlanOption {
+                tasking: t,
+                kind: Some(kind),
+                picture,
+            });
         }
     }
-    if options.len() == 1 {
+    out
+}
+
+/// One plan on the table at a decision.
+#[derive(Debug, Clone)]
+pub struct PlanOption {
+    /// How it tasks the escorts.
+    pub tasking: Tasking,
+    /// Its kind (`None`: the doctrine's own).
+    pub kind: Option<Candidate>,
+    /// The picture it gives at the decision's tick.
+    pub picture: Vec<domain::tactics::Intent>,
+}
+
+/// One decision the planner made, as the plan selector learns from it:
+/// each option's features (what the escorts' observation shows, no hidden
+/// state) and its mean rollout score over the decision's shared futures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Label {
+    /// The episode's seed.
+    pub seed: u64,
+    /// The decision's tick.
+    pub tick: u64,
+    /// Each option's kind (`None`: the doctrine's own, always first).
+    pub kinds: Vec<Option<Candidate>>,
+    /// Each option's features, [`crate::selector::features`].
+    pub features: Vec<Vec<f32>>,
+    /// Each option's mean score over the futures.
+    pub means: Vec<f64>,
+}
+
+/// What chooses the tasking at each decision of a play.
+pub enum Chooser<'a> {
+    /// The tuned doctrine alone: no decisions.
+    Doctrine,
+    /// The rollout planner (it branches the true state), its decisions
+    /// written to `labels` when given.
+    Planner {
+        /// How it plans.
+        config: &'a PlannerConfig,
+        /// Where each decision goes, as the selector learns from it.
+        labels: Option<&'a mut Vec<Label>>,
+    },
+    /// The learned plan selector (the escorts' observation only).
+    Selector(&'a crate::selector::Selector),
+    /// The selector plays, and the planner labels every decision of the
+    /// selector's own episodes (a DAgger round: the states the selector
+    /// reaches, with the planner's values).
+    Dagger {
+        /// The selector that acts.
+        selector: &'a crate::selector::Selector,
+        /// The planner that labels.
+        config: &'a PlannerConfig,
+        /// Where each decision goes.
+        labels: &'a mut Vec<Label>,
+    },
+}
+
+impl Chooser<'_> {
+    fn period(&self) -> Option<u64> {
+        match self {
+            Chooser::Doctrine => None,
+            Chooser::Planner { config, .. } => Some(config.period_ticks),
+            Chooser::Selector(s) | Chooser::Dagger { selector: s, .. } => Some(s.period_ticks()),
+        }
+    }
+
+    /// One decision at the current tick of `env`: the tasking for the
+    /// next period and the kind that won (`None`: the doctrine's own), or
+    /// `None` overall when nothing but the doctrine was on the table.
+    fn decide(
+        &mut self,
+        env: &Env,
+        escort: &ScriptedEscort,
+    ) -> Option<(Tasking, Option<Candidate>)> {
+        match self {
+            Chooser::Doctrine => None,
+            Chooser::Planner { config, labels } => plan(env, escort, config, labels.as_deref_mut()),
+            Chooser::Selector(s) => s.choose(env.observation(), escort),
+            Chooser::Dagger {
+                selector,
+                config,
+                labels,
+            } => {
+                plan(env, escort, config, Some(labels));
+                selector.choose(env.observation(), escort)
+            }
+        }
+    }
+}
+
+/// The planner's decision: every option rolled over the same futures.
+fn plan(
+    env: &Env,
+    escort: &ScriptedEscort,
+    planner: &PlannerConfig,
+    labels: Option<&mut Vec<Label>>,
+) -> Option<(Tasking, Option<Candidate>)> {
+    let obs = env.observation();
+    let mut options = options(obs, escort, &planner.candidates);
+    if options.len() <= 1 {
         return None;
     }
     let tick = env.world().tick;
@@ -483,34 +647,49 @@ fn decide(
         .collect();
     let means: Vec<f64> = options
         .iter()
-        .map(|(t, _)| {
+        .map(|o| {
             futures
                 .iter()
-                .map(|&f| rollout(env, escort, t, f, planner))
+                .map(|&f| rollout(env, escort, &o.tasking, f, planner))
                 .sum::<f64>()
                 / futures.len() as f64
         })
         .collect();
-    let (best, best_mean) = means
+    if let Some(labels) = labels {
+        labels.push(Label {
+            seed: env.seed(),
+            tick,
+            kinds: options.iter().map(|o| o.kind).collect(),
+            features: options
+                .iter()
+                .map(|o| crate::selector::features(obs, escort.doctrine(), &options[0].picture, o))
+                .collect(),
+            means: means.clone(),
+        });
+    }
+    let o = options.swap_remove(pick_over_doctrine(&means, planner.margin));
+    Some((o.tasking, o.kind))
+}
+
+/// The option to take given each option's value (the doctrine's own
+/// first): the best of the others (ties to the earlier) when it beats the
+/// doctrine's by more than `margin`, else the doctrine's.
+pub fn pick_over_doctrine(values: &[f64], margin: f64) -> usize {
+    let best = values
         .iter()
         .copied()
         .enumerate()
         .skip(1)
-        .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
-        .expect("more than one option");
-    if best_mean - means[0] > planner.margin {
-        Some(options.swap_remove(best))
-    } else {
-        Some(options.swap_remove(0))
+        .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)));
+    match best {
+        Some((i, v)) if v - values[0] > margin => i,
+        _ => 0,
     }
 }
 
-/// Plays the episode of `seed`: the tuned doctrine, with the planner when given.
-pub fn play(
-    cfg: &ScenarioConfig,
-    seed: u64,
-    planner: Option<&PlannerConfig>,
-) -> anyhow::Result<Play> {
+/// Plays the episode of `seed`: the tuned doctrine, its tasking chosen by
+/// `chooser` every period.
+pub fn play(cfg: &ScenarioConfig, seed: u64, mut chooser: Chooser) -> anyhow::Result<Play> {
     let mut env = Env::new(cfg.clone(), seed)?;
     let mut escort = ScriptedEscort::with_doctrine(cfg, Doctrine::tuned());
     let mut actions = Vec::new();
@@ -519,11 +698,12 @@ pub fn play(
     let mut chosen = BTreeMap::new();
     let mut leak = None;
     let mut lookback = std::collections::VecDeque::with_capacity(LOOKBACK_TICKS);
+    let period = chooser.period();
     while env.outcome().is_none() {
         let tick = env.world().tick;
-        if let Some(p) = planner.filter(|_| tick >= next_decision) {
-            next_decision = tick + p.period_ticks;
-            let decision = decide(&env, &escort, p);
+        if let Some(p) = period.filter(|_| tick >= next_decision) {
+            next_decision = tick + p;
+            let decision = chooser.decide(&env, &escort);
             if decision.is_some() {
                 decisions += 1;
             }
@@ -580,10 +760,48 @@ pub struct PlanEval {
     pub threads: usize,
     /// Results directory.
     pub out: PathBuf,
+    /// Also write each cell's decisions (`{scenario}-{opponent}.labels.jsonl`)
+    /// for the plan selector to learn from: the planner's own, or with a
+    /// selector the planner's labels on the selector's episodes (DAgger).
+    pub labels: bool,
+    /// Play the learned plan selector instead of the planner.
+    pub selector: Option<crate::selector::Selector>,
 }
 
 fn cell_path(out: &Path, scenario: &str, opponent: &str) -> PathBuf {
     out.join(format!("{scenario}-{opponent}.json"))
+}
+
+fn labels_path(out: &Path, scenario: &str, opponent: &str) -> PathBuf {
+    out.join(format!("{scenario}-{opponent}.labels.jsonl"))
+}
+
+/// Writes a cell's decisions, one JSON line each, episode by episode
+/// (atomically: a stopped run leaves no half file).
+fn write_labels(path: &Path, episodes: Vec<Vec<Label>>) -> anyhow::Result<()> {
+    let mut text = String::new();
+    for label in episodes.iter().flatten() {
+        text += &serde_json::to_string(label)?;
+        text.push('\n');
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Reads the decisions of a labels file written by `trainer plan-eval --labels`.
+pub fn read_labels(path: &Path) -> anyhow::Result<Vec<Label>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l).with_context(|| {
+                format!("{} line {}: not a planner decision", path.display(), i + 1)
+            })
+        })
+        .collect()
 }
 
 /// Runs every (scenario, opponent) cell not yet on disk, reporting each
@@ -603,6 +821,7 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
             let cell = read_cell(&path)?;
             ensure!(
                 cell.planner == opts.planner
+                    && cell.selector == opts.selector.as_ref().map(|s| s.describe())
                     && cell.seed == opts.seed
                     && cell.episodes.len() as u64 == opts.episodes,
                 "{} was run with other settings (planner, seed or episodes): \
@@ -617,6 +836,7 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
         let next = AtomicUsize::new(0);
         let done: Mutex<Vec<Option<EpisodeRecord>>> =
             Mutex::new(vec![None; opts.episodes as usize]);
+        let labels: Mutex<Vec<Vec<Label>>> = Mutex::new(vec![Vec::new(); opts.episodes as usize]);
         let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
         std::thread::scope(|s| {
             for _ in 0..opts.threads {
@@ -626,15 +846,31 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
                         return;
                     }
                     let seed = episode_seed(opts.seed, k as u64);
-                    let record = play(&cfg, seed, None).and_then(|doctrine| {
+                    let mut mine = Vec::new();
+                    let chooser = match &opts.selector {
+                        Some(s) if opts.labels => Chooser::Dagger {
+                            selector: s,
+                            config: &opts.planner,
+                            labels: &mut mine,
+                        },
+                        Some(s) => Chooser::Selector(s),
+                        None => Chooser::Planner {
+                            config: &opts.planner,
+                            labels: opts.labels.then_some(&mut mine),
+                        },
+                    };
+                    let record = play(&cfg, seed, Chooser::Doctrine).and_then(|doctrine| {
                         Ok(EpisodeRecord {
                             seed,
                             doctrine,
-                            planner: play(&cfg, seed, Some(&opts.planner))?,
+                            planner: play(&cfg, seed, chooser)?,
                         })
                     });
                     match record {
-                        Ok(r) => wire::lock(&done)[k] = Some(r),
+                        Ok(r) => {
+                            wire::lock(&done)[k] = Some(r);
+                            wire::lock(&labels)[k] = mine;
+                        }
                         Err(e) => {
                             *wire::lock(&failure) = Some(e);
                             return;
@@ -652,10 +888,17 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
             .into_iter()
             .map(|r| r.expect("every episode played"))
             .collect();
+        if opts.labels {
+            write_labels(
+                &labels_path(&opts.out, &opts.scenario, o.name),
+                labels.into_inner().unwrap_or_else(|p| p.into_inner()),
+            )?;
+        }
         let cell = CellFile {
             scenario: opts.scenario.clone(),
             opponent: o.name.to_string(),
             seed: opts.seed,
+            selector: opts.selector.as_ref().map(|s| s.describe()),
             planner: opts.planner.clone(),
             wall_s: started.elapsed().as_secs_f64(),
             episodes,
@@ -823,20 +1066,41 @@ pub fn render(cells: &[CellFile]) -> String {
     let mut s = String::new();
     for (scenario, cells) in by_scenario {
         let p = &cells[0].planner;
+        let who = match &cells[0].selector {
+            Some(sel) => format!("the learned plan selector {sel}, trained on the planner"),
+            None => "the planner".into(),
+        };
         s += &format!(
-            "## {scenario}: the planner over the tuned doctrine (D = {} ticks, M = {} futures, margin {}, {}, candidates {})\n\n",
+            "## {scenario}: {who} over the tuned doctrine (D = {} ticks, M = {} futures, margin {}, {}, {}, candidates {})\n\n",
             p.period_ticks,
             p.reseeds,
             p.margin,
             p.horizon_ticks
                 .map_or("rollouts to the end".into(), |h| format!("horizon {h} ticks")),
+            match (p.state_noise > 0.0, p.attacker_model) {
+                (false, None) => "the true state".to_string(),
+                (true, None) => format!(
+                    "attackers known to {} radar sigmas, their own policy",
+                    p.state_noise
+                ),
+                (noise, Some(t)) => format!(
+                    "attackers known to {} radar sigmas, assumed to fly {}",
+                    if noise { p.state_noise } else { 0.0 },
+                    t.name()
+                ),
+            },
             p.candidates
                 .iter()
                 .map(|c| c.name())
                 .collect::<Vec<_>>()
                 .join(", ")
         );
-        s += "| opponent | episodes | tuned doctrine | planner | rescued / doctrine's losses | broken | McNemar p | obstacle contacts (doctrine, planner) | decisions / departures per episode | wall s |\n";
+        let col = if cells[0].selector.is_some() {
+            "selector"
+        } else {
+            "planner"
+        };
+        s += &format!("| opponent | episodes | tuned doctrine | {col} | rescued / doctrine's losses | broken | McNemar p | obstacle contacts (doctrine, {col}) | decisions / departures per episode | wall s |\n");
         s += "|---|---|---|---|---|---|---|---|---|---|\n";
         let mut all: Vec<&EpisodeRecord> = Vec::new();
         let mut wall = 0.0;
@@ -890,7 +1154,7 @@ pub fn render(cells: &[CellFile]) -> String {
             "Loss taxonomy, tuned doctrine: {}.\n\n",
             taxonomy(&doctrine)
         );
-        s += &format!("Loss taxonomy, planner: {}.\n\n", taxonomy(&planner));
+        s += &format!("Loss taxonomy, {col}: {}.\n\n", taxonomy(&planner));
     }
     s
 }
@@ -929,6 +1193,8 @@ mod tests {
             margin: 0.05,
             horizon_ticks: None,
             damage_weight: 0.5,
+            state_noise: 0.0,
+            attacker_model: None,
         }
     }
 
@@ -1009,8 +1275,25 @@ mod tests {
             ..config()
         };
         for seed in [3, 4] {
-            let doctrine = play(&cfg, seed, None).unwrap();
-            let planner = play(&cfg, seed, Some(&never)).unwrap();
+            let doctrine = play(&cfg, seed, Chooser::Doctrine).unwrap();
+            let mut labels = Vec::new();
+            let planner = play(
+                &cfg,
+                seed,
+                Chooser::Planner {
+                    config: &never,
+                    labels: Some(&mut labels),
+                },
+            )
+            .unwrap();
+            assert_eq!(labels.len() as u32, planner.decisions);
+            for l in &labels {
+                assert_eq!(l.kinds[0], None, "the doctrine's own comes first");
+                assert_eq!(l.kinds.len(), l.means.len());
+                assert!(l.features.iter().all(
+                    |f| f.len() == crate::selector::FEATURES && f.iter().all(|x| x.is_finite())
+                ));
+            }
             assert_eq!(planner.summary, doctrine.summary);
             assert!(planner.chosen.is_empty());
             assert!(planner.decisions > 0, "nothing was ever considered");
