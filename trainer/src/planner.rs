@@ -1224,6 +1224,15 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("reseeds"));
+        let blind = PlannerConfig {
+            state_noise: -1.0,
+            ..config()
+        };
+        assert!(blind
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("state noise"));
         let short = PlannerConfig {
             horizon_ticks: Some(10),
             ..config()
@@ -1261,6 +1270,40 @@ mod tests {
         );
         assert!(Candidate::TwoTeams.taskings(&current, 2).is_empty());
         assert!(Candidate::SecondOn(2).taskings(&current, 2).is_empty());
+    }
+
+    #[test]
+    fn a_blurred_branch_moves_every_live_attacker_by_about_a_radar_sigma() {
+        let cfg = Preset::V4v3.config();
+        let mut env = Env::new(cfg.clone(), 11).unwrap();
+        let mut escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
+        let mut actions = Vec::new();
+        for _ in 0..100 {
+            escort.act_into(env.observation(), &mut actions);
+            env.step(&actions);
+        }
+        env.world_mut().attackers[0].alive = false;
+        let before = env.world().attackers.clone();
+        let mut branch = env.clone();
+        blur_attackers(&mut branch, 1.0, 5);
+        let radar = cfg.sensors.radar;
+        for (a, b) in before.iter().zip(&branch.world().attackers) {
+            let moved = a.boat.position.distance(b.boat.position);
+            if a.alive {
+                // Two axes of at most 15 m + 1% of some kilometres, 1 sigma each.
+                assert!(
+                    moved > 0.0 && moved < 8.0 * (radar.position_sigma_m + 40.0),
+                    "{moved}"
+                );
+            } else {
+                assert_eq!(moved, 0.0, "a neutralized attacker stays where it sank");
+            }
+        }
+        // The same seed blurs the same way; the episode itself is untouched.
+        let mut again = env.clone();
+        blur_attackers(&mut again, 1.0, 5);
+        assert_eq!(again.world().attackers, branch.world().attackers);
+        assert_eq!(env.world().attackers, before);
     }
 
     #[test]
