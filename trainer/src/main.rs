@@ -292,6 +292,11 @@ enum Command {
         /// of the episode's own opponent with its hidden state.
         #[arg(long)]
         attacker_model: Option<String>,
+        /// The branches' attackers are the escorts' fused tracks, not the
+        /// true attackers (an untracked attacker is left out): with
+        /// `--attacker-model`, what a planner on board could roll.
+        #[arg(long)]
+        from_tracks: bool,
         /// Episodes played at once (default: the machine's cores).
         #[arg(long)]
         threads: Option<usize>,
@@ -862,6 +867,7 @@ fn main() -> anyhow::Result<()> {
             damage_weight,
             state_noise,
             attacker_model,
+            from_tracks,
             threads,
             out,
             labels,
@@ -904,6 +910,7 @@ fn main() -> anyhow::Result<()> {
                                 })
                         })
                         .transpose()?,
+                    from_tracks,
                 },
                 threads: threads
                     .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),

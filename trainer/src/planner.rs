@@ -185,6 +185,13 @@ pub struct PlannerConfig {
     /// planner on board, with only the observation, could roll).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub attacker_model: Option<sim::Tactic>,
+    /// The branches' attackers are the fleet's fused tracks at the
+    /// decision (position and velocity as the escorts observe them), each
+    /// put in the place of the nearest live attacker; an attacker no track
+    /// stands for is left out of the branch. With an `attacker_model`, the
+    /// branch holds only what a planner on board could know of the raid.
+    #[serde(default)]
+    pub from_tracks: bool,
 }
 
 impl PlannerConfig {
@@ -466,6 +473,47 @@ fn blur_attackers(env: &mut Env, k: f32, seed: u64) {
     env.refresh_observation();
 }
 
+/// Replaces the live attackers of `env` by its escorts' fused tracks:
+/// each track, closest first, takes the place of the nearest live attacker
+/// not yet taken (its position, and heading and speed through the water
+/// from the track's velocity less the current); a live attacker no track
+/// stands for is left out (marked sunk in the branch).
+fn attackers_from_tracks(env: &mut Env) {
+    let tracks = env.observation().attackers.clone();
+    let w = env.world_mut();
+    let current = w.current;
+    let mut taken = vec![false; w.attackers.len()];
+    for t in &tracks {
+        let nearest = w
+            .attackers
+            .iter()
+            .enumerate()
+            .filter(|(j, a)| a.alive && !taken[*j])
+            .min_by(|(_, a), (_, b)| {
+                let da = (a.boat.position.x - t.position.x).hypot(a.boat.position.y - t.position.y);
+                let db = (b.boat.position.x - t.position.x).hypot(b.boat.position.y - t.position.y);
+                da.total_cmp(&db)
+            })
+            .map(|(j, _)| j);
+        let Some(j) = nearest else { continue };
+        taken[j] = true;
+        let b = &mut w.attackers[j].boat;
+        b.position.x = t.position.x;
+        b.position.y = t.position.y;
+        b.velocity.x = t.velocity.x;
+        b.velocity.y = t.velocity.y;
+        let (wx, wy) = (t.velocity.x - current.x, t.velocity.y - current.y);
+        b.heading = wy.atan2(wx);
+        b.speed = wx.hypot(wy);
+    }
+    for (a, seen) in w.attackers.iter_mut().zip(&taken) {
+        if a.alive && !seen {
+            a.alive = false;
+        }
+    }
+    env.refresh_observation();
+}
+
 /// Rolls `tasking` for one period on a branch of `env`, then the doctrine,
 /// and scores the end.
 fn rollout(
@@ -479,6 +527,9 @@ fn rollout(
     branch.reseed(future);
     if let Some(t) = planner.attacker_model {
         branch.set_attacker_policy(Box::new(sim::RuleOpponent::new(t)));
+    }
+    if planner.from_tracks {
+        attackers_from_tracks(&mut branch);
     }
     if planner.state_noise > 0.0 {
         blur_attackers(&mut branch, planner.state_noise as f32, future);
@@ -937,6 +988,19 @@ pub fn mcnemar_exact(b: u64, c: u64) -> f64 {
     (2.0 * tail).min(1.0)
 }
 
+/// How the planner's branches know the attackers' state, in words.
+fn knowledge(p: &PlannerConfig) -> String {
+    match (p.from_tracks, p.state_noise > 0.0) {
+        (true, true) => format!(
+            "from the fused tracks, blurred by {} radar sigmas",
+            p.state_noise
+        ),
+        (true, false) => "from the fused tracks".into(),
+        (false, true) => format!("known to {} radar sigmas", p.state_noise),
+        (false, false) => "as they are".into(),
+    }
+}
+
 /// One row of the ceiling table.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CeilingRow {
@@ -1077,15 +1141,12 @@ pub fn render(cells: &[CellFile]) -> String {
             p.margin,
             p.horizon_ticks
                 .map_or("rollouts to the end".into(), |h| format!("horizon {h} ticks")),
-            match (p.state_noise > 0.0, p.attacker_model) {
+            match (p.state_noise > 0.0 || p.from_tracks, p.attacker_model) {
                 (false, None) => "the true state".to_string(),
-                (true, None) => format!(
-                    "attackers known to {} radar sigmas, their own policy",
-                    p.state_noise
-                ),
-                (noise, Some(t)) => format!(
-                    "attackers known to {} radar sigmas, assumed to fly {}",
-                    if noise { p.state_noise } else { 0.0 },
+                (true, None) => format!("attackers {}, their own policy", knowledge(p)),
+                (_, Some(t)) => format!(
+                    "attackers {}, assumed to fly {}",
+                    knowledge(p),
                     t.name()
                 ),
             },
@@ -1195,6 +1256,7 @@ mod tests {
             damage_weight: 0.5,
             state_noise: 0.0,
             attacker_model: None,
+            from_tracks: false,
         }
     }
 

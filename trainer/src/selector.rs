@@ -444,6 +444,13 @@ fn loss(
     per / x.dim(0)? as f64
 }
 
+/// The weights of the epoch with the lowest held-out loss so far.
+struct Kept {
+    loss: f64,
+    epoch: usize,
+    weights: Vec<(String, Tensor)>,
+}
+
 /// Trains a selector on the decisions of `label_files`, writing it to `out`.
 pub fn fit(label_files: &[PathBuf], config: FitConfig, out: &Path) -> anyhow::Result<FitReport> {
     ensure!(
@@ -512,7 +519,7 @@ pub fn fit(label_files: &[PathBuf], config: FitConfig, out: &Path) -> anyhow::Re
     let mut order: Vec<usize> = (0..train.len()).collect();
     let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
     let mut history = Vec::new();
-    let mut best: Option<(f64, usize, Vec<(String, Tensor)>)> = None;
+    let mut best: Option<Kept> = None;
     let eval_loss = |set: &[Example]| -> candle_core::Result<f64> {
         let mut total = 0.0;
         for chunk in set.chunks(1024) {
@@ -533,17 +540,25 @@ pub fn fit(label_files: &[PathBuf], config: FitConfig, out: &Path) -> anyhow::Re
         let (tl, vl) = (eval_loss(&train)?, eval_loss(&valid)?);
         history.push((tl, vl));
         let key = if valid.is_empty() { tl } else { vl };
-        if best.as_ref().is_none_or(|b| key < b.0) {
-            let snapshot = wire::lock(varmap.data())
+        if best.as_ref().is_none_or(|b| key < b.loss) {
+            let weights = wire::lock(varmap.data())
                 .iter()
                 .map(|(k, v)| Ok((k.clone(), v.as_tensor().copy()?)))
                 .collect::<candle_core::Result<Vec<_>>>()?;
-            best = Some((key, epoch, snapshot));
+            best = Some(Kept {
+                loss: key,
+                epoch,
+                weights,
+            });
         }
         tracing::info!(epoch, train = tl, holdout = vl, "plan selector epoch");
     }
-    let (_, best_epoch, snapshot) = best.expect("at least one epoch");
-    for (k, v) in &snapshot {
+    let Kept {
+        epoch: best_epoch,
+        weights,
+        ..
+    } = best.expect("at least one epoch");
+    for (k, v) in &weights {
         wire::lock(varmap.data())
             .get(k)
             .expect("the snapshot's own name")
