@@ -1369,6 +1369,38 @@ mod tests {
     }
 
     #[test]
+    fn a_branch_from_the_tracks_holds_the_tracked_attackers_where_the_escorts_see_them() {
+        let cfg = Preset::V4v3.config();
+        let mut env = Env::new(cfg.clone(), 12).unwrap();
+        let mut escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
+        let mut actions = Vec::new();
+        for _ in 0..150 {
+            escort.act_into(env.observation(), &mut actions);
+            env.step(&actions);
+        }
+        let tracks = env.observation().attackers.clone();
+        assert!(!tracks.is_empty(), "the raid is tracked by now");
+        let mut branch = env.clone();
+        attackers_from_tracks(&mut branch);
+        let live: Vec<_> = branch
+            .world()
+            .attackers
+            .iter()
+            .filter(|a| a.alive)
+            .collect();
+        assert!(live.len() <= tracks.len());
+        for a in &live {
+            assert!(
+                tracks.iter().any(|t| t.position.x == a.boat.position.x
+                    && t.position.y == a.boat.position.y),
+                "a live attacker of the branch stands where a track is"
+            );
+        }
+        // The episode itself is untouched.
+        assert_ne!(env.world().attackers, branch.world().attackers);
+    }
+
+    #[test]
     fn with_no_candidate_that_wins_the_planner_plays_the_doctrine() {
         // An infinite margin never departs: the planner's play is the
         // doctrine's, tick for tick, whatever it considered.
