@@ -1380,6 +1380,7 @@ mod tests {
         }
         let tracks = env.observation().attackers.clone();
         assert!(!tracks.is_empty(), "the raid is tracked by now");
+        let truth = env.world().attackers.clone();
         let mut branch = env.clone();
         attackers_from_tracks(&mut branch);
         let live: Vec<_> = branch
@@ -1396,8 +1397,9 @@ mod tests {
                 "a live attacker of the branch stands where a track is"
             );
         }
-        // The episode itself is untouched.
-        assert_ne!(env.world().attackers, branch.world().attackers);
+        // The branch holds the tracks, not the truth; the episode keeps the truth.
+        assert_ne!(branch.world().attackers, truth);
+        assert_eq!(env.world().attackers, truth);
     }
 
     #[test]
