@@ -22,6 +22,10 @@
 //! - [`planner`]: `trainer plan-eval`, the rollout planner over the
 //!   doctrine's discrete decisions on branched simulator states, played
 //!   beside the doctrine episode for episode (the ceiling probe).
+//! - [`plans`]: the plans on the table at a decision (candidate kinds,
+//!   options, their features, the planner's decisions as labels), shared
+//!   by the planner and the selector.
+//! - [`selector`]: the learned plan selector (`trainer plan-fit`).
 //! - [`ingest`]: MCAP episodes into replay episodes.
 //! - [`eval`]: fixed-seed evaluation tables with 95% intervals.
 //! - [`train`]: the run (`trainer train`): warm start, pretraining,
@@ -53,6 +57,7 @@ pub mod ingest;
 pub mod learner;
 pub mod normalize;
 pub mod planner;
+pub mod plans;
 pub mod push;
 pub mod replay;
 pub mod rollout;

@@ -892,7 +892,7 @@ fn main() -> anyhow::Result<()> {
                 planner: trainer::planner::PlannerConfig {
                     period_ticks: period,
                     reseeds,
-                    candidates: trainer::planner::Candidate::parse_list(&candidates)?,
+                    candidates: trainer::plans::Candidate::parse_list(&candidates)?,
                     margin,
                     horizon_ticks: horizon,
                     damage_weight,
@@ -1002,7 +1002,7 @@ fn main() -> anyhow::Result<()> {
                 holdout,
                 seed,
                 period_ticks: period,
-                candidates: trainer::planner::Candidate::parse_list(&candidates)?,
+                candidates: trainer::plans::Candidate::parse_list(&candidates)?,
                 margin,
             };
             let r = trainer::selector::fit(&files, config, &out)?;

@@ -30,130 +30,17 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use anyhow::{bail, ensure, Context};
-use domain::tactics::{tasks_of, Doctrine, Role, Task, Tasking};
+use anyhow::{ensure, Context};
+
+use crate::plans::{options, pick_over_doctrine};
+use crate::plans::{Candidate, Label};
+use domain::tactics::{Doctrine, Role, Tasking};
 use serde::{Deserialize, Serialize};
 use sim::metrics::{mean_interval, wilson};
 use sim::{
     episode_seed, Env, EpisodeSummary, EscortController, Opponent, Outcome, Preset, ScenarioConfig,
     ScriptedEscort,
 };
-
-/// A kind of plan the planner may put against the doctrine's own tasking.
-/// At a decision each kind gives zero or more concrete taskings for the
-/// tick's threats (a second on rank 2 needs three threats).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Candidate {
-    /// Freeze the doctrine's current tasks for the period (no reassignment
-    /// as the threats move).
-    Hold,
-    /// The second escort of the double team on the threat of this rank
-    /// (1 or 2) instead of rank 0.
-    SecondOn(usize),
-    /// No double team: the free escort screens.
-    NoSecond,
-    /// Two double teams on ranks 0 and 1, the farther threats left to the
-    /// screen (needs three threats).
-    TwoTeams,
-    /// Primaries on all but the farthest threat, seconds in rank order with
-    /// the escort that frees (needs two threats).
-    DropFarthest,
-    /// Every swap of two primaries' threats, each held for the period.
-    Swaps,
-}
-
-impl Candidate {
-    /// Every kind, in the order `all` means.
-    pub const ALL: [Candidate; 7] = [
-        Candidate::Hold,
-        Candidate::SecondOn(1),
-        Candidate::SecondOn(2),
-        Candidate::NoSecond,
-        Candidate::TwoTeams,
-        Candidate::DropFarthest,
-        Candidate::Swaps,
-    ];
-
-    /// Its name on the command line and in results.
-    pub fn name(self) -> String {
-        match self {
-            Candidate::Hold => "hold".into(),
-            Candidate::SecondOn(r) => format!("second-rank{r}"),
-            Candidate::NoSecond => "no-second".into(),
-            Candidate::TwoTeams => "two-teams".into(),
-            Candidate::DropFarthest => "drop-farthest".into(),
-            Candidate::Swaps => "swap".into(),
-        }
-    }
-
-    /// Parses `--candidates`: `all`, or comma-separated names.
-    pub fn parse_list(s: &str) -> anyhow::Result<Vec<Candidate>> {
-        let mut out = Vec::new();
-        for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-            if part == "all" {
-                out.extend(Candidate::ALL);
-                continue;
-            }
-            match Candidate::ALL.iter().find(|c| c.name() == part) {
-                Some(c) => out.push(*c),
-                None => bail!(
-                    "unknown candidate {part:?}: expected all or some of {}",
-                    Candidate::ALL.map(Candidate::name).join(", ")
-                ),
-            }
-        }
-        ensure!(
-            !out.is_empty(),
-            "no candidates: give at least one of {} (or all)",
-            Candidate::ALL.map(Candidate::name).join(", ")
-        );
-        out.dedup();
-        Ok(out)
-    }
-
-    /// The concrete taskings of this kind for a tick with `threats` engaged
-    /// threats, whose doctrine tasks are `current`.
-    fn taskings(self, current: &[Task], threats: usize) -> Vec<Tasking> {
-        match self {
-            Candidate::Hold if !current.is_empty() => vec![Tasking::Held(current.to_vec())],
-            Candidate::Hold => vec![],
-            Candidate::SecondOn(r) if r < threats => vec![Tasking::Ranks {
-                engage: threats,
-                seconds: vec![r],
-            }],
-            Candidate::SecondOn(_) => vec![],
-            Candidate::NoSecond => vec![Tasking::Ranks {
-                engage: threats,
-                seconds: vec![],
-            }],
-            Candidate::TwoTeams if threats >= 3 => vec![Tasking::Ranks {
-                engage: 2,
-                seconds: vec![0, 1],
-            }],
-            Candidate::TwoTeams => vec![],
-            Candidate::DropFarthest if threats >= 2 => vec![Tasking::Ranks {
-                engage: threats - 1,
-                seconds: (0..threats - 1).collect(),
-            }],
-            Candidate::DropFarthest => vec![],
-            Candidate::Swaps => {
-                let primaries: Vec<usize> =
-                    (0..current.len()).filter(|&i| !current[i].second).collect();
-                let mut out = Vec::new();
-                for (a, &i) in primaries.iter().enumerate() {
-                    for &j in &primaries[a + 1..] {
-                        let mut swapped = current.to_vec();
-                        swapped[i].track_id = current[j].track_id;
-                        swapped[j].track_id = current[i].track_id;
-                        out.push(Tasking::Held(swapped));
-                    }
-                }
-                out
-            }
-        }
-    }
-}
 
 /// How the planner decides (also the `trainer plan-eval` options).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -431,20 +318,6 @@ fn score(summary: &EpisodeSummary, cfg: &ScenarioConfig, damage_weight: f64) -> 
     win - damage_weight * f64::from(summary.damage / cfg.engagement.damage_threshold)
 }
 
-/// The engaged threats of a tick: tracks within the doctrine's engage radius.
-pub fn engaged(obs: &domain::SwarmTick, doctrine: &Doctrine) -> usize {
-    obs.attackers
-        .iter()
-        .filter(|a| a.position.sub(obs.hvu.position).norm() <= doctrine.engage_radius_m)
-        .count()
-}
-
-/// Tasks sorted, so two taskings are compared by what they do at a tick.
-fn sorted(mut v: Vec<Task>) -> Vec<Task> {
-    v.sort_by_key(|k| (k.escort_id, k.track_id, k.second));
-    v
-}
-
 /// Perturbs every live attacker of `env` by `k` radar sigmas (position at
 /// its range from the nearest escort; heading and speed by the radar's
 /// velocity sigma), drawn from `seed`, and rebuilds the observations.
@@ -549,77 +422,6 @@ fn rollout(
     score(&branch.summary(), env.config(), planner.damage_weight)
 }
 
-/// The plans on the table at a tick: the doctrine's own first, then each
-/// candidate kind's taskings, a tasking that does the same as an earlier
-/// one at this tick dropped (a Hold does the doctrine's tasks now by
-/// construction, and differs only later). Each comes with the picture it
-/// gives now. Empty when no threat is engaged.
-pub fn options(
-    obs: &domain::SwarmTick,
-    escort: &ScriptedEscort,
-    candidates: &[Candidate],
-) -> Vec<PlanOption> {
-    let doctrine = escort.doctrine();
-    let threats = engaged(obs, doctrine);
-    if threats == 0 {
-        return Vec::new();
-    }
-    let picture = escort.controller().preview(obs, &Tasking::Doctrine);
-    let current = sorted(tasks_of(obs, &picture));
-    let mut out = vec![PlanOption {
-        tasking: Tasking::Doctrine,
-        kind: None,
-        picture,
-    }];
-    let mut seen = vec![current.clone()];
-    for &kind in candidates {
-        for t in kind.taskings(&current, threats) {
-            let picture = escort.controller().preview(obs, &t);
-            if kind != Candidate::Hold {
-                let now = sorted(tasks_of(obs, &picture));
-                if seen.contains(&now) {
-                    continue;
-                }
-                seen.push(now);
-            }
-            out.push(PlanOption {
-                tasking: t,
-                kind: Some(kind),
-                picture,
-            });
-        }
-    }
-    out
-}
-
-/// One plan on the table at a decision.
-#[derive(Debug, Clone)]
-pub struct PlanOption {
-    /// How it tasks the escorts.
-    pub tasking: Tasking,
-    /// Its kind (`None`: the doctrine's own).
-    pub kind: Option<Candidate>,
-    /// The picture it gives at the decision's tick.
-    pub picture: Vec<domain::tactics::Intent>,
-}
-
-/// One decision the planner made, as the plan selector learns from it:
-/// each option's features (what the escorts' observation shows, no hidden
-/// state) and its mean rollout score over the decision's shared futures.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Label {
-    /// The episode's seed.
-    pub seed: u64,
-    /// The decision's tick.
-    pub tick: u64,
-    /// Each option's kind (`None`: the doctrine's own, always first).
-    pub kinds: Vec<Option<Candidate>>,
-    /// Each option's features, [`crate::selector::features`].
-    pub features: Vec<Vec<f32>>,
-    /// Each option's mean score over the futures.
-    pub means: Vec<f64>,
-}
-
 /// What chooses the tasking at each decision of a play.
 pub enum Chooser<'a> {
     /// The tuned doctrine alone: no decisions.
@@ -713,29 +515,13 @@ fn plan(
             kinds: options.iter().map(|o| o.kind).collect(),
             features: options
                 .iter()
-                .map(|o| crate::selector::features(obs, escort.doctrine(), &options[0].picture, o))
+                .map(|o| crate::plans::features(obs, escort.doctrine(), &options[0].picture, o))
                 .collect(),
             means: means.clone(),
         });
     }
     let o = options.swap_remove(pick_over_doctrine(&means, planner.margin));
     Some((o.tasking, o.kind))
-}
-
-/// The option to take given each option's value (the doctrine's own
-/// first): the best of the others (ties to the earlier) when it beats the
-/// doctrine's by more than `margin`, else the doctrine's.
-pub fn pick_over_doctrine(values: &[f64], margin: f64) -> usize {
-    let best = values
-        .iter()
-        .copied()
-        .enumerate()
-        .skip(1)
-        .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)));
-    match best {
-        Some((i, v)) if v - values[0] > margin => i,
-        _ => 0,
-    }
 }
 
 /// Plays the episode of `seed`: the tuned doctrine, its tasking chosen by
@@ -838,21 +624,6 @@ fn write_labels(path: &Path, episodes: Vec<Vec<Label>>) -> anyhow::Result<()> {
     let tmp = path.with_extension("jsonl.tmp");
     std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
-}
-
-/// Reads the decisions of a labels file written by `trainer plan-eval --labels`.
-pub fn read_labels(path: &Path) -> anyhow::Result<Vec<Label>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| {
-            serde_json::from_str(l).with_context(|| {
-                format!("{} line {}: not a planner decision", path.display(), i + 1)
-            })
-        })
-        .collect()
 }
 
 /// Runs every (scenario, opponent) cell not yet on disk, reporting each
@@ -1233,19 +1004,6 @@ mod tests {
         assert!(mcnemar_exact(0, 30) < 2e-8);
     }
 
-    #[test]
-    fn candidate_lists_parse_and_refuse_unknown_names() {
-        assert_eq!(Candidate::parse_list("all").unwrap().len(), 7);
-        assert_eq!(
-            Candidate::parse_list("swap, second-rank1").unwrap(),
-            vec![Candidate::Swaps, Candidate::SecondOn(1)]
-        );
-        let e = Candidate::parse_list("hold,flank").unwrap_err().to_string();
-        assert!(e.contains("unknown candidate \"flank\""), "{e}");
-        let e = Candidate::parse_list(" , ").unwrap_err().to_string();
-        assert!(e.contains("no candidates"), "{e}");
-    }
-
     fn config() -> PlannerConfig {
         PlannerConfig {
             period_ticks: 25,
@@ -1304,34 +1062,6 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("horizon"));
-    }
-
-    #[test]
-    fn swaps_exchange_two_primaries_and_keep_the_second() {
-        let t = |e, k, s| Task {
-            escort_id: e,
-            track_id: k,
-            second: s,
-        };
-        let current = vec![
-            t(1, 11, false),
-            t(2, 12, false),
-            t(3, 13, false),
-            t(4, 11, true),
-        ];
-        let swaps = Candidate::Swaps.taskings(&current, 3);
-        assert_eq!(swaps.len(), 3);
-        assert_eq!(
-            swaps[0],
-            Tasking::Held(vec![
-                t(1, 12, false),
-                t(2, 11, false),
-                t(3, 13, false),
-                t(4, 11, true)
-            ])
-        );
-        assert!(Candidate::TwoTeams.taskings(&current, 2).is_empty());
-        assert!(Candidate::SecondOn(2).taskings(&current, 2).is_empty());
     }
 
     #[test]
@@ -1429,9 +1159,10 @@ mod tests {
             for l in &labels {
                 assert_eq!(l.kinds[0], None, "the doctrine's own comes first");
                 assert_eq!(l.kinds.len(), l.means.len());
-                assert!(l.features.iter().all(
-                    |f| f.len() == crate::selector::FEATURES && f.iter().all(|x| x.is_finite())
-                ));
+                assert!(l
+                    .features
+                    .iter()
+                    .all(|f| f.len() == crate::plans::FEATURES && f.iter().all(|x| x.is_finite())));
             }
             assert_eq!(planner.summary, doctrine.summary);
             assert!(planner.chosen.is_empty());

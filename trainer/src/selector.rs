@@ -1,5 +1,5 @@
 //! The learned plan selector (issue 28, step 3): at every decision the
-//! doctrine's candidate plans ([`crate::planner::options`]) are scored by a
+//! doctrine's candidate plans ([`crate::plans::options`]) are scored by a
 //! small network from what the escorts' observation shows, and the best is
 //! held for the next period, or the doctrine's own unless the best beats it
 //! by a margin. It is distilled from the rollout planner's decisions
@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{ensure, Context};
 use candle_core::{DType, Device, Tensor, D};
 use candle_nn::{linear, Linear, Module, Optimizer, VarBuilder, VarMap};
-use domain::tactics::{Doctrine, Intent, Role, Tasking};
+use domain::tactics::Tasking;
 use domain::SwarmTick;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -30,137 +30,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use sim::ScriptedEscort;
 
-use crate::planner::{options, Candidate, Label, PlanOption};
-
-/// Threats described per option, closest to the HVU first (4v4's four).
-const SLOTS: usize = 4;
-/// Features per threat slot.
-const PER_SLOT: usize = 11;
-/// Option kinds: the doctrine's own, then [`Candidate::ALL`].
-const KINDS: usize = 1 + Candidate::ALL.len();
-/// Features of the tick, the same for every option.
-const CONTEXT: usize = 5;
-/// Features of the option as a whole.
-const PER_OPTION: usize = KINDS + 3;
-/// Features per option.
-pub const FEATURES: usize = CONTEXT + PER_OPTION + SLOTS * PER_SLOT;
-
-fn kind_index(kind: Option<Candidate>) -> usize {
-    match kind {
-        None => 0,
-        Some(k) => 1 + Candidate::ALL.iter().position(|c| *c == k).unwrap_or(0),
-    }
-}
-
-/// The features of `option` at `obs`, beside the doctrine's own picture
-/// `current`: everything from the observation the service receives.
-pub fn features(
-    obs: &SwarmTick,
-    doctrine: &Doctrine,
-    current: &[Intent],
-    option: &PlanOption,
-) -> Vec<f32> {
-    let hvu = obs.hvu.position;
-    let mut threats: Vec<&domain::AttackerKinematics> = obs
-        .attackers
-        .iter()
-        .filter(|a| a.position.sub(hvu).norm() <= doctrine.engage_radius_m)
-        .collect();
-    threats.sort_by(|x, y| {
-        x.position
-            .sub(hvu)
-            .norm()
-            .total_cmp(&y.position.sub(hvu).norm())
-            .then(x.track_id.cmp(&y.track_id))
-    });
-    let mut f = Vec::with_capacity(FEATURES);
-    // The tick.
-    f.push(threats.len() as f32 / 4.0);
-    f.push(obs.attackers.len() as f32 / 4.0);
-    f.push(obs.escorts.len() as f32 / 4.0);
-    f.push((obs.hvu.damage / 100.0).min(2.0));
-    f.push((obs.sim_time as f32 / 300.0).min(2.0));
-    // The option.
-    let mut kind = [0.0f32; KINDS];
-    kind[kind_index(option.kind)] = 1.0;
-    f.extend(kind);
-    let screens = option
-        .picture
-        .iter()
-        .filter(|i| i.role == Role::Screen)
-        .count();
-    let changed = option
-        .picture
-        .iter()
-        .zip(current)
-        .filter(|(a, b)| a.role != b.role || a.track_id != b.track_id)
-        .count();
-    let pursuit: f32 = option
-        .picture
-        .iter()
-        .zip(&obs.escorts)
-        .filter(|(i, _)| i.role != Role::Screen)
-        .map(|(i, e)| e.nav.position.sub(i.point).norm())
-        .sum();
-    f.push(screens as f32 / 4.0);
-    f.push(changed as f32 / 4.0);
-    f.push(pursuit / 4000.0);
-    // Each threat, and who the option sends after it.
-    let heading = obs.hvu.heading;
-    for r in 0..SLOTS {
-        let Some(t) = threats.get(r) else {
-            f.extend([0.0; PER_SLOT]);
-            continue;
-        };
-        let rel = t.position.sub(hvu);
-        let d = rel.norm();
-        let toward = if d > 1e-3 {
-            -(t.velocity.x * rel.x + t.velocity.y * rel.y) / d
-        } else {
-            0.0
-        };
-        let b = rel.y.atan2(rel.x) - heading;
-        let on = |picture: &[Intent], role: Role| {
-            picture
-                .iter()
-                .filter(|i| i.role == role && i.track_id == t.track_id)
-                .count() as f32
-        };
-        let dists: Vec<f32> = option
-            .picture
-            .iter()
-            .zip(&obs.escorts)
-            .filter(|(i, _)| i.role != Role::Screen && i.track_id == t.track_id)
-            .map(|(_, e)| e.nav.position.sub(t.position).norm())
-            .collect();
-        let nearest_any = obs
-            .escorts
-            .iter()
-            .map(|e| e.nav.position.sub(t.position).norm())
-            .fold(f32::INFINITY, f32::min);
-        f.extend([
-            1.0,
-            d / 1000.0,
-            toward / 10.0,
-            b.cos(),
-            b.sin(),
-            on(&option.picture, Role::Primary),
-            on(&option.picture, Role::Second),
-            dists
-                .iter()
-                .copied()
-                .fold(f32::INFINITY, f32::min)
-                .min(5000.0)
-                / 1000.0
-                * f32::from(u8::from(!dists.is_empty())),
-            dists.iter().copied().fold(0.0, f32::max) / 1000.0,
-            on(current, Role::Primary) + on(current, Role::Second),
-            nearest_any.min(5000.0) / 1000.0,
-        ]);
-    }
-    debug_assert_eq!(f.len(), FEATURES);
-    f
-}
+use crate::plans::{features, options, Candidate, Label, PlanOption, FEATURES};
 
 /// The selector's network: a score per option.
 #[derive(Debug, Clone)]
@@ -334,7 +204,7 @@ impl Selector {
             .into_iter()
             .map(f64::from)
             .collect();
-        let o = opts.swap_remove(crate::planner::pick_over_doctrine(
+        let o = opts.swap_remove(crate::plans::pick_over_doctrine(
             &s,
             f64::from(self.config.margin),
         ));
@@ -475,7 +345,7 @@ pub fn fit(label_files: &[PathBuf], config: FitConfig, out: &Path) -> anyhow::Re
     for f in label_files {
         let bytes = std::fs::read(f).with_context(|| format!("cannot read {}", f.display()))?;
         sources.push((f.display().to_string(), sha256_hex(&bytes)));
-        labels.extend(crate::planner::read_labels(f)?);
+        labels.extend(crate::plans::read_labels(f)?);
     }
     for l in &labels {
         ensure!(

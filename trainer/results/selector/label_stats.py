@@ -22,7 +22,7 @@ import collections
 import json
 import sys
 
-# Feature layout of `trainer::selector::features` (FEATURES = 60): the
+# Feature layout of `trainer::plans::features` (FEATURES = 60): the
 # nearest threat's range in km is the second feature of the first slot.
 CONTEXT, KINDS = 5, 8
 SLOT0 = CONTEXT + KINDS + 3
