@@ -108,7 +108,7 @@ pub struct FitConfig {
 /// What a training run measured.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FitReport {
-    /// Decisions read, and those that carry a preference (options' means differ).
+    /// Decisions read.
     pub decisions: usize,
     /// Decisions with a preference, train and held out.
     pub train: usize,
@@ -175,17 +175,13 @@ impl Selector {
         obs: &SwarmTick,
         escort: &ScriptedEscort,
         options: &[PlanOption],
-    ) -> Vec<f32> {
+    ) -> candle_core::Result<Vec<f32>> {
         let rows: Vec<f32> = options
             .iter()
             .flat_map(|o| features(obs, escort.doctrine(), &options[0].picture, o))
             .collect();
-        let x = Tensor::from_vec(rows, (options.len(), FEATURES), &Device::Cpu)
-            .and_then(|x| self.scorer.forward(&x))
-            .and_then(|s| s.to_vec1::<f32>());
-        // The network is a few small products on finite features; a failure
-        // here is a bug, and the doctrine's own plan is the safe answer.
-        x.unwrap_or_else(|_| vec![0.0; options.len()])
+        let x = Tensor::from_vec(rows, (options.len(), FEATURES), &Device::Cpu)?;
+        self.scorer.forward(&x)?.to_vec1::<f32>()
     }
 
     /// One decision: the tasking for the next period and its kind, or
@@ -199,15 +195,16 @@ impl Selector {
         if opts.len() <= 1 {
             return None;
         }
-        let s: Vec<f64> = self
-            .scores(obs, escort, &opts)
-            .into_iter()
-            .map(f64::from)
-            .collect();
-        let o = opts.swap_remove(crate::plans::pick_over_doctrine(
-            &s,
-            f64::from(self.config.margin),
-        ));
+        // The network is a few small products on finite features; should it
+        // fail, the doctrine's own plan is the safe answer whatever the margin.
+        let pick = match self.scores(obs, escort, &opts) {
+            Ok(s) => {
+                let s: Vec<f64> = s.into_iter().map(f64::from).collect();
+                crate::plans::pick_over_doctrine(&s, f64::from(self.config.margin))
+            }
+            Err(_) => 0,
+        };
+        let o = opts.swap_remove(pick);
         Some((o.tasking, o.kind))
     }
 
