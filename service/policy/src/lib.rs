@@ -11,6 +11,9 @@
 //!   ([`WeightPrecision`], `matrix`).
 //! - [`state`]: per-swarm model state (raw history plus a version-bound
 //!   attention cache) and the batched act step.
+//! - [`attention`]: what the policy attended to when it acted (modality,
+//!   entity and temporal weights per escort), recorded by the act step
+//!   for the swarms that ask, with a candle reference.
 //! - [`checkpoint`]: checkpoint directories (manifest plus safetensors),
 //!   written atomically, loaded memory-mapped and hash-checked.
 //!
@@ -26,6 +29,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod attention;
 mod cache;
 pub mod checkpoint;
 pub mod config;

@@ -71,21 +71,32 @@ impl SetEncoder {
     /// `set.features: [N, S, F]`, `set.mask: [N, S]` -> `[N, d]`.
     pub fn forward(&self, set: &SetBatch) -> Result<Tensor> {
         let h = self.element.forward(&set.features)?; // [N, S, d]
+        let weight = self.pooling(&h, set)?.unsqueeze(D::Minus1)?; // [N, S, 1]
         let count = set.mask.sum_keepdim(1)?; // [N, 1]
         let is_empty = count.eq(0.0)?.to_dtype(h.dtype())?; // [N, 1]
         let empty = is_empty.broadcast_mul(&self.empty.unsqueeze(0)?)?;
-        if self.mean {
-            let weight = set.mask.broadcast_div(&count.clamp(1.0, f64::INFINITY)?)?; // [N, S]
-            let pooled = h.broadcast_mul(&weight.unsqueeze(D::Minus1)?)?.sum(1)?;
-            return Ok(pooled.broadcast_add(&empty)?);
-        }
-        let score = self.score.forward(&h)?.squeeze(D::Minus1)?; // [N, S]
-                                                                 // Padding scores MASKED, so it gets exactly zero weight after the softmax.
-        let pad = ((set.mask.neg()? + 1.0)? * f64::from(crate::nn::MASKED))?; // [N, S]: 0 or MASKED
-        let weight = softmax(&(score + pad)?, self.kernels)?; // [N, S]
-        let weight = (weight * &set.mask)?.unsqueeze(D::Minus1)?; // [N, S, 1], 0 for empty rows
         let pooled = h.broadcast_mul(&weight)?.sum(1)?; // [N, d]
         Ok(pooled.broadcast_add(&empty)?)
+    }
+
+    /// The pooling weights `[N, S]` over each row's elements: they sum to 1
+    /// over a row's real elements, padding and empty rows get 0. What the
+    /// service reports as entity attention ([`crate::attention`]).
+    pub fn weights(&self, set: &SetBatch) -> Result<Tensor> {
+        self.pooling(&self.element.forward(&set.features)?, set)
+    }
+
+    /// The pooling weights for element embeddings `h: [N, S, d]`.
+    fn pooling(&self, h: &Tensor, set: &SetBatch) -> Result<Tensor> {
+        if self.mean {
+            let count = set.mask.sum_keepdim(1)?; // [N, 1]
+            return Ok(set.mask.broadcast_div(&count.clamp(1.0, f64::INFINITY)?)?);
+        }
+        let score = self.score.forward(h)?.squeeze(D::Minus1)?; // [N, S]
+                                                                // Padding scores MASKED, so it gets exactly zero weight after the softmax.
+        let pad = ((set.mask.neg()? + 1.0)? * f64::from(crate::nn::MASKED))?; // [N, S]: 0 or MASKED
+        let weight = softmax(&(score + pad)?, self.kernels)?; // [N, S]
+        Ok((weight * &set.mask)?) // 0 for empty rows
     }
 }
 

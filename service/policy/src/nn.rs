@@ -254,14 +254,21 @@ impl Attention {
         Ok((q, KeyValues { k, v }))
     }
 
+    /// The attention weights `[B, H, Tq, Tk]` of queries `q` over `kv`'s
+    /// keys with the score bias of [`Attention::attend`]: each query's row
+    /// sums to 1.
+    pub fn weights(&self, q: &Tensor, kv: &KeyValues, bias: &Tensor) -> Result<Tensor> {
+        let dh = q.dim(3)?;
+        let scale = 1.0 / (dh as f64).sqrt();
+        let scores = (q.matmul(&kv.k.t()?)? * scale)?.broadcast_add(bias)?; // [B, H, Tq, Tk]
+        softmax(&scores, self.kernels)
+    }
+
     /// Attends queries `q: [B, H, Tq, dh]` over `kv` (`[B, H, Tk, dh]`) with an
     /// additive score bias broadcastable to `[B, H, Tq, Tk]`; returns `[B, Tq, d]`.
     pub fn attend(&self, q: &Tensor, kv: &KeyValues, bias: &Tensor) -> Result<Tensor> {
         let (b, h, tq, dh) = q.dims4()?;
-        let scale = 1.0 / (dh as f64).sqrt();
-        let scores = (q.matmul(&kv.k.t()?)? * scale)?.broadcast_add(bias)?; // [B, H, Tq, Tk]
-        let weights = softmax(&scores, self.kernels)?;
-        let ctx = weights.matmul(&kv.v)?; // [B, H, Tq, dh]
+        let ctx = self.weights(q, kv, bias)?.matmul(&kv.v)?; // [B, H, Tq, dh]
         let ctx = ctx.transpose(1, 2)?.reshape((b, tq, h * dh))?;
         self.out.forward(&ctx)
     }
@@ -324,6 +331,13 @@ impl EncoderLayer {
         let x = (x + a)?;
         let f = dropout(self.ff.forward(&self.ln2.forward(&x)?)?, self.dropout, pass)?;
         Ok(((x + f)?, kv))
+    }
+
+    /// The attention weights `[B, H, T, T]` of this layer's self-attention
+    /// over `x: [B, T, d]` with score bias `bias` (what [`EncoderLayer::forward`] attends with).
+    pub fn attention(&self, x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let (q, kv) = self.attn.project(&self.ln1.forward(x)?)?;
+        self.attn.weights(&q, &kv, bias)
     }
 
     /// One new token `x: [B, 1, d]` attending over `past` keys and values

@@ -37,6 +37,7 @@ use std::cell::RefCell;
 
 use candle_core::{DType, Tensor};
 
+use crate::attention::Recorder;
 use crate::cache::RowCache;
 use crate::config::{Activation, ModelConfig, TemporalMode, MODALITIES};
 use crate::encoding::{
@@ -373,13 +374,15 @@ impl Fusion {
         f(&self.attention);
     }
 
-    /// Fused embeddings of `rows` into `z: [rows, d]`.
+    /// Fused embeddings of `rows` into `z: [rows, d]`; with a recorder,
+    /// the modality and pooling weights of its recording rows' newest tokens.
     fn forward(
         &self,
         rows: &[&EscortFeatures],
         norm: &Normalization,
         z: &mut [f32],
         s: &mut Scratch,
+        mut attention: Option<&mut Recorder>,
     ) {
         let n = rows.len();
         let d = self.ego.fc2.output();
@@ -426,9 +429,26 @@ impl Fusion {
             for (row, src) in one.chunks_exact(d).enumerate() {
                 e[(row * M + m) * d..(row * M + m + 1) * d].copy_from_slice(src);
             }
+            // A set modality leaves its pooling weights in `s.scores`,
+            // token `t`'s elements at `s.offsets[t]..s.offsets[t + 1]`.
+            if let (1..=4, Some(rec)) = (m, attention.as_deref_mut()) {
+                for token in 0..n {
+                    if let Some(a) = rec.row_of(token) {
+                        let (lo, hi) = (s.offsets[token], s.offsets[token + 1]);
+                        a.entities[m - 1] = s.scores[lo..hi].to_vec();
+                    }
+                }
+            }
         }
         if self.concat {
             self.attention.forward(e, n, z);
+            if let Some(rec) = attention {
+                for token in 0..n {
+                    if let Some(a) = rec.row_of(token) {
+                        a.modalities = [1.0 / M as f32; M];
+                    }
+                }
+            }
             s.modalities = modalities;
             s.wide = wide;
             return;
@@ -441,6 +461,9 @@ impl Fusion {
             .enumerate()
         {
             softmax(alpha);
+            if let Some(a) = attention.as_deref_mut().and_then(|r| r.row_of(row)) {
+                a.modalities.copy_from_slice(alpha);
+            }
             out.fill(0.0);
             for (m, a) in alpha.iter().enumerate() {
                 let em = &e[(row * M + m) * d..(row * M + m + 1) * d];
@@ -517,13 +540,15 @@ impl Encoder {
     /// (overwritten), row `r`'s tokens at `spans[r]` following the tokens
     /// its cache `rows[r]` holds. Writes the final outputs `[tokens, d]`
     /// into `s.outputs` and appends every new token's keys, values and
-    /// output to its row's rings.
+    /// output to its row's rings. With a recorder, the last layer's
+    /// weights of each recording row's newest token, per head.
     fn forward(
         &self,
         x: &mut [f32],
         spans: &[Span],
         rows: &mut [&mut RowCache],
         s: &mut Scratch,
+        mut attention: Option<&mut Recorder>,
     ) -> Result<()> {
         let d = self.d;
         let n = x.len() / d;
@@ -536,12 +561,17 @@ impl Encoder {
             layer.qkv.forward(normed, n, qkv);
             let context = grown(&mut s.context, n * d);
             let buf = grown(&mut s.cached, hd);
-            for (span, row) in spans.iter().zip(rows.iter_mut()) {
+            let last_layer = l + 1 == self.layers.len();
+            for (r, (span, row)) in spans.iter().zip(rows.iter_mut()).enumerate() {
                 let RowCache::Streaming { keys, values, .. } = &mut **row else {
                     return Err(Error::Shape("cache mode differs from the model's".into()));
                 };
                 let (keys, values) = (&mut keys[l], &mut values[l]);
                 let cached = keys.len();
+                let mut recording = match (&mut attention, last_layer) {
+                    (Some(rec), true) => rec.row(r),
+                    _ => None,
+                };
                 for i in 0..span.len {
                     let token = span.start + i;
                     // Token i sees the last window - 1 tokens before it
@@ -563,6 +593,11 @@ impl Encoder {
                             scores[j] = dot(q, key) * scale + -self.slopes[h] * age;
                         }
                         softmax(scores);
+                        if i + 1 == span.len {
+                            if let Some(a) = recording.as_deref_mut() {
+                                a.temporal.push(scores.to_vec());
+                            }
+                        }
                         let ctx = &mut context[token * d..][head.clone()];
                         ctx.fill(0.0);
                         for (j, p) in (from..=before).enumerate() {
@@ -737,6 +772,8 @@ pub(crate) struct Step<'t, 'c> {
     pub(crate) adversary_rows: &'t mut [&'c mut RowCache],
     pub(crate) owners: &'t [usize],
     pub(crate) normalization: &'t Normalization,
+    /// Records the attention of the rows whose swarm asked for it.
+    pub(crate) attention: Option<&'t mut Recorder>,
 }
 
 /// A streaming policy's weights packed for inference; built by
@@ -866,7 +903,7 @@ impl PackedPolicy {
         self.adversary_tokens
             .forward(step.adversary_sets.iter().copied(), &norm.adversary, xo, s);
         self.opponent
-            .forward(xo, step.adversary_spans, step.adversary_rows, s)?;
+            .forward(xo, step.adversary_spans, step.adversary_rows, s, None)?;
         s.opponent_x = x;
         let z_adv = grown(&mut s.z_adv, swarms * dz);
         for (dst, row) in z_adv.chunks_exact_mut(dz).zip(step.adversary_rows.iter()) {
@@ -892,7 +929,13 @@ impl PackedPolicy {
         let d = self.actor.d;
         let mut x = std::mem::take(&mut s.actor_x);
         let xa = grown(&mut x, step.actor_tokens.len() * d);
-        self.fusion.forward(step.actor_tokens, norm, xa, s);
+        self.fusion.forward(
+            step.actor_tokens,
+            norm,
+            xa,
+            s,
+            step.attention.as_deref_mut(),
+        );
         // Each row's newest token: the fused embedding itself without the
         // temporal transformer (read before the actor overwrites `xa` with
         // its residual stream), else the actor's output.
@@ -905,8 +948,13 @@ impl PackedPolicy {
         if self.no_temporal {
             newest(grown(&mut s.h, step.actor_spans.len() * d), xa);
         } else {
-            self.actor
-                .forward(xa, step.actor_spans, step.actor_rows, s)?;
+            self.actor.forward(
+                xa,
+                step.actor_spans,
+                step.actor_rows,
+                s,
+                step.attention.as_deref_mut(),
+            )?;
             newest(grown(&mut s.h, step.actor_spans.len() * d), &s.outputs);
         }
         s.actor_x = x;

@@ -18,6 +18,7 @@ use domain::{Action, SwarmTick};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
+use crate::attention::{EscortAttention, Recorder};
 use crate::cache::{Cache, CachePrecision, Ring, RowCache};
 use crate::config::ActionHead;
 use crate::config::TemporalMode;
@@ -431,15 +432,129 @@ impl Policy {
         swarms: &mut [&mut SwarmState],
         mode: ActionMode<'_>,
     ) -> Result<Vec<Vec<Action>>> {
+        Ok(self.act(swarms, mode, &[])?.0)
+    }
+
+    /// [`Policy::act_batch`], and for each swarm whose `asked` entry is
+    /// true its escorts' attention on this tick (escorts in observation
+    /// order; `None` for the others). The packed path records it from the
+    /// weights it computes to act; candle's recomputes it per asking swarm
+    /// with [`Policy::attention_reference`].
+    pub fn act_batch_attending(
+        &self,
+        swarms: &mut [&mut SwarmState],
+        mode: ActionMode<'_>,
+        asked: &[bool],
+    ) -> Result<(Vec<Vec<Action>>, Vec<Option<Vec<EscortAttention>>>)> {
+        if asked.len() != swarms.len() {
+            return Err(Error::Shape(format!(
+                "{} attention requests for {} swarms",
+                asked.len(),
+                swarms.len()
+            )));
+        }
+        let (actions, mut attention) = self.act(swarms, mode, asked)?;
+        attention.resize(swarms.len(), None);
+        Ok((actions, attention))
+    }
+
+    /// The escorts' attention on the swarm's newest tick, recomputed from
+    /// its raw history through candle (independent of its cache): the
+    /// fusion's modality weights and each set's pooling weights on the
+    /// tick, and the actor's last layer over the window the tick attends
+    /// (the banded recompute when streaming). The reference the packed
+    /// path's recording equals (`tests/attention.rs`).
+    pub fn attention_reference(&self, swarm: &SwarmState) -> Result<Vec<EscortAttention>> {
+        let Some(newest) = swarm.raw.back() else {
+            return Err(Error::Shape(
+                "a swarm with no observation attends to nothing".into(),
+            ));
+        };
+        let rows: Vec<&EscortFeatures> = newest.escorts.iter().collect();
+        let input = FusionInput::new(&rows, self.normalization(), self.device())?;
+        let alpha = self.fusion.forward(&input)?.1.to_vec2::<f32>()?;
+        let f = &self.fusion;
+        let pools = [
+            (&f.radar, &input.radar),
+            (&f.optical, &input.optical),
+            (&f.friendly, &input.friendly),
+            (&f.threats, &input.threats),
+        ];
+        let mut weights = Vec::with_capacity(pools.len());
+        for (encoder, set) in pools {
+            weights.push(encoder.weights(set)?.to_vec2::<f32>()?);
+        }
+        let temporal = if self.config().ablation.no_temporal {
+            vec![Vec::new(); rows.len()]
+        } else {
+            let t = swarm.raw.len();
+            let window = self.config().actor.window;
+            let reach = match self.temporal() {
+                TemporalMode::Streaming => self.escort_history_needed(),
+                TemporalMode::FullWindow => window,
+            };
+            swarm.check_reach(reach)?;
+            let ta = t.min(reach);
+            let history: Vec<&EscortFeatures> = (0..swarm.escorts)
+                .flat_map(|e| swarm.raw.range(t - ta..).map(move |tick| &tick.escorts[e]))
+                .collect();
+            let z = fuse(self, &history)?.reshape((swarm.escorts, ta, ()))?;
+            let valid = Tensor::ones((swarm.escorts, ta), candle_core::DType::F32, self.device())?;
+            let keys = ta.min(window);
+            self.actor
+                .last_attention(&z, &valid)?
+                .narrow(2, ta - 1, 1)?
+                .squeeze(2)?
+                .narrow(2, ta - keys, keys)?
+                .to_vec3::<f32>()?
+        };
+        Ok(rows
+            .iter()
+            .zip(alpha)
+            .zip(temporal)
+            .enumerate()
+            .map(|(e, ((row, alpha), temporal))| {
+                let lens = [
+                    row.radar.len(),
+                    row.optical.len(),
+                    row.friendly.len(),
+                    row.threats.len(),
+                ];
+                EscortAttention {
+                    modalities: alpha.try_into().expect("one weight per modality"),
+                    entities: std::array::from_fn(|k| weights[k][e][..lens[k]].to_vec()),
+                    temporal,
+                }
+            })
+            .collect())
+    }
+
+    /// The act step; the attention of the swarms `asked` marks (empty when
+    /// none is asked).
+    #[allow(clippy::type_complexity)]
+    fn act(
+        &self,
+        swarms: &mut [&mut SwarmState],
+        mode: ActionMode<'_>,
+        asked: &[bool],
+    ) -> Result<(Vec<Vec<Action>>, Vec<Option<Vec<EscortAttention>>>)> {
         if let Some(s) = swarms.iter().find(|s| s.raw.is_empty()) {
             return Err(Error::Shape(format!(
                 "a swarm of {} escorts has no observation to act on",
                 s.escorts
             )));
         }
+        let asked = if asked.iter().any(|a| *a) { asked } else { &[] };
         let result = match self.packed() {
-            Some(packed) => self.act_packed(packed, swarms, mode),
-            None => self.act_batch_inner(swarms, mode),
+            Some(packed) => self.act_packed(packed, swarms, mode, asked),
+            None => self.act_batch_inner(swarms, mode).and_then(|actions| {
+                let attention = asked
+                    .iter()
+                    .zip(swarms.iter())
+                    .map(|(&a, s)| a.then(|| self.attention_reference(s)).transpose())
+                    .collect::<Result<_>>()?;
+                Ok((actions, attention))
+            }),
         };
         if result.is_err() {
             for s in swarms.iter_mut() {
@@ -452,12 +567,14 @@ impl Policy {
     /// The packed path: per swarm, what its cache rows need (one new tick
     /// when warm, the ticks missed when a few behind, the history when
     /// cold), gathered into one [`Step`] for every swarm.
+    #[allow(clippy::type_complexity)]
     fn act_packed(
         &self,
         packed: &PackedPolicy,
         swarms: &mut [&mut SwarmState],
         mode: ActionMode<'_>,
-    ) -> Result<Vec<Vec<Action>>> {
+        asked: &[bool],
+    ) -> Result<(Vec<Vec<Action>>, Vec<Option<Vec<EscortAttention>>>)> {
         let cfg = self.config();
         let (actor_history, opponent_history) = (packed.actor_history(), packed.opponent_history());
         let count = swarms.len();
@@ -525,6 +642,13 @@ impl Policy {
             actor_rows.extend(cache.escorts.iter_mut());
             adversary_rows.push(&mut cache.adversary);
         }
+        let mut recorder = (!asked.is_empty()).then(|| {
+            let newest = actor_spans.iter().zip(&owners);
+            Recorder::new(
+                actor_tokens.len(),
+                newest.map(|(span, &k)| (span.start + span.len - 1, asked[k])),
+            )
+        });
         let out = packed.step(Step {
             actor_tokens: &actor_tokens,
             actor_spans: &actor_spans,
@@ -534,6 +658,7 @@ impl Policy {
             adversary_rows: &mut adversary_rows,
             owners: &owners,
             normalization: self.normalization(),
+            attention: recorder.as_mut(),
         })?;
         drop((actor_rows, adversary_rows, actor_tokens, adversary_sets));
         for swarm in swarms.iter_mut() {
@@ -542,10 +667,18 @@ impl Policy {
                 c.consumed = pushed;
             }
         }
-        Ok(per_swarm(
-            sample_actions(&out, cfg.action_head, mode),
-            swarms,
-        ))
+        let attention = match recorder {
+            None => Vec::new(),
+            Some(r) => {
+                let mut rows = r.rows.into_iter();
+                swarms
+                    .iter()
+                    .map(|s| rows.by_ref().take(s.escorts).collect())
+                    .collect()
+            }
+        };
+        let actions = per_swarm(sample_actions(&out, cfg.action_head, mode), swarms);
+        Ok((actions, attention))
     }
 
     fn act_batch_inner(

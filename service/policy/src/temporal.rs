@@ -114,6 +114,45 @@ impl TemporalEncoder {
         self.norm.forward(&h)
     }
 
+    /// The last layer's attention weights `[B, H, T, T]` over `x: [B, T,
+    /// d]` with validity `valid: [B, T]`, as [`forward_window`] (full
+    /// window, `T <= window`) or [`forward_banded`] (streaming) attend:
+    /// row `i` of a head is token `i`'s weights over the tokens, summing
+    /// to 1 (0 outside a streaming token's window and on padding). The
+    /// reference of the attention the service reports
+    /// ([`crate::attention`]).
+    ///
+    /// [`forward_window`]: TemporalEncoder::forward_window
+    /// [`forward_banded`]: TemporalEncoder::forward_banded
+    pub fn last_attention(&self, x: &Tensor, valid: &Tensor) -> Result<Tensor> {
+        let (_, t, _) = x.dims3()?;
+        let (mut h, bias) = match &self.pos {
+            Some(pos) => {
+                if t > self.cfg.window {
+                    return Err(Error::Shape(format!(
+                        "window of {t} tokens exceeds the configured {}",
+                        self.cfg.window
+                    )));
+                }
+                let pe = pos.narrow(0, self.cfg.window - t, t)?;
+                (x.broadcast_add(&pe)?, key_bias(valid)?)
+            }
+            None => (
+                x.clone(),
+                self.banded_bias(t, x.device())?
+                    .broadcast_add(&key_bias(valid)?)?,
+            ),
+        };
+        let (last, earlier) = self
+            .layers
+            .split_last()
+            .ok_or_else(|| Error::Shape("an encoder with no layers attends to nothing".into()))?;
+        for layer in earlier {
+            h = layer.forward(&h, &bias, Pass::Inference)?.0;
+        }
+        last.attention(&h, &bias)
+    }
+
     /// `[1, H, T, T]` causal sliding-window ALiBi bias.
     fn banded_bias(&self, t: usize, device: &Device) -> Result<Tensor> {
         let heads = self.cfg.heads;
