@@ -292,6 +292,92 @@ pub enum SwarmMode {
     Fallback,
 }
 
+/// The modalities an escort's observation is fused from, in the order of
+/// [`EscortAttention::modalities`].
+pub const MODALITY_NAMES: [&str; 6] =
+    ["ego", "radar", "optical", "friendly", "threats", "tactical"];
+
+/// The entity sets of an escort's observation, each pooled by attention.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum EntityKind {
+    /// One of the escort's radar tracks (id: its `track_id`).
+    Radar,
+    /// One of its optical detections (no id of their own: the id is the
+    /// detection's index in the escort's observation).
+    Optical,
+    /// Another escort (id: its `escort_id`).
+    Friendly,
+    /// An attacker of the swarm's fused picture (id: its `track_id`).
+    Threat,
+}
+
+impl EntityKind {
+    /// Every set, in the order the policy's set encoders run.
+    pub const ALL: [EntityKind; 4] = [
+        EntityKind::Radar,
+        EntityKind::Optical,
+        EntityKind::Friendly,
+        EntityKind::Threat,
+    ];
+
+    /// Its name in logs and files.
+    pub fn name(self) -> &'static str {
+        match self {
+            EntityKind::Radar => "radar",
+            EntityKind::Optical => "optical",
+            EntityKind::Friendly => "friendly",
+            EntityKind::Threat => "threat",
+        }
+    }
+}
+
+/// What a caller asks to be told of the policy's attention with its answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AttentionRequest {
+    /// Entities reported per set, largest weight first.
+    pub top_entities: usize,
+    /// Report the temporal attention of every head, not only their mean.
+    pub per_head: bool,
+}
+
+impl AttentionRequest {
+    /// Entities per set when the caller names no number.
+    pub const DEFAULT_TOP_ENTITIES: usize = 3;
+    /// The most entities per set a caller may ask for.
+    pub const MAX_TOP_ENTITIES: usize = 64;
+}
+
+/// One entity an escort's policy weighed, and its weight within its set.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AttendedEntity {
+    /// Which set it is in.
+    pub kind: EntityKind,
+    /// Its id within the set (see [`EntityKind`]).
+    pub id: u32,
+    /// Its pooling weight: a set's weights over all of its elements sum to 1.
+    pub weight: f32,
+}
+
+/// Why one escort's action is what it is, as far as attention tells (the
+/// paper's Figure 11): what its policy weighed on the tick it acted on.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct EscortAttention {
+    /// The escort.
+    pub escort_id: u32,
+    /// The fusion's weights over the modalities, in [`MODALITY_NAMES`]'
+    /// order; they sum to 1.
+    pub modalities: [f32; 6],
+    /// Per set, its most weighted entities, largest first (at most the
+    /// request's `top_entities` per set).
+    pub entities: Vec<AttendedEntity>,
+    /// The actor's last layer, mean over heads: the tick's weight on each
+    /// tick of its window, oldest first and itself last; they sum to 1.
+    /// Empty for a policy without the temporal transformer.
+    pub temporal: Vec<f32>,
+    /// The same per head, when the request asked.
+    pub temporal_heads: Vec<Vec<f32>>,
+}
+
 /// Wraps an angle into `(-pi, pi]`.
 pub fn wrap_angle(a: f32) -> f32 {
     let two_pi = std::f32::consts::TAU;

@@ -583,6 +583,12 @@ impl PolicyAdmin for AdminApi {
             window_fill: last.window_fill,
             last_tick,
             hvu_damage: f64::from(hvu_damage),
+            attention: last
+                .attention
+                .iter()
+                .map(wire::convert::attention_to_proto)
+                .collect(),
+            attention_tick: last.attention_tick,
         }))
     }
 }

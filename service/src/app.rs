@@ -30,7 +30,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use domain::{Action, SwarmMode, SwarmTick};
+use domain::{Action, AttentionRequest, EscortAttention, SwarmMode, SwarmTick};
 
 use crate::canary::{Canary, CanaryPolicy, Outcome as EpisodeOutcome, Phase, Report};
 use crate::config::ServiceConfig;
@@ -83,6 +83,9 @@ pub struct Answer {
     pub version: String,
     /// Ticks in the actor's window after this one (0: not recorded).
     pub window_fill: u32,
+    /// Per escort, the policy's attention behind the actions, when the
+    /// call asked and the model answered; empty otherwise.
+    pub attention: Vec<EscortAttention>,
 }
 
 impl App {
@@ -453,7 +456,12 @@ impl App {
     /// One tick, answered by `deadline` (see the module doc for the order).
     /// Errors only for a tick its episode refuses, or overlapping calls
     /// for one swarm; everything else is an answer.
-    pub async fn act(&self, tick: &SwarmTick, deadline: Instant) -> Result<Answer, ServiceError> {
+    pub async fn act(
+        &self,
+        tick: &SwarmTick,
+        deadline: Instant,
+        attention: Option<AttentionRequest>,
+    ) -> Result<Answer, ServiceError> {
         // The episode's version for the whole call: a new episode takes the
         // serving one, a live episode keeps the one it began on.
         let started = Instant::now();
@@ -499,25 +507,37 @@ impl App {
                     mode,
                     version: model.version.clone(),
                     window_fill,
+                    attention: Vec::new(),
                 }
             }
             None => {
-                let (outcome, window_fill) = self.infer(tick, &opened, deadline).await?;
+                let attend = attention.is_some();
+                let (outcome, window_fill) = self.infer(tick, &opened, deadline, attend).await?;
                 if let Outcome::Failed(why) = &outcome {
                     tracing::error!(swarm = %tick.swarm_id, %why, "model failed; answering with the fallback");
                 }
                 match outcome {
-                    Outcome::Actions(actions, loaded) => Answer {
+                    Outcome::Actions(actions, loaded, weights) => Answer {
                         actions,
                         mode: SwarmMode::Normal,
                         version: loaded.version.clone(),
                         window_fill,
+                        attention: match (weights, &attention) {
+                            (Some(w), Some(request)) => tick
+                                .escorts
+                                .iter()
+                                .zip(&w)
+                                .map(|(e, w)| w.summary(e, &tick.attackers, request))
+                                .collect(),
+                            _ => Vec::new(),
+                        },
                     },
                     Outcome::Skipped | Outcome::Failed(_) => Answer {
                         actions: lock(&opened.guard).defensive_actions(tick),
                         mode: SwarmMode::Fallback,
                         version: model.version.clone(),
                         window_fill,
+                        attention: Vec::new(),
                     },
                 }
             }
@@ -529,6 +549,10 @@ impl App {
             last.version.clone_from(&answer.version);
             if answer.window_fill > 0 {
                 last.window_fill = answer.window_fill;
+            }
+            if !answer.attention.is_empty() {
+                last.attention.clone_from(&answer.attention);
+                last.attention_tick = tick.tick;
             }
             last.tally
                 .record(answer.mode, order.is_none(), tick.hvu.damage, slow);
@@ -545,6 +569,7 @@ impl App {
         tick: &SwarmTick,
         opened: &Opened,
         deadline: Instant,
+        attend: bool,
     ) -> Result<(Outcome, u32), ServiceError> {
         let left = deadline.saturating_duration_since(Instant::now());
         let admitted = match self.engine.admit(&tick.swarm_id, left) {
@@ -569,6 +594,7 @@ impl App {
             opened.model.clone(),
             r.seq,
             deadline,
+            attend,
         ) {
             // An answer that is ready only after the deadline is not used
             // (`timeout_at` hands over a ready value even past it): the

@@ -56,6 +56,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use domain::Action;
+use policy::attention::AttentionWeights;
 use policy::state::{ActionMode, SwarmState};
 use tokio::sync::oneshot;
 
@@ -65,8 +66,9 @@ use crate::sessions::SessionRef;
 /// What became of a job.
 #[derive(Debug)]
 pub enum Outcome {
-    /// The model's actions, and the version that produced them.
-    Actions(Vec<Action>, Arc<Loaded>),
+    /// The model's actions, the version that produced them, and the
+    /// escorts' attention when the job asked for it.
+    Actions(Vec<Action>, Arc<Loaded>, Option<Vec<AttentionWeights>>),
     /// Not computed: the deadline passed before its turn, or a newer tick of
     /// the same session superseded it.
     Skipped,
@@ -96,6 +98,8 @@ struct Job {
     model: Arc<Loaded>,
     seq: u64,
     deadline: Instant,
+    /// Record the escorts' attention for this swarm.
+    attend: bool,
     reply: oneshot::Sender<Outcome>,
 }
 
@@ -323,8 +327,8 @@ impl Engine {
     }
 
     /// Queues the newest tick (`seq`) of `session` on the worker that
-    /// admitted it, to be computed with `model`; the answer arrives on the
-    /// returned receiver.
+    /// admitted it, to be computed with `model` (recording the escorts'
+    /// attention when `attend`); the answer arrives on the returned receiver.
     pub fn submit(
         &self,
         admitted: Admitted,
@@ -332,6 +336,7 @@ impl Engine {
         model: Arc<Loaded>,
         seq: u64,
         deadline: Instant,
+        attend: bool,
     ) -> Result<oneshot::Receiver<Outcome>, SubmitError> {
         let (reply, rx) = oneshot::channel();
         let job = Job {
@@ -340,6 +345,7 @@ impl Engine {
             model,
             seq,
             deadline,
+            attend,
             reply,
         };
         let w = &self.workers[admitted.worker];
@@ -530,23 +536,41 @@ fn run_group(live: Vec<Job>) {
         }
     }
     metrics::histogram!("picket_batch_swarms").record(states.len() as f64);
+    // Attention only when a swarm of the batch asks: otherwise the plain
+    // step, which records nothing.
+    let attending = live
+        .iter()
+        .zip(&current)
+        .any(|(j, &fresh)| fresh && j.attend);
     let result = if states.is_empty() {
-        Ok(Vec::new())
+        Ok((Vec::new(), Vec::new()))
+    } else if attending {
+        let asked: Vec<bool> = live
+            .iter()
+            .zip(&current)
+            .filter(|(_, &fresh)| fresh)
+            .map(|(j, _)| j.attend)
+            .collect();
+        loaded
+            .policy
+            .act_batch_attending(&mut states, ActionMode::Deterministic, &asked)
     } else {
         loaded
             .policy
             .act_batch(&mut states, ActionMode::Deterministic)
+            .map(|actions| (actions, Vec::new()))
     };
     drop(states);
     drop(guards);
     match result {
-        Ok(actions) => {
+        Ok((actions, attention)) => {
             let (answers, swarms) = (actions.len(), current.iter().filter(|f| **f).count());
             let mut actions = actions.into_iter();
+            let mut attention = attention.into_iter();
             for (j, fresh) in live.into_iter().zip(current) {
                 let outcome = if fresh {
                     match actions.next() {
-                        Some(a) => Outcome::Actions(a, loaded.clone()),
+                        Some(a) => Outcome::Actions(a, loaded.clone(), attention.next().flatten()),
                         None => Outcome::Failed(Failure::ShortBatch { answers, swarms }),
                     }
                 } else {

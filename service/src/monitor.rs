@@ -604,6 +604,10 @@ pub struct LastAnswer {
     pub window_fill: u32,
     /// Every answer of the episode so far.
     pub tally: crate::canary::EpisodeTally,
+    /// The latest attention the swarm asked for in this episode (empty: none).
+    pub attention: Vec<domain::EscortAttention>,
+    /// The tick that attention is of.
+    pub attention_tick: u64,
 }
 
 #[cfg(test)]

@@ -86,14 +86,20 @@ impl PolicyApi {
                 )
                 .record(elapsed.as_secs_f64());
                 let us = elapsed.as_micros().min(u128::from(u32::MAX)) as u32;
-                Ok(convert::response(
+                let mut resp = convert::response(
                     &tick,
                     &answer.actions,
                     answer.mode,
                     &answer.version,
                     us,
                     answer.window_fill,
-                ))
+                );
+                resp.attention = answer
+                    .attention
+                    .iter()
+                    .map(convert::attention_to_proto)
+                    .collect();
+                Ok(resp)
             }
             Err(status) => {
                 count_error(status.code());
@@ -127,7 +133,8 @@ impl PolicyApi {
         if let Some(t) = client_timeout {
             budget = budget.min(t.saturating_sub(Duration::from_millis(cfg.deadline_margin_ms)));
         }
-        let answer = self.app.act(&tick, start + budget).await?;
+        let attention = convert::attention_request(&req)?;
+        let answer = self.app.act(&tick, start + budget, attention).await?;
         Ok((tick, answer))
     }
 }

@@ -6,8 +6,9 @@
 use std::collections::HashSet;
 
 use domain::{
-    Action, AttackerKinematics, Clearance, ContactKind, EscortObservation, FriendlyState, HvuState,
-    Navigation, OpticalDetection, RadarTrack, SwarmMode, SwarmTick, Vec2,
+    Action, AttackerKinematics, AttendedEntity, AttentionRequest, Clearance, ContactKind,
+    EntityKind, EscortAttention, EscortObservation, FriendlyState, HvuState, Navigation,
+    OpticalDetection, RadarTrack, SwarmMode, SwarmTick, Vec2,
 };
 use proto::policy::v1 as pb;
 
@@ -308,6 +309,104 @@ pub fn tick_from_request(req: &pb::ActRequest, limits: &Limits) -> Result<SwarmT
     })
 }
 
+/// What the request asks to be told of the policy's attention (`None`:
+/// nothing). `top_entities` 0 is [`AttentionRequest::DEFAULT_TOP_ENTITIES`];
+/// above [`AttentionRequest::MAX_TOP_ENTITIES`] the request is invalid.
+pub fn attention_request(req: &pb::ActRequest) -> Result<Option<AttentionRequest>> {
+    let Some(a) = &req.attention else {
+        return Ok(None);
+    };
+    let top = match a.top_entities as usize {
+        0 => AttentionRequest::DEFAULT_TOP_ENTITIES,
+        n if n > AttentionRequest::MAX_TOP_ENTITIES => {
+            return Err(Invalid::new(
+                "attention.top_entities",
+                format!(
+                    "{n} entities per set asked, at most {} (0 for {})",
+                    AttentionRequest::MAX_TOP_ENTITIES,
+                    AttentionRequest::DEFAULT_TOP_ENTITIES
+                ),
+            ))
+        }
+        n => n,
+    };
+    Ok(Some(AttentionRequest {
+        top_entities: top,
+        per_head: a.per_head,
+    }))
+}
+
+fn entity_kind_to_proto(k: EntityKind) -> pb::EntityKind {
+    match k {
+        EntityKind::Radar => pb::EntityKind::Radar,
+        EntityKind::Optical => pb::EntityKind::Optical,
+        EntityKind::Friendly => pb::EntityKind::Friendly,
+        EntityKind::Threat => pb::EntityKind::Threat,
+    }
+}
+
+/// The protobuf form of one escort's attention.
+pub fn attention_to_proto(a: &EscortAttention) -> pb::EscortAttention {
+    let [ego, radar, optical, friendly, threats, tactical] = a.modalities;
+    pb::EscortAttention {
+        escort_id: a.escort_id,
+        modalities: Some(pb::ModalityWeights {
+            ego,
+            radar,
+            optical,
+            friendly,
+            threats,
+            tactical,
+        }),
+        entities: a
+            .entities
+            .iter()
+            .map(|e| pb::AttendedEntity {
+                kind: entity_kind_to_proto(e.kind) as i32,
+                id: e.id,
+                weight: e.weight,
+            })
+            .collect(),
+        temporal: a.temporal.clone(),
+        temporal_heads: a
+            .temporal_heads
+            .iter()
+            .map(|w| pb::TemporalAttention { weights: w.clone() })
+            .collect(),
+    }
+}
+
+/// The domain form of an answer's attention for one escort, as a client
+/// (or a recording's reader) gets it; entities of an unknown kind are left
+/// out.
+pub fn attention_from_proto(a: &pb::EscortAttention) -> EscortAttention {
+    let m = a.modalities.unwrap_or_default();
+    EscortAttention {
+        escort_id: a.escort_id,
+        modalities: [m.ego, m.radar, m.optical, m.friendly, m.threats, m.tactical],
+        entities: a
+            .entities
+            .iter()
+            .filter_map(|e| {
+                let kind = match pb::EntityKind::try_from(e.kind).ok()? {
+                    pb::EntityKind::Unspecified => return None,
+                    pb::EntityKind::Radar => EntityKind::Radar,
+                    pb::EntityKind::Optical => EntityKind::Optical,
+                    pb::EntityKind::Friendly => EntityKind::Friendly,
+                    pb::EntityKind::Threat => EntityKind::Threat,
+                };
+                Some(AttendedEntity {
+                    kind,
+                    id: e.id,
+                    weight: e.weight,
+                })
+            })
+            .collect(),
+        temporal: a.temporal.clone(),
+        temporal_heads: a.temporal_heads.iter().map(|h| h.weights.clone()).collect(),
+    }
+}
+
 /// The protobuf form of a mode.
 pub fn mode_to_proto(mode: SwarmMode) -> pb::SwarmMode {
     match mode {
@@ -347,6 +446,7 @@ pub fn response(
         model_version: model_version.to_string(),
         server_compute_us,
         window_fill,
+        attention: Vec::new(),
     }
 }
 
@@ -423,6 +523,7 @@ pub fn request_from_tick(t: &SwarmTick) -> pb::ActRequest {
                 velocity: v(a.velocity),
             })
             .collect(),
+        attention: None,
     }
 }
 

@@ -10,54 +10,27 @@
 //! from the weights it computes anyway; when no swarm asks it records
 //! nothing and allocates nothing. [`Policy::attention_reference`] recomputes
 //! it from a swarm's raw history through candle, the reference the packed
-//! path is pinned to (`tests/attention.rs`). This module knows only the
-//! shapes; the service maps entities to their ids.
+//! path is pinned to (`tests/attention.rs`). [`AttentionWeights::summary`]
+//! turns an escort's weights into what the service answers with
+//! ([`domain::EscortAttention`]: the most weighted entities by id).
 //!
 //! [`Policy::attention_reference`]: crate::Policy::attention_reference
 
+use domain::{
+    AttackerKinematics, AttendedEntity, AttentionRequest, EntityKind, EscortAttention,
+    EscortObservation,
+};
+
 use crate::config::MODALITIES;
-
-/// The entity sets an escort's observation holds, each pooled by attention.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Entity {
-    /// The escort's radar tracks (ids: `track_id`).
-    Radar,
-    /// Its optical detections (no id: their index in the observation).
-    Optical,
-    /// The other escorts (ids: `escort_id`).
-    Friendly,
-    /// The swarm's fused attacker picture (ids: `track_id`).
-    Threat,
-}
-
-impl Entity {
-    /// Every set, in the order of [`EscortAttention::entities`].
-    pub const ALL: [Entity; 4] = [
-        Entity::Radar,
-        Entity::Optical,
-        Entity::Friendly,
-        Entity::Threat,
-    ];
-
-    /// Its name in logs and files.
-    pub fn name(self) -> &'static str {
-        match self {
-            Entity::Radar => "radar",
-            Entity::Optical => "optical",
-            Entity::Friendly => "friendly",
-            Entity::Threat => "threat",
-        }
-    }
-}
 
 /// One escort's attention on the tick it acted on.
 #[derive(Debug, Clone, PartialEq, Default)]
-pub struct EscortAttention {
+pub struct AttentionWeights {
     /// The fusion weights over the modalities in [`crate::model::MODALITIES`]'
     /// order (ego, radar, optical, friendly, threats, tactical): they sum
     /// to 1 (uniform when the modalities are concatenated, an ablation).
     pub modalities: [f32; MODALITIES],
-    /// Per [`Entity`] set, in [`Entity::ALL`]'s order, the pooling weight of
+    /// Per [`EntityKind`] set, in [`EntityKind::ALL`]'s order, the pooling weight of
     /// each element in the observation's order: each sums to 1 over its
     /// elements (uniform under mean pooling, an ablation; empty when the
     /// set is).
@@ -68,9 +41,9 @@ pub struct EscortAttention {
     pub temporal: Vec<Vec<f32>>,
 }
 
-impl EscortAttention {
+impl AttentionWeights {
     /// The pooling weights over one set's elements.
-    pub fn entity(&self, set: Entity) -> &[f32] {
+    pub fn entity(&self, set: EntityKind) -> &[f32] {
         &self.entities[set as usize]
     }
 
@@ -87,6 +60,46 @@ impl EscortAttention {
         mean.iter_mut().for_each(|m| *m /= heads);
         mean
     }
+
+    /// What the service reports for `escort`, the observation these
+    /// weights are of (`attackers`: its tick's fused picture): the
+    /// modality weights, each set's `request.top_entities` most weighted
+    /// entities with their ids, largest first (ties to the lower id), and
+    /// the temporal attention's mean over heads (every head too when asked).
+    pub fn summary(
+        &self,
+        escort: &EscortObservation,
+        attackers: &[AttackerKinematics],
+        request: &AttentionRequest,
+    ) -> EscortAttention {
+        let mut entities = Vec::new();
+        for kind in EntityKind::ALL {
+            let ids: Vec<u32> = match kind {
+                EntityKind::Radar => escort.radar_tracks.iter().map(|t| t.track_id).collect(),
+                EntityKind::Optical => (0..escort.optical_detections.len() as u32).collect(),
+                EntityKind::Friendly => escort.friendlies.iter().map(|f| f.escort_id).collect(),
+                EntityKind::Threat => attackers.iter().map(|a| a.track_id).collect(),
+            };
+            let mut set: Vec<AttendedEntity> = ids
+                .into_iter()
+                .zip(self.entity(kind))
+                .map(|(id, &weight)| AttendedEntity { kind, id, weight })
+                .collect();
+            set.sort_by(|a, b| b.weight.total_cmp(&a.weight).then(a.id.cmp(&b.id)));
+            entities.extend(set.into_iter().take(request.top_entities));
+        }
+        EscortAttention {
+            escort_id: escort.escort_id,
+            modalities: self.modalities,
+            entities,
+            temporal: self.temporal_mean(),
+            temporal_heads: if request.per_head {
+                self.temporal.clone()
+            } else {
+                Vec::new()
+            },
+        }
+    }
 }
 
 /// What the packed step records into for the rows whose swarm asked: the
@@ -97,7 +110,7 @@ pub(crate) struct Recorder {
     /// that records, else 0.
     newest: Vec<u32>,
     /// Per actor row, its attention when it records.
-    pub(crate) rows: Vec<Option<EscortAttention>>,
+    pub(crate) rows: Vec<Option<AttentionWeights>>,
 }
 
 impl Recorder {
@@ -110,7 +123,7 @@ impl Recorder {
             .map(|(r, (token, asked))| {
                 asked.then(|| {
                     newest[token] = r as u32 + 1;
-                    EscortAttention::default()
+                    AttentionWeights::default()
                 })
             })
             .collect();
@@ -118,7 +131,7 @@ impl Recorder {
     }
 
     /// The recording row whose newest token is `token`.
-    pub(crate) fn row_of(&mut self, token: usize) -> Option<&mut EscortAttention> {
+    pub(crate) fn row_of(&mut self, token: usize) -> Option<&mut AttentionWeights> {
         match self.newest[token] {
             0 => None,
             r => self.rows[r as usize - 1].as_mut(),
@@ -126,7 +139,7 @@ impl Recorder {
     }
 
     /// Row `row`, when it records.
-    pub(crate) fn row(&mut self, row: usize) -> Option<&mut EscortAttention> {
+    pub(crate) fn row(&mut self, row: usize) -> Option<&mut AttentionWeights> {
         self.rows[row].as_mut()
     }
 }

@@ -18,7 +18,7 @@ use domain::{Action, SwarmTick};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use crate::attention::{EscortAttention, Recorder};
+use crate::attention::{AttentionWeights, Recorder};
 use crate::cache::{Cache, CachePrecision, Ring, RowCache};
 use crate::config::ActionHead;
 use crate::config::TemporalMode;
@@ -48,6 +48,9 @@ pub enum ActionMode<'a> {
     /// deterministic one: a value-based learner's exploration (QMIX's).
     EpsilonGreedy(&'a mut dyn rand::RngCore, f32),
 }
+
+/// Per swarm of a batch, its escorts' attention when it asked for it.
+pub type Attended = Vec<Option<Vec<AttentionWeights>>>;
 
 /// The model-side state of one swarm episode.
 #[derive(Debug, Clone)]
@@ -445,7 +448,7 @@ impl Policy {
         swarms: &mut [&mut SwarmState],
         mode: ActionMode<'_>,
         asked: &[bool],
-    ) -> Result<(Vec<Vec<Action>>, Vec<Option<Vec<EscortAttention>>>)> {
+    ) -> Result<(Vec<Vec<Action>>, Attended)> {
         if asked.len() != swarms.len() {
             return Err(Error::Shape(format!(
                 "{} attention requests for {} swarms",
@@ -464,7 +467,7 @@ impl Policy {
     /// tick, and the actor's last layer over the window the tick attends
     /// (the banded recompute when streaming). The reference the packed
     /// path's recording equals (`tests/attention.rs`).
-    pub fn attention_reference(&self, swarm: &SwarmState) -> Result<Vec<EscortAttention>> {
+    pub fn attention_reference(&self, swarm: &SwarmState) -> Result<Vec<AttentionWeights>> {
         let Some(newest) = swarm.raw.back() else {
             return Err(Error::Shape(
                 "a swarm with no observation attends to nothing".into(),
@@ -520,7 +523,7 @@ impl Policy {
                     row.friendly.len(),
                     row.threats.len(),
                 ];
-                EscortAttention {
+                AttentionWeights {
                     modalities: alpha.try_into().expect("one weight per modality"),
                     entities: std::array::from_fn(|k| weights[k][e][..lens[k]].to_vec()),
                     temporal,
@@ -531,13 +534,12 @@ impl Policy {
 
     /// The act step; the attention of the swarms `asked` marks (empty when
     /// none is asked).
-    #[allow(clippy::type_complexity)]
     fn act(
         &self,
         swarms: &mut [&mut SwarmState],
         mode: ActionMode<'_>,
         asked: &[bool],
-    ) -> Result<(Vec<Vec<Action>>, Vec<Option<Vec<EscortAttention>>>)> {
+    ) -> Result<(Vec<Vec<Action>>, Attended)> {
         if let Some(s) = swarms.iter().find(|s| s.raw.is_empty()) {
             return Err(Error::Shape(format!(
                 "a swarm of {} escorts has no observation to act on",
@@ -567,14 +569,13 @@ impl Policy {
     /// The packed path: per swarm, what its cache rows need (one new tick
     /// when warm, the ticks missed when a few behind, the history when
     /// cold), gathered into one [`Step`] for every swarm.
-    #[allow(clippy::type_complexity)]
     fn act_packed(
         &self,
         packed: &PackedPolicy,
         swarms: &mut [&mut SwarmState],
         mode: ActionMode<'_>,
         asked: &[bool],
-    ) -> Result<(Vec<Vec<Action>>, Vec<Option<Vec<EscortAttention>>>)> {
+    ) -> Result<(Vec<Vec<Action>>, Attended)> {
         let cfg = self.config();
         let (actor_history, opponent_history) = (packed.actor_history(), packed.opponent_history());
         let count = swarms.len();

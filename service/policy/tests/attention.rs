@@ -7,8 +7,9 @@
 
 mod common;
 
-use common::{episode, policy};
-use policy::attention::{Entity, EscortAttention};
+use common::{episode, max_diff, policy};
+use domain::{AttentionRequest, EntityKind};
+use policy::attention::AttentionWeights;
 use policy::state::{ActionMode, SwarmState};
 use policy::{Ablation, ModelConfig, Policy};
 
@@ -23,9 +24,9 @@ fn worst(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// The largest difference between two escorts' attention.
-fn diff(a: &EscortAttention, b: &EscortAttention) -> f32 {
+fn diff(a: &AttentionWeights, b: &AttentionWeights) -> f32 {
     let mut d = worst(&a.modalities, &b.modalities);
-    for set in Entity::ALL {
+    for set in EntityKind::ALL {
         d = d.max(worst(a.entity(set), b.entity(set)));
     }
     assert_eq!(a.temporal.len(), b.temporal.len());
@@ -37,10 +38,10 @@ fn diff(a: &EscortAttention, b: &EscortAttention) -> f32 {
 
 /// Every distribution sums to 1 (a set's only when it has elements), and
 /// the temporal attention spans the window the tick sees.
-fn assert_distributions(a: &EscortAttention, window: usize, heads: usize) {
+fn assert_distributions(a: &AttentionWeights, window: usize, heads: usize) {
     let sum = |w: &[f32]| w.iter().sum::<f32>();
     assert!((sum(&a.modalities) - 1.0).abs() < 1e-5, "{a:?}");
-    for set in Entity::ALL {
+    for set in EntityKind::ALL {
         let w = a.entity(set);
         if !w.is_empty() {
             assert!((sum(w) - 1.0).abs() < 1e-5, "{}: {w:?}", set.name());
@@ -100,7 +101,9 @@ fn compare(p: &Policy, ticks: usize) -> f32 {
                 ActionMode::Deterministic,
             )
             .unwrap();
-        assert_eq!(actions, unasked, "tick {i}");
+        for (a, b) in actions.iter().zip(&unasked) {
+            assert_eq!(max_diff(a, b), 0.0, "tick {i}");
+        }
         let reference = p.attention_reference(&asking).unwrap();
         assert_eq!(recorded.len(), 4);
         let window = if heads == 0 {
@@ -112,16 +115,52 @@ fn compare(p: &Policy, ticks: usize) -> f32 {
             assert_distributions(r, window, heads);
             worst_seen = worst_seen.max(diff(r, e));
         }
-        // Each set's weights line up with the observation's elements.
+        // Each set's weights line up with the observation's elements, and
+        // the summary names the most weighted of them by id.
         let tick = &asking_ticks[i];
+        let request = AttentionRequest {
+            top_entities: 2,
+            per_head: true,
+        };
         for (r, escort) in recorded.iter().zip(&tick.escorts) {
-            assert_eq!(r.entity(Entity::Radar).len(), escort.radar_tracks.len());
+            let summary = r.summary(escort, &tick.attackers, &request);
+            assert_eq!(summary.escort_id, escort.escort_id);
+            assert_eq!(summary.temporal, r.temporal_mean());
+            assert_eq!(summary.temporal_heads, r.temporal);
+            for kind in EntityKind::ALL {
+                let named: Vec<_> = summary.entities.iter().filter(|e| e.kind == kind).collect();
+                let weights = r.entity(kind);
+                assert_eq!(named.len(), weights.len().min(2));
+                assert!(named.windows(2).all(|w| w[0].weight >= w[1].weight));
+                if let Some(top) = named.first() {
+                    let max = weights.iter().copied().fold(f32::MIN, f32::max);
+                    assert_eq!(top.weight, max);
+                }
+            }
+            for e in summary
+                .entities
+                .iter()
+                .filter(|e| e.kind == EntityKind::Radar)
+            {
+                assert!(escort.radar_tracks.iter().any(|t| t.track_id == e.id));
+            }
+            for e in summary
+                .entities
+                .iter()
+                .filter(|e| e.kind == EntityKind::Threat)
+            {
+                assert!(tick.attackers.iter().any(|t| t.track_id == e.id));
+            }
+            assert_eq!(r.entity(EntityKind::Radar).len(), escort.radar_tracks.len());
             assert_eq!(
-                r.entity(Entity::Optical).len(),
+                r.entity(EntityKind::Optical).len(),
                 escort.optical_detections.len()
             );
-            assert_eq!(r.entity(Entity::Friendly).len(), escort.friendlies.len());
-            assert_eq!(r.entity(Entity::Threat).len(), tick.attackers.len());
+            assert_eq!(
+                r.entity(EntityKind::Friendly).len(),
+                escort.friendlies.len()
+            );
+            assert_eq!(r.entity(EntityKind::Threat).len(), tick.attackers.len());
         }
     }
     worst_seen
@@ -167,7 +206,7 @@ fn each_ablation_records_what_it_computes() {
             a.modalities.iter().all(|m| (m - 1.0 / 6.0).abs() < 1e-6),
             "{a:?}"
         );
-        let radar = a.entity(Entity::Radar);
+        let radar = a.entity(EntityKind::Radar);
         assert!(radar
             .iter()
             .all(|w| (w - 1.0 / radar.len() as f32).abs() < 1e-6));
