@@ -9,6 +9,8 @@
 //!   Foxglove); `wire::log` reads them back.
 //! - [`plot`]: an episode's trajectories as a PNG (the paper's Figure 10);
 //!   latency percentile plots come from `charts`.
+//! - [`attention`]: the policy's recorded attention (`record --attention`)
+//!   for one escort over successive ticks as a PNG (the paper's Figure 11).
 //! - [`load`]: many concurrent swarms at the control rate, latency with
 //!   coordinated-omission correction, deadline misses, errors.
 //!
@@ -19,6 +21,7 @@
 //! `wire::convert`; opponents and seeds are `sim::setup`; `--spawn` starts
 //! `service::spawn::InProcess`.
 
+pub mod attention;
 pub mod client;
 pub mod convert;
 pub mod eval;

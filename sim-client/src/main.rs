@@ -2,8 +2,8 @@
 //!
 //! ```text
 //! sim-client eval   [--controller scripted|random|none|policy] [--server URL | --spawn] [--episodes N] [--opponent all] ...
-//! sim-client record --out FILE.mcap [--episodes N] [--server URL | --spawn | --controller scripted] ...
-//! sim-client plot   FILE.mcap --out FILE.png [--episode N]
+//! sim-client record --out FILE.mcap [--episodes N] [--server URL | --spawn | --controller scripted] [--attention] ...
+//! sim-client plot   FILE.mcap --out FILE.png [--episode N] [--attention [--ticks T-2,T-1,T] [--escort ID]]
 //! sim-client load   (--server URL | --spawn) [--swarms S] [--rate-hz 5] [--duration-s 20] [--json F] [--plot F.png]
 //! ```
 //!
@@ -228,6 +228,14 @@ struct RecordArgs {
     /// Opponents, cycled over the episodes (as for eval).
     #[arg(long, default_value = "straight-charge")]
     opponent: String,
+    /// Ask the policy for its attention on every tick (the policy
+    /// controller only): recorded in each answer on `/picket/action` and
+    /// drawn in the Foxglove scene; `plot --attention` draws it.
+    #[arg(long)]
+    attention: bool,
+    /// With --attention: the most weighted entities recorded per set.
+    #[arg(long, default_value_t = 4, requires = "attention")]
+    attention_top: u32,
     #[command(flatten)]
     ep: EpisodeArgs,
 }
@@ -245,6 +253,18 @@ struct PlotArgs {
     /// Image width in pixels.
     #[arg(long, default_value_t = 1100)]
     size: u32,
+    /// Draw the policy's attention instead of the trajectories (a file
+    /// from `record --attention`): one escort over successive ticks, as the
+    /// paper's Figure 11.
+    #[arg(long)]
+    attention: bool,
+    /// With --attention: the ticks, comma-separated (default: the three
+    /// ticks before the first interception, else mid-episode).
+    #[arg(long, value_delimiter = ',', requires = "attention")]
+    ticks: Vec<u64>,
+    /// With --attention: the escort (default: the first of the tick).
+    #[arg(long, requires = "attention")]
+    escort: Option<u32>,
 }
 
 #[derive(Args)]
@@ -358,6 +378,10 @@ async fn cmd_eval(a: EvalArgs) -> anyhow::Result<()> {
 
 async fn cmd_record(a: RecordArgs) -> anyhow::Result<()> {
     let controller = a.ep.controller()?;
+    anyhow::ensure!(
+        !a.attention || controller == ControllerKind::Policy,
+        "--attention needs the policy controller (--controller policy): a scripted escort has no attention to record"
+    );
     let (clients, spawned) = if controller == ControllerKind::Policy {
         a.ep.server.connect(1).await?
     } else {
@@ -372,6 +396,10 @@ async fn cmd_record(a: RecordArgs) -> anyhow::Result<()> {
         controller,
         max_ticks: a.ep.max_ticks,
         progress: !a.ep.no_progress,
+        attention: a.attention.then_some(proto::policy::v1::AttentionRequest {
+            top_entities: a.attention_top,
+            per_head: true,
+        }),
     };
     let done = record::run(&cfg, &a.out, clients.into_iter().next()).await?;
     for f in &done {
@@ -411,6 +439,9 @@ fn cmd_plot(a: PlotArgs) -> anyhow::Result<()> {
             a.episode
         )
     })?;
+    if a.attention {
+        return plot_attention(&a, ep);
+    }
     plot::trajectories(ep, &a.out, a.size)?;
     println!(
         "wrote {} (episode {} of {n}: {}, {} ticks, {} interceptions)",
@@ -419,6 +450,54 @@ fn cmd_plot(a: PlotArgs) -> anyhow::Result<()> {
         ep.start.episode_id,
         ep.steps.len(),
         plot::interceptions(ep).len()
+    );
+    Ok(())
+}
+
+fn plot_attention(a: &PlotArgs, ep: &replay::Episode) -> anyhow::Result<()> {
+    let explained = sim_client::attention::explained(ep);
+    anyhow::ensure!(
+        !explained.is_empty(),
+        "{} holds no attention in episode {}: record it with `sim-client record --controller \
+         policy --attention`",
+        a.file.display(),
+        a.episode
+    );
+    let ticks = if a.ticks.is_empty() {
+        let at = plot::interceptions(ep)
+            .first()
+            .map_or(explained[explained.len() / 2], |c| c.tick);
+        let end = explained
+            .iter()
+            .copied()
+            .filter(|t| *t <= at)
+            .max()
+            .unwrap_or(explained[0]);
+        (end.saturating_sub(2)..=end).collect()
+    } else {
+        a.ticks.clone()
+    };
+    anyhow::ensure!(
+        ticks.len() <= 6,
+        "at most 6 ticks side by side, got {}",
+        ticks.len()
+    );
+    let first = ep
+        .actions
+        .iter()
+        .find(|r| r.tick == ticks[0])
+        .and_then(|r| r.attention.first())
+        .map(|x| x.escort_id);
+    let escort = a
+        .escort
+        .or(first)
+        .ok_or_else(|| anyhow::anyhow!("tick {} carries no attention", ticks[0]))?;
+    sim_client::attention::plot(ep, escort, &ticks, &a.out, a.size)?;
+    println!(
+        "wrote {} (episode {}: {}, escort {escort}, ticks {ticks:?})",
+        a.out.display(),
+        a.episode,
+        ep.start.episode_id
     );
     Ok(())
 }

@@ -38,6 +38,8 @@ pub struct McapRecorder<W: Write + Seek> {
     dt_ns: u64,
     episode_id: String,
     scene: Option<SceneBuilder>,
+    /// The tick's observation, which the answer's attention refers to.
+    observed: pb::ActRequest,
     episodes: u64,
     buf: Vec<u8>,
 }
@@ -75,6 +77,7 @@ impl<W: Write + Seek> McapRecorder<W> {
             dt_ns: 0,
             episode_id: String::new(),
             scene: None,
+            observed: pb::ActRequest::default(),
             episodes: 0,
             buf: Vec::with_capacity(16 * 1024),
         })
@@ -155,11 +158,23 @@ impl<W: Write + Seek> Observer for McapRecorder<W> {
     }
 
     fn observation(&mut self, env: &Env, req: &pb::ActRequest) -> anyhow::Result<()> {
+        self.observed.clone_from(req);
         self.put(1, self.at(env.world().tick), req)
     }
 
     fn action(&mut self, env: &Env, resp: &pb::ActResponse) -> anyhow::Result<()> {
-        self.put(2, self.at(env.world().tick), resp)
+        let ns = self.at(env.world().tick);
+        self.put(2, ns, resp)?;
+        // The attention behind the answer, drawn over the observation it weighed.
+        let scene =
+            self.scene
+                .as_ref()
+                .expect("start() comes first")
+                .attention(&self.observed, resp, ns);
+        match scene {
+            Some(scene) => self.put(6, ns, &scene),
+            None => Ok(()),
+        }
     }
 
     fn step(
@@ -210,6 +225,9 @@ pub struct RecordConfig {
     pub max_ticks: Option<u64>,
     /// Draw a progress bar on a terminal.
     pub progress: bool,
+    /// Ask the policy for its attention on every tick: it is recorded in
+    /// each `/picket/action` answer and drawn in the scene.
+    pub attention: Option<pb::AttentionRequest>,
 }
 
 /// Records `cfg.episodes` episodes to `path`, one after another as one
@@ -227,6 +245,7 @@ pub async fn run(
     meta.insert("controller".to_string(), cfg.controller.name().to_string());
     meta.insert("seed".to_string(), cfg.seed.to_string());
     meta.insert("episodes".to_string(), cfg.episodes.to_string());
+    meta.insert("attention".to_string(), cfg.attention.is_some().to_string());
     let names: Vec<&str> = cfg.opponents.iter().map(|o| o.name).collect();
     meta.insert("opponents".to_string(), names.join(","));
     rec.metadata("picket.recording", meta)?;
@@ -240,7 +259,8 @@ pub async fn run(
         let seed = sim::episode_seed(cfg.seed, k);
         let mut env = Env::new(scenario.clone(), seed)?;
         let mut driver =
-            crate::runner::Driver::new(cfg.controller, &scenario, seed, client.as_ref())?;
+            crate::runner::Driver::new(cfg.controller, &scenario, seed, client.as_ref())?
+                .asking_attention(cfg.attention);
         let info = EpisodeInfo {
             index: k,
             seed,

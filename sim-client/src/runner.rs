@@ -43,8 +43,14 @@ pub enum Driver {
         /// Its name (reported as the "model version").
         name: &'static str,
     },
-    /// The policy service.
-    Remote(PolicyClient),
+    /// The policy service; every `Act` asks for the policy's attention
+    /// when `attention` is set.
+    Remote {
+        /// The client.
+        client: PolicyClient,
+        /// What each call asks of the policy's attention.
+        attention: Option<pb::AttentionRequest>,
+    },
 }
 
 /// An `Act` that produced no usable answer.
@@ -82,12 +88,22 @@ impl Driver {
                 ctrl: b.build(cfg, seed),
                 name: b.name(),
             },
-            ControllerKind::Policy => Driver::Remote(
-                client
+            ControllerKind::Policy => Driver::Remote {
+                client: client
                     .ok_or_else(|| anyhow::anyhow!("the policy controller needs a server"))?
                     .clone(),
-            ),
+                attention: None,
+            },
         })
+    }
+
+    /// The same driver, asking for the policy's attention with every `Act`
+    /// (a local controller has none to give: unchanged).
+    pub fn asking_attention(mut self, request: Option<pb::AttentionRequest>) -> Driver {
+        if let Driver::Remote { attention, .. } = &mut self {
+            *attention = request;
+        }
+        self
     }
 
     /// The answer to one tick, with the actions in escort order.
@@ -104,7 +120,9 @@ impl Driver {
                 let resp = convert::local_response(tick, &req.swarm_id, &actions, name, us);
                 Ok((resp, actions))
             }
-            Driver::Remote(client) => {
+            Driver::Remote { client, attention } => {
+                let mut req = req;
+                req.attention = *attention;
                 let resp = client.act(req).await?;
                 let actions = convert::actions_from_response(&resp, tick)?;
                 Ok((resp, actions))
@@ -120,7 +138,7 @@ impl Driver {
         episode_id: &str,
         outcome: Option<sim::Outcome>,
     ) -> Result<(), ActError> {
-        if let Driver::Remote(c) = self {
+        if let Driver::Remote { client: c, .. } = self {
             c.end_episode(swarm_id, episode_id, crate::convert::end_outcome(outcome))
                 .await?;
         }

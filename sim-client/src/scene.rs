@@ -8,6 +8,7 @@
 use std::collections::VecDeque;
 
 use proto::foxglove as fg;
+use proto::policy::v1 as pb;
 use proto::sim::v1 as rec;
 
 /// The frame every entity is drawn in.
@@ -230,6 +231,79 @@ impl SceneBuilder {
             }],
             entities: vec![chart],
         }
+    }
+
+    /// The policy's attention behind an answer, over the observation
+    /// `req` it weighed (`None` when the answer carries none): per escort
+    /// an `attention/{id}` entity of lines from the escort to each entity
+    /// it weighs, width and opacity by its share of the escort's attention
+    /// (weight within its set times the set's modality weight; radar
+    /// amber, optical cyan, friendly green, threat magenta), and its
+    /// modality weights as text. Each lives one tick, so a tick without
+    /// attention leaves none drawn.
+    pub fn attention(
+        &self,
+        req: &pb::ActRequest,
+        resp: &pb::ActResponse,
+        stamp: u64,
+    ) -> Option<fg::SceneUpdate> {
+        if resp.attention.is_empty() {
+            return None;
+        }
+        let tick_ns = (f64::from(self.start.dt_s) * 1e9).round() as u64;
+        let mut entities = Vec::new();
+        for a in &resp.attention {
+            let Some(me) = req
+                .escorts
+                .iter()
+                .find(|e| e.escort_id == a.escort_id)
+                .and_then(|e| e.nav.as_ref()?.position)
+            else {
+                continue;
+            };
+            let mut e = entity(format!("attention/{}", a.escort_id), stamp);
+            e.lifetime = Some(prost_types::Duration {
+                seconds: (tick_ns / 1_000_000_000) as i64,
+                nanos: (tick_ns % 1_000_000_000) as i32,
+            });
+            let shares = crate::attention::shares(a);
+            let top = shares
+                .iter()
+                .map(|(_, s)| *s)
+                .fold(f32::MIN_POSITIVE, f32::max);
+            for (entity, share) in &shares {
+                let Some((x, y)) = crate::attention::locate(req, a.escort_id, entity) else {
+                    continue;
+                };
+                let rel = f64::from(share / top);
+                let (r, g, b) = crate::attention::entity_rgb(entity.kind);
+                e.lines.push(line(
+                    fg::line_primitive::Type::LineStrip,
+                    vec![p3(me.x, me.y, 1.5), p3(x, y, 1.5)],
+                    1.0 + 5.0 * rel,
+                    color(
+                        f64::from(r) / 255.0,
+                        f64::from(g) / 255.0,
+                        f64::from(b) / 255.0,
+                        0.2 + 0.8 * rel,
+                    ),
+                ));
+            }
+            let m = crate::attention::modality_weights(a);
+            let label = domain::MODALITY_NAMES
+                .iter()
+                .zip(m)
+                .map(|(name, w)| format!("{name} {w:.2}"))
+                .collect::<Vec<_>>()
+                .join("  ");
+            e.texts
+                .push(text(me.x, me.y - 60.0, label, color(0.85, 0.85, 0.85, 1.0)));
+            entities.push(e);
+        }
+        Some(fg::SceneUpdate {
+            deletions: Vec::new(),
+            entities,
+        })
     }
 
     /// The boats at one tick; every `TRAIL_EVERY` ticks also their trails

@@ -98,6 +98,7 @@ async fn a_recording_carries_the_served_actions() {
         controller: ControllerKind::Policy,
         max_ticks: Some(25),
         progress: false,
+        attention: None,
     };
     let done = sim_client::record::run(&cfg, &path, Some(client))
         .await
@@ -118,6 +119,90 @@ async fn a_recording_carries_the_served_actions() {
     }
     assert_eq!(ep.end.as_ref().unwrap().model_versions, vec![version]);
     assert_eq!(svc.app.live_sessions(), 0);
+    svc.shutdown().await.unwrap();
+}
+
+/// `record --attention`: every served answer carries its escorts'
+/// attention into the file, the scene draws it (an `attention/{id}` entity
+/// per escort, living one tick), and `plot --attention` draws three ticks
+/// of one escort; a tick without attention is refused by name.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recording_with_attention_is_drawn_in_the_scene_and_the_plot() {
+    let (svc, client) = service().await;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("attention.mcap");
+    let cfg = sim_client::record::RecordConfig {
+        scenario: sim::Scenario::resolve(sim::Preset::V4v3.name()).unwrap(),
+        opponents: Opponent::parse_list("straight-charge").unwrap(),
+        episodes: 1,
+        seed: 4,
+        controller: ControllerKind::Policy,
+        max_ticks: Some(30),
+        progress: false,
+        attention: Some(proto::policy::v1::AttentionRequest {
+            top_entities: 3,
+            per_head: true,
+        }),
+    };
+    sim_client::record::run(&cfg, &path, Some(client))
+        .await
+        .unwrap();
+    let rec = wire::log::read_file(&path, wire::log::Decode::All).unwrap();
+    let ep = &rec.episodes[0];
+    let normal = proto::policy::v1::SwarmMode::Normal as i32;
+    let mut explained = 0;
+    for (obs, act) in ep.observations.iter().zip(&ep.actions) {
+        if act.mode != normal {
+            assert!(act.attention.is_empty());
+            continue;
+        }
+        explained += 1;
+        assert_eq!(act.attention.len(), obs.escorts.len());
+        for a in &act.attention {
+            let m = sim_client::attention::modality_weights(a);
+            assert!((m.iter().sum::<f32>() - 1.0).abs() < 1e-4, "{m:?}");
+            assert!(!a.temporal_heads.is_empty());
+            // Every reported entity is somewhere in the observation it weighs.
+            for e in &a.entities {
+                assert!(
+                    sim_client::attention::locate(obs, a.escort_id, e).is_some(),
+                    "{e:?} of escort {} not in tick {}",
+                    a.escort_id,
+                    obs.tick
+                );
+            }
+        }
+    }
+    assert!(explained >= 20, "{explained} explained ticks");
+    let drawn: Vec<_> = ep
+        .scenes
+        .iter()
+        .flat_map(|s| &s.entities)
+        .filter(|e| e.id.starts_with("attention/"))
+        .collect();
+    assert_eq!(drawn.len(), 4 * explained);
+    assert!(drawn
+        .iter()
+        .all(|e| e.lifetime.is_some() && !e.texts.is_empty()));
+    assert!(drawn.iter().any(|e| !e.lines.is_empty()));
+
+    let png = dir.path().join("attention.png");
+    let ticks: Vec<u64> = sim_client::attention::explained(ep)
+        .into_iter()
+        .rev()
+        .take(3)
+        .rev()
+        .collect();
+    sim_client::attention::plot(ep, 0, &ticks, &png, 900).unwrap();
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(
+        bytes.len() > 20_000,
+        "a drawn picture: {} bytes",
+        bytes.len()
+    );
+    let err = sim_client::attention::plot(ep, 0, &[10_000], &png, 900).unwrap_err();
+    assert!(err.to_string().contains("no tick 10000"), "{err}");
     svc.shutdown().await.unwrap();
 }
 

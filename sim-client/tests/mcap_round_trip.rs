@@ -31,6 +31,7 @@ fn config(episodes: u64) -> RecordConfig {
         controller: ControllerKind::Baseline(Baseline::Scripted),
         max_ticks: Some(TICKS),
         progress: false,
+        attention: None,
     }
 }
 

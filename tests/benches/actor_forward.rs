@@ -11,13 +11,14 @@
 //! both. Then the packed path with `f32`, `bf16` and `int8` weights
 //! (`Policy::with_weight_precision`) side by side, with the bytes a tick
 //! reads and the largest action change against `f32`; the `f32` and `f16`
-//! caches side by side; the full-window mode (the paper's recompute,
-//! candle only).
+//! caches side by side; the packed path asked for no attention, for every
+//! swarm's and for one swarm's (`Policy::act_batch_attending`) side by
+//! side; the full-window mode (the paper's recompute, candle only).
 //!
 //! `cargo bench -p tests --bench actor_forward` (set `RAYON_NUM_THREADS=1`,
 //! what the service's inference workers use; the table says what was used;
 //! `BENCH_ONLY=paper` or `BENCH_ONLY=cpu` runs one preset, `BENCH_SECTION=`
-//! `streaming`, `weights`, `cache` or `full-window` one table).
+//! `streaming`, `weights`, `cache`, `attention` or `full-window` one table).
 
 use std::alloc::{GlobalAlloc, Layout};
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
@@ -112,6 +113,18 @@ struct Figures {
     flushed: Vec<f64>,
     allocations: Vec<f64>,
     rebuild: Vec<f64>,
+}
+
+impl Figures {
+    /// One timed tick: flushed, or warm with its allocations.
+    fn record(&mut self, flushed: bool, ms: f64, allocations: f64) {
+        if flushed {
+            self.flushed.push(ms);
+        } else {
+            self.warm.push(ms);
+            self.allocations.push(allocations);
+        }
+    }
 }
 
 /// Heap bytes one swarm's model state holds once its history is full
@@ -210,14 +223,8 @@ fn weight_precisions(preset: &str, flush: &mut Flush) {
         for t in 0..warmup + reps + flushed_reps {
             let mut actions = Vec::new();
             for (k, p) in policies.iter().enumerate() {
-                for (s, ep) in states[k].iter_mut().zip(&eps) {
-                    s.observe(&ep[t]).expect("observe");
-                }
                 let flushed = t >= warmup + reps;
-                if flushed {
-                    std::hint::black_box(flush.run());
-                }
-                let mut refs: Vec<&mut SwarmState> = states[k].iter_mut().collect();
+                let mut refs = next_tick(&mut states[k], &eps, t, flushed, flush);
                 let start = Instant::now();
                 let a = p
                     .act_batch(&mut refs, ActionMode::Deterministic)
@@ -249,6 +256,86 @@ fn weight_precisions(preset: &str, flush: &mut Flush) {
             swarms as f64 / (warm[1] / 1e3),
             swarms as f64 / (warm[2] / 1e3),
             error[1], error[2],
+        );
+    }
+}
+
+/// Feeds tick `t` of `eps` to `states` (one episode each) and, on a
+/// flushed tick, flushes the caches; the states to act on.
+fn next_tick<'a>(
+    states: &'a mut [SwarmState],
+    eps: &[Vec<SwarmTick>],
+    t: usize,
+    flushed: bool,
+    flush: &mut Flush,
+) -> Vec<&'a mut SwarmState> {
+    for (s, ep) in states.iter_mut().zip(eps) {
+        s.observe(&ep[t]).expect("observe");
+    }
+    if flushed {
+        std::hint::black_box(flush.run());
+    }
+    states.iter_mut().collect()
+}
+
+/// The packed path asked for no attention (`act_batch`), for every swarm's,
+/// and for the first swarm's only, alternating tick by tick.
+fn attention(preset: &str, flush: &mut Flush) {
+    let cfg = ModelConfig::preset(preset).expect("preset");
+    let p = policy(&cfg);
+    let warmup = p.history_needed() + 5;
+    let (reps, flushed_reps) = (150, 40);
+    for swarms in [1, 16, 64] {
+        let eps = episodes(swarms, 4, warmup + reps + flushed_reps);
+        let arms: [Option<Vec<bool>>; 3] = [
+            None,
+            Some(vec![true; swarms]),
+            Some((0..swarms).map(|i| i == 0).collect()),
+        ];
+        let mut states: Vec<Vec<SwarmState>> = arms
+            .iter()
+            .map(|_| (0..swarms).map(|_| SwarmState::new(&p, 4)).collect())
+            .collect();
+        let mut figures: Vec<Figures> = arms.iter().map(|_| Figures::default()).collect();
+        for t in 0..warmup + reps + flushed_reps {
+            for (k, asked) in arms.iter().enumerate() {
+                let flushed = t >= warmup + reps;
+                let mut refs = next_tick(&mut states[k], &eps, t, flushed, flush);
+                let before = ALLOCATIONS.load(Ordering::Relaxed);
+                let start = Instant::now();
+                match asked {
+                    None => {
+                        std::hint::black_box(
+                            p.act_batch(&mut refs, ActionMode::Deterministic)
+                                .expect("act"),
+                        );
+                    }
+                    Some(asked) => {
+                        std::hint::black_box(
+                            p.act_batch_attending(&mut refs, ActionMode::Deterministic, asked)
+                                .expect("act"),
+                        );
+                    }
+                }
+                let ms = start.elapsed().as_secs_f64() * 1e3;
+                let allocs = (ALLOCATIONS.load(Ordering::Relaxed) - before) as f64;
+                if t >= warmup {
+                    figures[k].record(flushed, ms, allocs);
+                }
+            }
+        }
+        let warm: Vec<f64> = figures.iter_mut().map(|f| median(&mut f.warm)).collect();
+        let flushed: Vec<f64> = figures.iter_mut().map(|f| median(&mut f.flushed)).collect();
+        let allocs: Vec<f64> = figures
+            .iter_mut()
+            .map(|f| median(&mut f.allocations))
+            .collect();
+        println!(
+            "| {preset} | {swarms} | {:.3} / {:.3} / {:.3} | {:+.3} / {:+.3} | {:.3} / {:.3} / {:.3} | {:.0} / {:.0} / {:.0} |",
+            warm[0], warm[1], warm[2],
+            warm[1] - warm[0], warm[2] - warm[0],
+            flushed[0], flushed[1], flushed[2],
+            allocs[0], allocs[1], allocs[2],
         );
     }
 }
@@ -296,13 +383,7 @@ fn streaming(preset: &str, flush: &mut Flush, sessions: &mut Vec<(String, usize)
                 }
                 let (ms, allocs) = tick(p, states);
                 if t >= warmup {
-                    let f = &mut figures[k];
-                    if flushed {
-                        f.flushed.push(ms);
-                    } else {
-                        f.warm.push(ms);
-                        f.allocations.push(allocs);
-                    }
+                    figures[k].record(flushed, ms, allocs);
                 }
             }
         }
@@ -419,6 +500,17 @@ fn main() {
         );
         for preset in &presets {
             cache_precisions(preset, &mut flush);
+        }
+    }
+    if run("attention") {
+        println!(
+            "\nThe packed path asked for no attention / for every swarm's / for the first swarm's only (`Policy::act_batch_attending`), alternating tick by tick:\n"
+        );
+        println!(
+            "| preset | swarms of 4 | warm median ms | added ms, every / one | caches flushed median ms | allocations per tick |\n|---|---|---|---|---|---|"
+        );
+        for preset in &presets {
+            attention(preset, &mut flush);
         }
     }
     if run("full-window") {

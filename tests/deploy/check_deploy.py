@@ -665,6 +665,7 @@ def check_foxglove(repo):
     check(any(v.endswith("hvu_damage") or v.endswith("hvu.damage") for v in plots), f"{name}: a plot of HVU damage")
     modes = [v["value"] for pid, c in layout["configById"].items() if pid.startswith("StateTransitions!") for v in c["paths"]]
     check("/picket/action.mode" in modes, f"{name}: the modes as state transitions")
+    check(any(v.startswith("/picket/action.attention") for v in plots), f"{name}: a plot of the policy's attention")
 
 
 # -------------------------------------------------------------------- main

@@ -9,7 +9,10 @@
 #   service/benches/paced/run.sh CHECKPOINT LABEL=BINARY[,ARG...] [LABEL=BINARY[,ARG...] ...]
 #
 # where each ARG after the binary is passed to its `serve` (for example
-# `bf16=target/release/picket-service,--weight-precision,bf16`).
+# `bf16=target/release/picket-service,--weight-precision,bf16`), except
+# `client:FLAG`, which goes to the client instead (for example
+# `attention=target/release/picket-service,client:--attention`: every `Act`
+# asks for the policy's attention).
 # TICKS (default 500) calls per phase. The venv is the client test's
 # (target/py/grpc-client-venv, made by tests/python/grpc_client/run.sh).
 set -euo pipefail
@@ -34,12 +37,19 @@ for _round in $(seq 1 "${ROUNDS:-2}"); do
         label="${pair%%=*}"
         IFS=, read -r -a argv <<< "${pair#*=}"
         bin="${argv[0]}"
+        serve_args=() client_args=()
+        for arg in "${argv[@]:1}"; do
+            case "$arg" in
+                client:*) client_args+=("${arg#client:}") ;;
+                *) serve_args+=("$arg") ;;
+            esac
+        done
         port=$(( 40000 + RANDOM % 20000 ))
-        env -u PICKET_CONFIG "$bin" serve --listen "127.0.0.1:$port" --checkpoint "$checkpoint" "${argv[@]:1}" \
+        env -u PICKET_CONFIG "$bin" serve --listen "127.0.0.1:$port" --checkpoint "$checkpoint" ${serve_args[@]+"${serve_args[@]}"} \
             > "$work/service.log" 2>&1 &
         pid=$!
         PICKET_TEST_CHECKPOINT="$checkpoint" PYTHONPATH="$work:$client" "$py" "$client/paced.py" \
-            --target "127.0.0.1:$port" --label "$label" --ticks "${TICKS:-500}"
+            --target "127.0.0.1:$port" --label "$label" --ticks "${TICKS:-500}" ${client_args[@]+"${client_args[@]}"}
         kill -TERM "$pid"; wait "$pid" || true
     done
 done

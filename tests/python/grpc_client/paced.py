@@ -21,9 +21,10 @@ def percentile(sorted_ms, p):
     return sorted_ms[min(len(sorted_ms) - 1, round((len(sorted_ms) - 1) * p))]
 
 
-def run(client, swarm, ticks, rate_hz, health=False):
+def run(client, swarm, ticks, rate_hz, health=False, attention=False):
     """One phase: `ticks` calls at `rate_hz` (0: back to back), `Act` on
-    the ticks of an episode or, with `health`, `Health/Check`."""
+    the ticks of an episode (each asking for the policy's attention with
+    `attention`) or, with `health`, `Health/Check`."""
     period = 1.0 / rate_hz if rate_hz > 0 else 0.0
     rtt, server, modes = [], [], {}
     check = health_pb2.HealthCheckRequest(service=SERVICE_NAME)
@@ -41,6 +42,8 @@ def run(client, swarm, ticks, rate_hz, health=False):
             name = health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
         else:
             req = tick_request(swarm, "paced", t)
+            if attention:
+                req.attention.SetInParent()
             start = time.perf_counter()
             resp = client.policy.Act(req, metadata=meta(swarm), timeout=0.2)
             rtt.append((time.perf_counter() - start) * 1e3)
@@ -58,12 +61,13 @@ def main():
     ap.add_argument("--label", default="service")
     ap.add_argument("--ticks", type=int, default=500)
     ap.add_argument("--rate-hz", type=float, default=5.0)
+    ap.add_argument("--attention", action="store_true", help="every Act asks for the policy's attention")
     args = ap.parse_args()
     client = Client(args.target)
     wait_serving(client, None)
     for health in (False, True):
         for phase, rate in ((f"{args.rate_hz:g} Hz", args.rate_hz), ("flat out", 0.0)):
-            rtt, server, modes = run(client, f"paced-{phase}", args.ticks, rate, health)
+            rtt, server, modes = run(client, f"paced-{phase}", args.ticks, rate, health, args.attention)
             cells = " | ".join(f"{percentile(rtt, p):.2f}" for p in (0.5, 0.9, 0.99, 0.999))
             compute = f"{percentile(server, 0.5):.2f}" if server else "—"
             print(

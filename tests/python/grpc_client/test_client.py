@@ -219,6 +219,42 @@ def test_act_stream_answers_each_request_in_order_like_act(client):
     assert worst < 1e-5, f"ActStream and Act differ by {worst}"
 
 
+def test_an_answer_explains_itself_when_asked(client):
+    swarm, episode = "py-swarm-attention", "ep-1"
+    for t in range(TICKS):
+        req = tick_request(swarm, episode, t)
+        asked = t % 2 == 0
+        if asked:
+            req.attention.top_entities = 2
+            req.attention.per_head = True
+        resp = client.policy.Act(req, metadata=meta(swarm), timeout=CALL_TIMEOUT_S)
+        check_response(req, resp, min(t + 1, WINDOW))
+        if not asked:
+            assert len(resp.attention) == 0, f"tick {t} did not ask: {resp.attention}"
+            continue
+        assert [a.escort_id for a in resp.attention] == [e.escort_id for e in req.escorts]
+        for a in resp.attention:
+            m = a.modalities
+            total = m.ego + m.radar + m.optical + m.friendly + m.threats + m.tactical
+            assert abs(total - 1.0) < 1e-4, f"tick {t}: modality weights sum to {total}"
+            assert len(a.temporal) == min(t + 1, WINDOW), (t, len(a.temporal))
+            assert abs(sum(a.temporal) - 1.0) < 1e-4, f"tick {t}: temporal sums to {sum(a.temporal)}"
+            assert a.temporal_heads, "per_head was asked"
+            for head in a.temporal_heads:
+                assert abs(sum(head.weights) - 1.0) < 1e-4
+            threats = [e for e in a.entities if e.kind == pb.ENTITY_KIND_THREAT]
+            assert len(threats) == min(2, len(req.attackers)), (threats, len(req.attackers))
+            ids = {k.track_id for k in req.attackers}
+            assert all(e.id in ids and 0.0 <= e.weight <= 1.0 for e in threats), threats
+    client.policy.EndEpisode(pb.EndEpisodeRequest(swarm_id=swarm, episode_id=episode), timeout=CALL_TIMEOUT_S)
+    req = tick_request("py-swarm-attention-bad", "ep-1", 0)
+    req.attention.top_entities = 1000
+    expect_invalid(
+        lambda: client.policy.Act(req, metadata=meta("py-swarm-attention-bad"), timeout=CALL_TIMEOUT_S),
+        "attention.top_entities",
+    )
+
+
 def expect_invalid(call, *needles):
     try:
         call()
@@ -289,6 +325,7 @@ TESTS = [
     test_reflection_describes_the_policy_service,
     test_act_episode,
     test_act_stream_answers_each_request_in_order_like_act,
+    test_an_answer_explains_itself_when_asked,
     test_nan_heading_is_invalid_argument_naming_the_field,
     test_header_body_swarm_mismatch_is_invalid_argument,
     test_a_bad_request_ends_the_stream_with_its_status,
