@@ -66,6 +66,86 @@ pub fn locate(req: &pb::ActRequest, escort_id: u32, e: &pb::AttendedEntity) -> O
     }
 }
 
+/// A weight for people: three decimals, or two significant digits below 0.01.
+fn weight(w: f32) -> String {
+    if w >= 0.01 {
+        format!("{w:.3}")
+    } else {
+        format!("{w:.1e}")
+    }
+}
+
+/// The largest share of the escort's attention an entity has (lines and
+/// discs are drawn relative to it).
+fn top_share(a: &pb::EscortAttention) -> f32 {
+    shares(a)
+        .iter()
+        .map(|(_, s)| *s)
+        .fold(f32::MIN_POSITIVE, f32::max)
+}
+
+/// What the plot of `escort_id` at `ticks` shows, in words: per tick the
+/// modality weights, the entity with the largest share and where the
+/// temporal attention peaks; then the modality weights averaged over every
+/// explained tick of the episode and every escort.
+pub fn describe(ep: &Episode, escort_id: u32, ticks: &[u64]) -> String {
+    let names = |m: [f32; 6]| {
+        MODALITIES
+            .iter()
+            .zip(m)
+            .map(|(n, w)| format!("{n} {}", weight(w)))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let mut out = String::new();
+    for r in ep.actions.iter().filter(|r| ticks.contains(&r.tick)) {
+        let Some(a) = r.attention.iter().find(|a| a.escort_id == escort_id) else {
+            continue;
+        };
+        let top = shares(a)
+            .into_iter()
+            .max_by(|x, y| x.1.total_cmp(&y.1))
+            .map_or("none".to_string(), |(e, s)| {
+                let kind = pb::EntityKind::try_from(e.kind)
+                    .map_or("?".to_string(), |k| format!("{k:?}").to_lowercase());
+                format!(
+                    "{kind} {} (weight {:.2}, share {})",
+                    e.id,
+                    e.weight,
+                    weight(s)
+                )
+            });
+        let peak = a
+            .temporal
+            .iter()
+            .enumerate()
+            .max_by(|x, y| x.1.total_cmp(y.1))
+            .map_or("none".to_string(), |(i, w)| {
+                format!("{} ticks ago ({w:.2})", a.temporal.len() - 1 - i)
+            });
+        out += &format!(
+            "tick {}: modalities {}; top entity {top}; temporal peak {peak}\n",
+            r.tick,
+            names(modality_weights(a))
+        );
+    }
+    let (mut sum, mut n) = ([0f64; 6], 0usize);
+    for a in ep.actions.iter().flat_map(|r| &r.attention) {
+        for (s, w) in sum.iter_mut().zip(modality_weights(a)) {
+            *s += f64::from(w);
+        }
+        n += 1;
+    }
+    if n > 0 {
+        let mean = sum.map(|s| (s / n as f64) as f32);
+        out += &format!(
+            "mean over the episode's {n} escort-ticks with attention: {}\n",
+            names(mean)
+        );
+    }
+    out
+}
+
 /// The colour each set is drawn in (radar, optical, friendly, threat).
 pub fn entity_rgb(kind: i32) -> (u8, u8, u8) {
     match pb::EntityKind::try_from(kind) {
@@ -187,7 +267,14 @@ pub fn plot(
         chart.margin(10);
         if text {
             chart
-                .caption(format!("t = {:.1} s (tick {t})", req.sim_time), (FONT, 16))
+                .caption(
+                    format!(
+                        "t = {:.1} s (tick {t}), top entity share {}",
+                        req.sim_time,
+                        weight(top_share(a))
+                    ),
+                    (FONT, 15),
+                )
                 .x_label_area_size(25)
                 .y_label_area_size(35);
         }
@@ -259,10 +346,7 @@ pub fn plot(
         // Lines to what it weighs, width and opacity by share, and a disc
         // at each entity sized by it.
         let all = shares(a);
-        let top = all
-            .iter()
-            .map(|(_, s)| *s)
-            .fold(f32::MIN_POSITIVE, f32::max);
+        let top = top_share(a);
         for (e, share) in &all {
             let Some(p) = locate(req, escort_id, e) else {
                 continue;
@@ -341,7 +425,7 @@ pub fn plot(
         mesh.disable_x_mesh().y_labels(3);
         if text {
             mesh.x_desc("temporal attention: ticks ago (0 = now)")
-                .x_label_formatter(&|v| format!("{:.0}", -v))
+                .x_label_formatter(&|v| format!("{}", (-v).round() as i64))
                 .label_style((FONT, 11));
         } else {
             mesh.x_labels(0).y_labels(0);

@@ -499,6 +499,7 @@ fn plot_attention(a: &PlotArgs, ep: &replay::Episode) -> anyhow::Result<()> {
         a.episode,
         ep.start.episode_id
     );
+    print!("{}", sim_client::attention::describe(ep, escort, &ticks));
     Ok(())
 }
 

@@ -62,10 +62,11 @@ def main():
     ap.add_argument("--ticks", type=int, default=500)
     ap.add_argument("--rate-hz", type=float, default=5.0)
     ap.add_argument("--attention", action="store_true", help="every Act asks for the policy's attention")
+    ap.add_argument("--no-check", action="store_true", help="skip the Health/Check phases")
     args = ap.parse_args()
     client = Client(args.target)
     wait_serving(client, None)
-    for health in (False, True):
+    for health in (False,) if args.no_check else (False, True):
         for phase, rate in ((f"{args.rate_hz:g} Hz", args.rate_hz), ("flat out", 0.0)):
             rtt, server, modes = run(client, f"paced-{phase}", args.ticks, rate, health, args.attention)
             cells = " | ".join(f"{percentile(rtt, p):.2f}" for p in (0.5, 0.9, 0.99, 0.999))
