@@ -9,8 +9,10 @@
 use std::path::Path;
 
 use charts::{err, font_available, FONT};
+use domain::{AttendedEntity, EntityKind};
 use plotters::prelude::*;
 use proto::policy::v1 as pb;
+use wire::convert;
 use wire::log::Episode;
 
 /// Names of the modalities, in `ModalityWeights` order.
@@ -18,51 +20,46 @@ const MODALITIES: [&str; 6] = domain::MODALITY_NAMES;
 
 /// The modality weights as an array in [`MODALITIES`]' order.
 pub fn modality_weights(a: &pb::EscortAttention) -> [f32; 6] {
-    let m = a.modalities.unwrap_or_default();
-    [m.ego, m.radar, m.optical, m.friendly, m.threats, m.tactical]
+    convert::attention_from_proto(a).modalities
+}
+
+/// The modality an entity set is pooled into: radar, optical, friendly,
+/// threats follow ego in [`MODALITIES`], as [`EntityKind::ALL`] orders them.
+fn modality_of(kind: EntityKind) -> usize {
+    1 + kind as usize
 }
 
 /// Each reported entity with its share of the escort's whole attention:
 /// its weight within its set times the set's modality weight.
-pub fn shares(a: &pb::EscortAttention) -> Vec<(pb::AttendedEntity, f32)> {
-    let m = modality_weights(a);
+pub fn shares(a: &pb::EscortAttention) -> Vec<(AttendedEntity, f32)> {
+    let a = convert::attention_from_proto(a);
     a.entities
         .iter()
-        .map(|e| {
-            let set = match pb::EntityKind::try_from(e.kind) {
-                Ok(pb::EntityKind::Radar) => m[1],
-                Ok(pb::EntityKind::Optical) => m[2],
-                Ok(pb::EntityKind::Friendly) => m[3],
-                Ok(pb::EntityKind::Threat) => m[4],
-                _ => 0.0,
-            };
-            (*e, e.weight * set)
-        })
+        .map(|e| (*e, e.weight * a.modalities[modality_of(e.kind)]))
         .collect()
 }
 
 /// Where an entity the escort `escort_id` weighed was in the observation
 /// the weights are of (what the escort believed, not the truth); `None`
 /// when the observation does not hold it.
-pub fn locate(req: &pb::ActRequest, escort_id: u32, e: &pb::AttendedEntity) -> Option<(f32, f32)> {
+pub fn locate(req: &pb::ActRequest, escort_id: u32, e: &AttendedEntity) -> Option<(f32, f32)> {
     let at = |p: &Option<pb::Vec2>| p.as_ref().map(|p| (p.x, p.y));
     let escort = req.escorts.iter().find(|x| x.escort_id == escort_id)?;
-    match pb::EntityKind::try_from(e.kind).ok()? {
-        pb::EntityKind::Radar => at(&escort
+    match e.kind {
+        EntityKind::Radar => at(&escort
             .radar_tracks
             .iter()
             .find(|t| t.track_id == e.id)?
             .position),
-        pb::EntityKind::Optical => at(&escort.optical_detections.get(e.id as usize)?.position),
-        pb::EntityKind::Friendly => at(&req
+        EntityKind::Optical => at(&escort.optical_detections.get(e.id as usize)?.position),
+        EntityKind::Friendly => at(&req
             .escorts
             .iter()
             .find(|x| x.escort_id == e.id)?
             .nav
             .as_ref()?
             .position),
-        pb::EntityKind::Threat => at(&req.attackers.iter().find(|a| a.track_id == e.id)?.position),
-        pb::EntityKind::Unspecified => None,
+        EntityKind::Threat => at(&req.attackers.iter().find(|a| a.track_id == e.id)?.position),
     }
 }
 
@@ -106,10 +103,9 @@ pub fn describe(ep: &Episode, escort_id: u32, ticks: &[u64]) -> String {
             .into_iter()
             .max_by(|x, y| x.1.total_cmp(&y.1))
             .map_or("none".to_string(), |(e, s)| {
-                let kind = pb::EntityKind::try_from(e.kind)
-                    .map_or("?".to_string(), |k| format!("{k:?}").to_lowercase());
                 format!(
-                    "{kind} {} (weight {:.2}, share {})",
+                    "{} {} (weight {:.2}, share {})",
+                    e.kind.name(),
                     e.id,
                     e.weight,
                     weight(s)
@@ -147,13 +143,12 @@ pub fn describe(ep: &Episode, escort_id: u32, ticks: &[u64]) -> String {
 }
 
 /// The colour each set is drawn in (radar, optical, friendly, threat).
-pub fn entity_rgb(kind: i32) -> (u8, u8, u8) {
-    match pb::EntityKind::try_from(kind) {
-        Ok(pb::EntityKind::Radar) => (230, 160, 0),
-        Ok(pb::EntityKind::Optical) => (0, 160, 200),
-        Ok(pb::EntityKind::Friendly) => (40, 170, 80),
-        Ok(pb::EntityKind::Threat) => (200, 0, 160),
-        _ => (120, 120, 120),
+pub fn entity_rgb(kind: EntityKind) -> (u8, u8, u8) {
+    match kind {
+        EntityKind::Radar => (230, 160, 0),
+        EntityKind::Optical => (0, 160, 200),
+        EntityKind::Friendly => (40, 170, 80),
+        EntityKind::Threat => (200, 0, 160),
     }
 }
 

@@ -163,7 +163,7 @@ async fn a_recording_with_attention_is_drawn_in_the_scene_and_the_plot() {
             assert!((m.iter().sum::<f32>() - 1.0).abs() < 1e-4, "{m:?}");
             assert!(!a.temporal_heads.is_empty());
             // Every reported entity is somewhere in the observation it weighs.
-            for e in &a.entities {
+            for e in &wire::convert::attention_from_proto(a).entities {
                 assert!(
                     sim_client::attention::locate(obs, a.escort_id, e).is_some(),
                     "{e:?} of escort {} not in tick {}",
