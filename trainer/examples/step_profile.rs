@@ -74,7 +74,10 @@ fn main() -> anyhow::Result<()> {
             .unwrap();
         o.head.sum_all().unwrap().backward().unwrap()
     });
-    let (critics, _) = learner.critics();
+    let ac = learner
+        .method::<trainer::learner::actor_critic::ActorCritic>()
+        .expect("the cpu preset learns by the actor-critic");
+    let (critics, _) = ac.critics();
     let critic = critics[0].clone();
     let hidden = out.hidden.detach();
     let attackers = trainer::learner::attackers_of(&batch, policy.normalization())?;
@@ -93,7 +96,7 @@ fn main() -> anyhow::Result<()> {
     });
     time("critic q head", 5, || critic.q(&s, &batch.actions).unwrap());
     let l = time("losses (forward, no backward)", 5, || {
-        learner.losses(&batch, 0.5).unwrap()
+        ac.losses(learner.actor(), &batch, 0.5).unwrap()
     });
     time("critic loss backward", 5, || l.critic.backward().unwrap());
     time("actor loss backward", 5, || l.actor.backward().unwrap());

@@ -900,6 +900,14 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// [`TrainConfig::set`] from `FIELD=VALUE` (`--set`'s argument).
+    pub fn assign(&mut self, assignment: &str) -> anyhow::Result<()> {
+        let (path, value) = assignment
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("--set {assignment:?}: expected FIELD=VALUE"))?;
+        self.set(path.trim(), value.trim())
+    }
+
     /// Segments per update.
     pub fn segments_per_update(&self) -> usize {
         self.algorithm.batch.div_ceil(self.algorithm.segment)

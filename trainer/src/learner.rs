@@ -1,58 +1,56 @@
-//! The learning step (3.4.2, Algorithm 1): centralized training, decentralized
-//! execution. The shared actor (with its opponent encoder and hypernetwork)
-//! runs over sampled segments in one sequence forward; twin centralized
-//! critics score the joint action; the update is entropy-regularized
-//! off-policy actor-critic:
+//! Learning: the policy being trained ([`actor::Actor`]) and the learning
+//! method that improves it, behind one seam ([`Method`]); [`Learner`] holds
+//! the two and is what a run drives.
 //!
-//! - critics: `y = r + gamma (1 - done) (min_k Q'_k(s', a') - lambda log pi(a'|s'))`,
-//!   `a' ~ pi(s')`, squared error for both critics (double Q with the minimum
-//!   of the twin targets); `r` optionally carries potential-based shaping,
-//!   `w (gamma phi(s') - phi(s))` with `phi` from the attackers' distance to
-//!   the HVU ([`threat_potential`]), which leaves the optimal policy as it is;
-//! - actor: minimize `lambda log pi(a|s) - min_k Q_k(s, a)` with the
-//!   reparameterized `a ~ pi(s)` (the advantage `Q - V` up to the baseline
-//!   `V`, which does not change the gradient), plus a behaviour-cloning term
-//!   toward the scripted escort that decays over the first updates, on
-//!   demonstrations and on DAgger-labelled policy episodes (the scripted
-//!   escort's answer to the states the policy itself reached);
-//! - targets follow the critics by Polyak averaging with `tau`.
+//! A method owns its own networks and optimizers, says what experience it
+//! learns from ([`Experience`]: batches of the run's replay, or whole rounds
+//! of the current policy's episodes), takes one step of learning and
+//! returns what it measured, and saves and restores its named state (a
+//! checkpoint's `trainer.safetensors`, beside the actor's optimizer). One
+//! file each:
 //!
-//! Each update is one [`Step`]: cloning alone (pretraining and DAgger
-//! rounds), the critics alone (the warm-up of a run that starts from a
-//! cloned actor, so the actor's first policy gradients come from a critic
-//! that has seen its actions), or both.
+//! - [`actor_critic`]: the entropy-regularized off-policy actor-critic
+//!   (3.4.2, Algorithm 1) that Adv-TransAC, GNN-AC and MADDPG share, with
+//!   twin centralized critics and their targets (the only place critics
+//!   live);
+//! - [`ppo`]: MAPPO's on-policy rounds with a centralized value head;
+//! - [`qmix`]: QMIX's value-based update of a discrete head through a
+//!   monotonic mixer.
 //!
-//! The actor's parameters are in two Adam groups: the fusion encoder,
-//! transformer and head at `lr_actor`; the opponent encoder and
-//! hypernetwork at the meta-learning rate `lr_meta` (beta), trained end to
-//! end through the same loss.
+//! Behaviour cloning (pretraining and DAgger rounds) is the actor's own
+//! step ([`actor::Actor::clone_update`]), run before the method's learning
+//! by whichever methods clone ([`Method::clones`]).
 //!
-//! Two baselines learn otherwise, each in its own module: [`ppo`] (MAPPO's
-//! on-policy rounds, `Learner::ppo_round`) and [`qmix`] (QMIX's
-//! value-based update of a discrete head through a monotonic mixer, which
-//! [`Learner::update`] runs in place of every step of a run configured
-//! with it).
+//! Every method learns from the same shaped reward ([`Shaping`]):
+//! `r + w (gamma phi(s') - phi(s))`, `phi` from the attackers' distance to
+//! the HVU ([`threat_potential`]; Ng, Harada and Russell 1999), times the
+//! reward scale.
+//!
+//! To add a method: a file here with its state and `impl Method`, its
+//! configuration in `crate::config`, and its line in [`Learner::new`]'s
+//! choice of method (ARCHITECTURE.md, "Adding a learning method").
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor, Var, D};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::{Device, Tensor, Var, D};
+use candle_nn::VarMap;
 use policy::encoding::{Normalization, SetBatch, TickFeatures, ADVERSARY_FEATURES};
-use policy::nn::{Kernels, Pass};
 use policy::Policy;
 use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
 
 use crate::adam::Adam;
-use crate::config::TrainConfig;
-use crate::critic::Critic;
-use crate::replay::{Replay, Segment};
+use crate::config::{AlgorithmConfig, TrainConfig};
+use crate::replay::{Replay, Segment, StoredEpisode};
 
+pub mod actor;
+pub mod actor_critic;
 pub mod ppo;
 pub mod qmix;
 
-/// What one update measured.
+use actor::Actor;
+
+/// What one update measured (a replay method's row of `updates.csv`).
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
 pub struct UpdateStats {
     /// Mean squared TD error of the two critics (summed).
@@ -69,69 +67,177 @@ pub struct UpdateStats {
     pub grad_norms: [f64; 3],
 }
 
+/// What one on-policy round measured (means over its minibatch updates; a
+/// row of `ppo.csv`).
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct RoundStats {
+    /// Minibatch updates taken.
+    pub updates: u64,
+    /// The clipped surrogate loss (negated objective).
+    pub policy_loss: f64,
+    /// Mean squared error of the value head on the returns.
+    pub value_loss: f64,
+    /// Mean Gaussian entropy per escort, nats.
+    pub entropy: f64,
+    /// Mean `log pi_old - log pi_new` on the minibatches (the KL estimate).
+    pub approx_kl: f64,
+    /// Fraction of (escort, tick) ratios outside the clip range.
+    pub clip_fraction: f64,
+    /// Loss transitions in the round.
+    pub transitions: u64,
+    /// Standard deviation of the raw advantages (before normalizing).
+    pub advantage_std: f64,
+}
+
 /// What one update trains.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Step {
-    /// Behaviour cloning of the actor alone (no critic work).
+    /// Behaviour cloning of the actor alone (no method's networks).
     Clone,
-    /// The critics alone (the actor's forward pass, no actor step).
+    /// The method's value side alone: an actor-critic's critics during the
+    /// warm-up of a run that starts from a cloned actor, so the actor's
+    /// first policy gradients come from a critic that has seen its actions.
     Critic,
-    /// Critics and actor: the entropy-regularized policy gradient plus
-    /// `bc_weight` times the cloning term.
+    /// The method's whole step: for the actor-critic, critics and actor,
+    /// the entropy-regularized policy gradient plus `bc_weight` times the
+    /// cloning term.
     ActorCritic {
         /// Weight of the cloning term.
         bc_weight: f64,
     },
 }
 
-/// The networks being trained and their optimizers.
-pub struct Learner {
-    cfg: TrainConfig,
-    escorts: usize,
-    device: Device,
-    /// The policy's variables (what a checkpoint's `weights.safetensors` holds).
-    pub policy_vars: VarMap,
-    policy: Policy,
-    critic_vars: [VarMap; 2],
-    critics: [Critic; 2],
-    target_vars: [VarMap; 2],
-    targets: [Critic; 2],
-    /// The centralized value head of an on-policy run (`TrainConfig::ppo`):
-    /// every escort's hidden state at a tick, joined, to `V(s)`.
-    value: Option<policy::nn::Mlp>,
-    value_vars: VarMap,
-    /// The value head's target normalization (MAPPO's value
-    /// normalization): the returns' running mean and mean square, averaged
-    /// over the rounds so far, and the rounds counted.
-    value_norm: [f64; 3],
-    opt_actor: Adam,
-    /// The critics' optimizer (and the value head's, in an on-policy run;
-    /// the mixer's, in a QMIX run).
-    opt_critic: Adam,
-    /// The mixer and target networks of a value-based run (`TrainConfig::qmix`).
-    qmix: Option<qmix::Qmix>,
-    updates: u64,
-    seed: u64,
+/// The experience a method learns from, which the run collects for it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Experience {
+    /// Batches of segments sampled from the run's replay (off-policy: the
+    /// teacher's, the policy's and logged fleets' episodes), one per update,
+    /// with rollouts stepping between updates.
+    Replay,
+    /// Whole rounds of `episodes` episodes of the current policy, collected
+    /// at once, learned from once and dropped (on-policy).
+    Rounds {
+        /// Episodes per round.
+        episodes: usize,
+    },
 }
 
-/// The losses of one batch, before any step (for [`Learner::update`] and tests).
-pub struct Losses {
-    /// Both critics' TD loss.
-    pub critic: Tensor,
-    /// What the actor minimizes: the policy loss plus the weighted cloning term.
-    pub actor: Tensor,
-    /// The entropy-regularized policy loss.
-    pub sac: Tensor,
-    /// The behaviour-cloning loss, if the batch has labelled ticks.
-    pub bc: Option<Tensor>,
-    /// `min_k Q_k(s, a~pi)` per tick.
-    pub q_policy: Tensor,
-    /// Joint log-probability per tick.
-    pub log_prob: Tensor,
+/// A learning method: its own networks and optimizers, improving the
+/// [`Actor`] it is handed.
+pub trait Method: Send {
+    /// What experience the method learns from.
+    fn experience(&self) -> Experience;
+
+    /// Whether a run of this method clones the teacher first (pretraining
+    /// and DAgger rounds, [`Actor::clone_update`]).
+    fn clones(&self) -> bool;
+
+    /// The kind of step after `rl_updates` of the method's own updates (a
+    /// warm-up, a decaying cloning weight).
+    fn step_at(&self, _rl_updates: u64) -> Step {
+        Step::ActorCritic { bc_weight: 0.0 }
+    }
+
+    /// One update on a replay `batch` ([`Experience::Replay`]).
+    fn update(
+        &mut self,
+        actor: &mut Actor,
+        batch: &Batch<'_>,
+        step: Step,
+    ) -> anyhow::Result<UpdateStats>;
+
+    /// One round on `round`, the current policy's own episodes
+    /// ([`Experience::Rounds`]), minibatches drawn by `rng`.
+    fn round(
+        &mut self,
+        _actor: &mut Actor,
+        _round: &Replay,
+        _rng: &mut StdRng,
+    ) -> anyhow::Result<RoundStats> {
+        anyhow::bail!("this method learns from replay batches, not from rounds of episodes")
+    }
+
+    /// The method's networks a checkpoint keeps, each under its name
+    /// (`critic0`, `value`, `mixer`...: the prefix of its tensors in
+    /// `trainer.safetensors`).
+    fn networks(&self) -> Vec<(String, &VarMap)>;
+
+    /// The optimizer of the method's networks.
+    fn optimizer(&self) -> &Adam;
+
+    /// The same, to restore it.
+    fn optimizer_mut(&mut self) -> &mut Adam;
+
+    /// The method's state as named tensors: its networks, its optimizer's
+    /// moments under `adam_critic` (the name older checkpoints use), and
+    /// whatever [`Method::save_more`] adds.
+    fn save(&self, out: &mut HashMap<String, Tensor>) {
+        for (prefix, vm) in self.networks() {
+            save_vars(out, &prefix, vm);
+        }
+        save_adam(out, METHOD_ADAM, self.optimizer());
+        self.save_more(out);
+    }
+
+    /// State beyond networks and optimizer (none by default).
+    fn save_more(&self, _out: &mut HashMap<String, Tensor>) {}
+
+    /// Restores what [`Method::save`] saved; `optimizer_steps` of its optimizer.
+    fn restore(
+        &mut self,
+        state: &HashMap<String, Tensor>,
+        optimizer_steps: u64,
+    ) -> anyhow::Result<()> {
+        for (prefix, vm) in self.networks() {
+            restore_vars(state, &prefix, vm)?;
+        }
+        self.optimizer_mut()
+            .restore(&under(state, METHOD_ADAM), optimizer_steps)?;
+        self.restore_more(state)
+    }
+
+    /// Restores what [`Method::save_more`] saved.
+    fn restore_more(&mut self, _state: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+        Ok(())
+    }
+
+    /// The method as `Any`, for [`Learner::method`].
+    fn as_any(&self) -> &dyn std::any::Any;
+}
+
+/// The prefix of a method's optimizer moments in a checkpoint's trainer
+/// state: the critics' optimizer's name, which the value head and the mixer
+/// shared before each method had its own, so older checkpoints resume.
+const METHOD_ADAM: &str = "adam_critic";
+
+/// Inserts every variable of `vm` into `out` as `{prefix}.{name}`.
+fn save_vars(out: &mut HashMap<String, Tensor>, prefix: &str, vm: &VarMap) {
+    for (n, v) in named_vars(vm) {
+        out.insert(format!("{prefix}.{n}"), v.as_tensor().clone());
+    }
+}
+
+/// Inserts the moments of `opt` into `out` as `{prefix}.{m,v}.{name}`.
+fn save_adam(out: &mut HashMap<String, Tensor>, prefix: &str, opt: &Adam) {
+    for (n, t) in opt.state() {
+        out.insert(format!("{prefix}.{n}"), t);
+    }
+}
+
+/// The entries of `state` under `prefix.`, the prefix stripped.
+fn under(state: &HashMap<String, Tensor>, prefix: &str) -> HashMap<String, Tensor> {
+    state
+        .iter()
+        .filter_map(|(k, v)| {
+            k.strip_prefix(prefix)
+                .and_then(|r| r.strip_prefix('.'))
+                .map(|r| (r.to_string(), v.clone()))
+        })
+        .collect()
 }
 
 /// `name -> Var` of a var map, sorted by name.
-fn named_vars(vm: &VarMap) -> Vec<(String, Var)> {
+pub(crate) fn named_vars(vm: &VarMap) -> Vec<(String, Var)> {
     let data = vm.data().lock().expect("var map lock");
     let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
@@ -358,9 +464,84 @@ fn masked_mean(x: &Tensor, mask: &Tensor, count: f64) -> candle_core::Result<Ten
     (x * mask)?.sum_all()? / count.max(1.0)
 }
 
+/// The shaped reward every method learns from: `(r + w (gamma phi(s') -
+/// phi(s))) * scale`, `phi` the [`threat_potential`] (0 past a terminal
+/// step: a terminal state has no potential), `w` the configuration's
+/// `threat_shaping`, `scale` its `reward_scale`. Potential-based shaping
+/// leaves the optimal policy unchanged and gives the return a signal at
+/// every tick of an approach.
+#[derive(Debug, Clone, Copy)]
+pub struct Shaping {
+    gamma: f64,
+    weight: f64,
+    scale: f64,
+}
+
+impl Shaping {
+    /// The shaping `algorithm` configures.
+    pub fn of(algorithm: &AlgorithmConfig) -> Self {
+        Self {
+            gamma: algorithm.gamma,
+            weight: algorithm.threat_shaping,
+            scale: algorithm.reward_scale,
+        }
+    }
+
+    /// `[B, T]` shaped rewards of a batch's transitions.
+    pub fn batch(&self, batch: &Batch<'_>) -> candle_core::Result<Tensor> {
+        let shaping = (((&batch.potential_next * self.gamma)? - &batch.potential)? * self.weight)?;
+        (&batch.rewards + shaping)? * self.scale
+    }
+
+    /// The shaped reward of every transition of `ep`, in order.
+    pub fn episode(&self, ep: &StoredEpisode) -> Vec<f32> {
+        let n = ep.transitions();
+        (0..n)
+            .map(|j| {
+                let next = if j + 1 == n && ep.terminal {
+                    0.0
+                } else {
+                    f64::from(threat_potential(&ep.ticks[j + 1]))
+                };
+                let shaping =
+                    self.weight * (self.gamma * next - f64::from(threat_potential(&ep.ticks[j])));
+                ((f64::from(ep.rewards[j]) + shaping) * self.scale) as f32
+            })
+            .collect()
+    }
+}
+
+impl Batch<'_> {
+    /// `[B, T]` the transitions' shaped rewards under `algorithm`'s
+    /// [`Shaping`].
+    pub fn shaped_rewards(&self, algorithm: &AlgorithmConfig) -> candle_core::Result<Tensor> {
+        Shaping::of(algorithm).batch(self)
+    }
+}
+
+/// The experience the method that `cfg` configures learns from (what
+/// [`Method::experience`] of [`Learner::new`]'s method says), known before
+/// any network is built: `trainer serve` refuses a method whose experience
+/// it cannot collect before it starts.
+pub fn experience_of(cfg: &TrainConfig) -> Experience {
+    match &cfg.ppo {
+        Some(p) => Experience::Rounds {
+            episodes: p.episodes_per_round,
+        },
+        None => Experience::Replay,
+    }
+}
+
+/// The policy being trained and the method training it.
+pub struct Learner {
+    actor: Actor,
+    method: Box<dyn Method>,
+}
+
 impl Learner {
     /// Fresh networks for swarms of `escorts` escorts; policy weights from
-    /// `init` (seeded initialization or a parent checkpoint's).
+    /// `init` (seeded initialization or a parent checkpoint's); the method
+    /// the configuration names, its networks seeded by `seed`.
     pub fn new(
         cfg: &TrainConfig,
         escorts: usize,
@@ -369,383 +550,110 @@ impl Learner {
         seed: u64,
     ) -> anyhow::Result<Self> {
         cfg.validate()?;
-        let device = Device::Cpu;
-        let policy_vars = VarMap::new();
-        let policy = Policy::with_kernels(
-            &cfg.model,
-            VarBuilder::from_varmap(&policy_vars, DType::F32, &device),
-            Kernels::Composed,
-        )?
-        .with_normalization(normalization)?;
-        copy_vars(init, &policy_vars)?;
-        let build = |vm: &VarMap| {
-            Critic::new(
-                &cfg.critic,
-                cfg.activation(),
-                cfg.model.actor.d_model,
-                escorts,
-                VarBuilder::from_varmap(vm, DType::F32, &device),
-            )
+        let actor = Actor::new(cfg, escorts, init, normalization, seed)?;
+        let method: Box<dyn Method> = match (&cfg.ppo, &cfg.qmix) {
+            (Some(p), _) => Box::new(ppo::Ppo::new(cfg, p, &actor, seed)?),
+            (None, Some(q)) => Box::new(qmix::Qmix::new(cfg, q, &actor, seed)?),
+            (None, None) => Box::new(actor_critic::ActorCritic::new(cfg, &actor, seed)?),
         };
-        let critic_vars = [VarMap::new(), VarMap::new()];
-        let critics = [build(&critic_vars[0])?, build(&critic_vars[1])?];
-        let target_vars = [VarMap::new(), VarMap::new()];
-        let targets = [build(&target_vars[0])?, build(&target_vars[1])?];
-        for k in 0..2 {
-            copy_vars(&critic_vars[k], &target_vars[k])?;
-        }
-        let (meta, actor): (Vec<_>, Vec<_>) = named_vars(&policy_vars)
-            .into_iter()
-            .partition(|(n, _)| is_meta(n));
-        let opt_actor = Adam::new(vec![
-            (cfg.algorithm.lr_actor, actor),
-            (cfg.algorithm.lr_meta, meta),
-        ])?;
-        let value_vars = VarMap::new();
-        let value = cfg
-            .ppo
-            .as_ref()
-            .map(|p| {
-                policy::nn::Mlp::new(
-                    escorts * cfg.model.actor.d_model,
-                    p.value_hidden,
-                    1,
-                    cfg.activation(),
-                    VarBuilder::from_varmap(&value_vars, DType::F32, &device),
-                    Kernels::Composed,
-                )
-            })
-            .transpose()?;
-        let qmix = cfg
-            .qmix
-            .as_ref()
-            .map(|q| qmix::Qmix::new(cfg, q, escorts, &policy, &policy_vars))
-            .transpose()?;
-        let critic_params: Vec<(String, Var)> = (0..2)
-            .flat_map(|k| {
-                named_vars(&critic_vars[k])
-                    .into_iter()
-                    .map(move |(n, v)| (format!("critic{k}.{n}"), v))
-            })
-            .chain(
-                named_vars(&value_vars)
-                    .into_iter()
-                    .map(|(n, v)| (format!("value.{n}"), v)),
-            )
-            .chain(qmix.iter().flat_map(|q| {
-                named_vars(&q.mixer_vars)
-                    .into_iter()
-                    .map(|(n, v)| (format!("mixer.{n}"), v))
-            }))
-            .collect();
-        let opt_critic = Adam::new(vec![(cfg.algorithm.lr_critic, critic_params)])?;
-        Ok(Self {
-            cfg: cfg.clone(),
-            escorts,
-            device,
-            policy_vars,
-            policy,
-            critic_vars,
-            critics,
-            target_vars,
-            targets,
-            value,
-            value_vars,
-            value_norm: [0.0; 3],
-            opt_actor,
-            opt_critic,
-            qmix,
-            updates: 0,
-            seed,
-        })
+        Ok(Self { actor, method })
+    }
+
+    /// The policy being trained.
+    pub fn actor(&self) -> &Actor {
+        &self.actor
+    }
+
+    /// The method, if it is an `M` (tests reach its networks this way).
+    pub fn method<M: Method + 'static>(&self) -> Option<&M> {
+        self.method.as_any().downcast_ref()
+    }
+
+    /// What experience the method learns from.
+    pub fn experience(&self) -> Experience {
+        self.method.experience()
+    }
+
+    /// Whether the run clones the teacher before the method learns.
+    pub fn clones(&self) -> bool {
+        self.method.clones()
+    }
+
+    /// The policy's variables (what a checkpoint's `weights.safetensors` holds).
+    pub fn policy_vars(&self) -> &VarMap {
+        self.actor.vars()
     }
 
     /// Scales the actor's (and the opponent encoder's) learning rates by
     /// `factor` from the next update on; 1 restores the configured rates.
     pub fn set_actor_lr_scale(&mut self, factor: f64) {
-        self.opt_actor.set_lr_scale(factor);
+        self.actor.set_lr_scale(factor);
     }
 
     /// Updates taken.
     pub fn updates(&self) -> u64 {
-        self.updates
+        self.actor.updates()
     }
 
     /// The training configuration.
     pub fn config(&self) -> &TrainConfig {
-        &self.cfg
+        self.actor.config()
     }
 
     /// Escorts per swarm.
     pub fn escorts(&self) -> usize {
-        self.escorts
+        self.actor.escorts()
     }
 
     /// The training-side policy (composed kernels, live weights).
     pub fn policy(&self) -> &Policy {
-        &self.policy
+        self.actor.policy()
     }
 
-    /// The critics (online) and their variables, for tests.
-    pub fn critics(&self) -> (&[Critic; 2], &[VarMap; 2]) {
-        (&self.critics, &self.critic_vars)
-    }
-
-    /// The target critics' variables, for tests.
-    pub fn target_vars(&self) -> &[VarMap; 2] {
-        &self.target_vars
-    }
-
-    /// An inference copy of the current policy (fused kernels, its own
-    /// instance, so caches built with older weights are rebuilt).
+    /// An inference copy of the current policy ([`Actor::snapshot`]).
     pub fn snapshot(&self) -> anyhow::Result<Policy> {
-        let tensors: HashMap<String, Tensor> = named_vars(&self.policy_vars)
-            .into_iter()
-            .map(|(n, v)| Ok((n, v.as_tensor().copy()?)))
-            .collect::<candle_core::Result<_>>()?;
-        let vb = VarBuilder::from_tensors(tensors, DType::F32, &self.device);
-        Ok(Policy::new(&self.cfg.model, vb)?
-            .with_normalization(self.policy.normalization().clone())?)
+        self.actor.snapshot()
     }
 
-    /// The behaviour-cloning weight at the current update (after pretraining).
-    pub fn bc_weight(&self, rl_updates: u64) -> f64 {
-        let a = &self.cfg.algorithm;
-        let f = (rl_updates as f64 / a.bc_decay_updates.max(1) as f64).min(1.0);
-        a.bc_weight + (a.bc_floor - a.bc_weight) * f
-    }
-
-    /// The kind of the actor-critic update after `rl_updates` of them: the
-    /// critics alone for the first `critic_warmup_updates`, then both, the
-    /// cloning weight decaying from the end of the warm-up.
+    /// The kind of the method's update after `rl_updates` of them
+    /// ([`Method::step_at`]).
     pub fn rl_step(&self, rl_updates: u64) -> Step {
-        let warmup = self.cfg.algorithm.critic_warmup_updates;
-        if rl_updates < warmup {
-            Step::Critic
-        } else {
-            Step::ActorCritic {
-                bc_weight: self.bc_weight(rl_updates - warmup),
-            }
-        }
+        self.method.step_at(rl_updates)
     }
 
-    /// One update on `batch`, of the kind `step` says.
+    /// One update on `batch`, of the kind `step` says: cloning by the
+    /// actor alone, anything else by the method.
     pub fn update(&mut self, batch: &Batch<'_>, step: Step) -> anyhow::Result<UpdateStats> {
-        if self.qmix.is_some() {
-            anyhow::ensure!(step != Step::Clone, "a QMIX run does not clone");
-            return self.qmix_update(batch);
+        if step == Step::Clone {
+            anyhow::ensure!(
+                self.method.clones(),
+                "this run's learning method does not clone"
+            );
+            return self.actor.clone_update(batch);
         }
-        let bc_weight = match step {
-            Step::Clone => return self.clone_update(batch),
-            Step::Critic => 0.0,
-            Step::ActorCritic { bc_weight } => bc_weight,
-        };
-        let a = self.cfg.algorithm.clone();
-        let l = self.losses(batch, bc_weight)?;
-        let critic_grads = l.critic.backward()?;
-        let norms_c = self.opt_critic.step(&critic_grads, a.grad_clip)?;
-        let norms_a = match step {
-            Step::Critic => vec![0.0; 2],
-            _ => {
-                let actor_grads = l.actor.backward()?;
-                self.opt_actor.step(&actor_grads, a.grad_clip)?
-            }
-        };
-        self.polyak(a.tau)?;
-        self.updates += 1;
-        let scalar = |x: &Tensor| -> anyhow::Result<f64> { Ok(f64::from(x.to_scalar::<f32>()?)) };
-        Ok(UpdateStats {
-            critic_loss: scalar(&l.critic)?,
-            actor_loss: scalar(&l.sac)?,
-            bc_loss: l.bc.as_ref().map(scalar).transpose()?.unwrap_or(0.0),
-            q_policy: scalar(&masked_mean(&l.q_policy, &batch.loss_mask, batch.count)?)?,
-            log_prob: scalar(&masked_mean(&l.log_prob, &batch.loss_mask, batch.count)?)?,
-            grad_norms: [norms_a[0], norms_a[1], norms_c[0]],
-        })
+        self.method.update(&mut self.actor, batch, step)
     }
 
-    /// One behaviour-cloning update of the actor alone: the actor's
-    /// sequence forward and [`cloning_loss`], no critic work (a few times
-    /// cheaper than an actor-critic update; the critics start learning with RL).
-    fn clone_update(&mut self, batch: &Batch<'_>) -> anyhow::Result<UpdateStats> {
-        let a = self.cfg.algorithm.clone();
-        let out = self
-            .policy
-            .forward_sequences(&batch.ticks, Pass::Training)?;
-        let mean = out.head.narrow(D::Minus1, 0, 2)?;
-        let log_std = out.head.narrow(D::Minus1, 2, 2)?.clamp(-5.0, 1.0)?;
-        let bc = cloning_loss(&mean, &log_std, batch, self.escorts)?
-            .ok_or_else(|| anyhow::anyhow!("a cloning batch without labelled ticks"))?;
-        let grads = bc.backward()?;
-        let norms = self.opt_actor.step(&grads, a.grad_clip)?;
-        self.updates += 1;
-        Ok(UpdateStats {
-            bc_loss: f64::from(bc.to_scalar::<f32>()?),
-            grad_norms: [norms[0], norms[1], 0.0],
-            ..UpdateStats::default()
-        })
+    /// One on-policy round on `round` ([`Method::round`]).
+    pub fn round(&mut self, round: &Replay, rng: &mut StdRng) -> anyhow::Result<RoundStats> {
+        self.method.round(&mut self.actor, round, rng)
     }
 
-    /// The actor-critic losses of `batch` at the current weights (see
-    /// [`Learner::update`]; cloning alone is `Learner::clone_update`).
-    /// The exploration noise is a function of the run's seed and the update
-    /// count, so a resumed run takes the same steps as an uninterrupted one.
-    pub fn losses(&self, batch: &Batch<'_>, bc_weight: f64) -> anyhow::Result<Losses> {
-        let a = self.cfg.algorithm.clone();
-        let mut rng =
-            StdRng::seed_from_u64(self.seed ^ self.updates.wrapping_mul(0x9e37_79b9_7f4a_7c15));
-        let e = self.escorts;
-        let out = self
-            .policy
-            .forward_sequences(&batch.ticks, Pass::Training)?;
-        let (b, _, t, _) = out.head.dims4()?;
-        let mean = out.head.narrow(D::Minus1, 0, 2)?;
-        let log_std = out.head.narrow(D::Minus1, 2, 2)?.clamp(-5.0, 1.0)?;
-        // Exploration noise from the learner's seeded generator (candle's
-        // own is not seedable per run), so a run is reproducible.
-        // A deterministic actor (MADDPG) acts at its mean: no noise.
-        let noise: Vec<f32> = if a.deterministic_noise.is_some() {
-            vec![0.0; mean.elem_count()]
-        } else {
-            (0..mean.elem_count())
-                .map(|_| rng.sample(rand_distr::StandardNormal))
-                .collect()
-        };
-        let eps = Tensor::from_vec(noise, mean.shape(), &self.device)?;
-        let u = (&mean + (log_std.exp()? * &eps)?)?;
-        let act = u.tanh()?; // [B, E, T, 2]
-        let squash = (act.sqr()?.neg()? + (1.0 + 1e-6))?.log()?.sum(D::Minus1)?;
-        let log_prob = (gaussian_log_prob(&eps, &log_std)? - squash)?.sum(1)?; // [B, T]
-        let joint = act.transpose(1, 2)?.contiguous()?.reshape((b, t, 2 * e))?;
-
-        let hidden = out.hidden.detach();
-        let attackers = batch.attackers(self.policy.normalization(), &self.device)?;
-        let valid = &out.valid;
-
-        // Targets: the next tick's soft value under the target critics.
-        let y = {
-            let joint_d = joint.detach();
-            let mut q_next: Option<Tensor> = None;
-            for target in &self.targets {
-                let s = target.state(&hidden, &attackers, valid)?.detach();
-                let q = target.q(&s, &joint_d)?.detach();
-                q_next = Some(match q_next {
-                    None => q,
-                    Some(p) => p.minimum(&q)?,
-                });
-            }
-            let v = (q_next.expect("two targets") - (log_prob.detach() * a.entropy)?)?;
-            let v_next = next_tick(&v)?;
-            // r + w (gamma phi(s') - phi(s)); phi(s') is 0 past a terminal step.
-            let shaping =
-                (((&batch.potential_next * a.gamma)? - &batch.potential)? * a.threat_shaping)?;
-            let reward = ((&batch.rewards + shaping)? * a.reward_scale)?;
-            (reward + ((v_next * &batch.not_done)? * a.gamma)?)?.detach()
-        };
-
-        // Critics.
-        let mut critic_loss = Tensor::zeros((), DType::F32, &self.device)?;
-        let mut states = Vec::with_capacity(2);
-        for critic in &self.critics {
-            let s = critic.state(&hidden, &attackers, valid)?;
-            let q = critic.q(&s, &batch.actions)?;
-            critic_loss =
-                (critic_loss + masked_mean(&(q - &y)?.sqr()?, &batch.loss_mask, batch.count)?)?;
-            states.push(s);
-        }
-
-        // Actor.
-        let q_pi = {
-            let q0 = self.critics[0].q(&states[0].detach(), &joint)?;
-            let q1 = self.critics[1].q(&states[1].detach(), &joint)?;
-            q0.minimum(&q1)?
-        };
-        let sac = masked_mean(
-            &((&log_prob * a.entropy)? - &q_pi)?,
-            &batch.loss_mask,
-            batch.count,
-        )?;
-        let bc = cloning_loss(&mean, &log_std, batch, e)?;
-        let mut actor_loss = match &bc {
-            Some(bc) => (&sac + (bc * bc_weight)?)?,
-            None => sac.clone(),
-        };
-        if a.action_l2 > 0.0 {
-            let penalty = masked_mean(
-                &mean.sqr()?.sum(D::Minus1)?.mean(1)?,
-                &batch.loss_mask,
-                batch.count,
-            )?;
-            actor_loss = (actor_loss + (penalty * a.action_l2)?)?;
-        }
-
-        Ok(Losses {
-            critic: critic_loss,
-            actor: actor_loss,
-            sac,
-            bc,
-            q_policy: q_pi,
-            log_prob,
-        })
-    }
-
-    /// `target = (1 - tau) target + tau online` for both critics.
-    pub fn polyak(&self, tau: f64) -> candle_core::Result<()> {
-        for k in 0..2 {
-            let online: HashMap<String, Var> =
-                named_vars(&self.critic_vars[k]).into_iter().collect();
-            for (name, target) in named_vars(&self.target_vars[k]) {
-                let src = &online[&name];
-                let mixed = ((target.as_tensor() * (1.0 - tau))? + (src.as_tensor() * tau)?)?;
-                target.set(&mixed)?;
-            }
-        }
-        Ok(())
-    }
-
-    /// The trainer state that is not in the policy weights: critics, target
-    /// critics, the value head (an on-policy run) and both optimizers'
-    /// moments, as named tensors.
+    /// The trainer state that is not in the policy weights: the method's
+    /// networks and the optimizers' moments, as named tensors.
     pub fn state_tensors(&self) -> HashMap<String, Tensor> {
         let mut out = HashMap::new();
-        for (n, v) in named_vars(&self.value_vars) {
-            out.insert(format!("value.{n}"), v.as_tensor().clone());
-        }
-        if self.value.is_some() {
-            // f64, so a resumed run normalizes as an uninterrupted one would.
-            let norm = Tensor::from_vec(self.value_norm.to_vec(), 3, &self.device)
-                .expect("three values make a tensor of shape 3");
-            out.insert("value_norm".into(), norm);
-        }
-        for k in 0..2 {
-            for (prefix, vm) in [
-                ("critic", &self.critic_vars[k]),
-                ("target", &self.target_vars[k]),
-            ] {
-                for (n, v) in named_vars(vm) {
-                    out.insert(format!("{prefix}{k}.{n}"), v.as_tensor().clone());
-                }
-            }
-        }
-        for (prefix, vm) in self.qmix.iter().flat_map(qmix::Qmix::saved) {
-            for (n, v) in named_vars(vm) {
-                out.insert(format!("{prefix}.{n}"), v.as_tensor().clone());
-            }
-        }
-        for (prefix, opt) in [
-            ("adam_actor", &self.opt_actor),
-            ("adam_critic", &self.opt_critic),
-        ] {
-            for (n, t) in opt.state() {
-                out.insert(format!("{prefix}.{n}"), t);
-            }
-        }
+        self.method.save(&mut out);
+        self.actor.save(&mut out);
         out
     }
 
-    /// Optimizer steps per optimizer (actor, critic).
+    /// Optimizer steps per optimizer (actor, method).
     pub fn optimizer_steps(&self) -> (u64, u64) {
-        (self.opt_actor.steps(), self.opt_critic.steps())
+        (
+            self.actor.optimizer_steps(),
+            self.method.optimizer().steps(),
+        )
     }
 
     /// Restores what [`Learner::state_tensors`] saved, plus counters.
@@ -755,54 +663,44 @@ impl Learner {
         updates: u64,
         optimizer_steps: (u64, u64),
     ) -> anyhow::Result<()> {
-        for k in 0..2 {
-            for (prefix, vm) in [
-                ("critic", &self.critic_vars[k]),
-                ("target", &self.target_vars[k]),
-            ] {
-                restore_vars(state, &format!("{prefix}{k}"), vm)?;
-            }
-        }
-        restore_vars(state, "value", &self.value_vars)?;
-        for (prefix, vm) in self.qmix.iter().flat_map(qmix::Qmix::saved) {
-            restore_vars(state, prefix, vm)?;
-        }
-        if self.value.is_some() {
-            let t = state
-                .get("value_norm")
-                .ok_or_else(|| anyhow::anyhow!("trainer state lacks value_norm"))?;
-            let v = t.to_dtype(DType::F64)?.to_vec1::<f64>()?;
-            self.value_norm = v
-                .try_into()
-                .map_err(|_| anyhow::anyhow!("trainer state value_norm has the wrong shape"))?;
-        }
-        let sub = |prefix: &str| -> HashMap<String, Tensor> {
-            state
-                .iter()
-                .filter_map(|(k, v)| {
-                    k.strip_prefix(prefix)
-                        .and_then(|r| r.strip_prefix('.'))
-                        .map(|r| (r.to_string(), v.clone()))
-                })
-                .collect()
-        };
-        self.opt_actor
-            .restore(&sub("adam_actor"), optimizer_steps.0)?;
-        self.opt_critic
-            .restore(&sub("adam_critic"), optimizer_steps.1)?;
-        self.updates = updates;
-        Ok(())
+        self.method.restore(state, optimizer_steps.1)?;
+        self.actor.restore(state, updates, optimizer_steps.0)
     }
 
     /// Loads policy weights from a safetensors file into the live variables.
     pub fn load_policy_weights(&mut self, path: &Path) -> anyhow::Result<()> {
-        let tensors = candle_core::safetensors::load(path, &self.device)?;
-        for (name, var) in named_vars(&self.policy_vars) {
-            let t = tensors
-                .get(&name)
-                .ok_or_else(|| anyhow::anyhow!("{} lacks {name}", path.display()))?;
-            var.set(t)?;
+        self.actor.load_weights(path)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What `trainer serve` reads before it builds anything is what the
+    /// built learner's method says, for every preset.
+    #[test]
+    fn the_experience_known_before_a_run_is_its_method_s() {
+        for name in ["cpu", "cpu-rl", "mappo", "gnn-ac", "maddpg", "qmix"] {
+            let cfg = TrainConfig::preset(name).unwrap();
+            let init = policy::checkpoint::seeded_weights(&cfg.model, 1).unwrap();
+            let l = Learner::new(&cfg, 4, &init, Normalization::default(), 1).unwrap();
+            assert_eq!(l.experience(), experience_of(&cfg), "{name}");
+            let critics = l.method::<actor_critic::ActorCritic>().is_some();
+            assert_eq!(
+                critics,
+                cfg.ppo.is_none() && cfg.qmix.is_none(),
+                "{name}: only the actor-critic has critics"
+            );
+            // A method's state and the actor's moments are all a checkpoint
+            // holds, and the critics appear only where they are trained.
+            let state = l.state_tensors();
+            assert!(state.keys().any(|k| k.starts_with("adam_actor.")), "{name}");
+            assert_eq!(
+                state.keys().any(|k| k.starts_with("critic0.")),
+                critics,
+                "{name}"
+            );
         }
-        Ok(())
     }
 }

@@ -54,6 +54,7 @@ pub mod curriculum;
 pub mod doctrine;
 pub mod eval;
 pub mod ingest;
+pub mod init;
 pub mod learner;
 pub mod normalize;
 pub mod planner;

@@ -159,6 +159,15 @@ enum Command {
         #[arg(long)]
         quiet: bool,
     },
+    /// Print a training preset's whole configuration as JSON (what a run
+    /// started from it writes to its `config.json`), after `--set`.
+    Preset {
+        /// The preset.
+        name: String,
+        /// Set any field by its dotted path (repeatable), as `train --set`.
+        #[arg(long = "set", value_name = "FIELD=VALUE")]
+        set: Vec<String>,
+    },
     /// Upload MCAP episode files to a running `trainer serve`.
     Upload {
         /// The trainer API, e.g. http://127.0.0.1:50061.
@@ -511,10 +520,7 @@ impl Overrides {
             config.scenario = self.scenario.join(",");
         }
         for field in &self.set {
-            let (path, value) = field
-                .split_once('=')
-                .ok_or_else(|| anyhow::anyhow!("--set {field:?}: expected FIELD=VALUE"))?;
-            config.set(path.trim(), value.trim())?;
+            config.assign(field)?;
         }
         Ok(())
     }
@@ -676,6 +682,15 @@ fn main() -> anyhow::Result<()> {
                 max_upload_bytes,
             };
             trainer::serve::run(opts, listen)
+        }
+        Command::Preset { name, set } => {
+            let mut config = trainer::TrainConfig::preset(&name)?;
+            for field in &set {
+                config.assign(field)?;
+            }
+            config.validate()?;
+            println!("{}", serde_json::to_string_pretty(&config)?);
+            Ok(())
         }
         Command::Upload { server, files } => runtime()?.block_on(async {
             let mut c = trainer_client(&server).await?;

@@ -15,6 +15,8 @@ use policy::state::{ActionMode, SwarmState};
 use sim::Opponent;
 use sim::{EscortController, Preset, ScriptedEscort};
 use trainer::critic::{Critic, GatLayer};
+use trainer::learner::actor_critic::ActorCritic;
+use trainer::learner::qmix::Qmix;
 use trainer::learner::{Batch, Learner, Step};
 use trainer::replay::{Replay, Source, StoredEpisode};
 use trainer::TrainConfig;
@@ -68,6 +70,11 @@ fn replay_of(episodes: usize, ticks: usize) -> Replay {
             .unwrap();
     }
     replay
+}
+
+/// The actor-critic method of `l`'s run.
+fn ac(l: &Learner) -> &ActorCritic {
+    l.method::<ActorCritic>().expect("an actor-critic run")
 }
 
 fn learner(cfg: &TrainConfig, replay: &Replay) -> Learner {
@@ -131,11 +138,11 @@ fn every_trainable_tensor_receives_a_gradient() {
         .map(|i| replay.segment_at(i, 59, cfg.algorithm.segment, cfg.burn_in()))
         .collect();
     let batch = Batch::new(&replay, &segments, &Device::Cpu).unwrap();
-    let losses = learner.losses(&batch, 0.5).unwrap();
+    let losses = ac(&learner).losses(learner.actor(), &batch, 0.5).unwrap();
     let actor = losses.actor.backward().unwrap();
     let critic = losses.critic.backward().unwrap();
 
-    let policy_vars = vars(&learner.policy_vars);
+    let policy_vars = vars(learner.policy_vars());
     // An attention pool's score bias shifts every element's score alike, and
     // a softmax does not see a shift: its gradient is zero in exact
     // arithmetic and only rounding noise here (sometimes exactly zero). It
@@ -176,7 +183,7 @@ fn every_trainable_tensor_receives_a_gradient() {
             "no {part} tensors checked"
         );
     }
-    let (_, critic_vars) = learner.critics();
+    let (_, critic_vars) = ac(&learner).critics();
     for (k, vm) in critic_vars.iter().enumerate() {
         let vs = vars(vm);
         assert!(vs.len() > 10, "critic {k} has {} tensors", vs.len());
@@ -365,17 +372,17 @@ fn polyak_moves_targets_by_tau() {
     learner
         .update(&batch, Step::ActorCritic { bc_weight: 0.5 })
         .unwrap();
-    let (_, online) = learner.critics();
+    let (_, online) = ac(&learner).critics();
     let snapshot = |vm: &VarMap| -> HashMap<String, Vec<f32>> {
         vars(vm)
             .into_iter()
             .map(|(n, v)| (n, v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()))
             .collect()
     };
-    let before = snapshot(&learner.target_vars()[0]);
+    let before = snapshot(&ac(&learner).target_vars()[0]);
     let on = snapshot(&online[0]);
-    learner.polyak(0.25).unwrap();
-    let after = snapshot(&learner.target_vars()[0]);
+    ac(&learner).polyak(0.25).unwrap();
+    let after = snapshot(&ac(&learner).target_vars()[0]);
     let mut moved = 0;
     for (name, t0) in &before {
         for ((a, b), o) in after[name].iter().zip(t0).zip(&on[name]) {
@@ -400,7 +407,7 @@ fn a_restored_learner_takes_the_same_step() {
     // Save policy weights and trainer state as a checkpoint does, restore into a fresh learner.
     let dir = tempfile::tempdir().unwrap();
     let weights = dir.path().join("w.safetensors");
-    a.policy_vars.save(&weights).unwrap();
+    a.policy_vars().save(&weights).unwrap();
     let state_path = dir.path().join("s.safetensors");
     candle_core::safetensors::save(&a.state_tensors(), &state_path).unwrap();
     let mut b = learner(&cfg, &replay);
@@ -416,7 +423,10 @@ fn a_restored_learner_takes_the_same_step() {
         .unwrap();
     assert_eq!(sa.critic_loss, sb.critic_loss);
     assert_eq!(sa.actor_loss, sb.actor_loss);
-    for ((n, va), (_, vb)) in vars(&a.policy_vars).iter().zip(vars(&b.policy_vars).iter()) {
+    for ((n, va), (_, vb)) in vars(a.policy_vars())
+        .iter()
+        .zip(vars(b.policy_vars()).iter())
+    {
         let x: Vec<f32> = va.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
         let y: Vec<f32> = vb.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
         assert_eq!(x, y, "{n} differs after the same step");
@@ -592,24 +602,24 @@ fn a_critic_step_moves_the_critics_and_leaves_the_actor_where_it_was() {
             .map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
             .collect()
     };
-    let (actor0, critic0) = (flat(&l.policy_vars), flat(&l.critics().1[0]));
+    let (actor0, critic0) = (flat(l.policy_vars()), flat(&ac(&l).critics().1[0]));
     let s = l.update(&batch, Step::Critic).unwrap();
     assert!(s.critic_loss > 0.0, "{s:?}");
     assert_eq!(s.grad_norms[..2], [0.0, 0.0], "the actor took no step");
     assert_eq!(
-        flat(&l.policy_vars),
+        flat(l.policy_vars()),
         actor0,
         "a critic step moved the actor"
     );
     assert_ne!(
-        flat(&l.critics().1[0]),
+        flat(&ac(&l).critics().1[0]),
         critic0,
         "a critic step left the critic"
     );
     l.update(&batch, Step::ActorCritic { bc_weight: 0.5 })
         .unwrap();
     assert_ne!(
-        flat(&l.policy_vars),
+        flat(l.policy_vars()),
         actor0,
         "an actor-critic step left the actor"
     );
@@ -645,9 +655,15 @@ fn threat_shaping_adds_the_discounted_change_of_potential_to_the_targets() {
         "no attacker inside the shaping radius in the whole batch"
     );
     assert!(phi.iter().flatten().all(|&p| p <= 0.0));
-    let plain = learner(&cfg, &replay).losses(&batch, 0.5).unwrap();
+    let plain_learner = learner(&cfg, &replay);
+    let plain = ac(&plain_learner)
+        .losses(plain_learner.actor(), &batch, 0.5)
+        .unwrap();
     cfg.algorithm.threat_shaping = 0.5;
-    let shaped = learner(&cfg, &replay).losses(&batch, 0.5).unwrap();
+    let shaped_learner = learner(&cfg, &replay);
+    let shaped = ac(&shaped_learner)
+        .losses(shaped_learner.actor(), &batch, 0.5)
+        .unwrap();
     let (a, b) = (
         plain.critic.to_scalar::<f32>().unwrap(),
         shaped.critic.to_scalar::<f32>().unwrap(),
@@ -701,7 +717,7 @@ fn a_ppo_round_raises_the_likelihood_of_advantaged_actions_against_the_rest() {
     };
     let mean_log_prob = |l: &Learner, i: usize| -> f32 {
         let batch = Batch::new(&replay, &[whole(i)], &Device::Cpu).unwrap();
-        l.action_log_probs(&batch)
+        trainer::learner::ppo::action_log_probs(l.actor(), &batch)
             .unwrap()
             .mean_all()
             .unwrap()
@@ -710,7 +726,7 @@ fn a_ppo_round_raises_the_likelihood_of_advantaged_actions_against_the_rest() {
     };
     let before = [mean_log_prob(&l, 0), mean_log_prob(&l, 1)];
     let mut rng = rand::rngs::StdRng::seed_from_u64(4);
-    let stats = l.ppo_round(&replay, &mut rng).unwrap();
+    let stats = l.round(&replay, &mut rng).unwrap();
     let after = [mean_log_prob(&l, 0), mean_log_prob(&l, 1)];
     // Both can fall (a wider policy lowers the punished actions' likelihood
     // more than the rewarded ones'); the gap between them is what the
@@ -757,7 +773,11 @@ fn qmix_td_error_falls_on_a_fixed_batch() {
     let replay = replay_of(2, 60);
     let mut l = learner(&cfg, &replay);
     let batch = fixed_batch(&cfg, &replay);
-    let (loss0, _) = l.qmix_loss(&batch).unwrap();
+    let (loss0, _) = l
+        .method::<Qmix>()
+        .expect("a QMIX run")
+        .loss(l.actor(), &batch)
+        .unwrap();
     let loss0 = loss0.to_scalar::<f32>().unwrap();
     let first = l.update(&batch, Step::Critic).unwrap();
     let mut last = first;
@@ -778,4 +798,52 @@ fn qmix_td_error_falls_on_a_fixed_batch() {
     // QMIX never clones.
     let err = l.update(&batch, Step::Clone).unwrap_err().to_string();
     assert!(err.contains("does not clone"), "{err}");
+}
+
+/// The shaped reward is one formula in two forms: per batch (the
+/// actor-critic's and QMIX's targets) and per episode (PPO's advantages)
+/// give the same value at every transition, terminal steps included.
+#[test]
+fn the_batch_and_episode_forms_of_the_shaped_reward_agree() {
+    let mut cfg = TrainConfig::cpu_rl();
+    cfg.algorithm.threat_shaping = 0.5;
+    cfg.algorithm.reward_scale = 2.0;
+    let replay = replay_of(2, 60);
+    let shaping = trainer::learner::Shaping::of(&cfg.algorithm);
+    let mut compared = 0;
+    for i in 0..replay.len() {
+        let ep = replay.episode(i);
+        let n = ep.transitions();
+        let whole = trainer::replay::Segment {
+            episode: i,
+            start: 0,
+            lo: 0,
+            end: n,
+        };
+        let batch = Batch::new(&replay, &[whole], &Device::Cpu).unwrap();
+        let from_batch: Vec<f32> = batch
+            .shaped_rewards(&cfg.algorithm)
+            .unwrap()
+            .to_vec2()
+            .unwrap()[0]
+            .clone();
+        let from_episode = shaping.episode(ep);
+        assert_eq!(from_episode.len(), n);
+        let t = from_batch.len();
+        for (j, r) in from_episode.iter().enumerate() {
+            let b = from_batch[whole.position(t, j)];
+            assert!(
+                (r - b).abs() < 1e-5,
+                "episode {i} transition {j}: {r} against {b}"
+            );
+            compared += 1;
+        }
+        let raw: f32 = ep.rewards.iter().sum();
+        let shaped: f32 = from_episode.iter().sum();
+        assert!(
+            (shaped - 2.0 * raw).abs() > 1e-6,
+            "the shaping added nothing"
+        );
+    }
+    assert!(compared > 100, "{compared}");
 }

@@ -1,5 +1,6 @@
-//! The on-policy update of the MAPPO baseline ([`crate::config::PpoConfig`]):
-//! one [`Learner::ppo_round`] per round of freshly collected episodes.
+//! The on-policy method of the MAPPO baseline ([`crate::config::PpoConfig`]):
+//! [`Ppo`], its centralized value head and the head's optimizer, learning
+//! from one [`Method::round`] of freshly collected episodes at a time.
 //!
 //! 1. The round's episodes are cut into segments of `segment` loss ticks
 //!    (each tick in exactly one segment, with the actor's burn-in before).
@@ -9,43 +10,33 @@
 //!    the same for old and new policy and leaves the ratio alone) and the
 //!    value `V(s)` of the centralized head.
 //! 3. GAE (Schulman et al. 2016) on the team reward (with the run's
-//!    potential-based shaping, `AlgorithmConfig::threat_shaping`, and
-//!    `reward_scale`), per episode, `V = 0` past its terminal tick; advantages normalized over the round; the
+//!    shaped reward, [`Shaping::episode`]), per episode, `V = 0` past its terminal tick; advantages normalized over the round; the
 //!    returns `A + V` are the value targets.
 //! 4. `epochs` passes over the segments in shuffled minibatches, each one
 //!    step of `-L_clip + c_v (V - R)^2 - c_e H`, the clipped surrogate
 //!    averaged over escorts (every escort shares the team's advantage, as
 //!    MAPPO does with a shared reward).
 
+use std::collections::HashMap;
+
+use candle_core::{DType, Tensor, D};
+use candle_nn::VarMap;
+use policy::nn::{Kernels, Mlp, Pass};
+use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 
-use super::*;
-use crate::config::PpoConfig;
+use super::actor::Actor;
+use super::{
+    gaussian_log_prob, masked_mean, named_vars, Batch, Experience, Method, RoundStats, Shaping,
+    Step, UpdateStats,
+};
+use crate::adam::Adam;
+use crate::config::{PpoConfig, TrainConfig};
+use crate::replay::{Replay, Segment};
 
 /// Executed actions are clipped to this before `atanh` (a sampled action
 /// can round to the bound in `f32`).
 const ACTION_CLIP: f64 = 0.99999;
-
-/// What one round of PPO measured (means over its minibatch updates).
-#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
-pub struct PpoStats {
-    /// Minibatch updates taken.
-    pub updates: u64,
-    /// The clipped surrogate loss (negated objective).
-    pub policy_loss: f64,
-    /// Mean squared error of the value head on the returns.
-    pub value_loss: f64,
-    /// Mean Gaussian entropy per escort, nats.
-    pub entropy: f64,
-    /// Mean `log pi_old - log pi_new` on the minibatches (the KL estimate).
-    pub approx_kl: f64,
-    /// Fraction of (escort, tick) ratios outside the clip range.
-    pub clip_fraction: f64,
-    /// Loss transitions in the round.
-    pub transitions: u64,
-    /// Standard deviation of the raw advantages (before normalizing).
-    pub advantage_std: f64,
-}
 
 /// Per-episode quantities of a round, indexed by transition.
 struct Targets {
@@ -105,22 +96,67 @@ pub(crate) fn gae(
     (adv, ret)
 }
 
-impl Learner {
-    /// The log-density, per escort and tick `[B, E, T]`, of the actions
-    /// `batch` holds under the current policy (before the squash, as PPO's
-    /// ratio reads it).
-    pub fn action_log_probs(&self, batch: &Batch<'_>) -> anyhow::Result<Tensor> {
-        let out = self
-            .policy
-            .forward_sequences(&batch.ticks, Pass::Inference)?;
-        let mean = out.head.narrow(D::Minus1, 0, 2)?;
-        let log_std = out.head.narrow(D::Minus1, 2, 2)?.clamp(-5.0, 1.0)?;
-        Ok(action_log_prob(
-            &mean,
-            &log_std,
-            &batch.actions,
-            self.escorts,
-        )?)
+/// The log-density, per escort and tick `[B, E, T]`, of the actions
+/// `batch` holds under `actor`'s current policy (before the squash, as
+/// PPO's ratio reads it).
+pub fn action_log_probs(actor: &Actor, batch: &Batch<'_>) -> anyhow::Result<Tensor> {
+    let out = actor
+        .policy()
+        .forward_sequences(&batch.ticks, Pass::Inference)?;
+    let mean = out.head.narrow(D::Minus1, 0, 2)?;
+    let log_std = out.head.narrow(D::Minus1, 2, 2)?.clamp(-5.0, 1.0)?;
+    Ok(action_log_prob(
+        &mean,
+        &log_std,
+        &batch.actions,
+        actor.escorts(),
+    )?)
+}
+
+/// MAPPO's centralized value head (every escort's hidden state at a tick,
+/// joined, to `V(s)`), its target normalization and its optimizer.
+pub struct Ppo {
+    cfg: TrainConfig,
+    ppo: PpoConfig,
+    value_vars: VarMap,
+    value: Mlp,
+    /// The value head's target normalization (MAPPO's value
+    /// normalization): the returns' running mean and mean square, averaged
+    /// over the rounds so far, and the rounds counted.
+    value_norm: [f64; 3],
+    opt: Adam,
+}
+
+impl Ppo {
+    /// A fresh value head (seeded by `seed`) over `actor`'s hidden states.
+    pub fn new(
+        cfg: &TrainConfig,
+        ppo: &PpoConfig,
+        actor: &Actor,
+        seed: u64,
+    ) -> anyhow::Result<Self> {
+        let value_vars = VarMap::new();
+        let value = Mlp::new(
+            actor.escorts() * cfg.model.actor.d_model,
+            ppo.value_hidden,
+            1,
+            cfg.activation(),
+            crate::init::var_builder(&value_vars, seed, "value", actor.device()),
+            Kernels::Composed,
+        )?;
+        let params = named_vars(&value_vars)
+            .into_iter()
+            .map(|(n, v)| (format!("value.{n}"), v))
+            .collect();
+        let opt = Adam::new(vec![(cfg.algorithm.lr_critic, params)])?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            ppo: ppo.clone(),
+            value_vars,
+            value,
+            value_norm: [0.0; 3],
+            opt,
+        })
     }
 
     /// The returns' running mean and deviation (0 and 1 before any round).
@@ -138,14 +174,11 @@ impl Learner {
     /// `V` `[B, T]` over `batch`.
     fn policy_and_value(
         &self,
+        actor: &Actor,
         batch: &Batch<'_>,
         pass: Pass,
     ) -> anyhow::Result<(Tensor, Tensor, Tensor)> {
-        let value = self
-            .value
-            .as_ref()
-            .ok_or_else(|| anyhow::anyhow!("not an on-policy run (no value head)"))?;
-        let out = self.policy.forward_sequences(&batch.ticks, pass)?;
+        let out = actor.policy().forward_sequences(&batch.ticks, pass)?;
         let mean = out.head.narrow(D::Minus1, 0, 2)?;
         let log_std = out.head.narrow(D::Minus1, 2, 2)?.clamp(-5.0, 1.0)?;
         let (b, e, t, d) = out.hidden.dims4()?;
@@ -154,19 +187,20 @@ impl Learner {
             .transpose(1, 2)?
             .contiguous()?
             .reshape((b, t, e * d))?;
-        let v = value.forward(&joined)?.squeeze(D::Minus1)?;
+        let v = self.value.forward(&joined)?.squeeze(D::Minus1)?;
         Ok((mean, log_std, v))
     }
 
-    /// One round of PPO on `replay` (the round's episodes, collected by the
-    /// current weights), minibatches shuffled by `rng`.
-    pub fn ppo_round(&mut self, replay: &Replay, rng: &mut StdRng) -> anyhow::Result<PpoStats> {
-        let p = self
-            .cfg
-            .ppo
-            .clone()
-            .ok_or_else(|| anyhow::anyhow!("ppo_round in a run without a ppo configuration"))?;
-        let (gamma, e) = (self.cfg.algorithm.gamma, self.escorts);
+    /// One round of PPO on `replay` (the round's episodes, collected by
+    /// `actor`'s current weights), minibatches shuffled by `rng`.
+    fn ppo_round(
+        &mut self,
+        actor: &mut Actor,
+        replay: &Replay,
+        rng: &mut StdRng,
+    ) -> anyhow::Result<RoundStats> {
+        let p = self.ppo.clone();
+        let (gamma, e) = (self.cfg.algorithm.gamma, actor.escorts());
         let burn_in = self.cfg.burn_in();
         let mut segments = Vec::new();
         for i in 0..replay.len() {
@@ -191,8 +225,8 @@ impl Learner {
             .collect();
         let (v_mean, v_std) = self.value_scale();
         for chunk in segments.chunks(p.minibatch_segments) {
-            let batch = Batch::new(replay, chunk, &self.device)?;
-            let (mean, log_std, v) = self.policy_and_value(&batch, Pass::Inference)?;
+            let batch = Batch::new(replay, chunk, actor.device())?;
+            let (mean, log_std, v) = self.policy_and_value(actor, &batch, Pass::Inference)?;
             let lp = action_log_prob(&mean, &log_std, &batch.actions, e)?.to_vec3::<f32>()?;
             let v: Vec<Vec<f32>> = v
                 .to_vec2::<f32>()?
@@ -217,22 +251,10 @@ impl Learner {
             }
         }
         let (mut advantage, mut returns) = (Vec::new(), Vec::new());
-        let w = self.cfg.algorithm.threat_shaping;
+        let shaping = Shaping::of(&self.cfg.algorithm);
         for (i, v) in values.iter().enumerate() {
             let ep = replay.episode(i);
-            let n = ep.transitions();
-            // r + w (gamma phi(s') - phi(s)), phi(s') 0 past a terminal step.
-            let rewards: Vec<f32> = (0..n)
-                .map(|j| {
-                    let next = if j + 1 == n && ep.terminal {
-                        0.0
-                    } else {
-                        f64::from(threat_potential(&ep.ticks[j + 1]))
-                    };
-                    let shaping = w * (gamma * next - f64::from(threat_potential(&ep.ticks[j])));
-                    ((f64::from(ep.rewards[j]) + shaping) * self.cfg.algorithm.reward_scale) as f32
-                })
-                .collect();
+            let rewards = shaping.episode(ep);
             let (a, r) = gae(&rewards, v, ep.terminal, gamma, p.gae_lambda);
             advantage.push(a);
             returns.push(r);
@@ -261,15 +283,15 @@ impl Learner {
             returns,
         };
 
-        let mut stats = PpoStats {
+        let mut stats = RoundStats {
             transitions: all.len() as u64,
             advantage_std: std_a,
-            ..PpoStats::default()
+            ..RoundStats::default()
         };
         for _ in 0..p.epochs {
             segments.shuffle(rng);
             for chunk in segments.chunks(p.minibatch_segments) {
-                let s = self.ppo_update(replay, chunk, &targets, &p)?;
+                let s = self.ppo_update(actor, replay, chunk, &targets)?;
                 stats.updates += 1;
                 stats.policy_loss += s[0];
                 stats.value_loss += s[1];
@@ -295,13 +317,14 @@ impl Learner {
     /// approximate KL and clip fraction.
     fn ppo_update(
         &mut self,
+        actor: &mut Actor,
         replay: &Replay,
         segments: &[Segment],
         targets: &Targets,
-        p: &PpoConfig,
     ) -> anyhow::Result<[f64; 5]> {
-        let (clip, e) = (p.clip, self.escorts);
-        let batch = Batch::new(replay, segments, &self.device)?;
+        let p = &self.ppo;
+        let (clip, e, device) = (p.clip, actor.escorts(), actor.device().clone());
+        let batch = Batch::new(replay, segments, &device)?;
         let (b, t) = batch.loss_mask.dims2()?;
         let mut old = vec![0f32; b * e * t];
         let mut adv = vec![0f32; b * t];
@@ -316,11 +339,11 @@ impl Learner {
                 ret[row * t + at] = targets.returns[s.episode][j];
             }
         }
-        let old = Tensor::from_vec(old, (b, e, t), &self.device)?;
-        let adv = Tensor::from_vec(adv, (b, t), &self.device)?;
-        let ret = Tensor::from_vec(ret, (b, t), &self.device)?;
+        let old = Tensor::from_vec(old, (b, e, t), &device)?;
+        let adv = Tensor::from_vec(adv, (b, t), &device)?;
+        let ret = Tensor::from_vec(ret, (b, t), &device)?;
 
-        let (mean, log_std, v) = self.policy_and_value(&batch, Pass::Training)?;
+        let (mean, log_std, v) = self.policy_and_value(actor, &batch, Pass::Training)?;
         let lp = action_log_prob(&mean, &log_std, &batch.actions, e)?;
         // Clamped so a padded tick's ratio stays finite under its zero mask.
         let log_ratio = (&lp - &old)?.clamp(-20.0, 20.0)?;
@@ -340,9 +363,9 @@ impl Learner {
             ((&policy_loss + (&value_loss * p.value_coef)?)? - (&entropy * p.entropy_coef)?)?;
         let grads = loss.backward()?;
         let clip_norm = self.cfg.algorithm.grad_clip;
-        self.opt_actor.step(&grads, clip_norm)?;
-        self.opt_critic.step(&grads, clip_norm)?;
-        self.updates += 1;
+        actor.step(&grads, clip_norm)?;
+        self.opt.step(&grads, clip_norm)?;
+        actor.count_update();
 
         let kl = masked_mean(&log_ratio.neg()?.mean(1)?, &batch.loss_mask, batch.count)?;
         let outside = ((&ratio - 1.0)?.abs()?.gt(clip)?.to_dtype(DType::F32)?).mean(1)?;
@@ -355,6 +378,73 @@ impl Learner {
             scalar(&kl)?,
             scalar(&clipped)?,
         ])
+    }
+}
+
+impl Method for Ppo {
+    fn experience(&self) -> Experience {
+        Experience::Rounds {
+            episodes: self.ppo.episodes_per_round,
+        }
+    }
+
+    fn clones(&self) -> bool {
+        false
+    }
+
+    fn update(
+        &mut self,
+        _actor: &mut Actor,
+        _batch: &Batch<'_>,
+        _step: Step,
+    ) -> anyhow::Result<UpdateStats> {
+        anyhow::bail!(
+            "PPO learns from whole rounds of the current policy's episodes, not from replay batches"
+        )
+    }
+
+    fn round(
+        &mut self,
+        actor: &mut Actor,
+        round: &Replay,
+        rng: &mut StdRng,
+    ) -> anyhow::Result<RoundStats> {
+        self.ppo_round(actor, round, rng)
+    }
+
+    fn networks(&self) -> Vec<(String, &VarMap)> {
+        vec![("value".into(), &self.value_vars)]
+    }
+
+    fn optimizer(&self) -> &Adam {
+        &self.opt
+    }
+
+    fn optimizer_mut(&mut self) -> &mut Adam {
+        &mut self.opt
+    }
+
+    /// The value normalization, in f64, so a resumed run normalizes as an
+    /// uninterrupted one would.
+    fn save_more(&self, out: &mut HashMap<String, Tensor>) {
+        let norm = Tensor::from_vec(self.value_norm.to_vec(), 3, &candle_core::Device::Cpu)
+            .expect("three values make a tensor of shape 3");
+        out.insert("value_norm".into(), norm);
+    }
+
+    fn restore_more(&mut self, state: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+        let t = state
+            .get("value_norm")
+            .ok_or_else(|| anyhow::anyhow!("trainer state lacks value_norm"))?;
+        let v = t.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        self.value_norm = v
+            .try_into()
+            .map_err(|_| anyhow::anyhow!("trainer state value_norm has the wrong shape"))?;
+        Ok(())
+    }
+
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
     }
 }
 

@@ -1,6 +1,7 @@
-//! The value-based update of the QMIX baseline ([`crate::config::QmixConfig`],
-//! Rashid et al. 2018): one [`Learner::update`] of a run whose policy has a
-//! discrete head.
+//! The value-based method of the QMIX baseline ([`crate::config::QmixConfig`],
+//! Rashid et al. 2018): [`Qmix`], the mixer, the targets and the mixer's
+//! optimizer, learning by one [`Method::update`] per replay batch of a run
+//! whose policy has a discrete head.
 //!
 //! 1. The policy's sequence forward gives every escort's utilities
 //!    `Q_e(o_e, .)` over the action grid at every tick of the sampled
@@ -12,16 +13,23 @@
 //!    greedy action (what lets the escorts act alone when served).
 //! 3. Target `y = r + gamma (1 - done) Q_tot'(s', a*)`, `a*_e = argmax
 //!    Q_e(o'_e, .)` of the online utilities, valued by the target utilities
-//!    and target mixer (double Q); `r` carries the run's potential-based
-//!    shaping and reward scale, as every learner here.
+//!    and target mixer (double Q); `r` is the batch's shaped reward
+//!    ([`Batch::shaped_rewards`]), as every method's here.
 //! 4. One Adam step of `(Q_tot - y)^2` on the utilities (the actor's
 //!    groups) and the mixer (the critic's group); the targets are copies,
 //!    refreshed every `target_every` updates.
 
-use policy::nn::{Linear, Mlp};
+use candle_core::{Tensor, D};
+use candle_nn::{VarBuilder, VarMap};
+use policy::nn::{Kernels, Linear, Mlp, Pass};
+use policy::Policy;
 
-use super::*;
-use crate::config::QmixConfig;
+use super::actor::Actor;
+use super::{
+    copy_vars, masked_mean, named_vars, next_tick, Batch, Experience, Method, Step, UpdateStats,
+};
+use crate::adam::Adam;
+use crate::config::{QmixConfig, TrainConfig};
 
 /// The mixing network: `Q_tot = elu(q W1(s) + b1(s)) W2(s) + V(s)`, with
 /// `W1 = |hyper_w1(s)|` and `W2 = |hyper_w2(s)|` (two-layer hypernetworks),
@@ -77,9 +85,10 @@ impl Mixer {
 }
 
 /// QMIX's networks besides the online utilities (the policy itself): the
-/// mixer and the targets of both.
+/// mixer, the targets of both, and the mixer's optimizer.
 pub struct Qmix {
-    cfg: QmixConfig,
+    cfg: TrainConfig,
+    qmix: QmixConfig,
     /// The mixer's variables (trained in the critic's Adam group).
     pub mixer_vars: VarMap,
     mixer: Mixer,
@@ -87,58 +96,60 @@ pub struct Qmix {
     target_mixer: Mixer,
     target_policy_vars: VarMap,
     target_policy: Policy,
+    opt: Adam,
 }
 
 impl Qmix {
-    /// Fresh mixers for `escorts` escorts of hidden width `d`, and a target
-    /// copy of `policy` (its variables `policy_vars`).
+    /// Fresh mixers (seeded by `seed`) over `actor`'s escorts, and a target
+    /// copy of its policy.
     pub fn new(
         cfg: &TrainConfig,
         q: &QmixConfig,
-        escorts: usize,
-        policy: &Policy,
-        policy_vars: &VarMap,
+        actor: &Actor,
+        seed: u64,
     ) -> anyhow::Result<Self> {
-        let device = Device::Cpu;
+        let device = actor.device();
+        let escorts = actor.escorts();
         let state = escorts * cfg.model.actor.d_model;
-        let build = |vm: &VarMap| {
+        let build = |vm: &VarMap, network: &str| {
             Mixer::new(
                 q,
                 cfg.activation(),
                 state,
                 escorts,
-                VarBuilder::from_varmap(vm, DType::F32, &device),
+                crate::init::var_builder(vm, seed, network, device),
             )
         };
         let (mixer_vars, target_mixer_vars) = (VarMap::new(), VarMap::new());
-        let (mixer, target_mixer) = (build(&mixer_vars)?, build(&target_mixer_vars)?);
+        let (mixer, target_mixer) = (
+            build(&mixer_vars, "mixer")?,
+            build(&target_mixer_vars, "target_mixer")?,
+        );
         copy_vars(&mixer_vars, &target_mixer_vars)?;
         let target_policy_vars = VarMap::new();
         let target_policy = Policy::with_kernels(
             &cfg.model,
-            VarBuilder::from_varmap(&target_policy_vars, DType::F32, &device),
+            VarBuilder::from_varmap(&target_policy_vars, candle_core::DType::F32, device),
             Kernels::Composed,
         )?
-        .with_normalization(policy.normalization().clone())?;
-        copy_vars(policy_vars, &target_policy_vars)?;
+        .with_normalization(actor.policy().normalization().clone())?;
+        copy_vars(actor.vars(), &target_policy_vars)?;
+        let params = named_vars(&mixer_vars)
+            .into_iter()
+            .map(|(n, v)| (format!("mixer.{n}"), v))
+            .collect();
+        let opt = Adam::new(vec![(cfg.algorithm.lr_critic, params)])?;
         Ok(Self {
-            cfg: q.clone(),
+            cfg: cfg.clone(),
+            qmix: q.clone(),
             mixer_vars,
             mixer,
             target_mixer_vars,
             target_mixer,
             target_policy_vars,
             target_policy,
+            opt,
         })
-    }
-
-    /// The variable maps a checkpoint's trainer state keeps, by prefix.
-    pub(super) fn saved(&self) -> [(&'static str, &VarMap); 3] {
-        [
-            ("mixer", &self.mixer_vars),
-            ("target_mixer", &self.target_mixer_vars),
-            ("target_policy", &self.target_policy_vars),
-        ]
     }
 
     /// Copies the online utilities and mixer into the targets.
@@ -189,59 +200,67 @@ fn per_tick(x: &Tensor) -> candle_core::Result<Tensor> {
     x.transpose(1, 2)?.contiguous()?.reshape((b * t, e))
 }
 
-impl Learner {
-    /// The QMIX TD loss of `batch` at the current weights and the mean
-    /// `Q_tot` of the replayed actions on its loss ticks.
-    pub fn qmix_loss(&self, batch: &Batch<'_>) -> anyhow::Result<(Tensor, Tensor)> {
-        let q = self
-            .qmix
-            .as_ref()
-            .ok_or_else(|| anyhow::anyhow!("not a QMIX run"))?;
+impl Qmix {
+    /// The QMIX TD loss of `batch` at `actor`'s current weights and the
+    /// mean `Q_tot` of the replayed actions on its loss ticks.
+    pub fn loss(&self, actor: &Actor, batch: &Batch<'_>) -> anyhow::Result<(Tensor, Tensor)> {
         let a = &self.cfg.algorithm;
-        let e = self.escorts;
-        let out = self
-            .policy
+        let e = actor.escorts();
+        let out = actor
+            .policy()
             .forward_sequences(&batch.ticks, Pass::Training)?;
         let (b, _, t, _) = out.head.dims4()?;
         let idx = grid_indices(&batch.actions, self.cfg.model.action_head, e)?;
         let taken = out.head.gather(&idx, D::Minus1)?.squeeze(D::Minus1)?; // [B, E, T]
-        let q_tot = q
+        let q_tot = self
             .mixer
             .forward(&per_tick(&taken)?, &joint_state(&out.hidden)?)?
             .reshape((b, t))?;
         let y = {
-            let target = q
+            let target = self
                 .target_policy
                 .forward_sequences(&batch.ticks, Pass::Inference)?;
             let greedy = out.head.detach().argmax_keepdim(D::Minus1)?; // [B, E, T, 1]
             let next = target.head.gather(&greedy, D::Minus1)?.squeeze(D::Minus1)?;
-            let tot = q
+            let tot = self
                 .target_mixer
                 .forward(&per_tick(&next)?, &joint_state(&target.hidden)?)?
                 .reshape((b, t))?;
             let v_next = next_tick(&tot)?;
-            let shaping =
-                (((&batch.potential_next * a.gamma)? - &batch.potential)? * a.threat_shaping)?;
-            let reward = ((&batch.rewards + shaping)? * a.reward_scale)?;
-            (reward + ((v_next * &batch.not_done)? * a.gamma)?)?.detach()
+            (batch.shaped_rewards(a)? + ((v_next * &batch.not_done)? * a.gamma)?)?.detach()
         };
         let loss = masked_mean(&(&q_tot - y)?.sqr()?, &batch.loss_mask, batch.count)?;
         let mean_q = masked_mean(&q_tot, &batch.loss_mask, batch.count)?;
         Ok((loss, mean_q))
     }
+}
 
-    /// One QMIX update on `batch` (the run's every update: no cloning, no
-    /// critic warm-up).
-    pub(super) fn qmix_update(&mut self, batch: &Batch<'_>) -> anyhow::Result<UpdateStats> {
+impl Method for Qmix {
+    fn experience(&self) -> Experience {
+        Experience::Replay
+    }
+
+    fn clones(&self) -> bool {
+        false
+    }
+
+    /// One QMIX update on `batch` (every update of the run is one: no
+    /// cloning, no critic warm-up, so `step` says nothing).
+    fn update(
+        &mut self,
+        actor: &mut Actor,
+        batch: &Batch<'_>,
+        step: Step,
+    ) -> anyhow::Result<UpdateStats> {
+        anyhow::ensure!(step != Step::Clone, "a QMIX run does not clone");
         let clip = self.cfg.algorithm.grad_clip;
-        let (loss, mean_q) = self.qmix_loss(batch)?;
+        let (loss, mean_q) = self.loss(actor, batch)?;
         let grads = loss.backward()?;
-        let norms_a = self.opt_actor.step(&grads, clip)?;
-        let norms_c = self.opt_critic.step(&grads, clip)?;
-        self.updates += 1;
-        let q = self.qmix.as_ref().expect("checked by qmix_loss");
-        if self.updates.is_multiple_of(q.cfg.target_every) {
-            q.refresh_targets(&self.policy_vars)?;
+        let norms_a = actor.step(&grads, clip)?;
+        let norms_c = self.opt.step(&grads, clip)?;
+        actor.count_update();
+        if actor.updates().is_multiple_of(self.qmix.target_every) {
+            self.refresh_targets(actor.vars())?;
         }
         Ok(UpdateStats {
             critic_loss: f64::from(loss.to_scalar::<f32>()?),
@@ -250,11 +269,34 @@ impl Learner {
             ..UpdateStats::default()
         })
     }
+
+    fn networks(&self) -> Vec<(String, &VarMap)> {
+        vec![
+            ("mixer".into(), &self.mixer_vars),
+            ("target_mixer".into(), &self.target_mixer_vars),
+            ("target_policy".into(), &self.target_policy_vars),
+        ]
+    }
+
+    fn optimizer(&self) -> &Adam {
+        &self.opt
+    }
+
+    fn optimizer_mut(&mut self) -> &mut Adam {
+        &mut self.opt
+    }
+
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Device;
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
 
     fn mixer(escorts: usize, state: usize) -> (VarMap, Mixer) {
         let vm = VarMap::new();
@@ -264,7 +306,7 @@ mod tests {
             cfg.activation(),
             state,
             escorts,
-            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+            crate::init::var_builder(&vm, 1, "mixer", &Device::Cpu),
         )
         .unwrap();
         (vm, m)

@@ -249,7 +249,7 @@ pub async fn serve(
         "--updates-per-cycle must be positive"
     );
     anyhow::ensure!(
-        opts.run.config.ppo.is_none(),
+        crate::learner::experience_of(&opts.run.config) == crate::learner::Experience::Replay,
         "trainer serve runs the off-policy learning loop (cloning, then actor-critic or QMIX \
          updates on its replay of uploaded and simulated episodes); the on-policy preset {:?} \
          (PPO, MAPPO's) needs whole rounds of the current policy's own episodes, which uploaded \

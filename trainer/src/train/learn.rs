@@ -11,7 +11,7 @@ use sim::episode_seed;
 use sim::Outcome;
 
 use crate::eval;
-use crate::learner::{Batch, Step, UpdateStats};
+use crate::learner::{Batch, Experience, Step, UpdateStats};
 use crate::rollout::{Controller, EpisodeSpec, Finished, Fleet};
 
 use super::{Collect, Flow, Rollouts, Run};
@@ -72,15 +72,16 @@ impl Run {
     /// then learning with a checkpoint every `eval_every` updates until the
     /// run's updates or time are spent, and a last checkpoint.
     pub(super) fn train(&mut self) -> anyhow::Result<()> {
-        if self.cfg.ppo.is_some() {
-            return self.train_on_policy();
+        if let Experience::Rounds { episodes } = self.learner.experience() {
+            return self.train_on_policy(episodes);
         }
         let total = self.cfg.schedule.updates;
         self.progress.set_length(total);
         self.progress.set_position(self.learner.updates());
         let in_time = |r: &Run| Flow::stop_if(r.out_of_time());
-        // Behaviour cloning, then the DAgger rounds (fresh runs only).
-        if self.opts.resume.is_none() {
+        // Behaviour cloning, then the DAgger rounds (fresh runs of a method
+        // that clones).
+        if self.opts.resume.is_none() && self.learner.clones() {
             self.pretrain(self.cfg.data.pretrain_updates, in_time)?;
             for round in 0..self.cfg.data.dagger_rounds {
                 if self.out_of_time() {
@@ -282,10 +283,11 @@ impl Run {
         Ok(())
     }
 
-    /// An on-policy run (the MAPPO baseline, `TrainConfig::ppo`): rounds of
-    /// policy episodes and PPO updates until its budget is spent, evaluated
-    /// and checkpointed every `eval_every` updates and at the end.
-    fn train_on_policy(&mut self) -> anyhow::Result<()> {
+    /// An on-policy run ([`Experience::Rounds`], the MAPPO baseline):
+    /// rounds of `episodes` policy episodes and the method's round of
+    /// updates on them until its budget is spent, evaluated and
+    /// checkpointed every `eval_every` updates and at the end.
+    fn train_on_policy(&mut self, episodes: usize) -> anyhow::Result<()> {
         let every = self.cfg.schedule.eval_every.max(1);
         self.progress.set_length(self.cfg.schedule.env_steps);
         if self.opts.resume.is_none() {
@@ -293,7 +295,7 @@ impl Run {
         }
         let mut next_eval = (self.learner.updates() / every + 1) * every;
         while !self.budget_spent() && !self.out_of_time() {
-            self.ppo_round()?;
+            self.round(episodes)?;
             if self.learner.updates() >= next_eval {
                 self.evaluate_and_checkpoint()?;
                 next_eval = (self.learner.updates() / every + 1) * every;
@@ -303,13 +305,12 @@ impl Run {
         Ok(())
     }
 
-    /// One round: `episodes_per_round` policy episodes with sampled actions,
-    /// all at once, then PPO on them (and only them).
-    fn ppo_round(&mut self) -> anyhow::Result<()> {
-        let p = self.cfg.ppo.clone().expect("an on-policy run");
+    /// One round: `episodes` policy episodes with sampled actions, all at
+    /// once, then the method's round on them (and only them).
+    fn round(&mut self, episodes: usize) -> anyhow::Result<()> {
         let policy = self.learner.snapshot()?;
-        let mut fleet = Fleet::over(self.scenarios.clone(), p.episodes_per_round);
-        for _ in 0..p.episodes_per_round {
+        let mut fleet = Fleet::over(self.scenarios.clone(), episodes);
+        for _ in 0..episodes {
             let spec = EpisodeSpec {
                 opponent: self.curriculum.opponent(&mut self.rng),
                 seed: episode_seed(self.opts.seed, self.next_seed),
@@ -341,7 +342,7 @@ impl Run {
             }
         }
         let t0 = Instant::now();
-        let s = self.learner.ppo_round(&round, &mut self.rng)?;
+        let s = self.learner.round(&round, &mut self.rng)?;
         let (updates, env_steps, train_s) =
             (self.learner.updates(), self.env_steps, self.train_s());
         writeln!(

@@ -220,7 +220,7 @@ impl Run {
         let written = checkpoint::save_with(
             &dir,
             manifest,
-            &self.learner.policy_vars,
+            self.learner.policy_vars(),
             &[(STATE_JSON, &json), (STATE_TENSORS, &tensor_bytes)],
         )?;
         self.parent = Some(version);
