@@ -8,7 +8,7 @@
 //! `trainer/benches/pytorch/run.sh` runs both side by side.
 //!
 //! Inputs are synthetic (seeded uniform noise) with the real shapes:
-//! (a) `TrainConfig::cpu()`'s 8 segments of 47 ticks (burn-in, 32 loss
+//! (a) the `cpu` preset's 8 segments of 47 ticks (burn-in, 32 loss
 //! ticks, the bootstrap tick), 4 escorts with the actor's d64 hidden states,
 //! 1 to 6 tracked attackers per tick; the update as `Learner::update` does
 //! it for the critics: both target critics' state and Q for the bootstrap
@@ -77,7 +77,7 @@ struct PresetStep {
 
 impl PresetStep {
     fn new() -> Res<Self> {
-        let cfg = TrainConfig::cpu();
+        let cfg = TrainConfig::preset("cpu").unwrap();
         let escorts = 4;
         let b = cfg.segments_per_update();
         let loss_ticks = cfg.algorithm.segment;
@@ -86,7 +86,7 @@ impl PresetStep {
         let dev = Device::Cpu;
         let build = |vm: &VarMap| {
             Critic::new(
-                &cfg.critic,
+                &cfg.method.actor_critic().unwrap().critic,
                 cfg.activation(),
                 d_actor,
                 escorts,

@@ -29,7 +29,7 @@ fn time<T>(label: &str, reps: usize, mut f: impl FnMut() -> T) -> T {
 }
 
 fn main() -> anyhow::Result<()> {
-    let cfg = TrainConfig::cpu();
+    let cfg = TrainConfig::preset("cpu").unwrap();
     let segments: usize = std::env::args()
         .nth(1)
         .map(|s| s.parse())

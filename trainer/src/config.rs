@@ -1,8 +1,16 @@
-//! Every hyperparameter of a training run in one typed configuration: the
-//! paper's values (Table 1, 3.4.2) as the `paper` preset and a `cpu` preset
-//! that trains on a 2-core machine in under two hours. A run's configuration
-//! is written into its output directory and into each checkpoint's trainer
-//! state, so `--resume` continues with exactly the same settings.
+//! Every hyperparameter of a training run in one typed configuration. What
+//! every method shares is in [`AlgorithmConfig`], [`DataConfig`] and
+//! [`ScheduleConfig`]; the learning method and the settings only it reads
+//! are one tagged [`MethodConfig`] (`method.kind`: `actor-critic`, `ppo`,
+//! `qmix`). Presets are data, TOML files under `trainer/presets/`, each may
+//! `extend` others ([`crate::presets`]); a run's configuration is written
+//! into its output directory and into each checkpoint's trainer state, so
+//! `--resume` continues with exactly the same settings.
+//!
+//! Configurations written before the method was one tagged field (with
+//! `critic`, `ppo` and `qmix` at the top and the actor-critic's settings in
+//! `algorithm`) load through [`upgrade`], and `--set` takes their dotted
+//! paths too ([`TrainConfig::set`]).
 
 use policy::config::{Activation, TransformerConfig};
 use policy::{ModelConfig, TemporalMode};
@@ -41,19 +49,17 @@ pub enum CriticKind {
     Mlp,
 }
 
-/// The learning algorithm (3.4.2, Algorithm 1).
+/// What every learning method shares: the discount, learning rates,
+/// batches, gradient clip and the reward the method learns from.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AlgorithmConfig {
     /// Discount.
     pub gamma: f64,
-    /// Polyak factor of the target critics.
-    pub tau: f64,
-    /// Entropy regularization weight (lambda).
-    pub entropy: f64,
     /// Adam learning rate of the actor (fusion encoder, transformer, head).
     pub lr_actor: f64,
-    /// Adam learning rate of the critics.
+    /// Adam learning rate of the method's own networks (the critics, the
+    /// value head, the mixer).
     pub lr_critic: f64,
     /// Meta-learning rate (beta) of the hypernetwork and the opponent encoder.
     pub lr_meta: f64,
@@ -64,6 +70,30 @@ pub struct AlgorithmConfig {
     pub segment: usize,
     /// Gradient norm clip (0 for none).
     pub grad_clip: f64,
+    /// Reward scale applied before learning.
+    pub reward_scale: f64,
+    /// Weight `w` of the potential-based shaping on the attackers' distance
+    /// to the HVU (`learner::threat_potential`; Ng, Harada and Russell
+    /// 1999): methods learn from `r + w (gamma phi(s') - phi(s))`,
+    /// which leaves the optimal policy unchanged and gives the return a
+    /// signal at every tick of an approach (0: none).
+    #[serde(default)]
+    pub threat_shaping: f64,
+}
+
+/// The entropy-regularized off-policy actor-critic (3.4.2, Algorithm 1)
+/// that Adv-TransAC, GNN-AC and MADDPG share: its critics, targets, entropy
+/// weight, the cloning anchor toward the teacher, and a deterministic
+/// actor's settings (MADDPG).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActorCriticConfig {
+    /// The twin centralized critics' architecture.
+    pub critic: CriticConfig,
+    /// Polyak factor of the target critics.
+    pub tau: f64,
+    /// Entropy regularization weight (lambda).
+    pub entropy: f64,
     /// Weight of the behaviour-cloning term on demonstration episodes
     /// (scripted escorts, logged fleets) at the start of RL.
     pub bc_weight: f64,
@@ -71,21 +101,12 @@ pub struct AlgorithmConfig {
     pub bc_decay_updates: u64,
     /// The behaviour-cloning weight after the decay.
     pub bc_floor: f64,
-    /// Reward scale applied before learning.
-    pub reward_scale: f64,
     /// Actor-critic updates at the start of learning that train the
     /// critics alone: a fresh critic scores actions at random, and its
     /// gradient would walk a cloned actor away from what it learned before
     /// the critic knows anything (0: the actor learns from the first update).
     #[serde(default)]
     pub critic_warmup_updates: u64,
-    /// Weight `w` of the potential-based shaping on the attackers' distance
-    /// to the HVU (`learner::threat_potential`; Ng, Harada and Russell
-    /// 1999): the critics learn from `r + w (gamma phi(s') - phi(s))`,
-    /// which leaves the optimal policy unchanged and gives the return a
-    /// signal at every tick of an approach (0: none).
-    #[serde(default)]
-    pub threat_shaping: f64,
     /// A deterministic actor (MADDPG): the actor loss and the targets read
     /// `tanh(mean)`, with no entropy term (set `entropy` to 0), and rollouts
     /// explore with this fixed pre-squash Gaussian noise around it. `None`:
@@ -98,6 +119,151 @@ pub struct AlgorithmConfig {
     /// means into the squash's flat ends, where its gradient dies (0: none).
     #[serde(default)]
     pub action_l2: f64,
+}
+
+/// The learning method and the settings only it reads, named by `kind`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum MethodConfig {
+    /// The entropy-regularized off-policy actor-critic (Adv-TransAC,
+    /// GNN-AC, MADDPG), after any cloning and DAgger rounds.
+    ActorCritic(ActorCriticConfig),
+    /// MAPPO's on-policy rounds.
+    Ppo(PpoConfig),
+    /// QMIX's value-based update of a discrete head.
+    Qmix(QmixConfig),
+}
+
+impl MethodConfig {
+    /// The method's name, as `kind` writes it.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::ActorCritic(_) => "actor-critic",
+            Self::Ppo(_) => "ppo",
+            Self::Qmix(_) => "qmix",
+        }
+    }
+
+    /// The actor-critic's settings, if it is the method.
+    pub fn actor_critic(&self) -> Option<&ActorCriticConfig> {
+        match self {
+            Self::ActorCritic(c) => Some(c),
+            _ => None,
+        }
+    }
+
+    /// The same, to change them.
+    pub fn actor_critic_mut(&mut self) -> Option<&mut ActorCriticConfig> {
+        match self {
+            Self::ActorCritic(c) => Some(c),
+            _ => None,
+        }
+    }
+
+    /// PPO's settings, if it is the method.
+    pub fn ppo(&self) -> Option<&PpoConfig> {
+        match self {
+            Self::Ppo(p) => Some(p),
+            _ => None,
+        }
+    }
+
+    /// The same, to change them.
+    pub fn ppo_mut(&mut self) -> Option<&mut PpoConfig> {
+        match self {
+            Self::Ppo(p) => Some(p),
+            _ => None,
+        }
+    }
+
+    /// QMIX's settings, if it is the method.
+    pub fn qmix(&self) -> Option<&QmixConfig> {
+        match self {
+            Self::Qmix(q) => Some(q),
+            _ => None,
+        }
+    }
+
+    /// The same, to change them.
+    pub fn qmix_mut(&mut self) -> Option<&mut QmixConfig> {
+        match self {
+            Self::Qmix(q) => Some(q),
+            _ => None,
+        }
+    }
+}
+
+/// The fields of `algorithm` that were the actor-critic's before the
+/// method was one tagged field (moved into `method` by [`upgrade`]).
+const ACTOR_CRITIC_FIELDS: [&str; 8] = [
+    "tau",
+    "entropy",
+    "bc_weight",
+    "bc_decay_updates",
+    "bc_floor",
+    "critic_warmup_updates",
+    "deterministic_noise",
+    "action_l2",
+];
+
+/// Rewrites a configuration written before the method was one tagged
+/// field into today's form, in place: `ppo` or `qmix` at the top becomes
+/// `method` of that kind; otherwise the top-level `critic` and the
+/// actor-critic's fields of `algorithm` become an `actor-critic` method.
+/// A configuration with a `method` is left alone.
+pub fn upgrade(doc: &mut serde_json::Value) {
+    use serde_json::{Map, Value};
+    let Some(top) = doc.as_object_mut() else {
+        return;
+    };
+    if top.contains_key("method") {
+        return;
+    }
+    let critic = top.remove("critic");
+    let ppo = top.remove("ppo");
+    let qmix = top.remove("qmix");
+    let mut actor_critic = Map::new();
+    if let Some(algorithm) = top.get_mut("algorithm").and_then(Value::as_object_mut) {
+        for field in ACTOR_CRITIC_FIELDS {
+            if let Some(v) = algorithm.remove(field) {
+                actor_critic.insert(field.into(), v);
+            }
+        }
+    }
+    let (kind, mut method) = match (ppo, qmix) {
+        (Some(Value::Object(p)), _) => ("ppo", p),
+        (_, Some(Value::Object(q))) => ("qmix", q),
+        _ => {
+            if let Some(c) = critic {
+                actor_critic.insert("critic".into(), c);
+            }
+            ("actor-critic", actor_critic)
+        }
+    };
+    method.insert("kind".into(), Value::String(kind.into()));
+    top.insert("method".into(), Value::Object(method));
+}
+
+/// Deserializes a [`TrainConfig`] of today's form or an older one
+/// ([`upgrade`]): `#[serde(deserialize_with)]` where one is embedded.
+pub fn upgraded<'de, D: serde::Deserializer<'de>>(d: D) -> Result<TrainConfig, D::Error> {
+    let mut doc = serde_json::Value::deserialize(d)?;
+    upgrade(&mut doc);
+    serde_json::from_value(doc).map_err(serde::de::Error::custom)
+}
+
+/// Where a dotted path of a configuration written before the method was
+/// one tagged field lives today (`algorithm.tau` -> `method.tau`,
+/// `critic.d_model` -> `method.critic.d_model`, `ppo.epochs` ->
+/// `method.epochs`), or `None` when it did not move.
+fn moved_path(path: &str) -> Option<String> {
+    let (head, rest) = path.split_once('.')?;
+    match head {
+        "critic" => Some(format!("method.critic.{rest}")),
+        "ppo" | "qmix" => Some(format!("method.{rest}")),
+        "algorithm" if ACTOR_CRITIC_FIELDS.contains(&rest) => Some(format!("method.{rest}")),
+        _ => None,
+    }
 }
 
 /// Replay bounds and data collection.
@@ -300,10 +466,10 @@ pub struct TrainConfig {
     pub name: String,
     /// The policy's architecture (what the service serves).
     pub model: ModelConfig,
-    /// The critic's architecture (trainer only).
-    pub critic: CriticConfig,
-    /// The algorithm.
+    /// What every learning method shares.
     pub algorithm: AlgorithmConfig,
+    /// The learning method and its own settings.
+    pub method: MethodConfig,
     /// Replay and collection.
     pub data: DataConfig,
     /// Curriculum, evaluation and length.
@@ -317,380 +483,9 @@ pub struct TrainConfig {
     /// service's).
     #[serde(default)]
     pub limits: wire::Limits,
-    /// The on-policy learner (the MAPPO baseline) in place of cloning and
-    /// actor-critic learning; `None` for Adv-TransAC's recipe.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub ppo: Option<PpoConfig>,
-    /// The value-based learner (the QMIX baseline) in place of the
-    /// actor-critic update; `None` for every actor-critic recipe.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub qmix: Option<QmixConfig>,
 }
 
 impl TrainConfig {
-    /// The paper's hyperparameters (Table 1): replay 10^6, batch 256, Adam
-    /// 1e-4, gamma 0.99, tau 0.005, lambda 0.01, beta 1e-3, a 6-layer d512
-    /// critic. Far too slow for a CPU; here for GPU machines and reference.
-    pub fn paper() -> Self {
-        Self {
-            name: "paper".into(),
-            model: ModelConfig::paper(),
-            critic: CriticConfig {
-                d_model: 512,
-                gat_heads: 8,
-                gat_layers: 2,
-                temporal: TransformerConfig {
-                    layers: 6,
-                    d_model: 512,
-                    heads: 8,
-                    d_ff: 2048,
-                    window: 16,
-                    dropout: 0.1,
-                },
-                q_hidden: 512,
-                kind: CriticKind::Gat,
-            },
-            algorithm: AlgorithmConfig {
-                gamma: 0.99,
-                tau: 0.005,
-                entropy: 0.01,
-                lr_actor: 1e-4,
-                lr_critic: 1e-4,
-                lr_meta: 1e-3,
-                batch: 256,
-                segment: 16,
-                grad_clip: 10.0,
-                bc_weight: 1.0,
-                bc_decay_updates: 50_000,
-                bc_floor: 0.0,
-                reward_scale: 1.0,
-                critic_warmup_updates: 0,
-                threat_shaping: 0.0,
-                deterministic_noise: None,
-                action_l2: 0.0,
-            },
-            data: DataConfig {
-                replay_transitions: 1_000_000,
-                replay_bytes: 16 << 30,
-                envs: 64,
-                warmup_episodes: 256,
-                pretrain_updates: 5_000,
-                steps_per_update: 1,
-                demo_fraction: 0.1,
-                dagger_rounds: 0,
-                dagger_episodes: 0,
-                dagger_updates: 0,
-                dagger_lr_floor: 1.0,
-                label_rollouts: false,
-            },
-            schedule: ScheduleConfig {
-                advance_threshold: 0.75,
-                advance_window: 100,
-                progression: Progression::Staged,
-                eval_every: 5_000,
-                eval_episodes: 50,
-                updates: 1_000_000,
-                time_limit_s: 0,
-                env_steps: 0,
-                train_s: 0.0,
-            },
-            scenario: "4v3".into(),
-            limits: wire::Limits::default(),
-            ppo: None,
-            qmix: None,
-        }
-    }
-
-    /// Sized to train on two cores in well under an hour: the `cpu` model
-    /// preset with the tuned doctrine as its tactical picture and teacher,
-    /// 1,000 teacher episodes, cloning by likelihood on 32 short segments per
-    /// batch, then DAgger rounds (the policy's own episodes labelled by the
-    /// teacher). Its `updates` end with the last DAgger round: actor-critic
-    /// learning (a 1-layer d64 critic over 8 snapshots) runs only when a
-    /// run is given more updates (`--updates`) or resumed. Each round's
-    /// clone is evaluated on 300 fixed-seed episodes (50 per opponent).
-    pub fn cpu() -> Self {
-        let mut model = ModelConfig::cpu();
-        model.tactics.doctrine = domain::tactics::Doctrine::tuned();
-        Self {
-            name: "cpu".into(),
-            model,
-            critic: CriticConfig {
-                d_model: 64,
-                gat_heads: 4,
-                gat_layers: 1,
-                temporal: TransformerConfig {
-                    layers: 1,
-                    d_model: 64,
-                    heads: 4,
-                    d_ff: 128,
-                    window: 8,
-                    dropout: 0.0,
-                },
-                q_hidden: 128,
-                kind: CriticKind::Gat,
-            },
-            algorithm: AlgorithmConfig {
-                gamma: 0.99,
-                tau: 0.005,
-                entropy: 0.01,
-                lr_actor: 1e-3,
-                lr_critic: 3e-4,
-                lr_meta: 1e-3,
-                batch: 256,
-                segment: 8,
-                grad_clip: 10.0,
-                bc_weight: 1.0,
-                bc_decay_updates: 4_000,
-                bc_floor: 0.25,
-                reward_scale: 1.0,
-                critic_warmup_updates: 0,
-                threat_shaping: 0.0,
-                deterministic_noise: None,
-                action_l2: 0.0,
-            },
-            data: DataConfig {
-                replay_transitions: 1_000_000,
-                replay_bytes: 3 << 30,
-                envs: 8,
-                warmup_episodes: 1_000,
-                pretrain_updates: 2_500,
-                steps_per_update: 4,
-                demo_fraction: 0.125,
-                dagger_rounds: 10,
-                dagger_episodes: 64,
-                dagger_updates: 400,
-                // 16 rounds falling to 0.1 (`--dagger-rounds 16
-                // --dagger-lr-floor 0.1 --updates 8900`) steadied the rounds'
-                // evaluations but ended where these rounds do (BENCHMARKS 7).
-                dagger_lr_floor: 1.0,
-                label_rollouts: true,
-            },
-            schedule: ScheduleConfig {
-                advance_threshold: 0.75,
-                advance_window: 40,
-                progression: Progression::Staged,
-                eval_every: 1_000,
-                eval_episodes: 50,
-                updates: 6_500,
-                time_limit_s: 3_300,
-                env_steps: 0,
-                train_s: 0.0,
-            },
-            scenario: "4v3".into(),
-            limits: wire::Limits::default(),
-            ppo: None,
-            qmix: None,
-        }
-    }
-
-    /// The actor-critic phase after cloning, on the `cpu` architecture: a
-    /// run that starts from a cloned checkpoint (`trainer train --preset
-    /// cpu-rl --init-from DIR`) and improves it by the paper's
-    /// entropy-regularized actor-critic, with what a 20 s horizon in
-    /// 150-250 s episodes needs (issue 10): a per-tick discount of 0.995
-    /// (a 40 s horizon, one engagement), potential-based shaping on the
-    /// attackers' distance to the HVU, an entropy weight scaled to those
-    /// rewards, 1,000 critic-only updates before the actor moves, the actor
-    /// at 3% of the cloning rate, and a cloning
-    /// anchor toward the teacher (on its demonstrations and on the policy's
-    /// own rollouts, DAgger-labelled) that decays from 1 to 0.25 and stays.
-    /// 200 teacher episodes seed the replay; no cloning or DAgger of its own.
-    pub fn cpu_rl() -> Self {
-        let mut cfg = Self::cpu();
-        cfg.name = "cpu-rl".into();
-        let a = &mut cfg.algorithm;
-        a.gamma = 0.995;
-        // The clone's joint log-probability is about +30 nats per tick (its
-        // fitted standard deviations are small): at the paper's lambda of
-        // 0.01 the entropy term is 0.3 per tick, against task and shaping
-        // rewards of about 1e-3 per tick, and the critics learn the entropy
-        // and nothing else (a first run at 0.01 fell from 90.7% to 87.0% in
-        // 500 actor updates). At 1e-5 the two are of a size.
-        a.entropy = 1e-5;
-        a.lr_actor = 3e-5;
-        a.lr_meta = 3e-5;
-        a.bc_weight = 1.0;
-        a.bc_floor = 0.25;
-        a.bc_decay_updates = 3_000;
-        a.critic_warmup_updates = 1_000;
-        a.threat_shaping = 0.5;
-        let d = &mut cfg.data;
-        d.warmup_episodes = 200;
-        d.pretrain_updates = 0;
-        d.dagger_rounds = 0;
-        d.label_rollouts = true;
-        let s = &mut cfg.schedule;
-        s.updates = 6_000;
-        s.eval_every = 500;
-        cfg
-    }
-
-    /// The MAPPO baseline (Yu et al. 2022) on the `cpu` preset's encoding
-    /// (the tactical modality with the tuned doctrine included) and
-    /// compute: its actor is the MAPPO paper's MLP over the current tick
-    /// (the modalities concatenated, no temporal transformer, no opponent
-    /// encoder: `Ablation` fusion, temporal and opponent encoder off), one
-    /// network shared by every escort, learning by [`PpoConfig`] from
-    /// seeded weights with the paper's settings (clip 0.2, GAE lambda 0.95,
-    /// Adam 5e-4, gradient clip 10) and PPO's for continuous control
-    /// (no entropy bonus: a first run at MAPPO's 0.01 widened the
-    /// deviations, entropy 2.8 to 4.2 nats per escort, and won no training
-    /// episode in 3,400 updates), with what this repository's actor-critic phase (`cpu-rl`) found
-    /// 150-250 s episodes need: a per-tick discount of 0.995 and the
-    /// potential-based shaping on the attackers' distance to the HVU. It
-    /// runs 4 epochs per round where the paper runs 5-15 (the compute
-    /// budget), and the value head shares the actor's trunk (one backward
-    /// per minibatch) where the paper trains a separate network. The budget
-    /// is [`TrainConfig::baseline_budget`].
-    pub fn mappo() -> Self {
-        let mut cfg = Self::cpu();
-        cfg.name = "mappo".into();
-        cfg.model.ablation = policy::Ablation::mlp_actor();
-        cfg.baseline_budget();
-        let a = &mut cfg.algorithm;
-        a.gamma = 0.995;
-        a.threat_shaping = 0.5;
-        a.lr_actor = 5e-4;
-        a.lr_meta = 5e-4;
-        a.lr_critic = 5e-4;
-        a.grad_clip = 10.0;
-        a.bc_weight = 0.0;
-        a.bc_floor = 0.0;
-        let d = &mut cfg.data;
-        // Teacher episodes measure the normalization; PPO never learns from them.
-        d.warmup_episodes = 32;
-        d.demo_fraction = 0.0;
-        cfg.ppo = Some(PpoConfig {
-            episodes_per_round: 8,
-            epochs: 4,
-            segment: 32,
-            minibatch_segments: 16,
-            clip: 0.2,
-            gae_lambda: 0.95,
-            value_coef: 0.5,
-            entropy_coef: 0.0,
-            value_hidden: 128,
-        });
-        cfg
-    }
-
-    /// GNN-AC (graph-attention actor-critic without the temporal
-    /// transformer; the paper's baseline, after the GNN-based MARL of
-    /// Jiang et al. 2020, "Graph Convolutional Reinforcement Learning"), as
-    /// this trainer builds it: the actor reads the current tick through the
-    /// attention-pooling entity encoders and the fusion attention (temporal
-    /// transformer and opponent encoder off), the critic is the `cpu`
-    /// preset's GAT critic, and it learns by the entropy-regularized
-    /// off-policy actor-critic from seeded weights, with no cloning term:
-    /// the `cpu` preset's 1,000 teacher episodes and its share of
-    /// demonstration rollouts reach it only as off-policy experience. The
-    /// RL settings are `cpu-rl`'s (gamma 0.995, shaping 0.5, 1,000
-    /// critic-only updates first), the actor at 3e-4 and the entropy weight
-    /// at 1e-4: `cpu-rl`'s 1e-5 suits a clone, and from seeded weights it
-    /// let the deviations collapse to their floor within 1,800 updates
-    /// (joint log-probability +69 per tick, no exploration left); at 1e-4
-    /// the entropy term of a policy with unit deviations (-11 nats per
-    /// tick) is of the size of the shaped reward. The budget is
-    /// [`TrainConfig::baseline_budget`].
-    pub fn gnn_ac() -> Self {
-        let mut cfg = Self::cpu_rl();
-        cfg.name = "gnn-ac".into();
-        cfg.model.ablation = policy::Ablation::default()
-            .without(policy::Part::Temporal)
-            .without(policy::Part::OpponentEncoder);
-        cfg.baseline_budget();
-        let a = &mut cfg.algorithm;
-        a.lr_actor = 3e-4;
-        a.lr_meta = 3e-4;
-        a.entropy = 1e-4;
-        a.bc_weight = 0.0;
-        a.bc_floor = 0.0;
-        let d = &mut cfg.data;
-        d.warmup_episodes = 1_000;
-        d.label_rollouts = false;
-        cfg
-    }
-
-    /// MADDPG (Lowe et al. 2017, "Multi-Agent Actor-Critic for Mixed
-    /// Cooperative-Competitive Environments") as this trainer builds it:
-    /// deterministic actors (one MLP over the current tick shared by every
-    /// escort, as MAPPO's: fusion, temporal and opponent encoder off),
-    /// exploring with a fixed Gaussian noise of 0.2 before the squash; twin
-    /// centralized critics on the joint observation and action (every
-    /// escort's hidden state concatenated through an MLP, no graph, no
-    /// history: [`CriticKind::Mlp`]); the actor ascends `Q(s, mu(s))`, no
-    /// entropy, no cloning term, and the reference code's 1e-3 penalty on the
-    /// squared action means. Lowe et al.'s Adam rate of 0.01 is for 64-unit
-    /// networks; here 1e-3 for the critics and 1e-4 for the actor (at 1e-3
-    /// its means ran into the squash's flat ends within 125 updates of the
-    /// critic warm-up's end, and its gradient died), their tau of 0.01; the
-    /// discount and shaping are `cpu-rl`'s (0.995, 0.5), and so are the
-    /// 1,000 critic-only updates first. Deviations: the next action of a
-    /// target comes from the current actor (no target actor, as in this
-    /// trainer's soft actor-critic), and the twin critics' minimum (TD3's)
-    /// where MADDPG has one. Data and budget as GNN-AC's: the `cpu`
-    /// preset's teacher episodes and demonstration share as off-policy
-    /// experience, [`TrainConfig::baseline_budget`].
-    pub fn maddpg() -> Self {
-        let mut cfg = Self::gnn_ac();
-        cfg.name = "maddpg".into();
-        cfg.model.ablation = policy::Ablation::mlp_actor();
-        cfg.critic.kind = CriticKind::Mlp;
-        let a = &mut cfg.algorithm;
-        a.entropy = 0.0;
-        a.deterministic_noise = Some(0.2);
-        a.action_l2 = 1e-3;
-        a.lr_actor = 1e-4;
-        a.lr_meta = 1e-4;
-        a.lr_critic = 1e-3;
-        a.tau = 0.01;
-        cfg
-    }
-
-    /// QMIX (Rashid et al. 2018) as this trainer builds it: the agent
-    /// network is MAPPO's and MADDPG's MLP over the current tick (fusion,
-    /// temporal and opponent encoder off; QMIX's agents are recurrent, a
-    /// GRU over the history), shared by every escort, with a discrete head
-    /// over 3 thrusts x 5 rudders (`{-1, 0, 1} x {-1, -0.5, 0, 0.5, 1}`,
-    /// 15 actions: the doctrine's helm mostly sits at full or no thrust);
-    /// the mixer's state is the joint observation (every escort's hidden
-    /// state concatenated, as MADDPG's critic reads it; this simulator has
-    /// no global state apart from what the escorts see). QMIX's settings:
-    /// mixing width 32, hypernetwork width 64, epsilon 1.0 to 0.05 over
-    /// 50,000 env steps, targets copied every 200 updates, learning rate
-    /// 5e-4 (Adam here, RMSprop there), gradient clip 10; the discount and
-    /// shaping are `cpu-rl`'s (0.995, 0.5). Data and budget as the other
-    /// off-policy baselines': the `cpu` preset's 1,000 teacher episodes and
-    /// its demonstration share as experience (a teacher's continuous action
-    /// counts as its nearest grid action), [`TrainConfig::baseline_budget`].
-    pub fn qmix() -> Self {
-        let mut cfg = Self::maddpg();
-        cfg.name = "qmix".into();
-        cfg.model.action_head = policy::config::ActionHead::Discrete {
-            thrust_levels: 3,
-            rudder_levels: 5,
-        };
-        let a = &mut cfg.algorithm;
-        a.deterministic_noise = None;
-        a.action_l2 = 0.0;
-        a.entropy = 0.0;
-        a.critic_warmup_updates = 0;
-        a.lr_actor = 5e-4;
-        a.lr_meta = 5e-4;
-        a.lr_critic = 5e-4;
-        a.grad_clip = 10.0;
-        cfg.qmix = Some(QmixConfig {
-            mixing_embed: 32,
-            hyper_hidden: 64,
-            epsilon_start: 1.0,
-            epsilon_end: 0.05,
-            epsilon_env_steps: 50_000,
-            target_every: 200,
-        });
-        cfg
-    }
-
     /// How rollouts explore after `updates` learning updates: epsilon-greedy
     /// (QMIX), a fixed noise around a deterministic actor (MADDPG), or the
     /// policy's own distribution. Epsilon's env steps are the rollouts'
@@ -700,46 +495,28 @@ impl TrainConfig {
     pub fn exploration(&self, updates: u64) -> crate::rollout::Exploration {
         use crate::rollout::Exploration;
         let env_steps = updates * (self.data.envs * self.data.steps_per_update) as u64;
-        match (&self.qmix, self.algorithm.deterministic_noise) {
-            (Some(q), _) => Exploration::Epsilon(q.epsilon(env_steps) as f32),
-            (None, Some(noise)) => Exploration::Noise(noise as f32),
-            (None, None) => Exploration::Policy,
+        match &self.method {
+            MethodConfig::Qmix(q) => Exploration::Epsilon(q.epsilon(env_steps) as f32),
+            MethodConfig::ActorCritic(ActorCriticConfig {
+                deterministic_noise: Some(noise),
+                ..
+            }) => Exploration::Noise(*noise as f32),
+            _ => Exploration::Policy,
         }
     }
 
-    /// The compute budget of a baseline learner: what the `cpu` preset's
-    /// full model took under `trainer tables` (1,983,718 env steps, 1,677 s
-    /// of training on one core), as 2.0 M env steps and 1,700 s, whichever
-    /// is spent first; no cloning, no DAgger; an evaluation every 1,000
-    /// updates.
-    pub fn baseline_budget(&mut self) {
-        let d = &mut self.data;
-        d.pretrain_updates = 0;
-        d.dagger_rounds = 0;
-        d.label_rollouts = false;
-        let s = &mut self.schedule;
-        s.updates = 1_000_000;
-        s.eval_every = 1_000;
-        s.env_steps = 2_000_000;
-        s.train_s = 1_700.0;
-    }
-
-    /// A preset by name.
+    /// A preset by name (a file of `trainer/presets/`) or a preset file's
+    /// path ([`crate::presets::load`]).
     pub fn preset(name: &str) -> anyhow::Result<Self> {
-        match name {
-            "paper" => Ok(Self::paper()),
-            "cpu" => Ok(Self::cpu()),
-            "cpu-rl" => Ok(Self::cpu_rl()),
-            "mappo" => Ok(Self::mappo()),
-            "gnn-ac" => Ok(Self::gnn_ac()),
-            "maddpg" => Ok(Self::maddpg()),
-            "qmix" => Ok(Self::qmix()),
-            other => {
-                anyhow::bail!(
-                    "unknown training preset {other:?} (expected \"cpu\", \"cpu-rl\", \"mappo\", \"gnn-ac\", \"maddpg\", \"qmix\" or \"paper\")"
-                )
-            }
-        }
+        crate::presets::load(name)
+    }
+
+    /// A configuration from JSON in today's form or an older one
+    /// ([`upgrade`]): a run's `config.json`.
+    pub fn from_json(bytes: &[u8]) -> anyhow::Result<Self> {
+        let mut doc: serde_json::Value = serde_json::from_slice(bytes)?;
+        upgrade(&mut doc);
+        Ok(serde_json::from_value(doc)?)
     }
 
     /// Checks what the trainer relies on.
@@ -748,21 +525,6 @@ impl TrainConfig {
         anyhow::ensure!(
             self.model.temporal == TemporalMode::Streaming,
             "training needs the streaming temporal mode (its sequence form trains every tick at once)"
-        );
-        let c = &self.critic;
-        anyhow::ensure!(
-            c.d_model > 0 && c.gat_heads > 0 && c.d_model.is_multiple_of(c.gat_heads),
-            "critic gat_heads ({}) must divide d_model ({})",
-            c.gat_heads,
-            c.d_model
-        );
-        anyhow::ensure!(
-            c.temporal.d_model == c.d_model,
-            "critic temporal d_model must equal the critic d_model"
-        );
-        anyhow::ensure!(
-            c.gat_layers > 0 && c.q_hidden > 0,
-            "critic sizes must be positive"
         );
         let d = &self.data;
         anyhow::ensure!(
@@ -782,7 +544,6 @@ impl TrainConfig {
             "threat_shaping must be finite and not negative, not {}",
             a.threat_shaping
         );
-        anyhow::ensure!(a.tau > 0.0 && a.tau <= 1.0, "tau must be in (0, 1]");
         anyhow::ensure!(
             a.segment > 0 && a.batch >= a.segment,
             "batch ({}) must be at least one segment ({})",
@@ -805,57 +566,72 @@ impl TrainConfig {
             (0.0..=1.0).contains(&self.schedule.advance_threshold),
             "advance_threshold must be in [0, 1]"
         );
-        if let Some(p) = &self.ppo {
-            anyhow::ensure!(
-                p.episodes_per_round > 0
-                    && p.epochs > 0
-                    && p.segment > 0
-                    && p.minibatch_segments > 0
-                    && p.value_hidden > 0,
-                "ppo: episodes_per_round, epochs, segment, minibatch_segments and value_hidden must be positive"
-            );
-            anyhow::ensure!(
-                p.clip > 0.0 && (0.0..=1.0).contains(&p.gae_lambda),
-                "ppo: clip must be positive and gae_lambda in [0, 1]"
-            );
-            anyhow::ensure!(
-                p.value_coef >= 0.0 && p.entropy_coef >= 0.0,
-                "ppo: value_coef and entropy_coef must not be negative"
-            );
-        }
         let discrete = !self.model.action_head.is_gaussian();
         anyhow::ensure!(
-            discrete == self.qmix.is_some(),
-            "a discrete action head (model.action_head) is learned by the value-based learner (qmix) and only by it"
+            discrete == matches!(self.method, MethodConfig::Qmix(_)),
+            "a discrete action head (model.action_head) is learned by the value-based method (method.kind = \"qmix\") and only by it"
         );
-        if let Some(q) = &self.qmix {
-            anyhow::ensure!(self.ppo.is_none(), "qmix and ppo are two learners: set one");
-            anyhow::ensure!(
-                d.pretrain_updates == 0 && d.dagger_rounds == 0 && !d.label_rollouts,
-                "qmix does not clone: data.pretrain_updates, dagger_rounds and label_rollouts must be off"
-            );
-            anyhow::ensure!(
-                q.mixing_embed > 0 && q.hyper_hidden > 0 && q.target_every > 0,
-                "qmix: mixing_embed, hyper_hidden and target_every must be positive"
-            );
-            anyhow::ensure!(
-                (0.0..=1.0).contains(&q.epsilon_start) && (0.0..=1.0).contains(&q.epsilon_end),
-                "qmix: epsilon_start and epsilon_end must be in [0, 1]"
-            );
-            anyhow::ensure!(
-                a.deterministic_noise.is_none(),
-                "qmix explores by epsilon: algorithm.deterministic_noise must be unset"
-            );
-        }
-        if let Some(noise) = a.deterministic_noise {
-            anyhow::ensure!(
-                noise.is_finite() && noise > 0.0,
-                "algorithm.deterministic_noise must be positive, not {noise}"
-            );
-            anyhow::ensure!(
-                a.entropy == 0.0,
-                "a deterministic actor (algorithm.deterministic_noise) has no entropy term: set algorithm.entropy to 0"
-            );
+        match &self.method {
+            MethodConfig::ActorCritic(m) => {
+                let c = &m.critic;
+                anyhow::ensure!(
+                    c.d_model > 0 && c.gat_heads > 0 && c.d_model.is_multiple_of(c.gat_heads),
+                    "method.critic.gat_heads ({}) must divide method.critic.d_model ({})",
+                    c.gat_heads,
+                    c.d_model
+                );
+                anyhow::ensure!(
+                    c.temporal.d_model == c.d_model,
+                    "method.critic.temporal.d_model must equal method.critic.d_model"
+                );
+                anyhow::ensure!(
+                    c.gat_layers > 0 && c.q_hidden > 0,
+                    "method.critic sizes must be positive"
+                );
+                anyhow::ensure!(m.tau > 0.0 && m.tau <= 1.0, "method.tau must be in (0, 1]");
+                if let Some(noise) = m.deterministic_noise {
+                    anyhow::ensure!(
+                        noise.is_finite() && noise > 0.0,
+                        "method.deterministic_noise must be positive, not {noise}"
+                    );
+                    anyhow::ensure!(
+                        m.entropy == 0.0,
+                        "a deterministic actor (method.deterministic_noise) has no entropy term: set method.entropy to 0"
+                    );
+                }
+            }
+            MethodConfig::Ppo(p) => {
+                anyhow::ensure!(
+                    p.episodes_per_round > 0
+                        && p.epochs > 0
+                        && p.segment > 0
+                        && p.minibatch_segments > 0
+                        && p.value_hidden > 0,
+                    "ppo: episodes_per_round, epochs, segment, minibatch_segments and value_hidden must be positive"
+                );
+                anyhow::ensure!(
+                    p.clip > 0.0 && (0.0..=1.0).contains(&p.gae_lambda),
+                    "ppo: clip must be positive and gae_lambda in [0, 1]"
+                );
+                anyhow::ensure!(
+                    p.value_coef >= 0.0 && p.entropy_coef >= 0.0,
+                    "ppo: value_coef and entropy_coef must not be negative"
+                );
+            }
+            MethodConfig::Qmix(q) => {
+                anyhow::ensure!(
+                    d.pretrain_updates == 0 && d.dagger_rounds == 0 && !d.label_rollouts,
+                    "qmix does not clone: data.pretrain_updates, dagger_rounds and label_rollouts must be off"
+                );
+                anyhow::ensure!(
+                    q.mixing_embed > 0 && q.hyper_hidden > 0 && q.target_every > 0,
+                    "qmix: mixing_embed, hyper_hidden and target_every must be positive"
+                );
+                anyhow::ensure!(
+                    (0.0..=1.0).contains(&q.epsilon_start) && (0.0..=1.0).contains(&q.epsilon_end),
+                    "qmix: epsilon_start and epsilon_end must be in [0, 1]"
+                );
+            }
         }
         anyhow::ensure!(
             self.schedule.train_s.is_finite() && self.schedule.train_s >= 0.0,
@@ -884,13 +660,25 @@ impl TrainConfig {
     /// an error that says which.
     pub fn set(&mut self, path: &str, value: &str) -> anyhow::Result<()> {
         let mut doc = serde_json::to_value(&*self)?;
+        let find = |doc: &serde_json::Value, path: &str| {
+            path.split('.')
+                .try_fold(doc, |at, key| at.as_object().and_then(|o| o.get(key)))
+                .is_some()
+        };
+        // A path of the older form (`algorithm.tau`, `critic.d_model`,
+        // `ppo.epochs`) names the field where it lives now.
+        let moved = moved_path(path).filter(|p| !find(&doc, path) && find(&doc, p));
+        let path = moved.as_deref().unwrap_or(path);
         let mut at = &mut doc;
         for key in path.split('.') {
             at = at
                 .as_object_mut()
                 .and_then(|o| o.get_mut(key))
                 .ok_or_else(|| {
-                    anyhow::anyhow!("the training configuration has no field {path:?}")
+                    anyhow::anyhow!(
+                        "the training configuration (method {}) has no field {path:?}",
+                        self.method.kind()
+                    )
                 })?;
         }
         *at = serde_json::from_str(value)
@@ -935,32 +723,103 @@ impl TrainConfig {
 mod tests {
     use super::*;
 
+    fn preset(name: &str) -> TrainConfig {
+        TrainConfig::preset(name).unwrap()
+    }
+
     #[test]
-    fn presets_validate_and_round_trip() {
-        for cfg in [
-            TrainConfig::cpu(),
-            TrainConfig::cpu_rl(),
-            TrainConfig::mappo(),
-            TrainConfig::gnn_ac(),
-            TrainConfig::maddpg(),
-            TrainConfig::qmix(),
-            TrainConfig::paper(),
-        ] {
-            cfg.validate().unwrap();
-            let back: TrainConfig =
-                serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
-            assert_eq!(back, cfg);
-        }
-        let p = TrainConfig::paper();
+    fn the_paper_preset_has_the_paper_s_values() {
+        let p = preset("paper");
+        assert_eq!(p.model, ModelConfig::paper());
         assert_eq!(p.algorithm.batch, 256);
         assert_eq!(p.data.replay_transitions, 1_000_000);
-        assert_eq!((p.algorithm.gamma, p.algorithm.tau), (0.99, 0.005));
-        assert_eq!((p.algorithm.entropy, p.algorithm.lr_meta), (0.01, 1e-3));
+        let ac = p.method.actor_critic().unwrap();
+        assert_eq!((p.algorithm.gamma, ac.tau), (0.99, 0.005));
+        assert_eq!((ac.entropy, p.algorithm.lr_meta), (0.01, 1e-3));
+    }
+
+    /// The presets' models are the policy crate's and their doctrine the
+    /// tuned one: the files repeat them as data, and this keeps the copies
+    /// true.
+    #[test]
+    fn the_cpu_presets_model_is_the_policy_s_with_the_tuned_doctrine() {
+        let mut model = ModelConfig::cpu();
+        model.tactics.doctrine = domain::tactics::Doctrine::tuned();
+        let cpu = preset("cpu");
+        assert_eq!(cpu.model, model);
+        for name in ["cpu-rl", "mappo", "gnn-ac", "maddpg", "qmix"] {
+            assert_eq!(
+                preset(name).model.tactics,
+                model.tactics,
+                "{name} reads the tuned doctrine"
+            );
+        }
+    }
+
+    /// A configuration of the older form (the method spread over `critic`,
+    /// `ppo`, `qmix` and `algorithm`), as the trainer wrote it before the
+    /// method was one tagged field: each committed preset's, and every
+    /// `config.json` of the committed results, loads as today's.
+    #[test]
+    fn configurations_of_the_older_form_load_as_today_s() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/legacy");
+        for name in crate::presets::names() {
+            let path = dir.join(format!("{name}.json"));
+            let old = TrainConfig::from_json(&std::fs::read(&path).unwrap())
+                .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+            assert_eq!(
+                old,
+                preset(name),
+                "{name}: the file preset is the code preset it replaced"
+            );
+        }
+        let results = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("results");
+        let mut loaded = 0;
+        let mut stack = vec![results];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap() {
+                let p = e.unwrap().path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else if p.file_name().is_some_and(|n| n == "config.json") {
+                    let bytes = std::fs::read(&p).unwrap();
+                    // Two runs of early December predate the tactical
+                    // modality (`model.tactics`), which no trainer since
+                    // has read without: not this shim's business.
+                    let doc: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+                    if doc["model"].get("tactics").is_none() {
+                        continue;
+                    }
+                    // Parsed, not validated: a run's scenario files are
+                    // named relative to where it ran.
+                    let cfg = TrainConfig::from_json(&bytes)
+                        .unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+                    assert!(cfg.model.validate().is_ok(), "{}", p.display());
+                    loaded += 1;
+                }
+            }
+        }
+        assert!(loaded >= 20, "only {loaded} committed configurations");
+        // The older form's dotted paths still set the field where it lives now.
+        let mut cfg = preset("cpu-rl");
+        cfg.set("algorithm.critic_warmup_updates", "7").unwrap();
+        cfg.set("critic.d_model", "32").unwrap();
+        cfg.set("critic.temporal.d_model", "32").unwrap();
+        let ac = cfg.method.actor_critic().unwrap();
+        assert_eq!((ac.critic_warmup_updates, ac.critic.d_model), (7, 32));
+        let mut cfg = preset("mappo");
+        cfg.set("ppo.epochs", "2").unwrap();
+        assert_eq!(cfg.method.ppo().unwrap().epochs, 2);
+        let err = cfg.set("qmix.target_every", "2").unwrap_err().to_string();
+        assert!(
+            err.contains("method ppo") && err.contains("qmix.target_every"),
+            "{err}"
+        );
     }
 
     #[test]
     fn a_field_is_set_by_its_dotted_path_and_a_wrong_one_is_named() {
-        let mut cfg = TrainConfig::cpu_rl();
+        let mut cfg = preset("cpu-rl");
         cfg.set("algorithm.lr_actor", "1e-4").unwrap();
         cfg.set("data.label_rollouts", "false").unwrap();
         cfg.set("scenario", "4v4").unwrap();
@@ -977,12 +836,12 @@ mod tests {
         assert!(err.contains("no field \"algorithm.lr_actr\""), "{err}");
         let err = cfg.set("data.envs", "many").unwrap_err().to_string();
         assert!(err.contains("data.envs = many"), "{err}");
-        assert_eq!(cfg.data.envs, TrainConfig::cpu_rl().data.envs);
+        assert_eq!(cfg.data.envs, preset("cpu-rl").data.envs);
     }
 
     #[test]
     fn a_tactical_platform_other_than_the_scenarios_is_refused() {
-        let mut cfg = TrainConfig::cpu();
+        let mut cfg = preset("cpu");
         cfg.model.tactics.platform.max_speed_mps = 25.0;
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("model.tactics.platform"), "{err}");
@@ -990,7 +849,7 @@ mod tests {
 
     #[test]
     fn a_full_window_model_is_refused() {
-        let mut cfg = TrainConfig::cpu();
+        let mut cfg = preset("cpu");
         cfg.model.temporal = TemporalMode::FullWindow;
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("streaming"), "{err}");
@@ -998,7 +857,7 @@ mod tests {
 
     #[test]
     fn dagger_rounds_clone_at_a_rate_falling_from_one_to_the_floor() {
-        let mut d = TrainConfig::cpu().data;
+        let mut d = preset("cpu").data;
         d.dagger_rounds = 16;
         d.dagger_lr_floor = 0.1;
         let factors: Vec<f64> = (0..d.dagger_rounds)
@@ -1008,14 +867,14 @@ mod tests {
         assert!((factors[factors.len() - 1] - d.dagger_lr_floor).abs() < 1e-12);
         assert!(factors.windows(2).all(|w| w[1] < w[0]), "{factors:?}");
         // A configuration written before the floor existed keeps full rates.
-        let mut old = serde_json::to_value(TrainConfig::cpu()).unwrap();
+        let mut old = serde_json::to_value(preset("cpu")).unwrap();
         old["data"]
             .as_object_mut()
             .unwrap()
             .remove("dagger_lr_floor");
         let old: TrainConfig = serde_json::from_value(old).unwrap();
         assert_eq!(old.data.dagger_lr_factor(5), 1.0);
-        let mut bad = TrainConfig::cpu();
+        let mut bad = preset("cpu");
         bad.data.dagger_lr_floor = 0.0;
         assert!(bad
             .validate()

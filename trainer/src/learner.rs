@@ -40,7 +40,7 @@ use policy::Policy;
 use rand::rngs::StdRng;
 
 use crate::adam::Adam;
-use crate::config::{AlgorithmConfig, TrainConfig};
+use crate::config::{AlgorithmConfig, MethodConfig, TrainConfig};
 use crate::replay::{Replay, Segment, StoredEpisode};
 
 pub mod actor;
@@ -524,11 +524,11 @@ impl Batch<'_> {
 /// any network is built: `trainer serve` refuses a method whose experience
 /// it cannot collect before it starts.
 pub fn experience_of(cfg: &TrainConfig) -> Experience {
-    match &cfg.ppo {
-        Some(p) => Experience::Rounds {
+    match &cfg.method {
+        MethodConfig::Ppo(p) => Experience::Rounds {
             episodes: p.episodes_per_round,
         },
-        None => Experience::Replay,
+        MethodConfig::ActorCritic(_) | MethodConfig::Qmix(_) => Experience::Replay,
     }
 }
 
@@ -551,10 +551,12 @@ impl Learner {
     ) -> anyhow::Result<Self> {
         cfg.validate()?;
         let actor = Actor::new(cfg, escorts, init, normalization, seed)?;
-        let method: Box<dyn Method> = match (&cfg.ppo, &cfg.qmix) {
-            (Some(p), _) => Box::new(ppo::Ppo::new(cfg, p, &actor, seed)?),
-            (None, Some(q)) => Box::new(qmix::Qmix::new(cfg, q, &actor, seed)?),
-            (None, None) => Box::new(actor_critic::ActorCritic::new(cfg, &actor, seed)?),
+        let method: Box<dyn Method> = match &cfg.method {
+            MethodConfig::ActorCritic(ac) => {
+                Box::new(actor_critic::ActorCritic::new(cfg, ac, &actor, seed)?)
+            }
+            MethodConfig::Ppo(p) => Box::new(ppo::Ppo::new(cfg, p, &actor, seed)?),
+            MethodConfig::Qmix(q) => Box::new(qmix::Qmix::new(cfg, q, &actor, seed)?),
         };
         Ok(Self { actor, method })
     }
@@ -681,7 +683,7 @@ mod tests {
     /// built learner's method says, for every preset.
     #[test]
     fn the_experience_known_before_a_run_is_its_method_s() {
-        for name in ["cpu", "cpu-rl", "mappo", "gnn-ac", "maddpg", "qmix"] {
+        for name in crate::presets::names().filter(|&n| n != "paper") {
             let cfg = TrainConfig::preset(name).unwrap();
             let init = policy::checkpoint::seeded_weights(&cfg.model, 1).unwrap();
             let l = Learner::new(&cfg, 4, &init, Normalization::default(), 1).unwrap();
@@ -689,7 +691,7 @@ mod tests {
             let critics = l.method::<actor_critic::ActorCritic>().is_some();
             assert_eq!(
                 critics,
-                cfg.ppo.is_none() && cfg.qmix.is_none(),
+                cfg.method.actor_critic().is_some(),
                 "{name}: only the actor-critic has critics"
             );
             // A method's state and the actor's moments are all a checkpoint

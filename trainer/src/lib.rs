@@ -59,6 +59,7 @@ pub mod learner;
 pub mod normalize;
 pub mod planner;
 pub mod plans;
+pub mod presets;
 pub mod push;
 pub mod replay;
 pub mod rollout;

@@ -75,7 +75,7 @@ pub enum Escort {
     Learned(Ablation, Progression),
     /// A baseline learner: the training preset of that name
     /// (`TrainConfig::preset`), its architecture and algorithm, under its
-    /// own budget ([`TrainConfig::baseline_budget`]).
+    /// own budget (`trainer/presets/_baseline-budget.toml`).
     Baseline(&'static str),
     /// A scripted escort, not trained.
     Scripted(Baseline),
@@ -427,7 +427,9 @@ fn trained(opts: &Options, v: &Variant) -> anyhow::Result<Training> {
     let last = train::latest_checkpoint(&dir)?
         .with_context(|| format!("{} wrote no checkpoint", dir.display()))?;
     let manifest = policy::checkpoint::read_manifest(&last)?;
-    let run_config: TrainConfig = read_json(&dir.join("config.json"))?;
+    let config_path = dir.join("config.json");
+    let run_config = TrainConfig::from_json(&std::fs::read(&config_path)?)
+        .with_context(|| format!("cannot parse {}", config_path.display()))?;
     anyhow::ensure!(
         run_config.schedule.progression == progression,
         "{} holds a run with progression {:?}, not {:?}",
@@ -928,7 +930,7 @@ pub fn write_tables(out: &Path, variants: &[Variant]) -> anyhow::Result<PathBuf>
         (
             "w/o GAT",
             "not run: under this budget (cloning and DAgger) no update reads the critic, \
-             so the MLP critic (`critic.kind = mlp`, MADDPG's) gives the same checkpoint, \
+             so the MLP critic (`method.critic.kind = mlp`, MADDPG's) gives the same checkpoint, \
              byte for byte (test `under_the_cloning_recipe_the_critic_kind_leaves_the_policy_unchanged`)",
         ),
         (

@@ -43,11 +43,11 @@ fn state(ck: &std::path::Path) -> TrainerState {
 #[test]
 fn mappo_runs_rounds_until_its_env_steps_are_spent_and_resumes_finished() {
     let root = tempfile::tempdir().unwrap();
-    let mut cfg = TrainConfig::mappo();
+    let mut cfg = TrainConfig::preset("mappo").unwrap();
     cfg.data.warmup_episodes = 2;
     cfg.schedule.eval_episodes = 1;
     cfg.schedule.eval_every = 1_000_000;
-    let p = cfg.ppo.as_mut().unwrap();
+    let p = cfg.method.ppo_mut().unwrap();
     p.episodes_per_round = 2;
     p.epochs = 1;
     p.minibatch_segments = 8;
@@ -109,7 +109,7 @@ fn off_policy_baselines_learn_without_cloning_until_their_updates_are_spent() {
     for preset in ["gnn-ac", "maddpg"] {
         let root = tempfile::tempdir().unwrap();
         let mut cfg = shrunk(preset);
-        cfg.algorithm.critic_warmup_updates = 2;
+        cfg.method.actor_critic_mut().unwrap().critic_warmup_updates = 2;
         cfg.schedule.updates = 4;
         let out = root.path().join(preset);
         let last = train::run(options(cfg.clone(), &out)).unwrap();
@@ -155,7 +155,7 @@ fn qmix_learns_a_discrete_head_and_resumes_its_mixer_and_targets() {
     let mut cfg = shrunk("qmix");
     cfg.schedule.updates = 6;
     cfg.schedule.eval_every = 3;
-    cfg.qmix.as_mut().unwrap().target_every = 2;
+    cfg.method.qmix_mut().unwrap().target_every = 2;
     let out = root.path().join("qmix");
     let last = train::run(options(cfg.clone(), &out)).unwrap();
     let s = state(&last);
@@ -247,7 +247,7 @@ fn under_the_cloning_recipe_the_critic_kind_leaves_the_policy_unchanged() {
         trainer::config::CriticKind::Mlp,
     ] {
         let mut cfg = shrunk("cpu");
-        cfg.critic.kind = kind;
+        cfg.method.actor_critic_mut().unwrap().critic.kind = kind;
         cfg.data.pretrain_updates = 3;
         cfg.data.dagger_rounds = 1;
         cfg.data.dagger_episodes = 1;

@@ -22,7 +22,7 @@ fn permuted(tick: &SwarmTick, order: &[usize]) -> SwarmTick {
 
 #[test]
 fn permuting_escorts_permutes_the_policys_actions() {
-    let cfg = trainer::TrainConfig::cpu().model;
+    let cfg = trainer::TrainConfig::preset("cpu").unwrap().model;
     let vm = seeded_weights(&cfg, 5).unwrap();
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
     let opponent = Opponent::parse_list("pack").unwrap()[0];

@@ -28,7 +28,7 @@ fn scripted_episode(seed: u64, ticks: usize) -> (StoredEpisode, Vec<domain::Swar
     let cfg = opponent.scenario(Preset::V4v3);
     let mut env = sim::Env::new(cfg.clone(), seed).unwrap();
     let mut ctrl = ScriptedEscort::new(&cfg);
-    let mut encoder = TickEncoder::new(&TrainConfig::cpu().model.tactics);
+    let mut encoder = TickEncoder::new(&TrainConfig::preset("cpu").unwrap().model.tactics);
     let mut raw = vec![env.observation().clone()];
     let mut features = vec![encoder.encode(env.observation())];
     let (mut actions, mut rewards) = (Vec::new(), Vec::new());
@@ -56,7 +56,7 @@ fn scripted_episode(seed: u64, ticks: usize) -> (StoredEpisode, Vec<domain::Swar
 }
 
 fn small_config() -> TrainConfig {
-    let mut cfg = TrainConfig::cpu();
+    let mut cfg = TrainConfig::preset("cpu").unwrap();
     cfg.algorithm.batch = 32;
     cfg.algorithm.segment = 8;
     cfg
@@ -288,19 +288,26 @@ fn gat_layer_matches_finite_differences() {
 #[test]
 fn critic_q_head_matches_finite_differences() {
     let dev = Device::Cpu;
-    let cfg = TrainConfig::cpu();
+    let cfg = TrainConfig::preset("cpu").unwrap();
     let vm = VarMap::new();
     let critic = Critic::new(
-        &cfg.critic,
+        &cfg.method.actor_critic().unwrap().critic,
         cfg.activation(),
         cfg.model.actor.d_model,
         4,
         VarBuilder::from_varmap(&vm, DType::F64, &dev),
     )
     .unwrap();
-    let state =
-        Var::from_tensor(&Tensor::randn(0f64, 1.0, (2, 3, cfg.critic.d_model), &dev).unwrap())
-            .unwrap();
+    let state = Var::from_tensor(
+        &Tensor::randn(
+            0f64,
+            1.0,
+            (2, 3, cfg.method.actor_critic().unwrap().critic.d_model),
+            &dev,
+        )
+        .unwrap(),
+    )
+    .unwrap();
     let actions = Var::from_tensor(&Tensor::randn(0f64, 0.5, (2, 3, 8), &dev).unwrap()).unwrap();
     let loss = || -> Tensor {
         critic
@@ -628,10 +635,10 @@ fn a_critic_step_moves_the_critics_and_leaves_the_actor_where_it_was() {
 #[test]
 fn the_actor_waits_for_the_critic_warmup_then_its_cloning_anchor_decays() {
     let mut cfg = small_config();
-    cfg.algorithm.critic_warmup_updates = 10;
-    cfg.algorithm.bc_weight = 1.0;
-    cfg.algorithm.bc_floor = 0.25;
-    cfg.algorithm.bc_decay_updates = 100;
+    cfg.method.actor_critic_mut().unwrap().critic_warmup_updates = 10;
+    cfg.method.actor_critic_mut().unwrap().bc_weight = 1.0;
+    cfg.method.actor_critic_mut().unwrap().bc_floor = 0.25;
+    cfg.method.actor_critic_mut().unwrap().bc_decay_updates = 100;
     let replay = replay_of(1, 40);
     let l = learner(&cfg, &replay);
     assert_eq!(l.rl_step(0), Step::Critic);
@@ -686,8 +693,8 @@ fn threat_shaping_adds_the_discounted_change_of_potential_to_the_targets() {
 #[test]
 fn a_ppo_round_raises_the_likelihood_of_advantaged_actions_against_the_rest() {
     use rand::SeedableRng;
-    let mut cfg = TrainConfig::mappo();
-    let p = cfg.ppo.as_mut().unwrap();
+    let mut cfg = TrainConfig::preset("mappo").unwrap();
+    let p = cfg.method.ppo_mut().unwrap();
     p.segment = 16;
     p.minibatch_segments = 4;
     p.epochs = 8;
@@ -749,7 +756,7 @@ fn a_ppo_round_raises_the_likelihood_of_advantaged_actions_against_the_rest() {
 /// of training is spent first; unset parts do not end it.
 #[test]
 fn a_run_ends_at_the_first_part_of_its_budget_spent() {
-    let mut s = TrainConfig::mappo().schedule;
+    let mut s = TrainConfig::preset("mappo").unwrap().schedule;
     s.updates = 100;
     s.env_steps = 1_000;
     s.train_s = 60.0;
@@ -766,10 +773,10 @@ fn a_run_ends_at_the_first_part_of_its_budget_spent() {
 /// still between copies), and the utilities and the mixer both learn.
 #[test]
 fn qmix_td_error_falls_on_a_fixed_batch() {
-    let mut cfg = TrainConfig::qmix();
+    let mut cfg = TrainConfig::preset("qmix").unwrap();
     cfg.algorithm.batch = 32;
     cfg.algorithm.segment = 8;
-    cfg.qmix.as_mut().unwrap().target_every = 1_000;
+    cfg.method.qmix_mut().unwrap().target_every = 1_000;
     let replay = replay_of(2, 60);
     let mut l = learner(&cfg, &replay);
     let batch = fixed_batch(&cfg, &replay);
@@ -805,7 +812,7 @@ fn qmix_td_error_falls_on_a_fixed_batch() {
 /// give the same value at every transition, terminal steps included.
 #[test]
 fn the_batch_and_episode_forms_of_the_shaped_reward_agree() {
-    let mut cfg = TrainConfig::cpu_rl();
+    let mut cfg = TrainConfig::preset("cpu-rl").unwrap();
     cfg.algorithm.threat_shaping = 0.5;
     cfg.algorithm.reward_scale = 2.0;
     let replay = replay_of(2, 60);

@@ -30,7 +30,7 @@ async fn record(path: &Path, episodes: u64, ticks: u64, seed: u64) {
 }
 
 fn tiny_config() -> trainer::TrainConfig {
-    let mut cfg = trainer::TrainConfig::cpu();
+    let mut cfg = trainer::TrainConfig::preset("cpu").unwrap();
     cfg.algorithm.batch = 32;
     cfg.algorithm.segment = 8;
     cfg.data.warmup_episodes = 0;
@@ -509,7 +509,7 @@ fn trainer_train_pushes_its_checkpoints() {
 async fn an_on_policy_preset_is_refused_with_what_to_run_instead() {
     let root = tempfile::tempdir().unwrap();
     let mut opts = options(root.path(), None);
-    opts.run.config = trainer::TrainConfig::mappo();
+    opts.run.config = trainer::TrainConfig::preset("mappo").unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let err = trainer::serve::serve(opts, listener, std::future::pending())
         .await

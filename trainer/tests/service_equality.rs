@@ -14,7 +14,7 @@ use trainer::TrainConfig;
 async fn trainer_evaluation_and_service_act_agree() {
     // A checkpoint as the trainer writes it: weights plus non-trivial
     // normalization statistics measured on real episodes.
-    let cfg = TrainConfig::cpu();
+    let cfg = TrainConfig::preset("cpu").unwrap();
     let opponent = Opponent::parse_list("decoy-flank").unwrap()[0];
     let scen = opponent.scenario(sim::Preset::V4v3);
     let mut env = sim::Env::new(scen.clone(), 77).unwrap();

@@ -14,8 +14,8 @@
 //!   demonstrations and on DAgger-labelled policy episodes;
 //! - targets follow the critics by Polyak averaging with `tau`.
 //!
-//! A deterministic actor (MADDPG, `algorithm.deterministic_noise`) acts at
-//! its mean with no entropy term; `algorithm.action_l2` penalizes its
+//! A deterministic actor (MADDPG, `method.deterministic_noise`) acts at
+//! its mean with no entropy term; `method.action_l2` penalizes its
 //! pre-squash means.
 
 use std::collections::HashMap;
@@ -30,7 +30,7 @@ use super::{
     Experience, Method, Step, UpdateStats,
 };
 use crate::adam::Adam;
-use crate::config::TrainConfig;
+use crate::config::{ActorCriticConfig, TrainConfig};
 use crate::critic::Critic;
 use policy::nn::Pass;
 
@@ -53,6 +53,7 @@ pub struct Losses {
 /// Twin critics, their targets and their optimizer.
 pub struct ActorCritic {
     cfg: TrainConfig,
+    ac: ActorCriticConfig,
     critic_vars: [VarMap; 2],
     critics: [Critic; 2],
     target_vars: [VarMap; 2],
@@ -63,11 +64,16 @@ pub struct ActorCritic {
 impl ActorCritic {
     /// Fresh twin critics (seeded by `seed`) for `actor`'s swarms, the
     /// targets equal to them.
-    pub fn new(cfg: &TrainConfig, actor: &Actor, seed: u64) -> anyhow::Result<Self> {
+    pub fn new(
+        cfg: &TrainConfig,
+        ac: &ActorCriticConfig,
+        actor: &Actor,
+        seed: u64,
+    ) -> anyhow::Result<Self> {
         let device = actor.device();
         let build = |vm: &VarMap, network: &str| {
             Critic::new(
-                &cfg.critic,
+                &ac.critic,
                 cfg.activation(),
                 cfg.model.actor.d_model,
                 actor.escorts(),
@@ -97,6 +103,7 @@ impl ActorCritic {
         let opt = Adam::new(vec![(cfg.algorithm.lr_critic, params)])?;
         Ok(Self {
             cfg: cfg.clone(),
+            ac: ac.clone(),
             critic_vars,
             critics,
             target_vars,
@@ -117,7 +124,7 @@ impl ActorCritic {
 
     /// The behaviour-cloning weight after `rl_updates` actor updates.
     pub fn bc_weight(&self, rl_updates: u64) -> f64 {
-        let a = &self.cfg.algorithm;
+        let a = &self.ac;
         let f = (rl_updates as f64 / a.bc_decay_updates.max(1) as f64).min(1.0);
         a.bc_weight + (a.bc_floor - a.bc_weight) * f
     }
@@ -131,7 +138,7 @@ impl ActorCritic {
         batch: &Batch<'_>,
         bc_weight: f64,
     ) -> anyhow::Result<Losses> {
-        let a = &self.cfg.algorithm;
+        let (a, ac) = (&self.cfg.algorithm, &self.ac);
         let mut rng = actor.noise();
         let (e, device) = (actor.escorts(), actor.device());
         let out = actor
@@ -143,7 +150,7 @@ impl ActorCritic {
         // Exploration noise from the learner's seeded generator (candle's
         // own is not seedable per run), so a run is reproducible.
         // A deterministic actor (MADDPG) acts at its mean: no noise.
-        let noise: Vec<f32> = if a.deterministic_noise.is_some() {
+        let noise: Vec<f32> = if ac.deterministic_noise.is_some() {
             vec![0.0; mean.elem_count()]
         } else {
             (0..mean.elem_count())
@@ -173,7 +180,7 @@ impl ActorCritic {
                     Some(p) => p.minimum(&q)?,
                 });
             }
-            let v = (q_next.expect("two targets") - (log_prob.detach() * a.entropy)?)?;
+            let v = (q_next.expect("two targets") - (log_prob.detach() * ac.entropy)?)?;
             let v_next = next_tick(&v)?;
             (batch.shaped_rewards(a)? + ((v_next * &batch.not_done)? * a.gamma)?)?.detach()
         };
@@ -196,7 +203,7 @@ impl ActorCritic {
             q0.minimum(&q1)?
         };
         let sac = masked_mean(
-            &((&log_prob * a.entropy)? - &q_pi)?,
+            &((&log_prob * ac.entropy)? - &q_pi)?,
             &batch.loss_mask,
             batch.count,
         )?;
@@ -205,13 +212,13 @@ impl ActorCritic {
             Some(bc) => (&sac + (bc * bc_weight)?)?,
             None => sac.clone(),
         };
-        if a.action_l2 > 0.0 {
+        if ac.action_l2 > 0.0 {
             let penalty = masked_mean(
                 &mean.sqr()?.sum(D::Minus1)?.mean(1)?,
                 &batch.loss_mask,
                 batch.count,
             )?;
-            actor_loss = (actor_loss + (penalty * a.action_l2)?)?;
+            actor_loss = (actor_loss + (penalty * ac.action_l2)?)?;
         }
 
         Ok(Losses {
@@ -251,7 +258,7 @@ impl Method for ActorCritic {
     /// The critics alone for the first `critic_warmup_updates`, then both,
     /// the cloning weight decaying from the end of the warm-up.
     fn step_at(&self, rl_updates: u64) -> Step {
-        let warmup = self.cfg.algorithm.critic_warmup_updates;
+        let warmup = self.ac.critic_warmup_updates;
         if rl_updates < warmup {
             Step::Critic
         } else {
@@ -272,7 +279,7 @@ impl Method for ActorCritic {
             Step::Critic => 0.0,
             Step::ActorCritic { bc_weight } => bc_weight,
         };
-        let (clip, tau) = (self.cfg.algorithm.grad_clip, self.cfg.algorithm.tau);
+        let (clip, tau) = (self.cfg.algorithm.grad_clip, self.ac.tau);
         let l = self.losses(actor, batch, bc_weight)?;
         let critic_grads = l.critic.backward()?;
         let norms_c = self.opt.step(&critic_grads, clip)?;

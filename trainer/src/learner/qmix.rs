@@ -300,9 +300,9 @@ mod tests {
 
     fn mixer(escorts: usize, state: usize) -> (VarMap, Mixer) {
         let vm = VarMap::new();
-        let cfg = crate::config::TrainConfig::qmix();
+        let cfg = crate::config::TrainConfig::preset("qmix").unwrap();
         let m = Mixer::new(
-            cfg.qmix.as_ref().unwrap(),
+            cfg.method.qmix().unwrap(),
             cfg.activation(),
             state,
             escorts,

@@ -54,7 +54,9 @@ use crate::rollout::Fleet;
 /// The trainer's own state in a checkpoint (`trainer.json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainerState {
-    /// The run's configuration.
+    /// The run's configuration (one written before the method was one
+    /// tagged field is read through `config::upgrade`).
+    #[serde(deserialize_with = "crate::config::upgraded")]
     pub config: TrainConfig,
     /// Gradient updates done.
     pub updates: u64,
