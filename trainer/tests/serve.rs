@@ -520,3 +520,48 @@ async fn an_on_policy_preset_is_refused_with_what_to_run_instead() {
         "{err}"
     );
 }
+
+/// `trainer serve` walks the cloning phases `trainer train` walks
+/// (`Run::cloning_phases`): with the simulator, cloning on the warm start,
+/// then its DAgger rounds (the policy's own episodes, labelled, logged at
+/// the update where cloning ended, and a checkpoint before the round),
+/// then its cycles.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serve_runs_the_dagger_rounds_of_its_preset_before_its_cycles() {
+    let root = tempfile::tempdir().unwrap();
+    let mut opts = options(root.path(), None);
+    let c = &mut opts.run.config;
+    c.data.warmup_episodes = 2;
+    c.data.envs = 2;
+    c.data.pretrain_updates = 3;
+    c.data.dagger_rounds = 1;
+    c.data.dagger_episodes = 2;
+    c.data.dagger_updates = 2;
+    opts.run.rollouts = Rollouts::Simulator;
+    let t = Trainer::start(opts).await;
+    let s = t
+        .until(
+            Duration::from_secs(600),
+            "a cycle after cloning and DAgger",
+            |s| s.cycles >= 1,
+        )
+        .await;
+    t.shutdown().await;
+    // 3 cloning updates, 2 more after the round, 2 in the cycle.
+    let step = s.last_checkpoint.as_ref().expect("a checkpoint").step;
+    assert_eq!(step, 7, "{s:?}");
+    let out = root.path().join("out");
+    assert!(
+        out.join("checkpoints/step-0000003").is_dir(),
+        "the round's clone checkpointed before it"
+    );
+    let episodes = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+    let dagger = episodes
+        .lines()
+        .filter(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            f.len() > 3 && f[1] == "3" && f[3] == "policy"
+        })
+        .count();
+    assert_eq!(dagger, 2, "the round's two policy episodes:\n{episodes}");
+}

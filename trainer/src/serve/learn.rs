@@ -122,8 +122,7 @@ impl LearnLoop {
         self.shared.status().counters = run.counters();
         if resume.is_none() {
             self.set_phase(Phase::Pretraining);
-            let n = run.config().data.pretrain_updates;
-            run.pretrain(n, Self::observer(&self.shared))?;
+            run.cloning_phases(Self::observer(&self.shared))?;
         }
         let logged_only = self.opts.run.rollouts == train::Rollouts::LoggedOnly;
         let mut fresh_data = true;

@@ -144,7 +144,8 @@ pub enum Phase {
     Starting,
     /// A fresh run with no data yet.
     WaitingForEpisodes,
-    /// Behaviour-cloning pretraining of a fresh run.
+    /// The cloning phases of a fresh run: behaviour cloning, then DAgger
+    /// rounds when the run has the simulator (`train::Run::cloning_phases`).
     Pretraining,
     /// A learning cycle.
     Learning,

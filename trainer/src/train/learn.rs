@@ -78,30 +78,8 @@ impl Run {
         let total = self.cfg.schedule.updates;
         self.progress.set_length(total);
         self.progress.set_position(self.learner.updates());
-        let in_time = |r: &Run| Flow::stop_if(r.out_of_time());
-        // Behaviour cloning, then the DAgger rounds (fresh runs of a method
-        // that clones).
-        if self.opts.resume.is_none() && self.learner.clones() {
-            self.pretrain(self.cfg.data.pretrain_updates, in_time)?;
-            for round in 0..self.cfg.data.dagger_rounds {
-                if self.out_of_time() {
-                    break;
-                }
-                // Each round's clone evaluated and checkpointed: the
-                // learning curve of the cloning phase, and `best` among them.
-                self.evaluate_and_checkpoint()?;
-                self.dagger_round(round)?;
-                let factor = self.cfg.data.dagger_lr_factor(round);
-                self.learner.set_actor_lr_scale(factor);
-                tracing::info!(
-                    round = round + 1,
-                    lr_factor = factor,
-                    "DAgger round cloning"
-                );
-                self.pretrain(self.cfg.data.dagger_updates, in_time)?;
-            }
-            // The actor-critic phase learns at the configured rates.
-            self.learner.set_actor_lr_scale(1.0);
+        if self.opts.resume.is_none() {
+            self.cloning_phases(|r: &Run| Flow::stop_if(r.out_of_time()))?;
         }
         self.evaluate_and_checkpoint()?;
         let every = self.cfg.schedule.eval_every;
@@ -126,8 +104,46 @@ impl Run {
         Ok(())
     }
 
-    /// Up to `updates` behaviour-cloning updates on the replay (the critic
-    /// learns too), `observer` asked after each whether to go on.
+    /// The phases of a fresh run before its method's own learning, when
+    /// the method clones ([`crate::learner::Method::clones`]): behaviour
+    /// cloning on the warm start, then the DAgger rounds, each round's clone
+    /// evaluated and checkpointed first (the learning curve of the cloning
+    /// phase, and `best` among them) and the actor's rate falling as
+    /// `data.dagger_lr_floor` says; the method then learns at the
+    /// configured rates. DAgger rounds play the simulator, so a run with
+    /// [`Rollouts::LoggedOnly`] clones and skips them. `observer` is asked
+    /// after each update and before each round whether to go on. `trainer
+    /// train` and `trainer serve` both start here.
+    pub fn cloning_phases(&mut self, mut observer: impl FnMut(&Run) -> Flow) -> anyhow::Result<()> {
+        if !self.learner.clones() {
+            return Ok(());
+        }
+        self.pretrain(self.cfg.data.pretrain_updates, &mut observer)?;
+        let rounds = match self.opts.rollouts {
+            Rollouts::Simulator => self.cfg.data.dagger_rounds,
+            Rollouts::LoggedOnly => 0,
+        };
+        for round in 0..rounds {
+            if observer(self) == Flow::Stop {
+                break;
+            }
+            self.evaluate_and_checkpoint()?;
+            self.dagger_round(round)?;
+            let factor = self.cfg.data.dagger_lr_factor(round);
+            self.learner.set_actor_lr_scale(factor);
+            tracing::info!(
+                round = round + 1,
+                lr_factor = factor,
+                "DAgger round cloning"
+            );
+            self.pretrain(self.cfg.data.dagger_updates, &mut observer)?;
+        }
+        self.learner.set_actor_lr_scale(1.0);
+        Ok(())
+    }
+
+    /// Up to `updates` behaviour-cloning updates on the replay,
+    /// `observer` asked after each whether to go on.
     pub fn pretrain(
         &mut self,
         updates: u64,
