@@ -42,7 +42,9 @@ enum Command {
         /// Training preset: `cpu` (trains here), `cpu-rl` (the actor-critic
         /// phase, with `--init-from` a cloned checkpoint), the baseline
         /// learners of `trainer tables` from seeded weights (`mappo`,
-        /// `gnn-ac`, `maddpg`, `qmix`) or `paper` (Table 1 sizes).
+        /// `gnn-ac`, `maddpg`, `qmix`) or `paper` (Table 1 sizes): the
+        /// files of `trainer/presets/`; or a preset file's path (`.toml`)
+        /// that `extends` one of them.
         #[arg(long, default_value = "cpu")]
         preset: String,
         /// Output directory (created; reused when resuming).
@@ -81,7 +83,8 @@ enum Command {
     },
     /// The long-running trainer: learns from episodes as they arrive.
     Serve {
-        /// Training preset of a fresh run: `cpu` or `paper`.
+        /// Training preset of a fresh run, as `train --preset` (its method
+        /// must learn from a replay: `mappo`'s rounds are refused).
         #[arg(long, default_value = "cpu")]
         preset: String,
         /// Output directory (checkpoints, metrics); a restart resumes from
@@ -162,7 +165,7 @@ enum Command {
     /// Print a training preset's whole configuration as JSON (what a run
     /// started from it writes to its `config.json`), after `--set`.
     Preset {
-        /// The preset.
+        /// The preset: a name of `trainer/presets/` or a preset file's path.
         name: String,
         /// Set any field by its dotted path (repeatable), as `train --set`.
         #[arg(long = "set", value_name = "FIELD=VALUE")]

@@ -178,17 +178,7 @@ impl Run {
             round + 1
         ));
         let specs: Vec<EpisodeSpec> = (0..n)
-            .map(|_| {
-                let spec = EpisodeSpec {
-                    opponent: self.curriculum.opponent(&mut self.rng),
-                    seed: episode_seed(self.opts.seed, self.next_seed),
-                    controller: Controller::Policy,
-                    record: true,
-                    label: true,
-                };
-                self.next_seed += 1;
-                spec
-            })
+            .map(|_| self.next_episode(Controller::Policy, true))
             .collect();
         let policy = self.learner.snapshot()?;
         let mut fleet = Fleet::over(self.scenarios.clone(), self.cfg.data.envs.max(8));
@@ -242,18 +232,12 @@ impl Run {
             if self.opts.rollouts == Rollouts::Simulator {
                 while c.fleet.free() > 0 {
                     let demo = self.rng.random_bool(self.cfg.data.demo_fraction);
-                    let spec = EpisodeSpec {
-                        opponent: self.curriculum.opponent(&mut self.rng),
-                        seed: episode_seed(self.opts.seed, self.next_seed),
-                        controller: if demo {
-                            Controller::Teacher
-                        } else {
-                            Controller::Policy
-                        },
-                        record: true,
-                        label: self.cfg.data.label_rollouts,
+                    let controller = if demo {
+                        Controller::Teacher
+                    } else {
+                        Controller::Policy
                     };
-                    self.next_seed += 1;
+                    let spec = self.next_episode(controller, self.cfg.data.label_rollouts);
                     c.fleet.start(spec, &c.policy)?;
                 }
                 let finished = c.fleet.step(&c.policy, Some(&mut c.explore))?;
@@ -327,14 +311,7 @@ impl Run {
         let policy = self.learner.snapshot()?;
         let mut fleet = Fleet::over(self.scenarios.clone(), episodes);
         for _ in 0..episodes {
-            let spec = EpisodeSpec {
-                opponent: self.curriculum.opponent(&mut self.rng),
-                seed: episode_seed(self.opts.seed, self.next_seed),
-                controller: Controller::Policy,
-                record: true,
-                label: false,
-            };
-            self.next_seed += 1;
+            let spec = self.next_episode(Controller::Policy, false);
             fleet.start(spec, &policy)?;
         }
         // Seeded by the episodes so far, so a resumed run draws what an
@@ -388,6 +365,21 @@ impl Run {
             self.learner.updates()
         ));
         Ok(())
+    }
+
+    /// The run's next training episode, recorded for the replay: its
+    /// opponent drawn from the curriculum, its seed the next of the run's,
+    /// driven by `controller`, with DAgger labels when `label`.
+    fn next_episode(&mut self, controller: Controller, label: bool) -> EpisodeSpec {
+        let spec = EpisodeSpec {
+            opponent: self.curriculum.opponent(&mut self.rng),
+            seed: episode_seed(self.opts.seed, self.next_seed),
+            controller,
+            record: true,
+            label,
+        };
+        self.next_seed += 1;
+        spec
     }
 
     pub(super) fn finish_episode(&mut self, f: Finished) -> anyhow::Result<()> {
