@@ -210,18 +210,34 @@ const ACTOR_CRITIC_FIELDS: [&str; 8] = [
 /// field into today's form, in place: `ppo` or `qmix` at the top becomes
 /// `method` of that kind; otherwise the top-level `critic` and the
 /// actor-critic's fields of `algorithm` become an `actor-critic` method.
-/// A configuration with a `method` is left alone.
-pub fn upgrade(doc: &mut serde_json::Value) {
+/// A configuration with a `method` is left alone. Refused, as no method
+/// of today can run them: both `ppo` and `qmix` (the older trainer refused
+/// them too), and `ppo` with `algorithm.deterministic_noise` (PPO explores
+/// by its own policy's draws).
+pub fn upgrade(doc: &mut serde_json::Value) -> anyhow::Result<()> {
     use serde_json::{Map, Value};
     let Some(top) = doc.as_object_mut() else {
-        return;
+        return Ok(());
     };
     if top.contains_key("method") {
-        return;
+        return Ok(());
     }
+    let present = |v: &Option<Value>| v.as_ref().is_some_and(|v| !v.is_null());
     let critic = top.remove("critic");
     let ppo = top.remove("ppo");
     let qmix = top.remove("qmix");
+    anyhow::ensure!(
+        !(present(&ppo) && present(&qmix)),
+        "an older configuration with both ppo and qmix: they are two learning methods, and no trainer ran both"
+    );
+    let noise = top
+        .get("algorithm")
+        .and_then(|a| a.get("deterministic_noise"))
+        .is_some_and(|n| !n.is_null());
+    anyhow::ensure!(
+        !(present(&ppo) && noise),
+        "an older configuration with ppo and algorithm.deterministic_noise: today's PPO explores by its own policy's draws, so it cannot run as written"
+    );
     let mut actor_critic = Map::new();
     if let Some(algorithm) = top.get_mut("algorithm").and_then(Value::as_object_mut) {
         for field in ACTOR_CRITIC_FIELDS {
@@ -242,13 +258,14 @@ pub fn upgrade(doc: &mut serde_json::Value) {
     };
     method.insert("kind".into(), Value::String(kind.into()));
     top.insert("method".into(), Value::Object(method));
+    Ok(())
 }
 
 /// Deserializes a [`TrainConfig`] of today's form or an older one
 /// ([`upgrade`]): `#[serde(deserialize_with)]` where one is embedded.
 pub fn upgraded<'de, D: serde::Deserializer<'de>>(d: D) -> Result<TrainConfig, D::Error> {
     let mut doc = serde_json::Value::deserialize(d)?;
-    upgrade(&mut doc);
+    upgrade(&mut doc).map_err(serde::de::Error::custom)?;
     serde_json::from_value(doc).map_err(serde::de::Error::custom)
 }
 
@@ -260,7 +277,7 @@ fn moved_path(path: &str) -> Option<String> {
     let (head, rest) = path.split_once('.')?;
     match head {
         "critic" => Some(format!("method.critic.{rest}")),
-        "ppo" | "qmix" => Some(format!("method.{rest}")),
+        "ppo" | "qmix" if rest != "kind" => Some(format!("method.{rest}")),
         "algorithm" if ACTOR_CRITIC_FIELDS.contains(&rest) => Some(format!("method.{rest}")),
         _ => None,
     }
@@ -515,7 +532,7 @@ impl TrainConfig {
     /// ([`upgrade`]): a run's `config.json`.
     pub fn from_json(bytes: &[u8]) -> anyhow::Result<Self> {
         let mut doc: serde_json::Value = serde_json::from_slice(bytes)?;
-        upgrade(&mut doc);
+        upgrade(&mut doc)?;
         Ok(serde_json::from_value(doc)?)
     }
 
@@ -800,6 +817,42 @@ mod tests {
             }
         }
         assert!(loaded >= 20, "only {loaded} committed configurations");
+        // Trainer states of the older form (the identity harness's shrunk
+        // runs, written before the method was one tagged field) read their
+        // configuration through the shim.
+        for (file, kind) in [
+            ("mappo-shrunk.trainer.json", "ppo"),
+            ("qmix-shrunk.trainer.json", "qmix"),
+            ("cpu-rl-shrunk.trainer.json", "actor-critic"),
+        ] {
+            let state: crate::train::TrainerState =
+                serde_json::from_slice(&std::fs::read(dir.join(file)).unwrap())
+                    .unwrap_or_else(|e| panic!("{file}: {e}"));
+            assert_eq!(state.config.method.kind(), kind, "{file}");
+            assert!(state.updates > 0, "{file}");
+        }
+        let state: crate::train::TrainerState =
+            serde_json::from_slice(&std::fs::read(dir.join("cpu-rl-shrunk.trainer.json")).unwrap())
+                .unwrap();
+        let ac = state.config.method.actor_critic().unwrap();
+        assert_eq!(
+            ac.critic_warmup_updates, 100,
+            "the run's own --set survives"
+        );
+        // What no method of today can run is refused, naming why.
+        let mut both: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("mappo.json")).unwrap()).unwrap();
+        let qmix: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("qmix.json")).unwrap()).unwrap();
+        both["qmix"] = qmix["qmix"].clone();
+        let err = upgrade(&mut both.clone()).unwrap_err().to_string();
+        assert!(err.contains("both ppo and qmix"), "{err}");
+        both.as_object_mut().unwrap().remove("qmix");
+        both["algorithm"]["deterministic_noise"] = serde_json::json!(0.2);
+        let err = TrainConfig::from_json(&serde_json::to_vec(&both).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("deterministic_noise"), "{err}");
         // The older form's dotted paths still set the field where it lives now.
         let mut cfg = preset("cpu-rl");
         cfg.set("algorithm.critic_warmup_updates", "7").unwrap();

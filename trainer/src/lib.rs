@@ -2,11 +2,16 @@
 //! Algorithm 1) from in-process simulator rollouts and logged MCAP episodes,
 //! and writes checkpoints the policy service serves.
 //!
-//! - [`config`]: every hyperparameter, `paper` and `cpu` presets.
+//! - [`config`]: every hyperparameter; the learning method as one tagged
+//!   field; the shim that reads older configurations.
+//! - [`presets`]: the presets as data (`trainer/presets/*.toml`, each
+//!   extending others), looked up by name or path.
 //! - [`critic`]: the centralized critic (GAT over agents per tick, a
 //!   transformer over the snapshots, Q head on the joint action).
-//! - [`learner`]: the update (twin critics with targets, entropy-regularized
-//!   actor, hypernetwork and opponent encoder at their own rate).
+//! - [`learner`]: the seam of a learning method (`learner::Method`), the
+//!   actor every method improves, and one file per method: the
+//!   actor-critic (twin critics with targets), PPO, QMIX.
+//! - [`init`]: seeded initialization of the trainer's own networks.
 //! - [`adam`]: Adam with a savable state, for `--resume`.
 //! - [`replay`]: the bounded episode store, segments rebuilt by index.
 //! - [`rollout`]: many simulator episodes stepped together, the policy

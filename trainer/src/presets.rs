@@ -9,6 +9,10 @@
 //! differs from the one beneath it replaces it whole (a preset that changes
 //! the learning method inherits none of the other method's settings).
 //! Files whose names start with `_` are fragments to extend, not presets.
+//! A preset file that sets no `name` is named after the file (its stem).
+//! TOML has no null: a setting a parent sets and that is unset by leaving
+//! it out (`method.deterministic_noise`) cannot be unset by a child; extend
+//! a preset that does not set it.
 //!
 //! Adding a preset: a file here, a line in [`BUILT_IN`], and its doc
 //! comments in the file (why each value is what it is).
@@ -83,11 +87,13 @@ fn resolve(name: &str, from: Option<&Path>, chain: &mut Vec<String>) -> anyhow::
     };
     let (key, text) = match &source {
         Source::BuiltIn(text) => (name.to_string(), text.to_string()),
-        Source::File(path) => (
-            path.display().to_string(),
-            std::fs::read_to_string(path)
-                .with_context(|| format!("cannot read preset file {}", path.display()))?,
-        ),
+        Source::File(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read preset file {}", path.display()))?;
+            // One file is one key however a path spells it (`./a.toml`).
+            let canonical = path.canonicalize().unwrap_or_else(|_| path.clone());
+            (canonical.display().to_string(), text)
+        }
     };
     anyhow::ensure!(
         !chain.contains(&key),
@@ -97,6 +103,14 @@ fn resolve(name: &str, from: Option<&Path>, chain: &mut Vec<String>) -> anyhow::
     let table: toml::Table = toml::from_str(&text)
         .with_context(|| format!("training preset {key:?} is not valid TOML"))?;
     let mut doc = serde_json::to_value(table)?;
+    if let (Source::File(path), Some(top)) = (&source, doc.as_object_mut()) {
+        if !top.contains_key("name") {
+            let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned());
+            if let Some(stem) = stem {
+                top.insert("name".into(), Value::String(stem));
+            }
+        }
+    }
     let parents = match doc.as_object_mut().and_then(|o| o.remove("extends")) {
         None => Vec::new(),
         Some(Value::String(p)) => vec![p],
@@ -211,6 +225,10 @@ mod tests {
         let cfg = load(other.to_str().unwrap()).unwrap();
         assert_eq!(cfg.method.ppo().unwrap().episodes_per_round, 2);
         assert_eq!(cfg.data.envs, 3);
+        assert_eq!(
+            cfg.name, "other",
+            "a file without a name is named after itself"
+        );
     }
 
     #[test]
@@ -231,6 +249,12 @@ mod tests {
         std::fs::write(&b, "extends = \"a.toml\"\n").unwrap();
         let err = load(a.to_str().unwrap()).unwrap_err().to_string();
         assert!(err.contains("extends itself"), "{err}");
+        std::fs::write(&a, "extends = \"./a.toml\"\n").unwrap();
+        let err = load(a.to_str().unwrap()).unwrap_err().to_string();
+        assert!(
+            err.contains("extends itself"),
+            "however the path is spelt: {err}"
+        );
         std::fs::write(&a, "extends = \"cpu\"\n[algorithm]\ngama = 0.9\n").unwrap();
         let err = format!("{:#}", load(a.to_str().unwrap()).unwrap_err());
         assert!(err.contains("gama"), "{err}");

@@ -524,8 +524,8 @@ async fn an_on_policy_preset_is_refused_with_what_to_run_instead() {
 /// `trainer serve` walks the cloning phases `trainer train` walks
 /// (`Run::cloning_phases`): with the simulator, cloning on the warm start,
 /// then its DAgger rounds (the policy's own episodes, labelled, logged at
-/// the update where cloning ended, and a checkpoint before the round),
-/// then its cycles.
+/// the update where cloning ended), then its cycles; its first checkpoint
+/// is the first cycle's.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn serve_runs_the_dagger_rounds_of_its_preset_before_its_cycles() {
     let root = tempfile::tempdir().unwrap();
@@ -551,10 +551,13 @@ async fn serve_runs_the_dagger_rounds_of_its_preset_before_its_cycles() {
     let step = s.last_checkpoint.as_ref().expect("a checkpoint").step;
     assert_eq!(step, 7, "{s:?}");
     let out = root.path().join("out");
-    assert!(
-        out.join("checkpoints/step-0000003").is_dir(),
-        "the round's clone checkpointed before it"
-    );
+    // No checkpoint of a half clone: a restart while cloning clones again,
+    // and the fleet is never pushed one.
+    let steps: Vec<String> = std::fs::read_dir(out.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(steps, ["step-0000007"], "{steps:?}");
     let episodes = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
     let dagger = episodes
         .lines()

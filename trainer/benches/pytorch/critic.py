@@ -96,7 +96,7 @@ def alibi_bias(heads, t, window):
 
 
 class PresetCritic(nn.Module):
-    """trainer::critic::Critic at TrainConfig::cpu()."""
+    """trainer::critic::Critic at the cpu preset."""
 
     def __init__(self, d_actor=64, d=64, escorts=4, adv=7, heads=4, ff=128, window=8, q_hidden=128):
         super().__init__()

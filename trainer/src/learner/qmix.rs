@@ -16,7 +16,7 @@
 //!    and target mixer (double Q); `r` is the batch's shaped reward
 //!    ([`Batch::shaped_rewards`]), as every method's here.
 //! 4. One Adam step of `(Q_tot - y)^2` on the utilities (the actor's
-//!    groups) and the mixer (the critic's group); the targets are copies,
+//!    groups) and the mixer (its own optimizer); the targets are copies,
 //!    refreshed every `target_every` updates.
 
 use candle_core::{Tensor, D};
@@ -89,8 +89,8 @@ impl Mixer {
 pub struct Qmix {
     cfg: TrainConfig,
     qmix: QmixConfig,
-    /// The mixer's variables (trained in the critic's Adam group).
-    pub mixer_vars: VarMap,
+    /// The mixer's variables (trained by the method's own optimizer).
+    mixer_vars: VarMap,
     mixer: Mixer,
     target_mixer_vars: VarMap,
     target_mixer: Mixer,

@@ -122,7 +122,7 @@ impl LearnLoop {
         self.shared.status().counters = run.counters();
         if resume.is_none() {
             self.set_phase(Phase::Pretraining);
-            run.cloning_phases(Self::observer(&self.shared))?;
+            run.cloning_phases(Self::observer(&self.shared), false)?;
         }
         let logged_only = self.opts.run.rollouts == train::Rollouts::LoggedOnly;
         let mut fresh_data = true;

@@ -79,7 +79,7 @@ impl Run {
         self.progress.set_length(total);
         self.progress.set_position(self.learner.updates());
         if self.opts.resume.is_none() {
-            self.cloning_phases(|r: &Run| Flow::stop_if(r.out_of_time()))?;
+            self.cloning_phases(|r: &Run| Flow::stop_if(r.out_of_time()), true)?;
         }
         self.evaluate_and_checkpoint()?;
         let every = self.cfg.schedule.eval_every;
@@ -108,13 +108,21 @@ impl Run {
     /// the method clones ([`crate::learner::Method::clones`]): behaviour
     /// cloning on the warm start, then the DAgger rounds, each round's clone
     /// evaluated and checkpointed first (the learning curve of the cloning
-    /// phase, and `best` among them) and the actor's rate falling as
-    /// `data.dagger_lr_floor` says; the method then learns at the
-    /// configured rates. DAgger rounds play the simulator, so a run with
-    /// [`Rollouts::LoggedOnly`] clones and skips them. `observer` is asked
-    /// after each update and before each round whether to go on. `trainer
-    /// train` and `trainer serve` both start here.
-    pub fn cloning_phases(&mut self, mut observer: impl FnMut(&Run) -> Flow) -> anyhow::Result<()> {
+    /// phase, and `best` among them) when `checkpoints`, and the actor's
+    /// rate falling as `data.dagger_lr_floor` says; the method then learns
+    /// at the configured rates. DAgger rounds play the simulator, so a run
+    /// with [`Rollouts::LoggedOnly`] clones and skips them. `observer` is
+    /// asked after each update and before each round whether to go on.
+    /// `trainer train` and `trainer serve` both start here; serve writes no
+    /// checkpoint before its first cycle, so a serve stopped while cloning
+    /// clones again from the start when it restarts (a checkpoint would
+    /// resume it past the cloning it had not finished) and pushes no half
+    /// clone to the fleet.
+    pub fn cloning_phases(
+        &mut self,
+        mut observer: impl FnMut(&Run) -> Flow,
+        checkpoints: bool,
+    ) -> anyhow::Result<()> {
         if !self.learner.clones() {
             return Ok(());
         }
@@ -127,7 +135,9 @@ impl Run {
             if observer(self) == Flow::Stop {
                 break;
             }
-            self.evaluate_and_checkpoint()?;
+            if checkpoints {
+                self.evaluate_and_checkpoint()?;
+            }
             self.dagger_round(round)?;
             let factor = self.cfg.data.dagger_lr_factor(round);
             self.learner.set_actor_lr_scale(factor);
@@ -144,7 +154,7 @@ impl Run {
 
     /// Up to `updates` behaviour-cloning updates on the replay,
     /// `observer` asked after each whether to go on.
-    pub fn pretrain(
+    fn pretrain(
         &mut self,
         updates: u64,
         mut observer: impl FnMut(&Run) -> Flow,
@@ -171,7 +181,7 @@ impl Run {
     /// labelled with the scripted escort's answer, logged and added to the
     /// replay, so the next cloning updates correct the policy on the states
     /// it reaches itself rather than only on the scripted escort's.
-    pub fn dagger_round(&mut self, round: u32) -> anyhow::Result<()> {
+    fn dagger_round(&mut self, round: u32) -> anyhow::Result<()> {
         let n = self.cfg.data.dagger_episodes;
         self.progress.set_message(format!(
             "DAgger round {}: {n} labelled policy episodes",

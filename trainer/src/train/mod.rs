@@ -15,11 +15,12 @@
 //!   against wall-clock minutes;
 //! - `checkpoints/step-NNNNNNN/`: a servable checkpoint (manifest with
 //!   provenance and evaluation metrics, weights) plus `trainer.safetensors`
-//!   and `trainer.json` (critics, optimizer moments, counters) for `--resume`;
+//!   (the method's networks, optimizer moments) and `trainer.json` (the
+//!   configuration, counters) for `--resume`;
 //! - `final` -> the last checkpoint written, `best` -> the best evaluated.
 //!
 //! The run is a [`Run`] of reusable steps ([`Run::start`],
-//! [`Run::pretrain`], [`Run::learn`], [`Run::evaluate_and_checkpoint`],
+//! [`Run::cloning_phases`], [`Run::learn`], [`Run::evaluate_and_checkpoint`],
 //! [`Run::add_logged`]): [`run`] strings them together for `trainer train`,
 //! and `trainer serve` (`crate::serve`) runs them in cycles as episodes
 //! arrive. The steps live by job: [`start`](Run::start) in `start.rs`,
@@ -87,7 +88,7 @@ impl TrainerState {
 
 /// File names of the trainer state inside a checkpoint directory.
 pub const STATE_JSON: &str = "trainer.json";
-/// Critics and optimizer moments.
+/// The method's networks and the optimizers' moments.
 pub const STATE_TENSORS: &str = "trainer.safetensors";
 
 /// How to run.
