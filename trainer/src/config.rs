@@ -522,12 +522,6 @@ impl TrainConfig {
         }
     }
 
-    /// A preset by name (a file of `trainer/presets/`) or a preset file's
-    /// path ([`crate::presets::load`]).
-    pub fn preset(name: &str) -> anyhow::Result<Self> {
-        crate::presets::load(name)
-    }
-
     /// A configuration from JSON in today's form or an older one
     /// ([`upgrade`]): a run's `config.json`.
     pub fn from_json(bytes: &[u8]) -> anyhow::Result<Self> {

@@ -56,6 +56,15 @@ pub fn load(name: &str) -> anyhow::Result<TrainConfig> {
     serde_json::from_value(doc).with_context(|| format!("training preset {name:?}"))
 }
 
+impl TrainConfig {
+    /// A preset by name (a file of `trainer/presets/`) or a preset file's
+    /// path: [`load`]. Here, not in `config`, so that the configuration's
+    /// types know nothing of where presets come from.
+    pub fn preset(name: &str) -> anyhow::Result<Self> {
+        load(name)
+    }
+}
+
 /// Where a preset's text comes from.
 enum Source {
     BuiltIn(&'static str),
