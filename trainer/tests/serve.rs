@@ -521,8 +521,8 @@ async fn an_on_policy_preset_is_refused_with_what_to_run_instead() {
     );
 }
 
-/// `trainer serve` walks the cloning phases `trainer train` walks
-/// (`Run::cloning_phases`): with the simulator, cloning on the warm start,
+/// `trainer serve` walks the start phases `trainer train` walks
+/// (`Run::start_phases`, driven by `Run::drive`): with the simulator, cloning on the warm start,
 /// then its DAgger rounds (the policy's own episodes, labelled, logged at
 /// the update where cloning ended), then its cycles; its first checkpoint
 /// is the first cycle's.

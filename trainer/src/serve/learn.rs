@@ -1,7 +1,10 @@
-//! The learning loop of `trainer serve`: start or resume the run, take in
-//! what arrived (uploads first, then the watched directory), learn a
-//! cycle, evaluate and publish its checkpoint, repeat until stopped.
+//! The learning side of `trainer serve`: start or resume the run, then
+//! drive it (`train::Run::drive`, the driver `trainer train` uses too)
+//! through its start phases and its cycles: take in what arrived (uploads
+//! first, then the watched directory), learn a cycle, evaluate and publish
+//! its checkpoint, repeat until stopped.
 
+use std::collections::VecDeque;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -77,13 +80,6 @@ impl LearnLoop {
         out
     }
 
-    fn observer(shared: &ServeState) -> impl FnMut(&Run) -> Flow + '_ {
-        move |run: &Run| {
-            shared.status().counters = run.counters();
-            Flow::stop_if(shared.stop.load(Ordering::Relaxed))
-        }
-    }
-
     fn publish(&self, run: &Run, cycles: u64) {
         let mut s = self.shared.status();
         s.counters = run.counters();
@@ -92,7 +88,8 @@ impl LearnLoop {
         s.cycles = cycles;
     }
 
-    /// Starts or resumes the run, then learns in cycles until stopped.
+    /// Starts or resumes the run, then drives it ([`Run::drive`]) through
+    /// its start phases and its cycles ([`Cycles`]) until stopped.
     pub(super) fn run(mut self) -> anyhow::Result<()> {
         let out = self.opts.run.out.clone();
         let resume = train::latest_checkpoint(&out)?;
@@ -120,49 +117,98 @@ impl LearnLoop {
         opts.episodes_dir = None;
         let mut run = Run::start(opts, logged, indicatif::ProgressBar::hidden())?;
         self.shared.status().counters = run.counters();
-        if resume.is_none() {
-            self.set_phase(Phase::Pretraining);
-            run.cloning_phases(Self::observer(&self.shared), false)?;
-        }
-        let logged_only = self.opts.run.rollouts == train::Rollouts::LoggedOnly;
-        let mut fresh_data = true;
-        let mut cycles = 0u64;
-        while !self.stopped() {
-            let new = self.collect(Duration::ZERO);
-            if !new.is_empty() {
-                let n = run.add_logged(new)?;
-                tracing::info!(episodes = n, "new logged episodes in the replay");
-                fresh_data = true;
-            }
-            if logged_only && !fresh_data {
-                // Nothing new to learn from: wait for episodes.
-                self.set_phase(Phase::WaitingForEpisodes);
-                let new = self.collect(self.opts.poll);
-                if !new.is_empty() {
-                    run.add_logged(new)?;
-                    fresh_data = true;
-                }
-                continue;
-            }
-            fresh_data = false;
-            self.set_phase(Phase::Learning);
-            let until = run.counters().updates + self.opts.updates_per_cycle;
-            run.learn(until, Self::observer(&self.shared))?;
-            if self.stopped() {
-                break;
-            }
-            self.set_phase(Phase::Evaluating);
-            let dir = run.evaluate_and_checkpoint()?;
-            cycles += 1;
-            self.publish(&run, cycles);
-            tracing::info!(cycle = cycles, checkpoint = %dir.display(), "cycle done");
-            if self.opts.cycles.is_some_and(|c| cycles >= c) {
-                tracing::info!("{cycles} cycles done; stopping");
-                break;
-            }
-        }
-        self.set_phase(Phase::Stopping);
+        let mut cycles = Cycles {
+            start: run.start_phases(false).into(),
+            logged_only: self.opts.run.rollouts == train::Rollouts::LoggedOnly,
+            fresh_data: true,
+            last: None,
+            cycles: 0,
+            serve: self,
+        };
+        run.drive(&mut cycles)?;
+        cycles.serve.set_phase(Phase::Stopping);
         Ok(())
+    }
+}
+
+/// `trainer serve`'s plan: the run's start phases (cloning and DAgger
+/// rounds, no checkpoint among them), then cycles of
+/// `--updates-per-cycle` updates of learning and a checkpoint, the
+/// episodes that arrived taken in before each cycle; a run that learns
+/// from logged episodes only waits for new ones between cycles. Over when
+/// stopped, or after `--cycles`.
+struct Cycles {
+    serve: LearnLoop,
+    start: VecDeque<train::Phase>,
+    logged_only: bool,
+    /// Whether episodes arrived since the last cycle began.
+    fresh_data: bool,
+    last: Option<train::Phase>,
+    cycles: u64,
+}
+
+impl Cycles {
+    /// Takes in what arrived; `wait` for it at most.
+    fn intake(&mut self, run: &mut Run, wait: Duration) -> anyhow::Result<()> {
+        let new = self.serve.collect(wait);
+        if !new.is_empty() {
+            let n = run.add_logged(new)?;
+            tracing::info!(episodes = n, "new logged episodes in the replay");
+            self.fresh_data = true;
+        }
+        Ok(())
+    }
+}
+
+impl train::Plan for Cycles {
+    fn next(&mut self, run: &mut Run) -> anyhow::Result<Option<train::Phase>> {
+        let last = self.last.take();
+        if self.serve.stopped() {
+            return Ok(None);
+        }
+        match last {
+            Some(train::Phase::Learning { .. }) => {
+                self.serve.set_phase(Phase::Evaluating);
+                self.last = Some(train::Phase::Checkpoint);
+                return Ok(self.last);
+            }
+            Some(train::Phase::Checkpoint) => {
+                self.cycles += 1;
+                self.serve.publish(run, self.cycles);
+                if let Some((dir, _)) = run.last_checkpoint() {
+                    tracing::info!(cycle = self.cycles, checkpoint = %dir.display(), "cycle done");
+                }
+                if self.serve.opts.cycles.is_some_and(|c| self.cycles >= c) {
+                    tracing::info!("{} cycles done; stopping", self.cycles);
+                    return Ok(None);
+                }
+            }
+            _ => {}
+        }
+        if let Some(phase) = self.start.pop_front() {
+            self.serve.set_phase(Phase::Pretraining);
+            return Ok(Some(phase));
+        }
+        self.intake(run, Duration::ZERO)?;
+        while self.logged_only && !self.fresh_data {
+            // Nothing new to learn from: wait for episodes.
+            self.serve.set_phase(Phase::WaitingForEpisodes);
+            self.intake(run, self.serve.opts.poll)?;
+            if self.serve.stopped() {
+                return Ok(None);
+            }
+        }
+        self.fresh_data = false;
+        self.serve.set_phase(Phase::Learning);
+        self.last = Some(train::Phase::Learning {
+            until: run.counters().updates + self.serve.opts.updates_per_cycle,
+        });
+        Ok(self.last)
+    }
+
+    fn go_on(&mut self, run: &Run, _phase: &train::Phase) -> Flow {
+        self.serve.shared.status().counters = run.counters();
+        Flow::stop_if(self.serve.shared.stop.load(Ordering::Relaxed))
     }
 }
 

@@ -145,7 +145,7 @@ pub enum Phase {
     /// A fresh run with no data yet.
     WaitingForEpisodes,
     /// The cloning phases of a fresh run: behaviour cloning, then DAgger
-    /// rounds when the run has the simulator (`train::Run::cloning_phases`).
+    /// rounds when the run has the simulator (`train::Run::start_phases`).
     Pretraining,
     /// A learning cycle.
     Learning,

@@ -1,6 +1,7 @@
-//! The learning steps of a [`Run`]: behaviour-cloning pretraining, DAgger
-//! rounds, and the actor-critic loop (rollouts and updates interleaved,
-//! each finished episode logged and fed to the curriculum).
+//! The learning steps of a [`Run`], which its driver (`drive.rs`) runs
+//! phase by phase: behaviour-cloning updates, DAgger rounds, a replay
+//! method's learning (rollouts and updates interleaved) and an on-policy
+//! method's rounds, each finished episode logged and fed to the curriculum.
 
 use std::io::Write;
 use std::time::Instant;
@@ -11,7 +12,7 @@ use sim::episode_seed;
 use sim::Outcome;
 
 use crate::eval;
-use crate::learner::{Batch, Experience, Step, UpdateStats};
+use crate::learner::{Batch, Step, UpdateStats};
 use crate::rollout::{Controller, EpisodeSpec, Finished, Fleet};
 
 use super::{Collect, Flow, Rollouts, Run};
@@ -68,93 +69,9 @@ impl Run {
         limit > 0 && self.started.elapsed().as_secs() >= limit
     }
 
-    /// `trainer train`: cloning pretraining (fresh runs), a checkpoint,
-    /// then learning with a checkpoint every `eval_every` updates until the
-    /// run's updates or time are spent, and a last checkpoint.
-    pub(super) fn train(&mut self) -> anyhow::Result<()> {
-        if let Experience::Rounds { episodes } = self.learner.experience() {
-            return self.train_on_policy(episodes);
-        }
-        let total = self.cfg.schedule.updates;
-        self.progress.set_length(total);
-        self.progress.set_position(self.learner.updates());
-        if self.opts.resume.is_none() {
-            self.cloning_phases(|r: &Run| Flow::stop_if(r.out_of_time()), true)?;
-        }
-        self.evaluate_and_checkpoint()?;
-        let every = self.cfg.schedule.eval_every;
-        while !self.budget_spent() && !self.out_of_time() {
-            let next = ((self.learner.updates() / every + 1) * every).min(total);
-            self.learn(next, |r: &Run| {
-                Flow::stop_if(r.out_of_time() || r.budget_spent())
-            })?;
-            if self.learner.updates().is_multiple_of(every) {
-                self.evaluate_and_checkpoint()?;
-            }
-        }
-        if let Some(c) = &self.collect {
-            let dt = c.t0.elapsed().as_secs_f64().max(1e-9);
-            tracing::info!(
-                env_steps_per_s = (self.env_steps - c.steps0) as f64 / dt,
-                updates_per_s = (self.learner.updates() - c.updates0) as f64 / dt,
-                "training loop finished"
-            );
-        }
-        self.evaluate_and_checkpoint()?;
-        Ok(())
-    }
-
-    /// The phases of a fresh run before its method's own learning, when
-    /// the method clones ([`crate::learner::Method::clones`]): behaviour
-    /// cloning on the warm start, then the DAgger rounds, each round's clone
-    /// evaluated and checkpointed first (the learning curve of the cloning
-    /// phase, and `best` among them) when `checkpoints`, and the actor's
-    /// rate falling as `data.dagger_lr_floor` says; the method then learns
-    /// at the configured rates. DAgger rounds play the simulator, so a run
-    /// with [`Rollouts::LoggedOnly`] clones and skips them. `observer` is
-    /// asked after each update and before each round whether to go on.
-    /// `trainer train` and `trainer serve` both start here; serve writes no
-    /// checkpoint before its first cycle, so a serve stopped while cloning
-    /// clones again from the start when it restarts (a checkpoint would
-    /// resume it past the cloning it had not finished) and pushes no half
-    /// clone to the fleet.
-    pub fn cloning_phases(
-        &mut self,
-        mut observer: impl FnMut(&Run) -> Flow,
-        checkpoints: bool,
-    ) -> anyhow::Result<()> {
-        if !self.learner.clones() {
-            return Ok(());
-        }
-        self.pretrain(self.cfg.data.pretrain_updates, &mut observer)?;
-        let rounds = match self.opts.rollouts {
-            Rollouts::Simulator => self.cfg.data.dagger_rounds,
-            Rollouts::LoggedOnly => 0,
-        };
-        for round in 0..rounds {
-            if observer(self) == Flow::Stop {
-                break;
-            }
-            if checkpoints {
-                self.evaluate_and_checkpoint()?;
-            }
-            self.dagger_round(round)?;
-            let factor = self.cfg.data.dagger_lr_factor(round);
-            self.learner.set_actor_lr_scale(factor);
-            tracing::info!(
-                round = round + 1,
-                lr_factor = factor,
-                "DAgger round cloning"
-            );
-            self.pretrain(self.cfg.data.dagger_updates, &mut observer)?;
-        }
-        self.learner.set_actor_lr_scale(1.0);
-        Ok(())
-    }
-
     /// Up to `updates` behaviour-cloning updates on the replay,
     /// `observer` asked after each whether to go on.
-    fn pretrain(
+    pub(super) fn pretrain(
         &mut self,
         updates: u64,
         mut observer: impl FnMut(&Run) -> Flow,
@@ -181,7 +98,7 @@ impl Run {
     /// labelled with the scripted escort's answer, logged and added to the
     /// replay, so the next cloning updates correct the policy on the states
     /// it reaches itself rather than only on the scripted escort's.
-    fn dagger_round(&mut self, round: u32) -> anyhow::Result<()> {
+    pub(super) fn dagger_round(&mut self, round: u32) -> anyhow::Result<()> {
         let n = self.cfg.data.dagger_episodes;
         self.progress.set_message(format!(
             "DAgger round {}: {n} labelled policy episodes",
@@ -218,7 +135,7 @@ impl Run {
     /// [`Rollouts::LoggedOnly`], updates only. `observer` is asked after
     /// each update whether to go on. The rollouts in flight carry over to
     /// the next call.
-    pub fn learn(
+    pub(super) fn learn(
         &mut self,
         until: u64,
         mut observer: impl FnMut(&Run) -> Flow,
@@ -293,31 +210,9 @@ impl Run {
         Ok(())
     }
 
-    /// An on-policy run ([`Experience::Rounds`], the MAPPO baseline):
-    /// rounds of `episodes` policy episodes and the method's round of
-    /// updates on them until its budget is spent, evaluated and
-    /// checkpointed every `eval_every` updates and at the end.
-    fn train_on_policy(&mut self, episodes: usize) -> anyhow::Result<()> {
-        let every = self.cfg.schedule.eval_every.max(1);
-        self.progress.set_length(self.cfg.schedule.env_steps);
-        if self.opts.resume.is_none() {
-            self.evaluate_and_checkpoint()?;
-        }
-        let mut next_eval = (self.learner.updates() / every + 1) * every;
-        while !self.budget_spent() && !self.out_of_time() {
-            self.round(episodes)?;
-            if self.learner.updates() >= next_eval {
-                self.evaluate_and_checkpoint()?;
-                next_eval = (self.learner.updates() / every + 1) * every;
-            }
-        }
-        self.evaluate_and_checkpoint()?;
-        Ok(())
-    }
-
     /// One round: `episodes` policy episodes with sampled actions, all at
     /// once, then the method's round on them (and only them).
-    fn round(&mut self, episodes: usize) -> anyhow::Result<()> {
+    pub(super) fn round(&mut self, episodes: usize) -> anyhow::Result<()> {
         let policy = self.learner.snapshot()?;
         let mut fleet = Fleet::over(self.scenarios.clone(), episodes);
         for _ in 0..episodes {

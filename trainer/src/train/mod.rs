@@ -19,19 +19,24 @@
 //!   configuration, counters) for `--resume`;
 //! - `final` -> the last checkpoint written, `best` -> the best evaluated.
 //!
-//! The run is a [`Run`] of reusable steps ([`Run::start`],
-//! [`Run::cloning_phases`], [`Run::learn`], [`Run::evaluate_and_checkpoint`],
-//! [`Run::add_logged`]): [`run`] strings them together for `trainer train`,
-//! and `trainer serve` (`crate::serve`) runs them in cycles as episodes
-//! arrive. The steps live by job: [`start`](Run::start) in `start.rs`,
-//! the learning steps in `learn.rs`, evaluation, checkpoints, push and plots
-//! in `publish.rs`. Each checkpoint is pushed to the policy service when
+//! A run is a [`Run`] ([`Run::start`]) walked through its [`Phase`]s by
+//! one driver, [`Run::drive`] (`drive.rs`): cloning, DAgger rounds, the
+//! method's learning, checkpoints, in the order a [`Plan`] hands them out.
+//! [`run`] drives [`TrainPlan`] for `trainer train` (and `trainer
+//! tables`); `trainer serve` (`crate::serve`) drives its cycles, taking in
+//! episodes as they arrive ([`Run::add_logged`]) between them. The steps
+//! live by job: [`start`](Run::start) in `start.rs`, the phases' learning
+//! steps in `learn.rs`, evaluation, checkpoints, push and plots in
+//! `publish.rs`. Each checkpoint is pushed to the policy service when
 //! [`RunOptions::push`] says where (`crate::push`); a failed push is
 //! logged and reported, never fatal.
 
+mod drive;
 mod learn;
 mod publish;
 mod start;
+
+pub use drive::{Phase, Plan, TrainPlan};
 
 use publish::Files;
 
@@ -208,7 +213,8 @@ impl Flow {
 /// Seed base of periodic evaluations (fixed, separate from training seeds).
 const EVAL_SEED: u64 = 0xE7A1;
 
-/// The rollout side of learning, kept across [`Run::learn`] calls.
+/// The rollout side of a replay method's learning, kept from one learning
+/// phase to the next.
 struct Collect {
     policy: policy::Policy,
     fleet: Fleet,

@@ -115,7 +115,12 @@ impl Run {
             collect: None,
             pusher,
             last_push: None,
-            last_checkpoint: None,
+            // A resumed run's last checkpoint is the one it resumed from,
+            // so that it is not written (and evaluated) again.
+            last_checkpoint: match &opts.resume {
+                Some(dir) => Some((dir.clone(), checkpoint::read_manifest(dir)?)),
+                None => None,
+            },
             resumed_from: opts.resume.clone(),
             // A fresh run's steps start with its warm-start demonstrations.
             env_steps: resumed.as_ref().map_or(fleet.env_steps(), |s| s.env_steps),
