@@ -110,9 +110,9 @@ fn main() -> anyhow::Result<()> {
     time("critics-only update (Step::Critic)", 5, || {
         learner.update(&batch, Step::Critic).unwrap()
     });
-    time("whole update (Step::ActorCritic)", 5, || {
+    time("whole update (Step::Learn)", 5, || {
         learner
-            .update(&batch, Step::ActorCritic { bc_weight: 0.5 })
+            .update(&batch, Step::Learn { bc_weight: 0.5 })
             .unwrap()
     });
     Ok(())

@@ -22,7 +22,7 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 out="${1:?usage: trainer/identity/run.sh OUT [PRESET ...]}"
 shift
 presets=("$@")
-[ ${#presets[@]} -gt 0 ] || presets=(cpu cpu-rl mappo gnn-ac maddpg qmix paper)
+[ ${#presets[@]} -gt 0 ] || presets=(cpu cpu-rl mappo gnn-ac maddpg qmix dagger paper)
 if [ -z "${TRAINER:-}" ]; then
   (cd "$root" && cargo build --release -q -p trainer)
   TRAINER="$root/target/release/trainer"
@@ -39,6 +39,9 @@ shrink() {
   case "$1" in
     # cloning, two DAgger rounds, then 30 actor-critic updates
     cpu) echo --set data.pretrain_updates=30 --set data.dagger_rounds=2 --set data.dagger_episodes=2 \
+      --set data.dagger_updates=20 --updates 100 --eval-every 1000 ;;
+    # cloning, two DAgger rounds, then 30 updates of the method's own cloning
+    dagger) echo --set data.pretrain_updates=30 --set data.dagger_rounds=2 --set data.dagger_episodes=2 \
       --set data.dagger_updates=20 --updates 100 --eval-every 1000 ;;
     # 100 critic-only updates, then 200 actor-critic updates
     cpu-rl | gnn-ac | maddpg) echo --set algorithm.critic_warmup_updates=100 --updates 300 --eval-every 150 ;;

@@ -132,6 +132,9 @@ pub enum MethodConfig {
     Ppo(PpoConfig),
     /// QMIX's value-based update of a discrete head.
     Qmix(QmixConfig),
+    /// DAgger carried on to the budget: cloning updates on the aggregated,
+    /// labelled replay.
+    Dagger(DaggerConfig),
 }
 
 impl MethodConfig {
@@ -141,6 +144,7 @@ impl MethodConfig {
             Self::ActorCritic(_) => "actor-critic",
             Self::Ppo(_) => "ppo",
             Self::Qmix(_) => "qmix",
+            Self::Dagger(_) => "dagger",
         }
     }
 
@@ -436,6 +440,26 @@ pub struct PpoConfig {
     pub value_hidden: usize,
 }
 
+/// DAgger (Ross, Gordon and Bagnell 2011) as the method of a run, not
+/// only its first rounds: after the cloning phases, the policy keeps
+/// rolling out (a `data.demo_fraction` of the episodes the teacher's own),
+/// every tick of its episodes labelled with the teacher's answer
+/// (`data.label_rollouts`), all of it aggregated in the replay, and every
+/// update is a cloning update on a replay batch. What the actor-critic
+/// presets' fixed rounds do, carried on to the run's budget on a stream.
+/// Its rollouts explore by the policy's own draws (the clone's Gaussian,
+/// fitted by likelihood), or with `noise` by fixed Gaussian noise on the
+/// deterministic action, DART's disturbance (Laskey et al. 2017), so the
+/// labels cover the states a noisy execution drifts into.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DaggerConfig {
+    /// Gaussian noise of the rollouts before the squash (DART), or none
+    /// for the policy's own draws.
+    #[serde(default)]
+    pub noise: Option<f64>,
+}
+
 /// The value-based learner of the QMIX baseline (Rashid et al. 2018,
 /// "QMIX: Monotonic Value Function Factorisation for Deep Multi-Agent
 /// Reinforcement Learning"), in place of the actor-critic update: the
@@ -517,7 +541,10 @@ impl TrainConfig {
             MethodConfig::ActorCritic(ActorCriticConfig {
                 deterministic_noise: Some(noise),
                 ..
-            }) => Exploration::Noise(*noise as f32),
+            })
+            | MethodConfig::Dagger(DaggerConfig { noise: Some(noise) }) => {
+                Exploration::Noise(*noise as f32)
+            }
             _ => Exploration::Policy,
         }
     }
@@ -628,6 +655,18 @@ impl TrainConfig {
                     p.value_coef >= 0.0 && p.entropy_coef >= 0.0,
                     "ppo: value_coef and entropy_coef must not be negative"
                 );
+            }
+            MethodConfig::Dagger(g) => {
+                anyhow::ensure!(
+                    d.label_rollouts,
+                    "dagger learns from the teacher's labels on the policy's own episodes: set data.label_rollouts = true"
+                );
+                if let Some(noise) = g.noise {
+                    anyhow::ensure!(
+                        noise.is_finite() && noise > 0.0,
+                        "method.noise must be positive, not {noise}"
+                    );
+                }
             }
             MethodConfig::Qmix(q) => {
                 anyhow::ensure!(
@@ -769,12 +808,13 @@ mod tests {
 
     /// A configuration of the older form (the method spread over `critic`,
     /// `ppo`, `qmix` and `algorithm`), as the trainer wrote it before the
-    /// method was one tagged field: each committed preset's, and every
+    /// method was one tagged field: each preset of that time's, and every
     /// `config.json` of the committed results, loads as today's.
     #[test]
     fn configurations_of_the_older_form_load_as_today_s() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/legacy");
-        for name in crate::presets::names() {
+        // `dagger` came after: it has no older form.
+        for name in crate::presets::names().filter(|&n| n != "dagger") {
             let path = dir.join(format!("{name}.json"));
             let old = TrainConfig::from_json(&std::fs::read(&path).unwrap())
                 .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));

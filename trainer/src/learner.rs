@@ -15,7 +15,10 @@
 //!   live);
 //! - [`ppo`]: MAPPO's on-policy rounds with a centralized value head;
 //! - [`qmix`]: QMIX's value-based update of a discrete head through a
-//!   monotonic mixer.
+//!   monotonic mixer;
+//! - [`dagger`]: DAgger carried on to the run's budget, every update a
+//!   cloning update on the aggregated, labelled replay (no networks of its
+//!   own).
 //!
 //! Behaviour cloning (pretraining and DAgger rounds) is the actor's own
 //! step ([`actor::Actor::clone_update`]), run before the method's learning
@@ -45,6 +48,7 @@ use crate::replay::{Replay, Segment, StoredEpisode};
 
 pub mod actor;
 pub mod actor_critic;
+pub mod dagger;
 pub mod ppo;
 pub mod qmix;
 
@@ -98,10 +102,10 @@ pub enum Step {
     /// warm-up of a run that starts from a cloned actor, so the actor's
     /// first policy gradients come from a critic that has seen its actions.
     Critic,
-    /// The method's whole step: for the actor-critic, critics and actor,
-    /// the entropy-regularized policy gradient plus `bc_weight` times the
-    /// cloning term.
-    ActorCritic {
+    /// The method's own whole step: for the actor-critic, critics and
+    /// actor, the entropy-regularized policy gradient plus `bc_weight` times
+    /// the cloning term.
+    Learn {
         /// Weight of the cloning term.
         bc_weight: f64,
     },
@@ -135,7 +139,7 @@ pub trait Method: Send {
     /// The kind of step after `rl_updates` of the method's own updates (a
     /// warm-up, a decaying cloning weight).
     fn step_at(&self, _rl_updates: u64) -> Step {
-        Step::ActorCritic { bc_weight: 0.0 }
+        Step::Learn { bc_weight: 0.0 }
     }
 
     /// One update on a replay `batch` ([`Experience::Replay`]).
@@ -162,11 +166,12 @@ pub trait Method: Send {
     /// `trainer.safetensors`).
     fn networks(&self) -> Vec<(String, &VarMap)>;
 
-    /// The optimizer of the method's networks.
-    fn optimizer(&self) -> &Adam;
+    /// The optimizer of the method's networks (none for a method without
+    /// networks of its own).
+    fn optimizer(&self) -> Option<&Adam>;
 
     /// The same, to restore it.
-    fn optimizer_mut(&mut self) -> &mut Adam;
+    fn optimizer_mut(&mut self) -> Option<&mut Adam>;
 
     /// The method's state as named tensors: its networks, its optimizer's
     /// moments under `adam_critic` (the name older checkpoints use), and
@@ -175,7 +180,9 @@ pub trait Method: Send {
         for (prefix, vm) in self.networks() {
             save_vars(out, &prefix, vm);
         }
-        save_adam(out, METHOD_ADAM, self.optimizer());
+        if let Some(opt) = self.optimizer() {
+            save_adam(out, METHOD_ADAM, opt);
+        }
         self.save_more(out);
     }
 
@@ -191,8 +198,9 @@ pub trait Method: Send {
         for (prefix, vm) in self.networks() {
             restore_vars(state, &prefix, vm)?;
         }
-        self.optimizer_mut()
-            .restore(&under(state, METHOD_ADAM), optimizer_steps)?;
+        if let Some(opt) = self.optimizer_mut() {
+            opt.restore(&under(state, METHOD_ADAM), optimizer_steps)?;
+        }
         self.restore_more(state)
     }
 
@@ -528,7 +536,9 @@ pub fn experience_of(cfg: &TrainConfig) -> Experience {
         MethodConfig::Ppo(p) => Experience::Rounds {
             episodes: p.episodes_per_round,
         },
-        MethodConfig::ActorCritic(_) | MethodConfig::Qmix(_) => Experience::Replay,
+        MethodConfig::ActorCritic(_) | MethodConfig::Qmix(_) | MethodConfig::Dagger(_) => {
+            Experience::Replay
+        }
     }
 }
 
@@ -557,6 +567,7 @@ impl Learner {
             }
             MethodConfig::Ppo(p) => Box::new(ppo::Ppo::new(cfg, p, &actor, seed)?),
             MethodConfig::Qmix(q) => Box::new(qmix::Qmix::new(cfg, q, &actor, seed)?),
+            MethodConfig::Dagger(_) => Box::new(dagger::Dagger),
         };
         Ok(Self { actor, method })
     }
@@ -654,7 +665,7 @@ impl Learner {
     pub fn optimizer_steps(&self) -> (u64, u64) {
         (
             self.actor.optimizer_steps(),
-            self.method.optimizer().steps(),
+            self.method.optimizer().map_or(0, Adam::steps),
         )
     }
 

@@ -25,7 +25,7 @@ use serde_json::{Map, Value};
 use crate::config::TrainConfig;
 
 /// The built-in presets and fragments, by name: `(name, TOML)`.
-const BUILT_IN: [(&str, &str); 8] = [
+const BUILT_IN: [(&str, &str); 9] = [
     ("paper", include_str!("../presets/paper.toml")),
     ("cpu", include_str!("../presets/cpu.toml")),
     ("cpu-rl", include_str!("../presets/cpu-rl.toml")),
@@ -33,6 +33,7 @@ const BUILT_IN: [(&str, &str); 8] = [
     ("gnn-ac", include_str!("../presets/gnn-ac.toml")),
     ("maddpg", include_str!("../presets/maddpg.toml")),
     ("qmix", include_str!("../presets/qmix.toml")),
+    ("dagger", include_str!("../presets/dagger.toml")),
     (
         "_baseline-budget",
         include_str!("../presets/_baseline-budget.toml"),

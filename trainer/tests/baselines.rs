@@ -263,3 +263,79 @@ fn under_the_cloning_recipe_the_critic_kind_leaves_the_policy_unchanged() {
         "the critic's kind changed the policy"
     );
 }
+
+/// The `dagger` method (a method added through the seam, with no edit to
+/// the driver): the cloning phases, then more cloning updates on the
+/// aggregated replay while the policy's labelled rollouts keep landing in
+/// it, to the budget; one evaluation per update count; its checkpoint
+/// holds the actor's state only, since the method has no networks.
+#[test]
+fn dagger_clones_on_its_own_labelled_rollouts_to_its_budget() {
+    let root = tempfile::tempdir().unwrap();
+    let mut cfg = shrunk("dagger");
+    cfg.data.pretrain_updates = 10;
+    cfg.data.dagger_rounds = 1;
+    cfg.data.dagger_episodes = 2;
+    cfg.data.dagger_updates = 5;
+    // Long enough steps between updates for learning-phase episodes to end.
+    cfg.data.steps_per_update = 40;
+    cfg.schedule.updates = 60;
+    cfg.schedule.eval_every = 30;
+    let out = root.path().join("dagger");
+    let last = train::run(options(cfg, &out)).unwrap();
+    let s = state(&last);
+    assert!(s.finished() && s.updates == 60, "{s:?}");
+    policy::checkpoint::load(&last, &candle_core::Device::Cpu).unwrap();
+
+    // Checkpoints before the round, after its cloning, then every 30.
+    let evals: Vec<u64> = std::fs::read_to_string(out.join("eval.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["update"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(evals, [10, 15, 30, 60]);
+
+    // Policy episodes kept arriving after the round's (update 15 on), and
+    // the updates there were cloning updates (no critic).
+    let episodes = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+    let later_policy = episodes
+        .lines()
+        .skip(1)
+        .filter(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            f[1].parse::<u64>().unwrap() > 15 && f[3] == "policy"
+        })
+        .count();
+    assert!(later_policy > 0, "{episodes}");
+    let updates = std::fs::read_to_string(out.join("updates.csv")).unwrap();
+    let row: Vec<f64> = updates
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split(',')
+                .map(|x| x.parse().unwrap())
+                .collect::<Vec<f64>>()
+        })
+        .find(|r| r[0] == 50.0)
+        .unwrap_or_else(|| panic!("no row at update 50: {updates}"));
+    // A cloning loss (a likelihood, so of either sign), no critic loss.
+    assert!(
+        row[5] != 0.0 && row[5].is_finite() && row[3] == 0.0,
+        "{row:?}"
+    );
+
+    let tensors =
+        candle_core::safetensors::load(last.join(train::STATE_TENSORS), &candle_core::Device::Cpu)
+            .unwrap();
+    assert!(!tensors.is_empty());
+    assert!(
+        tensors.keys().all(|k| k.starts_with("adam_actor.")),
+        "{:?}",
+        tensors.keys().collect::<Vec<_>>()
+    );
+    assert_eq!(s.optimizer_steps.1, 0, "{s:?}");
+}

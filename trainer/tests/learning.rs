@@ -350,14 +350,10 @@ fn losses_fall_on_a_fixed_batch() {
     assert_eq!(last.critic_loss, 0.0, "cloning does no critic work");
     // Actor-critic: the critics' TD error falls.
     let mut ac = learner(&cfg, &replay);
-    let first_ac = ac
-        .update(&batch, Step::ActorCritic { bc_weight: 1.0 })
-        .unwrap();
+    let first_ac = ac.update(&batch, Step::Learn { bc_weight: 1.0 }).unwrap();
     let mut last_ac = first_ac;
     for _ in 0..40 {
-        last_ac = ac
-            .update(&batch, Step::ActorCritic { bc_weight: 1.0 })
-            .unwrap();
+        last_ac = ac.update(&batch, Step::Learn { bc_weight: 1.0 }).unwrap();
     }
     println!(
         "critic {:.4} -> {:.4}, cloning {:.4} -> {:.4}",
@@ -377,7 +373,7 @@ fn polyak_moves_targets_by_tau() {
     let mut learner = learner(&cfg, &replay);
     let batch = fixed_batch(&cfg, &replay);
     learner
-        .update(&batch, Step::ActorCritic { bc_weight: 0.5 })
+        .update(&batch, Step::Learn { bc_weight: 0.5 })
         .unwrap();
     let (_, online) = ac(&learner).critics();
     let snapshot = |vm: &VarMap| -> HashMap<String, Vec<f32>> {
@@ -408,8 +404,7 @@ fn a_restored_learner_takes_the_same_step() {
     let batch = fixed_batch(&cfg, &replay);
     let mut a = learner(&cfg, &replay);
     for _ in 0..3 {
-        a.update(&batch, Step::ActorCritic { bc_weight: 0.5 })
-            .unwrap();
+        a.update(&batch, Step::Learn { bc_weight: 0.5 }).unwrap();
     }
     // Save policy weights and trainer state as a checkpoint does, restore into a fresh learner.
     let dir = tempfile::tempdir().unwrap();
@@ -422,12 +417,8 @@ fn a_restored_learner_takes_the_same_step() {
     let state = candle_core::safetensors::load(&state_path, &Device::Cpu).unwrap();
     b.restore(&state, a.updates(), a.optimizer_steps()).unwrap();
 
-    let sa = a
-        .update(&batch, Step::ActorCritic { bc_weight: 0.5 })
-        .unwrap();
-    let sb = b
-        .update(&batch, Step::ActorCritic { bc_weight: 0.5 })
-        .unwrap();
+    let sa = a.update(&batch, Step::Learn { bc_weight: 0.5 }).unwrap();
+    let sb = b.update(&batch, Step::Learn { bc_weight: 0.5 }).unwrap();
     assert_eq!(sa.critic_loss, sb.critic_loss);
     assert_eq!(sa.actor_loss, sb.actor_loss);
     for ((n, va), (_, vb)) in vars(a.policy_vars())
@@ -623,8 +614,7 @@ fn a_critic_step_moves_the_critics_and_leaves_the_actor_where_it_was() {
         critic0,
         "a critic step left the critic"
     );
-    l.update(&batch, Step::ActorCritic { bc_weight: 0.5 })
-        .unwrap();
+    l.update(&batch, Step::Learn { bc_weight: 0.5 }).unwrap();
     assert_ne!(
         flat(l.policy_vars()),
         actor0,
@@ -643,9 +633,9 @@ fn the_actor_waits_for_the_critic_warmup_then_its_cloning_anchor_decays() {
     let l = learner(&cfg, &replay);
     assert_eq!(l.rl_step(0), Step::Critic);
     assert_eq!(l.rl_step(9), Step::Critic);
-    assert_eq!(l.rl_step(10), Step::ActorCritic { bc_weight: 1.0 });
-    assert_eq!(l.rl_step(60), Step::ActorCritic { bc_weight: 0.625 });
-    assert_eq!(l.rl_step(10_000), Step::ActorCritic { bc_weight: 0.25 });
+    assert_eq!(l.rl_step(10), Step::Learn { bc_weight: 1.0 });
+    assert_eq!(l.rl_step(60), Step::Learn { bc_weight: 0.625 });
+    assert_eq!(l.rl_step(10_000), Step::Learn { bc_weight: 0.25 });
 }
 
 #[test]

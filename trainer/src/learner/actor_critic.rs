@@ -262,7 +262,7 @@ impl Method for ActorCritic {
         if rl_updates < warmup {
             Step::Critic
         } else {
-            Step::ActorCritic {
+            Step::Learn {
                 bc_weight: self.bc_weight(rl_updates - warmup),
             }
         }
@@ -277,7 +277,7 @@ impl Method for ActorCritic {
         let bc_weight = match step {
             Step::Clone => return actor.clone_update(batch),
             Step::Critic => 0.0,
-            Step::ActorCritic { bc_weight } => bc_weight,
+            Step::Learn { bc_weight } => bc_weight,
         };
         let (clip, tau) = (self.cfg.algorithm.grad_clip, self.ac.tau);
         let l = self.losses(actor, batch, bc_weight)?;
@@ -314,12 +314,12 @@ impl Method for ActorCritic {
             .collect()
     }
 
-    fn optimizer(&self) -> &Adam {
-        &self.opt
+    fn optimizer(&self) -> Option<&Adam> {
+        Some(&self.opt)
     }
 
-    fn optimizer_mut(&mut self) -> &mut Adam {
-        &mut self.opt
+    fn optimizer_mut(&mut self) -> Option<&mut Adam> {
+        Some(&mut self.opt)
     }
 
     fn as_any(&self) -> &dyn std::any::Any {

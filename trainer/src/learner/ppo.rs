@@ -416,12 +416,12 @@ impl Method for Ppo {
         vec![("value".into(), &self.value_vars)]
     }
 
-    fn optimizer(&self) -> &Adam {
-        &self.opt
+    fn optimizer(&self) -> Option<&Adam> {
+        Some(&self.opt)
     }
 
-    fn optimizer_mut(&mut self) -> &mut Adam {
-        &mut self.opt
+    fn optimizer_mut(&mut self) -> Option<&mut Adam> {
+        Some(&mut self.opt)
     }
 
     /// The value normalization, in f64, so a resumed run normalizes as an

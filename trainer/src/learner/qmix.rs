@@ -278,12 +278,12 @@ impl Method for Qmix {
         ]
     }
 
-    fn optimizer(&self) -> &Adam {
-        &self.opt
+    fn optimizer(&self) -> Option<&Adam> {
+        Some(&self.opt)
     }
 
-    fn optimizer_mut(&mut self) -> &mut Adam {
-        &mut self.opt
+    fn optimizer_mut(&mut self) -> Option<&mut Adam> {
+        Some(&mut self.opt)
     }
 
     fn as_any(&self) -> &dyn std::any::Any {
