@@ -60,6 +60,7 @@ pub mod doctrine;
 pub mod eval;
 pub mod ingest;
 pub mod init;
+pub mod jsonl;
 pub mod learner;
 pub mod normalize;
 pub mod planner;

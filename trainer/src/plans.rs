@@ -8,7 +8,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, ensure, Context};
+use anyhow::{bail, ensure};
 use domain::tactics::{tasks_of, Doctrine, Intent, Role, Task, Tasking};
 use domain::SwarmTick;
 use serde::{Deserialize, Serialize};
@@ -233,17 +233,7 @@ pub fn pick_over_doctrine(values: &[f64], margin: f64) -> usize {
 
 /// Reads the decisions of a labels file written by `trainer plan-eval --labels`.
 pub fn read_labels(path: &Path) -> anyhow::Result<Vec<Label>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| {
-            serde_json::from_str(l).with_context(|| {
-                format!("{} line {}: not a planner decision", path.display(), i + 1)
-            })
-        })
-        .collect()
+    crate::jsonl::read(path, "a planner decision")
 }
 
 /// Threats described per option, closest to the HVU first (4v4's four).
