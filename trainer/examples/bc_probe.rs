@@ -22,9 +22,9 @@ fn main() -> anyhow::Result<()> {
         .map(|k| EpisodeSpec {
             opponent: Opponent::all()[(k % 6) as usize],
             seed: episode_seed(4242, k),
-            controller: Controller::Baseline(Baseline::Scripted),
+            controller: Controller::baseline(Baseline::Scripted),
             record: true,
-            label: false,
+            labeller: None,
         })
         .collect();
     let mut eps = Vec::new();

@@ -8,7 +8,7 @@
 
 use candle_core::Device;
 use sim::{episode_seed, Opponent, Outcome, Preset};
-use trainer::rollout::{Controller, EpisodeSpec, Fleet};
+use trainer::rollout::{Controller, EpisodeSpec, Fleet, Teacher};
 
 /// Error statistics of one action dimension in one regime of the label.
 #[derive(Default)]
@@ -56,7 +56,7 @@ fn main() -> anyhow::Result<()> {
             seed: episode_seed(4242, k),
             controller: Controller::Policy,
             record: true,
-            label: true,
+            labeller: Some(Teacher::labeller()),
         })
         .collect();
     let mut fleet = Fleet::new(&Preset::V4v3.config(), 16);

@@ -9,7 +9,7 @@
 use std::time::Instant;
 
 use sim::{episode_seed, Opponent, Preset};
-use trainer::rollout::{Controller, EpisodeSpec, Fleet};
+use trainer::rollout::{Controller, EpisodeSpec, Fleet, Teacher};
 
 /// Env steps per second of `envs` policy episodes (DAgger-labelled when
 /// `label`) run for `seconds` on `policy`.
@@ -25,7 +25,7 @@ fn throughput(policy: &policy::Policy, envs: usize, label: bool, seconds: f64) -
                 seed: episode_seed(11, k),
                 controller: Controller::Policy,
                 record: label,
-                label,
+                labeller: label.then(Teacher::labeller),
             };
             fleet.start(spec, policy).expect("start");
             k += 1;

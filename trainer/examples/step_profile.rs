@@ -43,9 +43,9 @@ fn main() -> anyhow::Result<()> {
         .map(|k| EpisodeSpec {
             opponent: Opponent::all()[0],
             seed: episode_seed(3, k),
-            controller: Controller::Baseline(Baseline::Scripted),
+            controller: Controller::baseline(Baseline::Scripted),
             record: true,
-            label: false,
+            labeller: None,
         })
         .collect();
     let mut eps = Vec::new();

@@ -147,7 +147,7 @@ pub fn train(
     let scenario = Scenario::resolve(&opts.scenario)?;
     let controller = controller_by_name(&opts.escort)?;
     let (policy, version) = load_policy(&opts.checkpoint)?;
-    let escort_checkpoint = (controller == Controller::Policy).then_some(version);
+    let escort_checkpoint = controller.is_policy().then_some(version);
     let search = Search {
         bounds: &AttackPlan::BOUNDS,
         population: opts.population,
@@ -167,7 +167,7 @@ pub fn train(
                 &policy,
                 &Plan {
                     scenario: &scenario.config,
-                    controllers: &[controller],
+                    controllers: std::slice::from_ref(&controller),
                     opponents: &[planned(AttackPlan::from_array(*x))],
                     episodes: opts.episodes,
                     seed: opts.search_seed + it as u64,
@@ -181,9 +181,9 @@ pub fn train(
         on_iteration,
     )?;
     plan.validate().map_err(|e| anyhow::anyhow!(e))?;
-    let mut controllers = vec![controller];
-    if controller != Controller::Baseline(Baseline::Scripted) {
-        controllers.push(Controller::Baseline(Baseline::Scripted));
+    let mut controllers = vec![controller.clone()];
+    if controller != Controller::baseline(Baseline::Scripted) {
+        controllers.push(Controller::baseline(Baseline::Scripted));
     }
     let mut opponents = vec![planned(plan)];
     opponents.extend(Opponent::all());

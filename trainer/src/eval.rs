@@ -39,12 +39,8 @@ pub struct Report {
 }
 
 /// The name of a controller in tables.
-pub fn controller_name(c: Controller) -> String {
-    match c {
-        Controller::Policy => "policy".into(),
-        Controller::Baseline(b) => b.name().into(),
-        Controller::Teacher => "teacher".into(),
-    }
+pub fn controller_name(c: &Controller) -> String {
+    c.name().into()
 }
 
 /// The controller a table name means (the inverse of [`controller_name`]):
@@ -55,7 +51,7 @@ pub fn controller_by_name(name: &str) -> anyhow::Result<Controller> {
         other => sim::Baseline::ALL
             .into_iter()
             .find(|b| b.name() == other)
-            .map(Controller::Baseline)
+            .map(Controller::baseline)
             .ok_or_else(|| {
                 anyhow::anyhow!(
                     "unknown controller {other:?} (policy, scripted, scripted-tuned, scripted-tuned-chart, random, no-escorts)"
@@ -99,16 +95,16 @@ pub fn evaluate(
         capacity,
     } = *plan;
     let mut cells = Vec::new();
-    for &controller in controllers {
+    for controller in controllers {
         let specs: Vec<EpisodeSpec> = opponents
             .iter()
             .flat_map(|o| {
                 (0..episodes).map(move |k| EpisodeSpec {
                     opponent: *o,
                     seed: episode_seed(seed, k),
-                    controller,
+                    controller: controller.clone(),
                     record: false,
-                    label: false,
+                    labeller: None,
                 })
             })
             .collect();

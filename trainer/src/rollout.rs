@@ -4,13 +4,17 @@
 //! ([`Policy::act_batch`], the service's own code path), so training
 //! rollouts and evaluation see exactly what the service would answer.
 //!
-//! A slot can record its episode for the replay buffer: the encoding's
-//! features of every tick, the actions taken and the team rewards, and for
-//! a policy episode optionally the teacher's answer to each of its
-//! observations (DAgger labels: the expert queried on the states the
-//! learner reaches, which plain cloning never shows it). The teacher is the
-//! scripted escort following the policy's own doctrine
+//! A slot's escorts are driven by the policy or by any escort controller
+//! ([`Escorts`]: a baseline, the teacher, later the planner). A slot can
+//! record its episode for the replay buffer: the encoding's features of
+//! every tick, the actions taken and the team rewards, and for a policy
+//! episode optionally a labeller's answer to each of its observations
+//! (DAgger labels: the expert queried on the states the learner reaches,
+//! which plain cloning never shows it). The run's labeller is the teacher,
+//! the scripted escort following the policy's own doctrine
 //! (`ModelConfig::tactics`), the doctrine its tactical modality encodes.
+
+use std::sync::Arc;
 
 use domain::Action;
 use policy::encoding::TickEncoder;
@@ -24,16 +28,108 @@ use sim::{
 
 use crate::replay::{Source, StoredEpisode};
 
+/// An escort controller for rollouts, built afresh for each episode: a
+/// doctrine, a baseline, the teacher, later the planner. Anything that is a
+/// [`sim::EscortController`] can drive a slot's escorts through one, or
+/// label a policy episode's ticks ([`EpisodeSpec::labeller`]).
+pub trait Escorts: Send + Sync + std::fmt::Debug {
+    /// Its name (in `episodes.csv` and the evaluation tables).
+    fn name(&self) -> &str;
+
+    /// The controller of one episode of `scenario` seeded `seed`, in a run
+    /// whose policy is `policy`.
+    fn build(
+        &self,
+        policy: &Policy,
+        scenario: &ScenarioConfig,
+        seed: u64,
+    ) -> Box<dyn EscortController + Send>;
+}
+
+impl Escorts for Baseline {
+    fn name(&self) -> &str {
+        Baseline::name(*self)
+    }
+
+    fn build(
+        &self,
+        _policy: &Policy,
+        scenario: &ScenarioConfig,
+        seed: u64,
+    ) -> Box<dyn EscortController + Send> {
+        Baseline::build(*self, scenario, seed)
+    }
+}
+
+/// The teacher: the scripted escort with the policy's own doctrine
+/// ([`teacher`]), whose episodes are the demonstrations a run clones and
+/// whose answers are its DAgger labels.
+#[derive(Debug, Clone, Copy)]
+pub struct Teacher;
+
+impl Teacher {
+    /// The teacher as a labeller ([`EpisodeSpec::labeller`]).
+    pub fn labeller() -> Arc<dyn Escorts> {
+        Arc::new(Teacher)
+    }
+}
+
+impl Escorts for Teacher {
+    fn name(&self) -> &str {
+        "teacher"
+    }
+
+    fn build(
+        &self,
+        policy: &Policy,
+        scenario: &ScenarioConfig,
+        _seed: u64,
+    ) -> Box<dyn EscortController + Send> {
+        teacher(policy, scenario)
+    }
+}
+
 /// Who drives a slot's escorts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub enum Controller {
-    /// The policy being trained or evaluated.
+    /// The policy being trained or evaluated, all its swarms in one
+    /// batched forward.
     Policy,
+    /// An escort controller of its own ([`Escorts`]); its episodes are
+    /// demonstrations in the replay.
+    Escorts(Arc<dyn Escorts>),
+}
+
+impl Controller {
+    /// The teacher ([`Teacher`]).
+    pub fn teacher() -> Self {
+        Controller::Escorts(Arc::new(Teacher))
+    }
+
     /// An in-process baseline (scripted, random, none).
-    Baseline(Baseline),
-    /// The teacher: the scripted escort with the policy's own doctrine
-    /// (demonstrations for cloning).
-    Teacher,
+    pub fn baseline(b: Baseline) -> Self {
+        Controller::Escorts(Arc::new(b))
+    }
+
+    /// Whether the policy drives.
+    pub fn is_policy(&self) -> bool {
+        matches!(self, Controller::Policy)
+    }
+
+    /// Its name in tables: `policy`, or the controller's own.
+    pub fn name(&self) -> &str {
+        match self {
+            Controller::Policy => "policy",
+            Controller::Escorts(e) => e.name(),
+        }
+    }
+}
+
+/// Two controllers are the same when their names are.
+impl PartialEq for Controller {
+    fn eq(&self, other: &Self) -> bool {
+        self.name() == other.name()
+    }
 }
 
 /// The teacher of `policy` on a scenario: the scripted escort following the
@@ -56,9 +152,10 @@ pub struct EpisodeSpec {
     pub controller: Controller,
     /// Keep the episode for the replay buffer.
     pub record: bool,
-    /// With `record`, and for a policy episode: also record the scripted
-    /// escort's action at every tick as the episode's DAgger labels.
-    pub label: bool,
+    /// With `record`, and for a policy episode: the controller asked at
+    /// every tick (the teacher, for DAgger), its actions recorded as the
+    /// episode's labels.
+    pub labeller: Option<Arc<dyn Escorts>>,
 }
 
 /// An episode that ended.
@@ -77,8 +174,8 @@ struct Recorder {
     actions: Vec<f32>,
     rewards: Vec<f32>,
     encoder: TickEncoder,
-    /// The teacher asked at every tick, and its answers.
-    teacher: Option<(Box<dyn EscortController + Send>, Vec<f32>)>,
+    /// The labeller asked at every tick, and its answers.
+    labeller: Option<(Box<dyn EscortController + Send>, Vec<f32>)>,
 }
 
 impl Recorder {
@@ -165,18 +262,20 @@ impl Fleet {
         cfg.opponent = spec.opponent.config;
         let env = Env::new(cfg.clone(), spec.seed)?;
         let escorts = cfg.num_escorts;
-        let (baseline, state) = match spec.controller {
+        let (baseline, state) = match &spec.controller {
             Controller::Policy => (None, Some(SwarmState::new(policy, escorts))),
-            Controller::Baseline(b) => (Some(b.build(&cfg, spec.seed)), None),
-            Controller::Teacher => (Some(teacher(policy, &cfg)), None),
+            Controller::Escorts(e) => (Some(e.build(policy, &cfg, spec.seed)), None),
         };
-        let labelled = spec.label && spec.controller == Controller::Policy;
+        let labeller = spec
+            .labeller
+            .as_ref()
+            .filter(|_| spec.controller.is_policy());
         let mut recorder = spec.record.then(|| Recorder {
             ticks: Vec::new(),
             actions: Vec::new(),
             rewards: Vec::new(),
             encoder: TickEncoder::new(&policy.config().tactics),
-            teacher: labelled.then(|| (teacher(policy, &cfg), Vec::new())),
+            labeller: labeller.map(|l| (l.build(policy, &cfg, spec.seed), Vec::new())),
         });
         if let Some(r) = recorder.as_mut() {
             r.observe(env.observation());
@@ -236,9 +335,10 @@ impl Fleet {
             if let Some(b) = s.baseline.as_mut() {
                 b.act_into(s.env.observation(), &mut s.actions);
             }
-            if let Some((teacher, labels)) = s.recorder.as_mut().and_then(|r| r.teacher.as_mut()) {
+            if let Some((labeller, labels)) = s.recorder.as_mut().and_then(|r| r.labeller.as_mut())
+            {
                 let mut answer = Vec::with_capacity(s.actions.len());
-                teacher.act_into(s.env.observation(), &mut answer);
+                labeller.act_into(s.env.observation(), &mut answer);
                 labels.extend(answer.iter().flat_map(|a| [a.thrust, a.rudder]));
             }
             let result = s.env.step(&s.actions);
@@ -254,7 +354,7 @@ impl Fleet {
                 let escorts = s.env.config().num_escorts;
                 let source = match s.spec.controller {
                     Controller::Policy => Source::Policy,
-                    Controller::Baseline(_) | Controller::Teacher => Source::Demonstration,
+                    Controller::Escorts(_) => Source::Demonstration,
                 };
                 finished.push(Finished {
                     summary: s.env.summary(),
@@ -265,7 +365,7 @@ impl Fleet {
                         terminal: true,
                         source,
                         escorts,
-                        labels: r.teacher.map(|(_, labels)| labels),
+                        labels: r.labeller.map(|(_, labels)| labels),
                     }),
                     spec: s.spec,
                 });

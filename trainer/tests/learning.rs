@@ -489,7 +489,7 @@ fn training_and_acting_agree(cfg: &TrainConfig) {
 #[test]
 fn dagger_labels_are_the_scripted_answers_on_the_policys_own_states() {
     use domain::Action;
-    use trainer::rollout::{Controller, EpisodeSpec, Fleet};
+    use trainer::rollout::{Controller, EpisodeSpec, Fleet, Teacher};
 
     let cfg = small_config();
     let opponent = Opponent::parse_list("pack").unwrap()[0];
@@ -501,7 +501,11 @@ fn dagger_labels_are_the_scripted_answers_on_the_policys_own_states() {
         seed: 77,
         controller: Controller::Policy,
         record: true,
-        label,
+        labeller: if label {
+            Some(Teacher::labeller())
+        } else {
+            None
+        },
     };
     let mut eps = Vec::new();
     Fleet::new(&Preset::V4v3.config(), 2)
@@ -843,4 +847,94 @@ fn the_batch_and_episode_forms_of_the_shaped_reward_agree() {
         );
     }
     assert!(compared > 100, "{compared}");
+}
+
+/// Any escort controller drives a rollout or labels one through
+/// `rollout::Escorts`: a controller of the test's own (full ahead, rudder
+/// by escort index) plays an episode that lands in the replay as a
+/// demonstration with its own actions, and labels a policy episode with
+/// its answers at every tick, the policy's play unchanged.
+#[test]
+fn any_escort_controller_drives_or_labels_a_rollout() {
+    use domain::{Action, SwarmTick};
+    use sim::EscortController;
+    use std::sync::Arc;
+    use trainer::replay::Source;
+    use trainer::rollout::{Controller, EpisodeSpec, Escorts, Fleet};
+
+    #[derive(Debug)]
+    struct Steady;
+    struct SteadyEscorts;
+    impl EscortController for SteadyEscorts {
+        fn act_into(&mut self, obs: &SwarmTick, out: &mut Vec<Action>) {
+            out.clear();
+            out.extend((0..obs.escorts.len()).map(|i| Action {
+                thrust: 1.0,
+                rudder: 0.1 * i as f32,
+            }));
+        }
+    }
+    impl Escorts for Steady {
+        fn name(&self) -> &str {
+            "steady"
+        }
+        fn build(
+            &self,
+            _policy: &policy::Policy,
+            _scenario: &sim::ScenarioConfig,
+            _seed: u64,
+        ) -> Box<dyn EscortController + Send> {
+            Box::new(SteadyEscorts)
+        }
+    }
+
+    let cfg = small_config();
+    let opponent = Opponent::parse_list("pack").unwrap()[0];
+    let e = opponent.scenario(Preset::V4v3).num_escorts;
+    let policy = learner(&cfg, &replay_of(1, 20)).snapshot().unwrap();
+    let steady: Arc<dyn Escorts> = Arc::new(Steady);
+    let spec = |controller, labeller| EpisodeSpec {
+        opponent,
+        seed: 78,
+        controller,
+        record: true,
+        labeller,
+    };
+    let answer: Vec<f32> = (0..e).flat_map(|i| [1.0, 0.1 * i as f32]).collect();
+    let mut finished = Vec::new();
+    Fleet::new(&Preset::V4v3.config(), 3)
+        .run_all(
+            vec![
+                spec(Controller::Escorts(steady.clone()), None),
+                spec(Controller::Policy, Some(steady.clone())),
+                spec(Controller::Policy, None),
+            ],
+            &policy,
+            |f| finished.push(f),
+        )
+        .unwrap();
+    let driven = finished
+        .iter()
+        .find(|f| !f.spec.controller.is_policy())
+        .unwrap();
+    assert_eq!(driven.spec.controller.name(), "steady");
+    let ep = driven.stored.as_ref().unwrap();
+    assert_eq!(ep.source, Source::Demonstration);
+    assert!(ep.actions.chunks(2 * e).all(|a| a == &answer[..]));
+    assert_eq!(ep.cloning_targets(), Some(&ep.actions[..]));
+
+    let policy_eps: Vec<_> = finished
+        .iter()
+        .filter(|f| f.spec.controller.is_policy())
+        .map(|f| f.stored.as_ref().unwrap())
+        .collect();
+    let labelled = policy_eps.iter().find(|ep| ep.labels.is_some()).unwrap();
+    let plain = policy_eps.iter().find(|ep| ep.labels.is_none()).unwrap();
+    assert_eq!(
+        labelled.actions, plain.actions,
+        "labelling changed the play"
+    );
+    let labels = labelled.labels.as_ref().unwrap();
+    assert_eq!(labels.len(), labelled.actions.len());
+    assert!(labels.chunks(2 * e).all(|a| a == &answer[..]));
 }

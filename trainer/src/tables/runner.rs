@@ -257,7 +257,7 @@ fn evaluated(opts: &Options, v: &Variant, preset: Preset, class: Class) -> anyho
             (
                 policy::Policy::new(&cfg, vb)?,
                 None,
-                Controller::Baseline(*b),
+                Controller::baseline(*b),
             )
         }
     };

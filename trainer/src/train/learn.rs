@@ -13,7 +13,7 @@ use sim::Outcome;
 
 use crate::eval;
 use crate::learner::{Batch, Step, UpdateStats};
-use crate::rollout::{Controller, EpisodeSpec, Finished, Fleet};
+use crate::rollout::{Controller, EpisodeSpec, Finished, Fleet, Teacher};
 
 use super::{Collect, Flow, Rollouts, Run};
 
@@ -160,7 +160,7 @@ impl Run {
                 while c.fleet.free() > 0 {
                     let demo = self.rng.random_bool(self.cfg.data.demo_fraction);
                     let controller = if demo {
-                        Controller::Teacher
+                        Controller::teacher()
                     } else {
                         Controller::Policy
                     };
@@ -274,14 +274,14 @@ impl Run {
 
     /// The run's next training episode, recorded for the replay: its
     /// opponent drawn from the curriculum, its seed the next of the run's,
-    /// driven by `controller`, with DAgger labels when `label`.
+    /// driven by `controller`, with the teacher's DAgger labels when `label`.
     fn next_episode(&mut self, controller: Controller, label: bool) -> EpisodeSpec {
         let spec = EpisodeSpec {
             opponent: self.curriculum.opponent(&mut self.rng),
             seed: episode_seed(self.opts.seed, self.next_seed),
             controller,
             record: true,
-            label,
+            labeller: label.then(Teacher::labeller),
         };
         self.next_seed += 1;
         spec
@@ -296,14 +296,14 @@ impl Run {
             self.episodes,
             self.learner.updates(),
             self.env_steps,
-            eval::controller_name(f.spec.controller),
+            eval::controller_name(&f.spec.controller),
             f.spec.opponent.name,
             f.summary.outcome,
             f.summary.damage,
             f.summary.steps,
             f.summary.episode_return
         )?;
-        if f.spec.controller == Controller::Policy {
+        if f.spec.controller.is_policy() {
             if let Some(adv) = self.curriculum.record(&f.spec.opponent, won) {
                 tracing::info!(
                     from = adv.from.name(),

@@ -64,9 +64,9 @@ impl Run {
             .map(|k| EpisodeSpec {
                 opponent: curriculum.opponent(&mut rng),
                 seed: episode_seed(seed ^ 0x5eed, k),
-                controller: Controller::Teacher,
+                controller: Controller::teacher(),
                 record: true,
-                label: false,
+                labeller: None,
             })
             .collect();
         progress.set_message(format!("warm start: {} teacher episodes", warm.len()));
