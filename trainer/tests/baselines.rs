@@ -91,6 +91,13 @@ fn mappo_runs_rounds_until_its_env_steps_are_spent_and_resumes_finished() {
         "{episodes}"
     );
 
+    let evaluations = || {
+        std::fs::read_to_string(out.join("eval.jsonl"))
+            .unwrap()
+            .lines()
+            .count()
+    };
+    let before = evaluations();
     let mut again = options(cfg, &out);
     again.resume = Some(last.clone());
     let resumed = train::run(again).unwrap();
@@ -99,6 +106,8 @@ fn mappo_runs_rounds_until_its_env_steps_are_spent_and_resumes_finished() {
         s.updates,
         "a finished run trained on"
     );
+    // The checkpoint it resumed from is not evaluated (or written) again.
+    assert_eq!(evaluations(), before);
 }
 
 /// GNN-AC and MADDPG: the off-policy actor-critic from seeded weights
