@@ -348,3 +348,68 @@ fn dagger_clones_on_its_own_labelled_rollouts_to_its_budget() {
     );
     assert_eq!(s.optimizer_steps.1, 0, "{s:?}");
 }
+
+/// A cloning run stopped in its DAgger rounds (here: resumed from the
+/// checkpoint before its first round) plays and clones the rounds it had
+/// not finished, then stops at its budget, rather than spending the rest
+/// of its updates on the method's own learning.
+#[test]
+fn a_run_resumed_in_its_dagger_rounds_finishes_them() {
+    let root = tempfile::tempdir().unwrap();
+    let mut cfg = shrunk("cpu");
+    cfg.data.pretrain_updates = 10;
+    cfg.data.dagger_rounds = 2;
+    cfg.data.dagger_episodes = 2;
+    cfg.data.dagger_updates = 5;
+    cfg.schedule.updates = 20;
+    cfg.schedule.eval_every = 1000;
+    let whole = root.path().join("whole");
+    train::run(options(cfg.clone(), &whole)).unwrap();
+    let evals = |out: &std::path::Path| -> Vec<u64> {
+        std::fs::read_to_string(out.join("eval.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["update"]
+                    .as_u64()
+                    .unwrap()
+            })
+            .collect()
+    };
+    assert_eq!(evals(&whole), [10, 15, 20]);
+
+    // The checkpoint before the first round, in a run directory of its own.
+    let cut = root.path().join("cut");
+    let step = cut.join("checkpoints").join("step-0000010");
+    std::fs::create_dir_all(&step).unwrap();
+    for e in std::fs::read_dir(whole.join("checkpoints").join("step-0000010")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), step.join(e.file_name())).unwrap();
+    }
+    let mut again = options(cfg, &cut);
+    again.resume = Some(step);
+    let last = train::run(again).unwrap();
+    assert!(state(&last).finished());
+    assert_eq!(state(&last).updates, 20);
+    assert_eq!(
+        evals(&cut),
+        [15, 20],
+        "checkpoints after each round's cloning"
+    );
+    // Its episodes are the two rounds' labelled policy episodes, played at
+    // updates 10 and 15: no teacher rollouts of the method's learning.
+    let episodes = std::fs::read_to_string(cut.join("episodes.csv")).unwrap();
+    let played: Vec<(String, String)> = episodes
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[1].to_string(), f[3].to_string())
+        })
+        .collect();
+    let want: Vec<(String, String)> = ["10", "10", "15", "15"]
+        .iter()
+        .map(|u| (u.to_string(), "policy".to_string()))
+        .collect();
+    assert_eq!(played, want, "{episodes}");
+}

@@ -122,39 +122,59 @@ impl Run {
     }
 
     /// The phases the configuration lists before the method's own learning,
-    /// for a fresh run whose method clones ([`crate::learner::Method::clones`];
-    /// none for a resumed run or another method): behaviour cloning on the
-    /// warm start, then per DAgger round (`data.dagger_rounds`, none
-    /// without the simulator, whose episodes they are) the round and its
-    /// cloning updates at a falling rate. With `checkpoints`, each cloning
-    /// is followed by a checkpoint: the learning curve of the cloning
-    /// phase, and `best` among its clones. `trainer serve` lists none: a
-    /// serve stopped while cloning clones again from the start when it
-    /// restarts (a checkpoint would resume it past cloning it had not
-    /// finished) and pushes no half clone to the fleet.
+    /// for a run whose method clones ([`crate::learner::Method::clones`];
+    /// none for another method): behaviour cloning on the warm start, then
+    /// per DAgger round (`data.dagger_rounds`, none without the simulator,
+    /// whose episodes they are) the round and its cloning updates at a
+    /// falling rate. With `checkpoints`, each cloning is followed by a
+    /// checkpoint: the learning curve of the cloning phase, and `best`
+    /// among its clones.
+    ///
+    /// A resumed run lists what its updates have not done yet: the cloning
+    /// phases it finished are left out, one it was stopped in (by the time
+    /// limit) is resumed for its remaining updates after its DAgger round
+    /// is played again (the replay is not kept in a checkpoint, so the
+    /// round's episodes are gone), and the rest follow. So a `cpu` run cut
+    /// short in its rounds finishes them rather than spending the rest of
+    /// its budget on the method's own updates. `trainer serve` lists them
+    /// without checkpoints: a serve stopped while cloning has no checkpoint
+    /// and clones again from the start when it restarts (a checkpoint would
+    /// push a half clone to the fleet).
     pub fn start_phases(&self, checkpoints: bool) -> Vec<Phase> {
         let mut phases = Vec::new();
-        if self.opts.resume.is_some() || !self.learner.clones() {
+        if !self.learner.clones() {
             return phases;
         }
         let data = &self.cfg.data;
-        phases.push(Phase::Cloning {
-            updates: data.pretrain_updates,
-            lr_scale: 1.0,
-        });
         let rounds = match self.opts.rollouts {
             Rollouts::Simulator => data.dagger_rounds,
             Rollouts::LoggedOnly => 0,
         };
+        // Each cloning with what comes before it: (lead-in, updates, rate).
+        let mut steps = vec![(Vec::new(), data.pretrain_updates, 1.0)];
         for round in 0..rounds {
+            let mut lead = Vec::new();
             if checkpoints {
-                phases.push(Phase::Checkpoint);
+                lead.push(Phase::Checkpoint);
             }
-            phases.push(Phase::Dagger { round });
+            lead.push(Phase::Dagger { round });
+            steps.push((lead, data.dagger_updates, data.dagger_lr_factor(round)));
+        }
+        let mut done = match self.opts.resume {
+            Some(_) => self.learner.updates(),
+            None => 0,
+        };
+        for (lead, updates, lr_scale) in steps {
+            if self.opts.resume.is_some() && done >= updates {
+                done -= updates;
+                continue;
+            }
+            phases.extend(lead);
             phases.push(Phase::Cloning {
-                updates: data.dagger_updates,
-                lr_scale: data.dagger_lr_factor(round),
+                updates: updates - done,
+                lr_scale,
             });
+            done = 0;
         }
         phases
     }
