@@ -108,10 +108,10 @@ impl Run {
                 },
                 Phase::Checkpoint => {
                     let updates = self.learner.updates();
-                    if !self
+                    if self
                         .last_checkpoint
                         .as_ref()
-                        .is_some_and(|(_, m)| m.step == updates)
+                        .is_none_or(|(_, m)| m.step != updates)
                     {
                         self.evaluate_and_checkpoint()?;
                     }
