@@ -386,8 +386,9 @@ fn a_run_resumed_in_its_dagger_rounds_finishes_them() {
         let e = e.unwrap();
         std::fs::copy(e.path(), step.join(e.file_name())).unwrap();
     }
+    std::os::unix::fs::symlink("checkpoints/step-0000010", cut.join("best")).unwrap();
     let mut again = options(cfg, &cut);
-    again.resume = Some(step);
+    again.resume = Some(step.clone());
     let last = train::run(again).unwrap();
     assert!(state(&last).finished());
     assert_eq!(state(&last).updates, 20);
@@ -412,4 +413,21 @@ fn a_run_resumed_in_its_dagger_rounds_finishes_them() {
         .map(|u| (u.to_string(), "policy".to_string()))
         .collect();
     assert_eq!(played, want, "{episodes}");
+
+    // `best` is the best of every evaluation, the one before the resume
+    // included (the first of equals).
+    let overall = |dir: &std::path::Path| {
+        policy::checkpoint::read_manifest(dir).unwrap().eval["win_rate.overall"]
+    };
+    let mut expected = (10, overall(&step));
+    for u in [15u64, 20] {
+        let w = overall(&cut.join("checkpoints").join(format!("step-{u:07}")));
+        if w > expected.1 {
+            expected = (u, w);
+        }
+    }
+    assert_eq!(
+        std::fs::read_link(cut.join("best")).unwrap(),
+        std::path::PathBuf::from(format!("checkpoints/step-{:07}", expected.0))
+    );
 }

@@ -108,6 +108,15 @@ impl Run {
             learner.load_policy_weights(&dir.join(checkpoint::WEIGHTS_FILE))?;
             tracing::info!(from = %dir.display(), "policy weights from a checkpoint");
         }
+        // A resumed run's `best` stays the best of all its evaluations,
+        // those before the resume included.
+        let best = match &opts.resume {
+            Some(_) => checkpoint::read_manifest(&opts.out.join("best"))
+                .ok()
+                .and_then(|m| m.eval.get("win_rate.overall").copied())
+                .unwrap_or(f64::NEG_INFINITY),
+            None => f64::NEG_INFINITY,
+        };
         let files = Files::open(&opts.out)?;
         let pusher = opts.push.clone().map(Pusher::new);
         Ok(Self {
@@ -135,7 +144,7 @@ impl Run {
             rng,
             files,
             parent,
-            best: f64::NEG_INFINITY,
+            best,
             curve: Vec::new(),
             started: Instant::now(),
             train_s_before: resumed.as_ref().map_or(0.0, |s| s.train_s),
