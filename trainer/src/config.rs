@@ -813,8 +813,8 @@ mod tests {
     #[test]
     fn configurations_of_the_older_form_load_as_today_s() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/legacy");
-        // `dagger` came after: it has no older form.
-        for name in crate::presets::names().filter(|&n| n != "dagger") {
+        // `dagger` and `cpu-chart` came after: they have no older form.
+        for name in crate::presets::names().filter(|&n| !["dagger", "cpu-chart"].contains(&n)) {
             let path = dir.join(format!("{name}.json"));
             let old = TrainConfig::from_json(&std::fs::read(&path).unwrap())
                 .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));

@@ -25,9 +25,10 @@ use serde_json::{Map, Value};
 use crate::config::TrainConfig;
 
 /// The built-in presets and fragments, by name: `(name, TOML)`.
-const BUILT_IN: [(&str, &str); 9] = [
+const BUILT_IN: [(&str, &str); 10] = [
     ("paper", include_str!("../presets/paper.toml")),
     ("cpu", include_str!("../presets/cpu.toml")),
+    ("cpu-chart", include_str!("../presets/cpu-chart.toml")),
     ("cpu-rl", include_str!("../presets/cpu-rl.toml")),
     ("mappo", include_str!("../presets/mappo.toml")),
     ("gnn-ac", include_str!("../presets/gnn-ac.toml")),
@@ -203,6 +204,20 @@ mod tests {
                 serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
             assert_eq!(back, cfg, "{name} round-trips through JSON");
         }
+    }
+
+    /// `cpu-chart` is `cpu` with the charted tuned doctrine, the code's.
+    #[test]
+    fn cpu_chart_is_cpu_with_the_charted_doctrine() {
+        let chart = load("cpu-chart").unwrap();
+        assert_eq!(
+            chart.model.tactics.doctrine,
+            domain::tactics::Doctrine::tuned_charted()
+        );
+        let mut cpu = load("cpu").unwrap();
+        cpu.name.clone_from(&chart.name);
+        cpu.model.tactics.doctrine = chart.model.tactics.doctrine;
+        assert_eq!(chart, cpu);
     }
 
     #[test]
