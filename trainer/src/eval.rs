@@ -38,12 +38,7 @@ pub struct Report {
     pub cells: Vec<Cell>,
 }
 
-/// The name of a controller in tables.
-pub fn controller_name(c: &Controller) -> String {
-    c.name().into()
-}
-
-/// The controller a table name means (the inverse of [`controller_name`]):
+/// The controller a table name means (the inverse of [`Controller::name`]):
 /// `policy` or a baseline's name.
 pub fn controller_by_name(name: &str) -> anyhow::Result<Controller> {
     match name {
@@ -122,14 +117,14 @@ pub fn evaluate(
             let mut eps = by_opponent.remove(o.name).unwrap_or_default();
             eps.sort_by_key(|e| e.seed);
             cells.push(Cell {
-                controller: controller_name(controller),
+                controller: controller.name().into(),
                 opponent: o.name.into(),
                 metrics: MetricsSummary::from_episodes(&eps),
             });
             all.extend(eps);
         }
         cells.push(Cell {
-            controller: controller_name(controller),
+            controller: controller.name().into(),
             opponent: "overall".into(),
             metrics: MetricsSummary::from_episodes(&all),
         });

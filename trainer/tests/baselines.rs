@@ -36,6 +36,19 @@ fn shrunk(preset: &str) -> TrainConfig {
     cfg
 }
 
+/// The update count of each evaluation in a run's `eval.jsonl`, in order.
+fn evaluated_updates(out: &std::path::Path) -> Vec<u64> {
+    std::fs::read_to_string(out.join("eval.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["update"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect()
+}
+
 fn state(ck: &std::path::Path) -> TrainerState {
     serde_json::from_slice(&std::fs::read(ck.join(train::STATE_JSON)).unwrap()).unwrap()
 }
@@ -91,13 +104,7 @@ fn mappo_runs_rounds_until_its_env_steps_are_spent_and_resumes_finished() {
         "{episodes}"
     );
 
-    let evaluations = || {
-        std::fs::read_to_string(out.join("eval.jsonl"))
-            .unwrap()
-            .lines()
-            .count()
-    };
-    let before = evaluations();
+    let before = evaluated_updates(&out);
     let mut again = options(cfg, &out);
     again.resume = Some(last.clone());
     let resumed = train::run(again).unwrap();
@@ -107,7 +114,7 @@ fn mappo_runs_rounds_until_its_env_steps_are_spent_and_resumes_finished() {
         "a finished run trained on"
     );
     // The checkpoint it resumed from is not evaluated (or written) again.
-    assert_eq!(evaluations(), before);
+    assert_eq!(evaluated_updates(&out), before);
 }
 
 /// GNN-AC and MADDPG: the off-policy actor-critic from seeded weights
@@ -297,16 +304,7 @@ fn dagger_clones_on_its_own_labelled_rollouts_to_its_budget() {
     policy::checkpoint::load(&last, &candle_core::Device::Cpu).unwrap();
 
     // Checkpoints before the round, after its cloning, then every 30.
-    let evals: Vec<u64> = std::fs::read_to_string(out.join("eval.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| {
-            serde_json::from_str::<serde_json::Value>(l).unwrap()["update"]
-                .as_u64()
-                .unwrap()
-        })
-        .collect();
-    assert_eq!(evals, [10, 15, 30, 60]);
+    assert_eq!(evaluated_updates(&out), [10, 15, 30, 60]);
 
     // Policy episodes kept arriving after the round's (update 15 on), and
     // the updates there were cloning updates (no critic).
@@ -365,18 +363,7 @@ fn a_run_resumed_in_its_dagger_rounds_finishes_them() {
     cfg.schedule.eval_every = 1000;
     let whole = root.path().join("whole");
     train::run(options(cfg.clone(), &whole)).unwrap();
-    let evals = |out: &std::path::Path| -> Vec<u64> {
-        std::fs::read_to_string(out.join("eval.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                serde_json::from_str::<serde_json::Value>(l).unwrap()["update"]
-                    .as_u64()
-                    .unwrap()
-            })
-            .collect()
-    };
-    assert_eq!(evals(&whole), [10, 15, 20]);
+    assert_eq!(evaluated_updates(&whole), [10, 15, 20]);
 
     // The checkpoint before the first round, in a run directory of its own.
     let cut = root.path().join("cut");
@@ -393,7 +380,7 @@ fn a_run_resumed_in_its_dagger_rounds_finishes_them() {
     assert!(state(&last).finished());
     assert_eq!(state(&last).updates, 20);
     assert_eq!(
-        evals(&cut),
+        evaluated_updates(&cut),
         [15, 20],
         "checkpoints after each round's cloning"
     );

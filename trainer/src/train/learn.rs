@@ -11,7 +11,6 @@ use rand::{Rng, SeedableRng};
 use sim::episode_seed;
 use sim::Outcome;
 
-use crate::eval;
 use crate::learner::{Batch, Step, UpdateStats};
 use crate::rollout::{Controller, EpisodeSpec, Finished, Fleet, Teacher};
 
@@ -296,7 +295,7 @@ impl Run {
             self.episodes,
             self.learner.updates(),
             self.env_steps,
-            eval::controller_name(&f.spec.controller),
+            f.spec.controller.name(),
             f.spec.opponent.name,
             f.summary.outcome,
             f.summary.damage,
