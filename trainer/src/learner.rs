@@ -684,6 +684,23 @@ impl Learner {
     pub fn load_policy_weights(&mut self, path: &Path) -> anyhow::Result<()> {
         self.actor.load_weights(path)
     }
+
+    /// Sets the policy's weights ([`Actor::set_weights`]: every one, in its
+    /// shape, finite).
+    pub fn set_policy_weights(&mut self, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+        self.actor.set_weights(tensors)
+    }
+
+    /// The policy's weights, by name.
+    pub fn policy_weights(&self) -> anyhow::Result<HashMap<String, Tensor>> {
+        self.actor.weights()
+    }
+
+    /// Sets (or clears) the proximal term of the actor's steps
+    /// ([`actor::Proximal`]).
+    pub fn set_proximal(&mut self, proximal: Option<actor::Proximal>) {
+        self.actor.set_proximal(proximal);
+    }
 }
 
 #[cfg(test)]

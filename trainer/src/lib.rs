@@ -42,6 +42,10 @@
 //! - [`tables`]: `trainer tables`, the paper's Tables 2-6: every variant
 //!   (the full model, each ablation) trained under one budget and
 //!   evaluated with the scripted escorts on the same episodes, resumable.
+//! - [`edge`]: `trainer edge`, a boat's learner in federated training on
+//!   Flower (`trainer/federated/`): rounds from the global weights on the
+//!   boat's own episodes, updates compressed with error feedback; and the
+//!   shore's `.npz` weights in and out of checkpoints.
 //! - [`push`]: each checkpoint streamed to the policy service's
 //!   `PolicyAdmin/LoadWeights`.
 //!
@@ -57,6 +61,7 @@ pub mod config;
 pub mod critic;
 pub mod curriculum;
 pub mod doctrine;
+pub mod edge;
 pub mod eval;
 pub mod ingest;
 pub mod init;

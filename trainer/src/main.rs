@@ -388,6 +388,70 @@ enum Command {
         #[command(flatten)]
         limits: LimitArgs,
     },
+    /// A boat's learner in federated training (`trainer/federated/`):
+    /// answers the Flower ClientApp's rounds on a local Unix socket, each
+    /// round the trainer's own recipe for the asked updates from the
+    /// global weights on the boat's own episodes, the update sent back
+    /// compressed with error feedback; its state (run, optimizer moments,
+    /// residual, last round) under `--state`, resumed on restart.
+    Edge {
+        /// The boat's state directory (created; a restart resumes from it).
+        #[arg(long)]
+        state: PathBuf,
+        /// The global checkpoint a fresh boat starts from (its architecture,
+        /// doctrine and normalization); not needed to resume.
+        #[arg(long)]
+        init: Option<PathBuf>,
+        /// Training preset, as `train --preset`: the recipe of each round.
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// The boat's logged episodes (`.mcap`), read again before each round.
+        #[arg(long)]
+        episodes: Option<PathBuf>,
+        /// The Unix socket to answer rounds on.
+        #[arg(long)]
+        socket: PathBuf,
+        /// Random seed of the boat's run.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Experience besides logged episodes: `logged-only`, or
+        /// `simulator` where the boat has compute for rollouts of its own
+        /// scenario (warm start, DAgger rounds, the method's rollouts).
+        #[arg(long, default_value = "logged-only")]
+        rollouts: String,
+        #[command(flatten)]
+        overrides: Overrides,
+    },
+    /// Write a checkpoint's weights as `.npz`, one array per tensor (the
+    /// federated ServerApp's global weights).
+    ExportWeights {
+        /// The checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// The `.npz` file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write `.npz` weights as a servable checkpoint with another
+    /// checkpoint's manifest (architecture, doctrine, normalization),
+    /// refusing weights of another architecture or not finite.
+    ImportWeights {
+        /// The checkpoint whose manifest the new one takes (its parent).
+        #[arg(long)]
+        like: PathBuf,
+        /// The `.npz` weights.
+        #[arg(long)]
+        weights: PathBuf,
+        /// The new checkpoint's version.
+        #[arg(long)]
+        version: String,
+        /// Updates behind the weights, for the manifest.
+        #[arg(long, default_value_t = 0)]
+        step: u64,
+        /// The checkpoint directory to write (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Write a checkpoint of seeded-initialization (untrained) weights.
     Init {
         /// Architecture preset: `cpu` or `paper`.
@@ -572,6 +636,25 @@ impl PushArgs {
     }
 }
 
+/// The line a command that wrote a checkpoint ends with.
+fn print_written(dir: &std::path::Path, m: &policy::checkpoint::Manifest) {
+    println!(
+        "wrote {} (version {}, sha256 {})",
+        dir.display(),
+        m.version,
+        m.weights_sha256
+    );
+}
+
+/// `--rollouts`.
+fn rollouts_of(s: &str) -> anyhow::Result<trainer::train::Rollouts> {
+    match s {
+        "simulator" => Ok(trainer::train::Rollouts::Simulator),
+        "logged-only" => Ok(trainer::train::Rollouts::LoggedOnly),
+        other => anyhow::bail!("unknown --rollouts {other:?} (simulator or logged-only)"),
+    }
+}
+
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -659,11 +742,7 @@ fn main() -> anyhow::Result<()> {
         } => {
             let mut config = trainer::TrainConfig::preset(&preset)?;
             overrides.apply(&mut config)?;
-            let rollouts = match rollouts.as_str() {
-                "simulator" => trainer::train::Rollouts::Simulator,
-                "logged-only" => trainer::train::Rollouts::LoggedOnly,
-                other => anyhow::bail!("unknown --rollouts {other:?} (simulator or logged-only)"),
-            };
+            let rollouts = rollouts_of(&rollouts)?;
             let opts = trainer::serve::ServeOptions {
                 run: trainer::train::RunOptions {
                     config,
@@ -685,6 +764,62 @@ fn main() -> anyhow::Result<()> {
                 max_upload_bytes,
             };
             trainer::serve::run(opts, listen)
+        }
+        Command::Edge {
+            state,
+            init,
+            preset,
+            episodes,
+            socket,
+            seed,
+            rollouts,
+            overrides,
+        } => {
+            let mut config = trainer::TrainConfig::preset(&preset)?;
+            overrides.apply(&mut config)?;
+            let boat = trainer::edge::Boat::open(trainer::edge::EdgeOptions {
+                run: trainer::train::RunOptions {
+                    config,
+                    out: state.join("run"),
+                    seed,
+                    resume: None,
+                    init_from: init,
+                    episodes_dir: None,
+                    command: std::env::args().collect::<Vec<_>>().join(" "),
+                    progress: false,
+                    push: None,
+                    rollouts: rollouts_of(&rollouts)?,
+                    length: trainer::train::RunLength::default(),
+                },
+                state,
+                episodes,
+            })?;
+            boat.serve(&socket)
+        }
+        Command::ExportWeights { checkpoint, out } => {
+            let n = trainer::edge::weights::export(&checkpoint, &out)?;
+            println!("wrote {} ({n} tensors)", out.display());
+            Ok(())
+        }
+        Command::ImportWeights {
+            like,
+            weights,
+            version,
+            step,
+            out,
+        } => {
+            let m = trainer::edge::weights::import(
+                &like,
+                &weights,
+                &out,
+                &trainer::edge::weights::Imported {
+                    version: &version,
+                    step,
+                    command: std::env::args().collect::<Vec<_>>().join(" "),
+                },
+            )?;
+            print_written(&out, &m);
+            Ok(())
         }
         Command::Preset { name, set } => {
             let mut config = trainer::TrainConfig::preset(&name)?;
@@ -1121,12 +1256,7 @@ fn main() -> anyhow::Result<()> {
             };
             let m = save(&out, manifest, &weights)
                 .with_context(|| format!("cannot write checkpoint {}", out.display()))?;
-            println!(
-                "wrote {} (version {}, sha256 {})",
-                out.display(),
-                m.version,
-                m.weights_sha256
-            );
+            print_written(&out, &m);
             Ok(())
         }
     }

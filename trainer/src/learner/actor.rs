@@ -10,6 +10,8 @@
 use std::collections::HashMap;
 use std::path::Path;
 
+use anyhow::Context;
+
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, D};
 use candle_nn::{VarBuilder, VarMap};
@@ -36,6 +38,21 @@ pub struct Actor {
     opt: Adam,
     updates: u64,
     seed: u64,
+    proximal: Option<Proximal>,
+}
+
+/// FedProx's proximal term (Li et al. 2020): after every optimizer step the
+/// weights are pulled towards `anchor` (the round's global weights) by
+/// `lr_actor * mu * (w - anchor)`, the step of `mu/2 |w - anchor|^2` taken
+/// beside Adam's rather than through its moments, as AdamW takes weight
+/// decay, so that the moments a boat keeps between rounds stay those of its
+/// own loss.
+#[derive(Debug, Clone)]
+pub struct Proximal {
+    /// The term's weight.
+    pub mu: f64,
+    /// The weights the term pulls towards, by variable name.
+    pub anchor: HashMap<String, Tensor>,
 }
 
 impl Actor {
@@ -72,6 +89,7 @@ impl Actor {
             opt,
             updates: 0,
             seed,
+            proximal: None,
         })
     }
 
@@ -120,7 +138,29 @@ impl Actor {
     /// One Adam step of the actor's groups on `grads`, each clipped to a
     /// global norm of `clip`; returns the groups' norms before clipping.
     pub fn step(&mut self, grads: &GradStore, clip: f64) -> candle_core::Result<Vec<f64>> {
-        self.opt.step(grads, clip)
+        let norms = self.opt.step(grads, clip)?;
+        self.pull_to_anchor()?;
+        Ok(norms)
+    }
+
+    /// Sets (or with `None` clears) the proximal term every later step adds.
+    pub fn set_proximal(&mut self, proximal: Option<Proximal>) {
+        self.proximal = proximal;
+    }
+
+    /// The proximal term's step, when one is set.
+    fn pull_to_anchor(&self) -> candle_core::Result<()> {
+        let Some(p) = &self.proximal else {
+            return Ok(());
+        };
+        let rate = self.cfg.algorithm.lr_actor * p.mu;
+        for (name, var) in named_vars(&self.vars) {
+            if let Some(anchor) = p.anchor.get(&name) {
+                let pulled = (var.as_tensor() - ((var.as_tensor() - anchor)? * rate)?)?;
+                var.set(&pulled)?;
+            }
+        }
+        Ok(())
     }
 
     /// Adam steps taken.
@@ -145,7 +185,7 @@ impl Actor {
         let bc = cloning_loss(&mean, &log_std, batch, self.escorts)?
             .ok_or_else(|| anyhow::anyhow!("a cloning batch without labelled ticks"))?;
         let grads = bc.backward()?;
-        let norms = self.opt.step(&grads, self.cfg.algorithm.grad_clip)?;
+        let norms = self.step(&grads, self.cfg.algorithm.grad_clip)?;
         self.updates += 1;
         Ok(UpdateStats {
             bc_loss: f64::from(bc.to_scalar::<f32>()?),
@@ -169,13 +209,49 @@ impl Actor {
     /// Loads policy weights from a safetensors file into the live variables.
     pub fn load_weights(&mut self, path: &Path) -> anyhow::Result<()> {
         let tensors = candle_core::safetensors::load(path, &self.device)?;
-        for (name, var) in named_vars(&self.vars) {
+        self.set_weights(&tensors)
+            .with_context(|| format!("weights of {}", path.display()))
+    }
+
+    /// Sets the live variables from `tensors`, which must hold every one of
+    /// them, by name, in its shape and finite (weights of another
+    /// architecture are refused, naming the first difference); names the
+    /// policy does not have are refused too.
+    pub fn set_weights(&mut self, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+        let vars = named_vars(&self.vars);
+        for (name, var) in &vars {
             let t = tensors
-                .get(&name)
-                .ok_or_else(|| anyhow::anyhow!("{} lacks {name}", path.display()))?;
-            var.set(t)?;
+                .get(name)
+                .ok_or_else(|| anyhow::anyhow!("no tensor {name}"))?;
+            anyhow::ensure!(
+                t.dims() == var.dims(),
+                "{name} is {:?}, the policy's {:?}",
+                t.dims(),
+                var.dims()
+            );
+        }
+        if let Some(extra) = tensors.keys().find(|k| !vars.iter().any(|(n, _)| n == *k)) {
+            anyhow::bail!("{extra} is not a weight of this policy");
+        }
+        for (name, var) in &vars {
+            let t = tensors[name].to_dtype(DType::F32)?;
+            let finite = t
+                .flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .all(|x| x.is_finite());
+            anyhow::ensure!(finite, "{name} holds a value that is not finite");
+            var.set(&t)?;
         }
         Ok(())
+    }
+
+    /// The live variables' values, by name.
+    pub fn weights(&self) -> anyhow::Result<HashMap<String, Tensor>> {
+        named_vars(&self.vars)
+            .into_iter()
+            .map(|(n, v)| Ok((n, v.as_tensor().copy()?)))
+            .collect()
     }
 
     /// The optimizer's moments, as `adam_actor.{m,v}.NAME`.

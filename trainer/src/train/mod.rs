@@ -40,6 +40,7 @@ pub use drive::{Phase, Plan, TrainPlan};
 
 use publish::Files;
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -403,5 +404,24 @@ impl Run {
     /// The checkpoint the run resumed from.
     pub fn resumed_from(&self) -> Option<&Path> {
         self.resumed_from.as_deref()
+    }
+
+    /// The policy's weights, by name.
+    pub fn policy_weights(&self) -> anyhow::Result<HashMap<String, candle_core::Tensor>> {
+        self.learner.policy_weights()
+    }
+
+    /// Sets the policy's weights (every one, in its shape, finite): a
+    /// federated round starts from the global weights (`crate::edge`).
+    pub fn set_policy_weights(
+        &mut self,
+        tensors: &HashMap<String, candle_core::Tensor>,
+    ) -> anyhow::Result<()> {
+        self.learner.set_policy_weights(tensors)
+    }
+
+    /// Sets (or clears) the proximal term of the actor's steps.
+    pub fn set_proximal(&mut self, proximal: Option<crate::learner::actor::Proximal>) {
+        self.learner.set_proximal(proximal);
     }
 }

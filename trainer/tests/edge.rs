@@ -1,0 +1,227 @@
+//! `trainer edge`, a boat's learner in federated training, on real files:
+//! a round from the global weights sends back the encoded update with what
+//! error feedback kept exactly making up the difference between the boat's
+//! weights and the global ones; the same round asked again is answered
+//! with the same update, an older one is refused as stale, global weights
+//! of another shape or not finite are refused naming the tensor; a
+//! restarted boat resumes its run, its residual and its last round; the
+//! proximal term keeps a round's update closer to the global weights; and
+//! a boat with nothing to learn from says which file and why.
+//!
+//! Settings are tiny (no warm start, a 32-transition batch, a few updates)
+//! so each test takes seconds.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use trainer::edge::codec::{Encoded, Layout};
+use trainer::edge::{Boat, EdgeOptions, RoundRequest};
+use trainer::train::{Rollouts, RunOptions};
+
+mod common;
+
+fn default_checkpoint() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/default")
+}
+
+fn options(root: &Path, episodes: &Path, seed: u64) -> EdgeOptions {
+    let mut cfg = trainer::TrainConfig::preset("cpu").unwrap();
+    cfg.algorithm.batch = 32;
+    cfg.algorithm.segment = 8;
+    cfg.data.pretrain_updates = 6;
+    EdgeOptions {
+        run: RunOptions {
+            config: cfg,
+            out: PathBuf::new(),
+            seed,
+            resume: None,
+            init_from: Some(default_checkpoint()),
+            episodes_dir: None,
+            command: "trainer edge (test)".into(),
+            progress: false,
+            push: None,
+            rollouts: Rollouts::LoggedOnly,
+            length: trainer::train::RunLength::default(),
+        },
+        state: root.join("state"),
+        episodes: Some(episodes.to_path_buf()),
+    }
+}
+
+fn request(root: &Path, round: u64, compression: &str, mu: f64) -> RoundRequest {
+    RoundRequest {
+        round,
+        global: root.join("global.npz"),
+        out: root.join(format!("update-{round}.npz")),
+        updates: 4,
+        compression: compression.into(),
+        proximal_mu: mu,
+    }
+}
+
+async fn setup(root: &Path) -> PathBuf {
+    let episodes = root.join("episodes");
+    std::fs::create_dir_all(&episodes).unwrap();
+    common::record(&episodes.join("a.mcap"), 2, 60, 11, "edge").await;
+    trainer::edge::weights::export(&default_checkpoint(), &root.join("global.npz")).unwrap();
+    episodes
+}
+
+fn read(path: &Path) -> HashMap<String, Tensor> {
+    Tensor::read_npz(path).unwrap().into_iter().collect()
+}
+
+fn encoded(path: &Path) -> Encoded {
+    let a = read(path);
+    let vec_f32 = |k: &str| a[k].to_vec1::<f32>().unwrap();
+    if a.contains_key("idx") {
+        Encoded::Sparse {
+            idx: a["idx"].to_vec1::<u32>().unwrap(),
+            val: vec_f32("val"),
+        }
+    } else if a.contains_key("q") {
+        Encoded::Int8 {
+            q: a["q"].to_vec1::<u8>().unwrap(),
+            scale: vec_f32("scale"),
+        }
+    } else {
+        Encoded::Dense(vec_f32("delta"))
+    }
+}
+
+fn residual(state: &Path) -> Vec<f32> {
+    candle_core::safetensors::load(state.join("residual.safetensors"), &Device::Cpu).unwrap()
+        ["residual"]
+        .to_vec1::<f32>()
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_boat_learns_rounds_from_the_global_weights_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let episodes = setup(root).await;
+    let global = read(&root.join("global.npz"));
+    let layout = Layout::of(&global);
+
+    let mut boat = Boat::open(options(root, &episodes, 3)).unwrap();
+    let r1 = boat.round(&request(root, 1, "topk:0.1", 0.0)).unwrap();
+    assert_eq!((r1.round, r1.updates, r1.total_updates), (1, 4, 4));
+    assert_eq!(r1.entries, layout.len());
+    assert!(r1.examples > 100, "{r1:?}");
+    let sent = encoded(&r1.update);
+    let Encoded::Sparse { idx, .. } = &sent else {
+        panic!("not top-k")
+    };
+    assert_eq!(idx.len(), (layout.len() as f64 * 0.1).ceil() as usize);
+    assert_eq!(r1.payload_bytes, 8 * idx.len());
+    // What was sent plus what the boat kept is what it learned.
+    let local = candle_core::safetensors::load(
+        root.join("state/run/checkpoints/step-0000004/weights.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let (local, global_flat) = (
+        layout.flatten(&local).unwrap(),
+        layout.flatten(&global).unwrap(),
+    );
+    let decoded = sent.decode(&layout).unwrap();
+    let kept = residual(&root.join("state"));
+    let mut moved = 0;
+    for i in 0..layout.len() {
+        let learned = local[i] - global_flat[i];
+        assert!((decoded[i] + kept[i] - learned).abs() < 1e-6, "entry {i}");
+        moved += usize::from(learned != 0.0);
+    }
+    assert!(moved > layout.len() / 2, "the round moved {moved} weights");
+
+    // The same round again: the same update, nothing learned twice.
+    let again = boat.round(&request(root, 1, "topk:0.1", 0.0)).unwrap();
+    assert_eq!(again.total_updates, 4);
+    assert_eq!(
+        std::fs::read(&again.update).unwrap(),
+        std::fs::read(&r1.update).unwrap()
+    );
+    let stale = boat.round(&request(root, 0, "topk:0.1", 0.0)).unwrap_err();
+    assert!(format!("{stale:#}").contains("stale round 0"), "{stale:#}");
+
+    // Global weights of another shape, or not finite, are refused by name.
+    let mut names: Vec<&String> = global.keys().collect();
+    names.sort();
+    let name = names[0].clone();
+    for (what, bad) in [
+        (
+            "shape",
+            Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap(),
+        ),
+        (
+            "finite",
+            Tensor::full(f32::NAN, global[&name].dims(), &Device::Cpu).unwrap(),
+        ),
+    ] {
+        let mut w = global.clone();
+        w.insert(name.clone(), bad);
+        let p = root.join(format!("bad-{what}.npz"));
+        let named: Vec<(&str, &Tensor)> = w.iter().map(|(n, t)| (n.as_str(), t)).collect();
+        Tensor::write_npz(&named, &p).unwrap();
+        let mut req = request(root, 2, "int8", 0.0);
+        req.global = p;
+        let e = format!("{:#}", boat.round(&req).unwrap_err());
+        assert!(e.contains(&name), "{what}: {e}");
+    }
+    for bad in ["gzip", "topk:2"] {
+        assert!(boat.round(&request(root, 2, bad, 0.0)).is_err(), "{bad}");
+    }
+    drop(boat);
+
+    // A restarted boat: its run, residual and last round as they were.
+    let mut boat = Boat::open(options(root, &episodes, 3)).unwrap();
+    assert_eq!(boat.last_round(), Some(1));
+    let r2 = boat.round(&request(root, 2, "int8", 0.0)).unwrap();
+    assert_eq!((r2.round, r2.total_updates), (2, 8));
+    assert_eq!(r2.payload_bytes, layout.len() + 4 * layout.tensors.len());
+    let Encoded::Int8 { q, .. } = encoded(&r2.update) else {
+        panic!("not int8")
+    };
+    assert_eq!(q.len(), layout.len());
+    let again = boat.round(&request(root, 1, "int8", 0.0)).unwrap_err();
+    assert!(format!("{again:#}").contains("stale"), "{again:#}");
+}
+
+/// FedProx's term pulls the boat's weights towards the global ones: the
+/// same round from the same state moves them less with it.
+#[tokio::test(flavor = "multi_thread")]
+async fn the_proximal_term_keeps_a_round_near_the_global_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let episodes = setup(root).await;
+    let mut norms = Vec::new();
+    for (k, mu) in [0.0, 200.0].into_iter().enumerate() {
+        let boat_dir = root.join(format!("boat-{k}"));
+        let mut boat = Boat::open(options(&boat_dir, &episodes, 3)).unwrap();
+        let mut req = request(root, 1, "none", mu);
+        req.out = boat_dir.join("update.npz");
+        norms.push(boat.round(&req).unwrap().update_norm);
+    }
+    assert!(norms[1] < 0.9 * norms[0], "{norms:?}");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_boat_with_nothing_to_learn_from_says_which_file_and_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let episodes = root.join("episodes");
+    std::fs::create_dir_all(&episodes).unwrap();
+    let e = format!(
+        "{:#}",
+        Boat::open(options(root, &episodes, 1)).err().unwrap()
+    );
+    assert!(e.contains("holds no .mcap episode"), "{e}");
+    std::fs::write(episodes.join("broken.mcap"), b"not an mcap file").unwrap();
+    let e = format!(
+        "{:#}",
+        Boat::open(options(root, &episodes, 1)).err().unwrap()
+    );
+    assert!(e.contains("broken.mcap"), "{e}");
+}
