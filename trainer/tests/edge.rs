@@ -54,6 +54,7 @@ fn request(root: &Path, round: u64, compression: &str, mu: f64) -> RoundRequest 
         round,
         global: root.join("global.npz"),
         out: root.join(format!("update-{round}.npz")),
+        base_round: None,
         updates: 4,
         compression: compression.into(),
         proximal_mu: mu,
@@ -73,26 +74,12 @@ fn read(path: &Path) -> HashMap<String, Tensor> {
 }
 
 fn encoded(path: &Path) -> Encoded {
-    let a = read(path);
-    let vec_f32 = |k: &str| a[k].to_vec1::<f32>().unwrap();
-    if a.contains_key("idx") {
-        Encoded::Sparse {
-            idx: a["idx"].to_vec1::<u32>().unwrap(),
-            val: vec_f32("val"),
-        }
-    } else if a.contains_key("q") {
-        Encoded::Int8 {
-            q: a["q"].to_vec1::<u8>().unwrap(),
-            scale: vec_f32("scale"),
-        }
-    } else {
-        Encoded::Dense(vec_f32("delta"))
-    }
+    Encoded::from_arrays(&read(path)).unwrap()
 }
 
 fn residual(state: &Path) -> Vec<f32> {
     candle_core::safetensors::load(state.join("residual.safetensors"), &Device::Cpu).unwrap()
-        ["residual"]
+        ["flat"]
         .to_vec1::<f32>()
         .unwrap()
 }
@@ -187,6 +174,39 @@ async fn a_boat_learns_rounds_from_the_global_weights_and_resumes() {
     assert_eq!(q.len(), layout.len());
     let again = boat.round(&request(root, 1, "int8", 0.0)).unwrap_err();
     assert!(format!("{again:#}").contains("stale"), "{again:#}");
+
+    // Round 3's weights as a delta on round 2's: refused on another base,
+    // applied on the right one.
+    let change: Vec<f32> = (0..layout.len())
+        .map(|i| if i % 1000 == 0 { 0.01 } else { 0.0 })
+        .collect();
+    let delta = Encoded::encode(
+        trainer::edge::codec::Compression::TopK { fraction: 0.001 },
+        &change,
+        &layout,
+    );
+    let arrays = delta.arrays().unwrap();
+    let p = root.join("delta-3.npz");
+    Tensor::write_npz(&arrays, &p).unwrap();
+    let mut req = request(root, 3, "none", 0.0);
+    req.global = p;
+    req.base_round = Some(1);
+    let e = format!("{:#}", boat.round(&req).unwrap_err());
+    assert!(
+        e.contains("delta on round 1") && e.contains("round 2's"),
+        "{e}"
+    );
+    req.base_round = Some(2);
+    let r3 = boat.round(&req).unwrap();
+    assert_eq!(r3.total_updates, 12);
+    let held = candle_core::safetensors::load(root.join("state/global.safetensors"), &Device::Cpu)
+        .unwrap()["flat"]
+        .to_vec1::<f32>()
+        .unwrap();
+    let applied = delta.decode(&layout).unwrap();
+    for i in 0..layout.len() {
+        assert_eq!(held[i], global_flat[i] + applied[i], "entry {i}");
+    }
 }
 
 /// FedProx's term pulls the boat's weights towards the global ones: the

@@ -251,6 +251,44 @@ impl Encoded {
         }
     }
 
+    /// The encoding the named arrays hold (`delta`; `q` and `scale`;
+    /// `idx` and `val`, as [`Encoded::arrays`] names them), their dtypes
+    /// checked; lengths are checked against a layout by [`Encoded::decode`].
+    pub fn from_arrays(arrays: &HashMap<String, Tensor>) -> anyhow::Result<Self> {
+        let mut keys: Vec<&str> = arrays.keys().map(String::as_str).collect();
+        keys.sort_unstable();
+        let get = |k: &str| -> anyhow::Result<&Tensor> {
+            let t = &arrays[k];
+            anyhow::ensure!(t.rank() == 1, "{k} is {:?}, not a vector", t.dims());
+            Ok(t)
+        };
+        let dtype_err = |k: &str, e: candle_core::Error| anyhow::anyhow!("{k}: {e}");
+        Ok(match keys.as_slice() {
+            ["delta"] => Self::Dense(
+                get("delta")?
+                    .to_vec1::<f32>()
+                    .map_err(|e| dtype_err("delta", e))?,
+            ),
+            ["q", "scale"] => Self::Int8 {
+                q: get("q")?.to_vec1::<u8>().map_err(|e| dtype_err("q", e))?,
+                scale: get("scale")?
+                    .to_vec1::<f32>()
+                    .map_err(|e| dtype_err("scale", e))?,
+            },
+            ["idx", "val"] => Self::Sparse {
+                idx: get("idx")?
+                    .to_vec1::<u32>()
+                    .map_err(|e| dtype_err("idx", e))?,
+                val: get("val")?
+                    .to_vec1::<f32>()
+                    .map_err(|e| dtype_err("val", e))?,
+            },
+            other => {
+                anyhow::bail!("arrays {other:?} are no known encoding (delta; q, scale; idx, val)")
+            }
+        })
+    }
+
     /// The named arrays of the encoding, as the `.npz` and the Flower
     /// reply carry them.
     pub fn arrays(&self) -> anyhow::Result<Vec<(&'static str, Tensor)>> {

@@ -20,7 +20,9 @@
 //! What a boat keeps, under `--state DIR`: `run/`, a trainer run whose
 //! checkpoint after every round holds the optimizer moments and counters
 //! (a restarted boat resumes from it, `--resume` as `trainer train` does);
-//! `residual.safetensors`, the error feedback's residual; `edge.json`, the
+//! `residual.safetensors`, the error feedback's residual;
+//! `global.safetensors`, the last round's global weights (the shore sends a
+//! boat that took part in it only a compressed delta on them); `edge.json`, the
 //! last round done and its reply, and `last-update.npz`, that reply's
 //! arrays, sent again when the same round is asked again (a reply lost
 //! with a cut link) rather than learned twice. A round older than the last
@@ -64,8 +66,16 @@ pub struct EdgeOptions {
 pub struct RoundRequest {
     /// The federation's round, from 1.
     pub round: u64,
-    /// The global weights (`.npz`, one array per policy tensor by name).
+    /// The round's global weights (`.npz`): with no `base_round`, whole
+    /// (one `flat` array in the layout, or one array per policy tensor by
+    /// name); with one, a delta encoded as updates are
+    /// ([`codec::Encoded`]) on the weights of that round, which the boat
+    /// must hold.
     pub global: PathBuf,
+    /// The round whose weights `global` is a delta on (the shore sends a
+    /// boat that took part in the last round only what changed since).
+    #[serde(default)]
+    pub base_round: Option<u64>,
     /// Where to write the update's arrays (`.npz`).
     pub out: PathBuf,
     /// Local updates to take.
@@ -113,6 +123,8 @@ struct EdgeState {
 
 const EDGE_JSON: &str = "edge.json";
 const RESIDUAL: &str = "residual.safetensors";
+/// The global weights of the last round done, flat (what a delta applies to).
+const GLOBAL: &str = "global.safetensors";
 const LAST_UPDATE: &str = "last-update.npz";
 
 /// A boat's learner: its run and what it carries between rounds.
@@ -127,6 +139,8 @@ pub struct Boat {
     layout: Layout,
     feedback: ErrorFeedback,
     last: Option<RoundReply>,
+    /// The last round's global weights, flat.
+    global: Option<Vec<f32>>,
 }
 
 impl Boat {
@@ -186,10 +200,11 @@ impl Boat {
         let run = Run::start(opts.run, logged, indicatif::ProgressBar::hidden())?;
         let weights = run.policy_weights()?;
         let layout = Layout::of(&weights);
-        let feedback = match read_residual(&opts.state.join(RESIDUAL), layout.len())? {
+        let feedback = match read_flat(&opts.state.join(RESIDUAL), layout.len())? {
             Some(r) => ErrorFeedback { residual: r },
             None => ErrorFeedback::new(layout.len()),
         };
+        let global = read_flat(&opts.state.join(GLOBAL), layout.len())?;
         let last = match std::fs::read(opts.state.join(EDGE_JSON)) {
             Ok(b) => Some(
                 serde_json::from_slice::<EdgeState>(&b)
@@ -209,7 +224,42 @@ impl Boat {
             layout,
             feedback,
             last,
+            global,
         })
+    }
+
+    /// The round's global weights, flat: read whole, or a delta applied to
+    /// the last round's (which must be the one it is on). Nothing is kept
+    /// until the round is done.
+    fn receive(&self, req: &RoundRequest) -> anyhow::Result<Vec<f32>> {
+        let arrays = read_weights(&req.global)?;
+        let Some(base) = req.base_round else {
+            return match arrays.get("flat") {
+                Some(flat) if arrays.len() == 1 => {
+                    let flat = flat.to_vec1::<f32>()?;
+                    anyhow::ensure!(
+                        flat.len() == self.layout.len(),
+                        "{} holds {} weights, this policy {}",
+                        req.global.display(),
+                        flat.len(),
+                        self.layout.len()
+                    );
+                    Ok(flat)
+                }
+                _ => self.layout.flatten(&arrays),
+            };
+        };
+        let held = self.last_round();
+        let global = self.global.as_ref().filter(|_| held == Some(base));
+        let Some(global) = global else {
+            anyhow::bail!(
+                "the round's weights are a delta on round {base}'s, and this boat holds {}: \
+                 send it the whole weights",
+                held.map_or("none".to_string(), |r| format!("round {r}'s"))
+            );
+        };
+        let delta = codec::Encoded::from_arrays(&arrays)?.decode(&self.layout)?;
+        Ok(global.iter().zip(&delta).map(|(g, d)| g + d).collect())
     }
 
     /// The last round this boat did.
@@ -247,7 +297,10 @@ impl Boat {
             }
         }
         let t0 = Instant::now();
-        let global = read_weights(&req.global)?;
+        let global_flat = self
+            .receive(req)
+            .with_context(|| format!("the global weights {}", req.global.display()))?;
+        let global = self.layout.unflatten(&global_flat)?;
         self.run
             .set_policy_weights(&global)
             .with_context(|| format!("the global weights {}", req.global.display()))?;
@@ -267,8 +320,7 @@ impl Boat {
         self.run.set_proximal(None);
 
         let local = self.layout.flatten(&self.run.policy_weights()?)?;
-        let global = self.layout.flatten(&global)?;
-        let update: Vec<f32> = local.iter().zip(&global).map(|(l, g)| l - g).collect();
+        let update: Vec<f32> = local.iter().zip(&global_flat).map(|(l, g)| l - g).collect();
         let encoded = self.feedback.compress(compression, &update, &self.layout)?;
         let update_norm = update
             .iter()
@@ -279,7 +331,9 @@ impl Boat {
         let tmp = self.state.join(".last-update.npz.tmp");
         Tensor::write_npz(&arrays, &tmp)?;
         std::fs::rename(&tmp, self.state.join(LAST_UPDATE))?;
-        write_residual(&self.state.join(RESIDUAL), &self.feedback.residual)?;
+        write_flat(&self.state.join(RESIDUAL), &self.feedback.residual)?;
+        write_flat(&self.state.join(GLOBAL), &global_flat)?;
+        self.global = Some(global_flat);
         let counters = self.run.counters();
         let reply = RoundReply {
             round: req.round,
@@ -451,28 +505,31 @@ pub fn read_weights(path: &Path) -> anyhow::Result<HashMap<String, Tensor>> {
     Ok(arrays.into_iter().collect())
 }
 
-fn read_residual(path: &Path, n: usize) -> anyhow::Result<Option<Vec<f32>>> {
+/// A flat vector of the boat's state (`flat` in a safetensors file), if
+/// the file is there; it must have `n` entries.
+fn read_flat(path: &Path, n: usize) -> anyhow::Result<Option<Vec<f32>>> {
     if !path.exists() {
         return Ok(None);
     }
     let t = candle_core::safetensors::load(path, &Device::Cpu)?;
     let r = t
-        .get("residual")
-        .ok_or_else(|| anyhow::anyhow!("{} holds no residual", path.display()))?
+        .get("flat")
+        .ok_or_else(|| anyhow::anyhow!("{} holds no flat vector", path.display()))?
         .to_vec1::<f32>()?;
     anyhow::ensure!(
         r.len() == n,
-        "{}: a residual of {} entries for a policy of {n}",
+        "{}: {} entries for a policy of {n}",
         path.display(),
         r.len()
     );
     Ok(Some(r))
 }
 
-fn write_residual(path: &Path, residual: &[f32]) -> anyhow::Result<()> {
+/// Writes `v` where [`read_flat`] reads it, atomically.
+fn write_flat(path: &Path, v: &[f32]) -> anyhow::Result<()> {
     let tmp = path.with_extension("tmp");
-    let t = Tensor::from_slice(residual, residual.len(), &Device::Cpu)?;
-    candle_core::safetensors::save(&HashMap::from([("residual".to_string(), t)]), &tmp)?;
+    let t = Tensor::from_slice(v, v.len(), &Device::Cpu)?;
+    candle_core::safetensors::save(&HashMap::from([("flat".to_string(), t)]), &tmp)?;
     std::fs::rename(&tmp, path)?;
     Ok(())
 }
