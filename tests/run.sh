@@ -3,7 +3,8 @@
 # the workspace, then the independent clients: Python grpcio against the real
 # picket-service binary, and the Python mcap reader against a recorded file.
 # Each Python check makes its own venv under target/py, or skips with a
-# printed reason when python3 is absent.
+# printed reason when python3 is absent. Last, federated training on a real
+# Flower SuperLink and SuperNodes (trainer/federated/tests/run.sh).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
@@ -24,4 +25,9 @@ loop_dir=$(mktemp -d /tmp/picket-loop.XXXXXX)
 BIN=target/debug RECORD_EPISODES=2 EVAL_EPISODES=1 OPPONENTS=straight-charge \
     PRETRAIN=20 UPDATES=4 PORT_BASE=50190 bash trainer/examples/loop.sh "$loop_dir"
 rm -rf "$loop_dir"
+# Federated training on Flower: a real SuperLink, 3 SuperNodes with their
+# boats' learners and byte-counting relays, 4 rounds with a boat killed in
+# round 2 and the ServerApp killed in round 4 (skipped, saying why, without
+# python3).
+bash trainer/federated/tests/run.sh target/debug
 echo "tests/run.sh: all tests passed"

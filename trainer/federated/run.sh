@@ -11,10 +11,10 @@
 #   BOATS (3), ROUNDS (3), K local updates per round (64), COMPRESSION
 #   (topk:0.01: none, int8, topk:F), DOWN (the shore's: int8), MU (FedProx's mu, 0), SPLIT (iid: every
 #   boat meets every opponent; non-iid: each boat its own opponent),
-#   EPISODES logged per boat (8), PRESET (cpu), INIT (checkpoints/default),
+#   EPISODES logged per boat (8), RECORD_TICKS (each at most; default whole), PRESET (cpu), INIT (checkpoints/default),
 #   EDGE_ARGS (more `trainer edge` arguments, e.g. "--set algorithm.batch=32"),
 #   EVAL_EPISODES per opponent each round (4), ROUND_TIMEOUT_S (900),
-#   BIN (target/release), PORT_BASE (9300), KEEP (1: leave the processes
+#   BIN (target/release), PORT_BASE (9300), RELAY (the relay script), KEEP (1: leave the processes
 #   up until Enter), FLWR_VENV (a venv with the pinned flwr; default: made
 #   by install.sh).
 # The run's files: WORK/shore (rounds/round-RRRR: global weights,
@@ -59,6 +59,7 @@ pids=()
 # and SuperNodes start SuperExec processes in sessions of their own).
 descendants() { local c; for c in $(pgrep -P "$1" 2>/dev/null); do descendants "$c"; echo "$c"; done; }
 cleanup() {
+    touch "$WORK/.stopping"
     local all=()
     for p in "${pids[@]}"; do all+=($(descendants "$p") "$p"); done
     for p in "${all[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
@@ -83,6 +84,7 @@ for i in $(seq 1 "$BOATS"); do
     if [ -z "$(ls "$boat/episodes" 2>/dev/null)" ]; then
         if [ "$SPLIT" = non-iid ]; then opp=${opponents[$(( (i - 1) % ${#opponents[@]} ))]}; else opp=all; fi
         "$BIN/sim-client" record --out "$boat/episodes/log-0001.mcap" --episodes "$EPISODES" \
+            ${RECORD_TICKS:+--max-ticks "$RECORD_TICKS"} \
             --opponent "$opp" --seed $(( 7000 + 100 * i )) --no-progress >"$boat/record.log" 2>&1
         echo "boat $i: $EPISODES episodes against $opp ($(stat -c %s "$boat/episodes/log-0001.mcap") bytes)"
     fi
@@ -93,8 +95,24 @@ for i in $(seq 1 "$BOATS"); do
     pids+=($!)
 done
 
-flower-superlink --insecure --disable-runtime-dependency-installation \
-    --database "$WORK/shore/superlink.db" --port "$PORT_BASE" >>"$WORK/shore/superlink.log" 2>&1 &
+# The SuperLink and each SuperNode run under a supervisor that starts them
+# again when they die, as systemd's Restart=always does on shore and on a
+# boat (deploy/); each one's pid is in its .pid file.
+supervise() {
+    local pidfile="$1" log="$2"; shift 2
+    while true; do
+        "$@" >>"$log" 2>&1 &
+        echo $! >"$pidfile"
+        wait $! || true
+        [ -e "$WORK/.stopping" ] && return 0
+        echo "$(date -u +%FT%TZ) restarting: $*" >>"$log"
+        sleep 1
+    done
+}
+rm -f "$WORK/.stopping"
+supervise "$WORK/shore/superlink.pid" "$WORK/shore/superlink.log" \
+    flower-superlink --insecure --disable-runtime-dependency-installation \
+    --database "$WORK/shore/superlink.db" --port "$PORT_BASE" &
 pids+=($!)
 retry 60 bash -c "exec 3<>/dev/tcp/127.0.0.1/$PORT_BASE"
 for i in $(seq 1 "$BOATS"); do
@@ -108,12 +126,11 @@ for i in $(seq 1 "$BOATS"); do retry 60 test -S "$WORK/boat-$i/edge.sock"; done
 for i in $(seq 1 "$BOATS"); do
     boat="$WORK/boat-$i"
     retry 30 bash -c "exec 3<>/dev/tcp/127.0.0.1/$(( PORT_BASE + 10 + i ))"
-    flower-supernode --insecure --superlink "127.0.0.1:$(( PORT_BASE + 10 + i ))" \
+    supervise "$boat/supernode.pid" "$boat/supernode.log" \
+        flower-supernode --insecure --superlink "127.0.0.1:$(( PORT_BASE + 10 + i ))" \
         --port $(( PORT_BASE + 30 + i )) \
-        --node-config "boat=\"b$i\" socket=\"$boat/edge.sock\" exchange=\"$boat/exchange\"" \
-        >>"$boat/supernode.log" 2>&1 &
+        --node-config "boat=\"b$i\" socket=\"$boat/edge.sock\" exchange=\"$boat/exchange\"" &
     pids+=($!)
-    echo "$!" >"$boat/supernode.pid"
 done
 
 export FLWR_HOME="$WORK/flwr"
@@ -129,10 +146,18 @@ run_config="work-dir=\"$WORK/shore\" init=\"$INIT\" trainer=\"$BIN/trainer\" pic
 num-rounds=$ROUNDS local-updates=$K compression=\"$COMPRESSION\" down-compression=\"$DOWN\" proximal-mu=$MU boats=$BOATS
 min-train-nodes=$MIN_TRAIN_NODES eval-episodes=$EVAL_EPISODES round-timeout-s=$ROUND_TIMEOUT_S
 relay-dir=\"$WORK/relay\" ${PUSH_ADMIN:+push-admin=\"$PUSH_ADMIN\"}"
-echo "== flwr run ($(flwr --version 2>/dev/null | head -1))"
-flwr run "$here" shore --stream --run-config "$(echo $run_config)" 2>&1 | tee -a "$WORK/shore/run.log" \
-    | grep --line-buffered -E "picket-fed:|ERROR|Traceback" || true
+# A run that ended before its last round (its ServerApp or the SuperLink
+# died) is started again, and resumes after the newest round on disk.
+last_round="$WORK/shore/rounds/round-$(printf %04d "$ROUNDS")/round.json"
+for attempt in 1 2 3 4 5; do
+    echo "== flwr run, attempt $attempt ($(flwr --version 2>/dev/null | head -1))"
+    flwr run "$here" shore --stream --run-config "$(echo $run_config)" 2>&1 | tee -a "$WORK/shore/run.log" \
+        | grep --line-buffered -E "picket-fed:|ERROR|Traceback" || true
+    [ -f "$last_round" ] && break
+    sleep 2
+    retry 60 bash -c "exec 3<>/dev/tcp/127.0.0.1/$PORT_BASE"
+done
 done_rounds=$(grep -c . "$WORK/shore/rounds.jsonl" 2>/dev/null || echo 0)
 echo "== $done_rounds rounds in $WORK/shore/rounds.jsonl"
 if [ "${KEEP:-0}" = 1 ]; then read -r -p "processes up; Enter to stop them " _; fi
-[ -f "$WORK/shore/rounds/round-$(printf %04d "$ROUNDS")/round.json" ] || { echo "the run did not reach round $ROUNDS" >&2; exit 1; }
+[ -f "$last_round" ] || { echo "the run did not reach round $ROUNDS" >&2; exit 1; }

@@ -99,3 +99,21 @@ def decode(arrays: dict[str, np.ndarray], like: dict[str, np.ndarray]) -> np.nda
     if not np.all(np.isfinite(out)):
         raise Refused("the update holds a value that is not finite")
     return out
+
+
+def judge(metrics: dict, arrays: dict[str, np.ndarray], rnd: int, like: dict[str, np.ndarray]) -> tuple[int, np.ndarray]:
+    """A boat's reply to round `rnd` as (example count, flat update), or
+    `Refused` with the reason: a reply of another round (stale), no
+    positive example count, an update that does not fit the layout of
+    `like` (another architecture, another shape), an unknown encoding, a
+    value that is not finite."""
+    try:
+        got = int(metrics["round"])
+        n = int(metrics["num-examples"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise Refused(f"the reply's metrics lack round or num-examples ({e})") from e
+    if got != rnd:
+        raise Refused(f"stale: an update of round {got} in round {rnd}")
+    if n <= 0:
+        raise Refused(f"num-examples {n} is not a positive count")
+    return n, decode(arrays, like)

@@ -206,7 +206,12 @@ def main(grid: Grid, context: Context) -> None:
             broadcast = broadcast + codec.decode(delta, weights)
         config = {"local-updates": k, "compression": str(cfg["compression"]), "proximal-mu": mu}
         messages = messages_for(strategy, grid, rnd, config, {"flat": broadcast}, delta, holders)
-        sent_delta = sum(1 for m in messages if "base-round" in m.content["config"])
+        sent = [{"node": m.metadata.dst_node_id,
+                 "kind": "delta" if "base-round" in m.content["config"] else "whole",
+                 "payload_bytes": sum(int(m.content["arrays"][key].numpy().nbytes)
+                                      for key in m.content["arrays"].keys())}
+                for m in messages]
+        sent_delta = sum(1 for x in sent if x["kind"] == "delta")
         say(f"round {rnd}: asked {len(messages)} boats ({sent_delta} sent a delta)")
         (work / "current-round").write_text(str(rnd))
         replies = list(grid.send_and_receive(messages, timeout=float(cfg["round-timeout-s"])))
@@ -219,13 +224,9 @@ def main(grid: Grid, context: Context) -> None:
             boat = str(m.content["boat"]["boat"]) if "boat" in m.content else "?"
             metrics = m.content["metrics"]
             try:
-                if int(metrics["round"]) != rnd:
-                    raise codec.Refused(f"stale: an update of round {int(metrics['round'])} in round {rnd}")
-                n = int(metrics["num-examples"])
-                if n <= 0:
-                    raise codec.Refused(f"num-examples {n} is not a positive count")
                 arrays = m.content["arrays"]
-                update = codec.decode({key: arrays[key].numpy() for key in arrays.keys()}, weights)
+                n, update = codec.judge(dict(metrics), {key: arrays[key].numpy() for key in arrays.keys()},
+                                        rnd, weights)
             except (codec.Refused, KeyError) as e:
                 refused.append({"node": node, "boat": boat, "reason": str(e)})
                 continue
@@ -248,7 +249,7 @@ def main(grid: Grid, context: Context) -> None:
             say(f"round {rnd}: {len(accepted)} updates accepted, fewer than min-train-nodes; the global weights stay")
             holders = set()
         record = {
-            "round": rnd, "applied": applied, "asked": len(messages), "sent_delta": sent_delta,
+            "round": rnd, "applied": applied, "asked": len(messages), "sent": sent,
             "accepted": [{k2: v for k2, v in a.items() if k2 != "update"} for a in accepted],
             "refused": refused, "wire_bytes": wire, "seconds": time.time() - t0,
             "boat_updates": state.get("boat_updates", 0) + (k if applied else 0),
