@@ -94,29 +94,42 @@ open(sys.argv[2], "w").write(cm["data"]["service.toml"])
 EOF
 accepts_config "$work/dev-service.toml"
 
-# systemd's own checks of the unit, in a scratch root holding the unit, the
-# binary at its ExecStart path and this machine's stock units.
+# systemd's own checks of the units, in a scratch root holding each unit,
+# its binary at its ExecStart path and this machine's stock units: the
+# policy service, and federated training's boat side (the learner, and
+# Flower's SuperNode from the pinned venv of trainer/federated/install.sh).
 if command -v systemd-analyze >/dev/null 2>&1 && [ -d /lib/systemd/system ]; then
     root="$work/sdroot"
-    mkdir -p "$root/usr/local/bin" "$root/etc/systemd/system" "$root/usr/lib/systemd"
+    mkdir -p "$root/usr/local/bin" "$root/opt/flwr/bin" "$root/etc/systemd/system" "$root/usr/lib/systemd"
     cp "$service" "$root/usr/local/bin/picket-service"
-    cp "$repo/deploy/systemd/picket-service.service" "$root/etc/systemd/system/"
+    cp "$(dirname "$service")/trainer" "$root/usr/local/bin/trainer"
+    units=(picket-service picket-edge)
+    if flwr_venv="$("$repo/trainer/federated/install.sh")"; then
+        cp "$flwr_venv/bin/flower-supernode" "$root/opt/flwr/bin/"
+        units+=(picket-supernode)
+    else
+        echo "deploy: picket-supernode.service not verified: no Flower venv (python3 absent)"
+    fi
     cp -r /lib/systemd/system "$root/usr/lib/systemd/"
-    systemd-analyze verify --root="$root" --man=no /etc/systemd/system/picket-service.service
-    echo "deploy: systemd-analyze verify: passed"
-    systemd-analyze security --offline=yes --root="$root" --threshold=20 \
-        /etc/systemd/system/picket-service.service >"$work/security.txt" 2>&1 || {
-        cat "$work/security.txt" >&2
-        echo "deploy: FAIL: systemd-analyze security rates the unit worse than 2.0" >&2
-        exit 1
-    }
-    echo "deploy: systemd-analyze security: $(grep 'Overall exposure' "$work/security.txt")"
+    for unit in "${units[@]}"; do
+        cp "$repo/deploy/systemd/$unit.service" "$root/etc/systemd/system/"
+        systemd-analyze verify --root="$root" --man=no "/etc/systemd/system/$unit.service"
+        echo "deploy: systemd-analyze verify $unit: passed"
+        systemd-analyze security --offline=yes --root="$root" --threshold=20 \
+            "/etc/systemd/system/$unit.service" >"$work/security.txt" 2>&1 || {
+            cat "$work/security.txt" >&2
+            echo "deploy: FAIL: systemd-analyze security rates $unit worse than 2.0" >&2
+            exit 1
+        }
+        echo "deploy: systemd-analyze security $unit: $(grep 'Overall exposure' "$work/security.txt")"
+    done
 else
-    echo "deploy: systemd-analyze not installed: the unit was checked by check_deploy.py only (systemd's verify and security score not run)"
+    echo "deploy: systemd-analyze not installed: the units were checked by check_deploy.py only (systemd's verify and security score not run)"
 fi
 
 if [ "${PICKET_DOCKER_BUILD:-0}" = 1 ]; then
-    docker build -f "$repo/deploy/Dockerfile" -t picket:test "$repo"
+    docker build -f "$repo/deploy/Dockerfile" -t picket:0.1.0 "$repo"
+    docker build -f "$repo/deploy/Dockerfile.federated" -t picket-federated:0.1.0 "$repo"
 else
     echo "deploy: the image was not built (no container engine here; PICKET_DOCKER_BUILD=1 builds it where one runs)"
 fi

@@ -12,6 +12,12 @@ resources:
   - namespace.yaml
   - ../../base
 
+# Federated training's SuperLink (deploy/k8s/components/federated), here
+# without TLS: dev has no certificate, and nothing outside the cluster
+# connects to it.
+components:
+  - ../../components/federated
+
 labels:
   - pairs:
       app.kubernetes.io/instance: picket-dev
@@ -25,6 +31,9 @@ secretGenerator:
 images:
   - name: picket
     newName: picket
+    newTag: 0.1.0
+  - name: picket-federated
+    newName: picket-federated
     newTag: 0.1.0
 
 patches:
@@ -40,3 +49,15 @@ patches:
       - op: replace
         path: /spec/maxReplicas
         value: 2
+  - target:
+      kind: Deployment
+      name: picket-superlink
+    patch: |-
+      - op: replace
+        path: /spec/template/spec/containers/0/args
+        value: ["--database", "/var/lib/picket-fed/superlink.db", "--host", "0.0.0.0", "--port", "9092",
+                "--disable-runtime-dependency-installation", "--insecure"]
+      - op: remove
+        path: /spec/template/spec/containers/0/volumeMounts/1
+      - op: remove
+        path: /spec/template/spec/volumes/1

@@ -1,0 +1,88 @@
+#!/usr/bin/env bash
+# Federated against centralized training (issue 29, BENCHMARKS "Federated
+# training on Flower"): the same logged episodes, the same recipe, the same
+# total updates, from the same untrained checkpoint.
+#
+#   federated:   BOATS boats, each with its own EPISODES episodes of the
+#                tuned doctrine (SPLIT iid: every opponent; non-iid: each
+#                boat one opponent class), ROUNDS rounds of K local updates,
+#                updates up COMPRESSION, the shore's change down DOWN;
+#   centralized: one learner holding every boat's episodes, ROUNDS rounds
+#                of BOATS x K updates, nothing compressed (one boat's round
+#                trip through the same code: its global weights after a
+#                round are exactly its own, so this is centralized training
+#                on the pooled logs at the same update budget).
+#
+# Each arm's last round is reported with `trainer eval` on REPORT_EPISODES
+# per opponent on seeds 2026 (the rounds' own evaluations use 4242), and the
+# tuned doctrine, the teacher, on the same episodes.
+#
+#   tests/benches/federated/run.sh [WORK]
+# Settings: BOATS (3), EPISODES (100), ROUNDS (8), K (100), SPLIT (iid),
+# COMPRESSION (topk:0.01), DOWN (int8), MU (0), REPORT_EPISODES (1000),
+# ARMS ("federated centralized"), BIN (target/release).
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+repo="$(cd "$here/../../.." && pwd)"
+WORK="${1:-$repo/target/bench-federated}"
+BOATS=${BOATS:-3}
+EPISODES=${EPISODES:-100}
+ROUNDS=${ROUNDS:-8}
+K=${K:-100}
+SPLIT=${SPLIT:-iid}
+COMPRESSION=${COMPRESSION:-topk:0.01}
+DOWN=${DOWN:-int8}
+MU=${MU:-0}
+REPORT_EPISODES=${REPORT_EPISODES:-1000}
+ARMS=${ARMS:-federated centralized}
+BIN=${BIN:-$repo/target/release}
+mkdir -p "$WORK"
+WORK="$(cd "$WORK" && pwd)"
+# The recipe: cpu's, cloning the logged tuned doctrine for the whole budget.
+EDGE_ARGS="--set data.pretrain_updates=1000000"
+
+[ -d "$WORK/init" ] || "$BIN/trainer" init --preset cpu --doctrine tuned --seed 7 --version fed-init --out "$WORK/init"
+opponents=(straight-charge pack evasive-charge decoy-flank circle-patrol adaptive)
+for i in $(seq 1 "$BOATS"); do
+    d="$WORK/logs/boat-$i"
+    [ -f "$d/log-0001.mcap" ] && continue
+    mkdir -p "$d"
+    if [ "$SPLIT" = non-iid ]; then opp=${opponents[$(( (i - 1) % ${#opponents[@]} ))]}; else opp=all; fi
+    "$BIN/sim-client" record --controller scripted-tuned --out "$d/log-0001.mcap" --episodes "$EPISODES" \
+        --opponent "$opp" --seed $(( 7000 + 1000 * i )) --no-progress >/dev/null
+    echo "boat $i: $EPISODES episodes against $opp, $(stat -c %s "$d/log-0001.mcap") bytes"
+done
+
+arm() {
+    local name="$1" boats="$2" k="$3" up="$4" down="$5" port="$6"
+    local w="$WORK/$name"
+    mkdir -p "$w"
+    for i in $(seq 1 "$boats"); do
+        mkdir -p "$w/boat-$i/episodes"
+        if [ "$boats" = 1 ]; then
+            for j in $(seq 1 "$BOATS"); do ln -sf "$WORK/logs/boat-$j/log-0001.mcap" "$w/boat-1/episodes/log-$j.mcap"; done
+        else
+            ln -sf "$WORK/logs/boat-$i/log-0001.mcap" "$w/boat-$i/episodes/log-0001.mcap"
+        fi
+    done
+    BIN="$BIN" BOATS="$boats" ROUNDS="$ROUNDS" K="$k" COMPRESSION="$up" DOWN="$down" MU="$MU" \
+        MIN_TRAIN_NODES="$boats" EVAL_EPISODES=20 PORT_BASE="$port" EDGE_ARGS="$EDGE_ARGS" INIT="$WORK/init" \
+        bash "$repo/trainer/federated/run.sh" "$w" >"$w/run.out" 2>&1
+    local last="$w/shore/rounds/round-$(printf %04d "$ROUNDS")/checkpoint"
+    "$BIN/trainer" eval --checkpoint "$last" --episodes "$REPORT_EPISODES" --seed 2026 \
+        --controllers policy --scenario 4v3 --json "$w/report-4v3-seed2026.json" \
+        >"$w/report-4v3-seed2026.md"
+    echo "== $name: $(grep -c . "$w/shore/rounds.jsonl") rounds; report in $w/report-4v3-seed2026.md"
+}
+if [ ! -f "$WORK/teacher-4v3-seed2026.json" ]; then
+    "$BIN/trainer" eval --checkpoint "$WORK/init" --episodes "$REPORT_EPISODES" --seed 2026 \
+        --controllers scripted-tuned --scenario 4v3 --json "$WORK/teacher-4v3-seed2026.json" \
+        >"$WORK/teacher-4v3-seed2026.md"
+fi
+for a in $ARMS; do
+    case "$a" in
+        federated) arm federated "$BOATS" "$K" "$COMPRESSION" "$DOWN" 9600 ;;
+        centralized) arm centralized 1 $(( BOATS * K )) none none 9700 ;;
+        *) echo "unknown arm $a" >&2; exit 1 ;;
+    esac
+done
