@@ -4,7 +4,8 @@
 # `trainer edge` and a byte-counting relay, a tiny round (4 updates of a
 # 32-transition batch) for 4 rounds, with faults:
 #   - round 2: boat 3's SuperNode is killed (SIGKILL); the round completes
-#     with the other two (min-train-nodes 2) when its timeout ends, and the
+#     with the other two (min-train-nodes 2) when its timeout (45 s, room
+#     for a loaded machine) ends, and the
 #     SuperNode, started again by its supervisor, takes part in round 3;
 #   - round 4: the ServerApp is killed; the run is started again and
 #     resumes after round 3, round 4 applied once.
@@ -50,7 +51,7 @@ wait_round() {
 }
 
 FLWR_VENV="$venv" BIN="$BIN" BOATS=3 ROUNDS=4 K=4 EPISODES=1 RECORD_TICKS=120 EVAL_EPISODES=0 \
-    COMPRESSION=topk:0.05 DOWN=int8 ROUND_TIMEOUT_S=20 PORT_BASE=${PORT_BASE:-9340} \
+    COMPRESSION=topk:0.05 DOWN=int8 ROUND_TIMEOUT_S=45 PORT_BASE=${PORT_BASE:-9340} \
     EDGE_ARGS="--set algorithm.batch=32 --set data.pretrain_updates=6" \
     bash "$fed/run.sh" "$work" >"$work/run.out" 2>&1 &
 run_pid=$!
