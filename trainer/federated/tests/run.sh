@@ -60,9 +60,13 @@ wait_round 600 2
 kill -KILL "$(cat "$work/boat-3/supernode.pid")"
 echo "federated: round 2: killed boat 3's SuperNode"
 wait_round 300 4
+# This run's ServerApp: a descendant of its SuperLink (through SuperExec).
+descendants() { local c; for c in $(pgrep -P "$1" 2>/dev/null); do echo "$c"; descendants "$c"; done; }
 serverapp=""
 for _ in $(seq 1 50); do
-    serverapp="$(pgrep -f flwr-serverapp | head -1 || true)"
+    for p in $(descendants "$(cat "$work/shore/superlink.pid")"); do
+        if tr '\0' ' ' <"/proc/$p/cmdline" 2>/dev/null | grep -q flwr-serverapp; then serverapp=$p; break; fi
+    done
     [ -n "$serverapp" ] && break
     sleep 0.1
 done
