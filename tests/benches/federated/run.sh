@@ -8,19 +8,22 @@
 #                boat one opponent class), ROUNDS rounds of K local updates,
 #                updates up COMPRESSION, the shore's change down DOWN;
 #   centralized: one learner holding every boat's episodes, ROUNDS rounds
-#                of BOATS x K updates, nothing compressed (one boat's round
-#                trip through the same code: its global weights after a
-#                round are exactly its own, so this is centralized training
-#                on the pooled logs at the same update budget).
+#                of CENTRAL_K updates (K: as many updates of the global
+#                weights as the federated run takes; BOATS x K: as many
+#                gradient steps as all its boats together), nothing
+#                compressed (one boat's round trip through the same code:
+#                its global weights after a round are exactly its own, so
+#                this is centralized training on the pooled logs).
 #
 # Each arm's last round is reported with `trainer eval` on REPORT_EPISODES
 # per opponent on seeds 2026 (the rounds' own evaluations use 4242), and the
 # tuned doctrine, the teacher, on the same episodes.
 #
 #   tests/benches/federated/run.sh [WORK]
-# Settings: BOATS (3), EPISODES (100), ROUNDS (8), K (100), SPLIT (iid),
-# COMPRESSION (topk:0.01), DOWN (int8), MU (0), REPORT_EPISODES (1000),
-# ARMS ("federated centralized"), BIN (target/release).
+# Settings: BOATS (3), EPISODES (100), ROUNDS (8), K (100), CENTRAL_K (K),
+# SPLIT (iid), COMPRESSION (int8), DOWN (int8), MU (0), REPORT_EPISODES
+# (1000), ARMS ("centralized federated"; an arm already run is kept), NAME
+# (the federated arm's directory, federated), BIN (target/release).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../../.." && pwd)"
@@ -30,11 +33,13 @@ EPISODES=${EPISODES:-100}
 ROUNDS=${ROUNDS:-8}
 K=${K:-100}
 SPLIT=${SPLIT:-iid}
-COMPRESSION=${COMPRESSION:-topk:0.01}
+COMPRESSION=${COMPRESSION:-int8}
 DOWN=${DOWN:-int8}
 MU=${MU:-0}
 REPORT_EPISODES=${REPORT_EPISODES:-1000}
-ARMS=${ARMS:-federated centralized}
+ARMS=${ARMS:-centralized federated}
+CENTRAL_K=${CENTRAL_K:-$K}
+NAME=${NAME:-federated}
 BIN=${BIN:-$repo/target/release}
 mkdir -p "$WORK"
 WORK="$(cd "$WORK" && pwd)"
@@ -56,7 +61,8 @@ done
 arm() {
     local name="$1" boats="$2" k="$3" up="$4" down="$5" port="$6"
     local w="$WORK/$name"
-    mkdir -p "$w"
+    [ -f "$w/report-4v3-seed2026.json" ] && { echo "== $name: done already"; return 0; }
+    rm -rf "$w" && mkdir -p "$w"
     for i in $(seq 1 "$boats"); do
         mkdir -p "$w/boat-$i/episodes"
         if [ "$boats" = 1 ]; then
@@ -81,8 +87,8 @@ if [ ! -f "$WORK/teacher-4v3-seed2026.json" ]; then
 fi
 for a in $ARMS; do
     case "$a" in
-        federated) arm federated "$BOATS" "$K" "$COMPRESSION" "$DOWN" 9600 ;;
-        centralized) arm centralized 1 $(( BOATS * K )) none none 9700 ;;
+        federated) arm "$NAME" "$BOATS" "$K" "$COMPRESSION" "$DOWN" 9600 ;;
+        centralized) arm "centralized-k$CENTRAL_K" 1 "$CENTRAL_K" none none 9700 ;;
         *) echo "unknown arm $a" >&2; exit 1 ;;
     esac
 done

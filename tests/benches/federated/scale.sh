@@ -18,9 +18,13 @@ rm -rf "$WORK" && mkdir -p "$WORK"
 WORK="$(cd "$WORK" && pwd)"
 venv="$("$repo/trainer/federated/install.sh")"
 
+# This run's SuperLink and its descendants (SuperExec, the ServerApp).
+descendants() { local c; for c in $(pgrep -P "$1" 2>/dev/null); do echo "$c"; descendants "$c"; done; }
 shore_rss() {
-    local kb=0 p
-    for p in $(pgrep -f "flower-superlink|flower-superexec --insecure --runtime|flwr-serverapp" || true); do
+    local kb=0 p root
+    root="$(cat "$WORK/run/shore/superlink.pid" 2>/dev/null || true)"
+    [ -n "$root" ] || { echo 0; return; }
+    for p in "$root" $(descendants "$root"); do
         kb=$(( kb + $(awk '/VmRSS/ {print $2}' "/proc/$p/status" 2>/dev/null || echo 0) ))
     done
     echo "$kb"

@@ -134,22 +134,25 @@ def push(cfg, checkpoint: Path) -> str | None:
 
 
 def messages_for(strategy, grid, rnd: int, config: dict, whole: dict, delta: dict | None,
-                 holders: set[int]) -> list[Message]:
+                 holders: set[int], ttl: float) -> list[Message]:
     """The round's train messages: Flower's sampling (FedAvg's or FedProx's
     `configure_train`), then per boat the whole weights, or only the delta
-    on the last round's to a boat that holds them."""
+    on the last round's to a boat that holds them. Each lives as long as
+    the round waits (`ttl`): a boat whose link comes back later is not
+    handed a round that is over."""
     sampled = strategy.configure_train(rnd, ArrayRecord({"flat": Array(whole["flat"])}),
                                        ConfigRecord(config), grid)
     out = []
     for m in sampled:
         node = m.metadata.dst_node_id
         if delta is not None and node in holders:
-            arrays = ArrayRecord({k: Array(v) for k, v in delta.items()})
-            cfg = ConfigRecord({**config, "server-round": rnd, "base-round": rnd - 1})
-            out.append(Message(RecordDict({"arrays": arrays, "config": cfg}),
-                               dst_node_id=node, message_type=MessageType.TRAIN))
+            content = RecordDict({
+                "arrays": ArrayRecord({k: Array(v) for k, v in delta.items()}),
+                "config": ConfigRecord({**config, "server-round": rnd, "base-round": rnd - 1}),
+            })
         else:
-            out.append(m)
+            content = m.content
+        out.append(Message(content, dst_node_id=node, message_type=MessageType.TRAIN, ttl=ttl))
     return out
 
 
@@ -205,7 +208,8 @@ def main(grid: Grid, context: Context) -> None:
             delta = codec.encode(down, target - broadcast, weights)
             broadcast = broadcast + codec.decode(delta, weights)
         config = {"local-updates": k, "compression": str(cfg["compression"]), "proximal-mu": mu}
-        messages = messages_for(strategy, grid, rnd, config, {"flat": broadcast}, delta, holders)
+        messages = messages_for(strategy, grid, rnd, config, {"flat": broadcast}, delta, holders,
+                                float(cfg["round-timeout-s"]))
         sent = [{"node": m.metadata.dst_node_id,
                  "kind": "delta" if "base-round" in m.content["config"] else "whole",
                  "payload_bytes": sum(int(m.content["arrays"][key].numpy().nbytes)
