@@ -22,7 +22,7 @@
 #   tests/benches/federated/run.sh [WORK]
 # Settings: BOATS (3), EPISODES (100), ROUNDS (8), K (100), CENTRAL_K (K),
 # SPLIT (iid), COMPRESSION (int8), DOWN (int8), MU (0), REPORT_EPISODES
-# (1000), ARMS ("centralized federated"; an arm already run is kept), NAME
+# (1000), ROUND_EVAL_EPISODES (20 per opponent, seeds 4242), INIT_FROM, ARMS ("centralized federated"; an arm already run is kept), NAME
 # (the federated arm's directory, federated), BIN (target/release).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -46,7 +46,14 @@ WORK="$(cd "$WORK" && pwd)"
 # The recipe: cpu's, cloning the logged tuned doctrine for the whole budget.
 EDGE_ARGS="--set data.pretrain_updates=1000000"
 
-[ -d "$WORK/init" ] || "$BIN/trainer" init --preset cpu --doctrine tuned --seed 7 --version fed-init --out "$WORK/init"
+# Both arms start from INIT_FROM (default: an untrained checkpoint of the
+# cpu architecture with the tuned doctrine, made here).
+if [ -n "${INIT_FROM:-}" ]; then
+    INIT="$(cd "$INIT_FROM" && pwd)"
+else
+    INIT="$WORK/init"
+    [ -d "$INIT" ] || "$BIN/trainer" init --preset cpu --doctrine tuned --seed 7 --version fed-init --out "$INIT"
+fi
 opponents=(straight-charge pack evasive-charge decoy-flank circle-patrol adaptive)
 for i in $(seq 1 "$BOATS"); do
     d="$WORK/logs/boat-$i"
@@ -72,7 +79,7 @@ arm() {
         fi
     done
     BIN="$BIN" BOATS="$boats" ROUNDS="$ROUNDS" K="$k" COMPRESSION="$up" DOWN="$down" MU="$MU" \
-        MIN_TRAIN_NODES="$boats" EVAL_EPISODES=20 PORT_BASE="$port" EDGE_ARGS="$EDGE_ARGS" INIT="$WORK/init" \
+        MIN_TRAIN_NODES="$boats" EVAL_EPISODES="${ROUND_EVAL_EPISODES:-20}" PORT_BASE="$port" EDGE_ARGS="$EDGE_ARGS" INIT="$INIT" \
         bash "$repo/trainer/federated/run.sh" "$w" >"$w/run.out" 2>&1
     local last="$w/shore/rounds/round-$(printf %04d "$ROUNDS")/checkpoint"
     "$BIN/trainer" eval --checkpoint "$last" --episodes "$REPORT_EPISODES" --seed 2026 \
@@ -81,7 +88,7 @@ arm() {
     echo "== $name: $(grep -c . "$w/shore/rounds.jsonl") rounds; report in $w/report-4v3-seed2026.md"
 }
 if [ ! -f "$WORK/teacher-4v3-seed2026.json" ]; then
-    "$BIN/trainer" eval --checkpoint "$WORK/init" --episodes "$REPORT_EPISODES" --seed 2026 \
+    "$BIN/trainer" eval --checkpoint "$INIT" --episodes "$REPORT_EPISODES" --seed 2026 \
         --controllers scripted-tuned --scenario 4v3 --json "$WORK/teacher-4v3-seed2026.json" \
         >"$WORK/teacher-4v3-seed2026.md"
 fi

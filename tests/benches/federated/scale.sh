@@ -25,7 +25,8 @@ shore_rss() {
     root="$(cat "$WORK/run/shore/superlink.pid" 2>/dev/null || true)"
     [ -n "$root" ] || { echo 0; return; }
     for p in "$root" $(descendants "$root"); do
-        kb=$(( kb + $(awk '/VmRSS/ {print $2}' "/proc/$p/status" 2>/dev/null || echo 0) ))
+        v=$(awk '/VmRSS/ {print $2}' "/proc/$p/status" 2>/dev/null || true)
+        kb=$(( kb + ${v:-0} ))
     done
     echo "$kb"
 }
@@ -33,7 +34,7 @@ shore_rss() {
 sampler=$!
 trap 'kill $sampler 2>/dev/null || true' EXIT
 FLWR_VENV="$venv" BIN="$BIN" BOATS="$BOATS" ROUNDS="$ROUNDS" K="$K" EPISODES=1 RECORD_TICKS=200 EVAL_EPISODES=0 \
-    MIN_TRAIN_NODES="$BOATS" PORT_BASE=9500 EDGE_ARGS="--set algorithm.batch=32" \
+    MIN_TRAIN_NODES="${MIN_TRAIN_NODES:-$BOATS}" PORT_BASE=9500 EDGE_ARGS="--set algorithm.batch=32" \
     bash "$repo/trainer/federated/run.sh" "$WORK/run" >"$WORK/run.out" 2>&1
 "$venv/bin/python" - "$WORK" "$(cat "$WORK/peak-kb")" <<'PY' | tee "$WORK/scale.md"
 import json, sys
