@@ -23,7 +23,9 @@
 # Settings: BOATS (3), EPISODES (100), ROUNDS (8), K (100), CENTRAL_K (K),
 # SPLIT (iid), COMPRESSION (int8), DOWN (int8), MU (0), REPORT_EPISODES
 # (1000), ROUND_EVAL_EPISODES (20 per opponent, seeds 4242), INIT_FROM, ARMS ("centralized federated"; an arm already run is kept), NAME
-# (the federated arm's directory, federated), BIN (target/release).
+# (the federated arm's directory, federated), BIN (target/release),
+# FED_PORT (9600) and CENTRAL_PORT (9700), the arms' first ports (two
+# benches at once need their own).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../../.." && pwd)"
@@ -41,6 +43,8 @@ ARMS=${ARMS:-centralized federated}
 CENTRAL_K=${CENTRAL_K:-$K}
 NAME=${NAME:-federated}
 BIN=${BIN:-$repo/target/release}
+FED_PORT=${FED_PORT:-9600}
+CENTRAL_PORT=${CENTRAL_PORT:-9700}
 mkdir -p "$WORK"
 WORK="$(cd "$WORK" && pwd)"
 # The recipe: cpu's, cloning the logged tuned doctrine for the whole budget.
@@ -94,8 +98,8 @@ if [ ! -f "$WORK/teacher-4v3-seed2026.json" ]; then
 fi
 for a in $ARMS; do
     case "$a" in
-        federated) arm "$NAME" "$BOATS" "$K" "$COMPRESSION" "$DOWN" 9600 ;;
-        centralized) arm "centralized-k$CENTRAL_K" 1 "$CENTRAL_K" none none 9700 ;;
+        federated) arm "$NAME" "$BOATS" "$K" "$COMPRESSION" "$DOWN" "$FED_PORT" ;;
+        centralized) arm "centralized-k$CENTRAL_K" 1 "$CENTRAL_K" none none "$CENTRAL_PORT" ;;
         *) echo "unknown arm $a" >&2; exit 1 ;;
     esac
 done
