@@ -14,6 +14,7 @@
 #   EPISODES logged per boat (8), RECORD_TICKS (each at most; default whole), PRESET (cpu), INIT (checkpoints/default),
 #   EDGE_ARGS (more `trainer edge` arguments, e.g. "--set algorithm.batch=32"),
 #   EVAL_EPISODES per opponent each round (4), ROUND_TIMEOUT_S (900),
+#   KEEP_ROUNDS (rounds of files each boat's exchange directory keeps, 8),
 #   BIN (target/release), PORT_BASE (9300), RELAY (the relay script), KEEP (1: leave the processes
 #   up until Enter), FLWR_VENV (a venv with the pinned flwr; default: made
 #   by install.sh).
@@ -129,7 +130,7 @@ for i in $(seq 1 "$BOATS"); do
     supervise "$boat/supernode.pid" "$boat/supernode.log" \
         flower-supernode --insecure --superlink "127.0.0.1:$(( PORT_BASE + 10 + i ))" \
         --port $(( PORT_BASE + 30 + i )) \
-        --node-config "boat=\"b$i\" socket=\"$boat/edge.sock\" exchange=\"$boat/exchange\"" &
+        --node-config "boat=\"b$i\" socket=\"$boat/edge.sock\" exchange=\"$boat/exchange\" keep-rounds=${KEEP_ROUNDS:-8}" &
     pids+=($!)
 done
 

@@ -117,6 +117,25 @@ impl Adam {
         Ok(norms)
     }
 
+    /// Pulls every variable towards `anchor`'s tensor of its name by
+    /// `rate * (w - anchor)`, `rate` its group's current learning rate
+    /// (schedule included) times `mu`, at most 1 (all the way): the step of a
+    /// proximal term `mu/2 |w - anchor|^2` taken beside Adam's rather than
+    /// through its moments, as AdamW takes weight decay. Variables without
+    /// an anchor are left alone.
+    pub fn pull_towards(&mut self, anchor: &HashMap<String, Tensor>, mu: f64) -> Result<()> {
+        for group in &self.groups {
+            let rate = (group.lr * self.lr_scale * mu).min(1.0);
+            for p in &group.params {
+                if let Some(a) = anchor.get(&p.name) {
+                    let w = p.var.as_tensor();
+                    p.var.set(&(w - ((w - a)? * rate)?)?)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The moments as named tensors (`m.NAME`, `v.NAME`), for saving.
     pub fn state(&self) -> HashMap<String, Tensor> {
         let mut out = HashMap::new();

@@ -5,8 +5,10 @@
 //! with the same update, an older one is refused as stale, global weights
 //! of another shape or not finite are refused naming the tensor; a
 //! restarted boat resumes its run, its residual and its last round; the
-//! proximal term keeps a round's update closer to the global weights; and
-//! a boat with nothing to learn from says which file and why.
+//! proximal term keeps a round's update closer to the global weights; a
+//! round that diverges is refused and leaves the boat exactly where its last
+//! round left it; and a boat with nothing to learn from says which file and
+//! why.
 //!
 //! Settings are tiny (no warm start, a 32-transition batch, a few updates)
 //! so each test takes seconds.
@@ -225,6 +227,56 @@ async fn the_proximal_term_keeps_a_round_near_the_global_weights() {
         norms.push(boat.round(&req).unwrap().update_norm);
     }
     assert!(norms[1] < 0.9 * norms[0], "{norms:?}");
+}
+
+/// Global weights that are finite but make learning diverge: the round is
+/// refused (nothing sent), its checkpoint set aside, and the boat's next
+/// round is byte for byte the one a boat restarted after round 1 learns.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_round_that_diverges_leaves_the_boat_at_its_last_round() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let episodes = setup(root).await;
+    let global = read(&root.join("global.npz"));
+    let huge: Vec<(String, Tensor)> = global
+        .iter()
+        .map(|(n, t)| (n.clone(), (t * 1e30).unwrap()))
+        .collect();
+    let huge_path = root.join("huge.npz");
+    Tensor::write_npz(&huge, &huge_path).unwrap();
+
+    let mut updates = Vec::new();
+    for (k, diverge) in [false, true].into_iter().enumerate() {
+        let boat_dir = root.join(format!("boat-{k}"));
+        let mut req = request(root, 1, "int8", 0.0);
+        req.out = boat_dir.join("update-1.npz");
+        Boat::open(options(&boat_dir, &episodes, 3))
+            .unwrap()
+            .round(&req)
+            .unwrap();
+        let mut boat = Boat::open(options(&boat_dir, &episodes, 3)).unwrap();
+        let mut req = request(root, 2, "int8", 0.0);
+        req.out = boat_dir.join("update-2.npz");
+        if diverge {
+            let mut bad = req.clone();
+            bad.global.clone_from(&huge_path);
+            let e = format!("{:#}", boat.round(&bad).unwrap_err());
+            assert!(e.contains("not finite") && e.contains("huge.npz"), "{e}");
+            assert!(!bad.out.exists(), "an update was written");
+            assert!(!boat.is_broken());
+            assert_eq!(boat.last_round(), Some(1));
+            let state = boat_dir.join("state");
+            assert!(state.join("aborted/step-0000008").is_dir());
+            assert!(!state.join("run/checkpoints/step-0000008").exists());
+        }
+        let r2 = boat.round(&req).unwrap();
+        assert_eq!((r2.round, r2.total_updates), (2, 8));
+        updates.push(std::fs::read(&r2.update).unwrap());
+    }
+    assert!(
+        updates[0] == updates[1],
+        "the rolled-back boat learned another round 2"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]

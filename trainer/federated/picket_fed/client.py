@@ -8,7 +8,9 @@ The SuperNode's node config says where the boat is:
 `boat` (its name), `socket` (the learner's socket), `exchange` (a directory
 for the round's files; each update sent is kept there as
 `update-RRRR.npz` with `reply-RRRR.json`, what the test checks the
-aggregate against)."""
+aggregate against), and `keep-rounds` (how many rounds' files the
+exchange directory keeps, 8 unless set: older ones are removed after each
+round, so a long run does not fill the boat's disk)."""
 
 from __future__ import annotations
 
@@ -36,6 +38,22 @@ def ask(path: str, request: dict, timeout: float | None = None) -> dict:
                 raise ConnectionError(f"the boat's learner at {path} closed the socket without a reply")
             buf += chunk
     return json.loads(buf)
+
+
+KEEP_ROUNDS = 8
+
+
+def prune(exchange: Path, newest: int, keep: int) -> list[Path]:
+    """Removes the exchange files (`update-RRRR.npz`, `reply-RRRR.json`,
+    `global-RRRR.npz`) of rounds before the newest `keep` (up to round
+    `newest`); returns what it removed."""
+    removed = []
+    for path in sorted(exchange.glob("*-[0-9][0-9][0-9][0-9].*")):
+        stem, _, rnd = path.stem.rpartition("-")
+        if stem in ("update", "reply", "global") and rnd.isdigit() and int(rnd) <= newest - keep:
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
 
 
 @app.train()
@@ -68,6 +86,7 @@ def train(msg: Message, context: Context) -> Message:
         # Flower turns this into an error reply the shore logs.
         raise RuntimeError(f"boat {node.get('boat')}: {reply.get('error')}")
     (exchange / f"reply-{rnd:04d}.json").write_text(json.dumps(reply))
+    prune(exchange, rnd, max(1, int(node.get("keep-rounds", KEEP_ROUNDS))))
     with np.load(update_path) as u:
         update = ArrayRecord({k: Array(u[k]) for k in u.files})
     metrics = MetricRecord(

@@ -27,7 +27,7 @@ if ! command -v python3 >/dev/null 2>&1; then
     exit 0
 fi
 venv="$("$fed/install.sh")"
-(cd "$fed" && "$venv/bin/python" -m unittest tests/test_codec.py)
+(cd "$fed" && "$venv/bin/python" -m unittest tests/test_codec.py tests/test_client.py)
 
 work="$(mktemp -d "${TMPDIR:-/tmp}/picket-fed-test.XXXXXX")"
 run_pid=""

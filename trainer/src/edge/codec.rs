@@ -111,6 +111,14 @@ impl Layout {
         })
     }
 
+    /// The name of the tensor holding flat entry `i` (`None` past the end).
+    pub fn name_of(&self, i: usize) -> Option<&str> {
+        self.ranges()
+            .zip(&self.tensors)
+            .find(|(r, _)| r.contains(&i))
+            .map(|(_, (name, _))| name.as_str())
+    }
+
     /// `weights` as one vector in this layout (every tensor must be there).
     pub fn flatten(&self, weights: &HashMap<String, Tensor>) -> anyhow::Result<Vec<f32>> {
         let mut flat = Vec::with_capacity(self.len());

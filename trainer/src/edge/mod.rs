@@ -27,6 +27,13 @@
 //! arrays, sent again when the same round is asked again (a reply lost
 //! with a cut link) rather than learned twice. A round older than the last
 //! is refused as stale.
+//!
+//! A round that fails once it has begun to learn (the update not finite,
+//! an episode file that cannot be read, a full disk) is not half kept: the
+//! boat is opened again from its state, which holds the last round done
+//! (checkpoints of later updates, an aborted round's, are moved to
+//! `aborted/`), so the round can be asked again. A round's files are
+//! written first and renamed into place after, `edge.json` last.
 
 pub mod codec;
 pub mod weights;
@@ -126,9 +133,14 @@ const RESIDUAL: &str = "residual.safetensors";
 /// The global weights of the last round done, flat (what a delta applies to).
 const GLOBAL: &str = "global.safetensors";
 const LAST_UPDATE: &str = "last-update.npz";
+/// Where the checkpoints of an aborted round are moved.
+const ABORTED: &str = "aborted";
 
 /// A boat's learner: its run and what it carries between rounds.
 pub struct Boat {
+    /// What the boat was opened with (it is opened again after a failed
+    /// round).
+    opts: EdgeOptions,
     run: Run,
     state: PathBuf,
     episodes: Option<PathBuf>,
@@ -141,6 +153,9 @@ pub struct Boat {
     last: Option<RoundReply>,
     /// The last round's global weights, flat.
     global: Option<Vec<f32>>,
+    /// Why the boat could not be opened again after a failed round: it
+    /// refuses every later round (its process should be restarted).
+    broken: Option<String>,
 }
 
 impl Boat {
@@ -148,10 +163,25 @@ impl Boat {
     /// checkpoint there, or starts a fresh one from `opts.run.init_from`,
     /// on the logged episodes of `opts.episodes`. Fails, naming the files
     /// and why, when it would have nothing to learn from.
-    pub fn open(mut opts: EdgeOptions) -> anyhow::Result<Self> {
+    pub fn open(given: EdgeOptions) -> anyhow::Result<Self> {
+        let mut opts = given.clone();
         std::fs::create_dir_all(&opts.state)
             .with_context(|| format!("cannot create {}", opts.state.display()))?;
+        let last = match std::fs::read(opts.state.join(EDGE_JSON)) {
+            Ok(b) => Some(
+                serde_json::from_slice::<EdgeState>(&b)
+                    .with_context(|| format!("{} is not a boat's state", EDGE_JSON))?
+                    .reply,
+            ),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(e).context(EDGE_JSON),
+        };
         opts.run.out = opts.state.join("run");
+        set_aside_checkpoints_after(
+            &opts.run.out,
+            last.as_ref().map_or(0, |r| r.total_updates),
+            &opts.state.join(ABORTED),
+        )?;
         opts.run.resume = train::latest_checkpoint(&opts.run.out)?;
         if opts.run.resume.is_some() {
             opts.run.init_from = None;
@@ -205,17 +235,9 @@ impl Boat {
             None => ErrorFeedback::new(layout.len()),
         };
         let global = read_flat(&opts.state.join(GLOBAL), layout.len())?;
-        let last = match std::fs::read(opts.state.join(EDGE_JSON)) {
-            Ok(b) => Some(
-                serde_json::from_slice::<EdgeState>(&b)
-                    .with_context(|| format!("{} is not a boat's state", EDGE_JSON))?
-                    .reply,
-            ),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-            Err(e) => return Err(e).context(EDGE_JSON),
-        };
         let start = run.start_phases(false).into();
         Ok(Self {
+            opts: given,
             run,
             state: opts.state,
             episodes: opts.episodes,
@@ -225,6 +247,7 @@ impl Boat {
             feedback,
             last,
             global,
+            broken: None,
         })
     }
 
@@ -268,8 +291,16 @@ impl Boat {
     }
 
     /// Does round `req` ([`Boat`]'s docs): learn from the global weights,
-    /// write the encoded update to `req.out`, keep the state.
+    /// write the encoded update to `req.out`, keep the state. A round that
+    /// fails once learning has begun leaves the boat as its last round
+    /// left it.
     pub fn round(&mut self, req: &RoundRequest) -> anyhow::Result<RoundReply> {
+        if let Some(why) = &self.broken {
+            anyhow::bail!(
+                "this boat's state could not be opened again after a failed round ({why}): \
+                 restart its learner"
+            );
+        }
         let compression: Compression = req.compression.parse()?;
         anyhow::ensure!(req.updates > 0, "a round of 0 updates");
         anyhow::ensure!(
@@ -301,14 +332,49 @@ impl Boat {
             .receive(req)
             .with_context(|| format!("the global weights {}", req.global.display()))?;
         let global = self.layout.unflatten(&global_flat)?;
+        // All or nothing: refused weights leave the policy as it was.
         self.run
             .set_policy_weights(&global)
             .with_context(|| format!("the global weights {}", req.global.display()))?;
+        match self.learn(req, compression, global, global_flat, t0) {
+            Ok(reply) => Ok(reply),
+            Err(e) => {
+                let done = self.last_round();
+                tracing::warn!(
+                    round = req.round,
+                    "round failed while learning: opening the boat again at its last round \
+                     ({done:?}): {e:#}"
+                );
+                match Self::open(self.opts.clone()) {
+                    Ok(boat) => *self = boat,
+                    Err(reopen) => self.broken = Some(format!("{reopen:#}")),
+                }
+                Err(e)
+            }
+        }
+    }
+
+    /// Whether a failed round left the boat unable to go on (its process
+    /// should exit and be restarted).
+    pub fn is_broken(&self) -> bool {
+        self.broken.is_some()
+    }
+
+    /// The part of a round that changes the boat: its episodes, its run's
+    /// optimizer and counters, the residual; then its files.
+    fn learn(
+        &mut self,
+        req: &RoundRequest,
+        compression: Compression,
+        global: HashMap<String, Tensor>,
+        global_flat: Vec<f32>,
+        t0: Instant,
+    ) -> anyhow::Result<RoundReply> {
         self.take_in_new_episodes()?;
         self.run
             .set_proximal((req.proximal_mu > 0.0).then(|| Proximal {
                 mu: req.proximal_mu,
-                anchor: global.clone(),
+                anchor: global,
             }));
         let until = self.run.counters().updates + req.updates;
         let mut plan = RoundPlan {
@@ -316,24 +382,26 @@ impl Boat {
             until,
             checkpointed: false,
         };
-        self.run.drive(&mut plan)?;
+        let driven = self.run.drive(&mut plan);
         self.run.set_proximal(None);
+        driven?;
 
         let local = self.layout.flatten(&self.run.policy_weights()?)?;
         let update: Vec<f32> = local.iter().zip(&global_flat).map(|(l, g)| l - g).collect();
+        if let Some(i) = update.iter().position(|u| !u.is_finite()) {
+            let name = self.layout.name_of(i).unwrap_or("?");
+            anyhow::bail!(
+                "the round's update is not finite ({name} first): learning diverged from \
+                 the global weights {}; nothing is sent",
+                req.global.display()
+            );
+        }
         let encoded = self.feedback.compress(compression, &update, &self.layout)?;
         let update_norm = update
             .iter()
             .map(|u| f64::from(*u) * f64::from(*u))
             .sum::<f64>()
             .sqrt();
-        let arrays = encoded.arrays()?;
-        let tmp = self.state.join(".last-update.npz.tmp");
-        Tensor::write_npz(&arrays, &tmp)?;
-        std::fs::rename(&tmp, self.state.join(LAST_UPDATE))?;
-        write_flat(&self.state.join(RESIDUAL), &self.feedback.residual)?;
-        write_flat(&self.state.join(GLOBAL), &global_flat)?;
-        self.global = Some(global_flat);
         let counters = self.run.counters();
         let reply = RoundReply {
             round: req.round,
@@ -348,14 +416,37 @@ impl Boat {
             seconds: t0.elapsed().as_secs_f64(),
             update: req.out.clone(),
         };
-        let state = serde_json::to_vec_pretty(&EdgeState {
-            reply: reply.clone(),
-        })?;
-        let tmp = self.state.join(".edge.json.tmp");
-        std::fs::write(&tmp, state)?;
-        std::fs::rename(&tmp, self.state.join(EDGE_JSON))?;
-        copy_file(&self.state.join(LAST_UPDATE), &req.out)?;
+        // Every file written first, then renamed into place, edge.json last:
+        // a failure before the renames leaves the last round's state whole.
+        let staged = [
+            (
+                LAST_UPDATE,
+                self.stage(LAST_UPDATE, |p| {
+                    Ok(Tensor::write_npz(&encoded.arrays()?, p)?)
+                })?,
+            ),
+            (
+                RESIDUAL,
+                self.stage(RESIDUAL, |p| write_flat(p, &self.feedback.residual))?,
+            ),
+            (GLOBAL, self.stage(GLOBAL, |p| write_flat(p, &global_flat))?),
+            (
+                EDGE_JSON,
+                self.stage(EDGE_JSON, |p| {
+                    let state = EdgeState {
+                        reply: reply.clone(),
+                    };
+                    Ok(std::fs::write(p, serde_json::to_vec_pretty(&state)?)?)
+                })?,
+            ),
+        ];
+        for (name, tmp) in staged {
+            std::fs::rename(&tmp, self.state.join(name))
+                .with_context(|| format!("cannot rename {} into place", tmp.display()))?;
+        }
+        self.global = Some(global_flat);
         self.last = Some(reply.clone());
+        copy_file(&self.state.join(LAST_UPDATE), &req.out)?;
         tracing::info!(
             round = reply.round,
             updates = reply.total_updates,
@@ -365,6 +456,18 @@ impl Boat {
             "round done"
         );
         Ok(reply)
+    }
+
+    /// Writes the state file `name` to a temporary beside it with `write`;
+    /// returns the temporary's path.
+    fn stage(
+        &self,
+        name: &str,
+        write: impl FnOnce(&Path) -> anyhow::Result<()>,
+    ) -> anyhow::Result<PathBuf> {
+        let tmp = self.state.join(format!(".{name}.tmp"));
+        write(&tmp).with_context(|| format!("cannot write {}", tmp.display()))?;
+        Ok(tmp)
     }
 
     /// Adds the episodes logged since the last look to the replay.
@@ -427,6 +530,9 @@ impl Boat {
                 };
                 if writeln!(writer, "{answer}").is_err() {
                     break;
+                }
+                if let Some(why) = &self.broken {
+                    anyhow::bail!("the boat cannot go on after a failed round: {why}");
                 }
             }
         }
@@ -496,6 +602,33 @@ fn ingest_new(
         tracing::warn!("{w}");
     }
     Ok((report.episodes, report.files, report.warnings))
+}
+
+/// Moves the checkpoints of `out` past update `done` (a round's that did
+/// not finish) into `aside`, so that the run resumes at the last round done.
+fn set_aside_checkpoints_after(out: &Path, done: u64, aside: &Path) -> anyhow::Result<()> {
+    for (path, manifest) in train::checkpoints(out)? {
+        if manifest.step <= done {
+            continue;
+        }
+        std::fs::create_dir_all(aside)
+            .with_context(|| format!("cannot create {}", aside.display()))?;
+        let to = aside.join(path.file_name().unwrap_or_default());
+        if to.exists() {
+            std::fs::remove_dir_all(&to)
+                .with_context(|| format!("cannot replace {}", to.display()))?;
+        }
+        std::fs::rename(&path, &to)
+            .with_context(|| format!("cannot move {} aside", path.display()))?;
+        tracing::warn!(
+            checkpoint = %path.display(),
+            step = manifest.step,
+            last_round_updates = done,
+            "a checkpoint past the last round done (an aborted round's) moved to {}",
+            to.display()
+        );
+    }
+    Ok(())
 }
 
 /// Weights from an `.npz` file, one array per tensor by name.

@@ -43,10 +43,9 @@ pub struct Actor {
 
 /// FedProx's proximal term (Li et al. 2020): after every optimizer step the
 /// weights are pulled towards `anchor` (the round's global weights) by
-/// `lr_actor * mu * (w - anchor)`, the step of `mu/2 |w - anchor|^2` taken
-/// beside Adam's rather than through its moments, as AdamW takes weight
-/// decay, so that the moments a boat keeps between rounds stay those of its
-/// own loss.
+/// `lr * mu * (w - anchor)`, `lr` each group's current learning rate
+/// ([`Adam::pull_towards`]), so that the moments a boat keeps between
+/// rounds stay those of its own loss.
 #[derive(Debug, Clone)]
 pub struct Proximal {
     /// The term's weight.
@@ -149,18 +148,11 @@ impl Actor {
     }
 
     /// The proximal term's step, when one is set.
-    fn pull_to_anchor(&self) -> candle_core::Result<()> {
-        let Some(p) = &self.proximal else {
-            return Ok(());
-        };
-        let rate = self.cfg.algorithm.lr_actor * p.mu;
-        for (name, var) in named_vars(&self.vars) {
-            if let Some(anchor) = p.anchor.get(&name) {
-                let pulled = (var.as_tensor() - ((var.as_tensor() - anchor)? * rate)?)?;
-                var.set(&pulled)?;
-            }
+    fn pull_to_anchor(&mut self) -> candle_core::Result<()> {
+        match &self.proximal {
+            Some(p) => self.opt.pull_towards(&p.anchor, p.mu),
+            None => Ok(()),
         }
-        Ok(())
     }
 
     /// Adam steps taken.
@@ -216,7 +208,8 @@ impl Actor {
     /// Sets the live variables from `tensors`, which must hold every one of
     /// them, by name, in its shape and finite (weights of another
     /// architecture are refused, naming the first difference); names the
-    /// policy does not have are refused too.
+    /// policy does not have are refused too. All or nothing: a refused set
+    /// leaves every variable as it was.
     pub fn set_weights(&mut self, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
         let vars = named_vars(&self.vars);
         for (name, var) in &vars {
@@ -229,19 +222,19 @@ impl Actor {
                 t.dims(),
                 var.dims()
             );
-        }
-        if let Some(extra) = tensors.keys().find(|k| !vars.iter().any(|(n, _)| n == *k)) {
-            anyhow::bail!("{extra} is not a weight of this policy");
-        }
-        for (name, var) in &vars {
-            let t = tensors[name].to_dtype(DType::F32)?;
             let finite = t
+                .to_dtype(DType::F32)?
                 .flatten_all()?
                 .to_vec1::<f32>()?
                 .iter()
                 .all(|x| x.is_finite());
             anyhow::ensure!(finite, "{name} holds a value that is not finite");
-            var.set(&t)?;
+        }
+        if let Some(extra) = tensors.keys().find(|k| !vars.iter().any(|(n, _)| n == *k)) {
+            anyhow::bail!("{extra} is not a weight of this policy");
+        }
+        for (name, var) in &vars {
+            var.set(&tensors[name].to_dtype(DType::F32)?)?;
         }
         Ok(())
     }
