@@ -53,8 +53,9 @@ print("| run | round | boats | cos | kept | mean \\|update\\| |")
 print("|---|---|---|---|---|---|")
 for arg in sys.argv[1:]:
     run = Path(arg)
+    name = f"{run.parent.name}/{run.name}"
     rows = drift(run)
     for n, b, cos, kept, norm in rows:
-        print(f"| {run.name} | {n} | {b} | {cos:.3f} | {kept:.3f} | {norm:.3f} |")
+        print(f"| {name} | {n} | {b} | {cos:.3f} | {kept:.3f} | {norm:.3f} |")
     if rows:
-        print(f"| {run.name} | mean | | {np.mean([r[2] for r in rows]):.3f} | {np.mean([r[3] for r in rows]):.3f} | {np.mean([r[4] for r in rows]):.3f} |")
+        print(f"| {name} | mean | | {np.mean([r[2] for r in rows]):.3f} | {np.mean([r[3] for r in rows]):.3f} | {np.mean([r[4] for r in rows]):.3f} |")
