@@ -301,9 +301,15 @@ enum Command {
         state_noise: f64,
         /// The branches' attackers fly this rule tactic (`straight-charge`,
         /// `pack`, `circle-patrol`, `decoy-flank`, `evasive-charge`) instead
-        /// of the episode's own opponent with its hidden state.
+        /// of the episode's own opponent with its hidden state; `identify`
+        /// (with `--from-tracks`): the rule tactic that has best predicted
+        /// the fleet's tracks so far this episode, chosen at each decision.
         #[arg(long)]
         attacker_model: Option<String>,
+        /// The base doctrine, the real episode's and every branch's:
+        /// `tuned`, or `tuned-charted` (steering clear of the chart).
+        #[arg(long, default_value = "tuned")]
+        doctrine: String,
         /// The branches' attackers are the escorts' fused tracks, not the
         /// true attackers (an untracked attacker is left out): with
         /// `--attacker-model`, what a planner on board could roll.
@@ -332,6 +338,12 @@ enum Command {
         /// with.
         #[arg(long, requires = "selector")]
         selector_margin: Option<f32>,
+        /// The escorts are this checkpoint's actor instead of the scripted
+        /// escort, following each decision's tasking through its tactical
+        /// modality; the paired play is the actor alone. Its doctrine must
+        /// be the base `--doctrine`.
+        #[arg(long, conflicts_with = "selector")]
+        policy: Option<PathBuf>,
     },
     /// Train the plan selector on the planner's decisions (`plan-eval --labels`).
     PlanFit {
@@ -1020,13 +1032,24 @@ fn main() -> anyhow::Result<()> {
             damage_weight,
             state_noise,
             attacker_model,
+            doctrine,
             from_tracks,
             threads,
             out,
             labels,
             selector,
             selector_margin,
+            policy,
         } => {
+            let policy = match policy {
+                Some(dir) => {
+                    let ck = policy::checkpoint::load(&dir, &candle_core::Device::Cpu)
+                        .with_context(|| format!("cannot load {}", dir.display()))?;
+                    let describe = format!("{} ({})", dir.display(), ck.manifest.version);
+                    Some((ck.policy, describe))
+                }
+                None => None,
+            };
             let selector = match selector {
                 Some(dir) => {
                     let s = trainer::selector::Selector::load(&dir)?;
@@ -1050,14 +1073,23 @@ fn main() -> anyhow::Result<()> {
                     horizon_ticks: horizon,
                     damage_weight,
                     state_noise,
+                    identify_attackers: attacker_model.as_deref() == Some("identify"),
+                    charted: match doctrine.as_str() {
+                        "tuned" => false,
+                        "tuned-charted" => true,
+                        other => anyhow::bail!(
+                            "unknown doctrine {other:?}: expected tuned or tuned-charted"
+                        ),
+                    },
                     attacker_model: attacker_model
+                        .filter(|name| name != "identify")
                         .map(|name| {
                             sim::Tactic::ALL
                                 .into_iter()
                                 .find(|t| t.name() == name)
                                 .with_context(|| {
                                     format!(
-                                        "unknown attacker model {name:?}: expected one of {}",
+                                        "unknown attacker model {name:?}: expected identify or one of {}",
                                         sim::Tactic::ALL.map(sim::Tactic::name).join(", ")
                                     )
                                 })
@@ -1070,6 +1102,7 @@ fn main() -> anyhow::Result<()> {
                 out,
                 labels,
                 selector,
+                policy,
             };
             let cells = trainer::planner::run(&opts, |cell| {
                 let recs: Vec<_> = cell.episodes.iter().collect();

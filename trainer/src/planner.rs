@@ -79,9 +79,30 @@ pub struct PlannerConfig {
     /// branch holds only what a planner on board could know of the raid.
     #[serde(default)]
     pub from_tracks: bool,
+    /// The branches' attackers fly the rule tactic that has best predicted
+    /// the fleet's tracks so far this episode ([`Identifier`]), chosen
+    /// afresh at every decision: the opponent model a planner on board
+    /// picks from the track history. Needs `from_tracks`, and excludes a
+    /// fixed `attacker_model`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub identify_attackers: bool,
+    /// The base doctrine, in the real episode and in every branch, steers
+    /// clear of the chart ([`Doctrine::tuned_charted`]) rather than being
+    /// the tuned doctrine alone.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub charted: bool,
 }
 
 impl PlannerConfig {
+    /// The base doctrine the planner departs from.
+    pub fn doctrine(&self) -> Doctrine {
+        if self.charted {
+            Doctrine::tuned_charted()
+        } else {
+            Doctrine::tuned()
+        }
+    }
+
     /// Refuses settings that cannot plan.
     pub fn validate(&self) -> anyhow::Result<()> {
         ensure!(
@@ -112,6 +133,18 @@ impl PlannerConfig {
             "damage weight must be a finite number >= 0, not {}",
             self.damage_weight
         );
+        if self.identify_attackers {
+            ensure!(
+                self.from_tracks,
+                "identifying the attackers' tactic needs --from-tracks: the \
+                 identification predicts the fleet's tracks"
+            );
+            ensure!(
+                self.attacker_model.is_none(),
+                "identifying the attackers' tactic and a fixed attacker model \
+                 exclude each other"
+            );
+        }
         if let Some(h) = self.horizon_ticks {
             ensure!(
                 h >= self.period_ticks,
@@ -272,6 +305,10 @@ pub struct Play {
     pub chosen: BTreeMap<String, u32>,
     /// The first attacker within weapon range, if any came.
     pub leak: Option<Leak>,
+    /// With `identify_attackers`: the tactic the planner's branches flew at
+    /// each decision, counted by name.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub identified: BTreeMap<String, u32>,
 }
 
 impl Play {
@@ -304,6 +341,10 @@ pub struct CellFile {
     /// one did (its file and hash).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub selector: Option<String>,
+    /// The checkpoint whose actor steered the escorts of both plays (its
+    /// directory and version), if one did; else the scripted escort.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy: Option<String>,
     /// The planner's settings.
     pub planner: PlannerConfig,
     /// Wall-clock seconds it took.
@@ -350,12 +391,14 @@ fn blur_attackers(env: &mut Env, k: f32, seed: u64) {
 /// each track, closest first, takes the place of the nearest live attacker
 /// not yet taken (its position, and heading and speed through the water
 /// from the track's velocity less the current); a live attacker no track
-/// stands for is left out (marked sunk in the branch).
-fn attackers_from_tracks(env: &mut Env) {
+/// stands for is left out (marked sunk in the branch). Returns which
+/// attacker each track became, as (track id, attacker index).
+fn attackers_from_tracks(env: &mut Env) -> Vec<(u32, usize)> {
     let tracks = env.observation().attackers.clone();
     let w = env.world_mut();
     let current = w.current;
     let mut taken = vec![false; w.attackers.len()];
+    let mut became = Vec::with_capacity(tracks.len());
     for t in &tracks {
         let nearest = w
             .attackers
@@ -370,6 +413,7 @@ fn attackers_from_tracks(env: &mut Env) {
             .map(|(j, _)| j);
         let Some(j) = nearest else { continue };
         taken[j] = true;
+        became.push((t.track_id, j));
         let b = &mut w.attackers[j].boat;
         b.position.x = t.position.x;
         b.position.y = t.position.y;
@@ -385,21 +429,115 @@ fn attackers_from_tracks(env: &mut Env) {
         }
     }
     env.refresh_observation();
+    became
+}
+
+/// Steps `env` with `escort` for `ticks` ticks, or to the episode's end.
+fn advance(env: &mut Env, escort: &mut ScriptedEscort, ticks: u64) {
+    let mut actions = Vec::new();
+    for _ in 0..ticks {
+        if env.outcome().is_some() {
+            return;
+        }
+        escort.act_into(env.observation(), &mut actions);
+        env.step(&actions);
+    }
+}
+
+/// How much of a tactic's past prediction errors a decision keeps: the
+/// errors of about the last five periods count, so an opponent that
+/// switches tactic (the adaptive one) is followed.
+const IDENTIFY_MEMORY: f64 = 0.8;
+
+/// A prediction further off than this counts as this far, m (a track
+/// re-associated or an attacker the branch lost does not swamp the rest).
+const IDENTIFY_MISS_M: f32 = 300.0;
+
+/// The planner's opponent model on board: which rule tactic the raid
+/// flies, judged by prediction. At each decision it takes the world it
+/// kept at the previous one, replaces the attackers by that decision's
+/// tracks, rolls each of [`sim::Tactic::ALL`] (on the mission clock,
+/// [`sim::RuleOpponent::on_mission_clock`]) for the period just past
+/// with the escorts under the tasking they were given, and compares where
+/// each put the tracked attackers with where the tracks are now (squared
+/// distance per track, capped at [`IDENTIFY_MISS_M`]). The errors add up
+/// over the episode, older ones discounted by [`IDENTIFY_MEMORY`]; the
+/// tactic with the least is the model. Only the fleet's own tracks and
+/// orders enter, never the attackers' truth.
+#[derive(Clone, Default)]
+pub struct Identifier {
+    /// The episode at the last decision and the escort as tasked then.
+    last: Option<(Env, ScriptedEscort)>,
+    /// Per tactic of [`sim::Tactic::ALL`], the discounted squared error.
+    error: [f64; sim::Tactic::ALL.len()],
+}
+
+impl Identifier {
+    /// Scores every tactic on the period since the last decision.
+    fn update(&mut self, env: &Env) {
+        let Some((then, escort)) = self.last.take() else {
+            return;
+        };
+        let ticks = env.world().tick - then.world().tick;
+        let seen = &env.observation().attackers;
+        let future = episode_seed(env.seed() ^ 0x1de7_71f1, then.world().tick);
+        for (k, &tactic) in sim::Tactic::ALL.iter().enumerate() {
+            let mut branch = then.clone();
+            branch.reseed(future);
+            branch.set_attacker_policy(Box::new(sim::RuleOpponent::on_mission_clock(tactic)));
+            let became = attackers_from_tracks(&mut branch);
+            advance(&mut branch, &mut escort.clone(), ticks);
+            let (mut sum, mut n) = (0.0, 0u32);
+            for (id, j) in became {
+                let a = &branch.world().attackers[j];
+                let Some(t) = seen.iter().find(|t| t.track_id == id) else {
+                    continue;
+                };
+                if a.alive {
+                    let miss = (a.boat.position.x - t.position.x)
+                        .hypot(a.boat.position.y - t.position.y)
+                        .min(IDENTIFY_MISS_M);
+                    sum += f64::from(miss * miss);
+                    n += 1;
+                }
+            }
+            let error = if n > 0 { sum / f64::from(n) } else { 0.0 };
+            self.error[k] = IDENTIFY_MEMORY * self.error[k] + error;
+        }
+    }
+
+    /// The tactic that has predicted the tracks best (straight-charge, the
+    /// first, until any evidence).
+    fn tactic(&self) -> sim::Tactic {
+        let best = (0..self.error.len())
+            .min_by(|&a, &b| self.error[a].total_cmp(&self.error[b]))
+            .unwrap_or(0);
+        sim::Tactic::ALL[best]
+    }
+
+    /// Keeps the episode as it is at a decision, with the escort as it has
+    /// just been tasked, for the next decision's scoring.
+    fn remember(&mut self, env: &Env, escort: &ScriptedEscort) {
+        self.last = Some((env.clone(), escort.clone()));
+    }
 }
 
 /// Rolls `tasking` for one period on a branch of `env`, then the doctrine,
 /// and scores the end.
+/// `model`: the rule tactic the branch's attackers fly (on the mission
+/// clock), or `None` for the episode's own opponent.
 fn rollout(
     env: &Env,
     escort: &ScriptedEscort,
     tasking: &Tasking,
     future: u64,
     planner: &PlannerConfig,
+    model: Option<sim::Tactic>,
 ) -> f64 {
     let mut branch = env.clone();
     branch.reseed(future);
-    if let Some(t) = planner.attacker_model {
-        branch.set_attacker_policy(Box::new(sim::RuleOpponent::new(t)));
+    if let Some(t) = model {
+        branch.set_attacker_policy(Box::new(sim::RuleOpponent::on_mission_clock(t)));
     }
     if planner.from_tracks {
         attackers_from_tracks(&mut branch);
@@ -433,6 +571,8 @@ pub enum Chooser<'a> {
         config: &'a PlannerConfig,
         /// Where each decision goes, as the selector learns from it.
         labels: Option<&'a mut Vec<Label>>,
+        /// Its opponent model, with `identify_attackers`.
+        identifier: Identifier,
     },
     /// The learned plan selector (the escorts' observation only).
     Selector(&'a crate::selector::Selector),
@@ -446,6 +586,8 @@ pub enum Chooser<'a> {
         config: &'a PlannerConfig,
         /// Where each decision goes.
         labels: &'a mut Vec<Label>,
+        /// The labelling planner's opponent model, with `identify_attackers`.
+        identifier: Identifier,
     },
 }
 
@@ -468,17 +610,70 @@ impl Chooser<'_> {
     ) -> Option<(Tasking, Option<Candidate>)> {
         match self {
             Chooser::Doctrine => None,
-            Chooser::Planner { config, labels } => plan(env, escort, config, labels.as_deref_mut()),
+            Chooser::Planner {
+                config,
+                labels,
+                identifier,
+            } => {
+                let model = attacker_model(config, identifier, env);
+                plan(env, escort, config, model, labels.as_deref_mut())
+            }
             Chooser::Selector(s) => s.choose(env.observation(), escort),
             Chooser::Dagger {
                 selector,
                 config,
                 labels,
+                identifier,
             } => {
-                plan(env, escort, config, Some(labels));
+                let model = attacker_model(config, identifier, env);
+                plan(env, escort, config, model, Some(labels));
                 selector.choose(env.observation(), escort)
             }
         }
+    }
+
+    /// The opponent model its planner identified at the last decision, if
+    /// it identifies one.
+    fn identified(&self) -> Option<sim::Tactic> {
+        match self {
+            Chooser::Planner {
+                config, identifier, ..
+            }
+            | Chooser::Dagger {
+                config, identifier, ..
+            } if config.identify_attackers => Some(identifier.tactic()),
+            _ => None,
+        }
+    }
+
+    /// Called once the decision's tasking is set on `escort`.
+    fn decided(&mut self, env: &Env, escort: &ScriptedEscort) {
+        if let Chooser::Planner {
+            config, identifier, ..
+        }
+        | Chooser::Dagger {
+            config, identifier, ..
+        } = self
+        {
+            if config.identify_attackers {
+                identifier.remember(env, escort);
+            }
+        }
+    }
+}
+
+/// The tactic a decision's branches fly: the identified one, the fixed
+/// model, or `None` for the episode's own opponent.
+fn attacker_model(
+    config: &PlannerConfig,
+    identifier: &mut Identifier,
+    env: &Env,
+) -> Option<sim::Tactic> {
+    if config.identify_attackers {
+        identifier.update(env);
+        Some(identifier.tactic())
+    } else {
+        config.attacker_model
     }
 }
 
@@ -487,6 +682,7 @@ fn plan(
     env: &Env,
     escort: &ScriptedEscort,
     planner: &PlannerConfig,
+    model: Option<sim::Tactic>,
     labels: Option<&mut Vec<Label>>,
 ) -> Option<(Tasking, Option<Candidate>)> {
     let obs = env.observation();
@@ -503,7 +699,7 @@ fn plan(
         .map(|o| {
             futures
                 .iter()
-                .map(|&f| rollout(env, escort, &o.tasking, f, planner))
+                .map(|&f| rollout(env, escort, &o.tasking, f, planner, model))
                 .sum::<f64>()
                 / futures.len() as f64
         })
@@ -524,15 +720,39 @@ fn plan(
     Some((o.tasking, o.kind))
 }
 
-/// Plays the episode of `seed`: the tuned doctrine, its tasking chosen by
-/// `chooser` every period.
-pub fn play(cfg: &ScenarioConfig, seed: u64, mut chooser: Chooser) -> anyhow::Result<Play> {
+/// Who steers the escorts of a play.
+#[derive(Clone, Copy)]
+pub enum Steering<'a> {
+    /// The scripted escort: the doctrine's picture steered by its helm.
+    Doctrine,
+    /// A checkpoint's actor, deterministic, its tactical modality drawn
+    /// under the tasking chosen ([`policy::state::SwarmState::set_tasking`]): the
+    /// learned policy following the planner. The doctrine's picture is
+    /// still drawn beside it, for the planner's branches (which roll the
+    /// doctrine the actor imitates) and for the taxonomy.
+    Policy(&'a policy::Policy),
+}
+
+/// Plays the episode of `seed`: the escorts on `doctrine`, steered by
+/// `steering`, their tasking chosen by `chooser` every period.
+pub fn play(
+    cfg: &ScenarioConfig,
+    seed: u64,
+    doctrine: Doctrine,
+    steering: Steering,
+    mut chooser: Chooser,
+) -> anyhow::Result<Play> {
     let mut env = Env::new(cfg.clone(), seed)?;
-    let mut escort = ScriptedEscort::with_doctrine(cfg, Doctrine::tuned());
+    let mut escort = ScriptedEscort::with_doctrine(cfg, doctrine);
+    let mut actor = match steering {
+        Steering::Policy(p) => Some((p, policy::state::SwarmState::new(p, cfg.num_escorts))),
+        Steering::Doctrine => None,
+    };
     let mut actions = Vec::new();
     let mut next_decision = 0;
     let mut decisions = 0;
     let mut chosen = BTreeMap::new();
+    let mut identified = BTreeMap::new();
     let mut leak = None;
     let mut lookback = std::collections::VecDeque::with_capacity(LOOKBACK_TICKS);
     let period = chooser.period();
@@ -548,7 +768,14 @@ pub fn play(cfg: &ScenarioConfig, seed: u64, mut chooser: Chooser) -> anyhow::Re
             if let Some(kind) = kind {
                 *chosen.entry(kind.name()).or_insert(0) += 1;
             }
+            if let Some(t) = chooser.identified() {
+                *identified.entry(t.name().to_string()).or_insert(0) += 1;
+            }
+            if let Some((_, state)) = &mut actor {
+                state.set_tasking(tasking.clone());
+            }
             escort.controller_mut().set_tasking(tasking);
+            chooser.decided(&env, &escort);
         }
         // The picture acted on, kept for the taxonomy's look back.
         let intents = escort.controller_mut().intents(env.observation());
@@ -561,15 +788,22 @@ pub fn play(cfg: &ScenarioConfig, seed: u64, mut chooser: Chooser) -> anyhow::Re
             let before = lookback.front().expect("not empty");
             leak = leak_now(&env, now, before);
         }
-        let helm = escort.controller().helm();
-        actions.clear();
-        actions.extend(
-            env.observation()
-                .escorts
-                .iter()
-                .zip(&intents)
-                .map(|(e, i)| helm.order(e.nav.heading, e.nav.speed, i.heading, i.speed)),
-        );
+        if let Some((policy, state)) = &mut actor {
+            state.observe(env.observation())?;
+            actions = policy
+                .act_batch(&mut [state], policy::state::ActionMode::Deterministic)?
+                .swap_remove(0);
+        } else {
+            let helm = escort.controller().helm();
+            actions.clear();
+            actions.extend(
+                env.observation()
+                    .escorts
+                    .iter()
+                    .zip(&intents)
+                    .map(|(e, i)| helm.order(e.nav.heading, e.nav.speed, i.heading, i.speed)),
+            );
+        }
         env.step(&actions);
     }
     Ok(Play {
@@ -577,6 +811,7 @@ pub fn play(cfg: &ScenarioConfig, seed: u64, mut chooser: Chooser) -> anyhow::Re
         decisions,
         chosen,
         leak,
+        identified,
     })
 }
 
@@ -603,6 +838,10 @@ pub struct PlanEval {
     pub labels: bool,
     /// Play the learned plan selector instead of the planner.
     pub selector: Option<crate::selector::Selector>,
+    /// The escorts are this checkpoint's actor (deterministic), following
+    /// each decision's tasking; the paired play is the actor alone. Its
+    /// description (directory and version) goes in the result files.
+    pub policy: Option<(policy::Policy, String)>,
 }
 
 fn cell_path(out: &Path, scenario: &str, opponent: &str) -> PathBuf {
@@ -632,6 +871,15 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
     opts.planner.validate()?;
     ensure!(opts.episodes > 0, "episodes must be at least 1");
     ensure!(opts.threads > 0, "threads must be at least 1");
+    if let Some((p, d)) = &opts.policy {
+        let encoded = p.config().tactics.doctrine;
+        ensure!(
+            encoded == opts.planner.doctrine(),
+            "the checkpoint {d} encodes the doctrine {encoded:?} in its tactical modality, \
+             not the planner's base doctrine {:?}: give --doctrine to match it",
+            opts.planner.doctrine()
+        );
+    }
     let preset = Preset::from_name(&opts.scenario)?;
     let opponents = Opponent::parse_list(&opts.opponents)?;
     std::fs::create_dir_all(&opts.out)
@@ -644,6 +892,7 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
             ensure!(
                 cell.planner == opts.planner
                     && cell.selector == opts.selector.as_ref().map(|s| s.describe())
+                    && cell.policy == opts.policy.as_ref().map(|(_, d)| d.clone())
                     && cell.seed == opts.seed
                     && cell.episodes.len() as u64 == opts.episodes,
                 "{} was run with other settings (planner, seed or episodes): \
@@ -674,20 +923,28 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
                             selector: s,
                             config: &opts.planner,
                             labels: &mut mine,
+                            identifier: Identifier::default(),
                         },
                         Some(s) => Chooser::Selector(s),
                         None => Chooser::Planner {
                             config: &opts.planner,
                             labels: opts.labels.then_some(&mut mine),
+                            identifier: Identifier::default(),
                         },
                     };
-                    let record = play(&cfg, seed, Chooser::Doctrine).and_then(|doctrine| {
-                        Ok(EpisodeRecord {
-                            seed,
-                            doctrine,
-                            planner: play(&cfg, seed, chooser)?,
-                        })
-                    });
+                    let base = opts.planner.doctrine();
+                    let steering = match &opts.policy {
+                        Some((p, _)) => Steering::Policy(p),
+                        None => Steering::Doctrine,
+                    };
+                    let record =
+                        play(&cfg, seed, base, steering, Chooser::Doctrine).and_then(|doctrine| {
+                            Ok(EpisodeRecord {
+                                seed,
+                                doctrine,
+                                planner: play(&cfg, seed, base, steering, chooser)?,
+                            })
+                        });
                     match record {
                         Ok(r) => {
                             wire::lock(&done)[k] = Some(r);
@@ -721,6 +978,7 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
             opponent: o.name.to_string(),
             seed: opts.seed,
             selector: opts.selector.as_ref().map(|s| s.describe()),
+            policy: opts.policy.as_ref().map(|(_, d)| d.clone()),
             planner: opts.planner.clone(),
             wall_s: started.elapsed().as_secs_f64(),
             episodes,
@@ -901,18 +1159,30 @@ pub fn render(cells: &[CellFile]) -> String {
     let mut s = String::new();
     for (scenario, cells) in by_scenario {
         let p = &cells[0].planner;
-        let who = match &cells[0].selector {
+        let mut who = match &cells[0].selector {
             Some(sel) => format!("the learned plan selector {sel}, trained on the planner"),
             None => "the planner".into(),
         };
+        if let Some(ck) = &cells[0].policy {
+            who += &format!(", the escorts steered by the actor of {ck}");
+        }
+        let base = if p.charted {
+            "the tuned doctrine steering by the chart"
+        } else {
+            "the tuned doctrine"
+        };
         s += &format!(
-            "## {scenario}: {who} over the tuned doctrine (D = {} ticks, M = {} futures, margin {}, {}, {}, candidates {})\n\n",
+            "## {scenario}: {who} over {base} (D = {} ticks, M = {} futures, margin {}, {}, {}, candidates {})\n\n",
             p.period_ticks,
             p.reseeds,
             p.margin,
             p.horizon_ticks
                 .map_or("rollouts to the end".into(), |h| format!("horizon {h} ticks")),
             match (p.state_noise > 0.0 || p.from_tracks, p.attacker_model) {
+                _ if p.identify_attackers => format!(
+                    "attackers {}, flying the rule tactic that best predicted the tracks so far",
+                    knowledge(p)
+                ),
                 (false, None) => "the true state".to_string(),
                 (true, None) => format!("attackers {}, their own policy", knowledge(p)),
                 (_, Some(t)) => format!(
@@ -927,12 +1197,12 @@ pub fn render(cells: &[CellFile]) -> String {
                 .collect::<Vec<_>>()
                 .join(", ")
         );
-        let col = if cells[0].selector.is_some() {
-            "selector"
-        } else {
-            "planner"
+        let (alone, col) = match (&cells[0].policy, cells[0].selector.is_some()) {
+            (Some(_), _) => ("actor alone", "actor + planner"),
+            (None, true) => (base, "selector"),
+            (None, false) => (base, "planner"),
         };
-        s += &format!("| opponent | episodes | tuned doctrine | {col} | rescued / doctrine's losses | broken | McNemar p | obstacle contacts (doctrine, {col}) | decisions / departures per episode | wall s |\n");
+        s += &format!("| opponent | episodes | {alone} | {col} | rescued / doctrine's losses | broken | McNemar p | obstacle contacts (doctrine, {col}) | decisions / departures per episode | wall s |\n");
         s += "|---|---|---|---|---|---|---|---|---|---|\n";
         let mut all: Vec<&EpisodeRecord> = Vec::new();
         let mut wall = 0.0;
@@ -980,12 +1250,34 @@ pub fn render(cells: &[CellFile]) -> String {
                 .collect::<Vec<_>>()
                 .join(", ")
         );
+        if p.identify_attackers {
+            s += "Opponent model at the decisions (share of decisions), by the real opponent:\n\n";
+            for c in &cells {
+                let mut counts = BTreeMap::<&str, u32>::new();
+                for r in &c.episodes {
+                    for (k, v) in &r.planner.identified {
+                        *counts.entry(k).or_insert(0) += v;
+                    }
+                }
+                let total = counts.values().sum::<u32>().max(1);
+                s += &format!(
+                    "- {}: {}\n",
+                    c.opponent,
+                    counts
+                        .iter()
+                        .map(|(k, v)| format!(
+                            "{k} {:.0}%",
+                            100.0 * f64::from(*v) / f64::from(total)
+                        ))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+            s += "\n";
+        }
         let doctrine: Vec<&Play> = all.iter().map(|r| &r.doctrine).collect();
         let planner: Vec<&Play> = all.iter().map(|r| &r.planner).collect();
-        s += &format!(
-            "Loss taxonomy, tuned doctrine: {}.\n\n",
-            taxonomy(&doctrine)
-        );
+        s += &format!("Loss taxonomy, {alone}: {}.\n\n", taxonomy(&doctrine));
         s += &format!("Loss taxonomy, {col}: {}.\n\n", taxonomy(&planner));
     }
     s
@@ -1015,7 +1307,13 @@ mod tests {
             state_noise: 0.0,
             attacker_model: None,
             from_tracks: false,
+            identify_attackers: false,
+            charted: false,
         }
+    }
+
+    fn refusal(c: &PlannerConfig) -> String {
+        c.validate().unwrap_err().to_string()
     }
 
     #[test]
@@ -1025,43 +1323,80 @@ mod tests {
             period_ticks: 0,
             ..config()
         };
-        assert!(zero_d
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("period"));
+        assert!(refusal(&zero_d).contains("period"));
         let zero_k = PlannerConfig {
             candidates: vec![],
             ..config()
         };
-        assert!(zero_k.validate().unwrap_err().to_string().contains("K = 0"));
+        assert!(refusal(&zero_k).contains("K = 0"));
         let zero_m = PlannerConfig {
             reseeds: 0,
             ..config()
         };
-        assert!(zero_m
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("reseeds"));
+        assert!(refusal(&zero_m).contains("reseeds"));
         let blind = PlannerConfig {
             state_noise: -1.0,
             ..config()
         };
-        assert!(blind
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("state noise"));
+        assert!(refusal(&blind).contains("state noise"));
         let short = PlannerConfig {
             horizon_ticks: Some(10),
             ..config()
         };
-        assert!(short
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("horizon"));
+        assert!(refusal(&short).contains("horizon"));
+        let clairvoyant = PlannerConfig {
+            identify_attackers: true,
+            ..config()
+        };
+        assert!(refusal(&clairvoyant).contains("--from-tracks"));
+        let both = PlannerConfig {
+            identify_attackers: true,
+            from_tracks: true,
+            attacker_model: Some(sim::Tactic::Pack),
+            ..config()
+        };
+        assert!(refusal(&both).contains("exclude"));
+    }
+
+    /// The tactic the identifier settles on over the first `ticks` of the
+    /// episode of `seed` against `tactic`, the escorts on the tuned
+    /// doctrine, a decision every 25 ticks.
+    fn identify(tactic: sim::Tactic, seed: u64, ticks: u64) -> sim::Tactic {
+        let mut cfg = Preset::V4v3.config();
+        cfg.opponent = sim::OpponentConfig::Rule(tactic);
+        let mut env = Env::new(cfg.clone(), seed).unwrap();
+        let mut escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
+        let mut identifier = Identifier::default();
+        let mut actions = Vec::new();
+        while env.world().tick < ticks && env.outcome().is_none() {
+            if env.world().tick % 25 == 0 {
+                identifier.update(&env);
+                identifier.remember(&env, &escort);
+            }
+            escort.act_into(env.observation(), &mut actions);
+            env.step(&actions);
+        }
+        identifier.tactic()
+    }
+
+    #[test]
+    fn the_identifier_tells_the_ring_and_the_dodging_charge_from_a_straight_charge() {
+        // 40 s in, a ring holding 1.6 km out and a straight charge differ
+        // by hundreds of metres a period; the dodging charge only shows
+        // once escorts come near, a minute and a half in.
+        assert_eq!(
+            identify(sim::Tactic::CirclePatrol, 21, 200),
+            sim::Tactic::CirclePatrol
+        );
+        assert_eq!(
+            identify(sim::Tactic::EvasiveCharge, 22, 450),
+            sim::Tactic::EvasiveCharge
+        );
+        let straight = identify(sim::Tactic::StraightCharge, 23, 450);
+        assert!(
+            matches!(straight, sim::Tactic::StraightCharge | sim::Tactic::Pack),
+            "a straight charge was taken for {straight:?}"
+        );
     }
 
     #[test]
@@ -1069,11 +1404,7 @@ mod tests {
         let cfg = Preset::V4v3.config();
         let mut env = Env::new(cfg.clone(), 11).unwrap();
         let mut escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
-        let mut actions = Vec::new();
-        for _ in 0..100 {
-            escort.act_into(env.observation(), &mut actions);
-            env.step(&actions);
-        }
+        advance(&mut env, &mut escort, 100);
         env.world_mut().attackers[0].alive = false;
         let before = env.world().attackers.clone();
         let mut branch = env.clone();
@@ -1103,11 +1434,7 @@ mod tests {
         let cfg = Preset::V4v3.config();
         let mut env = Env::new(cfg.clone(), 12).unwrap();
         let mut escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
-        let mut actions = Vec::new();
-        for _ in 0..150 {
-            escort.act_into(env.observation(), &mut actions);
-            env.step(&actions);
-        }
+        advance(&mut env, &mut escort, 150);
         let tracks = env.observation().attackers.clone();
         assert!(!tracks.is_empty(), "the raid is tracked by now");
         let truth = env.world().attackers.clone();
@@ -1144,14 +1471,24 @@ mod tests {
             ..config()
         };
         for seed in [3, 4] {
-            let doctrine = play(&cfg, seed, Chooser::Doctrine).unwrap();
+            let doctrine = play(
+                &cfg,
+                seed,
+                Doctrine::tuned(),
+                Steering::Doctrine,
+                Chooser::Doctrine,
+            )
+            .unwrap();
             let mut labels = Vec::new();
             let planner = play(
                 &cfg,
                 seed,
+                Doctrine::tuned(),
+                Steering::Doctrine,
                 Chooser::Planner {
                     config: &never,
                     labels: Some(&mut labels),
+                    identifier: Identifier::default(),
                 },
             )
             .unwrap();

@@ -18,7 +18,7 @@
 //! so a swarm's stored history stays valid across weight versions.
 
 use candle_core::{Device, Tensor};
-use domain::tactics::{self, Intent, Pursuits, Role};
+use domain::tactics::{self, Intent, Pursuits, Role, Tasking};
 use domain::{AttackerKinematics, ContactKind, EscortObservation, HvuState, SwarmTick, Vec2};
 use serde::{Deserialize, Serialize};
 
@@ -342,12 +342,15 @@ fn tactical_features(
 /// Encodes the ticks of one episode, in order. It keeps what the encoding
 /// needs from earlier ticks: the previous attacker kinematics (the adversary
 /// token carries each attacker's velocity change, matched by track id) and
-/// the doctrine's pursuit memory (which escort pursued which threat).
+/// the doctrine's pursuit memory (which escort pursued which threat), and
+/// the tasking the doctrine's picture is drawn under (the doctrine's own
+/// rule unless a planner set another, [`TickEncoder::set_tasking`]).
 #[derive(Debug, Clone)]
 pub struct TickEncoder {
     tactics: TacticsConfig,
     previous: Vec<AttackerKinematics>,
     pursuits: Pursuits,
+    tasking: Tasking,
 }
 
 impl TickEncoder {
@@ -357,16 +360,25 @@ impl TickEncoder {
             tactics: *tactics,
             previous: Vec::new(),
             pursuits: Pursuits::default(),
+            tasking: Tasking::Doctrine,
         }
+    }
+
+    /// How the tactical modality's picture assigns escorts to threats from
+    /// the next tick on, until set again: a planner's plan, which the actor
+    /// then follows as it follows the doctrine's own.
+    pub fn set_tasking(&mut self, tasking: Tasking) {
+        self.tasking = tasking;
     }
 
     /// Encodes the next tick of the episode.
     pub fn encode(&mut self, tick: &SwarmTick) -> TickFeatures {
-        let intents = tactics::picture(
+        let intents = tactics::picture_tasked(
             tick,
             &self.tactics.doctrine,
             &self.tactics.platform,
             &mut self.pursuits,
+            &self.tasking,
         );
         let escorts = tick
             .escorts
@@ -569,6 +581,27 @@ mod tests {
             "{tac:?}"
         );
         assert_eq!(f.escorts[0].threats.len(), 1);
+    }
+
+    #[test]
+    fn the_tactical_modality_follows_the_tasking_a_planner_sets() {
+        let mut planned = TickEncoder::new(&TacticsConfig::default());
+        // Nobody engages: the lone escort takes a screen station.
+        planned.set_tasking(Tasking::Ranks {
+            engage: 0,
+            seconds: vec![],
+        });
+        let screen = planned.encode(&tick(0.0)).escorts[0].tactical;
+        assert_eq!(&screen[..3], &[0.0, 0.0, 1.0], "{screen:?}");
+        // Set back to the doctrine's rule, the next tick is the doctrine's.
+        planned.set_tasking(Tasking::Doctrine);
+        let again = planned.encode(&tick(0.0)).escorts[0].tactical;
+        let own = TickEncoder::new(&TacticsConfig::default())
+            .encode(&tick(0.0))
+            .escorts[0]
+            .tactical;
+        assert_eq!(&again[..3], &[1.0, 0.0, 0.0]);
+        assert_eq!(again[3..], own[3..]);
     }
 
     #[test]

@@ -110,6 +110,14 @@ impl SwarmState {
         Ok(())
     }
 
+    /// How the tactical modality of the next ticks assigns escorts to
+    /// threats ([`TickEncoder::set_tasking`]): a planner's plan for the
+    /// swarm, held until set again; the doctrine's own rule by default.
+    /// Ticks already observed keep the picture they were encoded with.
+    pub fn set_tasking(&mut self, tasking: domain::tactics::Tasking) {
+        self.encoder.set_tasking(tasking);
+    }
+
     /// Ticks of context the actor's window holds now (1 ..= window).
     pub fn window_fill(&self) -> usize {
         (self.pushed as usize).min(self.actor_window)

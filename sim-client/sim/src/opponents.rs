@@ -352,6 +352,9 @@ pub struct RuleOpponent {
     phase: Vec<f32>,
     /// Bearing (from the HVU) the ring or flanks are centred on, rad.
     axis: f32,
+    /// The tactic's timers read the mission clock (as if it began at time
+    /// 0) rather than starting at the first `act`.
+    mission_clock: bool,
 }
 
 impl RuleOpponent {
@@ -365,6 +368,19 @@ impl RuleOpponent {
             committed: false,
             phase: Vec::new(),
             axis: 0.0,
+            mission_clock: false,
+        }
+    }
+
+    /// A rule opponent running `tactic` as if it had run since the
+    /// mission's start: its phase timers (the pack's rally, the ring's
+    /// dwell, the flank's strike) read the mission clock, while its ring
+    /// axis and phases are set from the raid as it first sees it. What a
+    /// planner rolls when it takes over a raid already under way.
+    pub fn on_mission_clock(tactic: Tactic) -> RuleOpponent {
+        RuleOpponent {
+            mission_clock: true,
+            ..RuleOpponent::new(tactic)
         }
     }
 
@@ -375,7 +391,11 @@ impl RuleOpponent {
     }
 
     fn begin(&mut self, obs: &AttackerObservation) {
-        self.started = Some(obs.sim_time);
+        self.started = Some(if self.mission_clock {
+            0.0
+        } else {
+            obs.sim_time
+        });
         self.committed = false;
         let hvu = to_v(obs.hvu.position);
         let alive: Vec<V2> = obs
