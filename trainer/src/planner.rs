@@ -1095,6 +1095,9 @@ pub fn ceiling_row(opponent: &str, records: &[&EpisodeRecord]) -> CeilingRow {
 /// many attackers were alive, and where it came from.
 fn taxonomy(plays: &[&Play]) -> String {
     let losses: Vec<&&Play> = plays.iter().filter(|p| !p.won()).collect();
+    if losses.is_empty() {
+        return "no losses".into();
+    }
     let mut before = BTreeMap::<String, u32>::new();
     let mut by_alive = BTreeMap::<String, u32>::new();
     let mut by_sector = BTreeMap::<String, u32>::new();
@@ -1369,7 +1372,7 @@ mod tests {
         let mut identifier = Identifier::default();
         let mut actions = Vec::new();
         while env.world().tick < ticks && env.outcome().is_none() {
-            if env.world().tick % 25 == 0 {
+            if env.world().tick.is_multiple_of(25) {
                 identifier.update(&env);
                 identifier.remember(&env, &escort);
             }
