@@ -873,11 +873,21 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
     ensure!(opts.threads > 0, "threads must be at least 1");
     if let Some((p, d)) = &opts.policy {
         let encoded = p.config().tactics.doctrine;
+        let name = |doctrine: Doctrine| {
+            if doctrine == Doctrine::tuned() {
+                "the tuned doctrine (--doctrine tuned)".to_string()
+            } else if doctrine == Doctrine::tuned_charted() {
+                "the charted doctrine (--doctrine tuned-charted)".to_string()
+            } else {
+                format!("a doctrine of its own ({doctrine:?}), which plan-eval cannot roll")
+            }
+        };
         ensure!(
             encoded == opts.planner.doctrine(),
-            "the checkpoint {d} encodes the doctrine {encoded:?} in its tactical modality, \
-             not the planner's base doctrine {:?}: give --doctrine to match it",
-            opts.planner.doctrine()
+            "the checkpoint {d} encodes {} in its tactical modality, not the planner's \
+             base, {}: the actor must follow the doctrine the branches roll",
+            name(encoded),
+            name(opts.planner.doctrine())
         );
     }
     let preset = Preset::from_name(&opts.scenario)?;
