@@ -125,6 +125,27 @@ impl Doctrine {
         "hvu_lead_s",
     ];
 
+    /// The names a command line picks a doctrine by, in the order
+    /// [`Doctrine::named`] knows them.
+    pub const NAMED: [&'static str; 3] = ["default", "tuned", "tuned-charted"];
+
+    /// The doctrine a name of [`Doctrine::NAMED`] stands for.
+    pub fn named(name: &str) -> Option<Doctrine> {
+        match name {
+            "default" => Some(Doctrine::default()),
+            "tuned" => Some(Doctrine::tuned()),
+            "tuned-charted" => Some(Doctrine::tuned_charted()),
+            _ => None,
+        }
+    }
+
+    /// This doctrine's name, if it is one of [`Doctrine::NAMED`].
+    pub fn name(&self) -> Option<&'static str> {
+        Doctrine::NAMED
+            .into_iter()
+            .find(|n| Doctrine::named(n).as_ref() == Some(self))
+    }
+
     /// The parameters as one vector (for a search over them).
     pub fn to_array(&self) -> [f32; 10] {
         [
@@ -834,6 +855,20 @@ mod tests {
         assert!(h.validate().is_ok());
         let bad = Helm { period_s: 0.0, ..h };
         assert!(bad.validate().unwrap_err().contains("period_s"));
+    }
+
+    #[test]
+    fn every_named_doctrine_is_found_by_its_name_and_no_other() {
+        for n in Doctrine::NAMED {
+            let d = Doctrine::named(n).unwrap();
+            assert_eq!(d.name(), Some(n));
+        }
+        assert_eq!(Doctrine::named("charted"), None);
+        let own = Doctrine {
+            leash_m: 1.0,
+            ..Doctrine::tuned()
+        };
+        assert_eq!(own.name(), None);
     }
 
     fn platform() -> Platform {

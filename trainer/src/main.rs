@@ -1078,7 +1078,7 @@ fn main() -> anyhow::Result<()> {
                         "tuned" => false,
                         "tuned-charted" => true,
                         other => anyhow::bail!(
-                            "unknown doctrine {other:?}: expected tuned or tuned-charted"
+                            "unknown --doctrine {other:?}: plan-eval rolls tuned or tuned-charted"
                         ),
                     },
                     attacker_model: attacker_model
@@ -1267,14 +1267,12 @@ fn main() -> anyhow::Result<()> {
                 cfg.actor.window = w;
             }
             if let Some(d) = doctrine {
-                cfg.tactics.doctrine = match d.as_str() {
-                    "default" => domain::tactics::Doctrine::default(),
-                    "tuned" => domain::tactics::Doctrine::tuned(),
-                    "tuned-charted" => domain::tactics::Doctrine::tuned_charted(),
-                    other => anyhow::bail!(
-                        "unknown --doctrine {other:?} (default, tuned or tuned-charted)"
-                    ),
-                };
+                cfg.tactics.doctrine = domain::tactics::Doctrine::named(&d).with_context(|| {
+                    format!(
+                        "unknown --doctrine {d:?} (one of {})",
+                        domain::tactics::Doctrine::NAMED.join(", ")
+                    )
+                })?;
             }
             cfg.validate()?;
             let weights = seeded_weights(&cfg, seed)?;

@@ -873,14 +873,9 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
     ensure!(opts.threads > 0, "threads must be at least 1");
     if let Some((p, d)) = &opts.policy {
         let encoded = p.config().tactics.doctrine;
-        let name = |doctrine: Doctrine| {
-            if doctrine == Doctrine::tuned() {
-                "the tuned doctrine (--doctrine tuned)".to_string()
-            } else if doctrine == Doctrine::tuned_charted() {
-                "the charted doctrine (--doctrine tuned-charted)".to_string()
-            } else {
-                format!("a doctrine of its own ({doctrine:?}), which plan-eval cannot roll")
-            }
+        let name = |doctrine: Doctrine| match doctrine.name() {
+            Some(n) => format!("the doctrine {n}"),
+            None => format!("a doctrine of its own ({doctrine:?})"),
         };
         ensure!(
             encoded == opts.planner.doctrine(),
