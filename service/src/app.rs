@@ -30,6 +30,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use domain::tactics::Tasking;
 use domain::{Action, AttentionRequest, EscortAttention, SwarmMode, SwarmTick};
 
 use crate::canary::{Canary, CanaryPolicy, Outcome as EpisodeOutcome, Phase, Report};
@@ -453,7 +454,8 @@ impl App {
         result
     }
 
-    /// One tick, answered by `deadline` (see the module doc for the order).
+    /// One tick, answered by `deadline` (see the module doc for the order),
+    /// the actor's tactical modality drawn under the fleet's `tasking`.
     /// Errors only for a tick its episode refuses, or overlapping calls
     /// for one swarm; everything else is an answer.
     pub async fn act(
@@ -461,6 +463,7 @@ impl App {
         tick: &SwarmTick,
         deadline: Instant,
         attention: Option<AttentionRequest>,
+        tasking: Tasking,
     ) -> Result<Answer, ServiceError> {
         // The episode's version for the whole call: a new episode takes the
         // serving one, a live episode keeps the one it began on.
@@ -499,7 +502,7 @@ impl App {
                 // The tick goes into the window, no forward runs.
                 let window_fill = self
                     .sessions
-                    .record(tick, &opened.session, deadline)
+                    .record(tick, &tasking, &opened.session, deadline)
                     .await?
                     .map_or(0, |r| r.window_fill as u32);
                 Answer {
@@ -512,7 +515,9 @@ impl App {
             }
             None => {
                 let attend = attention.is_some();
-                let (outcome, window_fill) = self.infer(tick, &opened, deadline, attend).await?;
+                let (outcome, window_fill) = self
+                    .infer(tick, &tasking, &opened, deadline, attend)
+                    .await?;
                 if let Outcome::Failed(why) = &outcome {
                     tracing::error!(swarm = %tick.swarm_id, %why, "model failed; answering with the fallback");
                 }
@@ -567,6 +572,7 @@ impl App {
     async fn infer(
         &self,
         tick: &SwarmTick,
+        tasking: &Tasking,
         opened: &Opened,
         deadline: Instant,
         attend: bool,
@@ -582,7 +588,7 @@ impl App {
         };
         let Some(r) = self
             .sessions
-            .record(tick, &opened.session, deadline)
+            .record(tick, tasking, &opened.session, deadline)
             .await?
         else {
             tracing::debug!(swarm = %tick.swarm_id, "session busy past the deadline; fallback, tick not recorded");

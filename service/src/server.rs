@@ -134,7 +134,11 @@ impl PolicyApi {
             budget = budget.min(t.saturating_sub(Duration::from_millis(cfg.deadline_margin_ms)));
         }
         let attention = convert::attention_request(&req)?;
-        let answer = self.app.act(&tick, start + budget, attention).await?;
+        let tasking = convert::tasking_request(&req, &tick, &cfg.limits)?;
+        let answer = self
+            .app
+            .act(&tick, start + budget, attention, tasking)
+            .await?;
         Ok((tick, answer))
     }
 }

@@ -30,6 +30,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use domain::tactics::Tasking;
 use domain::SwarmTick;
 use policy::state::SwarmState;
 
@@ -294,7 +295,8 @@ impl Sessions {
     }
 
     /// Records `tick` (validated against its episode by the guard) in the
-    /// session's model state. Waits for the session at most until
+    /// session's model state, its tactical modality drawn under the fleet's
+    /// `tasking` ([`SwarmState::set_tasking`]). Waits for the session at most until
     /// `deadline` (the worker may be computing on it); `Ok(None)` means the
     /// deadline passed first and nothing was recorded. A tick not after the
     /// last one recorded is refused with `Conflict`: only concurrent calls
@@ -302,6 +304,7 @@ impl Sessions {
     pub async fn record(
         &self,
         tick: &SwarmTick,
+        tasking: &Tasking,
         session: &SessionRef,
         deadline: Instant,
     ) -> Result<Option<Recorded>, ServiceError> {
@@ -315,6 +318,7 @@ impl Sessions {
                 tick.tick, s.last_tick
             )));
         }
+        s.state.set_tasking(tasking.clone());
         s.state.observe(tick)?;
         s.last_tick = tick.tick;
         let seq = s.state.ticks();

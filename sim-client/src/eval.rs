@@ -6,11 +6,13 @@
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use serde::Serialize;
+use sim::planner::{OnBoard, PlannerConfig};
 use sim::{Env, EpisodeSummary, MetricsSummary, Scenario};
+use wire::lock;
 
 use crate::client::PolicyClient;
 use crate::convert::EpisodeInfo;
@@ -38,6 +40,35 @@ pub struct EvalConfig {
     pub concurrency: usize,
     /// Draw a progress bar on a terminal.
     pub progress: bool,
+    /// The planner on board, deciding the escorts' tasking that every `Act`
+    /// carries (the policy controller only).
+    pub planner: Option<PlannerConfig>,
+}
+
+/// What the planner on board did over an evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannerSummary {
+    /// Its base doctrine (the one its branches roll, which the served
+    /// actor must imitate).
+    pub doctrine: String,
+    /// Ticks between decisions.
+    pub period_ticks: u64,
+    /// Decisions made (more than the doctrine's own plan on the table).
+    pub decisions: u64,
+    /// Decisions that left the doctrine's own plan.
+    pub departures: u64,
+    /// Decision ticks per tactic the planner identified from the tracks.
+    pub identified: BTreeMap<String, u64>,
+}
+
+impl PlannerSummary {
+    fn add(&mut self, p: &OnBoard) {
+        self.decisions += u64::from(p.decisions());
+        self.departures += u64::from(p.departures());
+        for (t, n) in sim::Tactic::ALL.iter().zip(p.identified_counts()) {
+            *self.identified.entry(t.name().to_string()).or_default() += u64::from(n);
+        }
+    }
 }
 
 /// One opponent's row of the table.
@@ -114,6 +145,9 @@ pub struct EvalReport {
     pub ticks: u64,
     /// Wall-clock time, s.
     pub wall_s: f64,
+    /// What the planner on board did, when one decided the tasking.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub planner: Option<PlannerSummary>,
 }
 
 struct Job {
@@ -135,6 +169,15 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
     let bar = crate::progress::bar(jobs.len() as u64, "episodes", cfg.progress);
     let run_id = setup::run_id();
     let workers = cfg.concurrency.min(jobs.len());
+    let planned = cfg.planner.as_ref().map(|p| {
+        Arc::new(Mutex::new(PlannerSummary {
+            doctrine: p.doctrine_name().to_string(),
+            period_ticks: p.period_ticks,
+            decisions: 0,
+            departures: 0,
+            identified: BTreeMap::new(),
+        }))
+    });
     let mut handles = Vec::with_capacity(workers);
     for w in 0..workers {
         let jobs = jobs.clone();
@@ -142,6 +185,7 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
         let cfg = cfg.clone();
         let client = client.clone();
         let bar = bar.clone();
+        let planned = planned.clone();
         let swarm_id = format!("eval-{run_id}-{w}");
         handles.push(tokio::spawn(async move {
             let mut envs: BTreeMap<usize, Env> = BTreeMap::new();
@@ -161,6 +205,9 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
                 };
                 env.reset(seed);
                 let mut driver = Driver::new(cfg.controller, &scenario, seed, client.as_ref())?;
+                if let Some(p) = &cfg.planner {
+                    driver = driver.planning(OnBoard::new(&scenario, p.clone())?)?;
+                }
                 let info = EpisodeInfo {
                     index: j as u64,
                     seed,
@@ -176,6 +223,9 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
                 };
                 let f = run_episode(env, &mut driver, info, cfg.max_ticks, &mut NoObserver).await?;
                 bar.inc(1);
+                if let (Some(p), Some(s)) = (driver.planner(), &planned) {
+                    lock(s).add(p);
+                }
                 done.push((job.opponent, job.k, f));
             }
             anyhow::Ok(done)
@@ -231,6 +281,7 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
         act_latency: LatencySummary::from_us(&tally.latency_us),
         ticks,
         wall_s: t0.elapsed().as_secs_f64(),
+        planner: planned.map(|p| lock(&p).clone()),
     })
 }
 
@@ -253,9 +304,13 @@ pub fn render(r: &EvalReport) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "# eval: {} scenario, controller {}, {} episodes per opponent, seed {}{}; 95% intervals",
+        "# eval: {} scenario, controller {}{}, {} episodes per opponent, seed {}{}; 95% intervals",
         r.scenario,
         r.controller,
+        r.planner
+            .as_ref()
+            .map(|p| format!(" following the planner on board ({})", p.doctrine))
+            .unwrap_or_default(),
         r.episodes_per_opponent,
         r.seed,
         r.max_ticks
@@ -313,6 +368,24 @@ pub fn render(r: &EvalReport) -> String {
     } else {
         let errs: Vec<String> = r.errors.iter().map(|(e, n)| format!("{e} {n}")).collect();
         let _ = writeln!(s, "errors: {}", errs.join(", "));
+    }
+    if let Some(p) = &r.planner {
+        let named: Vec<String> = p
+            .identified
+            .iter()
+            .filter(|(_, n)| **n > 0)
+            .map(|(t, n)| format!("{t} {n}"))
+            .collect();
+        let _ = writeln!(
+            s,
+            "planner on board: {} decisions (one every {} ticks while a threat is engaged), {} \
+             leaving the doctrine's own plan; tactic identified from the tracks at decision \
+             ticks: {}",
+            p.decisions,
+            p.period_ticks,
+            p.departures,
+            named.join(", ")
+        );
     }
     let _ = writeln!(
         s,

@@ -17,6 +17,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use service::spawn::InProcess;
+use sim::planner::PlannerConfig;
 use sim::{Baseline, Scenario};
 use sim_client::client::{default_checkpoint, PolicyClient};
 use sim_client::runner::ControllerKind;
@@ -152,6 +153,17 @@ struct EpisodeArgs {
     /// No progress bar.
     #[arg(long)]
     no_progress: bool,
+    /// Run the planner on board beside the service (the policy controller
+    /// only): every 5 s it rolls the simulator from the fleet's picture
+    /// (its own boats, the chart, and the attackers only as its fused
+    /// tracks, their tactic identified from the track history) over the
+    /// doctrine's decisions, and every `Act` carries the tasking it chose,
+    /// which the actor follows. The value is the base doctrine its
+    /// rollouts fly, the one the served checkpoint's actor imitates (its
+    /// manifest's `tactics.doctrine`): `tuned` (the bundled checkpoint) or
+    /// `tuned-charted`.
+    #[arg(long, value_name = "DOCTRINE")]
+    planner: Option<String>,
     #[command(flatten)]
     server: ServerArgs,
 }
@@ -159,6 +171,22 @@ struct EpisodeArgs {
 impl EpisodeArgs {
     fn scenario(&self) -> anyhow::Result<Scenario> {
         load_scenario(&self.scenario, &self.server)
+    }
+
+    /// The planner on board of `--planner DOCTRINE`, for the policy
+    /// controller only.
+    fn planner(&self, controller: ControllerKind) -> anyhow::Result<Option<PlannerConfig>> {
+        let Some(doctrine) = &self.planner else {
+            return Ok(None);
+        };
+        anyhow::ensure!(
+            controller == ControllerKind::Policy,
+            "--planner needs the policy controller (--server URL or --spawn): the planner's \
+             tasking goes to the service with each Act"
+        );
+        let p = PlannerConfig::on_board_named(doctrine)
+            .context("--planner names the doctrine the served checkpoint imitates")?;
+        Ok(Some(p))
     }
 
     fn controller(&self) -> anyhow::Result<ControllerKind> {
@@ -363,6 +391,7 @@ async fn cmd_eval(a: EvalArgs) -> anyhow::Result<()> {
                 std::thread::available_parallelism().map_or(2, |n| n.get())
             }),
         progress: !a.ep.no_progress,
+        planner: a.ep.planner(controller)?,
     };
     let report = eval::run(&cfg, clients.into_iter().next()).await?;
     print!("{}", eval::render(&report));
@@ -400,6 +429,7 @@ async fn cmd_record(a: RecordArgs) -> anyhow::Result<()> {
             top_entities: a.attention_top,
             per_head: true,
         }),
+        planner: a.ep.planner(controller)?,
     };
     let done = record::run(&cfg, &a.out, clients.into_iter().next()).await?;
     for f in &done {

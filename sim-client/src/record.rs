@@ -228,6 +228,9 @@ pub struct RecordConfig {
     /// Ask the policy for its attention on every tick: it is recorded in
     /// each `/picket/action` answer and drawn in the scene.
     pub attention: Option<pb::AttentionRequest>,
+    /// The planner on board (the policy controller only): every recorded
+    /// `/picket/observation` carries the tasking its `Act` sent.
+    pub planner: Option<sim::planner::PlannerConfig>,
 }
 
 /// Records `cfg.episodes` episodes to `path`, one after another as one
@@ -246,6 +249,9 @@ pub async fn run(
     meta.insert("seed".to_string(), cfg.seed.to_string());
     meta.insert("episodes".to_string(), cfg.episodes.to_string());
     meta.insert("attention".to_string(), cfg.attention.is_some().to_string());
+    if let Some(p) = &cfg.planner {
+        meta.insert("planner".to_string(), p.doctrine_name().to_string());
+    }
     let names: Vec<&str> = cfg.opponents.iter().map(|o| o.name).collect();
     meta.insert("opponents".to_string(), names.join(","));
     rec.metadata("picket.recording", meta)?;
@@ -261,6 +267,9 @@ pub async fn run(
         let mut driver =
             crate::runner::Driver::new(cfg.controller, &scenario, seed, client.as_ref())?
                 .asking_attention(cfg.attention);
+        if let Some(p) = &cfg.planner {
+            driver = driver.planning(sim::planner::OnBoard::new(&scenario, p.clone())?)?;
+        }
         let info = EpisodeInfo {
             index: k,
             seed,

@@ -1,5 +1,6 @@
 //! Who drives the escorts ([`Driver`]: a scripted/random/no-escort baseline
-//! in-process, or the policy service over gRPC) and the loop that runs one
+//! in-process, or the policy service over gRPC, its tasking decided by the
+//! planner on board when there is one) and the loop that runs one
 //! episode with it ([`run_episode`]), telling an [`Observer`] (the MCAP
 //! recorder, or nothing) every observation, action and transition, and
 //! tallying what the service answered ([`ServiceTally`]).
@@ -8,6 +9,7 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use domain::Action;
+use sim::planner::OnBoard;
 use sim::{Baseline, Env, EpisodeSummary, EscortController, StepResult};
 
 use crate::client::PolicyClient;
@@ -44,12 +46,16 @@ pub enum Driver {
         name: &'static str,
     },
     /// The policy service; every `Act` asks for the policy's attention
-    /// when `attention` is set.
+    /// when `attention` is set, and carries the tasking of the planner on
+    /// board when there is one.
     Remote {
         /// The client.
         client: PolicyClient,
         /// What each call asks of the policy's attention.
         attention: Option<pb::AttentionRequest>,
+        /// The fleet's planner for this episode ([`sim::planner::OnBoard`]):
+        /// every tick's `Act` sends the tasking it has in force.
+        planner: Option<Box<OnBoard>>,
     },
 }
 
@@ -93,8 +99,49 @@ impl Driver {
                     .ok_or_else(|| anyhow::anyhow!("the policy controller needs a server"))?
                     .clone(),
                 attention: None,
+                planner: None,
             },
         })
+    }
+
+    /// The same driver with the planner on board deciding the escorts'
+    /// tasking (a local controller follows its own doctrine: refused).
+    pub fn planning(mut self, planner: OnBoard) -> anyhow::Result<Driver> {
+        match &mut self {
+            Driver::Remote { planner: p, .. } => *p = Some(Box::new(planner)),
+            Driver::Local { name, .. } => anyhow::bail!(
+                "the planner on board sends its tasking with each Act to the policy \
+                 service; the in-process {name} controller cannot follow it"
+            ),
+        }
+        Ok(self)
+    }
+
+    /// The planner on board, if this driver has one.
+    pub fn planner(&self) -> Option<&OnBoard> {
+        match self {
+            Driver::Remote { planner, .. } => planner.as_deref(),
+            Driver::Local { .. } => None,
+        }
+    }
+
+    /// The tasking this tick's `Act` carries: the planner's in force at the
+    /// current tick of `env` (deciding first when a decision is due, on
+    /// this thread: a decision rolls the simulator for about 0.2 s of one
+    /// core, so it runs where blocking is allowed), or none.
+    pub fn tasking(&mut self, env: &Env) -> Option<pb::Tasking> {
+        let Driver::Remote {
+            planner: Some(p), ..
+        } = self
+        else {
+            return None;
+        };
+        let mut decide = || p.tasking(env).clone();
+        let t = match tokio::runtime::Handle::current().runtime_flavor() {
+            tokio::runtime::RuntimeFlavor::CurrentThread => decide(),
+            _ => tokio::task::block_in_place(decide),
+        };
+        convert::tasking_to_proto(&t)
     }
 
     /// The same driver, asking for the policy's attention with every `Act`
@@ -120,7 +167,9 @@ impl Driver {
                 let resp = convert::local_response(tick, &req.swarm_id, &actions, name, us);
                 Ok((resp, actions))
             }
-            Driver::Remote { client, attention } => {
+            Driver::Remote {
+                client, attention, ..
+            } => {
                 let mut req = req;
                 req.attention = *attention;
                 let resp = client.act(req).await?;
@@ -293,8 +342,8 @@ pub async fn run_episode<O: Observer + ?Sized>(
     let n = env.config().num_escorts;
     let mut truncated = false;
     loop {
-        let tick = env.observation();
-        let req = convert::act_request(tick, &info.swarm_id, &info.episode_id);
+        let mut req = convert::act_request(env.observation(), &info.swarm_id, &info.episode_id);
+        req.tasking = driver.tasking(env);
         observer.observation(env, &req)?;
         let tick = env.observation();
         let t0 = Instant::now();

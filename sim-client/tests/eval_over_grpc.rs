@@ -45,6 +45,7 @@ async fn eval_drives_episodes_through_the_service() {
         max_ticks: Some(40),
         concurrency: 4,
         progress: false,
+        planner: None,
     };
     let r = eval::run(&cfg, Some(client)).await.expect("eval over gRPC");
     let ticks = 2 * 3 * 40;
@@ -84,6 +85,53 @@ async fn eval_drives_episodes_through_the_service() {
     svc.shutdown().await.unwrap();
 }
 
+/// `eval --planner`: the planner on board decides beside the service and
+/// every `Act` carries its tasking; the service answers every tick with
+/// the policy, and the report says what the planner did.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn eval_with_the_planner_on_board_sends_its_tasking() {
+    let (svc, client) = service().await;
+    // Cheap settings (a debug build): one future, rollouts cut 50 ticks
+    // past the period.
+    let planner = sim::planner::PlannerConfig {
+        reseeds: 1,
+        horizon_ticks: Some(75),
+        ..sim::planner::PlannerConfig::on_board(false)
+    };
+    let cfg = EvalConfig {
+        scenario: sim::Scenario::resolve(sim::Preset::V4v3.name()).unwrap(),
+        opponents: Opponent::parse_list("decoy-flank").unwrap(),
+        episodes: 2,
+        seed: 8,
+        controller: ControllerKind::Policy,
+        max_ticks: Some(400),
+        concurrency: 2,
+        progress: false,
+        planner: Some(planner),
+    };
+    let r = eval::run(&cfg, Some(client)).await.expect("eval over gRPC");
+    assert!(r.errors.is_empty(), "errors: {:?}", r.errors);
+    assert_eq!(r.missing_model_version, 0);
+    let p = r
+        .planner
+        .as_ref()
+        .expect("the report says what the planner did");
+    assert_eq!(p.doctrine, "tuned");
+    assert!(p.decisions > 0, "no decision in 2 x 400 ticks: {p:?}");
+    assert!(p.departures <= p.decisions);
+    // One identification per decision tick (every 25 ticks of each episode).
+    let identified: u64 = p.identified.values().sum();
+    assert!(identified >= p.decisions && identified <= 2 * 16, "{p:?}");
+    let text = eval::render(&r);
+    assert!(
+        text.contains("following the planner on board (tuned)"),
+        "{text}"
+    );
+    assert!(text.contains("planner on board:"), "{text}");
+    assert_eq!(svc.app.live_sessions(), 0);
+    svc.shutdown().await.unwrap();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_recording_carries_the_served_actions() {
     let (svc, client) = service().await;
@@ -99,6 +147,7 @@ async fn a_recording_carries_the_served_actions() {
         max_ticks: Some(25),
         progress: false,
         attention: None,
+        planner: None,
     };
     let done = sim_client::record::run(&cfg, &path, Some(client))
         .await
@@ -143,6 +192,7 @@ async fn a_recording_with_attention_is_drawn_in_the_scene_and_the_plot() {
             top_entities: 3,
             per_head: true,
         }),
+        planner: None,
     };
     sim_client::record::run(&cfg, &path, Some(client))
         .await

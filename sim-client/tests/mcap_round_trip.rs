@@ -32,6 +32,7 @@ fn config(episodes: u64) -> RecordConfig {
         max_ticks: Some(TICKS),
         progress: false,
         attention: None,
+        planner: None,
     }
 }
 

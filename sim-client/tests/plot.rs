@@ -27,6 +27,7 @@ async fn a_full_episode_plots_with_its_interceptions() {
         max_ticks: None,
         progress: false,
         attention: None,
+        planner: None,
     };
     let done = record::run(&cfg, &mcap, None).await.unwrap();
     let rec = replay::read_file(&mcap, Decode::WithoutScenes).unwrap();

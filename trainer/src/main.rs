@@ -1068,19 +1068,15 @@ fn main() -> anyhow::Result<()> {
                 planner: trainer::planner::PlannerConfig {
                     period_ticks: period,
                     reseeds,
-                    candidates: trainer::plans::Candidate::parse_list(&candidates)?,
+                    candidates: trainer::plans::parse_candidates(&candidates)?,
                     margin,
                     horizon_ticks: horizon,
                     damage_weight,
                     state_noise,
                     identify_attackers: attacker_model.as_deref() == Some("identify"),
-                    charted: match doctrine.as_str() {
-                        "tuned" => false,
-                        "tuned-charted" => true,
-                        other => anyhow::bail!(
-                            "unknown --doctrine {other:?}: plan-eval rolls tuned or tuned-charted"
-                        ),
-                    },
+                    charted: sim::planner::PlannerConfig::on_board_named(&doctrine)
+                        .context("--doctrine")?
+                        .charted,
                     attacker_model: attacker_model
                         .filter(|name| name != "identify")
                         .map(|name| {
@@ -1188,7 +1184,7 @@ fn main() -> anyhow::Result<()> {
                 holdout,
                 seed,
                 period_ticks: period,
-                candidates: trainer::plans::Candidate::parse_list(&candidates)?,
+                candidates: trainer::plans::parse_candidates(&candidates)?,
                 margin,
             };
             let r = trainer::selector::fit(&files, config, &out)?;

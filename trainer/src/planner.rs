@@ -32,129 +32,14 @@ use std::sync::Mutex;
 
 use anyhow::{ensure, Context};
 
-use crate::plans::{options, pick_over_doctrine};
 use crate::plans::{Candidate, Label};
 use domain::tactics::{Doctrine, Role, Tasking};
 use serde::{Deserialize, Serialize};
 use sim::metrics::{mean_interval, wilson};
+pub use sim::planner::{Identifier, PlannerConfig};
 use sim::{
-    episode_seed, Env, EpisodeSummary, EscortController, Opponent, Outcome, Preset, ScenarioConfig,
-    ScriptedEscort,
+    episode_seed, Env, EpisodeSummary, Opponent, Outcome, Preset, ScenarioConfig, ScriptedEscort,
 };
-
-/// How the planner decides (also the `trainer plan-eval` options).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PlannerConfig {
-    /// Ticks between decisions, D (25 ticks = 5 s at 5 Hz).
-    pub period_ticks: u64,
-    /// Futures each candidate is rolled over, M (shared by all candidates).
-    pub reseeds: usize,
-    /// The kinds of plan put against the doctrine.
-    pub candidates: Vec<Candidate>,
-    /// A candidate replaces the doctrine only when its mean score beats the
-    /// doctrine's by more than this.
-    pub margin: f64,
-    /// Ticks a rollout runs past its decision at most (`None`: to the end).
-    pub horizon_ticks: Option<u64>,
-    /// A rollout's score is `win - damage_weight * damage / threshold`.
-    pub damage_weight: f64,
-    /// How well the planner knows the attackers: each branch starts with
-    /// every live attacker's position, heading and speed perturbed by this
-    /// many of the radar's 1-sigma errors (at the attacker's range from the
-    /// nearest escort, times the scenario's noise multiplier), drawn per
-    /// future. 0: the true state, the clairvoyant ceiling; 1: about what
-    /// one radar return tells the fleet.
-    #[serde(default)]
-    pub state_noise: f64,
-    /// What the branches' attackers do: `None`, the episode's own opponent
-    /// with its hidden state (its tactic, timers and roles); or a rule
-    /// tactic the planner assumes, knowing nothing of the real one (what a
-    /// planner on board, with only the observation, could roll).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub attacker_model: Option<sim::Tactic>,
-    /// The branches' attackers are the fleet's fused tracks at the
-    /// decision (position and velocity as the escorts observe them), each
-    /// put in the place of the nearest live attacker; an attacker no track
-    /// stands for is left out of the branch. With an `attacker_model`, the
-    /// branch holds only what a planner on board could know of the raid.
-    #[serde(default)]
-    pub from_tracks: bool,
-    /// The branches' attackers fly the rule tactic that has best predicted
-    /// the fleet's tracks so far this episode ([`Identifier`]), chosen
-    /// afresh at every decision: the opponent model a planner on board
-    /// picks from the track history. Needs `from_tracks`, and excludes a
-    /// fixed `attacker_model`.
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub identify_attackers: bool,
-    /// The base doctrine, in the real episode and in every branch, steers
-    /// clear of the chart ([`Doctrine::tuned_charted`]) rather than being
-    /// the tuned doctrine alone.
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub charted: bool,
-}
-
-impl PlannerConfig {
-    /// The base doctrine the planner departs from.
-    pub fn doctrine(&self) -> Doctrine {
-        if self.charted {
-            Doctrine::tuned_charted()
-        } else {
-            Doctrine::tuned()
-        }
-    }
-
-    /// Refuses settings that cannot plan.
-    pub fn validate(&self) -> anyhow::Result<()> {
-        ensure!(
-            self.period_ticks > 0,
-            "period must be at least 1 tick (D = 0 would never let a plan act)"
-        );
-        ensure!(
-            self.reseeds > 0,
-            "reseeds must be at least 1 (M = 0 rolls no future to score a plan by)"
-        );
-        ensure!(
-            !self.candidates.is_empty(),
-            "no candidates (K = 0): give at least one of {}",
-            Candidate::ALL.map(Candidate::name).join(", ")
-        );
-        ensure!(
-            self.margin.is_finite() && self.margin >= 0.0,
-            "margin must be a finite number >= 0, not {}",
-            self.margin
-        );
-        ensure!(
-            self.state_noise.is_finite() && self.state_noise >= 0.0,
-            "state noise must be a finite number >= 0, not {}",
-            self.state_noise
-        );
-        ensure!(
-            self.damage_weight.is_finite() && self.damage_weight >= 0.0,
-            "damage weight must be a finite number >= 0, not {}",
-            self.damage_weight
-        );
-        if self.identify_attackers {
-            ensure!(
-                self.from_tracks,
-                "identifying the attackers' tactic needs --from-tracks: the \
-                 identification predicts the fleet's tracks"
-            );
-            ensure!(
-                self.attacker_model.is_none(),
-                "identifying the attackers' tactic and a fixed attacker model \
-                 exclude each other"
-            );
-        }
-        if let Some(h) = self.horizon_ticks {
-            ensure!(
-                h >= self.period_ticks,
-                "horizon ({h} ticks) must be at least the period ({} ticks)",
-                self.period_ticks
-            );
-        }
-        Ok(())
-    }
-}
 
 /// How far before a leak the taxonomy looks at the tasks, ticks (10 s):
 /// at the leak itself the leaker is the closest threat, so the doctrine
@@ -353,213 +238,6 @@ pub struct CellFile {
     pub episodes: Vec<EpisodeRecord>,
 }
 
-/// The planner's rollout score of an ended (or cut) branch.
-fn score(summary: &EpisodeSummary, cfg: &ScenarioConfig, damage_weight: f64) -> f64 {
-    let win = f64::from(u8::from(summary.outcome == Some(Outcome::Success)));
-    win - damage_weight * f64::from(summary.damage / cfg.engagement.damage_threshold)
-}
-
-/// Perturbs every live attacker of `env` by `k` radar sigmas (position at
-/// its range from the nearest escort; heading and speed by the radar's
-/// velocity sigma), drawn from `seed`, and rebuilds the observations.
-fn blur_attackers(env: &mut Env, k: f32, seed: u64) {
-    use rand::SeedableRng;
-    use rand_distr::{Distribution, StandardNormal};
-    let sensors = &env.config().sensors;
-    let radar = sensors.radar;
-    let k = k * sensors.noise_multiplier;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0x5eed_b1a7);
-    let mut n = move || -> f32 { StandardNormal.sample(&mut rng) };
-    let w = env.world_mut();
-    let escorts: Vec<_> = w.escorts.iter().map(|e| e.position).collect();
-    for a in w.attackers.iter_mut().filter(|a| a.alive) {
-        let range = escorts
-            .iter()
-            .map(|e| e.distance(a.boat.position))
-            .fold(f32::INFINITY, f32::min);
-        let sp = k * (radar.position_sigma_m + radar.position_sigma_per_m * range);
-        let sv = k * radar.velocity_sigma_mps;
-        a.boat.position.x += sp * n();
-        a.boat.position.y += sp * n();
-        a.boat.speed = (a.boat.speed + sv * n()).max(0.0);
-        a.boat.heading += sv * n() / a.boat.speed.max(1.0);
-    }
-    env.refresh_observation();
-}
-
-/// Replaces the live attackers of `env` by its escorts' fused tracks:
-/// each track, closest first, takes the place of the nearest live attacker
-/// not yet taken (its position, and heading and speed through the water
-/// from the track's velocity less the current); a live attacker no track
-/// stands for is left out (marked sunk in the branch). Returns which
-/// attacker each track became, as (track id, attacker index).
-fn attackers_from_tracks(env: &mut Env) -> Vec<(u32, usize)> {
-    let tracks = env.observation().attackers.clone();
-    let w = env.world_mut();
-    let current = w.current;
-    let mut taken = vec![false; w.attackers.len()];
-    let mut became = Vec::with_capacity(tracks.len());
-    for t in &tracks {
-        let nearest = w
-            .attackers
-            .iter()
-            .enumerate()
-            .filter(|(j, a)| a.alive && !taken[*j])
-            .min_by(|(_, a), (_, b)| {
-                let da = (a.boat.position.x - t.position.x).hypot(a.boat.position.y - t.position.y);
-                let db = (b.boat.position.x - t.position.x).hypot(b.boat.position.y - t.position.y);
-                da.total_cmp(&db)
-            })
-            .map(|(j, _)| j);
-        let Some(j) = nearest else { continue };
-        taken[j] = true;
-        became.push((t.track_id, j));
-        let b = &mut w.attackers[j].boat;
-        b.position.x = t.position.x;
-        b.position.y = t.position.y;
-        b.velocity.x = t.velocity.x;
-        b.velocity.y = t.velocity.y;
-        let (wx, wy) = (t.velocity.x - current.x, t.velocity.y - current.y);
-        b.heading = wy.atan2(wx);
-        b.speed = wx.hypot(wy);
-    }
-    for (a, seen) in w.attackers.iter_mut().zip(&taken) {
-        if a.alive && !seen {
-            a.alive = false;
-        }
-    }
-    env.refresh_observation();
-    became
-}
-
-/// Steps `env` with `escort` for `ticks` ticks, or to the episode's end.
-fn advance(env: &mut Env, escort: &mut ScriptedEscort, ticks: u64) {
-    let mut actions = Vec::new();
-    for _ in 0..ticks {
-        if env.outcome().is_some() {
-            return;
-        }
-        escort.act_into(env.observation(), &mut actions);
-        env.step(&actions);
-    }
-}
-
-/// How much of a tactic's past prediction errors a decision keeps: the
-/// errors of about the last five periods count, so an opponent that
-/// switches tactic (the adaptive one) is followed.
-const IDENTIFY_MEMORY: f64 = 0.8;
-
-/// A prediction further off than this counts as this far, m (a track
-/// re-associated or an attacker the branch lost does not swamp the rest).
-const IDENTIFY_MISS_M: f32 = 300.0;
-
-/// The planner's opponent model on board: which rule tactic the raid
-/// flies, judged by prediction. At each decision it takes the world it
-/// kept at the previous one, replaces the attackers by that decision's
-/// tracks, rolls each of [`sim::Tactic::ALL`] (on the mission clock,
-/// [`sim::RuleOpponent::on_mission_clock`]) for the period just past
-/// with the escorts under the tasking they were given, and compares where
-/// each put the tracked attackers with where the tracks are now (squared
-/// distance per track, capped at [`IDENTIFY_MISS_M`]). The errors add up
-/// over the episode, older ones discounted by [`IDENTIFY_MEMORY`]; the
-/// tactic with the least is the model. Only the fleet's own tracks and
-/// orders enter, never the attackers' truth.
-#[derive(Clone, Default)]
-pub struct Identifier {
-    /// The episode at the last decision and the escort as tasked then.
-    last: Option<(Env, ScriptedEscort)>,
-    /// Per tactic of [`sim::Tactic::ALL`], the discounted squared error.
-    error: [f64; sim::Tactic::ALL.len()],
-}
-
-impl Identifier {
-    /// Scores every tactic on the period since the last decision.
-    fn update(&mut self, env: &Env) {
-        let Some((then, escort)) = self.last.take() else {
-            return;
-        };
-        let ticks = env.world().tick - then.world().tick;
-        let seen = &env.observation().attackers;
-        let future = episode_seed(env.seed() ^ 0x1de7_71f1, then.world().tick);
-        for (k, &tactic) in sim::Tactic::ALL.iter().enumerate() {
-            let mut branch = then.clone();
-            branch.reseed(future);
-            branch.set_attacker_policy(Box::new(sim::RuleOpponent::on_mission_clock(tactic)));
-            let became = attackers_from_tracks(&mut branch);
-            advance(&mut branch, &mut escort.clone(), ticks);
-            let (mut sum, mut n) = (0.0, 0u32);
-            for (id, j) in became {
-                let a = &branch.world().attackers[j];
-                let Some(t) = seen.iter().find(|t| t.track_id == id) else {
-                    continue;
-                };
-                if a.alive {
-                    let miss = (a.boat.position.x - t.position.x)
-                        .hypot(a.boat.position.y - t.position.y)
-                        .min(IDENTIFY_MISS_M);
-                    sum += f64::from(miss * miss);
-                    n += 1;
-                }
-            }
-            let error = if n > 0 { sum / f64::from(n) } else { 0.0 };
-            self.error[k] = IDENTIFY_MEMORY * self.error[k] + error;
-        }
-    }
-
-    /// The tactic that has predicted the tracks best (straight-charge, the
-    /// first, until any evidence).
-    fn tactic(&self) -> sim::Tactic {
-        let best = (0..self.error.len())
-            .min_by(|&a, &b| self.error[a].total_cmp(&self.error[b]))
-            .unwrap_or(0);
-        sim::Tactic::ALL[best]
-    }
-
-    /// Keeps the episode as it is at a decision, with the escort as it has
-    /// just been tasked, for the next decision's scoring.
-    fn remember(&mut self, env: &Env, escort: &ScriptedEscort) {
-        self.last = Some((env.clone(), escort.clone()));
-    }
-}
-
-/// Rolls `tasking` for one period on a branch of `env`, then the doctrine,
-/// and scores the end.
-/// `model`: the rule tactic the branch's attackers fly (on the mission
-/// clock), or `None` for the episode's own opponent.
-fn rollout(
-    env: &Env,
-    escort: &ScriptedEscort,
-    tasking: &Tasking,
-    future: u64,
-    planner: &PlannerConfig,
-    model: Option<sim::Tactic>,
-) -> f64 {
-    let mut branch = env.clone();
-    branch.reseed(future);
-    if let Some(t) = model {
-        branch.set_attacker_policy(Box::new(sim::RuleOpponent::on_mission_clock(t)));
-    }
-    if planner.from_tracks {
-        attackers_from_tracks(&mut branch);
-    }
-    if planner.state_noise > 0.0 {
-        blur_attackers(&mut branch, planner.state_noise as f32, future);
-    }
-    let mut ctrl = escort.clone();
-    ctrl.controller_mut().set_tasking(tasking.clone());
-    let start = branch.world().tick;
-    let stop = planner.horizon_ticks.map_or(u64::MAX, |h| start + h);
-    let mut actions = Vec::new();
-    while branch.outcome().is_none() && branch.world().tick < stop {
-        if branch.world().tick == start + planner.period_ticks {
-            ctrl.controller_mut().set_tasking(Tasking::Doctrine);
-        }
-        ctrl.act_into(branch.observation(), &mut actions);
-        branch.step(&actions);
-    }
-    score(&branch.summary(), env.config(), planner.damage_weight)
-}
-
 /// What chooses the tasking at each decision of a play.
 pub enum Chooser<'a> {
     /// The tuned doctrine alone: no decisions.
@@ -615,7 +293,7 @@ impl Chooser<'_> {
                 labels,
                 identifier,
             } => {
-                let model = attacker_model(config, identifier, env);
+                let model = identifier.model(config, env);
                 plan(env, escort, config, model, labels.as_deref_mut())
             }
             Chooser::Selector(s) => s.choose(env.observation(), escort),
@@ -625,7 +303,7 @@ impl Chooser<'_> {
                 labels,
                 identifier,
             } => {
-                let model = attacker_model(config, identifier, env);
+                let model = identifier.model(config, env);
                 plan(env, escort, config, model, Some(labels));
                 selector.choose(env.observation(), escort)
             }
@@ -662,22 +340,8 @@ impl Chooser<'_> {
     }
 }
 
-/// The tactic a decision's branches fly: the identified one, the fixed
-/// model, or `None` for the episode's own opponent.
-fn attacker_model(
-    config: &PlannerConfig,
-    identifier: &mut Identifier,
-    env: &Env,
-) -> Option<sim::Tactic> {
-    if config.identify_attackers {
-        identifier.update(env);
-        Some(identifier.tactic())
-    } else {
-        config.attacker_model
-    }
-}
-
-/// The planner's decision: every option rolled over the same futures.
+/// The planner's decision ([`sim::planner::decide`]), written to `labels`
+/// when given.
 fn plan(
     env: &Env,
     escort: &ScriptedEscort,
@@ -685,39 +349,23 @@ fn plan(
     model: Option<sim::Tactic>,
     labels: Option<&mut Vec<Label>>,
 ) -> Option<(Tasking, Option<Candidate>)> {
-    let obs = env.observation();
-    let mut options = options(obs, escort, &planner.candidates);
-    if options.len() <= 1 {
-        return None;
-    }
-    let tick = env.world().tick;
-    let futures: Vec<u64> = (0..planner.reseeds as u64)
-        .map(|m| episode_seed(env.seed() ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15), m))
-        .collect();
-    let means: Vec<f64> = options
-        .iter()
-        .map(|o| {
-            futures
-                .iter()
-                .map(|&f| rollout(env, escort, &o.tasking, f, planner, model))
-                .sum::<f64>()
-                / futures.len() as f64
-        })
-        .collect();
+    let d = sim::planner::decide(env, escort, planner, model)?;
     if let Some(labels) = labels {
+        let obs = env.observation();
         labels.push(Label {
             seed: env.seed(),
-            tick,
-            kinds: options.iter().map(|o| o.kind).collect(),
-            features: options
+            tick: env.world().tick,
+            kinds: d.options.iter().map(|o| o.kind).collect(),
+            features: d
+                .options
                 .iter()
-                .map(|o| crate::plans::features(obs, escort.doctrine(), &options[0].picture, o))
+                .map(|o| crate::plans::features(obs, escort.doctrine(), &d.options[0].picture, o))
                 .collect(),
-            means: means.clone(),
+            means: d.means.clone(),
         });
     }
-    let o = options.swap_remove(pick_over_doctrine(&means, planner.margin));
-    Some((o.tasking, o.kind))
+    let o = d.plan();
+    Some((o.tasking.clone(), o.kind))
 }
 
 /// Who steers the escorts of a play.
@@ -1294,6 +942,7 @@ pub fn render(cells: &[CellFile]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use sim::EscortController;
 
     #[test]
     fn mcnemar_matches_known_values() {
@@ -1306,17 +955,10 @@ mod tests {
 
     fn config() -> PlannerConfig {
         PlannerConfig {
-            period_ticks: 25,
             reseeds: 2,
-            candidates: Candidate::ALL.to_vec(),
-            margin: 0.05,
-            horizon_ticks: None,
-            damage_weight: 0.5,
-            state_noise: 0.0,
-            attacker_model: None,
             from_tracks: false,
             identify_attackers: false,
-            charted: false,
+            ..PlannerConfig::on_board(false)
         }
     }
 
@@ -1366,107 +1008,6 @@ mod tests {
         assert!(refusal(&both).contains("exclude"));
     }
 
-    /// The tactic the identifier settles on over the first `ticks` of the
-    /// episode of `seed` against `tactic`, the escorts on the tuned
-    /// doctrine, a decision every 25 ticks.
-    fn identify(tactic: sim::Tactic, seed: u64, ticks: u64) -> sim::Tactic {
-        let mut cfg = Preset::V4v3.config();
-        cfg.opponent = sim::OpponentConfig::Rule(tactic);
-        let mut env = Env::new(cfg.clone(), seed).unwrap();
-        let mut escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
-        let mut identifier = Identifier::default();
-        let mut actions = Vec::new();
-        while env.world().tick < ticks && env.outcome().is_none() {
-            if env.world().tick.is_multiple_of(25) {
-                identifier.update(&env);
-                identifier.remember(&env, &escort);
-            }
-            escort.act_into(env.observation(), &mut actions);
-            env.step(&actions);
-        }
-        identifier.tactic()
-    }
-
-    #[test]
-    fn the_identifier_tells_the_ring_and_the_dodging_charge_from_a_straight_charge() {
-        // 40 s in, a ring holding 1.6 km out and a straight charge differ
-        // by hundreds of metres a period; the dodging charge only shows
-        // once escorts come near, a minute and a half in.
-        assert_eq!(
-            identify(sim::Tactic::CirclePatrol, 21, 200),
-            sim::Tactic::CirclePatrol
-        );
-        assert_eq!(
-            identify(sim::Tactic::EvasiveCharge, 22, 450),
-            sim::Tactic::EvasiveCharge
-        );
-        let straight = identify(sim::Tactic::StraightCharge, 23, 450);
-        assert!(
-            matches!(straight, sim::Tactic::StraightCharge | sim::Tactic::Pack),
-            "a straight charge was taken for {straight:?}"
-        );
-    }
-
-    #[test]
-    fn a_blurred_branch_moves_every_live_attacker_by_about_a_radar_sigma() {
-        let cfg = Preset::V4v3.config();
-        let mut env = Env::new(cfg.clone(), 11).unwrap();
-        let mut escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
-        advance(&mut env, &mut escort, 100);
-        env.world_mut().attackers[0].alive = false;
-        let before = env.world().attackers.clone();
-        let mut branch = env.clone();
-        blur_attackers(&mut branch, 1.0, 5);
-        let radar = cfg.sensors.radar;
-        for (a, b) in before.iter().zip(&branch.world().attackers) {
-            let moved = a.boat.position.distance(b.boat.position);
-            if a.alive {
-                // Two axes of at most 15 m + 1% of some kilometres, 1 sigma each.
-                assert!(
-                    moved > 0.0 && moved < 8.0 * (radar.position_sigma_m + 40.0),
-                    "{moved}"
-                );
-            } else {
-                assert_eq!(moved, 0.0, "a neutralized attacker stays where it sank");
-            }
-        }
-        // The same seed blurs the same way; the episode itself is untouched.
-        let mut again = env.clone();
-        blur_attackers(&mut again, 1.0, 5);
-        assert_eq!(again.world().attackers, branch.world().attackers);
-        assert_eq!(env.world().attackers, before);
-    }
-
-    #[test]
-    fn a_branch_from_the_tracks_holds_the_tracked_attackers_where_the_escorts_see_them() {
-        let cfg = Preset::V4v3.config();
-        let mut env = Env::new(cfg.clone(), 12).unwrap();
-        let mut escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
-        advance(&mut env, &mut escort, 150);
-        let tracks = env.observation().attackers.clone();
-        assert!(!tracks.is_empty(), "the raid is tracked by now");
-        let truth = env.world().attackers.clone();
-        let mut branch = env.clone();
-        attackers_from_tracks(&mut branch);
-        let live: Vec<_> = branch
-            .world()
-            .attackers
-            .iter()
-            .filter(|a| a.alive)
-            .collect();
-        assert!(live.len() <= tracks.len());
-        for a in &live {
-            assert!(
-                tracks.iter().any(|t| t.position.x == a.boat.position.x
-                    && t.position.y == a.boat.position.y),
-                "a live attacker of the branch stands where a track is"
-            );
-        }
-        // The branch holds the tracks, not the truth; the episode keeps the truth.
-        assert_ne!(branch.world().attackers, truth);
-        assert_eq!(env.world().attackers, truth);
-    }
-
     #[test]
     fn with_no_candidate_that_wins_the_planner_plays_the_doctrine() {
         // An infinite margin never departs: the planner's play is the
@@ -1512,6 +1053,48 @@ mod tests {
             assert_eq!(planner.summary, doctrine.summary);
             assert!(planner.chosen.is_empty());
             assert!(planner.decisions > 0, "nothing was ever considered");
+        }
+    }
+
+    #[test]
+    fn the_planner_on_board_plays_what_plan_eval_measures() {
+        // The fleet's planner (`sim::planner::OnBoard`, what `sim-client
+        // eval --planner` runs beside the service) and plan-eval's planner
+        // from the tracks with the tactic identified are one planner: the
+        // same episode, decision for decision. Cheap settings.
+        let mut cfg = Preset::V4v3.config();
+        cfg.opponent = sim::OpponentConfig::Rule(sim::Tactic::DecoyFlank);
+        let config = PlannerConfig {
+            reseeds: 1,
+            horizon_ticks: Some(75),
+            ..PlannerConfig::on_board(false)
+        };
+        for seed in [5, 6] {
+            let measured = play(
+                &cfg,
+                seed,
+                Doctrine::tuned(),
+                Steering::Doctrine,
+                Chooser::Planner {
+                    config: &config,
+                    labels: None,
+                    identifier: Identifier::default(),
+                },
+            )
+            .unwrap();
+            let mut env = Env::new(cfg.clone(), seed).unwrap();
+            let mut planner = sim::planner::OnBoard::new(&cfg, config.clone()).unwrap();
+            let mut escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
+            let mut actions = Vec::new();
+            while env.outcome().is_none() {
+                let t = planner.tasking(&env).clone();
+                escort.controller_mut().set_tasking(t);
+                escort.act_into(env.observation(), &mut actions);
+                env.step(&actions);
+            }
+            assert_eq!(env.summary(), measured.summary, "seed {seed}");
+            assert_eq!(planner.decisions(), measured.decisions, "seed {seed}");
+            assert!(planner.decisions() > 0);
         }
     }
 }

@@ -1,10 +1,12 @@
 //! `picket.policy.v1` and the domain, both ways: decodes and validates an
 //! `ActRequest` into a [`domain::SwarmTick`] against the [`Limits`] (every
-//! problem is an [`Invalid`] naming the field), encodes ticks and answers
+//! problem is an [`Invalid`] naming the field) and the fleet's tasking
+//! beside it ([`tasking_request`]), encodes ticks and answers
 //! back, and reads answers into domain actions (what clients apply).
 
 use std::collections::HashSet;
 
+use domain::tactics::{Task, Tasking};
 use domain::{
     Action, AttackerKinematics, AttendedEntity, AttentionRequest, Clearance, ContactKind,
     EntityKind, EscortAttention, EscortObservation, FriendlyState, HvuState, Navigation,
@@ -336,6 +338,109 @@ pub fn attention_request(req: &pb::ActRequest) -> Result<Option<AttentionRequest
     }))
 }
 
+/// The fleet's tasking in force at `tick` (already validated by
+/// [`tick_from_request`]): [`Tasking::Doctrine`] when the request sends
+/// none, or one with no plan. Every rank must be below `max_tracks`, every
+/// held task must name one of the tick's escorts, each once.
+pub fn tasking_request(req: &pb::ActRequest, tick: &SwarmTick, limits: &Limits) -> Result<Tasking> {
+    use pb::tasking::Plan;
+    let Some(plan) = req.tasking.as_ref().and_then(|t| t.plan.as_ref()) else {
+        return Ok(Tasking::Doctrine);
+    };
+    match plan {
+        Plan::Ranks(r) => {
+            let engage = r.engage as usize;
+            if engage > limits.max_tracks {
+                return Err(Invalid::new(
+                    "tasking.ranks.engage",
+                    format!(
+                        "{engage} threats to engage, more than max_tracks ({})",
+                        limits.max_tracks
+                    ),
+                ));
+            }
+            at_most(
+                &named("tasking.ranks.seconds"),
+                r.seconds.len(),
+                limits.max_escorts,
+            )?;
+            let mut seconds = Vec::with_capacity(r.seconds.len());
+            for (i, &rank) in r.seconds.iter().enumerate() {
+                let rank = rank as usize;
+                if rank >= limits.max_tracks {
+                    return Err(Invalid::new(
+                        format!("tasking.ranks.seconds[{i}]"),
+                        format!(
+                            "rank {rank} is past the last threat rank ({})",
+                            limits.max_tracks - 1
+                        ),
+                    ));
+                }
+                if seconds.contains(&rank) {
+                    return Err(Invalid::new(
+                        format!("tasking.ranks.seconds[{i}]"),
+                        format!("rank {rank} is given a second twice"),
+                    ));
+                }
+                seconds.push(rank);
+            }
+            Ok(Tasking::Ranks { engage, seconds })
+        }
+        Plan::Held(h) => {
+            at_most(
+                &named("tasking.held.tasks"),
+                h.tasks.len(),
+                tick.escorts.len(),
+            )?;
+            let mut tasks: Vec<Task> = Vec::with_capacity(h.tasks.len());
+            for (i, t) in h.tasks.iter().enumerate() {
+                if !tick.escorts.iter().any(|e| e.escort_id == t.escort_id) {
+                    return Err(Invalid::new(
+                        format!("tasking.held.tasks[{i}].escort_id"),
+                        format!("escort {} is not among the request's escorts", t.escort_id),
+                    ));
+                }
+                if tasks.iter().any(|k| k.escort_id == t.escort_id) {
+                    return Err(Invalid::new(
+                        format!("tasking.held.tasks[{i}].escort_id"),
+                        format!("escort {} is given two tasks", t.escort_id),
+                    ));
+                }
+                tasks.push(Task {
+                    escort_id: t.escort_id,
+                    track_id: t.track_id,
+                    second: t.second,
+                });
+            }
+            Ok(Tasking::Held(tasks))
+        }
+    }
+}
+
+/// The protobuf form of a tasking, as a fleet sends it (`None` for the
+/// doctrine's own rule: the field left unset).
+pub fn tasking_to_proto(t: &Tasking) -> Option<pb::Tasking> {
+    use pb::tasking::Plan;
+    let plan = match t {
+        Tasking::Doctrine => return None,
+        Tasking::Ranks { engage, seconds } => Plan::Ranks(pb::RankTasking {
+            engage: *engage as u32,
+            seconds: seconds.iter().map(|&r| r as u32).collect(),
+        }),
+        Tasking::Held(tasks) => Plan::Held(pb::HeldTasking {
+            tasks: tasks
+                .iter()
+                .map(|k| pb::EscortTask {
+                    escort_id: k.escort_id,
+                    track_id: k.track_id,
+                    second: k.second,
+                })
+                .collect(),
+        }),
+    };
+    Some(pb::Tasking { plan: Some(plan) })
+}
+
 fn entity_kind_to_proto(k: EntityKind) -> pb::EntityKind {
     match k {
         EntityKind::Radar => pb::EntityKind::Radar,
@@ -524,6 +629,7 @@ pub fn request_from_tick(t: &SwarmTick) -> pb::ActRequest {
             })
             .collect(),
         attention: None,
+        tasking: None,
     }
 }
 
@@ -738,5 +844,50 @@ mod tests {
         assert_eq!(mode_label(pb::SwarmMode::Fallback as i32), "FALLBACK");
         assert_eq!(mode_label(99), "UNKNOWN(99)");
         assert_eq!(mode_from_proto(0), None);
+    }
+
+    #[test]
+    fn a_tasking_goes_to_the_wire_and_back_unchanged() {
+        let t = tick();
+        let limits = Limits::default();
+        let plans = [
+            Tasking::Doctrine,
+            Tasking::Ranks {
+                engage: 2,
+                seconds: vec![1, 0],
+            },
+            Tasking::Held(vec![
+                Task {
+                    escort_id: 12,
+                    track_id: 1,
+                    second: false,
+                },
+                Task {
+                    escort_id: 10,
+                    track_id: 1,
+                    second: true,
+                },
+            ]),
+        ];
+        for plan in plans {
+            let mut req = request_from_tick(&t);
+            req.tasking = tasking_to_proto(&plan);
+            assert_eq!(tasking_request(&req, &t, &limits).unwrap(), plan);
+        }
+        let mut req = request_from_tick(&t);
+        req.tasking = Some(pb::Tasking { plan: None });
+        assert_eq!(
+            tasking_request(&req, &t, &limits).unwrap(),
+            Tasking::Doctrine
+        );
+        // An escort the tick does not hold is refused by its place.
+        req.tasking = tasking_to_proto(&Tasking::Held(vec![Task {
+            escort_id: 99,
+            track_id: 1,
+            second: false,
+        }]));
+        let e = tasking_request(&req, &t, &limits).unwrap_err();
+        assert_eq!(e.field, "tasking.held.tasks[0].escort_id");
+        assert!(e.reason.contains("escort 99"), "{e}");
     }
 }

@@ -12,7 +12,8 @@
 # `bf16=target/release/picket-service,--weight-precision,bf16`), except
 # `client:FLAG`, which goes to the client instead (for example
 # `attention=target/release/picket-service,client:--attention`: every `Act`
-# asks for the policy's attention).
+# asks for the policy's attention; `tasked=...,client:--tasking`: every
+# `Act` carries a fleet planner's tasking).
 # TICKS (default 500) calls per phase. The venv is the client test's
 # (target/py/grpc-client-venv, made by tests/python/grpc_client/run.sh).
 set -euo pipefail

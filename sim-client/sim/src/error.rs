@@ -1,5 +1,6 @@
 //! The simulator's one error: a scenario configuration that cannot run
-//! (a field out of range, an unknown preset or opponent name).
+//! (a field out of range, an unknown preset or opponent name), or planner
+//! settings that cannot plan.
 
 /// A configuration that cannot run.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -29,6 +30,9 @@ pub enum ConfigError {
          evasive-charge, adaptive, random-rule, all, learned, scenario)"
     )]
     UnknownOpponent(String),
+    /// Planner settings that cannot plan ([`crate::planner::PlannerConfig`]).
+    #[error("invalid planner settings: {0}")]
+    Planner(String),
     /// An opponent list that names none.
     #[error("no opponent given")]
     NoOpponent,

@@ -30,6 +30,7 @@ pub mod error;
 pub mod geometry;
 pub mod metrics;
 pub mod opponents;
+pub mod planner;
 pub mod scenario;
 mod sensors;
 pub mod setup;

@@ -6,6 +6,7 @@ mod common;
 
 use domain::{Action, SwarmTick};
 use sim::opponents::OpponentConfig;
+use sim::planner::advance;
 use sim::{Env, EscortController, Opponent, Preset, ScriptedEscort, StepResult};
 
 /// Everything of the ground truth a test can compare: the boats, the HVU
@@ -23,18 +24,6 @@ fn opponents() -> Vec<OpponentConfig> {
         .chain(Opponent::learned())
         .map(|o| o.config)
         .collect()
-}
-
-/// Steps `env` with the scripted escort for `ticks` ticks (or to the end).
-fn advance(env: &mut Env, escort: &mut ScriptedEscort, ticks: usize) {
-    let mut actions = Vec::new();
-    for _ in 0..ticks {
-        if env.outcome().is_some() {
-            return;
-        }
-        escort.act_into(env.observation(), &mut actions);
-        env.step(&actions);
-    }
 }
 
 /// Steps both with the actions `escort` gives for `a`'s observation, and
@@ -67,7 +56,7 @@ fn a_clone_stepped_with_the_same_actions_is_the_original_tick_for_tick() {
         let seed = 40 + k as u64;
         let mut env = Env::new(cfg.clone(), seed).unwrap();
         let mut escort = ScriptedEscort::with_doctrine(&cfg, domain::tactics::Doctrine::tuned());
-        advance(&mut env, &mut escort, 150 + 37 * k);
+        advance(&mut env, &mut escort, (150 + 37 * k) as u64);
         let mut branch = env.clone();
         assert_eq!(truth(&branch), truth(&env));
         assert_eq!(branch.observation(), env.observation());

@@ -14,17 +14,18 @@ Run through service/benches/paced/run.sh (it starts the service and passes
 import argparse
 import time
 
-from test_client import SERVICE_NAME, Client, health_pb2, meta, pb, tick_request, wait_serving
+from test_client import SERVICE_NAME, Client, health_pb2, held_tasking, meta, pb, tick_request, wait_serving
 
 
 def percentile(sorted_ms, p):
     return sorted_ms[min(len(sorted_ms) - 1, round((len(sorted_ms) - 1) * p))]
 
 
-def run(client, swarm, ticks, rate_hz, health=False, attention=False):
+def run(client, swarm, ticks, rate_hz, health=False, attention=False, tasking=False):
     """One phase: `ticks` calls at `rate_hz` (0: back to back), `Act` on
     the ticks of an episode (each asking for the policy's attention with
-    `attention`) or, with `health`, `Health/Check`."""
+    `attention`, each carrying a fleet planner's tasking with `tasking`)
+    or, with `health`, `Health/Check`."""
     period = 1.0 / rate_hz if rate_hz > 0 else 0.0
     rtt, server, modes = [], [], {}
     check = health_pb2.HealthCheckRequest(service=SERVICE_NAME)
@@ -44,6 +45,8 @@ def run(client, swarm, ticks, rate_hz, health=False, attention=False):
             req = tick_request(swarm, "paced", t)
             if attention:
                 req.attention.SetInParent()
+            if tasking:
+                held_tasking(req)
             start = time.perf_counter()
             resp = client.policy.Act(req, metadata=meta(swarm), timeout=0.2)
             rtt.append((time.perf_counter() - start) * 1e3)
@@ -62,13 +65,16 @@ def main():
     ap.add_argument("--ticks", type=int, default=500)
     ap.add_argument("--rate-hz", type=float, default=5.0)
     ap.add_argument("--attention", action="store_true", help="every Act asks for the policy's attention")
+    ap.add_argument("--tasking", action="store_true", help="every Act carries a fleet planner's tasking")
     ap.add_argument("--no-check", action="store_true", help="skip the Health/Check phases")
     args = ap.parse_args()
     client = Client(args.target)
     wait_serving(client, None)
     for health in (False,) if args.no_check else (False, True):
         for phase, rate in ((f"{args.rate_hz:g} Hz", args.rate_hz), ("flat out", 0.0)):
-            rtt, server, modes = run(client, f"paced-{phase}", args.ticks, rate, health, args.attention)
+            rtt, server, modes = run(
+                client, f"paced-{phase}", args.ticks, rate, health, args.attention, args.tasking
+            )
             cells = " | ".join(f"{percentile(rtt, p):.2f}" for p in (0.5, 0.9, 0.99, 0.999))
             compute = f"{percentile(server, 0.5):.2f}" if server else "—"
             print(

@@ -109,6 +109,19 @@ def tick_request(swarm, episode, t):
     )
 
 
+def held_tasking(req):
+    """A fleet planner's tasking for the tick, added to `req`: escorts held
+    on the tracks in reverse order of the doctrine's (escort k on the k-th
+    track from the last), the escorts past the tracks seconds on the
+    first."""
+    tracks = [a.track_id for a in req.attackers][::-1]
+    for k, e in enumerate(req.escorts):
+        second = k >= len(tracks)
+        req.tasking.held.tasks.add(
+            escort_id=e.escort_id, track_id=tracks[0 if second else k], second=second
+        )
+
+
 def meta(swarm):
     return (("x-swarm-id", swarm),)
 
@@ -266,6 +279,30 @@ def expect_invalid(call, *needles):
     raise AssertionError("the call succeeded; expected INVALID_ARGUMENT")
 
 
+def test_the_fleets_tasking_is_followed_and_a_bad_one_named(client):
+    """`ActRequest.tasking`: a fleet planner's tasks change what the actor
+    does; one naming an escort the request does not hold is refused."""
+    answers = {}
+    for swarm in ("py-swarm-plain", "py-swarm-tasked"):
+        answers[swarm] = []
+        for t in range(30):
+            req = tick_request(swarm, "ep-tasking", t)
+            if swarm.endswith("tasked"):
+                held_tasking(req)
+            resp = client.policy.Act(req, metadata=meta(swarm), timeout=CALL_TIMEOUT_S)
+            check_response(req, resp, min(t + 1, WINDOW))
+            answers[swarm].append(actions_of(resp))
+    assert answers["py-swarm-plain"] != answers["py-swarm-tasked"], "the tasking changed nothing"
+    swarm = "py-swarm-bad-tasking"
+    req = tick_request(swarm, "ep-bad", 0)
+    req.tasking.held.tasks.add(escort_id=999, track_id=10)
+    expect_invalid(
+        lambda: client.policy.Act(req, metadata=meta(swarm), timeout=CALL_TIMEOUT_S),
+        "tasking.held.tasks[0].escort_id",
+        "999",
+    )
+
+
 def test_nan_heading_is_invalid_argument_naming_the_field(client):
     swarm = "py-swarm-bad"
     req = tick_request(swarm, "ep-nan", 0)
@@ -326,6 +363,7 @@ TESTS = [
     test_act_episode,
     test_act_stream_answers_each_request_in_order_like_act,
     test_an_answer_explains_itself_when_asked,
+    test_the_fleets_tasking_is_followed_and_a_bad_one_named,
     test_nan_heading_is_invalid_argument_naming_the_field,
     test_header_body_swarm_mismatch_is_invalid_argument,
     test_a_bad_request_ends_the_stream_with_its_status,
