@@ -148,6 +148,22 @@ pub struct EvalReport {
     /// What the planner on board did, when one decided the tasking.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub planner: Option<PlannerSummary>,
+    /// Every episode, in job order (opponent, then index): what a paired
+    /// comparison of two controllers on the same seeds reads.
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+/// One episode of an evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeRecord {
+    /// Its opponent.
+    pub opponent: String,
+    /// Its index within the opponent's episodes (seed `episode_seed(seed, k)`).
+    pub k: u64,
+    /// The simulator's summary (seed, outcome, damage, contacts, ...).
+    pub summary: EpisodeSummary,
+    /// Answers per mode in this episode.
+    pub modes: BTreeMap<String, u64>,
 }
 
 struct Job {
@@ -242,6 +258,15 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
     let mut rows = Vec::new();
     let mut all: Vec<EpisodeSummary> = Vec::new();
     let mut ticks = 0;
+    let episodes = finished
+        .iter()
+        .map(|(o, k, f)| EpisodeRecord {
+            opponent: cfg.opponents[*o].name.to_string(),
+            k: *k,
+            summary: f.summary,
+            modes: f.tally.modes.clone(),
+        })
+        .collect();
     for (o, opp) in cfg.opponents.iter().enumerate() {
         let mine: Vec<_> = finished.iter().filter(|(x, _, _)| *x == o).collect();
         let eps: Vec<EpisodeSummary> = mine.iter().map(|(_, _, f)| f.summary).collect();
@@ -282,6 +307,7 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
         ticks,
         wall_s: t0.elapsed().as_secs_f64(),
         planner: planned.map(|p| lock(&p).clone()),
+        episodes,
     })
 }
 

@@ -66,6 +66,14 @@ async fn eval_drives_episodes_through_the_service() {
         }
     }
     assert_eq!(r.pooled.episodes, 6);
+    // Every episode in job order, on the run's seeds, for paired comparisons.
+    assert_eq!(r.episodes.len(), 6);
+    for (i, e) in r.episodes.iter().enumerate() {
+        assert_eq!(e.k, i as u64 % 3);
+        assert_eq!(e.summary.seed, sim::episode_seed(5, e.k));
+        assert_eq!(e.modes.values().sum::<u64>(), 40);
+    }
+    assert_eq!(r.episodes[3].opponent, "adaptive");
     assert_eq!(r.ticks, ticks);
     assert!(r.errors.is_empty(), "errors: {:?}", r.errors);
     // Every answer carried the served model's version.
