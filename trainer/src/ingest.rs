@@ -1,7 +1,9 @@
 //! Logged episodes (MCAP files written by `sim-client record` or by a fleet)
 //! into replay episodes. Every observation is validated exactly as the
 //! policy service validates an `ActRequest` (`wire::convert`, against the
-//! run's `[limits]`), then encoded with the one encoding. A file that cannot be read is skipped with
+//! run's `[limits]`), then encoded with the one encoding, the tactical
+//! modality drawn under the tasking the fleet sent with the tick (`sim-client
+//! record --planner`), as the service drew it. A file that cannot be read is skipped with
 //! a warning that says why; a truncated file (its writer died) is read up to
 //! its last complete chunk, and an episode cut short is kept without a
 //! terminal flag, so learning bootstraps past its last step.
@@ -53,6 +55,11 @@ pub fn episode(
     for (t, req) in ep.observations.iter().take(n + 1).enumerate() {
         let tick = wire::convert::tick_from_request(req, limits)
             .map_err(|e| anyhow::anyhow!("observation {t}: {e}"))?;
+        // The tactical modality as the service drew it: under the tasking
+        // the fleet's planner sent with this tick, if any.
+        let tasking = wire::convert::tasking_request(req, &tick, limits)
+            .map_err(|e| anyhow::anyhow!("observation {t}: {e}"))?;
+        encoder.set_tasking(tasking);
         let e = *escorts.get_or_insert(tick.escorts.len());
         anyhow::ensure!(
             tick.escorts.len() == e,

@@ -1,0 +1,106 @@
+"""Pairs the evaluations tests/benches/planner/run.sh wrote in one
+directory (each `sim-client eval --json` with its `episodes`), episode by
+episode on the same seeds: per opponent and pooled, each controller's win
+rate with its Wilson 95% interval; the served checkpoint following the
+planner against it alone (rescued / broken, McNemar's exact test);
+obstacle contacts per episode; the share of served ticks the safety
+monitor or an operator answered (DEFENSIVE_OVERRIDE) and FALLBACK answers.
+
+    python3 tests/benches/planner/compare.py DIR
+"""
+
+import json
+import math
+import sys
+from pathlib import Path
+
+COLUMNS = [
+    ("tuned", "tuned doctrine"),
+    ("charted", "charted doctrine"),
+    ("served", "served alone"),
+    ("served-planner", "**served + planner on board**"),
+]
+
+
+def wilson(k, n, z=1.959964):
+    if n == 0:
+        return (0.0, 0.0, 0.0)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (p, c - h, c + h)
+
+
+def mcnemar(b, c):
+    """Two-sided exact McNemar p on b and c discordant pairs."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    k = min(b, c)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def pct(k, n):
+    p, lo, hi = wilson(k, n)
+    return f"{100 * p:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def won(e):
+    return e["summary"]["outcome"] == "Success"
+
+
+def main():
+    d = Path(sys.argv[1])
+    runs = {}
+    for name, _ in COLUMNS:
+        f = d / f"{name}.json"
+        if f.exists():
+            r = json.loads(f.read_text())
+            runs[name] = {(e["opponent"], e["k"]): e for e in r["episodes"]}
+    keys = sorted(set.intersection(*(set(v) for v in runs.values())))
+    for name, eps in runs.items():
+        seeds = {k: e["summary"]["seed"] for k, e in eps.items()}
+        for other in runs.values():
+            assert all(other[k]["summary"]["seed"] == seeds[k] for k in keys), "not the same episodes"
+    opponents = sorted({o for o, _ in keys}, key=lambda o: [o for o, _ in keys].index(o))
+    present = [(n, label) for n, label in COLUMNS if n in runs]
+    paired = "served" in runs and "served-planner" in runs
+    head = "| opponent | episodes | " + " | ".join(label for _, label in present)
+    head += " | rescued / broken | McNemar p |" if paired else " |"
+    print(head)
+    print("|" + "---|" * (head.count("|") - 1))
+    for group in opponents + ["pooled"]:
+        ks = [k for k in keys if group == "pooled" or k[0] == group]
+        cells = [pct(sum(won(runs[n][k]) for k in ks), len(ks)) for n, _ in present]
+        row = f"| {group} | {len(ks)} | " + " | ".join(cells)
+        if paired:
+            a, b = runs["served"], runs["served-planner"]
+            rescued = sum(won(b[k]) and not won(a[k]) for k in ks)
+            broken = sum(won(a[k]) and not won(b[k]) for k in ks)
+            row += f" | {rescued} / {broken} | {mcnemar(rescued, broken):.3g} |"
+        else:
+            row += " |"
+        print(row)
+    print()
+    for n, label in present:
+        eps = [runs[n][k] for k in keys]
+        contacts = sum(e["summary"]["obstacle_contacts"] for e in eps) / len(eps)
+        modes = {}
+        for e in eps:
+            for m, c in e["modes"].items():
+                modes[m] = modes.get(m, 0) + c
+        answers = sum(modes.values())
+        line = f"- {label.strip('*')}: obstacle contacts {contacts:.2f} per episode"
+        if n.startswith("served"):
+            override = modes.get("DEFENSIVE_OVERRIDE", 0)
+            line += (
+                f"; DEFENSIVE_OVERRIDE {override} of {answers} answers "
+                f"({100 * override / max(answers, 1):.2f}%), FALLBACK {modes.get('FALLBACK', 0)}"
+            )
+        print(line)
+
+
+if __name__ == "__main__":
+    main()

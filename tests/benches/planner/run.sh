@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# The planner on board, served (issue 28): a checkpoint through the real
+# policy service (`sim-client eval --spawn`, the safety monitor on as
+# shipped), alone and following the planner on board (`--planner
+# DOCTRINE`: it decides beside the service and every `Act` carries its
+# tasking), beside the tuned doctrine and the charted doctrine in-process,
+# all on the same episodes; then compare.py pairs them episode by episode
+# (win rates with Wilson intervals, McNemar's exact test, obstacle contacts,
+# the monitor's share of ticks). Each eval's JSON is kept under OUT and
+# skipped when present, so a stopped run resumes.
+#
+#   tests/benches/planner/run.sh CHECKPOINT DOCTRINE [OUT] [EPISODES] [SCENARIO]
+#
+# DOCTRINE is the one the checkpoint imitates (its manifest's
+# tactics.doctrine): tuned or tuned-charted. EPISODES per opponent
+# (default 100), SCENARIO default 4v3, OPPONENT (env) default all, SEED
+# (env) default 2026, CONCURRENCY (env, the planner's episodes at once)
+# default 2.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../../.."
+ck=$1
+doctrine=$2
+out=${3:-trainer/results/planner/served/$(basename "$(dirname "$ck")")}
+episodes=${4:-100}
+scenario=${5:-4v3}
+seed=${SEED:-2026}
+opponent=${OPPONENT:-all}
+mkdir -p "$out"
+cargo build --release -q -p sim-client --bin sim-client
+bin=${SIM_CLIENT:-target/release/sim-client}
+common=(--scenario "$scenario" --seed "$seed" --episodes "$episodes" --opponent "$opponent" --no-progress)
+run() {
+    local name=$1; shift
+    if [ -f "$out/$name.json" ]; then
+        echo "== $name: kept ($out/$name.json)" >&2
+        return
+    fi
+    echo "== $name" >&2
+    "$bin" eval "${common[@]}" --json "$out/$name.json.part" "$@" > "$out/$name.md"
+    mv "$out/$name.json.part" "$out/$name.json"
+}
+run tuned --controller scripted-tuned
+run charted --controller scripted-tuned-chart
+run served --spawn --checkpoint "$ck"
+run served-planner --spawn --checkpoint "$ck" --planner "$doctrine" --concurrency "${CONCURRENCY:-2}"
+python3 tests/benches/planner/compare.py "$out" | tee "$out/compare.md"
