@@ -369,6 +369,7 @@ fn write_json(path: &std::path::Path, v: &impl serde::Serialize) -> anyhow::Resu
 
 async fn cmd_eval(a: EvalArgs) -> anyhow::Result<()> {
     let controller = a.ep.controller()?;
+    let planner = a.ep.planner(controller)?;
     let (clients, spawned) = if controller == ControllerKind::Policy {
         let (c, s) = a.ep.server.connect(1).await?;
         (c, s)
@@ -391,7 +392,7 @@ async fn cmd_eval(a: EvalArgs) -> anyhow::Result<()> {
                 std::thread::available_parallelism().map_or(2, |n| n.get())
             }),
         progress: !a.ep.no_progress,
-        planner: a.ep.planner(controller)?,
+        planner,
     };
     let report = eval::run(&cfg, clients.into_iter().next()).await?;
     print!("{}", eval::render(&report));
@@ -411,6 +412,7 @@ async fn cmd_record(a: RecordArgs) -> anyhow::Result<()> {
         !a.attention || controller == ControllerKind::Policy,
         "--attention needs the policy controller (--controller policy): a scripted escort has no attention to record"
     );
+    let planner = a.ep.planner(controller)?;
     let (clients, spawned) = if controller == ControllerKind::Policy {
         a.ep.server.connect(1).await?
     } else {
@@ -429,7 +431,7 @@ async fn cmd_record(a: RecordArgs) -> anyhow::Result<()> {
             top_entities: a.attention_top,
             per_head: true,
         }),
-        planner: a.ep.planner(controller)?,
+        planner,
     };
     let done = record::run(&cfg, &a.out, clients.into_iter().next()).await?;
     for f in &done {
