@@ -502,7 +502,7 @@ impl App {
                 // The tick goes into the window, no forward runs.
                 let window_fill = self
                     .sessions
-                    .record(tick, &tasking, &opened.session, deadline)
+                    .record(tick, tasking, &opened.session, deadline)
                     .await?
                     .map_or(0, |r| r.window_fill as u32);
                 Answer {
@@ -515,9 +515,8 @@ impl App {
             }
             None => {
                 let attend = attention.is_some();
-                let (outcome, window_fill) = self
-                    .infer(tick, &tasking, &opened, deadline, attend)
-                    .await?;
+                let (outcome, window_fill) =
+                    self.infer(tick, tasking, &opened, deadline, attend).await?;
                 if let Outcome::Failed(why) = &outcome {
                     tracing::error!(swarm = %tick.swarm_id, %why, "model failed; answering with the fallback");
                 }
@@ -572,7 +571,7 @@ impl App {
     async fn infer(
         &self,
         tick: &SwarmTick,
-        tasking: &Tasking,
+        tasking: Tasking,
         opened: &Opened,
         deadline: Instant,
         attend: bool,

@@ -304,7 +304,7 @@ impl Sessions {
     pub async fn record(
         &self,
         tick: &SwarmTick,
-        tasking: &Tasking,
+        tasking: Tasking,
         session: &SessionRef,
         deadline: Instant,
     ) -> Result<Option<Recorded>, ServiceError> {
@@ -318,7 +318,7 @@ impl Sessions {
                 tick.tick, s.last_tick
             )));
         }
-        s.state.set_tasking(tasking.clone());
+        s.state.set_tasking(tasking);
         s.state.observe(tick)?;
         s.last_tick = tick.tick;
         let seq = s.state.ticks();

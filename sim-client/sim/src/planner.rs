@@ -753,11 +753,6 @@ impl OnBoard {
     pub fn identified_counts(&self) -> [u32; Tactic::ALL.len()] {
         self.identified
     }
-
-    /// The settings it decides by.
-    pub fn config(&self) -> &PlannerConfig {
-        &self.config
-    }
 }
 
 #[cfg(test)]
