@@ -29,6 +29,10 @@ pub struct EvalConfig {
     pub opponents: Vec<Opponent>,
     /// Episodes per opponent.
     pub episodes: u64,
+    /// The index of each opponent's first episode: episodes
+    /// `first_episode..first_episode + episodes` run, so a later run can
+    /// extend an earlier one on the same seeds without repeating it.
+    pub first_episode: u64,
     /// Base seed (episode k uses [`sim::episode_seed`]`(seed, k)`, the same
     /// episodes for every opponent and controller).
     pub seed: u64,
@@ -121,6 +125,8 @@ pub struct EvalReport {
     pub seed: u64,
     /// Episodes per opponent.
     pub episodes_per_opponent: u64,
+    /// Each opponent's first episode index.
+    pub first_episode: u64,
     /// Tick limit, if any.
     pub max_ticks: Option<u64>,
     /// One row per opponent.
@@ -178,7 +184,10 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
     let t0 = Instant::now();
     let jobs: Arc<Vec<Job>> = Arc::new(
         (0..cfg.opponents.len())
-            .flat_map(|o| (0..cfg.episodes).map(move |k| Job { opponent: o, k }))
+            .flat_map(|o| {
+                (cfg.first_episode..cfg.first_episode + cfg.episodes)
+                    .map(move |k| Job { opponent: o, k })
+            })
             .collect(),
     );
     let next = Arc::new(AtomicU64::new(0));
@@ -293,6 +302,7 @@ pub async fn run(cfg: &EvalConfig, client: Option<PolicyClient>) -> anyhow::Resu
         controller: cfg.controller.name().to_string(),
         seed: cfg.seed,
         episodes_per_opponent: cfg.episodes,
+        first_episode: cfg.first_episode,
         max_ticks: cfg.max_ticks,
         rows,
         pooled: MetricsSummary::from_episodes(&all),
@@ -330,7 +340,7 @@ pub fn render(r: &EvalReport) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "# eval: {} scenario, controller {}{}, {} episodes per opponent, seed {}{}; 95% intervals",
+        "# eval: {} scenario, controller {}{}, {} episodes per opponent{}, seed {}{}; 95% intervals",
         r.scenario,
         r.controller,
         r.planner
@@ -338,6 +348,15 @@ pub fn render(r: &EvalReport) -> String {
             .map(|p| format!(" following the planner on board ({})", p.doctrine))
             .unwrap_or_default(),
         r.episodes_per_opponent,
+        if r.first_episode > 0 {
+            format!(
+                " (indices {}..{})",
+                r.first_episode,
+                r.first_episode + r.episodes_per_opponent
+            )
+        } else {
+            String::new()
+        },
         r.seed,
         r.max_ticks
             .map(|m| format!(", cut at {m} ticks"))
@@ -425,4 +444,51 @@ pub fn render(r: &EvalReport) -> String {
         r.ticks as f64 / r.wall_s.max(1e-9)
     );
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sim::Baseline;
+
+    fn eval(first_episode: u64, episodes: u64) -> EvalReport {
+        let cfg = EvalConfig {
+            scenario: Scenario::resolve(sim::Preset::V4v3.name()).unwrap(),
+            opponents: Opponent::parse_list("decoy-flank,pack").unwrap(),
+            episodes,
+            first_episode,
+            seed: 11,
+            controller: ControllerKind::Baseline(Baseline::ScriptedTuned),
+            max_ticks: Some(300),
+            concurrency: 2,
+            progress: false,
+            planner: None,
+        };
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        rt.block_on(run(&cfg, None)).expect("in-process eval")
+    }
+
+    /// `--first-episode` runs the later indices of the same seeds, so two
+    /// runs together are the one longer run, episode for episode.
+    #[test]
+    fn a_run_from_a_first_episode_extends_an_earlier_one() {
+        let whole = eval(0, 3);
+        let rest = eval(2, 1);
+        assert_eq!(rest.first_episode, 2);
+        assert_eq!(rest.episodes.len(), 2);
+        for e in &rest.episodes {
+            assert_eq!(e.k, 2);
+            let same = whole
+                .episodes
+                .iter()
+                .find(|w| w.opponent == e.opponent && w.k == 2)
+                .expect("the longer run has index 2");
+            assert_eq!(e.summary, same.summary, "{}", e.opponent);
+        }
+        assert!(
+            render(&rest).contains("(indices 2..3)"),
+            "{}",
+            render(&rest)
+        );
+    }
 }

@@ -226,6 +226,12 @@ struct EvalArgs {
     /// Episodes per opponent.
     #[arg(long, default_value_t = 100)]
     episodes: u64,
+    /// The index of each opponent's first episode (seed
+    /// `episode_seed(seed, index)`): with it a run extends an earlier one
+    /// on the same seeds, e.g. `--episodes 300` then `--first-episode 300
+    /// --episodes 700` covers the first 1,000 of each opponent.
+    #[arg(long, default_value_t = 0)]
+    first_episode: u64,
     /// Opponents: straight-charge, pack, circle-patrol, decoy-flank,
     /// evasive-charge, adaptive, random-rule, all (the five tactics and
     /// adaptive), learned (a learned attacker drawn per episode) or one
@@ -381,6 +387,7 @@ async fn cmd_eval(a: EvalArgs) -> anyhow::Result<()> {
         opponents: scenario.opponents(&a.opponent)?,
         scenario,
         episodes: a.episodes,
+        first_episode: a.first_episode,
         seed: a.ep.seed,
         controller,
         max_ticks: a.ep.max_ticks,

@@ -1,12 +1,13 @@
-"""Pairs the evaluations tests/benches/planner/run.sh wrote in one
-directory (each `sim-client eval --json` with its `episodes`), episode by
+"""Pairs the evaluations tests/benches/planner/run.sh wrote in one or more
+directories (each `sim-client eval --json` with its `episodes`; several
+directories are one run's episode ranges, `FIRST`, merged), episode by
 episode on the same seeds: per opponent and pooled, each controller's win
 rate with its Wilson 95% interval; the served checkpoint following the
 planner against it alone (rescued / broken, McNemar's exact test);
 obstacle contacts per episode; the share of served ticks the safety
 monitor or an operator answered (DEFENSIVE_OVERRIDE) and FALLBACK answers.
 
-    python3 tests/benches/planner/compare.py DIR
+    python3 tests/benches/planner/compare.py DIR [DIR...]
 """
 
 import json
@@ -15,6 +16,7 @@ import sys
 from pathlib import Path
 
 COLUMNS = [
+    ("default", "default doctrine"),
     ("tuned", "tuned doctrine"),
     ("charted", "charted doctrine"),
     ("served", "served alone"),
@@ -52,13 +54,18 @@ def won(e):
 
 
 def main():
-    d = Path(sys.argv[1])
     runs = {}
-    for name, _ in COLUMNS:
-        f = d / f"{name}.json"
-        if f.exists():
-            r = json.loads(f.read_text())
-            runs[name] = {(e["opponent"], e["k"]): e for e in r["episodes"]}
+    for d in map(Path, sys.argv[1:]):
+        for name, _ in COLUMNS:
+            f = d / f"{name}.json"
+            if f.exists():
+                eps = runs.setdefault(name, {})
+                for e in json.loads(f.read_text())["episodes"]:
+                    key = (e["opponent"], e["k"])
+                    assert key not in eps, f"{name}: {key} twice (overlapping directories)"
+                    eps[key] = e
+    # Only the episodes every controller played are compared (an arm run
+    # in one directory only, such as a later-added one, narrows the rows).
     keys = sorted(set.intersection(*(set(v) for v in runs.values())))
     for name, eps in runs.items():
         seeds = {k: e["summary"]["seed"] for k, e in eps.items()}

@@ -3,7 +3,7 @@
 # policy service (`sim-client eval --spawn`, the safety monitor on as
 # shipped), alone and following the planner on board (`--planner
 # DOCTRINE`: it decides beside the service and every `Act` carries its
-# tasking), beside the tuned doctrine and the charted doctrine in-process,
+# tasking), beside the default, tuned and charted doctrines in-process,
 # all on the same episodes; then compare.py pairs them episode by episode
 # (win rates with Wilson intervals, McNemar's exact test, obstacle contacts,
 # the monitor's share of ticks). Each eval's JSON is kept under OUT and
@@ -15,7 +15,10 @@
 # tactics.doctrine): tuned or tuned-charted. EPISODES per opponent
 # (default 100), SCENARIO default 4v3, OPPONENT (env) default all, SEED
 # (env) default 2026, CONCURRENCY (env, the planner's episodes at once)
-# default 2.
+# default 2, FIRST (env) default 0: each opponent's first episode index, so
+# a second OUT extends an earlier one on the same seeds (compare.py takes
+# both directories), e.g. EPISODES 300 then FIRST=300 with EPISODES 700
+# for the first 1,000 per opponent.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../../.."
 ck=$1
@@ -28,7 +31,8 @@ opponent=${OPPONENT:-all}
 mkdir -p "$out"
 cargo build --release -q -p sim-client --bin sim-client
 bin=${SIM_CLIENT:-target/release/sim-client}
-common=(--scenario "$scenario" --seed "$seed" --episodes "$episodes" --opponent "$opponent" --no-progress)
+common=(--scenario "$scenario" --seed "$seed" --episodes "$episodes" --first-episode "${FIRST:-0}"
+    --opponent "$opponent" --no-progress)
 run() {
     local name=$1; shift
     if [ -f "$out/$name.json" ]; then
@@ -39,6 +43,7 @@ run() {
     "$bin" eval "${common[@]}" --json "$out/$name.json.part" "$@" > "$out/$name.md"
     mv "$out/$name.json.part" "$out/$name.json"
 }
+run default --controller scripted
 run tuned --controller scripted-tuned
 run charted --controller scripted-tuned-chart
 run served --spawn --checkpoint "$ck"
