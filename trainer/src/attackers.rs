@@ -5,7 +5,9 @@
 //! decoys and how they dodge) is searched with the cross-entropy method
 //! ([`crate::cem`]) on the attackers' win rate against one escort: the
 //! current escort policy (a checkpoint, acting through the service's own
-//! batched path) or a scripted escort. Every candidate plays the same fresh
+//! batched path; with `--planner`, that actor following the planner on
+//! board, the fleet's whole policy, [`crate::planner::evaluate_on_board`])
+//! or a scripted escort. Every candidate plays the same fresh
 //! search episodes; search seeds never meet the evaluation seeds. The result
 //! is an attacker file (the plan, this search, and the plan beside the rule
 //! tactics against the escort it learned against and against the default
@@ -28,6 +30,7 @@ use sim::{AttackPlan, Baseline, Opponent, Scenario};
 
 use crate::cem::{Iteration, Search};
 use crate::eval::{controller_by_name, evaluate, Cell, Plan};
+use crate::planner::PlannerConfig;
 use crate::rollout::Controller;
 
 fn quarter() -> f32 {
@@ -48,6 +51,15 @@ pub struct TrainOptions {
     /// The escort policy's checkpoint (with `--escort policy`).
     #[arg(long, default_value = "checkpoints/default")]
     pub checkpoint: PathBuf,
+    /// With `--escort policy`: the checkpoint's actor follows the planner on
+    /// board rolling this doctrine (`tuned` or `tuned-charted`, the one the
+    /// checkpoint encodes), the fleet's whole policy as `sim-client eval
+    /// --planner` serves it, played in-process as `trainer plan-eval
+    /// --policy` plays it. Each episode then costs the planner's rollouts
+    /// (about 2 core-seconds at 4v3, against milliseconds without).
+    #[arg(long)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub planner: Option<String>,
     /// An attacker file (this command's output) whose plan the search starts
     /// from, instead of the plain charge ([`AttackPlan::default`]); with
     /// `--iterations 0` this evaluates that plan.
@@ -147,7 +159,44 @@ pub fn train(
     let scenario = Scenario::resolve(&opts.scenario)?;
     let controller = controller_by_name(&opts.escort)?;
     let (policy, version) = load_policy(&opts.checkpoint)?;
+    let on_board = match &opts.planner {
+        None => None,
+        Some(doctrine) => {
+            anyhow::ensure!(
+                controller.is_policy(),
+                "--planner steers a checkpoint's actor: give --escort policy, not {:?}",
+                opts.escort
+            );
+            let p = PlannerConfig::on_board_named(doctrine)?;
+            crate::planner::ensure_follows(&policy, &version, &p)?;
+            Some(p)
+        }
+    };
     let escort_checkpoint = controller.is_policy().then_some(version);
+    // The escort's cells over `episodes` episodes per opponent.
+    let escort_cells = |opponents: &[Opponent], episodes: u64, seed: u64| match &on_board {
+        Some(p) => crate::planner::evaluate_on_board(
+            &policy,
+            p,
+            &scenario.config,
+            opponents,
+            episodes,
+            seed,
+            threads(),
+        ),
+        None => evaluate(
+            &policy,
+            &Plan {
+                scenario: &scenario.config,
+                controllers: std::slice::from_ref(&controller),
+                opponents,
+                episodes,
+                seed,
+                capacity: opts.concurrency,
+            },
+            || (),
+        ),
+    };
     let search = Search {
         bounds: &AttackPlan::BOUNDS,
         population: opts.population,
@@ -163,17 +212,10 @@ pub fn train(
         start.to_array(),
         opts.spread,
         |it, x| {
-            let cells = evaluate(
-                &policy,
-                &Plan {
-                    scenario: &scenario.config,
-                    controllers: std::slice::from_ref(&controller),
-                    opponents: &[planned(AttackPlan::from_array(*x))],
-                    episodes: opts.episodes,
-                    seed: opts.search_seed + it as u64,
-                    capacity: opts.concurrency,
-                },
-                || (),
+            let cells = escort_cells(
+                &[planned(AttackPlan::from_array(*x))],
+                opts.episodes,
+                opts.search_seed + it as u64,
             )?;
             Ok(1.0 - overall(&cells)?)
         },
@@ -181,13 +223,20 @@ pub fn train(
         on_iteration,
     )?;
     plan.validate().map_err(|e| anyhow::anyhow!(e))?;
+    let mut opponents = vec![planned(plan)];
+    opponents.extend(Opponent::all());
+    // The escort it learned against, then (in one batched pass) the policy
+    // alone when that escort was the policy with the planner, and the
+    // default scripted escort.
+    let mut evaluation = match &on_board {
+        Some(_) => escort_cells(&opponents, opts.eval_episodes, opts.eval_seed)?,
+        None => Vec::new(),
+    };
     let mut controllers = vec![controller.clone()];
     if controller != Controller::baseline(Baseline::Scripted) {
         controllers.push(Controller::baseline(Baseline::Scripted));
     }
-    let mut opponents = vec![planned(plan)];
-    opponents.extend(Opponent::all());
-    let evaluation = evaluate(
+    evaluation.extend(evaluate(
         &policy,
         &Plan {
             scenario: &scenario.config,
@@ -198,7 +247,7 @@ pub fn train(
             capacity: opts.concurrency,
         },
         || (),
-    )?;
+    )?);
     Ok(AttackerFile {
         name: opts.name.clone(),
         plan,
@@ -208,6 +257,11 @@ pub fn train(
         iterations,
         evaluation,
     })
+}
+
+/// Episodes the planner's plays run at once: one per core.
+fn threads() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get())
 }
 
 /// The escorts' pooled win rate of an evaluation of one controller.

@@ -520,18 +520,7 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
     ensure!(opts.episodes > 0, "episodes must be at least 1");
     ensure!(opts.threads > 0, "threads must be at least 1");
     if let Some((p, d)) = &opts.policy {
-        let encoded = p.config().tactics.doctrine;
-        let name = |doctrine: Doctrine| match doctrine.name() {
-            Some(n) => format!("the doctrine {n}"),
-            None => format!("a doctrine of its own ({doctrine:?})"),
-        };
-        ensure!(
-            encoded == opts.planner.doctrine(),
-            "the checkpoint {d} encodes {} in its tactical modality, not the planner's \
-             base, {}: the actor must follow the doctrine the branches roll",
-            name(encoded),
-            name(opts.planner.doctrine())
-        );
+        ensure_follows(p, d, &opts.planner)?;
     }
     let preset = Preset::from_name(&opts.scenario)?;
     let opponents = Opponent::parse_list(&opts.opponents)?;
@@ -640,6 +629,113 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
         on_cell(&cell);
         cells.push(cell);
     }
+    Ok(cells)
+}
+
+/// Refuses an actor that cannot follow `planner`: the checkpoint
+/// (`described` by its directory and version) must encode in its tactical
+/// modality the doctrine the planner's branches roll.
+pub fn ensure_follows(
+    policy: &policy::Policy,
+    described: &str,
+    planner: &PlannerConfig,
+) -> anyhow::Result<()> {
+    let encoded = policy.config().tactics.doctrine;
+    let name = |doctrine: Doctrine| match doctrine.name() {
+        Some(n) => format!("the doctrine {n}"),
+        None => format!("a doctrine of its own ({doctrine:?})"),
+    };
+    ensure!(
+        encoded == planner.doctrine(),
+        "the checkpoint {described} encodes {} in its tactical modality, not the planner's \
+         base, {}: the actor must follow the doctrine the branches roll",
+        name(encoded),
+        name(planner.doctrine())
+    );
+    Ok(())
+}
+
+/// The name the checkpoint's actor following the planner on board goes by
+/// in tables.
+pub const ON_BOARD: &str = "policy+planner";
+
+/// The checkpoint's actor following the planner on board (`config`), over
+/// `episodes` episodes per opponent of `scenario` on the seeds
+/// `episode_seed(seed, k)`, `threads` episodes at once: one cell per
+/// opponent plus `overall`, as [`crate::eval::evaluate`] gives them, the
+/// controller named [`ON_BOARD`]. This is what `sim-client eval --planner`
+/// serves, played in-process as plan-eval plays it (so without the
+/// service's safety monitor): what the learned attackers train against
+/// when they train against the fleet's whole policy.
+pub fn evaluate_on_board(
+    policy: &policy::Policy,
+    config: &PlannerConfig,
+    scenario: &ScenarioConfig,
+    opponents: &[Opponent],
+    episodes: u64,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<Vec<crate::eval::Cell>> {
+    config.validate()?;
+    ensure!(threads > 0, "threads must be at least 1");
+    let jobs: Vec<(usize, u64)> = (0..opponents.len())
+        .flat_map(|o| (0..episodes).map(move |k| (o, k)))
+        .collect();
+    let next = AtomicUsize::new(0);
+    let done: Mutex<Vec<Option<EpisodeSummary>>> = Mutex::new(vec![None; jobs.len()]);
+    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..threads.min(jobs.len()) {
+            s.spawn(|| loop {
+                let j = next.fetch_add(1, Ordering::Relaxed);
+                let Some(&(o, k)) = jobs.get(j) else { return };
+                if wire::lock(&failure).is_some() {
+                    return;
+                }
+                let mut cfg = scenario.clone();
+                cfg.opponent = opponents[o].config;
+                let chooser = Chooser::Planner {
+                    config,
+                    labels: None,
+                    identifier: Identifier::default(),
+                };
+                let steering = Steering::Policy(policy);
+                match play(
+                    &cfg,
+                    episode_seed(seed, k),
+                    config.doctrine(),
+                    steering,
+                    chooser,
+                ) {
+                    Ok(p) => wire::lock(&done)[j] = Some(p.summary),
+                    Err(e) => {
+                        *wire::lock(&failure) = Some(e);
+                        return;
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+        return Err(e);
+    }
+    let done: Vec<EpisodeSummary> = done
+        .into_inner()
+        .unwrap_or_else(|p| p.into_inner())
+        .into_iter()
+        .map(|e| e.expect("every episode played"))
+        .collect();
+    let cell = |opponent: &str, eps: &[EpisodeSummary]| crate::eval::Cell {
+        controller: ON_BOARD.into(),
+        opponent: opponent.into(),
+        metrics: sim::MetricsSummary::from_episodes(eps),
+    };
+    let mut cells: Vec<_> = opponents
+        .iter()
+        .zip(done.chunks(episodes.max(1) as usize))
+        .map(|(o, eps)| cell(o.name, eps))
+        .collect();
+    cells.push(cell("overall", &done));
     Ok(cells)
 }
 

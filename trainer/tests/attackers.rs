@@ -2,7 +2,8 @@
 //! train-attackers` wrote (each file's plan is the plan the simulator
 //! flies, and by the file's own evaluation it beats the rule and adaptive
 //! attackers against the escort it learned against), and a short search
-//! runs end to end and refuses bad options with a message.
+//! runs end to end, against a scripted escort or the policy following the
+//! planner on board, and refuses bad options with a message.
 
 use std::path::PathBuf;
 
@@ -29,6 +30,7 @@ fn options(escort: &str) -> TrainOptions {
         eval_seed: 2026,
         seed: 3,
         concurrency: 8,
+        planner: None,
     }
 }
 
@@ -103,6 +105,44 @@ fn a_short_search_runs_against_a_scripted_escort() {
     );
 }
 
+/// Against the fleet's whole policy: the bundled checkpoint's actor
+/// following the planner on board over the doctrine it encodes.
+#[test]
+fn a_short_search_runs_against_the_policy_following_the_planner() {
+    let opts = TrainOptions {
+        planner: Some("tuned-charted".into()),
+        population: 2,
+        iterations: 1,
+        episodes: 1,
+        eval_episodes: 1,
+        ..options("policy")
+    };
+    let file = train(&opts, |it| assert!((0.0..=1.0).contains(&it.best_win_rate))).unwrap();
+    file.plan.validate().unwrap();
+    assert_eq!(file.iterations.len(), 1);
+    // The escort it learned against, the same actor alone, and the
+    // default scripted escort: each the plan, six attackers and the pool.
+    let controllers: Vec<&str> = file
+        .evaluation
+        .iter()
+        .map(|c| c.controller.as_str())
+        .collect();
+    assert_eq!(file.evaluation.len(), 24, "{controllers:?}");
+    for (i, want) in ["policy+planner", "policy", "scripted"].iter().enumerate() {
+        let mine = &file.evaluation[8 * i..8 * (i + 1)];
+        assert!(
+            mine.iter().all(|c| c.controller == *want),
+            "{controllers:?}"
+        );
+        assert_eq!(mine[0].opponent, "plan");
+        assert_eq!(mine[7].opponent, "overall");
+        assert_eq!(mine[7].metrics.episodes, 7);
+    }
+    assert!(file.escort_checkpoint.is_some());
+    let json = serde_json::to_value(&file).unwrap();
+    assert_eq!(json["options"]["planner"], "tuned-charted");
+}
+
 #[test]
 fn bad_options_are_refused_with_a_message() {
     let err = train(&options("pirate"), |_| ()).unwrap_err().to_string();
@@ -115,4 +155,23 @@ fn bad_options_are_refused_with_a_message() {
     missing.checkpoint = PathBuf::from("/nonexistent/checkpoint");
     let err = format!("{:#}", train(&missing, |_| ()).unwrap_err());
     assert!(err.contains("cannot load the escort checkpoint"), "{err}");
+    // The planner steers a checkpoint's actor, over the doctrine it encodes.
+    let scripted = TrainOptions {
+        planner: Some("tuned-charted".into()),
+        ..options("scripted")
+    };
+    let err = train(&scripted, |_| ()).unwrap_err().to_string();
+    assert!(err.contains("give --escort policy"), "{err}");
+    let other = TrainOptions {
+        planner: Some("tuned".into()),
+        ..options("policy")
+    };
+    let err = train(&other, |_| ()).unwrap_err().to_string();
+    assert!(err.contains("not the planner's base"), "{err}");
+    let unknown = TrainOptions {
+        planner: Some("charted".into()),
+        ..options("policy")
+    };
+    let err = train(&unknown, |_| ()).unwrap_err().to_string();
+    assert!(err.contains("unknown base doctrine"), "{err}");
 }

@@ -67,6 +67,9 @@ def main():
     # Only the episodes every controller played are compared (an arm run
     # in one directory only, such as a later-added one, narrows the rows).
     keys = sorted(set.intersection(*(set(v) for v in runs.values())))
+    if not keys:
+        counts = ", ".join(f"{n} {len(v)}" for n, v in runs.items())
+        sys.exit(f"no episode was played by every controller (episodes per controller: {counts})")
     for name, eps in runs.items():
         seeds = {k: e["summary"]["seed"] for k, e in eps.items()}
         for other in runs.values():
