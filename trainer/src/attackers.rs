@@ -92,6 +92,12 @@ pub struct TrainOptions {
     /// Episodes per opponent of the final evaluation.
     #[arg(long, default_value_t = 300)]
     pub eval_episodes: u64,
+    /// The final evaluation plays the plan only, not also the rule and
+    /// adaptive attackers (with a costly escort, `--planner`, those are
+    /// measured by `trainer plan-eval` or `sim-client eval --planner`).
+    #[arg(long)]
+    #[serde(default)]
+    pub eval_plan_only: bool,
     /// Base seed of the final evaluation (`trainer eval`'s default, 2026).
     #[arg(long, default_value_t = 2026)]
     pub eval_seed: u64,
@@ -224,7 +230,9 @@ pub fn train(
     )?;
     plan.validate().map_err(|e| anyhow::anyhow!(e))?;
     let mut opponents = vec![planned(plan)];
-    opponents.extend(Opponent::all());
+    if !opts.eval_plan_only {
+        opponents.extend(Opponent::all());
+    }
     // The escort it learned against, then (in one batched pass) the policy
     // alone when that escort was the policy with the planner, and the
     // default scripted escort.

@@ -27,6 +27,7 @@ fn options(escort: &str) -> TrainOptions {
         episodes: 2,
         search_seed: 8_000_000,
         eval_episodes: 2,
+        eval_plan_only: false,
         eval_seed: 2026,
         seed: 3,
         concurrency: 8,
@@ -141,6 +142,32 @@ fn a_short_search_runs_against_the_policy_following_the_planner() {
     assert!(file.escort_checkpoint.is_some());
     let json = serde_json::to_value(&file).unwrap();
     assert_eq!(json["options"]["planner"], "tuned-charted");
+    // With --eval-plan-only, each escort meets the plan alone.
+    let only = train(
+        &TrainOptions {
+            iterations: 0,
+            eval_plan_only: true,
+            ..opts
+        },
+        |_| (),
+    )
+    .unwrap();
+    let cells: Vec<(&str, &str)> = only
+        .evaluation
+        .iter()
+        .map(|c| (c.controller.as_str(), c.opponent.as_str()))
+        .collect();
+    assert_eq!(
+        cells,
+        [
+            ("policy+planner", "plan"),
+            ("policy+planner", "overall"),
+            ("policy", "plan"),
+            ("policy", "overall"),
+            ("scripted", "plan"),
+            ("scripted", "overall")
+        ]
+    );
 }
 
 #[test]
