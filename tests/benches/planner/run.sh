@@ -23,7 +23,11 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../../.."
 ck=$1
 doctrine=$2
-out=${3:-trainer/results/planner/served/$(basename "$(dirname "$ck")")}
+# The default OUT is named for the run: .../cpu-chart-s1/checkpoint ->
+# cpu-chart-s1, checkpoints/default -> default.
+name=$(basename "$ck")
+[ "$name" = checkpoint ] && name=$(basename "$(dirname "$ck")")
+out=${3:-trainer/results/planner/served/$name}
 episodes=${4:-100}
 scenario=${5:-4v3}
 seed=${SEED:-2026}
