@@ -678,6 +678,7 @@ pub fn evaluate_on_board(
 ) -> anyhow::Result<Vec<crate::eval::Cell>> {
     config.validate()?;
     ensure!(threads > 0, "threads must be at least 1");
+    ensure!(episodes > 0, "episodes must be at least 1");
     let jobs: Vec<(usize, u64)> = (0..opponents.len())
         .flat_map(|o| (0..episodes).map(move |k| (o, k)))
         .collect();
@@ -732,7 +733,7 @@ pub fn evaluate_on_board(
     };
     let mut cells: Vec<_> = opponents
         .iter()
-        .zip(done.chunks(episodes.max(1) as usize))
+        .zip(done.chunks(episodes as usize))
         .map(|(o, eps)| cell(o.name, eps))
         .collect();
     cells.push(cell("overall", &done));
