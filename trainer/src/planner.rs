@@ -546,74 +546,42 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
         }
         let cfg = o.scenario(preset);
         let started = std::time::Instant::now();
-        let next = AtomicUsize::new(0);
-        let done: Mutex<Vec<Option<EpisodeRecord>>> =
-            Mutex::new(vec![None; opts.episodes as usize]);
-        let labels: Mutex<Vec<Vec<Label>>> = Mutex::new(vec![Vec::new(); opts.episodes as usize]);
-        let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
-        std::thread::scope(|s| {
-            for _ in 0..opts.threads {
-                s.spawn(|| loop {
-                    let k = next.fetch_add(1, Ordering::Relaxed);
-                    if k >= opts.episodes as usize {
-                        return;
-                    }
-                    let seed = episode_seed(opts.seed, k as u64);
-                    let mut mine = Vec::new();
-                    let chooser = match &opts.selector {
-                        Some(s) if opts.labels => Chooser::Dagger {
-                            selector: s,
-                            config: &opts.planner,
-                            labels: &mut mine,
-                            identifier: Identifier::default(),
-                        },
-                        Some(s) => Chooser::Selector(s),
-                        None => Chooser::Planner {
-                            config: &opts.planner,
-                            labels: opts.labels.then_some(&mut mine),
-                            identifier: Identifier::default(),
-                        },
-                    };
-                    let base = opts.planner.doctrine();
-                    let steering = match &opts.policy {
-                        Some((p, _)) => Steering::Policy(p),
-                        None => Steering::Doctrine,
-                    };
-                    let record =
-                        play(&cfg, seed, base, steering, Chooser::Doctrine).and_then(|doctrine| {
-                            Ok(EpisodeRecord {
-                                seed,
-                                doctrine,
-                                planner: play(&cfg, seed, base, steering, chooser)?,
-                            })
-                        });
-                    match record {
-                        Ok(r) => {
-                            wire::lock(&done)[k] = Some(r);
-                            wire::lock(&labels)[k] = mine;
-                        }
-                        Err(e) => {
-                            *wire::lock(&failure) = Some(e);
-                            return;
-                        }
-                    }
-                });
-            }
-        });
-        if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
-            return Err(e);
-        }
-        let episodes = done
-            .into_inner()
-            .unwrap_or_else(|p| p.into_inner())
-            .into_iter()
-            .map(|r| r.expect("every episode played"))
-            .collect();
+        let played = play_all(opts.episodes as usize, opts.threads, |k| {
+            let seed = episode_seed(opts.seed, k as u64);
+            let mut mine = Vec::new();
+            let chooser = match &opts.selector {
+                Some(s) if opts.labels => Chooser::Dagger {
+                    selector: s,
+                    config: &opts.planner,
+                    labels: &mut mine,
+                    identifier: Identifier::default(),
+                },
+                Some(s) => Chooser::Selector(s),
+                None => Chooser::Planner {
+                    config: &opts.planner,
+                    labels: opts.labels.then_some(&mut mine),
+                    identifier: Identifier::default(),
+                },
+            };
+            let base = opts.planner.doctrine();
+            let steering = match &opts.policy {
+                Some((p, _)) => Steering::Policy(p),
+                None => Steering::Doctrine,
+            };
+            let doctrine = play(&cfg, seed, base, steering, Chooser::Doctrine)?;
+            let planner = play(&cfg, seed, base, steering, chooser)?;
+            Ok((
+                EpisodeRecord {
+                    seed,
+                    doctrine,
+                    planner,
+                },
+                mine,
+            ))
+        })?;
+        let (episodes, labels): (Vec<EpisodeRecord>, Vec<Vec<Label>>) = played.into_iter().unzip();
         if opts.labels {
-            write_labels(
-                &labels_path(&opts.out, &opts.scenario, o.name),
-                labels.into_inner().unwrap_or_else(|p| p.into_inner()),
-            )?;
+            write_labels(&labels_path(&opts.out, &opts.scenario, o.name), labels)?;
         }
         let cell = CellFile {
             scenario: opts.scenario.clone(),
@@ -630,6 +598,45 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
         cells.push(cell);
     }
     Ok(cells)
+}
+
+/// Runs `job(0..jobs)` on `threads` threads, each taking the next job
+/// as it finishes one, and returns the results in job order; the first
+/// error stops the others from starting new jobs and is returned.
+fn play_all<T: Send>(
+    jobs: usize,
+    threads: usize,
+    job: impl Fn(usize) -> anyhow::Result<T> + Sync,
+) -> anyhow::Result<Vec<T>> {
+    let next = AtomicUsize::new(0);
+    let done: Mutex<Vec<Option<T>>> = Mutex::new((0..jobs).map(|_| None).collect());
+    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..threads.min(jobs) {
+            s.spawn(|| loop {
+                let j = next.fetch_add(1, Ordering::Relaxed);
+                if j >= jobs || wire::lock(&failure).is_some() {
+                    return;
+                }
+                match job(j) {
+                    Ok(r) => wire::lock(&done)[j] = Some(r),
+                    Err(e) => {
+                        *wire::lock(&failure) = Some(e);
+                        return;
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+        return Err(e);
+    }
+    Ok(done
+        .into_inner()
+        .unwrap_or_else(|p| p.into_inner())
+        .into_iter()
+        .map(|r| r.expect("every job played"))
+        .collect())
 }
 
 /// Refuses an actor that cannot follow `planner`: the checkpoint
@@ -682,50 +689,25 @@ pub fn evaluate_on_board(
     let jobs: Vec<(usize, u64)> = (0..opponents.len())
         .flat_map(|o| (0..episodes).map(move |k| (o, k)))
         .collect();
-    let next = AtomicUsize::new(0);
-    let done: Mutex<Vec<Option<EpisodeSummary>>> = Mutex::new(vec![None; jobs.len()]);
-    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
-    std::thread::scope(|s| {
-        for _ in 0..threads.min(jobs.len()) {
-            s.spawn(|| loop {
-                let j = next.fetch_add(1, Ordering::Relaxed);
-                let Some(&(o, k)) = jobs.get(j) else { return };
-                if wire::lock(&failure).is_some() {
-                    return;
-                }
-                let mut cfg = scenario.clone();
-                cfg.opponent = opponents[o].config;
-                let chooser = Chooser::Planner {
-                    config,
-                    labels: None,
-                    identifier: Identifier::default(),
-                };
-                let steering = Steering::Policy(policy);
-                match play(
-                    &cfg,
-                    episode_seed(seed, k),
-                    config.doctrine(),
-                    steering,
-                    chooser,
-                ) {
-                    Ok(p) => wire::lock(&done)[j] = Some(p.summary),
-                    Err(e) => {
-                        *wire::lock(&failure) = Some(e);
-                        return;
-                    }
-                }
-            });
-        }
-    });
-    if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
-        return Err(e);
-    }
-    let done: Vec<EpisodeSummary> = done
-        .into_inner()
-        .unwrap_or_else(|p| p.into_inner())
-        .into_iter()
-        .map(|e| e.expect("every episode played"))
-        .collect();
+    let done = play_all(jobs.len(), threads, |j| {
+        let (o, k) = jobs[j];
+        let mut cfg = scenario.clone();
+        cfg.opponent = opponents[o].config;
+        let chooser = Chooser::Planner {
+            config,
+            labels: None,
+            identifier: Identifier::default(),
+        };
+        let steering = Steering::Policy(policy);
+        let p = play(
+            &cfg,
+            episode_seed(seed, k),
+            config.doctrine(),
+            steering,
+            chooser,
+        )?;
+        Ok(p.summary)
+    })?;
     let cell = |opponent: &str, eps: &[EpisodeSummary]| crate::eval::Cell {
         controller: ON_BOARD.into(),
         opponent: opponent.into(),
