@@ -579,17 +579,7 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     fn loaded(version: &str) -> Arc<Loaded> {
-        let cfg = policy::ModelConfig::cpu();
-        let vm = policy::checkpoint::seeded_weights(&cfg, 1).unwrap();
-        let vb = candle_nn::VarBuilder::from_varmap(
-            &vm,
-            candle_core::DType::F32,
-            &candle_core::Device::Cpu,
-        );
-        Arc::new(Loaded::new(
-            version.into(),
-            policy::Policy::new(&cfg, vb).unwrap(),
-        ))
+        Arc::new(crate::models::seeded(version, 1))
     }
 
     fn policy() -> CanaryPolicy {

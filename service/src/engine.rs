@@ -26,7 +26,13 @@
 //! running now (its expected end) plus the next batch (everything queued,
 //! and this tick, at the recent cost per swarm); a tick that cannot be
 //! answered in the time its call has left is refused at once, not recorded,
-//! and its call answers with the fallback.
+//! and its call answers with the fallback. The cost per swarm is a
+//! moving average ([`CostEstimate`]) that leaves out a worker's first batch
+//! on a version (its thread-local buffers allocated, the weights read in:
+//! 28 ms for one swarm against 35 us warm, measured on the 2-core machine,
+//! which made the next burst of a just-started service fall back) and
+//! takes a batch at most [`COST_OUTLIER`] times the estimate (a stall of
+//! the shared core is not the next batch's cost).
 //!
 //! **Hot at the fleet's cadence.** A fleet ticks each swarm at 5 Hz, so at
 //! low load a worker idles about 200 ms between ticks, long enough for its
@@ -52,7 +58,7 @@
 
 use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
-use std::sync::Arc;
+use std::sync::{Arc, Weak};
 use std::time::{Duration, Instant};
 
 use domain::Action;
@@ -120,7 +126,7 @@ struct Worker {
 #[derive(Debug)]
 struct Load {
     queued: AtomicUsize,
-    /// Exponential moving average of batch time per swarm, ns.
+    /// The worker's [`CostEstimate`] of batch time per swarm, ns (0: none yet).
     cost_ns: AtomicU64,
     /// When the batch running now is expected to end, ns since the
     /// engine's epoch (0: idle).
@@ -186,6 +192,68 @@ impl Load {
 fn publish_share(worker: usize, share: u32) {
     metrics::gauge!("picket_model_share", "worker" => worker.to_string())
         .set(f64::from(share) / f64::from(u32::MAX));
+}
+
+/// A batch per swarm slower than this many times the estimate enters the
+/// estimate as this many times it.
+pub const COST_OUTLIER: u64 = 4;
+
+/// A worker's estimate of batch time per swarm, what admission multiplies
+/// by the queue: a moving average (an eighth per batch) of measured batches,
+/// leaving out the worker's first batch on each version (cold: its buffers
+/// first allocated, the weights first read into its caches, costing
+/// hundreds of warm steps) and capping a batch at [`COST_OUTLIER`] times the
+/// estimate (a stall of the shared core). A real rise in cost still
+/// raises it by more than a third per batch.
+#[derive(Debug, Default)]
+struct CostEstimate {
+    /// ns per swarm, 0 before the first batch that counts.
+    per_swarm_ns: u64,
+    /// The versions this worker has run (weak, so a retired version is
+    /// freed with its last episode as before; two live around a swap, while
+    /// pinned episodes finish on the old one).
+    warm_on: Vec<Weak<Loaded>>,
+}
+
+impl CostEstimate {
+    /// Whether a batch on `model` would be this worker's first on it.
+    fn is_cold(&self, model: &Arc<Loaded>) -> bool {
+        !self
+            .warm_on
+            .iter()
+            .any(|w| std::ptr::eq(w.as_ptr(), Arc::as_ptr(model)))
+    }
+
+    /// Takes one batch on `models` (the versions its jobs ran on) that
+    /// cost `per_swarm_ns` per swarm; the estimate after it.
+    fn observe<'a>(
+        &mut self,
+        models: impl IntoIterator<Item = &'a Arc<Loaded>>,
+        per_swarm_ns: u64,
+    ) -> u64 {
+        let mut cold = false;
+        for m in models {
+            if self.is_cold(m) {
+                cold = true;
+                self.warm_on.retain(|w| w.strong_count() > 0);
+                self.warm_on.push(Arc::downgrade(m));
+            }
+        }
+        if !cold {
+            self.per_swarm_ns = self.next(per_swarm_ns);
+        }
+        self.per_swarm_ns
+    }
+
+    /// The moving average after a warm batch of `sample` ns per swarm.
+    fn next(&self, sample: u64) -> u64 {
+        let old = self.per_swarm_ns;
+        if old == 0 {
+            return sample;
+        }
+        let sample = sample.min(old.saturating_mul(COST_OUTLIER));
+        (old * 7 + sample) / 8
+    }
 }
 
 /// The shortest time between two shrinks of a worker's share: one control
@@ -456,6 +524,7 @@ fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch
     let mut last_arrival: Option<Instant> = None;
     let mut gap: Option<Duration> = None;
     let mut expected: Option<Expected> = None;
+    let mut cost = CostEstimate::default();
     while let Some(mut jobs) = next_batch(rx, cfg, expected.as_ref()) {
         load.queued.fetch_sub(jobs.len(), Ordering::Relaxed);
         let started = Instant::now();
@@ -481,6 +550,13 @@ fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch
         }
         last_arrival = Some(first_queued);
         let model = jobs[0].model.clone();
+        // The batch's versions, for the cost estimate (a first is cold).
+        let mut versions: Vec<Arc<Loaded>> = Vec::with_capacity(1);
+        for j in &jobs {
+            if !versions.iter().any(|v| Arc::ptr_eq(v, &j.model)) {
+                versions.push(j.model.clone());
+            }
+        }
         // One forward per model snapshot (more than one only around a swap);
         // the stable sort keeps each group in session-address order.
         jobs.sort_by_key(|j| Arc::as_ptr(&j.model) as usize);
@@ -498,13 +574,8 @@ fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch
         load.busy_until_ns.store(0, Ordering::Relaxed);
         let busy = ended - started;
         let per_swarm = busy.as_nanos() as u64 / swarms;
-        let old = load.cost_ns.load(Ordering::Relaxed);
-        let ewma = if old == 0 {
-            per_swarm
-        } else {
-            (old * 7 + per_swarm) / 8
-        };
-        load.cost_ns.store(ewma, Ordering::Relaxed);
+        let estimate = cost.observe(&versions, per_swarm);
+        load.cost_ns.store(estimate, Ordering::Relaxed);
         expected = gap
             .filter(|g| (PREWARM_MIN_GAP..=PREWARM_MAX_GAP).contains(g))
             .map(|g| Expected {
@@ -611,6 +682,39 @@ mod tests {
             .filter(|id| (swarm_hashes(id).1 < u32::MAX / 2) == low)
             .take(n)
             .collect()
+    }
+
+    #[test]
+    fn a_first_batch_on_a_version_does_not_enter_the_cost_estimate() {
+        let (a, b) = (
+            Arc::new(crate::models::seeded("a", 1)),
+            Arc::new(crate::models::seeded("b", 2)),
+        );
+        let mut cost = CostEstimate::default();
+        // Measured on the 2-core machine: a worker's first batch, one swarm,
+        // 28 ms; warm steps about 35 us.
+        assert_eq!(cost.observe([&a], 28_000_000), 0, "cold: no estimate yet");
+        assert_eq!(cost.observe([&a], 35_000), 35_000);
+        assert_eq!(cost.observe([&b], 9_000_000), 35_000, "cold on b");
+        assert_eq!(cost.observe([&a, &b], 43_000), 36_000, "both warm now");
+        assert!(!cost.is_cold(&a) && !cost.is_cold(&b));
+    }
+
+    #[test]
+    fn a_stalled_batch_moves_the_estimate_a_little_and_a_real_rise_fully() {
+        let a = Arc::new(crate::models::seeded("a", 1));
+        let mut cost = CostEstimate::default();
+        cost.observe([&a], 1);
+        cost.observe([&a], 35_000);
+        // One stall of the shared core: 28 ms for one swarm enters as 4x.
+        let after = cost.observe([&a], 28_000_000);
+        assert_eq!(after, (35_000 * 7 + 35_000 * COST_OUTLIER) / 8);
+        // Admission with a full queue of 32 would still expect 2 ms, not 115.
+        assert!(33 * after < 2_000_000, "{after}");
+        // The cost really grows tenfold (a larger model): within 30
+        // batches (milliseconds each) the estimate follows it.
+        let risen = (0..30).fold(0, |_, _| cost.observe([&a], 350_000));
+        assert!(risen > 330_000, "{risen}");
     }
 
     #[test]

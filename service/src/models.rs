@@ -631,6 +631,17 @@ fn candidates(root: &Path) -> Vec<(PathBuf, Signature)> {
         .collect()
 }
 
+/// A `cpu`-preset policy with weights seeded by `seed`, as version
+/// `version`: what the service's unit tests serve.
+#[cfg(test)]
+pub(crate) fn seeded(version: &str, seed: u64) -> Loaded {
+    let cfg = policy::ModelConfig::cpu();
+    let vm = policy::checkpoint::seeded_weights(&cfg, seed).unwrap();
+    let vb =
+        candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &candle_core::Device::Cpu);
+    Loaded::new(version.into(), Policy::new(&cfg, vb).unwrap())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -667,17 +678,6 @@ mod tests {
         assert!(w.poll(root).is_empty(), "handled once");
     }
 
-    fn loaded(version: &str, seed: u64) -> Loaded {
-        let cfg = policy::ModelConfig::cpu();
-        let vm = policy::checkpoint::seeded_weights(&cfg, seed).unwrap();
-        let vb = candle_nn::VarBuilder::from_varmap(
-            &vm,
-            candle_core::DType::F32,
-            &candle_core::Device::Cpu,
-        );
-        Loaded::new(version.into(), Policy::new(&cfg, vb).unwrap())
-    }
-
     fn meta(version: &str) -> VersionMeta {
         VersionMeta {
             version: version.into(),
@@ -693,7 +693,7 @@ mod tests {
 
     fn models() -> Models {
         Models::new(
-            loaded("a", 1),
+            seeded("a", 1),
             meta("a"),
             ReloadConfig {
                 keep: 2,
@@ -706,8 +706,8 @@ mod tests {
     #[test]
     fn the_kept_versions_are_bounded_and_rollback_serves_an_older_one() {
         let m = models();
-        m.install(Arc::new(loaded("b", 3)), meta("b"), true);
-        m.install(Arc::new(loaded("c", 4)), meta("c"), true);
+        m.install(Arc::new(seeded("b", 3)), meta("b"), true);
+        m.install(Arc::new(seeded("c", 4)), meta("c"), true);
         let names: Vec<_> = m
             .list()
             .into_iter()
@@ -735,8 +735,8 @@ mod tests {
         // An episode started on "a" holds it while two newer versions load.
         let episode = m.current();
         let weak = Arc::downgrade(&episode);
-        m.install(Arc::new(loaded("b", 3)), meta("b"), true);
-        m.install(Arc::new(loaded("c", 4)), meta("c"), true);
+        m.install(Arc::new(seeded("b", 3)), meta("b"), true);
+        m.install(Arc::new(seeded("c", 4)), meta("c"), true);
         let rows: Vec<_> = m
             .list()
             .into_iter()
@@ -761,7 +761,7 @@ mod tests {
         let a = m.current();
         let bound = Duration::from_millis(30);
         assert!(!a.overdue(bound), "serving");
-        m.install(Arc::new(loaded("b", 3)), meta("b"), true);
+        m.install(Arc::new(seeded("b", 3)), meta("b"), true);
         assert!(!a.overdue(bound), "just superseded");
         assert!(!a.overdue(Duration::ZERO), "no bound: never");
         std::thread::sleep(bound * 2);
