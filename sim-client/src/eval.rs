@@ -61,7 +61,7 @@ pub struct PlannerSummary {
     pub decisions: u64,
     /// Decisions that left the doctrine's own plan.
     pub departures: u64,
-    /// Decision ticks per tactic the planner identified from the tracks.
+    /// Decision ticks per model the planner identified from the tracks.
     pub identified: BTreeMap<String, u64>,
 }
 
@@ -69,8 +69,8 @@ impl PlannerSummary {
     fn add(&mut self, p: &OnBoard) {
         self.decisions += u64::from(p.decisions());
         self.departures += u64::from(p.departures());
-        for (t, n) in sim::Tactic::ALL.iter().zip(p.identified_counts()) {
-            *self.identified.entry(t.name().to_string()).or_default() += u64::from(n);
+        for (model, n) in p.identified_counts() {
+            *self.identified.entry(model).or_default() += u64::from(n);
         }
     }
 }

@@ -164,6 +164,10 @@ struct EpisodeArgs {
     /// `tuned-charted`.
     #[arg(long, value_name = "DOCTRINE")]
     planner: Option<String>,
+    /// With `--planner`: the identification weighs the bundled learned
+    /// attackers' plans (each on either side) beside the rule tactics.
+    #[arg(long, requires = "planner")]
+    planner_learned_models: bool,
     #[command(flatten)]
     server: ServerArgs,
 }
@@ -186,7 +190,10 @@ impl EpisodeArgs {
         );
         let p = PlannerConfig::on_board_named(doctrine)
             .context("--planner names the doctrine the served checkpoint imitates")?;
-        Ok(Some(p))
+        Ok(Some(PlannerConfig {
+            identify_learned: self.planner_learned_models,
+            ..p
+        }))
     }
 
     fn controller(&self) -> anyhow::Result<ControllerKind> {

@@ -303,7 +303,9 @@ enum Command {
         /// `pack`, `circle-patrol`, `decoy-flank`, `evasive-charge`) instead
         /// of the episode's own opponent with its hidden state; `identify`
         /// (with `--from-tracks`): the rule tactic that has best predicted
-        /// the fleet's tracks so far this episode, chosen at each decision.
+        /// the fleet's tracks so far this episode, chosen at each decision;
+        /// `identify-learned`: the same over the rule tactics and every
+        /// bundled learned attacker's plan, on either side.
         #[arg(long)]
         attacker_model: Option<String>,
         /// The base doctrine, the real episode's and every branch's:
@@ -1073,19 +1075,23 @@ fn main() -> anyhow::Result<()> {
                     horizon_ticks: horizon,
                     damage_weight,
                     state_noise,
-                    identify_attackers: attacker_model.as_deref() == Some("identify"),
+                    identify_attackers: matches!(
+                        attacker_model.as_deref(),
+                        Some("identify" | "identify-learned")
+                    ),
+                    identify_learned: attacker_model.as_deref() == Some("identify-learned"),
                     charted: sim::planner::PlannerConfig::on_board_named(&doctrine)
                         .context("--doctrine")?
                         .charted,
                     attacker_model: attacker_model
-                        .filter(|name| name != "identify")
+                        .filter(|name| !matches!(name.as_str(), "identify" | "identify-learned"))
                         .map(|name| {
                             sim::Tactic::ALL
                                 .into_iter()
                                 .find(|t| t.name() == name)
                                 .with_context(|| {
                                     format!(
-                                        "unknown attacker model {name:?}: expected identify or one of {}",
+                                        "unknown attacker model {name:?}: expected identify, identify-learned or one of {}",
                                         sim::Tactic::ALL.map(sim::Tactic::name).join(", ")
                                     )
                                 })

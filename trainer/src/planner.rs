@@ -36,7 +36,7 @@ use crate::plans::{Candidate, Label};
 use domain::tactics::{Doctrine, Role, Tasking};
 use serde::{Deserialize, Serialize};
 use sim::metrics::{mean_interval, wilson};
-pub use sim::planner::{Identifier, PlannerConfig};
+pub use sim::planner::{AttackerModel, Identifier, PlannerConfig};
 use sim::{
     episode_seed, Env, EpisodeSummary, Opponent, Outcome, Preset, ScenarioConfig, ScriptedEscort,
 };
@@ -312,14 +312,14 @@ impl Chooser<'_> {
 
     /// The opponent model its planner identified at the last decision, if
     /// it identifies one.
-    fn identified(&self) -> Option<sim::Tactic> {
+    fn identified(&self) -> Option<AttackerModel> {
         match self {
             Chooser::Planner {
                 config, identifier, ..
             }
             | Chooser::Dagger {
                 config, identifier, ..
-            } if config.identify_attackers => Some(identifier.tactic()),
+            } if config.identify_attackers => Some(identifier.identified()),
             _ => None,
         }
     }
@@ -346,7 +346,7 @@ fn plan(
     env: &Env,
     escort: &ScriptedEscort,
     planner: &PlannerConfig,
-    model: Option<sim::Tactic>,
+    model: Option<AttackerModel>,
     labels: Option<&mut Vec<Label>>,
 ) -> Option<(Tasking, Option<Candidate>)> {
     let d = sim::planner::decide(env, escort, planner, model)?;
@@ -417,7 +417,7 @@ pub fn play(
                 *chosen.entry(kind.name()).or_insert(0) += 1;
             }
             if let Some(t) = chooser.identified() {
-                *identified.entry(t.name().to_string()).or_insert(0) += 1;
+                *identified.entry(t.name()).or_insert(0) += 1;
             }
             if let Some((_, state)) = &mut actor {
                 state.set_tasking(tasking.clone());
@@ -554,13 +554,13 @@ pub fn run(opts: &PlanEval, mut on_cell: impl FnMut(&CellFile)) -> anyhow::Resul
                     selector: s,
                     config: &opts.planner,
                     labels: &mut mine,
-                    identifier: Identifier::default(),
+                    identifier: Identifier::for_config(&opts.planner),
                 },
                 Some(s) => Chooser::Selector(s),
                 None => Chooser::Planner {
                     config: &opts.planner,
                     labels: opts.labels.then_some(&mut mine),
-                    identifier: Identifier::default(),
+                    identifier: Identifier::for_config(&opts.planner),
                 },
             };
             let base = opts.planner.doctrine();
@@ -696,7 +696,7 @@ pub fn evaluate_on_board(
         let chooser = Chooser::Planner {
             config,
             labels: None,
-            identifier: Identifier::default(),
+            identifier: Identifier::for_config(config),
         };
         let steering = Steering::Policy(policy);
         let p = play(

@@ -757,6 +757,9 @@ pub struct PlannedAttack {
     striking: Vec<bool>,
     /// Per attacker jink phase.
     phase: Vec<f32>,
+    /// Taken over under way ([`PlannedAttack::on_mission_clock`]): the
+    /// side it is flown on, fixed rather than drawn.
+    resumed_side: Option<f32>,
 }
 
 impl PlannedAttack {
@@ -770,6 +773,23 @@ impl PlannedAttack {
             side: 1.0,
             striking: Vec::new(),
             phase: Vec::new(),
+            resumed_side: None,
+        }
+    }
+
+    /// A controller flying `plan` as if it had flown it since the
+    /// mission's start, on the side `mirrored` says (the plan's bearings
+    /// taken clockwise instead of anticlockwise): its strike times read
+    /// the mission clock, and its axis comes from the HVU's heading at the
+    /// start of its path (the route is the fleet's own), not from the
+    /// first `act`. What a planner rolls when it models a raid under way
+    /// as this plan. Which attackers strike is read each tick from the
+    /// clock and the escorts' range, as the plan reads it, so one an
+    /// escort set off earlier and has since left is taken to be gathering.
+    pub fn on_mission_clock(plan: AttackPlan, mirrored: bool) -> PlannedAttack {
+        PlannedAttack {
+            resumed_side: Some(if mirrored { -1.0 } else { 1.0 }),
+            ..PlannedAttack::new(plan)
         }
     }
 }
@@ -783,7 +803,7 @@ impl AttackerPolicy for PlannedAttack {
         self.rng = StdRng::seed_from_u64(seed ^ 0x91a4_77ac);
     }
 
-    fn reset(&mut self, _map: &Map, num_attackers: usize, seed: u64) {
+    fn reset(&mut self, map: &Map, num_attackers: usize, seed: u64) {
         self.rng = StdRng::seed_from_u64(seed ^ 0x91a4_77ac);
         self.started = None;
         self.side = if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
@@ -791,6 +811,12 @@ impl AttackerPolicy for PlannedAttack {
         self.phase = (0..num_attackers)
             .map(|_| self.rng.random_range(0.0..TAU))
             .collect();
+        if let Some(side) = self.resumed_side {
+            // The HVU starts its path on the path's first heading.
+            self.side = side;
+            self.started = Some(0.0);
+            self.axis = map.path_point(0.0).1 + side * self.plan.axis_rad;
+        }
     }
 
     fn act(&mut self, obs: &AttackerObservation, map: &Map, out: &mut [Action]) {

@@ -12,9 +12,10 @@
 //!
 //! What the branches know of the raid is [`PlannerConfig`]'s choice: the
 //! true attackers (the clairvoyant ceiling `trainer plan-eval` measures),
-//! or the fleet's own fused tracks flying a rule tactic the planner picks
-//! from the track history ([`Identifier`]): what a planner on board can
-//! roll. [`OnBoard`] is that planner for one swarm's episode, as the fleet
+//! or the fleet's own fused tracks flying the model the planner picks
+//! from the track history ([`Identifier`] over [`AttackerModel`]s: the rule
+//! tactics, and with `identify_learned` the bundled learned attackers'
+//! plans): what a planner on board can roll. [`OnBoard`] is that planner for one swarm's episode, as the fleet
 //! controller runs it beside the policy service (`sim-client eval
 //! --planner`): every period it decides, and every tick it gives the
 //! tasking in force, which the fleet sends with its `Act` call so the
@@ -24,8 +25,8 @@ use domain::tactics::{tasks_of, Doctrine, Task, Tasking};
 use serde::{Deserialize, Serialize};
 
 use crate::{
-    episode_seed, ConfigError, Env, EpisodeSummary, EscortController, Outcome, RuleOpponent,
-    ScenarioConfig, ScriptedEscort, Tactic,
+    episode_seed, AttackPlan, AttackerPolicy, ConfigError, Env, EpisodeSummary, EscortController,
+    Outcome, PlannedAttack, RuleOpponent, ScenarioConfig, ScriptedEscort, Tactic,
 };
 
 /// Refuses planner settings: returns [`ConfigError::Planner`] with the
@@ -82,6 +83,12 @@ pub struct PlannerConfig {
     /// fixed `attacker_model`.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub identify_attackers: bool,
+    /// The identification also weighs each bundled learned attacker's plan
+    /// ([`crate::attack_plan::learned`]), on either side, beside the rule
+    /// tactics ([`AttackerModel::library`]): a library of the raids this
+    /// project's attackers learned. Needs `identify_attackers`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub identify_learned: bool,
     /// The base doctrine, in the real episode and in every branch, steers
     /// clear of the chart ([`Doctrine::tuned_charted`]) rather than being
     /// the tuned doctrine alone.
@@ -108,6 +115,7 @@ impl PlannerConfig {
             attacker_model: None,
             from_tracks: true,
             identify_attackers: true,
+            identify_learned: false,
             charted,
         }
     }
@@ -185,6 +193,11 @@ impl PlannerConfig {
                  exclude each other"
             );
         }
+        refuse_unless!(
+            !self.identify_learned || self.identify_attackers,
+            "the learned plans are models the identification weighs: \
+             identifying the learned plans needs identifying the attackers"
+        );
         if let Some(h) = self.horizon_ticks {
             refuse_unless!(
                 h >= self.period_ticks,
@@ -467,6 +480,64 @@ pub fn advance(env: &mut Env, escort: &mut ScriptedEscort, ticks: u64) {
     }
 }
 
+/// What a branch's attackers fly, on the mission clock: a rule tactic
+/// ([`RuleOpponent::on_mission_clock`]) or a learned attacker's plan on one
+/// side ([`PlannedAttack::on_mission_clock`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum AttackerModel {
+    /// One of the rule tactics.
+    Rule(Tactic),
+    /// A bundled learned attacker's plan.
+    Plan {
+        /// The attacker's `--opponent` name.
+        name: &'static str,
+        /// Its plan.
+        plan: AttackPlan,
+        /// Flown on the mirror side (its bearings clockwise).
+        mirrored: bool,
+    },
+}
+
+impl AttackerModel {
+    /// Its name in results: the tactic's, or the learned attacker's with
+    /// `/mirrored` for the mirror side.
+    pub fn name(&self) -> String {
+        match self {
+            AttackerModel::Rule(t) => t.name().to_string(),
+            AttackerModel::Plan { name, mirrored, .. } if *mirrored => format!("{name}/mirrored"),
+            AttackerModel::Plan { name, .. } => name.to_string(),
+        }
+    }
+
+    /// The attackers' controller a branch flies under this model.
+    pub fn policy(&self) -> Box<dyn AttackerPolicy> {
+        match *self {
+            AttackerModel::Rule(t) => Box::new(RuleOpponent::on_mission_clock(t)),
+            AttackerModel::Plan { plan, mirrored, .. } => {
+                Box::new(PlannedAttack::on_mission_clock(plan, mirrored))
+            }
+        }
+    }
+
+    /// The models an identification weighs: the rule tactics in
+    /// [`Tactic::ALL`]'s order, then, with `learned`, every bundled learned
+    /// attacker on its side and mirrored.
+    pub fn library(learned: bool) -> Vec<AttackerModel> {
+        let rules = Tactic::ALL.iter().map(|&t| AttackerModel::Rule(t));
+        let plans = crate::attack_plan::learned()
+            .iter()
+            .filter(|_| learned)
+            .flat_map(|a| {
+                [false, true].map(|mirrored| AttackerModel::Plan {
+                    name: a.name,
+                    plan: a.plan,
+                    mirrored,
+                })
+            });
+        rules.chain(plans).collect()
+    }
+}
+
 /// How much of a tactic's past prediction errors a decision keeps: the
 /// errors of about the last five periods count, so an opponent that
 /// switches tactic (the adaptive one) is followed.
@@ -476,27 +547,58 @@ const IDENTIFY_MEMORY: f64 = 0.8;
 /// re-associated or an attacker the branch lost does not swamp the rest).
 const IDENTIFY_MISS_M: f32 = 300.0;
 
-/// The planner's opponent model on board: which rule tactic the raid
-/// flies, judged by prediction. At each decision it takes the world it
+/// The planner's opponent model on board: which of its models
+/// ([`AttackerModel::library`]: the rule tactics, and with
+/// `identify_learned` the learned plans) the raid flies, judged by
+/// prediction. At each decision it takes the world it
 /// kept at the previous one, replaces the attackers by that decision's
-/// tracks, rolls each of [`Tactic::ALL`] (on the mission clock,
-/// [`RuleOpponent::on_mission_clock`]) for the period just past
+/// tracks, rolls each model (on the mission clock) for the period just past
 /// with the escorts under the tasking they were given, and compares where
 /// each put the tracked attackers with where the tracks are now (squared
 /// distance per track, capped at [`IDENTIFY_MISS_M`]). The errors add up
 /// over the episode, older ones discounted by [`IDENTIFY_MEMORY`]; the
-/// tactic with the least is the model. Only the fleet's own tracks and
+/// model with the least is the model. Only the fleet's own tracks and
 /// orders enter, never the attackers' truth.
-#[derive(Clone, Default)]
+#[derive(Clone)]
 pub struct Identifier {
     /// The episode at the last decision and the escort as tasked then.
     last: Option<(Env, ScriptedEscort)>,
-    /// Per tactic of [`Tactic::ALL`], the discounted squared error.
-    error: [f64; Tactic::ALL.len()],
+    /// The models it weighs.
+    models: Vec<AttackerModel>,
+    /// Per model, the discounted squared error.
+    error: Vec<f64>,
+}
+
+impl Default for Identifier {
+    /// The identifier over the rule tactics.
+    fn default() -> Identifier {
+        Identifier::over(AttackerModel::library(false))
+    }
 }
 
 impl Identifier {
-    /// Scores every tactic on the period since the last decision.
+    /// The identifier over `models` (the first is the model until any
+    /// evidence).
+    pub fn over(models: Vec<AttackerModel>) -> Identifier {
+        Identifier {
+            last: None,
+            error: vec![0.0; models.len()],
+            models,
+        }
+    }
+
+    /// The identifier `config` asks for: over the rule tactics, and the
+    /// learned plans with `identify_learned`.
+    pub fn for_config(config: &PlannerConfig) -> Identifier {
+        Identifier::over(AttackerModel::library(config.identify_learned))
+    }
+
+    /// The models it weighs, in the order of [`Identifier::identified_index`].
+    pub fn models(&self) -> &[AttackerModel] {
+        &self.models
+    }
+
+    /// Scores every model on the period since the last decision.
     fn update(&mut self, env: &Env) {
         let Some((then, escort)) = self.last.take() else {
             return;
@@ -504,10 +606,10 @@ impl Identifier {
         let ticks = env.world().tick - then.world().tick;
         let seen = &env.observation().attackers;
         let future = episode_seed(env.seed() ^ 0x1de7_71f1, then.world().tick);
-        for (k, &tactic) in Tactic::ALL.iter().enumerate() {
+        for (k, model) in self.models.iter().enumerate() {
             let mut branch = then.clone();
             branch.reseed(future);
-            branch.set_attacker_policy(Box::new(RuleOpponent::on_mission_clock(tactic)));
+            branch.set_attacker_policy(model.policy());
             let became = attackers_from_tracks(&mut branch);
             advance(&mut branch, &mut escort.clone(), ticks);
             let (mut sum, mut n) = (0.0, 0u32);
@@ -529,26 +631,30 @@ impl Identifier {
         }
     }
 
-    /// The tactic that has predicted the tracks best (straight-charge, the
-    /// first, until any evidence).
-    pub fn tactic(&self) -> Tactic {
-        let best = (0..self.error.len())
+    /// The index in [`Identifier::models`] of the model that has predicted
+    /// the tracks best (the first, straight-charge, until any evidence).
+    pub fn identified_index(&self) -> usize {
+        (0..self.error.len())
             .min_by(|&a, &b| self.error[a].total_cmp(&self.error[b]))
-            .unwrap_or(0);
-        Tactic::ALL[best]
+            .unwrap_or(0)
     }
 
-    /// The tactic a decision at the current tick of `env` has its branches
-    /// fly: with `identify_attackers`, the tactic that has predicted the
+    /// The model that has predicted the tracks best.
+    pub fn identified(&self) -> AttackerModel {
+        self.models[self.identified_index()]
+    }
+
+    /// The model a decision at the current tick of `env` has its branches
+    /// fly: with `identify_attackers`, the one that has predicted the
     /// tracks best once the period just past is scored (call it once per
-    /// decision); else the fixed model, or `None` for the episode's own
+    /// decision); else the fixed tactic, or `None` for the episode's own
     /// opponent.
-    pub fn model(&mut self, config: &PlannerConfig, env: &Env) -> Option<Tactic> {
+    pub fn model(&mut self, config: &PlannerConfig, env: &Env) -> Option<AttackerModel> {
         if config.identify_attackers {
             self.update(env);
-            Some(self.tactic())
+            Some(self.identified())
         } else {
-            config.attacker_model
+            config.attacker_model.map(AttackerModel::Rule)
         }
     }
 
@@ -561,20 +667,20 @@ impl Identifier {
 
 /// Rolls `tasking` for one period on a branch of `env`, then the doctrine,
 /// and scores the end.
-/// `model`: the rule tactic the branch's attackers fly (on the mission
-/// clock), or `None` for the episode's own opponent.
+/// `model`: what the branch's attackers fly (on the mission clock), or
+/// `None` for the episode's own opponent.
 pub fn rollout(
     env: &Env,
     escort: &ScriptedEscort,
     tasking: &Tasking,
     future: u64,
     planner: &PlannerConfig,
-    model: Option<Tactic>,
+    model: Option<AttackerModel>,
 ) -> f64 {
     let mut branch = env.clone();
     branch.reseed(future);
-    if let Some(t) = model {
-        branch.set_attacker_policy(Box::new(RuleOpponent::on_mission_clock(t)));
+    if let Some(m) = model {
+        branch.set_attacker_policy(m.policy());
     }
     if planner.from_tracks {
         attackers_from_tracks(&mut branch);
@@ -625,7 +731,7 @@ pub fn decide(
     env: &Env,
     escort: &ScriptedEscort,
     planner: &PlannerConfig,
-    model: Option<Tactic>,
+    model: Option<AttackerModel>,
 ) -> Option<Decision> {
     let options = options(env.observation(), escort, &planner.candidates);
     if options.len() <= 1 {
@@ -669,7 +775,8 @@ pub struct OnBoard {
     next_decision: u64,
     decisions: u32,
     departures: u32,
-    identified: [u32; Tactic::ALL.len()],
+    /// Decision ticks per model of the identifier's.
+    identified: Vec<u32>,
 }
 
 impl OnBoard {
@@ -684,15 +791,16 @@ impl OnBoard {
              from_tracks must be set"
         );
         let escort = ScriptedEscort::with_doctrine(scenario, config.doctrine());
+        let identifier = Identifier::for_config(&config);
         Ok(OnBoard {
+            identified: vec![0; identifier.models().len()],
             config,
             escort,
-            identifier: Identifier::default(),
+            identifier,
             tasking: Tasking::Doctrine,
             next_decision: 0,
             decisions: 0,
             departures: 0,
-            identified: [0; Tactic::ALL.len()],
         })
     }
 
@@ -704,11 +812,8 @@ impl OnBoard {
         if tick >= self.next_decision {
             self.next_decision = tick + self.config.period_ticks;
             let model = self.identifier.model(&self.config, env);
-            if let Some(k) = model
-                .filter(|_| self.config.identify_attackers)
-                .and_then(|m| Tactic::ALL.iter().position(|t| *t == m))
-            {
-                self.identified[k] += 1;
+            if self.config.identify_attackers {
+                self.identified[self.identifier.identified_index()] += 1;
             }
             self.tasking = match decide(env, &self.escort, &self.config, model) {
                 Some(d) => {
@@ -742,16 +847,22 @@ impl OnBoard {
         self.departures
     }
 
-    /// The tactic the planner's branches fly now, when it identifies one.
-    pub fn identified(&self) -> Option<Tactic> {
+    /// The model the planner's branches fly now, when it identifies one.
+    pub fn identified(&self) -> Option<AttackerModel> {
         self.config
             .identify_attackers
-            .then(|| self.identifier.tactic())
+            .then(|| self.identifier.identified())
     }
 
-    /// How many decision ticks identified each tactic of [`Tactic::ALL`].
-    pub fn identified_counts(&self) -> [u32; Tactic::ALL.len()] {
-        self.identified
+    /// How many decision ticks identified each of its models, by name
+    /// ([`AttackerModel::name`]), in the identifier's order.
+    pub fn identified_counts(&self) -> Vec<(String, u32)> {
+        self.identifier
+            .models()
+            .iter()
+            .zip(&self.identified)
+            .map(|(m, &n)| (m.name(), n))
+            .collect()
     }
 }
 
@@ -766,9 +877,22 @@ mod tests {
     fn identify(tactic: Tactic, seed: u64, ticks: u64) -> Tactic {
         let mut cfg = Preset::V4v3.config();
         cfg.opponent = crate::OpponentConfig::Rule(tactic);
+        match identified_after(&cfg, seed, ticks, Identifier::default()).identified() {
+            AttackerModel::Rule(t) => t,
+            other => panic!("a rule identifier named {other:?}"),
+        }
+    }
+
+    /// `identifier` after the first `ticks` of the episode of `cfg` and
+    /// `seed`, the escorts on the tuned doctrine, a decision every 25 ticks.
+    fn identified_after(
+        cfg: &ScenarioConfig,
+        seed: u64,
+        ticks: u64,
+        mut identifier: Identifier,
+    ) -> Identifier {
         let mut env = Env::new(cfg.clone(), seed).unwrap();
-        let mut escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
-        let mut identifier = Identifier::default();
+        let mut escort = ScriptedEscort::with_doctrine(cfg, Doctrine::tuned());
         let mut actions = Vec::new();
         while env.world().tick < ticks && env.outcome().is_none() {
             if env.world().tick.is_multiple_of(25) {
@@ -778,7 +902,7 @@ mod tests {
             escort.act_into(env.observation(), &mut actions);
             env.step(&actions);
         }
-        identifier.tactic()
+        identifier
     }
 
     #[test]
@@ -799,6 +923,64 @@ mod tests {
             matches!(straight, Tactic::StraightCharge | Tactic::Pack),
             "a straight charge was taken for {straight:?}"
         );
+    }
+
+    #[test]
+    fn a_learned_plan_resumed_on_the_drawn_side_flies_the_episodes_raid_tick_for_tick() {
+        let plan = crate::attack_plan::learned()
+            .iter()
+            .max_by(|a, b| a.plan.hold_s.total_cmp(&b.plan.hold_s))
+            .expect("the bundled population")
+            .plan;
+        let mut cfg = Preset::V4v3.config();
+        cfg.opponent = crate::OpponentConfig::Planned(plan);
+        let env = Env::new(cfg.clone(), 41).unwrap();
+        let escort = ScriptedEscort::with_doctrine(&cfg, Doctrine::tuned());
+        let fly = |model: Option<bool>| {
+            let mut branch = env.clone();
+            if let Some(mirrored) = model {
+                branch
+                    .set_attacker_policy(Box::new(PlannedAttack::on_mission_clock(plan, mirrored)));
+            }
+            advance(&mut branch, &mut escort.clone(), 300);
+            branch.world().attackers.clone()
+        };
+        let real = fly(None);
+        let sides = [fly(Some(false)), fly(Some(true))];
+        // One side is the episode's draw: the same raid, bit for bit, its
+        // clock and axis taken from the mission's start. (The other is its
+        // mirror image, often the same raid: attackers far off the ring
+        // turn toward it at the same capped rate on either side.)
+        assert!(sides.contains(&real));
+    }
+
+    #[test]
+    fn the_identifier_over_the_library_finds_a_learned_raid_among_the_rule_tactics() {
+        let library = AttackerModel::library(true);
+        let learned = crate::attack_plan::learned();
+        assert_eq!(library.len(), Tactic::ALL.len() + 2 * learned.len());
+        let names: std::collections::BTreeSet<String> = library.iter().map(|m| m.name()).collect();
+        assert_eq!(names.len(), library.len(), "every model has its own name");
+        let rules = AttackerModel::library(false);
+        assert_eq!(rules.len(), Tactic::ALL.len());
+        assert!(
+            library.starts_with(&rules),
+            "the rule tactics first, in order"
+        );
+
+        // With exact tracks (no sensor noise) the raid's own plan predicts
+        // them exactly, and no other model does.
+        for (k, a) in learned.iter().enumerate() {
+            let mut cfg = Preset::V4v3.config();
+            cfg.sensors.noise_multiplier = 0.0;
+            cfg.opponent = crate::OpponentConfig::Planned(a.plan);
+            let identifier =
+                identified_after(&cfg, 50 + k as u64, 400, Identifier::over(library.clone()));
+            match identifier.identified() {
+                AttackerModel::Plan { name, .. } => assert_eq!(name, a.name),
+                other => panic!("{} taken for {}", a.name, other.name()),
+            }
+        }
     }
 
     #[test]
@@ -905,6 +1087,13 @@ mod tests {
             ..PlannerConfig::on_board(false)
         };
         assert!(OnBoard::new(&cfg, zero_d).is_err());
+        let learned_alone = PlannerConfig {
+            identify_attackers: false,
+            identify_learned: true,
+            ..PlannerConfig::on_board(false)
+        };
+        let e = learned_alone.validate().unwrap_err().to_string();
+        assert!(e.contains("identifying the attackers"), "{e}");
 
         // Cheap settings: one future, rollouts cut 50 ticks past the period.
         let config = PlannerConfig {
