@@ -206,7 +206,8 @@ mod tests {
         }
     }
 
-    /// `cpu-chart` is `cpu` with the charted tuned doctrine, the code's.
+    /// `cpu-chart` is `cpu` with the charted tuned doctrine, the code's,
+    /// and 90 minutes to run (its labels cost more than cpu's 3,300 s).
     #[test]
     fn cpu_chart_is_cpu_with_the_charted_doctrine() {
         let chart = load("cpu-chart").unwrap();
@@ -214,9 +215,11 @@ mod tests {
             chart.model.tactics.doctrine,
             domain::tactics::Doctrine::tuned_charted()
         );
+        assert_eq!(chart.schedule.time_limit_s, 5_400);
         let mut cpu = load("cpu").unwrap();
         cpu.name.clone_from(&chart.name);
         cpu.model.tactics.doctrine = chart.model.tactics.doctrine;
+        cpu.schedule.time_limit_s = chart.schedule.time_limit_s;
         assert_eq!(chart, cpu);
     }
 
