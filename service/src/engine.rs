@@ -224,21 +224,20 @@ impl CostEstimate {
             .any(|w| std::ptr::eq(w.as_ptr(), Arc::as_ptr(model)))
     }
 
-    /// Takes one batch on `models` (the versions its jobs ran on) that
-    /// cost `per_swarm_ns` per swarm; the estimate after it.
-    fn observe<'a>(
-        &mut self,
-        models: impl IntoIterator<Item = &'a Arc<Loaded>>,
-        per_swarm_ns: u64,
-    ) -> u64 {
-        let mut cold = false;
-        for m in models {
-            if self.is_cold(m) {
-                cold = true;
-                self.warm_on.retain(|w| w.strong_count() > 0);
-                self.warm_on.push(Arc::downgrade(m));
-            }
+    /// Marks `model` as run by this worker; whether this was its first
+    /// batch on it.
+    fn first_on(&mut self, model: &Arc<Loaded>) -> bool {
+        let cold = self.is_cold(model);
+        if cold {
+            self.warm_on.retain(|w| w.strong_count() > 0);
+            self.warm_on.push(Arc::downgrade(model));
         }
+        cold
+    }
+
+    /// Takes one batch that cost `per_swarm_ns` per swarm, `cold` when it
+    /// was the worker's first on one of its versions; the estimate after it.
+    fn observe(&mut self, cold: bool, per_swarm_ns: u64) -> u64 {
         if !cold {
             self.per_swarm_ns = self.next(per_swarm_ns);
         }
@@ -550,23 +549,19 @@ fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch
         }
         last_arrival = Some(first_queued);
         let model = jobs[0].model.clone();
-        // The batch's versions, for the cost estimate (a first is cold).
-        let mut versions: Vec<Arc<Loaded>> = Vec::with_capacity(1);
-        for j in &jobs {
-            if !versions.iter().any(|v| Arc::ptr_eq(v, &j.model)) {
-                versions.push(j.model.clone());
-            }
-        }
         // One forward per model snapshot (more than one only around a swap);
         // the stable sort keeps each group in session-address order.
         jobs.sort_by_key(|j| Arc::as_ptr(&j.model) as usize);
         let mut rest = jobs;
+        let mut cold = false;
         while !rest.is_empty() {
             let split = rest
                 .iter()
                 .position(|j| !Arc::ptr_eq(&j.model, &rest[0].model))
                 .unwrap_or(rest.len());
             let tail = rest.split_off(split);
+            // A worker's first batch on a version is cold (cost estimate).
+            cold |= cost.first_on(&rest[0].model);
             run_group(rest);
             rest = tail;
         }
@@ -574,7 +569,7 @@ fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch
         load.busy_until_ns.store(0, Ordering::Relaxed);
         let busy = ended - started;
         let per_swarm = busy.as_nanos() as u64 / swarms;
-        let estimate = cost.observe(&versions, per_swarm);
+        let estimate = cost.observe(cold, per_swarm);
         load.cost_ns.store(estimate, Ordering::Relaxed);
         expected = gap
             .filter(|g| (PREWARM_MIN_GAP..=PREWARM_MAX_GAP).contains(g))
@@ -693,27 +688,30 @@ mod tests {
         let mut cost = CostEstimate::default();
         // Measured on the 2-core machine: a worker's first batch, one swarm,
         // 28 ms; warm steps about 35 us.
-        assert_eq!(cost.observe([&a], 28_000_000), 0, "cold: no estimate yet");
-        assert_eq!(cost.observe([&a], 35_000), 35_000);
-        assert_eq!(cost.observe([&b], 9_000_000), 35_000, "cold on b");
-        assert_eq!(cost.observe([&a, &b], 43_000), 36_000, "both warm now");
+        let mut batch = |on: &[&Arc<Loaded>], ns| {
+            let cold = on.iter().fold(false, |c, m| cost.first_on(m) | c);
+            cost.observe(cold, ns)
+        };
+        assert_eq!(batch(&[&a], 28_000_000), 0, "cold: no estimate yet");
+        assert_eq!(batch(&[&a], 35_000), 35_000);
+        assert_eq!(batch(&[&b], 9_000_000), 35_000, "cold on b");
+        assert_eq!(batch(&[&a, &b], 43_000), 36_000, "both warm now");
         assert!(!cost.is_cold(&a) && !cost.is_cold(&b));
     }
 
     #[test]
     fn a_stalled_batch_moves_the_estimate_a_little_and_a_real_rise_fully() {
-        let a = Arc::new(crate::models::seeded("a", 1));
         let mut cost = CostEstimate::default();
-        cost.observe([&a], 1);
-        cost.observe([&a], 35_000);
+        cost.observe(true, 1);
+        cost.observe(false, 35_000);
         // One stall of the shared core: 28 ms for one swarm enters as 4x.
-        let after = cost.observe([&a], 28_000_000);
+        let after = cost.observe(false, 28_000_000);
         assert_eq!(after, (35_000 * 7 + 35_000 * COST_OUTLIER) / 8);
         // Admission with a full queue of 32 would still expect 2 ms, not 115.
         assert!(33 * after < 2_000_000, "{after}");
         // The cost really grows tenfold (a larger model): within 30
         // batches (milliseconds each) the estimate follows it.
-        let risen = (0..30).fold(0, |_, _| cost.observe([&a], 350_000));
+        let risen = (0..30).fold(0, |_, _| cost.observe(false, 350_000));
         assert!(risen > 330_000, "{risen}");
     }
 
