@@ -90,17 +90,9 @@ pub struct Answer {
 }
 
 impl App {
-    /// Builds the shared state and starts the inference workers. `model`
-    /// is the checkpoint at `cfg.checkpoint`.
+    /// Builds the shared state and starts the inference workers, warmed up
+    /// on `model`, the checkpoint at `cfg.checkpoint`.
     pub fn new(cfg: ServiceConfig, model: Loaded) -> anyhow::Result<Arc<Self>> {
-        let engine = Engine::start(BatchConfig {
-            max_swarms: cfg.max_batch_swarms,
-            window: Duration::from_micros(cfg.batch_window_us),
-            max_queued: cfg.max_queued,
-            threads: cfg.inference_threads,
-            overload_wait: Duration::from_millis(cfg.budget_ms) / 2,
-        })
-        .context("cannot start inference workers")?;
         let source = cfg.checkpoint.display().to_string();
         let meta = match policy::checkpoint::read_manifest(&cfg.checkpoint) {
             Ok(m) if m.version == model.version => meta_of(&m, &cfg.checkpoint, source),
@@ -127,6 +119,17 @@ impl App {
                 nice: cfg.reload_nice,
             },
         );
+        let engine = Engine::start(
+            BatchConfig {
+                max_swarms: cfg.max_batch_swarms,
+                window: Duration::from_micros(cfg.batch_window_us),
+                max_queued: cfg.max_queued,
+                threads: cfg.inference_threads,
+                overload_wait: Duration::from_millis(cfg.budget_ms) / 2,
+            },
+            &models.current(),
+        )
+        .context("cannot start inference workers")?;
         Ok(Arc::new(Self {
             sessions: Sessions::new(
                 cfg.max_sessions,

@@ -32,7 +32,11 @@
 //! 28 ms for one swarm against 35 us warm, measured on the 2-core machine,
 //! which made the next burst of a just-started service fall back) and
 //! takes a batch at most [`COST_OUTLIER`] times the estimate (a stall of
-//! the shared core is not the next batch's cost).
+//! the shared core is not the next batch's cost). Before the engine starts
+//! serving, each worker runs the start-up version on its own thread, one
+//! swarm and a full batch ([`warm_worker`]), so a fleet's first ticks meet
+//! warm workers; a version loaded later is warmed on the loading thread,
+//! and its first batch on each worker is left out of the estimate.
 //!
 //! **Hot at the fleet's cadence.** A fleet ticks each swarm at 5 Hz, so at
 //! low load a worker idles about 200 ms between ticks, long enough for its
@@ -334,21 +338,39 @@ fn swarm_hashes(swarm_id: &str) -> (u64, u32) {
 }
 
 impl Engine {
-    /// Starts the workers.
-    pub fn start(cfg: BatchConfig) -> std::io::Result<Self> {
+    /// Starts the workers, each warmed up on `serving` on its own thread
+    /// ([`warm_worker`]) before this returns.
+    pub fn start(cfg: BatchConfig, serving: &Arc<Loaded>) -> std::io::Result<Self> {
         let n = cfg.workers();
         let epoch = Instant::now();
         let per_worker = cfg.max_queued.div_ceil(n).max(1);
         let mut workers = Vec::with_capacity(n);
+        let (ready_tx, ready) = mpsc::channel();
         for i in 0..n {
             let (tx, rx) = mpsc::sync_channel(per_worker);
             let load = Arc::new(Load::new());
             publish_share(i, u32::MAX);
             let state = load.clone();
+            let (serving, ready_tx) = (serving.clone(), ready_tx.clone());
             std::thread::Builder::new()
                 .name(format!("picket-inference-{i}"))
-                .spawn(move || worker(i, &rx, &state, cfg, epoch))?;
+                .spawn(move || {
+                    let mut cost = CostEstimate::default();
+                    warm_worker(i, &serving, cfg.max_swarms);
+                    cost.first_on(&serving);
+                    drop(serving);
+                    // Only `start`, gone after an error, reads it.
+                    let _ = ready_tx.send(());
+                    drop(ready_tx);
+                    worker(i, &rx, &state, cfg, epoch, cost)
+                })?;
             workers.push(Worker { tx, load });
+        }
+        drop(ready_tx);
+        for _ in 0..n {
+            ready
+                .recv()
+                .map_err(|_| std::io::Error::other("an inference worker stopped in its warm-up"))?;
         }
         Ok(Self {
             workers: workers.into(),
@@ -516,14 +538,44 @@ fn next_batch(
     Some(jobs)
 }
 
-fn worker(index: usize, rx: &Receiver<Job>, load: &Load, cfg: BatchConfig, epoch: Instant) {
+/// Runs the serving path on this worker's thread before its first tick,
+/// one swarm and then a full batch of `max_swarms`: its thread's buffers
+/// grown to a full batch, the code and the weights in its core's caches.
+/// Without it a worker's first batch after a start cost 2-3 ms against
+/// about 0.1 ms warm (the binary and the checkpoint first evicted from the
+/// page cache), 28 ms once on a just-built machine, and a burst queued
+/// behind it could be shed (BENCHMARKS section 3). The start-up version
+/// has already passed its checked warm-up in [`crate::load_model`].
+fn warm_worker(index: usize, serving: &Loaded, max_swarms: usize) {
+    let started = Instant::now();
+    for swarms in [1, max_swarms] {
+        if let Err(e) = crate::models::warm_up(&serving.policy, swarms) {
+            tracing::warn!(worker = index, swarms, error = %e, "the inference worker's warm-up failed");
+        }
+    }
+    tracing::debug!(
+        worker = index,
+        took_us = started.elapsed().as_micros() as u64,
+        "inference worker warmed up"
+    );
+}
+
+/// One worker's loop: batches from `rx` until the engine is dropped, its
+/// cost estimate starting from `cost` (the versions it has warmed up on).
+fn worker(
+    index: usize,
+    rx: &Receiver<Job>,
+    load: &Load,
+    cfg: BatchConfig,
+    epoch: Instant,
+    mut cost: CostEstimate,
+) {
     let ns = |t: Instant| t.duration_since(epoch).as_nanos() as u64;
     // The cadence of this worker's batches: when the last one's first job
     // arrived, and the moving average of the gap between them.
     let mut last_arrival: Option<Instant> = None;
     let mut gap: Option<Duration> = None;
     let mut expected: Option<Expected> = None;
-    let mut cost = CostEstimate::default();
     while let Some(mut jobs) = next_batch(rx, cfg, expected.as_ref()) {
         load.queued.fetch_sub(jobs.len(), Ordering::Relaxed);
         let started = Instant::now();
@@ -660,13 +712,20 @@ mod tests {
     use super::*;
 
     fn engine(threads: usize) -> Engine {
-        Engine::start(BatchConfig {
-            max_swarms: 64,
-            window: Duration::ZERO,
-            max_queued: 64,
-            threads,
-            overload_wait: Duration::from_millis(75),
-        })
+        engine_on(threads, &Arc::new(crate::models::seeded("warm-up", 9)))
+    }
+
+    fn engine_on(threads: usize, serving: &Arc<Loaded>) -> Engine {
+        Engine::start(
+            BatchConfig {
+                max_swarms: 64,
+                window: Duration::ZERO,
+                max_queued: 64,
+                threads,
+                overload_wait: Duration::from_millis(75),
+            },
+            serving,
+        )
         .unwrap()
     }
 
@@ -697,6 +756,38 @@ mod tests {
         assert_eq!(batch(&[&b], 9_000_000), 35_000, "cold on b");
         assert_eq!(batch(&[&a, &b], 43_000), 36_000, "both warm now");
         assert!(!cost.is_cold(&a) && !cost.is_cold(&b));
+    }
+
+    #[test]
+    fn a_started_engines_workers_are_warm_and_their_first_batch_is_measured() {
+        let model = Arc::new(crate::models::seeded("a", 4));
+        let e = engine_on(1, &model);
+        let mut state = SwarmState::new(&model.policy, 4);
+        state.observe(&crate::models::warmup_tick(0)).unwrap();
+        let seq = state.ticks();
+        let session = Arc::new(tokio::sync::Mutex::new(crate::sessions::Session {
+            last_tick: 0,
+            state,
+        }));
+        let left = Duration::from_secs(5);
+        let admitted = e.admit("swarm-0", left).unwrap();
+        let answer = e
+            .submit(admitted, session, model, seq, Instant::now() + left, false)
+            .unwrap();
+        assert!(matches!(
+            answer.blocking_recv().unwrap(),
+            Outcome::Actions(..)
+        ));
+        // The estimate is stored just after the replies are sent.
+        let load = &e.workers[0].load;
+        let until = Instant::now() + left;
+        while load.cost_ns.load(Ordering::Relaxed) == 0 && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert!(
+            load.cost_ns.load(Ordering::Relaxed) > 0,
+            "the first batch after the start was left out as cold"
+        );
     }
 
     #[test]

@@ -73,7 +73,10 @@ where
 /// Loads the checkpoint at `dir` for serving (CPU), its swarm caches
 /// stored at `cache_precision` and its packed weights at
 /// `weight_precision` (every later version loaded by a reload
-/// keeps the serving one's).
+/// keeps the serving one's), and runs and checks its warm-up forward
+/// ([`models::warm_up`]) as a reload does: a start-up checkpoint whose
+/// actions are not finite is refused, and the serving path's code and
+/// weights are read in before the first tick.
 pub fn load_model(
     dir: &std::path::Path,
     cache_precision: policy::CachePrecision,
@@ -82,11 +85,12 @@ pub fn load_model(
     use anyhow::Context;
     let ck = policy::checkpoint::load(dir, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot load checkpoint {}", dir.display()))?;
-    Ok(Loaded::new(
-        ck.manifest.version,
-        ck.policy
-            .with_cache_precision(cache_precision)
-            .with_weight_precision(weight_precision)
-            .with_context(|| format!("cannot pack {} at {weight_precision}", dir.display()))?,
-    ))
+    let policy = ck
+        .policy
+        .with_cache_precision(cache_precision)
+        .with_weight_precision(weight_precision)
+        .with_context(|| format!("cannot pack {} at {weight_precision}", dir.display()))?;
+    models::warm_up(&policy, 1)
+        .with_context(|| format!("the warm-up forward of {} failed", dir.display()))?;
+    Ok(Loaded::new(ck.manifest.version, policy))
 }

@@ -440,7 +440,7 @@ fn prepare(dir: &Path, serving: &Policy, budget: Duration) -> Result<Prepared, A
         .map_err(Refusal::from)?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
-    warm_up(&ck.policy)?;
+    warm_up(&ck.policy, 1)?;
     let warm = t1.elapsed();
     if warm > budget {
         return Err(Refusal::WarmUpSlow {
@@ -519,31 +519,36 @@ pub fn warmup_tick(i: u64) -> SwarmTick {
     }
 }
 
-/// Runs the serving path (a cold rebuild, then warm steps) on the warm-up
-/// tick and checks every action is finite and within the limits.
-pub fn warm_up(policy: &Policy) -> Result<(), Refusal> {
-    let mut state = SwarmState::new(policy, 4);
+/// Runs the serving path (a cold rebuild, then warm steps) on `swarms`
+/// swarms of the warm-up tick in one batch and checks every action is
+/// finite and within the limits.
+pub fn warm_up(policy: &Policy, swarms: usize) -> Result<(), Refusal> {
+    let mut states: Vec<SwarmState> = (0..swarms).map(|_| SwarmState::new(policy, 4)).collect();
     for i in 0..3 {
-        state
-            .observe(&warmup_tick(i))
-            .map_err(|source| Refusal::WarmUp {
-                step: "observe",
-                source,
-            })?;
-        let mut states = vec![&mut state];
+        for state in &mut states {
+            state
+                .observe(&warmup_tick(i))
+                .map_err(|source| Refusal::WarmUp {
+                    step: "observe",
+                    source,
+                })?;
+        }
+        let mut batch: Vec<&mut SwarmState> = states.iter_mut().collect();
         let actions = policy
-            .act_batch(&mut states, ActionMode::Deterministic)
+            .act_batch(&mut batch, ActionMode::Deterministic)
             .map_err(|source| Refusal::WarmUp {
                 step: "forward",
                 source,
             })?;
-        let ok = actions.len() == 1
-            && actions[0].len() == 4
-            && actions[0].iter().all(|a| {
-                a.thrust.is_finite()
-                    && a.rudder.is_finite()
-                    && a.thrust.abs() <= 1.0
-                    && a.rudder.abs() <= 1.0
+        let ok = actions.len() == swarms
+            && actions.iter().all(|escorts| {
+                escorts.len() == 4
+                    && escorts.iter().all(|a| {
+                        a.thrust.is_finite()
+                            && a.rudder.is_finite()
+                            && a.thrust.abs() <= 1.0
+                            && a.rudder.abs() <= 1.0
+                    })
             });
         if !ok {
             return Err(Refusal::WarmUpActions(format!("{actions:?}")));
@@ -777,16 +782,10 @@ mod tests {
     }
 
     #[test]
-    fn the_warm_up_runs_on_the_cpu_preset() {
-        let cfg = policy::ModelConfig::cpu();
-        let vm = policy::checkpoint::seeded_weights(&cfg, 3).unwrap();
-        let vb = candle_nn::VarBuilder::from_varmap(
-            &vm,
-            candle_core::DType::F32,
-            &candle_core::Device::Cpu,
-        );
-        let p = Policy::new(&cfg, vb).unwrap();
-        warm_up(&p).unwrap();
+    fn the_warm_up_runs_on_the_cpu_preset_alone_and_in_a_batch() {
+        let m = seeded("warm-up", 3);
+        warm_up(&m.policy, 1).unwrap();
+        warm_up(&m.policy, 3).unwrap();
     }
 
     #[test]
