@@ -3,7 +3,10 @@ directories (each `sim-client eval --json` with its `episodes`; several
 directories are one run's episode ranges, `FIRST`, merged), episode by
 episode on the same seeds: per opponent and pooled, each controller's win
 rate with its Wilson 95% interval; the served checkpoint following the
-planner against it alone (rescued / broken, McNemar's exact test);
+planner against it alone, and the planner identifying over the library of
+attacker models (`served-planner-library`, `--planner-learned-models`)
+against the planner over the rule tactics alone, where both ran
+(rescued / broken, McNemar's exact test);
 obstacle contacts per episode; the share of served ticks the safety
 monitor or an operator answered (DEFENSIVE_OVERRIDE) and FALLBACK answers.
 
@@ -21,6 +24,14 @@ COLUMNS = [
     ("charted", "charted doctrine"),
     ("served", "served alone"),
     ("served-planner", "**served + planner on board**"),
+    ("served-planner-library", "**served + planner, library of models**"),
+]
+
+# (base, changed, what the change is): rescued / broken of `changed` against
+# `base`, on the episodes both played.
+PAIRS = [
+    ("served", "served-planner", "planner vs alone"),
+    ("served-planner", "served-planner-library", "library vs rule tactics"),
 ]
 
 
@@ -76,22 +87,21 @@ def main():
             assert all(other[k]["summary"]["seed"] == seeds[k] for k in keys), "not the same episodes"
     opponents = sorted({o for o, _ in keys}, key=lambda o: [o for o, _ in keys].index(o))
     present = [(n, label) for n, label in COLUMNS if n in runs]
-    paired = "served" in runs and "served-planner" in runs
-    head = "| opponent | episodes | " + " | ".join(label for _, label in present)
-    head += " | rescued / broken | McNemar p |" if paired else " |"
+    paired = [(a, b, what) for a, b, what in PAIRS if a in runs and b in runs]
+    head = "| opponent | episodes | " + " | ".join(label for _, label in present) + " |"
+    for _, _, what in paired:
+        head += f" rescued / broken ({what}) | McNemar p |"
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
     for group in opponents + ["pooled"]:
         ks = [k for k in keys if group == "pooled" or k[0] == group]
         cells = [pct(sum(won(runs[n][k]) for k in ks), len(ks)) for n, _ in present]
-        row = f"| {group} | {len(ks)} | " + " | ".join(cells)
-        if paired:
-            a, b = runs["served"], runs["served-planner"]
+        row = f"| {group} | {len(ks)} | " + " | ".join(cells) + " |"
+        for base, changed, _ in paired:
+            a, b = runs[base], runs[changed]
             rescued = sum(won(b[k]) and not won(a[k]) for k in ks)
             broken = sum(won(a[k]) and not won(b[k]) for k in ks)
-            row += f" | {rescued} / {broken} | {mcnemar(rescued, broken):.3g} |"
-        else:
-            row += " |"
+            row += f" {rescued} / {broken} | {mcnemar(rescued, broken):.3g} |"
         print(row)
     print()
     for n, label in present:

@@ -18,7 +18,10 @@
 # default 2, FIRST (env) default 0: each opponent's first episode index, so
 # a second OUT extends an earlier one on the same seeds (compare.py takes
 # both directories), e.g. EPISODES 300 then FIRST=300 with EPISODES 700
-# for the first 1,000 per opponent.
+# for the first 1,000 per opponent. LIBRARY=1 (env) adds the planner
+# identifying over the library of attacker models
+# (`--planner-learned-models`, served-planner-library.json); on an OUT
+# that already holds the other arms only that one runs.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../../.."
 ck=$1
@@ -52,4 +55,8 @@ run tuned --controller scripted-tuned
 run charted --controller scripted-tuned-chart
 run served --spawn --checkpoint "$ck"
 run served-planner --spawn --checkpoint "$ck" --planner "$doctrine" --concurrency "${CONCURRENCY:-2}"
+if [ "${LIBRARY:-0}" = 1 ]; then
+    run served-planner-library --spawn --checkpoint "$ck" --planner "$doctrine" \
+        --planner-learned-models --concurrency "${CONCURRENCY:-2}"
+fi
 python3 tests/benches/planner/compare.py "$out" | tee "$out/compare.md"
