@@ -34,9 +34,12 @@
 //! takes a batch at most [`COST_OUTLIER`] times the estimate (a stall of
 //! the shared core is not the next batch's cost). Before the engine starts
 //! serving, each worker runs the start-up version on its own thread, one
-//! swarm and a full batch ([`warm_worker`]), so a fleet's first ticks meet
-//! warm workers; a version loaded later is warmed on the loading thread,
-//! and its first batch on each worker is left out of the estimate.
+//! swarm and a full batch ([`warm_worker`]), and its estimate starts from
+//! that warm step's time: a fleet's first ticks meet warm workers, and a
+//! first batch slowed by the rest of a start (17-28 ms for one swarm on
+//! the 2-core machine) enters as an outlier, not as the estimate. A version
+//! loaded later is warmed on the loading thread, and its first batch on
+//! each worker is left out of the estimate.
 //!
 //! **Hot at the fleet's cadence.** A fleet ticks each swarm at 5 Hz, so at
 //! low load a worker idles about 200 ms between ticks, long enough for its
@@ -220,6 +223,18 @@ struct CostEstimate {
 }
 
 impl CostEstimate {
+    /// The estimate of a worker that has just run a warm step of one swarm
+    /// in `step`: its first batches, slowed by everything else a start
+    /// does on a shared core (17-28 ms for one swarm, measured right after
+    /// a start of the README's main command, against about 0.1 ms), enter
+    /// as at most [`COST_OUTLIER`] times it, not as the estimate.
+    fn from_warm_up(step: Duration) -> Self {
+        Self {
+            per_swarm_ns: (step.as_nanos() as u64).max(1),
+            warm_on: Vec::new(),
+        }
+    }
+
     /// Whether a batch on `model` would be this worker's first on it.
     fn is_cold(&self, model: &Arc<Loaded>) -> bool {
         !self
@@ -355,9 +370,8 @@ impl Engine {
             std::thread::Builder::new()
                 .name(format!("picket-inference-{i}"))
                 .spawn(move || {
-                    let mut cost = CostEstimate::default();
-                    warm_worker(i, &serving, cfg.max_swarms);
-                    cost.first_on(&serving);
+                    let cost = warm_worker(i, &serving, cfg.max_swarms);
+                    state.cost_ns.store(cost.per_swarm_ns, Ordering::Relaxed);
                     drop(serving);
                     // Only `start`, gone after an error, reads it.
                     let _ = ready_tx.send(());
@@ -543,21 +557,29 @@ fn next_batch(
 /// grown to a full batch, the code and the weights in its core's caches.
 /// Without it a worker's first batch after a start cost 2-3 ms against
 /// about 0.1 ms warm (the binary and the checkpoint first evicted from the
-/// page cache), 28 ms once on a just-built machine, and a burst queued
-/// behind it could be shed (BENCHMARKS section 3). The start-up version
-/// has already passed its checked warm-up in [`crate::load_model`].
-fn warm_worker(index: usize, serving: &Loaded, max_swarms: usize) {
+/// page cache). The start-up version has already passed its checked
+/// warm-up in [`crate::load_model`]. Returns the worker's cost estimate
+/// starting from the one-swarm warm step's time.
+fn warm_worker(index: usize, serving: &Arc<Loaded>, max_swarms: usize) -> CostEstimate {
     let started = Instant::now();
+    let mut cost = CostEstimate::default();
     for swarms in [1, max_swarms] {
-        if let Err(e) = crate::models::warm_up(&serving.policy, swarms) {
-            tracing::warn!(worker = index, swarms, error = %e, "the inference worker's warm-up failed");
+        match crate::models::warm_up(&serving.policy, swarms) {
+            Ok(step) if swarms == 1 => cost = CostEstimate::from_warm_up(step),
+            Ok(_) => {}
+            Err(e) => {
+                tracing::warn!(worker = index, swarms, error = %e, "the inference worker's warm-up failed");
+            }
         }
     }
+    cost.first_on(serving);
     tracing::debug!(
         worker = index,
         took_us = started.elapsed().as_micros() as u64,
+        per_swarm_ns = cost.per_swarm_ns,
         "inference worker warmed up"
     );
+    cost
 }
 
 /// One worker's loop: batches from `rx` until the engine is dropped, its
@@ -759,9 +781,14 @@ mod tests {
     }
 
     #[test]
-    fn a_started_engines_workers_are_warm_and_their_first_batch_is_measured() {
+    fn a_started_engines_workers_are_warm_and_their_estimate_is_their_warm_step() {
         let model = Arc::new(crate::models::seeded("a", 4));
         let e = engine_on(1, &model);
+        let load = &e.workers[0].load;
+        let warm = load.cost_ns.load(Ordering::Relaxed);
+        // A warm step of one swarm: well under a millisecond on any core
+        // that can serve, not zero (no estimate) nor a first batch's cost.
+        assert!(warm > 0 && warm < 5_000_000, "{warm} ns");
         let mut state = SwarmState::new(&model.policy, 4);
         state.observe(&crate::models::warmup_tick(0)).unwrap();
         let seq = state.ticks();
@@ -778,16 +805,28 @@ mod tests {
             answer.blocking_recv().unwrap(),
             Outcome::Actions(..)
         ));
-        // The estimate is stored just after the replies are sent.
-        let load = &e.workers[0].load;
+        // The first batch counts (the version is warm), at most 4x the
+        // warm step; it is stored just after the replies are sent.
         let until = Instant::now() + left;
-        while load.cost_ns.load(Ordering::Relaxed) == 0 && Instant::now() < until {
+        while load.cost_ns.load(Ordering::Relaxed) == warm && Instant::now() < until {
             std::thread::sleep(Duration::from_millis(1));
         }
+        let after = load.cost_ns.load(Ordering::Relaxed);
         assert!(
-            load.cost_ns.load(Ordering::Relaxed) > 0,
-            "the first batch after the start was left out as cold"
+            after <= warm * (7 + COST_OUTLIER) / 8 + 1,
+            "{warm} -> {after}"
         );
+    }
+
+    #[test]
+    fn a_stalled_first_batch_after_the_warm_up_enters_as_an_outlier() {
+        // Measured right after a start of the README's main command: the
+        // first batch, one swarm, 17 ms, where the warm step took 0.1 ms.
+        let mut cost = CostEstimate::from_warm_up(Duration::from_micros(100));
+        let after = cost.observe(false, 17_000_000);
+        assert_eq!(after, (100_000 * 7 + 100_000 * COST_OUTLIER) / 8);
+        // 20 swarms queued behind it are expected in 3 ms, not 340.
+        assert!(21 * after < 3_000_000, "{after}");
     }
 
     #[test]

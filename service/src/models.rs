@@ -519,11 +519,12 @@ pub fn warmup_tick(i: u64) -> SwarmTick {
     }
 }
 
-/// Runs the serving path (a cold rebuild, then warm steps) on `swarms`
-/// swarms of the warm-up tick in one batch and checks every action is
-/// finite and within the limits.
-pub fn warm_up(policy: &Policy, swarms: usize) -> Result<(), Refusal> {
+/// Runs the serving path (a cold rebuild, then two warm steps) on
+/// `swarms` swarms of the warm-up tick in one batch and checks every action
+/// is finite and within the limits; the faster warm step's time.
+pub fn warm_up(policy: &Policy, swarms: usize) -> Result<Duration, Refusal> {
     let mut states: Vec<SwarmState> = (0..swarms).map(|_| SwarmState::new(policy, 4)).collect();
+    let mut fastest = Duration::MAX;
     for i in 0..3 {
         for state in &mut states {
             state
@@ -534,12 +535,16 @@ pub fn warm_up(policy: &Policy, swarms: usize) -> Result<(), Refusal> {
                 })?;
         }
         let mut batch: Vec<&mut SwarmState> = states.iter_mut().collect();
+        let started = Instant::now();
         let actions = policy
             .act_batch(&mut batch, ActionMode::Deterministic)
             .map_err(|source| Refusal::WarmUp {
                 step: "forward",
                 source,
             })?;
+        if i > 0 {
+            fastest = fastest.min(started.elapsed());
+        }
         let ok = actions.len() == swarms
             && actions.iter().all(|escorts| {
                 escorts.len() == 4
@@ -554,7 +559,7 @@ pub fn warm_up(policy: &Policy, swarms: usize) -> Result<(), Refusal> {
             return Err(Refusal::WarmUpActions(format!("{actions:?}")));
         }
     }
-    Ok(())
+    Ok(fastest)
 }
 
 /// A directory's identity for the watcher: its files' sizes and mtimes.
