@@ -60,6 +60,13 @@ pub struct TrainOptions {
     #[arg(long)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub planner: Option<String>,
+    /// With `--planner`: its identification weighs the bundled learned
+    /// attackers' plans (each on either side) beside the rule tactics, as
+    /// `sim-client eval --planner-learned-models` serves it; the attackers
+    /// then learn against the planner with that library.
+    #[arg(long, requires = "planner")]
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub planner_learned_models: bool,
     /// An attacker file (this command's output) whose plan the search starts
     /// from, instead of the plain charge ([`AttackPlan::default`]); with
     /// `--iterations 0` this evaluates that plan.
@@ -165,6 +172,10 @@ pub fn train(
     let scenario = Scenario::resolve(&opts.scenario)?;
     let controller = controller_by_name(&opts.escort)?;
     let (policy, version) = load_policy(&opts.checkpoint)?;
+    anyhow::ensure!(
+        opts.planner.is_some() || !opts.planner_learned_models,
+        "--planner-learned-models widens the planner's identification: give --planner too"
+    );
     let on_board = match &opts.planner {
         None => None,
         Some(doctrine) => {
@@ -173,7 +184,10 @@ pub fn train(
                 "--planner steers a checkpoint's actor: give --escort policy, not {:?}",
                 opts.escort
             );
-            let p = PlannerConfig::on_board_named(doctrine)?;
+            let p = PlannerConfig {
+                identify_learned: opts.planner_learned_models,
+                ..PlannerConfig::on_board_named(doctrine)?
+            };
             crate::planner::ensure_follows(&policy, &version, &p)?;
             Some(p)
         }
