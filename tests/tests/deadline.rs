@@ -24,6 +24,9 @@ async fn a_deadline_too_short_for_the_model_gets_the_fallback() {
     let resp = c.act(req).await.unwrap().into_inner();
     assert_eq!(resp.mode, pb::SwarmMode::Fallback as i32);
     assert_eq!(resp.model_version, tests::default_version());
+    // No time left at all: refused at admission (each worker's cost
+    // estimate starts from its warm-up), so the tick is not recorded.
+    assert_eq!(resp.window_fill, 0);
     // The fallback is the configured defensive posture, fresh for the episode.
     let expected =
         service::defense::Posture::new(&ServiceConfig::default().defense).actions(&ticks[0]);
@@ -31,11 +34,11 @@ async fn a_deadline_too_short_for_the_model_gets_the_fallback() {
     for (got, want) in resp.actions.iter().zip(&expected) {
         assert_eq!((got.thrust, got.rudder), (want.thrust, want.rudder));
     }
-    // With time to spare the next tick is answered by the model again, with
-    // both ticks in its window.
+    // With time to spare the next tick is answered by the model again, the
+    // only tick in its window.
     let resp = c.act(request(&ticks[1])).await.unwrap().into_inner();
     assert_eq!(resp.mode, pb::SwarmMode::Normal as i32);
-    assert_eq!(resp.window_fill, 2);
+    assert_eq!(resp.window_fill, 1);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
