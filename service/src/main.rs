@@ -597,6 +597,9 @@ async fn run() -> anyhow::Result<()> {
     };
     let cfg = args.config()?;
     let token = admin_token(cfg.admin_token_file.as_deref())?;
+    // Before the slow part of the start (the load, each worker's warm-up):
+    // a SIGTERM then drains an empty service instead of killing it.
+    let shutdown = wire::net::shutdown_signal()?;
     let model = service::load_model(&cfg.checkpoint, cfg.cache_precision, cfg.weight_precision)?;
     tracing::info!(
         version = %model.version,
@@ -611,7 +614,6 @@ async fn run() -> anyhow::Result<()> {
     let listener = tokio::net::TcpListener::bind(cfg.listen)
         .await
         .with_context(|| format!("cannot listen on {}", cfg.listen))?;
-    tracing::info!(addr = %listener.local_addr()?, tls = cfg.policy_tls().is_some(), "serving picket.policy.v1.PolicyService");
     let admin_listener = match &token {
         Some(_) => {
             let l = tokio::net::TcpListener::bind(cfg.admin_listen)
@@ -621,7 +623,6 @@ async fn run() -> anyhow::Result<()> {
             if cfg.admin_tls().is_none() && !addr.ip().is_loopback() {
                 tracing::warn!(%addr, "the admin API listens beyond loopback without TLS: the token travels in clear");
             }
-            tracing::info!(%addr, tls = cfg.admin_tls().is_some(), "serving picket.admin.v1.PolicyAdmin");
             Some(l)
         }
         None => {
@@ -630,11 +631,20 @@ async fn run() -> anyhow::Result<()> {
         }
     };
     let drain = std::time::Duration::from_secs(cfg.drain_timeout_s);
+    let policy_addr = listener.local_addr()?;
+    let policy_tls = cfg.policy_tls().is_some();
+    let admin_tls = cfg.admin_tls().is_some();
+    // The engine's workers are warm once this returns, so the "serving"
+    // lines below (what a deploy check or a supervisor waits for) mean ready.
     let app = service::App::new(cfg, model)?;
+    tracing::info!(addr = %policy_addr, tls = policy_tls, "serving picket.policy.v1.PolicyService");
+    if let Some(l) = &admin_listener {
+        tracing::info!(addr = %l.local_addr()?, tls = admin_tls, "serving picket.admin.v1.PolicyAdmin");
+    }
     // One signal for both listeners.
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     tokio::spawn(async move {
-        wire::net::shutdown_signal().await;
+        shutdown.await;
         let _ = stop_tx.send(true);
     });
     let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {

@@ -18,28 +18,43 @@ ensure_venv() {
     fi
 }
 
-# start_service LOG BINARY ARGS...: starts `BINARY serve ARGS... --listen
-# 127.0.0.1:0` (the kernel picks the port, so no probe-then-bind race) with no
-# PICKET_* settings inherited, waits for its "serving" line, and sets
-# server_pid and server_port. Returns 1 (log on stderr) if it exits first.
-start_service() {
+# launch_service LOG BINARY ARGS...: starts `BINARY serve ARGS... --listen
+# 127.0.0.1:0` (the kernel picks the port, so no probe-then-bind race) with
+# no PICKET_* settings inherited, its output in LOG, and sets server_pid.
+launch_service() {
     local log="$1" bin="$2"
     shift 2
     env -u PICKET_CONFIG -u PICKET_LISTEN -u PICKET_CHECKPOINT -u PICKET_METRICS_LISTEN \
         -u PICKET_ADMIN_LISTEN -u PICKET_ADMIN_TOKEN_FILE -u PICKET_ADMIN_TOKEN NO_COLOR=1 \
         "$bin" serve "$@" --listen 127.0.0.1:0 >"$log" 2>&1 &
     server_pid=$!
-    server_port=""
-    local line=""
-    for _ in $(seq 1 1200); do
-        line="$(grep -m1 'serving picket.policy.v1.PolicyService' "$log" || true)"
+}
+
+# await_line LOG PATTERN: prints the first line of LOG holding PATTERN once
+# there is one (polling every 10 ms, up to 120 s); prints nothing if the
+# service exits first or the time runs out.
+await_line() {
+    local log="$1" pattern="$2" line=""
+    for _ in $(seq 1 12000); do
+        line="$(grep -m1 "$pattern" "$log" || true)"
         if [ -n "$line" ] || ! kill -0 "$server_pid" 2>/dev/null; then
             break
         fi
-        sleep 0.1
+        sleep 0.01
     done
+    printf '%s' "$line"
+}
+
+# start_service LOG BINARY ARGS...: launch_service, then waits for its
+# "serving" line (written once the inference workers are warm) and sets
+# server_pid and server_port. Returns 1 (log on stderr) if it exits first.
+start_service() {
+    local log="$1" bin="$2" line=""
+    launch_service "$@"
+    line="$(await_line "$log" 'serving picket.policy.v1.PolicyService')"
     server_port="$(printf '%s' "$line" | sed -n 's/.*addr=127\.0\.0\.1:\([0-9][0-9]*\).*/\1/p')"
     if [ -z "$server_port" ]; then
+        shift 2
         echo "picket-service did not start serving ($bin serve $* --listen 127.0.0.1:0):" >&2
         cat "$log" >&2
         return 1

@@ -85,6 +85,34 @@ accepts_config() {
 }
 accepts_config "$repo/deploy/k8s/base/service.toml"
 accepts_config "$repo/deploy/systemd/service.toml"
+
+# A SIGTERM in the middle of the start (the checkpoint loaded, the workers
+# still warming up) drains the service that has not served yet: exit 0. A
+# Pod deleted while it starts gets one, and so did this check's first form
+# when a loaded machine made the warm-up slow: the handler was installed
+# after the start, so the default action killed it (exit 143).
+terminated_while_starting() {
+    local rc=0 log="$work/start-term.log"
+    launch_service "$log" "$service" --config "$repo/deploy/k8s/base/service.toml" \
+        --metrics-listen 127.0.0.1:0 --checkpoint "$repo/checkpoints/default"
+    if [ -z "$(await_line "$log" 'model loaded')" ]; then
+        echo "deploy: FAIL: picket-service did not load its checkpoint:" >&2
+        cat "$log" >&2
+        exit 1
+    fi
+    stop_service || rc=$?
+    if [ "$rc" != 0 ]; then
+        echo "deploy: FAIL: picket-service exited $rc on a SIGTERM during its start:" >&2
+        cat "$log" >&2
+        exit 1
+    fi
+    local when="before it served"
+    if grep -q 'serving picket.policy.v1.PolicyService' "$log"; then
+        when="as it began serving"
+    fi
+    echo "deploy: picket-service drains on a SIGTERM during its start (signalled $when)"
+}
+terminated_while_starting
 # The rendered dev ConfigMap's file, as the pod would read it.
 "$py" - "$work/rendered/dev.yaml" "$work/dev-service.toml" <<'EOF'
 import sys, yaml

@@ -33,25 +33,28 @@ pub fn authorized<T>(msg: T, token: &str) -> anyhow::Result<Request<T>> {
     Ok(r)
 }
 
-/// Resolves at the first SIGINT (Ctrl-C) or, on Unix, SIGTERM: what a
-/// binary's servers drain on.
-pub async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
+/// Installs the SIGINT (Ctrl-C) and, on Unix, SIGTERM handlers now, and
+/// returns what resolves at the first of them: what a binary's servers
+/// drain on. Call it before anything slow at start-up (loading a
+/// checkpoint, warming the inference workers): until a handler is
+/// installed, a SIGTERM kills the process with the default action (exit
+/// 143) instead of draining it, and an orchestrator sends one whenever it
+/// likes.
+pub fn shutdown_signal() -> anyhow::Result<impl std::future::Future<Output = ()> + Send> {
     #[cfg(unix)]
     {
         use tokio::signal::unix::{signal, SignalKind};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = ctrl_c => {}
-                    _ = term.recv() => {}
-                }
+        let mut int = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
+        let mut term = signal(SignalKind::terminate()).context("cannot handle SIGTERM")?;
+        Ok(async move {
+            tokio::select! {
+                _ = int.recv() => {}
+                _ = term.recv() => {}
             }
-            Err(_) => {
-                let _ = ctrl_c.await;
-            }
-        }
+        })
     }
     #[cfg(not(unix))]
-    let _ = ctrl_c.await;
+    Ok(async {
+        let _ = tokio::signal::ctrl_c().await;
+    })
 }

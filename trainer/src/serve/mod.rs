@@ -325,6 +325,7 @@ pub fn run(opts: ServeOptions, listen: SocketAddr) -> anyhow::Result<()> {
         .build()
         .context("cannot start the runtime")?;
     rt.block_on(async move {
+        let shutdown = wire::net::shutdown_signal()?;
         let listener = TcpListener::bind(listen)
             .await
             .with_context(|| format!("cannot listen on {listen}"))?;
@@ -334,6 +335,6 @@ pub fn run(opts: ServeOptions, listen: SocketAddr) -> anyhow::Result<()> {
             out = %opts.run.out.display(),
             "trainer serving"
         );
-        serve(opts, listener, wire::net::shutdown_signal()).await
+        serve(opts, listener, shutdown).await
     })
 }
