@@ -64,23 +64,30 @@ env -u PICKET_CONFIG "$service" serve --help >"$work/serve-help.txt"
     --serve-help "$work/serve-help.txt" --cargo-metadata "$work/metadata.json" \
     --k8s-versions 1.30.0,1.37.0
 
+# drains LOG WHAT: SIGTERM the service started last and expect a clean drain
+# (exit 0); else fail, saying WHAT it was doing, with its log.
+drains() {
+    local log="$1" what="$2" rc=0
+    stop_service || rc=$?
+    if [ "$rc" != 0 ]; then
+        echo "deploy: FAIL: picket-service $what exited $rc on SIGTERM:" >&2
+        cat "$log" >&2
+        exit 1
+    fi
+}
+
 # Each shipped service.toml is accepted by the real binary (deny_unknown_fields,
 # validate()): start it with the file, on loopback ports and the repository's
 # checkpoint (the file's own paths are the container's and the boat's), wait
 # until it serves, then SIGTERM and expect a clean drain.
 accepts_config() {
-    local toml="$1" rc=0
+    local toml="$1"
     start_service "$work/serve.log" "$service" --config "$toml" \
         --metrics-listen 127.0.0.1:0 --checkpoint "$repo/checkpoints/default" || {
         echo "deploy: FAIL: picket-service refused $toml" >&2
         exit 1
     }
-    stop_service || rc=$?
-    if [ "$rc" != 0 ]; then
-        echo "deploy: FAIL: picket-service with $toml exited $rc after SIGTERM:" >&2
-        cat "$work/serve.log" >&2
-        exit 1
-    fi
+    drains "$work/serve.log" "serving with $toml"
     echo "deploy: picket-service serves with ${toml#"$repo"/} (port $server_port) and drains on SIGTERM"
 }
 accepts_config "$repo/deploy/k8s/base/service.toml"
@@ -92,7 +99,7 @@ accepts_config "$repo/deploy/systemd/service.toml"
 # when a loaded machine made the warm-up slow: the handler was installed
 # after the start, so the default action killed it (exit 143).
 terminated_while_starting() {
-    local rc=0 log="$work/start-term.log"
+    local log="$work/start-term.log"
     launch_service "$log" "$service" --config "$repo/deploy/k8s/base/service.toml" \
         --metrics-listen 127.0.0.1:0 --checkpoint "$repo/checkpoints/default"
     if [ -z "$(await_line "$log" 'model loaded')" ]; then
@@ -100,17 +107,8 @@ terminated_while_starting() {
         cat "$log" >&2
         exit 1
     fi
-    stop_service || rc=$?
-    if [ "$rc" != 0 ]; then
-        echo "deploy: FAIL: picket-service exited $rc on a SIGTERM during its start:" >&2
-        cat "$log" >&2
-        exit 1
-    fi
-    local when="before it served"
-    if grep -q 'serving picket.policy.v1.PolicyService' "$log"; then
-        when="as it began serving"
-    fi
-    echo "deploy: picket-service drains on a SIGTERM during its start (signalled $when)"
+    drains "$log" "starting (its checkpoint loaded)"
+    echo "deploy: picket-service drains on a SIGTERM during its start (sent on its 'model loaded' line)"
 }
 terminated_while_starting
 # The rendered dev ConfigMap's file, as the pod would read it.
