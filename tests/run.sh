@@ -17,7 +17,12 @@ took() {
 
 cargo test --workspace
 took "cargo test --workspace"
-cargo build -p service --bin picket-service -p sim-client --bin sim-client -p trainer --bin trainer
+# The binaries the checks below run (picket-service, sim-client, trainer),
+# built over the same packages and targets `cargo test --workspace` just
+# built, so that they reuse its dependency builds. A build of the three bins
+# alone resolves features without the dev-dependencies (proptest turns on
+# getrandom's `std`), so it rebuilt candle and its tree: 222 s of a CI run.
+cargo build --workspace --bins --tests
 took "the binaries' build"
 bash tests/python/grpc_client/run.sh target/debug/picket-service
 took "the grpcio client"
