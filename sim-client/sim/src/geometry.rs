@@ -2,7 +2,13 @@
 //! rocks as balls), the HVU's waypoint path, the named benchmark layouts and the
 //! seeded procedural ones, and the two geometric queries the step needs: line of
 //! sight (a ray cast against every obstacle) and push-out (a boat never ends a
-//! step inside an obstacle).
+//! step inside an obstacle), and the chart's polar clearance scan. The ray
+//! queries first run cheap conservative tests (a bounding box, the hull's
+//! vertices to one side, the rays within an obstacle's angular width) and
+//! leave every case they cannot settle to parry's exact cast, so the
+//! answers are the exact casts' to the bit (a test compares them); the
+//! planner's rollouts spend much of their time here
+//! (`benches/planner_decision.rs`).
 //!
 //! Math type: the simulator's own code uses glam's `Vec2` (re-exported by
 //! parry2d 0.31, which is built on glam), so no conversion happens at the parry
@@ -20,6 +26,18 @@ use crate::error::ConfigError;
 
 /// Distance a pushed-out boat is left clear of the obstacle surface, m.
 const PUSH_OUT_SLACK_M: f32 = 0.05;
+
+/// How far outside a shape's vertices a segment must pass for the cheap
+/// tests ([`segment_clear_of`], [`segment_box_clear_of`]) to skip the exact
+/// query, m: far more than f32 rounding at the sea's coordinates (under a
+/// millimetre) or parry's GJK tolerance, so a skipped query is one whose
+/// exact answer is a miss, and every answer is the exact query's.
+const CHEAP_TEST_SLACK_M: f32 = 0.5;
+
+/// The angular slack of the clearance scan's test of which rays can meet
+/// an obstacle's bounding circle, rad: about 6 mm a metre out, many times
+/// the rounding of the angles it compares.
+const CHEAP_TEST_SLACK_RAD: f32 = 0.01;
 
 /// Which obstacles and HVU path an episode uses.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -537,7 +555,8 @@ impl Obstacle {
                 ball.cast_local_ray(&ray, 1.0, true).is_some()
             }
             ObstacleShape::Polygon(poly) => {
-                poly.cast_local_ray(&Ray::new(a, d), 1.0, true).is_some()
+                !segment_clear_of(poly.points(), a, d)
+                    && poly.cast_local_ray(&Ray::new(a, d), 1.0, true).is_some()
             }
             ObstacleShape::Outline(line) => {
                 line.cast_local_ray(&Ray::new(a, d), 1.0, true).is_some()
@@ -552,7 +571,12 @@ impl Obstacle {
             ObstacleShape::Ball(ball) => {
                 ball.cast_local_ray(&Ray::new(a - self.center, dir), max, true)
             }
-            ObstacleShape::Polygon(poly) => poly.cast_local_ray(&Ray::new(a, dir), max, true),
+            ObstacleShape::Polygon(poly) => {
+                if segment_clear_of(poly.points(), a, dir * max) {
+                    return None;
+                }
+                poly.cast_local_ray(&Ray::new(a, dir), max, true)
+            }
             ObstacleShape::Outline(line) => line.cast_local_ray(&Ray::new(a, dir), max, true),
         }
     }
@@ -593,6 +617,39 @@ impl Obstacle {
             }
         }
     }
+}
+
+/// Whether the segment from `a` along `d` (to `a + d`) certainly misses
+/// the convex hull of `points`: every vertex lies more than
+/// [`CHEAP_TEST_SLACK_M`] to one side of its line, or before its start, or
+/// past its end. A few products per vertex, where parry's ray cast on a
+/// convex polygon runs GJK; `false` says nothing (the exact cast decides).
+fn segment_clear_of(points: &[V2], a: V2, d: V2) -> bool {
+    let len = d.length();
+    let slack = CHEAP_TEST_SLACK_M * len;
+    let (mut left, mut right, mut behind, mut beyond) = (true, true, true, true);
+    for &v in points {
+        let r = v - a;
+        let side = d.perp_dot(r);
+        let along = d.dot(r);
+        left &= side > slack;
+        right &= side < -slack;
+        behind &= along < -slack;
+        beyond &= along > len * len + slack;
+    }
+    left || right || behind || beyond
+}
+
+/// Whether the segment `a -> b` certainly passes farther than `r` from
+/// `c`: `c` lies more than `r` (and [`CHEAP_TEST_SLACK_M`]) outside the
+/// segment's bounding box. Four comparisons, before the exact
+/// [`point_segment_distance`].
+fn segment_box_clear_of(c: V2, r: f32, a: V2, b: V2) -> bool {
+    let r = r + CHEAP_TEST_SLACK_M;
+    c.x < a.x.min(b.x) - r
+        || c.x > a.x.max(b.x) + r
+        || c.y < a.y.min(b.y) - r
+        || c.y > a.y.max(b.y) + r
 }
 
 /// Distance from `p` to the segment `a -> b`.
@@ -681,9 +738,11 @@ impl Map {
 
     /// Whether an obstacle blocks the line of sight from `a` to `b`.
     pub fn line_blocked(&self, a: V2, b: V2) -> bool {
-        self.obstacles
-            .iter()
-            .any(|o| point_segment_distance(o.center, a, b) <= o.bound_radius && o.blocks(a, b))
+        self.obstacles.iter().any(|o| {
+            !segment_box_clear_of(o.center, o.bound_radius, a, b)
+                && point_segment_distance(o.center, a, b) <= o.bound_radius
+                && o.blocks(a, b)
+        })
     }
 
     /// Pushes a disc of `radius` at `p` out of every obstacle it overlaps; returns
@@ -716,12 +775,29 @@ impl Map {
     pub fn clearance_scan(&self, p: V2, heading: f32, rays: usize, range: f32, out: &mut Vec<f32>) {
         out.clear();
         out.resize(rays, range);
+        let step = std::f32::consts::TAU / rays as f32;
         let near = self
             .obstacles
             .iter()
             .filter(|o| p.distance_squared(o.center) <= (o.bound_radius + range).powi(2));
         for o in near {
-            for (i, d) in out.iter_mut().enumerate() {
+            // The rays that can meet the obstacle's bounding circle: those
+            // within its angular half-width of its bearing (widened by a
+            // slack), found by index; the others pass it and are not cast.
+            let to = o.center - p;
+            let dist = to.length();
+            let (first, count) = if dist <= o.bound_radius + CHEAP_TEST_SLACK_M {
+                (0, rays as i64)
+            } else {
+                let half = (o.bound_radius / dist).asin() + CHEAP_TEST_SLACK_RAD;
+                let bearing = to.y.atan2(to.x) - heading;
+                let lo = ((bearing - half) / step).ceil() as i64;
+                let hi = ((bearing + half) / step).floor() as i64;
+                (lo, (hi - lo + 1).clamp(0, rays as i64))
+            };
+            for k in first..first + count {
+                let i = k.rem_euclid(rays as i64) as usize;
+                let d = &mut out[i];
                 let dir = V2::from_angle(heading + i as f32 * std::f32::consts::TAU / rays as f32);
                 let far = p + dir * range;
                 if point_segment_distance(o.center, p, far) > o.bound_radius {
@@ -905,7 +981,7 @@ fn procedural(p: &ProceduralLayout, sea: f32, rng: &mut impl Rng) -> Map {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::SeedableRng;
+    use rand::{Rng, SeedableRng};
 
     #[test]
     fn ray_through_island_is_blocked_and_around_it_is_not() {
@@ -915,6 +991,121 @@ mod tests {
         assert!(!map.line_blocked(v(-300.0, 150.0), v(300.0, 150.0)));
         // A segment that stops short of the island is clear.
         assert!(!map.line_blocked(v(-300.0, 0.0), v(-150.0, 0.0)));
+    }
+
+    /// The scan as it was before its cheap tests: every ray, every
+    /// obstacle whose bounding circle it meets, parry's exact cast.
+    fn exact_scan(map: &Map, p: V2, heading: f32, rays: usize, range: f32) -> Vec<f32> {
+        let mut out = vec![range; rays];
+        for o in &map.obstacles {
+            for (i, d) in out.iter_mut().enumerate() {
+                let dir = V2::from_angle(heading + i as f32 * std::f32::consts::TAU / rays as f32);
+                if point_segment_distance(o.center, p, p + dir * range) > o.bound_radius {
+                    continue;
+                }
+                let t = match &o.shape {
+                    ObstacleShape::Ball(ball) => {
+                        ball.cast_local_ray(&Ray::new(p - o.center, dir), *d, true)
+                    }
+                    ObstacleShape::Polygon(poly) => {
+                        poly.cast_local_ray(&Ray::new(p, dir), *d, true)
+                    }
+                    ObstacleShape::Outline(line) => {
+                        line.cast_local_ray(&Ray::new(p, dir), *d, true)
+                    }
+                };
+                if let Some(t) = t {
+                    *d = d.min(t);
+                }
+            }
+        }
+        out
+    }
+
+    /// Line of sight as it was before its cheap tests.
+    fn exact_line_blocked(map: &Map, a: V2, b: V2) -> bool {
+        map.obstacles.iter().any(|o| {
+            let d = b - a;
+            point_segment_distance(o.center, a, b) <= o.bound_radius
+                && match &o.shape {
+                    ObstacleShape::Ball(ball) => ball
+                        .cast_local_ray(&Ray::new(a - o.center, d), 1.0, true)
+                        .is_some(),
+                    ObstacleShape::Polygon(poly) => {
+                        poly.cast_local_ray(&Ray::new(a, d), 1.0, true).is_some()
+                    }
+                    ObstacleShape::Outline(line) => {
+                        line.cast_local_ray(&Ray::new(a, d), 1.0, true).is_some()
+                    }
+                }
+        })
+    }
+
+    #[test]
+    fn the_cheap_tests_change_no_scan_distance_and_no_sight_line() {
+        // Procedural maps, points scattered around each obstacle (inside
+        // it, on its edge, just off it, across the scan's range) and in
+        // open water, every heading: the scan's distances are the exact
+        // casts' to the bit, and each sight line's answer is theirs.
+        let layout = ProceduralLayout::default();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let (mut scans, mut hits, mut lines, mut blocked) = (0, 0, 0, 0);
+        for seed in 0..20 {
+            let map = procedural(
+                &layout,
+                10_000.0,
+                &mut rand::rngs::StdRng::seed_from_u64(seed),
+            );
+            let mut points: Vec<V2> = (0..40)
+                .map(|_| {
+                    v(
+                        rng.random_range(0.0..10_000.0),
+                        rng.random_range(0.0..10_000.0),
+                    )
+                })
+                .collect();
+            for o in &map.obstacles {
+                for _ in 0..30 {
+                    let r =
+                        o.bound_radius * rng.random_range(0.0..3.0) + rng.random_range(0.0..600.0);
+                    points.push(o.center + V2::from_angle(rng.random_range(0.0..6.3)) * r);
+                }
+                if let Some(vertices) = o.polygon() {
+                    points.extend(
+                        vertices
+                            .iter()
+                            .map(|&q| q + (q - o.center).normalize() * 0.3),
+                    );
+                }
+            }
+            for (k, &p) in points.iter().enumerate() {
+                let heading = rng.random_range(-10.0..10.0);
+                let rays = [32, 7, 360][k % 3];
+                let mut out = Vec::new();
+                map.clearance_scan(p, heading, rays, 500.0, &mut out);
+                let exact = exact_scan(&map, p, heading, rays, 500.0);
+                assert_eq!(
+                    out.iter().map(|d| d.to_bits()).collect::<Vec<_>>(),
+                    exact.iter().map(|d| d.to_bits()).collect::<Vec<_>>(),
+                    "scan from {p:?} heading {heading} on map {seed}"
+                );
+                scans += 1;
+                hits += out.iter().filter(|&&d| d < 500.0).count();
+                let b = points[(k * 7 + 3) % points.len()];
+                for end in [b, p + (b - p) * 0.1] {
+                    let got = map.line_blocked(p, end);
+                    assert_eq!(got, exact_line_blocked(&map, p, end), "{p:?} -> {end:?}");
+                    lines += 1;
+                    blocked += got as usize;
+                }
+            }
+        }
+        // The samples reach the cases the tests are for.
+        assert!(hits > scans, "{hits} rays met an obstacle in {scans} scans");
+        assert!(
+            blocked > lines / 10 && blocked < lines,
+            "{blocked} of {lines} blocked"
+        );
     }
 
     #[test]
