@@ -499,7 +499,7 @@ fn trainer_train_pushes_its_checkpoints() {
         "{versions:?}"
     );
     assert!(
-        versions.iter().any(|(v, _)| v.ends_with("-u0000002")),
+        versions.iter().any(|(v, _)| v.contains("-u0000002-")),
         "{versions:?}"
     );
     assert_eq!(rt.block_on(served_version(&svc, "train")), last.version);

@@ -15,6 +15,48 @@ use crate::rollout::Controller;
 
 use super::{CurvePoint, Run, TrainerState, EVAL_SEED, STATE_JSON, STATE_TENSORS};
 
+/// A run's checkpoint version: `{preset}-s{seed}-u{updates:07}-{digest}`,
+/// the digest the first 8 hex digits of a SHA-256 over the actor's
+/// weights (each variable's name, shape and `f32` values, by name). The
+/// preset, seed and update say where it came from; the digest tells two
+/// runs of one preset and seed apart (a rerun, an ablation), which name
+/// different weights alike otherwise: the service refuses a second load of
+/// a version it holds, and an episode log names its weights by version.
+pub(super) fn version_name(
+    preset: &str,
+    seed: u64,
+    updates: u64,
+    weights: &candle_nn::VarMap,
+) -> anyhow::Result<String> {
+    use sha2::{Digest, Sha256};
+    let data = weights
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("the weights' lock is poisoned"))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut h = Sha256::new();
+    for name in names {
+        let t = data[name].as_tensor();
+        h.update(name.as_bytes());
+        for d in t.dims() {
+            h.update((*d as u64).to_le_bytes());
+        }
+        let values = t
+            .flatten_all()?
+            .to_dtype(candle_core::DType::F32)?
+            .to_vec1::<f32>()?;
+        h.update(
+            values
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect::<Vec<u8>>(),
+        );
+    }
+    let digest = format!("{:x}", h.finalize());
+    Ok(format!("{preset}-s{seed}-u{updates:07}-{}", &digest[..8]))
+}
+
 /// The run's metrics files in its output directory, appended to (a
 /// resumed run continues them).
 pub(super) struct Files {
@@ -167,12 +209,6 @@ impl Run {
         &mut self,
         eval: std::collections::BTreeMap<String, f64>,
     ) -> anyhow::Result<PathBuf> {
-        let version = format!(
-            "{}-s{}-u{:07}",
-            self.cfg.name,
-            self.opts.seed,
-            self.learner.updates()
-        );
         let dir = self
             .opts
             .out
@@ -182,6 +218,12 @@ impl Run {
             self.last_checkpoint = Some((dir.clone(), checkpoint::read_manifest(&dir)?));
             return Ok(dir);
         }
+        let version = version_name(
+            &self.cfg.name,
+            self.opts.seed,
+            self.learner.updates(),
+            self.learner.policy_vars(),
+        )?;
         let mut manifest = Manifest::new(version.clone(), self.cfg.model.clone());
         manifest.parent = self.parent.clone();
         manifest.step = self.learner.updates();
@@ -280,5 +322,49 @@ impl Run {
             )?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::version_name;
+    use candle_core::{DType, Device, Tensor};
+    use candle_nn::{Init, VarMap};
+
+    fn weights(values: &[f32]) -> VarMap {
+        let vm = VarMap::new();
+        vm.get(
+            (2, 2),
+            "head.weight",
+            Init::Const(0.0),
+            DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
+        vm.get(3, "head.bias", Init::Const(0.5), DType::F32, &Device::Cpu)
+            .unwrap();
+        let t = Tensor::from_slice(values, (2, 2), &Device::Cpu).unwrap();
+        vm.data().lock().unwrap()["head.weight"].set(&t).unwrap();
+        vm
+    }
+
+    #[test]
+    fn a_version_names_its_run_and_its_weights() {
+        let a = version_name("cpu-chart", 1, 6500, &weights(&[1.0, 2.0, 3.0, 4.0])).unwrap();
+        assert!(a.starts_with("cpu-chart-s1-u0006500-"), "{a}");
+        assert_eq!(a.len(), "cpu-chart-s1-u0006500-".len() + 8);
+        // The same weights, built again: the same version.
+        let again = version_name("cpu-chart", 1, 6500, &weights(&[1.0, 2.0, 3.0, 4.0])).unwrap();
+        assert_eq!(a, again);
+        // Another run of the same preset, seed and update with other
+        // weights (one value moved by an ulp): another version.
+        let other = version_name(
+            "cpu-chart",
+            1,
+            6500,
+            &weights(&[1.0, 2.0, 3.0, f32::from_bits(4.0f32.to_bits() + 1)]),
+        )
+        .unwrap();
+        assert_ne!(a, other);
     }
 }
