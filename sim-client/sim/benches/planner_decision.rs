@@ -17,7 +17,9 @@
 //! (outcomes, damage, decisions, departures) and of every scan distance
 //! and sight-line answer: two builds that print the same fingerprint
 //! played the same episodes decision for decision, so a faster query that
-//! changes an answer shows here.
+//! changes an answer shows here. Compare builds of one toolchain: the
+//! fingerprint is `DefaultHasher`'s, which Rust may change between
+//! releases.
 //!
 //! `cargo bench -p sim --bench planner_decision` (`BENCH_EPISODES=N` plays
 //! N episodes per opponent, default 1; `BENCH_SEED` the base seed, default
