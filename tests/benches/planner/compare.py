@@ -8,7 +8,8 @@ attacker models (`served-planner-library`, `--planner-learned-models`)
 against the planner over the rule tactics alone, where both ran
 (rescued / broken, McNemar's exact test);
 obstacle contacts per episode; the share of served ticks the safety
-monitor or an operator answered (DEFENSIVE_OVERRIDE) and FALLBACK answers.
+monitor or an operator answered (DEFENSIVE_OVERRIDE), split between won
+and lost episodes, and FALLBACK answers.
 
     python3 tests/benches/planner/compare.py DIR [DIR...]
 """
@@ -115,9 +116,16 @@ def main():
         line = f"- {label.strip('*')}: obstacle contacts {contacts:.2f} per episode"
         if n.startswith("served"):
             override = modes.get("DEFENSIVE_OVERRIDE", 0)
+            # Where the overrides fall: in lost episodes the HVU is under
+            # fire, which only winning more removes; in won ones they are
+            # the leading trigger's and the short firefights' a plan may avoid.
+            in_lost = sum(e["modes"].get("DEFENSIVE_OVERRIDE", 0) for e in eps if not won(e))
             line += (
                 f"; DEFENSIVE_OVERRIDE {override} of {answers} answers "
-                f"({100 * override / max(answers, 1):.2f}%), FALLBACK {modes.get('FALLBACK', 0)}"
+                f"({100 * override / max(answers, 1):.2f}%: "
+                f"{100 * (override - in_lost) / max(answers, 1):.2f}% in won episodes, "
+                f"{100 * in_lost / max(answers, 1):.2f}% in lost ones), "
+                f"FALLBACK {modes.get('FALLBACK', 0)}"
             )
         print(line)
 
