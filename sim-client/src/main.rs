@@ -156,18 +156,22 @@ struct EpisodeArgs {
     /// Run the planner on board beside the service (the policy controller
     /// only): every 5 s it rolls the simulator from the fleet's picture
     /// (its own boats, the chart, and the attackers only as its fused
-    /// tracks, their tactic identified from the track history) over the
+    /// tracks, flying the raid's model identified from the track history: a
+    /// rule tactic or a bundled learned attacker's plan) over the
     /// doctrine's decisions, and every `Act` carries the tasking it chose,
     /// which the actor follows. The value is the base doctrine its
     /// rollouts fly, the one the served checkpoint's actor imitates (its
-    /// manifest's `tactics.doctrine`): `tuned` (the bundled checkpoint) or
-    /// `tuned-charted`.
+    /// manifest's `tactics.doctrine`): `tuned` or `tuned-charted` (the
+    /// bundled checkpoint's).
     #[arg(long, value_name = "DOCTRINE")]
     planner: Option<String>,
-    /// With `--planner`: the identification weighs the bundled learned
-    /// attackers' plans (each on either side) beside the rule tactics.
+    /// With `--planner`: the identification picks the raid's model from
+    /// the rule tactics alone, as the planner on board did until
+    /// 2026-12-25. By default it also weighs the bundled learned attackers'
+    /// plans, each on either side (BENCHMARKS.md 7: as good against the
+    /// rule tactics, better against the learned and searched-back attackers).
     #[arg(long, requires = "planner")]
-    planner_learned_models: bool,
+    planner_rule_models: bool,
     #[command(flatten)]
     server: ServerArgs,
 }
@@ -191,7 +195,7 @@ impl EpisodeArgs {
         let p = PlannerConfig::on_board_named(doctrine)
             .context("--planner names the doctrine the served checkpoint imitates")?;
         Ok(Some(PlannerConfig {
-            identify_learned: self.planner_learned_models,
+            identify_learned: !self.planner_rule_models,
             ..p
         }))
     }

@@ -60,13 +60,14 @@ pub struct TrainOptions {
     #[arg(long)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub planner: Option<String>,
-    /// With `--planner`: its identification weighs the bundled learned
-    /// attackers' plans (each on either side) beside the rule tactics, as
-    /// `sim-client eval --planner-learned-models` serves it; the attackers
-    /// then learn against the planner with that library.
+    /// With `--planner`: its identification picks the raid's model from the
+    /// rule tactics alone, as `sim-client eval --planner-rule-models`
+    /// serves it (the planner on board until 2026-12-25); by default it
+    /// also weighs the bundled learned attackers' plans, each on either
+    /// side, and the attackers learn against the planner with that library.
     #[arg(long, requires = "planner")]
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub planner_learned_models: bool,
+    pub planner_rule_models: bool,
     /// An attacker file (this command's output) whose plan the search starts
     /// from, instead of the plain charge ([`AttackPlan::default`]); with
     /// `--iterations 0` this evaluates that plan.
@@ -173,8 +174,8 @@ pub fn train(
     let controller = controller_by_name(&opts.escort)?;
     let (policy, version) = load_policy(&opts.checkpoint)?;
     anyhow::ensure!(
-        opts.planner.is_some() || !opts.planner_learned_models,
-        "--planner-learned-models widens the planner's identification: give --planner too"
+        opts.planner.is_some() || !opts.planner_rule_models,
+        "--planner-rule-models narrows the planner's identification: give --planner too"
     );
     let on_board = match &opts.planner {
         None => None,
@@ -185,7 +186,7 @@ pub fn train(
                 opts.escort
             );
             let p = PlannerConfig {
-                identify_learned: opts.planner_learned_models,
+                identify_learned: !opts.planner_rule_models,
                 ..PlannerConfig::on_board_named(doctrine)?
             };
             crate::planner::ensure_follows(&policy, &version, &p)?;

@@ -1037,6 +1037,7 @@ mod tests {
             reseeds: 2,
             from_tracks: false,
             identify_attackers: false,
+            identify_learned: false,
             ..PlannerConfig::on_board(false)
         }
     }

@@ -32,7 +32,7 @@ fn options(escort: &str) -> TrainOptions {
         seed: 3,
         concurrency: 8,
         planner: None,
-        planner_learned_models: false,
+        planner_rule_models: false,
     }
 }
 
@@ -202,10 +202,10 @@ fn bad_options_are_refused_with_a_message() {
     };
     let err = train(&unknown, |_| ()).unwrap_err().to_string();
     assert!(err.contains("unknown base doctrine"), "{err}");
-    let library_alone = TrainOptions {
-        planner_learned_models: true,
+    let rules_alone = TrainOptions {
+        planner_rule_models: true,
         ..options("policy")
     };
-    let err = train(&library_alone, |_| ()).unwrap_err().to_string();
+    let err = train(&rules_alone, |_| ()).unwrap_err().to_string();
     assert!(err.contains("give --planner too"), "{err}");
 }

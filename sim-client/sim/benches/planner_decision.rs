@@ -23,7 +23,10 @@
 //!
 //! `cargo bench -p sim --bench planner_decision` (`BENCH_EPISODES=N` plays
 //! N episodes per opponent, default 1; `BENCH_SEED` the base seed, default
-//! 4242, the choice seeds). One thread.
+//! 4242, the choice seeds; `BENCH_RULE_MODELS=1` identifies the raid over
+//! the rule tactics alone, `sim-client eval --planner-rule-models`, the
+//! planner on board until 2026-12-25, whose fingerprint BENCHMARKS.md 4
+//! records). One thread.
 
 use std::hash::{Hash, Hasher};
 use std::time::{Duration, Instant};
@@ -61,7 +64,10 @@ struct Scenes {
 fn main() {
     let episodes = env_u64("BENCH_EPISODES", 1);
     let base = env_u64("BENCH_SEED", 4242);
-    let planner = PlannerConfig::on_board(true);
+    let planner = PlannerConfig {
+        identify_learned: env_u64("BENCH_RULE_MODELS", 0) == 0,
+        ..PlannerConfig::on_board(true)
+    };
     let mut decision_times = Vec::new();
     let mut other_ticks = Duration::ZERO;
     let mut ticks = 0u64;

@@ -15,7 +15,9 @@
 //! or the fleet's own fused tracks flying the model the planner picks
 //! from the track history ([`Identifier`] over [`AttackerModel`]s: the rule
 //! tactics, and with `identify_learned` the bundled learned attackers'
-//! plans): what a planner on board can roll. [`OnBoard`] is that planner for one swarm's episode, as the fleet
+//! plans, which the planner on board weighs by default,
+//! [`PlannerConfig::on_board`]): what a planner on board can roll.
+//! [`OnBoard`] is that planner for one swarm's episode, as the fleet
 //! controller runs it beside the policy service (`sim-client eval
 //! --planner`): every period it decides, and every tick it gives the
 //! tasking in force, which the fleet sends with its `Act` call so the
@@ -101,7 +103,11 @@ impl PlannerConfig {
     /// section 7): a decision every 25 ticks (5 s), every candidate kind,
     /// three futures each, rolled to the end of the episode, the doctrine
     /// left by a margin of 0.05, branches from the fleet's fused tracks
-    /// flying the identified tactic; the base doctrine the tuned one,
+    /// flying the attacker model identified over the whole library (the
+    /// rule tactics and the bundled learned attackers' plans, each on
+    /// either side: `identify_learned`, which served won as much against
+    /// the rule tactics as the rule tactics alone and more against learned
+    /// and searched-back attackers); the base doctrine the tuned one,
     /// steering clear of the chart when `charted`.
     pub fn on_board(charted: bool) -> PlannerConfig {
         PlannerConfig {
@@ -115,7 +121,7 @@ impl PlannerConfig {
             attacker_model: None,
             from_tracks: true,
             identify_attackers: true,
-            identify_learned: false,
+            identify_learned: true,
             charted,
         }
     }
@@ -1078,6 +1084,7 @@ mod tests {
         let clairvoyant = PlannerConfig {
             from_tracks: false,
             identify_attackers: false,
+            identify_learned: false,
             ..PlannerConfig::on_board(false)
         };
         let e = OnBoard::new(&cfg, clairvoyant).err().unwrap().to_string();

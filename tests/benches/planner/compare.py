@@ -3,10 +3,12 @@ directories (each `sim-client eval --json` with its `episodes`; several
 directories are one run's episode ranges, `FIRST`, merged), episode by
 episode on the same seeds: per opponent and pooled, each controller's win
 rate with its Wilson 95% interval; the served checkpoint following the
-planner against it alone, and the planner identifying over the library of
-attacker models (`served-planner-library`, `--planner-learned-models`)
-against the planner over the rule tactics alone, where both ran
-(rescued / broken, McNemar's exact test);
+planner on board against it alone, for each planner that ran (the one
+identifying the raid over the library of attacker models,
+`served-planner-library`, as `--planner` ships, and the one over the rule
+tactics alone, `served-planner`, `--planner-rule-models`), and the two
+planners against each other where both ran (rescued / broken, McNemar's
+exact test);
 obstacle contacts per episode; the share of served ticks the safety
 monitor or an operator answered (DEFENSIVE_OVERRIDE), split between won
 and lost episodes, and FALLBACK answers.
@@ -24,14 +26,15 @@ COLUMNS = [
     ("tuned", "tuned doctrine"),
     ("charted", "charted doctrine"),
     ("served", "served alone"),
-    ("served-planner", "**served + planner on board**"),
+    ("served-planner", "**served + planner, rule tactics**"),
     ("served-planner-library", "**served + planner, library of models**"),
 ]
 
 # (base, changed, what the change is): rescued / broken of `changed` against
 # `base`, on the episodes both played.
 PAIRS = [
-    ("served", "served-planner", "planner vs alone"),
+    ("served", "served-planner", "rule-tactics planner vs alone"),
+    ("served", "served-planner-library", "library planner vs alone"),
     ("served-planner", "served-planner-library", "library vs rule tactics"),
 ]
 

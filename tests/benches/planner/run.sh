@@ -18,10 +18,13 @@
 # default 2, FIRST (env) default 0: each opponent's first episode index, so
 # a second OUT extends an earlier one on the same seeds (compare.py takes
 # both directories), e.g. EPISODES 300 then FIRST=300 with EPISODES 700
-# for the first 1,000 per opponent. LIBRARY=1 (env) adds the planner
-# identifying over the library of attacker models
-# (`--planner-learned-models`, served-planner-library.json); on an OUT
-# that already holds the other arms only that one runs.
+# for the first 1,000 per opponent. MODELS (env) says which planner on
+# board runs: `library` (the default, as `--planner` ships: the raid's
+# model identified over the rule tactics and the bundled learned
+# attackers' plans; served-planner-library.json), `rules` (the rule
+# tactics alone, `--planner-rule-models`, the planner on board until
+# 2026-12-25; served-planner.json) or `both`; on an OUT that already
+# holds the other arms only the missing one runs.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../../.."
 ck=$1
@@ -54,9 +57,17 @@ run default --controller scripted
 run tuned --controller scripted-tuned
 run charted --controller scripted-tuned-chart
 run served --spawn --checkpoint "$ck"
-run served-planner --spawn --checkpoint "$ck" --planner "$doctrine" --concurrency "${CONCURRENCY:-2}"
-if [ "${LIBRARY:-0}" = 1 ]; then
+models=${MODELS:-library}
+case $models in
+    library | rules | both) ;;
+    *) echo "MODELS must be library, rules or both, not $models" >&2; exit 2 ;;
+esac
+if [ "$models" != library ]; then
+    run served-planner --spawn --checkpoint "$ck" --planner "$doctrine" \
+        --planner-rule-models --concurrency "${CONCURRENCY:-2}"
+fi
+if [ "$models" != rules ]; then
     run served-planner-library --spawn --checkpoint "$ck" --planner "$doctrine" \
-        --planner-learned-models --concurrency "${CONCURRENCY:-2}"
+        --concurrency "${CONCURRENCY:-2}"
 fi
 python3 tests/benches/planner/compare.py "$out" | tee "$out/compare.md"
