@@ -151,9 +151,14 @@ fn planned(plan: AttackPlan) -> Opponent {
     }
 }
 
-/// Runs the search, reporting each iteration to `on_iteration`.
+/// Runs the search, reporting each iteration to `on_iteration`. With
+/// `progress` (`trainer train-attackers` gives [`crate::cem::progress_path`]
+/// of its output) the search keeps where it stands in that file after every
+/// candidate and resumes from it when it is there: a search against the
+/// planner takes hours, longer than a session.
 pub fn train(
     opts: &TrainOptions,
+    progress: Option<&Path>,
     on_iteration: impl FnMut(&Iteration<AttackPlan>),
 ) -> anyhow::Result<AttackerFile> {
     anyhow::ensure!(
@@ -229,9 +234,20 @@ pub fn train(
         Some(path) => read_plan(path)?,
         None => AttackPlan::default(),
     };
+    // What decides a candidate's score besides its plan: a progress file
+    // resumes only the same search.
+    let shape = serde_json::json!({
+        "escort": opts.escort,
+        "escort_checkpoint": escort_checkpoint,
+        "planner": on_board,
+        "scenario": [&scenario.config.name, &scenario.sha256],
+        "episodes": opts.episodes,
+        "search_seed": opts.search_seed,
+    });
     let (plan, iterations) = search.run(
         start.to_array(),
         opts.spread,
+        progress.map(|p| (p, shape)),
         |it, x| {
             let cells = escort_cells(
                 &[planned(AttackPlan::from_array(*x))],

@@ -9,7 +9,9 @@
 //! while it narrows. The spread about halves each iteration, so a search
 //! refines around its start more than it travels: it finds an optimum
 //! within about a quarter of each range of where it starts (the unit test's
-//! bowl), not one across the box.
+//! bowl), not one across the box. With a progress file a search keeps where
+//! it stands after every candidate it scores and, run again, resumes there
+//! ([`Progress`]): a search against the planner on board outlasts a session.
 
 use std::path::Path;
 
@@ -48,20 +50,71 @@ pub struct Iteration<T> {
     pub mean: T,
 }
 
+/// Where a search stands, written after every candidate it scores when it
+/// runs with a progress file ([`Search::run`]): a search stopped at any
+/// point resumes from its last scored candidate, and draws, scores and
+/// ends exactly as if it had never stopped.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Progress<T> {
+    /// What the search is: the sampler's settings, its start, and what the
+    /// caller says shapes a candidate's score (escort, episodes, seeds).
+    /// Only the same search resumes from this file. The iteration count is
+    /// not part of it, so a finished search can be resumed with more.
+    pub search: serde_json::Value,
+    /// The mean after the last finished iteration (the start before the
+    /// first).
+    pub mean: Vec<f32>,
+    /// The spread after the last finished iteration.
+    pub spread: Vec<f32>,
+    /// The finished iterations.
+    pub course: Vec<Iteration<T>>,
+    /// The scores of the unfinished iteration's candidates so far, in the
+    /// order they were drawn.
+    pub scored: Vec<f64>,
+}
+
 impl<const N: usize> Search<'_, N> {
     fn clamp(&self, v: [f32; N]) -> [f32; N] {
         std::array::from_fn(|i| v[i].clamp(self.bounds[i].0, self.bounds[i].1))
     }
 
-    /// Runs the search from `start` with a spread of `share` of each
-    /// parameter's range. `score(iteration, candidate)` rates a candidate
-    /// by a win rate (higher is better); `decode` turns numbers into what
-    /// they parameterize; `on_iteration` hears each iteration. Returns the
-    /// final mean, decoded, and the search's course.
-    pub fn run<T: Clone>(
+    /// What identifies this search in a progress file: the caller's
+    /// `shape` with the sampler's settings and the start.
+    fn identity(
         &self,
         start: [f32; N],
         share: f32,
+        shape: &serde_json::Value,
+    ) -> serde_json::Value {
+        serde_json::json!({
+            "population": self.population,
+            "elites": self.elites,
+            "seed": self.seed,
+            "bounds": self.bounds.to_vec(),
+            "start": start.to_vec(),
+            "share": share,
+            "scored_by": shape,
+        })
+    }
+
+    /// Runs the search from `start` with a spread of `share` of each
+    /// parameter's range. `score(iteration, candidate)` rates a candidate
+    /// by a win rate (higher is better); `decode` turns numbers into what
+    /// they parameterize; `on_iteration` hears each iteration (on a resumed
+    /// search, the finished ones first). Returns the final mean, decoded,
+    /// and the search's course.
+    ///
+    /// With `progress` (a path, and `shape`: what else decides a score),
+    /// the search writes where it stands to that file after every scored
+    /// candidate and, when the file is already there, resumes from it: it
+    /// replays the sampler's draws of the finished candidates (they do not
+    /// depend on the scores) and scores only the rest. A file written by
+    /// another search is refused, as is one further on than `iterations`.
+    pub fn run<T: Clone + Serialize + serde::de::DeserializeOwned>(
+        &self,
+        start: [f32; N],
+        share: f32,
+        progress: Option<(&Path, serde_json::Value)>,
         mut score: impl FnMut(usize, &[f32; N]) -> anyhow::Result<f64>,
         decode: impl Fn([f32; N]) -> T,
         mut on_iteration: impl FnMut(&Iteration<T>),
@@ -74,8 +127,74 @@ impl<const N: usize> Search<'_, N> {
         let mut rng = StdRng::seed_from_u64(self.seed);
         let mut mean = self.clamp(start);
         let mut spread: [f32; N] = std::array::from_fn(|i| range(i) * share);
-        let mut course = Vec::with_capacity(self.iterations);
-        for it in 0..self.iterations {
+        let mut course: Vec<Iteration<T>> = Vec::with_capacity(self.iterations);
+        let mut resumed_scores = Vec::new();
+        let progress = progress.map(|(path, shape)| (path, self.identity(start, share, &shape)));
+        if let Some((path, search)) = &progress {
+            if let Some(p) = read_progress::<T>(path)? {
+                anyhow::ensure!(
+                    p.search == *search,
+                    "{} holds the progress of a different search (its settings: {}; this \
+                     one's: {}): delete it to start this search afresh, or write elsewhere",
+                    path.display(),
+                    p.search,
+                    search
+                );
+                anyhow::ensure!(
+                    p.course.len() <= self.iterations
+                        && p.mean.len() == N
+                        && p.spread.len() == N
+                        && p.scored.len() < self.population,
+                    "{} has finished {} iterations and scored {} candidates of the next, \
+                     more than a search of {} iterations of {} candidates",
+                    path.display(),
+                    p.course.len(),
+                    p.scored.len(),
+                    self.iterations,
+                    self.population
+                );
+                // The sampler's draws of the finished iterations, replayed.
+                for _ in 0..p.course.len() * (self.population - 1) * N {
+                    let _: f32 = rng.sample(rand_distr::StandardNormal);
+                }
+                mean = std::array::from_fn(|i| p.mean[i]);
+                spread = std::array::from_fn(|i| p.spread[i]);
+                eprintln!(
+                    "resuming the search in {}: {} of {} iterations finished, {} of the next \
+                     iteration's {} candidates scored",
+                    path.display(),
+                    p.course.len(),
+                    self.iterations,
+                    p.scored.len(),
+                    self.population
+                );
+                for it in &p.course {
+                    on_iteration(it);
+                }
+                course = p.course;
+                resumed_scores = p.scored;
+            }
+        }
+        let save = |mean: &[f32; N],
+                    spread: &[f32; N],
+                    course: &[Iteration<T>],
+                    scored: &[([f32; N], f64)]|
+         -> anyhow::Result<()> {
+            let Some((path, search)) = &progress else {
+                return Ok(());
+            };
+            write_result(
+                path,
+                &Progress {
+                    search: search.clone(),
+                    mean: mean.to_vec(),
+                    spread: spread.to_vec(),
+                    course: course.to_vec(),
+                    scored: scored.iter().map(|(_, s)| *s).collect(),
+                },
+            )
+        };
+        for it in course.len()..self.iterations {
             let mut scored: Vec<([f32; N], f64)> = Vec::with_capacity(self.population);
             for c in 0..self.population {
                 let x = if c == 0 {
@@ -86,9 +205,15 @@ impl<const N: usize> Search<'_, N> {
                         mean[i] + spread[i] * n
                     }))
                 };
-                let s = score(it, &x)?;
-                scored.push((x, s));
+                if let Some(&s) = resumed_scores.get(c) {
+                    scored.push((x, s));
+                } else {
+                    let s = score(it, &x)?;
+                    scored.push((x, s));
+                    save(&mean, &spread, &course, &scored)?;
+                }
             }
+            resumed_scores.clear();
             scored.sort_by(|a, b| b.1.total_cmp(&a.1));
             let elites = &scored[..self.elites];
             let k = elites.len() as f32;
@@ -115,9 +240,29 @@ impl<const N: usize> Search<'_, N> {
             };
             on_iteration(&report);
             course.push(report);
+            save(&mean, &spread, &course, &[])?;
         }
         Ok((decode(mean), course))
     }
+}
+
+/// The progress file at `path`, or `None` when there is none yet.
+fn read_progress<T: serde::de::DeserializeOwned>(
+    path: &Path,
+) -> anyhow::Result<Option<Progress<T>>> {
+    match std::fs::read(path) {
+        Ok(bytes) => serde_json::from_slice(&bytes)
+            .map(Some)
+            .with_context(|| format!("{} is not a search's progress file", path.display())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
+    }
+}
+
+/// Where a search writing its result to `out` keeps its progress:
+/// `NAME.search.json` beside `NAME.json`.
+pub fn progress_path(out: &Path) -> std::path::PathBuf {
+    out.with_extension("search.json")
 }
 
 /// Writes a search's result file (a doctrine file, an attacker file) as
@@ -156,6 +301,7 @@ mod tests {
             .run(
                 [-2.0, 45.0],
                 0.25,
+                None,
                 // A bowl, equally steep across each parameter's range.
                 |_, x| {
                     Ok(-f64::from(
@@ -174,6 +320,112 @@ mod tests {
         assert!((best[1] - 20.0).abs() < 5.0, "{best:?}");
     }
 
+    /// The bowl of the test above, and a search of it.
+    fn bowl(x: &[f32; 2]) -> f64 {
+        -f64::from(((x[0] - 3.0) / 20.0).powi(2) + ((x[1] - 20.0) / 100.0).powi(2))
+    }
+
+    const BOWL: [(f32, f32); 2] = [(-10.0, 10.0), (0.0, 100.0)];
+
+    fn bowl_search(iterations: usize, seed: u64) -> Search<'static, 2> {
+        Search {
+            bounds: &BOWL,
+            population: 6,
+            elites: 2,
+            iterations,
+            seed,
+        }
+    }
+
+    type Run = anyhow::Result<([f32; 2], Vec<Iteration<[f32; 2]>>)>;
+
+    /// Runs `search` with a progress file at `path`, stopping (an error
+    /// from the score, as a stopped process) after `stop_after` scores;
+    /// returns the result and the candidates it scored.
+    fn run_until(search: &Search<'_, 2>, path: &Path, stop_after: usize) -> (Run, Vec<[f32; 2]>) {
+        let mut scored = Vec::new();
+        let shape = serde_json::json!({"scored_on": "the bowl"});
+        let result = search.run(
+            [-2.0, 45.0],
+            0.25,
+            Some((path, shape)),
+            |_, x| {
+                anyhow::ensure!(scored.len() < stop_after, "stopped");
+                scored.push(*x);
+                Ok(bowl(x))
+            },
+            |x| x,
+            |_| (),
+        );
+        (result, scored)
+    }
+
+    #[test]
+    fn a_stopped_search_resumes_from_its_progress_file_as_if_it_never_stopped() {
+        let dir = tempfile::tempdir().unwrap();
+        let whole = dir.path().join("whole.search.json");
+        let (once, all) = run_until(&bowl_search(4, 5), &whole, usize::MAX);
+        let (once, course) = once.unwrap();
+        assert_eq!(all.len(), 4 * 6);
+        // Stopped twice: inside an iteration, then between two.
+        let path = dir.path().join("stopped.search.json");
+        let (first, a) = run_until(&bowl_search(4, 5), &path, 9);
+        assert!(first.is_err());
+        let (second, b) = run_until(&bowl_search(4, 5), &path, 9);
+        assert!(second.is_err());
+        let (last, c) = run_until(&bowl_search(4, 5), &path, usize::MAX);
+        let (resumed, resumed_course) = last.unwrap();
+        // Each candidate scored once, the same candidates in the same order.
+        assert_eq!([a, b, c].concat(), all);
+        assert_eq!(resumed, once);
+        assert_eq!(
+            serde_json::to_value(&resumed_course).unwrap(),
+            serde_json::to_value(&course).unwrap()
+        );
+        // A finished search resumed with more iterations goes on from its
+        // end, drawing what a longer search would have drawn.
+        let (longer, all6) = run_until(&bowl_search(6, 5), &dir.path().join("six"), usize::MAX);
+        let (more, extra) = run_until(&bowl_search(6, 5), &path, usize::MAX);
+        assert_eq!([all, extra].concat(), all6);
+        assert_eq!(more.unwrap().0, longer.unwrap().0);
+    }
+
+    #[test]
+    fn a_progress_file_resumes_only_its_own_search() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.search.json");
+        let (done, _) = run_until(&bowl_search(3, 5), &path, usize::MAX);
+        done.unwrap();
+        // Another sampler seed is another search.
+        let (other, scored) = run_until(&bowl_search(3, 6), &path, usize::MAX);
+        let err = other.unwrap_err().to_string();
+        assert!(err.contains("progress of a different search"), "{err}");
+        assert!(err.contains("delete it"), "{err}");
+        assert!(scored.is_empty());
+        // So is another score.
+        let err = bowl_search(3, 5)
+            .run(
+                [-2.0, 45.0],
+                0.25,
+                Some((&path, serde_json::json!({"scored_on": "a ridge"}))),
+                |_, x| Ok(bowl(x)),
+                |x| x,
+                |_| (),
+            )
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("different search"), "{err}");
+        // Fewer iterations than it has finished.
+        let (short, _) = run_until(&bowl_search(2, 5), &path, usize::MAX);
+        let err = short.unwrap_err().to_string();
+        assert!(err.contains("has finished 3 iterations"), "{err}");
+        // Not a progress file.
+        std::fs::write(&path, "{}").unwrap();
+        let (junk, _) = run_until(&bowl_search(3, 5), &path, usize::MAX);
+        let err = format!("{:#}", junk.unwrap_err());
+        assert!(err.contains("is not a search's progress file"), "{err}");
+    }
+
     #[test]
     fn refuses_a_population_without_room_for_elites() {
         let bounds = [(0.0, 1.0)];
@@ -185,7 +437,7 @@ mod tests {
             seed: 1,
         };
         assert!(search
-            .run([0.5], 0.25, |_, _| Ok(0.0), |x| x, |_| ())
+            .run([0.5], 0.25, None, |_, _| Ok(0.0), |x| x, |_| ())
             .is_err());
     }
 }

@@ -139,9 +139,11 @@ fn play(
     Ok((MetricsSummary::from_episodes(&all), per))
 }
 
-/// Runs the search, reporting each iteration to `on_iteration`.
+/// Runs the search, reporting each iteration to `on_iteration`; with
+/// `progress`, resumable from that file ([`crate::attackers::train`]).
 pub fn tune(
     opts: &TuneOptions,
+    progress: Option<&std::path::Path>,
     on_iteration: impl FnMut(&Iteration<Doctrine>),
 ) -> anyhow::Result<DoctrineFile> {
     anyhow::ensure!(
@@ -164,9 +166,19 @@ pub fn tune(
         iterations: opts.iterations,
         seed: opts.seed,
     };
+    // What decides a candidate's score besides its doctrine: a progress
+    // file resumes only the same search.
+    let shape = serde_json::json!({
+        "scenario": [&scenario.config.name, &scenario.sha256],
+        "opponents": opponents.iter().map(|o| o.name).collect::<Vec<_>>(),
+        "episodes_per_opponent": opts.episodes_per_opponent,
+        "search_seed": opts.search_seed,
+        "damage_weight": opts.damage_weight,
+    });
     let (doctrine, iterations) = search.run(
         start.to_array(),
         share,
+        progress.map(|p| (p, shape)),
         |it, x| {
             let search_seed = opts.search_seed + it as u64;
             let (m, _) = play(

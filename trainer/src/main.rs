@@ -1000,7 +1000,8 @@ fn main() -> anyhow::Result<()> {
         }
         Command::TuneDoctrine { out, opts } => {
             let bar = iteration_bar(opts.iterations);
-            let file = trainer::doctrine::tune(&opts, |it| {
+            let progress = trainer::cem::progress_path(&out);
+            let file = trainer::doctrine::tune(&opts, Some(&progress), |it| {
                 report_iteration(
                     &bar,
                     format!(
@@ -1214,7 +1215,8 @@ fn main() -> anyhow::Result<()> {
         }
         Command::TrainAttackers { out, opts } => {
             let bar = iteration_bar(opts.iterations);
-            let file = trainer::attackers::train(&opts, |it| {
+            let progress = trainer::cem::progress_path(&out);
+            let file = trainer::attackers::train(&opts, Some(&progress), |it| {
                 report_iteration(
                     &bar,
                     format!(

@@ -81,7 +81,7 @@ fn the_bundled_attackers_are_the_trainers_files_and_beat_the_rule_attackers() {
 fn a_short_search_runs_against_a_scripted_escort() {
     let opts = options("scripted");
     let mut seen = Vec::new();
-    let file = train(&opts, |it| {
+    let file = train(&opts, None, |it| {
         assert!((0.0..=1.0).contains(&it.best_win_rate));
         assert!(it.elite_win_rate <= it.best_win_rate);
         seen.push(it.iteration);
@@ -107,6 +107,47 @@ fn a_short_search_runs_against_a_scripted_escort() {
     );
 }
 
+/// A search with a progress file (what `trainer train-attackers` keeps
+/// beside its output) run again resumes from it rather than searching
+/// afresh, and a different search is refused that file.
+#[test]
+fn a_search_with_a_progress_file_resumes_from_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let progress = dir.path().join("test-raid.search.json");
+    let opts = options("scripted");
+    let first = train(&opts, Some(&progress), |_| ()).unwrap();
+    let kept: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&progress).unwrap()).unwrap();
+    assert_eq!(kept["course"].as_array().unwrap().len(), 2);
+    assert_eq!(kept["scored"], serde_json::json!([]));
+    // Run again: the finished iterations are heard again, none is searched,
+    // and the file is the same.
+    let mut heard = Vec::new();
+    let again = train(&opts, Some(&progress), |it| heard.push(it.iteration)).unwrap();
+    assert_eq!(heard, vec![1, 2]);
+    assert_eq!(
+        serde_json::to_value(&again).unwrap(),
+        serde_json::to_value(&first).unwrap()
+    );
+    // One more iteration goes on from the second.
+    let longer = TrainOptions {
+        iterations: 3,
+        ..options("scripted")
+    };
+    let third = train(&longer, Some(&progress), |_| ()).unwrap();
+    assert_eq!(third.iterations.len(), 3);
+    assert_eq!(
+        serde_json::to_value(&third.iterations[..2]).unwrap(),
+        serde_json::to_value(&first.iterations).unwrap()
+    );
+    // Against another escort it is another search.
+    let err = train(&options("scripted-tuned"), Some(&progress), |_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("progress of a different search"), "{err}");
+    assert!(err.contains("test-raid.search.json"), "{err}");
+}
+
 /// Against the fleet's whole policy: the bundled checkpoint's actor
 /// following the planner on board over the doctrine it encodes.
 #[test]
@@ -119,7 +160,10 @@ fn a_short_search_runs_against_the_policy_following_the_planner() {
         eval_episodes: 1,
         ..options("policy")
     };
-    let file = train(&opts, |it| assert!((0.0..=1.0).contains(&it.best_win_rate))).unwrap();
+    let file = train(&opts, None, |it| {
+        assert!((0.0..=1.0).contains(&it.best_win_rate))
+    })
+    .unwrap();
     file.plan.validate().unwrap();
     assert_eq!(file.iterations.len(), 1);
     // The escort it learned against, the same actor alone, and the
@@ -150,6 +194,7 @@ fn a_short_search_runs_against_the_policy_following_the_planner() {
             eval_plan_only: true,
             ..opts
         },
+        None,
         |_| (),
     )
     .unwrap();
@@ -173,39 +218,41 @@ fn a_short_search_runs_against_the_policy_following_the_planner() {
 
 #[test]
 fn bad_options_are_refused_with_a_message() {
-    let err = train(&options("pirate"), |_| ()).unwrap_err().to_string();
+    let err = train(&options("pirate"), None, |_| ())
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("unknown controller \"pirate\""), "{err}");
     let mut named = options("scripted");
     named.name = "no spaces/please".into();
-    let err = train(&named, |_| ()).unwrap_err().to_string();
+    let err = train(&named, None, |_| ()).unwrap_err().to_string();
     assert!(err.contains("letters, digits and '-'"), "{err}");
     let mut missing = options("policy");
     missing.checkpoint = PathBuf::from("/nonexistent/checkpoint");
-    let err = format!("{:#}", train(&missing, |_| ()).unwrap_err());
+    let err = format!("{:#}", train(&missing, None, |_| ()).unwrap_err());
     assert!(err.contains("cannot load the escort checkpoint"), "{err}");
     // The planner steers a checkpoint's actor, over the doctrine it encodes.
     let scripted = TrainOptions {
         planner: Some("tuned-charted".into()),
         ..options("scripted")
     };
-    let err = train(&scripted, |_| ()).unwrap_err().to_string();
+    let err = train(&scripted, None, |_| ()).unwrap_err().to_string();
     assert!(err.contains("give --escort policy"), "{err}");
     let other = TrainOptions {
         planner: Some("tuned".into()),
         ..options("policy")
     };
-    let err = train(&other, |_| ()).unwrap_err().to_string();
+    let err = train(&other, None, |_| ()).unwrap_err().to_string();
     assert!(err.contains("not the planner's base"), "{err}");
     let unknown = TrainOptions {
         planner: Some("charted".into()),
         ..options("policy")
     };
-    let err = train(&unknown, |_| ()).unwrap_err().to_string();
+    let err = train(&unknown, None, |_| ()).unwrap_err().to_string();
     assert!(err.contains("unknown base doctrine"), "{err}");
     let rules_alone = TrainOptions {
         planner_rule_models: true,
         ..options("policy")
     };
-    let err = train(&rules_alone, |_| ()).unwrap_err().to_string();
+    let err = train(&rules_alone, None, |_| ()).unwrap_err().to_string();
     assert!(err.contains("give --planner too"), "{err}");
 }

@@ -43,7 +43,7 @@ fn a_short_search_runs_and_evaluates_beside_the_default() {
         damage_weight: 0.0,
     };
     let mut seen = Vec::new();
-    let file = tune(&opts, |it| seen.push(it.iteration)).unwrap();
+    let file = tune(&opts, None, |it| seen.push(it.iteration)).unwrap();
     assert_eq!(seen, vec![1, 2]);
     file.doctrine.validate().unwrap();
     assert_ne!(file.doctrine, Doctrine::default(), "the search moved");
@@ -72,7 +72,7 @@ fn a_search_for_one_opponent_starts_from_a_doctrine_file() {
         seed: 4,
         damage_weight: 0.5,
     };
-    let file = tune(&opts, |_| {}).unwrap();
+    let file = tune(&opts, None, |_| {}).unwrap();
     file.doctrine.validate().unwrap();
     let opponents: Vec<&str> = file
         .evaluation
@@ -84,13 +84,13 @@ fn a_search_for_one_opponent_starts_from_a_doctrine_file() {
         opponent: "pirates".into(),
         ..opts.clone()
     };
-    let err = tune(&unknown, |_| {}).unwrap_err().to_string();
+    let err = tune(&unknown, None, |_| {}).unwrap_err().to_string();
     assert!(err.contains("pirates"), "{err}");
     let missing = TuneOptions {
         start: Some("no/such/doctrine.json".into()),
         ..opts
     };
-    let err = format!("{:#}", tune(&missing, |_| {}).unwrap_err());
+    let err = format!("{:#}", tune(&missing, None, |_| {}).unwrap_err());
     assert!(err.contains("no/such/doctrine.json"), "{err}");
 }
 
@@ -110,12 +110,12 @@ fn a_damage_weight_scores_a_candidate_below_its_win_rate_and_a_bad_one_is_refuse
         seed: 5,
         damage_weight: 0.0,
     };
-    let by_win = tune(&opts, |_| {}).unwrap();
+    let by_win = tune(&opts, None, |_| {}).unwrap();
     let weighted = TuneOptions {
         damage_weight: 1.0,
         ..opts.clone()
     };
-    let by_both = tune(&weighted, |_| {}).unwrap();
+    let by_both = tune(&weighted, None, |_| {}).unwrap();
     // The same candidates on the same episodes (same sampler seed): each
     // score is its win rate less its mean damage / 100, and every 2v2
     // episode leaves the HVU with some damage.
@@ -127,7 +127,7 @@ fn a_damage_weight_scores_a_candidate_below_its_win_rate_and_a_bad_one_is_refuse
             damage_weight: bad,
             ..opts.clone()
         };
-        let err = tune(&refused, |_| {}).unwrap_err().to_string();
+        let err = tune(&refused, None, |_| {}).unwrap_err().to_string();
         assert!(err.contains("damage_weight"), "{err}");
     }
 }
