@@ -51,26 +51,54 @@ pub struct Iteration<T> {
 }
 
 /// Where a search stands, written after every candidate it scores when it
-/// runs with a progress file ([`Search::run`]): a search stopped at any
-/// point resumes from its last scored candidate, and draws, scores and
-/// ends exactly as if it had never stopped.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+/// runs with a progress file ([`Search::run`]): what the search is and
+/// every score so far, in the order the candidates were drawn. A resumed
+/// search replays the sampler (its draws do not depend on the scores) with
+/// these scores in place of scoring, so it draws, refits, reports and ends
+/// exactly as if it had never stopped, and scores only what is left.
+#[derive(Debug, Clone, Serialize)]
 pub struct Progress<T> {
     /// What the search is: the sampler's settings, its start, and what the
     /// caller says shapes a candidate's score (escort, episodes, seeds).
     /// Only the same search resumes from this file. The iteration count is
     /// not part of it, so a finished search can be resumed with more.
     pub search: serde_json::Value,
-    /// The mean after the last finished iteration (the start before the
-    /// first).
-    pub mean: Vec<f32>,
-    /// The spread after the last finished iteration.
-    pub spread: Vec<f32>,
-    /// The finished iterations.
+    /// Every candidate's score so far, in draw order (`population` per
+    /// iteration), written as decimal text: Rust reads that back to the
+    /// bit, where a JSON number may come back a bit off.
+    pub scores: Vec<String>,
+    /// The finished iterations, for a reader (a resumed search recomputes
+    /// them from the scores, and does not read them).
     pub course: Vec<Iteration<T>>,
-    /// The scores of the unfinished iteration's candidates so far, in the
-    /// order they were drawn.
-    pub scored: Vec<f64>,
+}
+
+/// What a resumed search reads of its progress file.
+#[derive(Deserialize)]
+struct Stored {
+    search: serde_json::Value,
+    scores: Vec<String>,
+}
+
+/// Whether two searches' settings are the same: equal, but for numbers
+/// that agree to 12 significant digits (a JSON number is not always read
+/// back to the last bit).
+fn same_search(a: &serde_json::Value, b: &serde_json::Value) -> bool {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Number(x), Value::Number(y)) => match (x.as_f64(), y.as_f64()) {
+            (Some(x), Some(y)) => x == y || (x - y).abs() <= 1e-12 * x.abs().max(y.abs()),
+            _ => x == y,
+        },
+        (Value::Array(x), Value::Array(y)) => {
+            x.len() == y.len() && x.iter().zip(y).all(|(x, y)| same_search(x, y))
+        }
+        (Value::Object(x), Value::Object(y)) => {
+            x.len() == y.len()
+                && x.iter()
+                    .all(|(k, v)| y.get(k).is_some_and(|w| same_search(v, w)))
+        }
+        _ => a == b,
+    }
 }
 
 impl<const N: usize> Search<'_, N> {
@@ -107,9 +135,9 @@ impl<const N: usize> Search<'_, N> {
     /// With `progress` (a path, and `shape`: what else decides a score),
     /// the search writes where it stands to that file after every scored
     /// candidate and, when the file is already there, resumes from it: it
-    /// replays the sampler's draws of the finished candidates (they do not
-    /// depend on the scores) and scores only the rest. A file written by
-    /// another search is refused, as is one further on than `iterations`.
+    /// runs the search again with the file's scores in place of scoring
+    /// ([`Progress`]) and scores only the rest. A file written by another
+    /// search is refused, as is one further on than `iterations`.
     pub fn run<T: Clone + Serialize + serde::de::DeserializeOwned>(
         &self,
         start: [f32; N],
@@ -128,58 +156,49 @@ impl<const N: usize> Search<'_, N> {
         let mut mean = self.clamp(start);
         let mut spread: [f32; N] = std::array::from_fn(|i| range(i) * share);
         let mut course: Vec<Iteration<T>> = Vec::with_capacity(self.iterations);
-        let mut resumed_scores = Vec::new();
         let progress = progress.map(|(path, shape)| (path, self.identity(start, share, &shape)));
+        // Every score so far, in draw order: the progress file's, then this
+        // run's.
+        let mut scores: Vec<f64> = Vec::new();
         if let Some((path, search)) = &progress {
-            if let Some(p) = read_progress::<T>(path)? {
+            if let Some(p) = read_progress(path)? {
                 anyhow::ensure!(
-                    p.search == *search,
+                    same_search(&p.search, search),
                     "{} holds the progress of a different search (its settings: {}; this \
                      one's: {}): delete it to start this search afresh, or write elsewhere",
                     path.display(),
                     p.search,
                     search
                 );
+                scores = p
+                    .scores
+                    .iter()
+                    .map(|s| s.parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .with_context(|| {
+                        format!("{} holds a score that is not a number", path.display())
+                    })?;
                 anyhow::ensure!(
-                    p.course.len() <= self.iterations
-                        && p.mean.len() == N
-                        && p.spread.len() == N
-                        && p.scored.len() < self.population,
-                    "{} has finished {} iterations and scored {} candidates of the next, \
-                     more than a search of {} iterations of {} candidates",
+                    scores.len() <= self.iterations * self.population,
+                    "{} has scored {} candidates, more than a search of {} iterations of {}",
                     path.display(),
-                    p.course.len(),
-                    p.scored.len(),
+                    scores.len(),
                     self.iterations,
                     self.population
                 );
-                // The sampler's draws of the finished iterations, replayed.
-                for _ in 0..p.course.len() * (self.population - 1) * N {
-                    let _: f32 = rng.sample(rand_distr::StandardNormal);
-                }
-                mean = std::array::from_fn(|i| p.mean[i]);
-                spread = std::array::from_fn(|i| p.spread[i]);
                 eprintln!(
                     "resuming the search in {}: {} of {} iterations finished, {} of the next \
                      iteration's {} candidates scored",
                     path.display(),
-                    p.course.len(),
+                    scores.len() / self.population,
                     self.iterations,
-                    p.scored.len(),
+                    scores.len() % self.population,
                     self.population
                 );
-                for it in &p.course {
-                    on_iteration(it);
-                }
-                course = p.course;
-                resumed_scores = p.scored;
             }
         }
-        let save = |mean: &[f32; N],
-                    spread: &[f32; N],
-                    course: &[Iteration<T>],
-                    scored: &[([f32; N], f64)]|
-         -> anyhow::Result<()> {
+        let known = scores.len();
+        let save = |scores: &[f64], course: &[Iteration<T>]| -> anyhow::Result<()> {
             let Some((path, search)) = &progress else {
                 return Ok(());
             };
@@ -187,14 +206,12 @@ impl<const N: usize> Search<'_, N> {
                 path,
                 &Progress {
                     search: search.clone(),
-                    mean: mean.to_vec(),
-                    spread: spread.to_vec(),
+                    scores: scores.iter().map(|s| s.to_string()).collect(),
                     course: course.to_vec(),
-                    scored: scored.iter().map(|(_, s)| *s).collect(),
                 },
             )
         };
-        for it in course.len()..self.iterations {
+        for it in 0..self.iterations {
             let mut scored: Vec<([f32; N], f64)> = Vec::with_capacity(self.population);
             for c in 0..self.population {
                 let x = if c == 0 {
@@ -205,15 +222,17 @@ impl<const N: usize> Search<'_, N> {
                         mean[i] + spread[i] * n
                     }))
                 };
-                if let Some(&s) = resumed_scores.get(c) {
-                    scored.push((x, s));
+                let n = it * self.population + c;
+                let s = if n < known {
+                    scores[n]
                 } else {
                     let s = score(it, &x)?;
-                    scored.push((x, s));
-                    save(&mean, &spread, &course, &scored)?;
-                }
+                    scores.push(s);
+                    save(&scores, &course)?;
+                    s
+                };
+                scored.push((x, s));
             }
-            resumed_scores.clear();
             scored.sort_by(|a, b| b.1.total_cmp(&a.1));
             let elites = &scored[..self.elites];
             let k = elites.len() as f32;
@@ -240,16 +259,14 @@ impl<const N: usize> Search<'_, N> {
             };
             on_iteration(&report);
             course.push(report);
-            save(&mean, &spread, &course, &[])?;
+            save(&scores, &course)?;
         }
         Ok((decode(mean), course))
     }
 }
 
 /// The progress file at `path`, or `None` when there is none yet.
-fn read_progress<T: serde::de::DeserializeOwned>(
-    path: &Path,
-) -> anyhow::Result<Option<Progress<T>>> {
+fn read_progress(path: &Path) -> anyhow::Result<Option<Stored>> {
     match std::fs::read(path) {
         Ok(bytes) => serde_json::from_slice(&bytes)
             .map(Some)
@@ -346,13 +363,19 @@ mod tests {
         let mut scored = Vec::new();
         let shape = serde_json::json!({"scored_on": "the bowl"});
         let result = search.run(
-            [-2.0, 45.0],
+            // 1.904685_f32 is 1.9046850204467773 as a JSON number, which
+            // serde_json reads back as 1.9046850204467771.
+            [1.904_685, 45.0],
             0.25,
             Some((path, shape)),
             |_, x| {
                 anyhow::ensure!(scored.len() < stop_after, "stopped");
                 scored.push(*x);
-                Ok(bowl(x))
+                // As train-attackers scores: one less the escorts' win
+                // rate over 48 episodes. So scores tie, and some (such as
+                // 0.27083333333333337) JSON does not read back exactly.
+                let escorts_won = (48.0 * -bowl(x)).round().min(48.0);
+                Ok(1.0 - escorts_won / 48.0)
             },
             |x| x,
             |_| (),
@@ -405,7 +428,7 @@ mod tests {
         // So is another score.
         let err = bowl_search(3, 5)
             .run(
-                [-2.0, 45.0],
+                [1.904_685, 45.0],
                 0.25,
                 Some((&path, serde_json::json!({"scored_on": "a ridge"}))),
                 |_, x| Ok(bowl(x)),
@@ -418,7 +441,7 @@ mod tests {
         // Fewer iterations than it has finished.
         let (short, _) = run_until(&bowl_search(2, 5), &path, usize::MAX);
         let err = short.unwrap_err().to_string();
-        assert!(err.contains("has finished 3 iterations"), "{err}");
+        assert!(err.contains("has scored 18 candidates"), "{err}");
         // Not a progress file.
         std::fs::write(&path, "{}").unwrap();
         let (junk, _) = run_until(&bowl_search(3, 5), &path, usize::MAX);

@@ -119,7 +119,8 @@ fn a_search_with_a_progress_file_resumes_from_it() {
     let kept: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&progress).unwrap()).unwrap();
     assert_eq!(kept["course"].as_array().unwrap().len(), 2);
-    assert_eq!(kept["scored"], serde_json::json!([]));
+    // Every candidate's score: 2 iterations of 4.
+    assert_eq!(kept["scores"].as_array().unwrap().len(), 8);
     // Run again: the finished iterations are heard again, none is searched,
     // and the file is the same.
     let mut heard = Vec::new();
